@@ -1,0 +1,40 @@
+//! Subcommands of `pi0`.
+
+mod bench;
+mod demo;
+mod sim;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "pi0",
+    version,
+    about = "π0 vision-language-action policy in a hierarchical agent, on a MuJoCo tabletop"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// The simulated world: render a task scene, print its layout.
+    #[command(subcommand)]
+    Sim(sim::SimCommand),
+    /// The main job: set up a task scene, roll the arm through a short motion, write frames.
+    Demo(demo::DemoArgs),
+    /// Benchmarks (never timed tests).
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Command::Sim(c) => sim::run(c),
+        Command::Demo(a) => demo::run(a),
+        Command::Bench(c) => bench::run(c),
+    }
+}

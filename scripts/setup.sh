@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# One-time (idempotent) setup of a fresh machine: system packages for headless rendering and the
+# MuJoCo 3.17.0 C library, taken from its PyPI wheel (the build never downloads anything itself).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+
+MUJOCO_VERSION=3.17.0
+MUJOCO_WHEEL_SHA256=d66928d86a2d1b601bbaa4dc11db50214d17d5301bb8afd84721313b67ff0874
+dest="$root/third_party/mujoco"
+
+log() { printf '[setup] %s\n' "$*" >&2; }
+
+# --- Mesa's software EGL for the offscreen renderer -------------------------------------------
+need_pkgs=()
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri; do
+  dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need_pkgs+=("$pkg")
+done
+if [ ${#need_pkgs[@]} -gt 0 ]; then
+  log "installing ${need_pkgs[*]}"
+  SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_pkgs[@]}"
+fi
+
+# --- MuJoCo C library from the PyPI wheel ---------------------------------------------------
+if [ ! -f "$dest/lib/libmujoco.so.$MUJOCO_VERSION" ] || [ ! -f "$dest/include/mujoco/mujoco.h" ]; then
+  tmp="$(mktemp -d)"
+  trap 'rm -rf "$tmp"' EXIT
+  log "fetching the mujoco==$MUJOCO_VERSION wheel"
+  python3 -m pip download --quiet --no-deps --only-binary=:all: \
+    --platform manylinux_2_28_x86_64 --python-version 3.11 --implementation cp \
+    "mujoco==$MUJOCO_VERSION" -d "$tmp"
+  wheel="$(ls "$tmp"/mujoco-"$MUJOCO_VERSION"-*.whl)"
+  echo "$MUJOCO_WHEEL_SHA256  $wheel" | sha256sum --check --quiet - || {
+    log "sha256 mismatch for $wheel: refusing to install it"; exit 1; }
+  python3 - "$wheel" "$tmp/x" <<'PY'
+import sys, zipfile
+wheel, out = sys.argv[1], sys.argv[2]
+with zipfile.ZipFile(wheel) as z:
+    for name in z.namelist():
+        if name == "mujoco/libmujoco.so.3.17.0" or name.startswith("mujoco/include/"):
+            z.extract(name, out)
+PY
+  rm -rf "$dest"
+  mkdir -p "$dest/lib"
+  mv "$tmp/x/mujoco/include" "$dest/include"
+  mv "$tmp/x/mujoco/libmujoco.so.$MUJOCO_VERSION" "$dest/lib/"
+  log "MuJoCo $MUJOCO_VERSION installed in $dest"
+fi
+# The crate links against libmujoco.so; the loader asks for the versioned soname.
+ln -sf "libmujoco.so.$MUJOCO_VERSION" "$dest/lib/libmujoco.so"
