@@ -1,0 +1,206 @@
+//! Gemma decoder stacks and the π0 shared attention: the backbone and the action expert keep
+//! their own q/k/v/o projections, norms and MLPs, and meet only inside one attention over the
+//! concatenated sequence.
+
+use candle_core::Tensor;
+
+use crate::checkpoint::WeightSource;
+use crate::config::GemmaConfig;
+use crate::error::{Error, Result};
+use crate::nn::{attention, gelu_tanh, gemma_rms_norm, Linear, Mode, Rope};
+
+#[derive(Debug, Clone)]
+pub struct GemmaLayer {
+    pub input_layernorm: Tensor,
+    pub q_proj: Linear,
+    pub k_proj: Linear,
+    pub v_proj: Linear,
+    pub o_proj: Linear,
+    pub post_attention_layernorm: Tensor,
+    pub gate_proj: Linear,
+    pub up_proj: Linear,
+    pub down_proj: Linear,
+}
+
+/// One stream: its layers and its final norm (no token embedding: the callers embed).
+#[derive(Debug, Clone)]
+pub struct GemmaStack {
+    pub cfg: GemmaConfig,
+    pub layers: Vec<GemmaLayer>,
+    pub norm: Tensor,
+}
+
+/// The prefix keys (after RoPE) and values of every backbone layer, each (B, Hkv, Lp, hd).
+#[derive(Debug, Clone)]
+pub struct KvCache {
+    pub k: Vec<Tensor>,
+    pub v: Vec<Tensor>,
+}
+
+impl GemmaStack {
+    /// `prefix` is e.g. `paligemma_with_expert.gemma_expert.model.`.
+    pub fn new(cfg: &GemmaConfig, src: &mut dyn WeightSource, prefix: &str) -> Result<Self> {
+        let (w, f) = (cfg.width, cfg.mlp_dim);
+        let (qd, kd) = (
+            cfg.num_heads * cfg.head_dim,
+            cfg.num_kv_heads * cfg.head_dim,
+        );
+        let mut layers = Vec::with_capacity(cfg.depth);
+        for i in 0..cfg.depth {
+            let p = format!("{prefix}layers.{i}.");
+            let mut lin = |name: &str, out: usize, inp: usize| -> Result<Linear> {
+                Ok(Linear::new(
+                    src.get(&format!("{p}{name}.weight"), &[out, inp])?,
+                    None,
+                ))
+            };
+            let q_proj = lin("self_attn.q_proj", qd, w)?;
+            let k_proj = lin("self_attn.k_proj", kd, w)?;
+            let v_proj = lin("self_attn.v_proj", kd, w)?;
+            let o_proj = lin("self_attn.o_proj", w, qd)?;
+            let gate_proj = lin("mlp.gate_proj", f, w)?;
+            let up_proj = lin("mlp.up_proj", f, w)?;
+            let down_proj = lin("mlp.down_proj", w, f)?;
+            layers.push(GemmaLayer {
+                input_layernorm: src.get(&format!("{p}input_layernorm.weight"), &[w])?,
+                post_attention_layernorm: src
+                    .get(&format!("{p}post_attention_layernorm.weight"), &[w])?,
+                q_proj,
+                k_proj,
+                v_proj,
+                o_proj,
+                gate_proj,
+                up_proj,
+                down_proj,
+            });
+        }
+        Ok(GemmaStack {
+            cfg: cfg.clone(),
+            layers,
+            norm: src.get(&format!("{prefix}norm.weight"), &[w])?,
+        })
+    }
+
+    pub fn params(&self, prefix: &str, out: &mut Vec<(String, Tensor)>) {
+        for (i, l) in self.layers.iter().enumerate() {
+            let p = format!("{prefix}layers.{i}.");
+            for (name, t) in [
+                ("input_layernorm.weight", &l.input_layernorm),
+                (
+                    "post_attention_layernorm.weight",
+                    &l.post_attention_layernorm,
+                ),
+                ("self_attn.q_proj.weight", &l.q_proj.weight),
+                ("self_attn.k_proj.weight", &l.k_proj.weight),
+                ("self_attn.v_proj.weight", &l.v_proj.weight),
+                ("self_attn.o_proj.weight", &l.o_proj.weight),
+                ("mlp.gate_proj.weight", &l.gate_proj.weight),
+                ("mlp.up_proj.weight", &l.up_proj.weight),
+                ("mlp.down_proj.weight", &l.down_proj.weight),
+            ] {
+                out.push((format!("{p}{name}"), t.clone()));
+            }
+        }
+        out.push((format!("{prefix}norm.weight"), self.norm.clone()));
+    }
+}
+
+impl GemmaLayer {
+    fn mlp(&self, x: &Tensor) -> Result<Tensor> {
+        let g = gelu_tanh(&self.gate_proj.forward(x)?)?;
+        self.down_proj.forward(&(g * self.up_proj.forward(x)?)?)
+    }
+}
+
+/// (B, L, H*hd) -> (B, H, L, hd)
+fn heads(x: &Tensor, n: usize, hd: usize) -> Result<Tensor> {
+    let (b, l, _) = x.dims3()?;
+    Ok(x.reshape((b, l, n, hd))?.transpose(1, 2)?.contiguous()?)
+}
+
+/// Runs the paired layers of several streams over one shared attention.
+///
+/// `xs[s]` (B, L_s, width_s) are the stream inputs, in sequence order; `rope` and `mask` cover
+/// the concatenation of all streams' tokens as queries, and as keys `[cached prefix ; streams]`
+/// when `prefix_kv` is given. Returns each stream's output after its final norm, and the K/V the
+/// streams produced (K after RoPE) per layer.
+pub fn forward_shared(
+    stacks: &[&GemmaStack],
+    xs: &[Tensor],
+    prefix_kv: Option<&KvCache>,
+    mask: &Tensor,
+    rope: &Rope,
+    mode: Mode,
+    keep_kv: bool,
+) -> Result<(Vec<Tensor>, Option<KvCache>)> {
+    let first = stacks
+        .first()
+        .ok_or_else(|| Error::Input("forward_shared needs at least one stream".into()))?;
+    if stacks.len() != xs.len() {
+        return Err(Error::Input(format!(
+            "forward_shared: {} stacks but {} inputs",
+            stacks.len(),
+            xs.len()
+        )));
+    }
+    let (nh, nkv, hd) = (
+        first.cfg.num_heads,
+        first.cfg.num_kv_heads,
+        first.cfg.head_dim,
+    );
+    let depth = first.layers.len();
+    let lens: Vec<usize> = xs
+        .iter()
+        .map(|x| x.dim(1))
+        .collect::<candle_core::Result<_>>()?;
+    let mut xs: Vec<Tensor> = xs.to_vec();
+    let mut cache = KvCache {
+        k: Vec::new(),
+        v: Vec::new(),
+    };
+    for i in 0..depth {
+        let (mut qs, mut ks, mut vs) = (Vec::new(), Vec::new(), Vec::new());
+        for (stack, x) in stacks.iter().zip(&xs) {
+            let layer = &stack.layers[i];
+            let h = gemma_rms_norm(x, &layer.input_layernorm, stack.cfg.rms_norm_eps, mode)?;
+            qs.push(heads(&layer.q_proj.forward(&h)?, nh, hd)?);
+            ks.push(heads(&layer.k_proj.forward(&h)?, nkv, hd)?);
+            vs.push(heads(&layer.v_proj.forward(&h)?, nkv, hd)?);
+        }
+        let q = rope.apply(&Tensor::cat(&qs, 2)?)?;
+        let k = rope.apply(&Tensor::cat(&ks, 2)?)?;
+        let v = Tensor::cat(&vs, 2)?;
+        let (k_all, v_all) = match prefix_kv {
+            Some(c) => (
+                Tensor::cat(&[&c.k[i], &k], 2)?,
+                Tensor::cat(&[&c.v[i], &v], 2)?,
+            ),
+            None => (k.clone(), v.clone()),
+        };
+        let att = attention(&q, &k_all, &v_all, mask, mode)?;
+        if keep_kv {
+            cache.k.push(k);
+            cache.v.push(v);
+        }
+        let mut start = 0;
+        for (s, stack) in stacks.iter().enumerate() {
+            let layer = &stack.layers[i];
+            let a = att.narrow(1, start, lens[s])?;
+            start += lens[s];
+            let h = (&xs[s] + layer.o_proj.forward(&a)?)?;
+            let n = gemma_rms_norm(
+                &h,
+                &layer.post_attention_layernorm,
+                stack.cfg.rms_norm_eps,
+                mode,
+            )?;
+            xs[s] = (&h + layer.mlp(&n)?)?;
+        }
+    }
+    let outs = stacks
+        .iter()
+        .zip(&xs)
+        .map(|(stack, x)| gemma_rms_norm(x, &stack.norm, stack.cfg.rms_norm_eps, mode))
+        .collect::<Result<Vec<_>>>()?;
+    Ok((outs, keep_kv.then_some(cache)))
+}

@@ -1,0 +1,20 @@
+//! The π0 low-level policy (knows no MuJoCo): the model in candle, flow matching, checkpoints,
+//! pre/post-processing and the `Policy` API.
+
+pub mod checkpoint;
+pub mod config;
+pub mod embed;
+pub mod error;
+pub mod flow;
+pub mod gemma;
+pub mod mask;
+pub mod model;
+pub mod nn;
+pub mod normalize;
+pub mod preprocess;
+pub mod reference;
+pub mod siglip;
+
+pub use config::{GemmaConfig, Pi0Config, VisionConfig, WeightDtype};
+pub use error::{Error, Result};
+pub use model::{ModelInputs, Pi0Model};

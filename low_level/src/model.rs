@@ -1,0 +1,293 @@
+//! The π0 network: vision tower + projector, the PaliGemma backbone and the action expert that
+//! share attention, and the suffix embedding; the prefix pass (filling the KV cache) and one
+//! denoising step.
+
+use candle_core::{DType, Device, Tensor};
+
+use crate::checkpoint::{keys, WeightSource};
+use crate::config::Pi0Config;
+use crate::embed::{Suffix, SuffixEmbedding};
+use crate::error::{Error, Result};
+use crate::gemma::{forward_shared, GemmaStack, KvCache};
+use crate::mask::{self, TokenFlags};
+use crate::nn::{cast, Mode, Rope};
+use crate::siglip::VisionTower;
+
+/// One batch as the model sees it: already resized, scaled, padded and tokenized.
+#[derive(Debug, Clone)]
+pub struct ModelInputs {
+    /// Per camera, (B, 3, S, S) in [-1, 1], in `Pi0Config::cameras` order.
+    pub images: Vec<Tensor>,
+    /// `[camera][b]`: false for a missing camera (its image is ignored).
+    pub image_masks: Vec<Vec<bool>>,
+    /// (B, L) u32 token ids.
+    pub tokens: Tensor,
+    /// `[b][l]`: false for padding slots.
+    pub token_masks: Vec<Vec<bool>>,
+    /// (B, max_state_dim), normalized and zero-padded.
+    pub state: Tensor,
+}
+
+impl ModelInputs {
+    pub fn batch(&self) -> usize {
+        self.token_masks.len()
+    }
+}
+
+/// The prefix ([images ; language]) embedded, with its flags.
+#[derive(Debug, Clone)]
+pub struct Prefix {
+    /// (B, Lp, backbone width)
+    pub embs: Tensor,
+    pub flags: TokenFlags,
+    /// Per camera: the vision tower output (B, N, vision width) and the projected tokens.
+    pub vision_hidden: Vec<Tensor>,
+    pub image_embs: Vec<Tensor>,
+    /// (B, L, width): token embeddings times sqrt(width).
+    pub lang_emb: Tensor,
+}
+
+#[derive(Debug, Clone)]
+pub struct Pi0Model {
+    pub cfg: Pi0Config,
+    pub vision: VisionTower,
+    pub embed_tokens: Tensor,
+    pub lm: GemmaStack,
+    pub expert: GemmaStack,
+    pub suffix: SuffixEmbedding,
+    /// The activation dtype: f32, or f64 for reference checks that should not add rounding
+    /// error of their own.
+    pub compute: DType,
+    device: Device,
+}
+
+impl Pi0Model {
+    pub fn new(cfg: &Pi0Config, src: &mut dyn WeightSource) -> Result<Self> {
+        cfg.validate()?;
+        let vision = VisionTower::new(&cfg.vision, cfg.image_size, cfg.backbone.width, src)?;
+        let embed_tokens = src.get(
+            &format!("{}embed_tokens.weight", keys::LM),
+            &[cfg.vocab_size, cfg.backbone.width],
+        )?;
+        let device = embed_tokens.device().clone();
+        let lm = GemmaStack::new(&cfg.backbone, src, keys::LM)?;
+        let expert = GemmaStack::new(&cfg.expert, src, keys::EXPERT)?;
+        let suffix = SuffixEmbedding::new(cfg, src)?;
+        Ok(Pi0Model {
+            cfg: cfg.clone(),
+            vision,
+            embed_tokens,
+            lm,
+            expert,
+            suffix,
+            compute: DType::F32,
+            device,
+        })
+    }
+
+    /// The same model with its weights and activations in `dtype`.
+    pub fn with_compute_dtype(&self, dtype: DType) -> Result<Self> {
+        let tensors = self
+            .params()?
+            .into_iter()
+            .map(|(k, t)| Ok((k, t.to_dtype(dtype)?)))
+            .collect::<Result<_>>()?;
+        let mut m = Pi0Model::new(&self.cfg, &mut crate::checkpoint::MapSource { tensors })?;
+        m.compute = dtype;
+        Ok(m)
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Every weight with its key (relative to lerobot's `PI0Pytorch`, no `model.` prefix).
+    pub fn params(&self) -> Result<Vec<(String, Tensor)>> {
+        let mut out = Vec::new();
+        self.vision.params(&mut out)?;
+        out.push((
+            format!("{}embed_tokens.weight", keys::LM),
+            self.embed_tokens.clone(),
+        ));
+        self.lm.params(keys::LM, &mut out);
+        self.expert.params(keys::EXPERT, &mut out);
+        self.suffix.params(&mut out);
+        Ok(out)
+    }
+
+    pub fn num_params(&self) -> Result<usize> {
+        Ok(self.params()?.iter().map(|(_, t)| t.elem_count()).sum())
+    }
+
+    /// (B, L) u32 ids -> (B, L, width) scaled by sqrt(width) (Gemma's scaled embedding).
+    pub fn embed_language(&self, tokens: &Tensor) -> Result<Tensor> {
+        let (b, l) = tokens.dims2()?;
+        let ids = tokens.to_dtype(DType::U32)?.flatten_all()?;
+        let max = ids.max(0)?.to_scalar::<u32>()? as usize;
+        if max >= self.cfg.vocab_size {
+            return Err(Error::Input(format!(
+                "token id {max} is outside the vocabulary of {}",
+                self.cfg.vocab_size
+            )));
+        }
+        let e = cast(&self.embed_tokens.index_select(&ids, 0)?, self.compute)?;
+        let w = self.cfg.backbone.width;
+        Ok((e.reshape((b, l, w))? * (w as f32).sqrt() as f64)?)
+    }
+
+    pub fn embed_prefix(&self, inputs: &ModelInputs, mode: Mode) -> Result<Prefix> {
+        let b = inputs.batch();
+        if inputs.images.len() != self.cfg.cameras.len()
+            || inputs.image_masks.len() != inputs.images.len()
+        {
+            return Err(Error::Input(format!(
+                "the model has {} cameras ({:?}); got {} images and {} image masks",
+                self.cfg.cameras.len(),
+                self.cfg.cameras,
+                inputs.images.len(),
+                inputs.image_masks.len()
+            )));
+        }
+        let (mut vision_hidden, mut image_embs) = (Vec::new(), Vec::new());
+        let mut pad: Vec<Vec<bool>> = vec![Vec::new(); b];
+        for (img, m) in inputs.images.iter().zip(&inputs.image_masks) {
+            if m.len() != b {
+                return Err(Error::Input(format!(
+                    "image mask has {} entries for a batch of {b}",
+                    m.len()
+                )));
+            }
+            let hidden = self.vision.encode(&cast(img, self.compute)?, mode)?;
+            let emb = self.vision.project(&hidden)?;
+            let n = emb.dim(1)?;
+            for (row, &valid) in pad.iter_mut().zip(m) {
+                row.extend(std::iter::repeat_n(valid, n));
+            }
+            vision_hidden.push(hidden);
+            image_embs.push(emb);
+        }
+        let lang_emb = self.embed_language(&inputs.tokens)?;
+        for (row, tm) in pad.iter_mut().zip(&inputs.token_masks) {
+            if tm.len() != lang_emb.dim(1)? {
+                return Err(Error::Input(format!(
+                    "token mask has {} entries for {} tokens",
+                    tm.len(),
+                    lang_emb.dim(1)?
+                )));
+            }
+            row.extend_from_slice(tm);
+        }
+        let mut parts: Vec<&Tensor> = image_embs.iter().collect();
+        parts.push(&lang_emb);
+        let embs = Tensor::cat(&parts, 1)?;
+        let l = embs.dim(1)?;
+        Ok(Prefix {
+            embs,
+            flags: TokenFlags {
+                pad,
+                ar: vec![vec![false; l]; b],
+            },
+            vision_hidden,
+            image_embs,
+            lang_emb,
+        })
+    }
+
+    /// The backbone alone over the prefix: its final-norm output and the KV cache.
+    pub fn prefill(&self, prefix: &Prefix, mode: Mode) -> Result<(Tensor, KvCache)> {
+        let (b, l, _) = prefix.embs.dims3()?;
+        let allowed = mask::block_mask(&prefix.flags);
+        let m = mask::additive(&allowed, b, l, l, &self.device)?.to_dtype(self.compute)?;
+        let c = &self.cfg.backbone;
+        let rope = Rope::new(
+            &mask::positions(&prefix.flags.pad),
+            c.head_dim,
+            c.rope_theta,
+            self.compute,
+            &self.device,
+        )?;
+        let (mut outs, cache) = forward_shared(
+            &[&self.lm],
+            &[prefix.embs.clone()],
+            None,
+            &m,
+            &rope,
+            mode,
+            true,
+        )?;
+        let cache = cache.ok_or_else(|| Error::Input("prefill produced no cache".into()))?;
+        Ok((outs.remove(0), cache))
+    }
+
+    /// One Euler-step evaluation: the expert alone over the suffix, attending the cached prefix.
+    /// Returns the velocity (B, H, max_action_dim), the suffix and the expert's final norm.
+    pub fn denoise_step(
+        &self,
+        state: &Tensor,
+        prefix_pad: &[Vec<bool>],
+        cache: &KvCache,
+        x_t: &Tensor,
+        t: &[f32],
+        mode: Mode,
+    ) -> Result<(Tensor, Suffix, Tensor)> {
+        let suffix = self.embed_suffix(state, x_t, t)?;
+        let (b, ls, _) = suffix.embs.dims3()?;
+        let lp = prefix_pad.first().map_or(0, |r| r.len());
+        let allowed = mask::suffix_mask(prefix_pad, &suffix.flags);
+        let m = mask::additive(&allowed, b, ls, lp + ls, &self.device)?.to_dtype(self.compute)?;
+        let c = &self.cfg.expert;
+        let pos = mask::suffix_positions(prefix_pad, &suffix.flags.pad);
+        let rope = Rope::new(&pos, c.head_dim, c.rope_theta, self.compute, &self.device)?;
+        let (mut outs, _) = forward_shared(
+            &[&self.expert],
+            &[suffix.embs.clone()],
+            Some(cache),
+            &m,
+            &rope,
+            mode,
+            false,
+        )?;
+        let out = outs.remove(0);
+        let v = self.suffix.velocity(&out, self.cfg.chunk_size)?;
+        Ok((v, suffix, out))
+    }
+
+    /// The suffix embedding, with the inputs cast to the compute dtype.
+    pub fn embed_suffix(&self, state: &Tensor, x_t: &Tensor, t: &[f32]) -> Result<Suffix> {
+        self.suffix
+            .forward(&cast(state, self.compute)?, &cast(x_t, self.compute)?, t)
+    }
+
+    /// The joint forward over [prefix ; suffix] used for training: returns the velocity and the
+    /// expert's final-norm output.
+    pub fn joint_velocity(
+        &self,
+        prefix: &Prefix,
+        suffix: &Suffix,
+        mode: Mode,
+    ) -> Result<(Tensor, Tensor)> {
+        let flags = prefix.flags.concat(&suffix.flags)?;
+        let (b, l) = (flags.batch(), flags.len());
+        let m = mask::additive(&mask::block_mask(&flags), b, l, l, &self.device)?
+            .to_dtype(self.compute)?;
+        let c = &self.cfg.backbone;
+        let rope = Rope::new(
+            &mask::positions(&flags.pad),
+            c.head_dim,
+            c.rope_theta,
+            self.compute,
+            &self.device,
+        )?;
+        let (outs, _) = forward_shared(
+            &[&self.lm, &self.expert],
+            &[prefix.embs.clone(), suffix.embs.clone()],
+            None,
+            &m,
+            &rope,
+            mode,
+            false,
+        )?;
+        let out = outs[1].clone();
+        Ok((self.suffix.velocity(&out, self.cfg.chunk_size)?, out))
+    }
+}

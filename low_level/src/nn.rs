@@ -1,0 +1,211 @@
+//! The layers π0 is built from, each in two forms: fused candle kernels for inference, and
+//! compositions of differentiable ops for training (candle's fused softmax, RMSNorm and
+//! LayerNorm kernels have no backward, so gradients through them silently vanish).
+
+use candle_core::{DType, Tensor, D};
+
+use crate::error::Result;
+
+/// Which kernels a forward pass uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Fused kernels, no gradient.
+    Infer,
+    /// Differentiable compositions.
+    Train,
+}
+
+/// The additive mask value for disallowed attention: finite so a fully masked query row becomes
+/// a uniform average instead of NaN (which would poison padding K/V and then valid outputs).
+pub const MASK_VALUE: f32 = -2.381_976_3e38;
+
+/// `y = x W^T + b` with W stored [out, in] as in PyTorch. Weights stored in another dtype than
+/// the activations (bf16 checkpoints) are widened per call: candle has no bf16 CPU gemm, and
+/// activations stay f32.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Linear { weight, bias }
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let w = cast(&self.weight, x.dtype())?;
+        let dims = x.dims().to_vec();
+        let (lead, inner) = dims.split_at(dims.len() - 1);
+        let rows: usize = lead.iter().product();
+        let x2 = x.reshape((rows, inner[0]))?;
+        let mut y = x2.matmul(&w.t()?)?;
+        if let Some(b) = &self.bias {
+            y = y.broadcast_add(&cast(b, x.dtype())?)?;
+        }
+        let mut out_shape = lead.to_vec();
+        out_shape.push(w.dim(0)?);
+        Ok(y.reshape(out_shape)?)
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.weight.dims().first().copied().unwrap_or(0)
+    }
+}
+
+pub fn cast(t: &Tensor, dtype: DType) -> Result<Tensor> {
+    if t.dtype() == dtype {
+        Ok(t.clone())
+    } else {
+        Ok(t.to_dtype(dtype)?)
+    }
+}
+
+/// The fused kernels exist for f32/f16/bf16 only; f64 (reference checks) takes the composed form.
+fn fused(mode: Mode, x: &Tensor) -> Mode {
+    if x.dtype() == DType::F64 {
+        Mode::Train
+    } else {
+        mode
+    }
+}
+
+/// Gemma RMSNorm: `x * rsqrt(mean(x²) + eps) * (1 + w)`; the stored weight is zero-centred.
+/// The composed form multiplies by the reciprocal root, in PyTorch's order.
+pub fn gemma_rms_norm(x: &Tensor, weight: &Tensor, eps: f64, mode: Mode) -> Result<Tensor> {
+    let alpha = (cast(weight, x.dtype())? + 1.0)?;
+    Ok(match fused(mode, x) {
+        Mode::Infer if FUSED_NORMS => {
+            candle_nn::ops::rms_norm(&x.contiguous()?, &alpha, eps as f32)?
+        }
+        _ => {
+            let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
+            x.broadcast_mul(&(ms + eps)?.sqrt()?.recip()?)?
+                .broadcast_mul(&alpha)?
+        }
+    })
+}
+
+/// Whether inference uses candle's fused norm/softmax kernels. They round differently from
+/// PyTorch (division instead of reciprocal multiply, one-pass variance), which costs parity
+/// with the golden tensors; the composed forms follow PyTorch's order.
+const FUSED_NORMS: bool = false;
+
+/// LayerNorm with the biased variance, as `(x * rstd - mean * rstd) * w + b` like PyTorch's CPU kernel.
+pub fn layer_norm(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f64,
+    mode: Mode,
+) -> Result<Tensor> {
+    let (w, b) = (cast(weight, x.dtype())?, cast(bias, x.dtype())?);
+    Ok(match fused(mode, x) {
+        Mode::Infer if FUSED_NORMS => {
+            candle_nn::ops::layer_norm(&x.contiguous()?, &w, &b, eps as f32)?
+        }
+        _ => {
+            let mean = x.mean_keepdim(D::Minus1)?;
+            let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(D::Minus1)?;
+            let rstd = (var + eps)?.sqrt()?.recip()?;
+            let shift = (mean * &rstd)?.neg()?;
+            x.broadcast_mul(&rstd)?
+                .broadcast_add(&shift)?
+                .broadcast_mul(&w)?
+                .broadcast_add(&b)?
+        }
+    })
+}
+
+/// Softmax over the last dim: `exp(x - max) * (1 / sum)` as PyTorch's CPU kernel computes it.
+pub fn softmax_last(x: &Tensor, mode: Mode) -> Result<Tensor> {
+    Ok(match fused(mode, x) {
+        Mode::Infer if FUSED_NORMS => candle_nn::ops::softmax_last_dim(&x.contiguous()?)?,
+        _ => {
+            let max = x.max_keepdim(D::Minus1)?;
+            let e = x.broadcast_sub(&max)?.exp()?;
+            let inv = e.sum_keepdim(D::Minus1)?.recip()?;
+            e.broadcast_mul(&inv)?
+        }
+    })
+}
+
+/// GELU with the tanh approximation (`gelu_pytorch_tanh`), associated as PyTorch does:
+/// `0.5 * x * (1 + tanh(sqrt(2/pi) * (x + 0.044715 * x³)))`.
+pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    if !FUSED_NORMS {
+        let cube = (x.sqr()? * x)?;
+        let inner = ((x + (cube * 0.044715)?)? * 0.797_884_560_802_865_4)?;
+        return Ok(((x * 0.5)? * (inner.tanh()? + 1.0)?)?);
+    }
+    Ok(x.gelu()?)
+}
+
+/// Multi-head attention with grouped K/V (`num_kv_heads` may be smaller than `num_heads`).
+/// q: (B, H, Lq, hd), k/v: (B, Hkv, Lk, hd), mask: additive (B, 1, Lq, Lk). Returns (B, Lq, H*hd).
+/// Query heads sharing a K/V head are folded into rows so each group is one matmul, which also
+/// avoids materialising repeated K/V.
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, mode: Mode) -> Result<Tensor> {
+    let (b, h, lq, hd) = q.dims4()?;
+    let (_, hkv, lk, _) = k.dims4()?;
+    let groups = h / hkv;
+    let q = q.contiguous()?.reshape((b, hkv, groups * lq, hd))?;
+    let scores = (q.matmul(&k.contiguous()?.t()?)? * (hd as f64).powf(-0.5))?;
+    let scores = scores.reshape((b, h, lq, lk))?.broadcast_add(mask)?;
+    let probs = softmax_last(&scores, mode)?.reshape((b, hkv, groups * lq, lk))?;
+    let out = probs.matmul(&v.contiguous()?)?.reshape((b, h, lq, hd))?;
+    Ok(out.transpose(1, 2)?.reshape((b, lq, h * hd))?)
+}
+
+/// Rotary embedding tables for per-sample positions (positions are compacted over padding, so
+/// they differ between samples). cos/sin: (B, 1, L, hd) in the split-half layout.
+#[derive(Debug, Clone)]
+pub struct Rope {
+    pub cos: Tensor,
+    pub sin: Tensor,
+}
+
+impl Rope {
+    pub fn new(
+        positions: &[Vec<i64>],
+        head_dim: usize,
+        theta: f64,
+        dtype: DType,
+        dev: &candle_core::Device,
+    ) -> Result<Self> {
+        let half = head_dim / 2;
+        // The inverse frequencies and angles in f32, as the reference computes them.
+        let inv: Vec<f32> = (0..half)
+            .map(|i| 1.0 / (theta as f32).powf((2 * i) as f32 / head_dim as f32))
+            .collect();
+        let b = positions.len();
+        let l = positions.first().map_or(0, |p| p.len());
+        let mut cos = Vec::with_capacity(b * l * head_dim);
+        let mut sin = Vec::with_capacity(b * l * head_dim);
+        for row in positions {
+            for &p in row {
+                // cat(freqs, freqs): both halves use the same angles.
+                for _ in 0..2 {
+                    for &f in &inv {
+                        let a = p as f32 * f;
+                        cos.push(a.cos());
+                        sin.push(a.sin());
+                    }
+                }
+            }
+        }
+        Ok(Rope {
+            cos: Tensor::from_vec(cos, (b, 1, l, head_dim), dev)?.to_dtype(dtype)?,
+            sin: Tensor::from_vec(sin, (b, 1, l, head_dim), dev)?.to_dtype(dtype)?,
+        })
+    }
+
+    /// `x*cos + rotate_half(x)*sin` with `rotate_half(x) = [-x2, x1]`; x: (B, H, L, hd).
+    pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        let hd = x.dim(D::Minus1)?;
+        let x1 = x.narrow(D::Minus1, 0, hd / 2)?;
+        let x2 = x.narrow(D::Minus1, hd / 2, hd / 2)?;
+        let rot = Tensor::cat(&[&x2.neg()?, &x1], D::Minus1)?;
+        Ok((x.broadcast_mul(&self.cos)? + rot.broadcast_mul(&self.sin)?)?)
+    }
+}
