@@ -11,10 +11,15 @@ pub mod mask;
 pub mod model;
 pub mod nn;
 pub mod normalize;
+pub mod policy;
 pub mod preprocess;
 pub mod reference;
 pub mod siglip;
+pub mod tokenize;
 
 pub use config::{GemmaConfig, Pi0Config, VisionConfig, WeightDtype};
 pub use error::{Error, Result};
 pub use model::{ModelInputs, Pi0Model};
+pub use normalize::{NormMode, NormStats};
+pub use policy::{ActionChunk, Observation, Policy};
+pub use preprocess::Image;

@@ -85,6 +85,20 @@ impl Pi0Model {
         })
     }
 
+    /// A copy whose every weight is a fresh f32 training variable (returned with its key), so
+    /// `loss.backward()` reaches all of them.
+    pub fn to_trainable(&self) -> Result<(Pi0Model, Vec<(String, candle_core::Var)>)> {
+        let mut vars = Vec::new();
+        let mut tensors = std::collections::HashMap::new();
+        for (k, t) in self.params()? {
+            let v = candle_core::Var::from_tensor(&t.to_dtype(DType::F32)?)?;
+            tensors.insert(k.clone(), v.as_tensor().clone());
+            vars.push((k, v));
+        }
+        let model = Pi0Model::new(&self.cfg, &mut crate::checkpoint::MapSource { tensors })?;
+        Ok((model, vars))
+    }
+
     /// The same model with its weights and activations in `dtype`.
     pub fn with_compute_dtype(&self, dtype: DType) -> Result<Self> {
         let tensors = self

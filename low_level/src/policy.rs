@@ -1,0 +1,176 @@
+//! The robot-facing policy: model + pre/post-processing + norm stats + tokenizer.
+//! `infer(observation) -> action chunk [H][action_dim]`, unnormalized and cut to the robot's dims.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+
+use crate::checkpoint;
+use crate::error::{Error, Result};
+use crate::flow;
+use crate::model::{ModelInputs, Pi0Model};
+use crate::normalize::{NormMode, NormStats};
+use crate::preprocess::{self, Image};
+use crate::tokenize::PromptTokenizer;
+
+/// One observation from the robot (or the simulator).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observation {
+    /// Camera name (as in `Pi0Config::cameras`, optionally with lerobot's `observation.images.`
+    /// prefix) -> image of any size; a camera the model expects but that is absent is masked.
+    pub images: BTreeMap<String, Image>,
+    /// The raw (unnormalized) proprio state, `state_dim` long.
+    pub state: Vec<f32>,
+    pub prompt: String,
+}
+
+/// H actions of `action_dim` each, in the robot's units.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActionChunk {
+    pub actions: Vec<Vec<f32>>,
+}
+
+pub struct Policy {
+    pub model: Pi0Model,
+    pub norm_stats: Option<NormStats>,
+    pub state_norm: NormMode,
+    pub action_norm: NormMode,
+    tokenizer: Option<PromptTokenizer>,
+    tokenizer_path: Option<PathBuf>,
+}
+
+impl Policy {
+    /// `tokenizer_json` is needed to run text prompts; without norm stats state and actions
+    /// pass through unnormalized.
+    pub fn new(
+        model: Pi0Model,
+        norm_stats: Option<NormStats>,
+        tokenizer_json: Option<&Path>,
+    ) -> Result<Self> {
+        let tokenizer = tokenizer_json
+            .map(|p| PromptTokenizer::from_file(p, model.cfg.max_token_len))
+            .transpose()?;
+        Ok(Policy {
+            model,
+            norm_stats,
+            state_norm: NormMode::MeanStd,
+            action_norm: NormMode::MeanStd,
+            tokenizer,
+            tokenizer_path: tokenizer_json.map(Path::to_path_buf),
+        })
+    }
+
+    /// Loads a checkpoint folder: `model.safetensors` + `config.json` (lerobot's or ours), and
+    /// `norm_stats.json` / `tokenizer.json` when present.
+    pub fn load(dir: &Path, device: &Device) -> Result<Self> {
+        let model = checkpoint::load_model(dir, device)?;
+        let ns_path = dir.join("norm_stats.json");
+        let norm_stats = if ns_path.is_file() {
+            Some(NormStats::load(&ns_path)?)
+        } else {
+            tracing::warn!(
+                "{} has no norm_stats.json: state and actions are not normalized",
+                dir.display()
+            );
+            None
+        };
+        let tok = dir.join("tokenizer.json");
+        Policy::new(model, norm_stats, tok.is_file().then_some(tok.as_path()))
+    }
+
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        checkpoint::save(
+            dir,
+            &self.model,
+            self.norm_stats.as_ref(),
+            self.tokenizer_path.as_deref(),
+        )
+    }
+
+    /// The model inputs for a batch of one.
+    pub fn prepare(&self, obs: &Observation) -> Result<ModelInputs> {
+        let cfg = &self.model.cfg;
+        let dev = self.model.device();
+        for name in obs.images.keys() {
+            let bare = name.strip_prefix("observation.images.").unwrap_or(name);
+            if !cfg.cameras.iter().any(|c| c == bare) {
+                return Err(Error::Input(format!(
+                    "observation has camera `{name}`, which the model does not use (it expects {:?})",
+                    cfg.cameras
+                )));
+            }
+        }
+        let s = cfg.image_size;
+        let (mut images, mut image_masks) = (Vec::new(), Vec::new());
+        for cam in &cfg.cameras {
+            let img = obs
+                .images
+                .get(cam)
+                .or_else(|| obs.images.get(&format!("observation.images.{cam}")));
+            let (data, valid) = match img {
+                Some(img) => (preprocess::image_to_model(img, cam, s)?, true),
+                None => (preprocess::missing_image(s), false),
+            };
+            images.push(Tensor::from_vec(data, (1, 3, s, s), dev)?);
+            image_masks.push(vec![valid]);
+        }
+        if obs.state.len() != cfg.state_dim {
+            return Err(Error::Input(format!(
+                "state has {} dims, the model's robot has {}",
+                obs.state.len(),
+                cfg.state_dim
+            )));
+        }
+        let mut state = obs.state.clone();
+        if let Some(ns) = &self.norm_stats {
+            ns.state.normalize("state", &mut state, self.state_norm)?;
+        }
+        let state = preprocess::pad_vector(&state, cfg.max_state_dim, "state")?;
+        let tok = self.tokenizer.as_ref().ok_or_else(|| {
+            Error::Input(
+                "the policy has no tokenizer.json, so it cannot tokenize the prompt".into(),
+            )
+        })?;
+        let t = tok.encode(&obs.prompt)?;
+        Ok(ModelInputs {
+            images,
+            image_masks,
+            tokens: Tensor::from_vec(t.ids, (1, cfg.max_token_len), dev)?,
+            token_masks: vec![t.mask],
+            state: Tensor::from_vec(state, (1, cfg.max_state_dim), dev)?,
+        })
+    }
+
+    /// Samples one action chunk. `noise` (chunk_size x max_action_dim, row-major) fixes the
+    /// starting point for reproducible results; otherwise it is drawn fresh.
+    pub fn infer(&self, obs: &Observation, noise: Option<&[f32]>) -> Result<ActionChunk> {
+        let cfg = &self.model.cfg;
+        let inputs = self.prepare(obs)?;
+        let (h, d) = (cfg.chunk_size, cfg.max_action_dim);
+        let noise = match noise {
+            Some(n) if n.len() == h * d => {
+                Tensor::from_vec(n.to_vec(), (1, h, d), self.model.device())?
+            }
+            Some(n) => {
+                return Err(Error::Input(format!(
+                    "noise has {} values, expected chunk_size x max_action_dim = {h} x {d}",
+                    n.len()
+                )))
+            }
+            None => flow::sample_noise(cfg, 1, &mut rand::thread_rng(), self.model.device())?,
+        };
+        let x = flow::sample_actions(&self.model, &inputs, &noise)?;
+        let rows: Vec<Vec<f32>> = x.get(0)?.to_dtype(candle_core::DType::F32)?.to_vec2()?;
+        let mut actions = Vec::with_capacity(h);
+        for row in rows {
+            let mut a = row[..cfg.action_dim].to_vec();
+            if let Some(ns) = &self.norm_stats {
+                ns.actions
+                    .unnormalize("actions", &mut a, self.action_norm)?;
+            }
+            actions.push(a);
+        }
+        Ok(ActionChunk { actions })
+    }
+}

@@ -1,0 +1,117 @@
+//! Prompt tokenization with a checkpoint's `tokenizer.json` (the PaliGemma tokenizer for real
+//! π0 checkpoints): append "\n", encode with the special tokens (BOS), truncate, right-pad to
+//! the model's token length, and mark the padding.
+
+use std::path::{Path, PathBuf};
+
+use crate::error::{Error, Result};
+
+pub struct PromptTokenizer {
+    inner: tokenizers::Tokenizer,
+    path: PathBuf,
+    max_len: usize,
+    pad_id: u32,
+}
+
+/// Token ids (length `max_len`) and their validity.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Tokens {
+    pub ids: Vec<u32>,
+    pub mask: Vec<bool>,
+}
+
+impl PromptTokenizer {
+    pub fn from_file(path: &Path, max_len: usize) -> Result<Self> {
+        let inner = tokenizers::Tokenizer::from_file(path).map_err(|e| Error::Tokenizer {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        // Gemma's <pad> is id 0; use the tokenizer's own pad token when it names one.
+        let pad_id = inner
+            .get_padding()
+            .map(|p| p.pad_id)
+            .or_else(|| inner.token_to_id("<pad>"))
+            .unwrap_or(0);
+        Ok(PromptTokenizer {
+            inner,
+            path: path.to_path_buf(),
+            max_len,
+            pad_id,
+        })
+    }
+
+    pub fn max_len(&self) -> usize {
+        self.max_len
+    }
+
+    pub fn encode(&self, prompt: &str) -> Result<Tokens> {
+        let text = format!("{prompt}\n");
+        let enc = self
+            .inner
+            .encode(text, true)
+            .map_err(|e| Error::Tokenizer {
+                path: self.path.clone(),
+                message: format!("cannot encode prompt {prompt:?}: {e}"),
+            })?;
+        let mut ids: Vec<u32> = enc.get_ids().to_vec();
+        if ids.len() > self.max_len {
+            tracing::warn!(
+                "prompt {:?} has {} tokens; truncated to {}",
+                prompt,
+                ids.len(),
+                self.max_len
+            );
+            ids.truncate(self.max_len);
+        }
+        let n = ids.len();
+        ids.resize(self.max_len, self.pad_id);
+        let mask = (0..self.max_len).map(|i| i < n).collect();
+        Ok(Tokens { ids, mask })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A word-level tokenizer with a BOS template, written as the JSON a checkpoint carries.
+    pub(crate) fn write_test_tokenizer(dir: &Path) -> PathBuf {
+        let json = r#"{
+          "version": "1.0", "truncation": null, "padding": null,
+          "added_tokens": [],
+          "normalizer": null,
+          "pre_tokenizer": {"type": "Split", "pattern": {"Regex": "\\s+|[^\\s\\w]"}, "behavior": "Isolated", "invert": false},
+          "post_processor": {"type": "TemplateProcessing",
+            "single": [{"SpecialToken": {"id": "<bos>", "type_id": 0}}, {"Sequence": {"id": "A", "type_id": 0}}],
+            "pair": [{"Sequence": {"id": "A", "type_id": 0}}, {"Sequence": {"id": "B", "type_id": 1}}],
+            "special_tokens": {"<bos>": {"id": "<bos>", "ids": [2], "tokens": ["<bos>"]}}},
+          "decoder": null,
+          "model": {"type": "WordLevel", "vocab": {"<pad>": 0, "<unk>": 1, "<bos>": 2, "pick": 3, "up": 4, "the": 5, "cup": 6, "\n": 7, " ": 8}, "unk_token": "<unk>"}
+        }"#;
+        std::fs::create_dir_all(dir).unwrap();
+        let p = dir.join("tokenizer.json");
+        std::fs::write(&p, json).unwrap();
+        p
+    }
+
+    #[test]
+    fn appends_newline_pads_right_and_masks() {
+        let dir = std::env::temp_dir().join(format!("pi0-tok-{}", std::process::id()));
+        let p = write_test_tokenizer(&dir);
+        let tok = PromptTokenizer::from_file(&p, 10).unwrap();
+        let t = tok.encode("pick up the cup").unwrap();
+        // <bos> pick ' ' up ' ' the ' ' cup \n, then padding
+        assert_eq!(t.ids, vec![2, 3, 8, 4, 8, 5, 8, 6, 7, 0]);
+        assert_eq!(
+            t.mask,
+            vec![true, true, true, true, true, true, true, true, true, false]
+        );
+        let short = PromptTokenizer::from_file(&p, 3)
+            .unwrap()
+            .encode("pick up the cup")
+            .unwrap();
+        assert_eq!(short.ids, vec![2, 3, 8]);
+        assert!(short.mask.iter().all(|&m| m));
+        assert!(PromptTokenizer::from_file(&dir.join("missing.json"), 4).is_err());
+    }
+}

@@ -1,0 +1,423 @@
+//! Model-level properties: the KV-cached sampler equals recomputing the whole sequence,
+//! gradients reach every weight, checkpoints round-trip, loading errors name the key, and the
+//! `Policy` API runs end to end.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::Optimizer;
+use low_level::checkpoint::{self, RandomSource, SafetensorsSource};
+use low_level::flow;
+use low_level::nn::Mode;
+use low_level::reference::Golden;
+use low_level::{Error, Image, NormStats, Observation, Pi0Config, Pi0Model, Policy, WeightDtype};
+
+fn golden_dir() -> PathBuf {
+    PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../shared/pi0-reference"
+    ))
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("pi0-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+#[test]
+fn cached_sampler_equals_uncached_recomputation() {
+    let g = Golden::load(&golden_dir()).unwrap();
+    let inputs = g.model_inputs().unwrap();
+    let noise = g.input("sample_noise").unwrap();
+    let cached = flow::sample_actions(&g.model, &inputs, noise).unwrap();
+
+    // Every step recomputes [prefix ; suffix] jointly, with no cache.
+    let cfg = &g.model.cfg;
+    let b = inputs.batch();
+    let prefix = g.model.embed_prefix(&inputs, Mode::Infer).unwrap();
+    let dt = -1.0 / cfg.num_steps as f64;
+    let mut x = noise.clone();
+    for step in 0..cfg.num_steps {
+        let t = (1.0 + step as f64 * dt) as f32;
+        let suffix = g
+            .model
+            .embed_suffix(&inputs.state, &x, &vec![t; b])
+            .unwrap();
+        let (v, _) = g
+            .model
+            .joint_velocity(&prefix, &suffix, Mode::Infer)
+            .unwrap();
+        x = (x + (v * dt).unwrap()).unwrap();
+    }
+    let d = max_diff(&cached, &x);
+    assert!(d < 1e-5, "cached vs uncached: {d:e}");
+}
+
+fn tiny_batch(cfg: &Pi0Config, b: usize) -> low_level::ModelInputs {
+    let dev = Device::Cpu;
+    let s = cfg.image_size;
+    let images = (0..cfg.cameras.len())
+        .map(|_| Tensor::rand(-1f32, 1.0, (b, 3, s, s), &dev).unwrap())
+        .collect();
+    let ids: Vec<u32> = (0..b * cfg.max_token_len)
+        .map(|i| (i * 7 % cfg.vocab_size) as u32)
+        .collect();
+    low_level::ModelInputs {
+        images,
+        image_masks: vec![(0..b).map(|i| i != 1).collect(); cfg.cameras.len()],
+        tokens: Tensor::from_vec(ids, (b, cfg.max_token_len), &dev).unwrap(),
+        token_masks: (0..b)
+            .map(|i| {
+                (0..cfg.max_token_len)
+                    .map(|j| j < cfg.max_token_len - i)
+                    .collect()
+            })
+            .collect(),
+        state: Tensor::randn(0f32, 1.0, (b, cfg.max_state_dim), &dev).unwrap(),
+    }
+}
+
+#[test]
+fn gradients_reach_every_weight_and_adamw_reduces_the_loss() {
+    let cfg = Pi0Config::tiny();
+    let base = Pi0Model::new(
+        &cfg,
+        &mut RandomSource::new(1, WeightDtype::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let (model, vars) = base.to_trainable().unwrap();
+    let b = 3;
+    let inputs = tiny_batch(&cfg, b);
+    let actions = Tensor::randn(
+        0f32,
+        1.0,
+        (b, cfg.chunk_size, cfg.max_action_dim),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let noise = Tensor::randn(0f32, 1.0, actions.dims(), &Device::Cpu).unwrap();
+    let t = [0.3f32, 0.6, 0.9];
+    let loss = |m: &Pi0Model| {
+        let out = flow::loss(m, &inputs, &actions, &noise, &t, Mode::Train).unwrap();
+        flow::mean_over_dims(&out.per_element, cfg.action_dim).unwrap()
+    };
+
+    let l0 = loss(&model);
+    let grads = l0.backward().unwrap();
+    let mut missing = Vec::new();
+    for (k, v) in &vars {
+        match grads.get(v.as_tensor()) {
+            Some(g)
+                if g.sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    > 0.0 => {}
+            _ => missing.push(k.clone()),
+        }
+    }
+    // The backbone's last-layer queries, attention output, MLP and final norm only shape prefix
+    // outputs that nothing reads (the expert reads the backbone's K/V, not its hidden states),
+    // so they get no gradient in π0 (in lerobot too); everything else must.
+    let last = cfg.backbone.depth - 1;
+    let lm = checkpoint::keys::LM;
+    let mut dead: Vec<String> = [
+        "self_attn.q_proj",
+        "self_attn.o_proj",
+        "post_attention_layernorm",
+        "mlp.gate_proj",
+        "mlp.up_proj",
+        "mlp.down_proj",
+    ]
+    .iter()
+    .map(|n| format!("{lm}layers.{last}.{n}.weight"))
+    .collect();
+    dead.push(format!("{lm}norm.weight"));
+    missing.sort();
+    dead.sort();
+    assert_eq!(missing, dead, "weights without gradient");
+    assert_eq!(
+        vars.len(),
+        90 - 2,
+        "every weight of the lerobot layout except the two lm heads"
+    );
+
+    let mut opt = candle_nn::AdamW::new(
+        vars.iter().map(|(_, v)| v.clone()).collect(),
+        candle_nn::ParamsAdamW {
+            lr: 3e-3,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let first = l0.to_scalar::<f32>().unwrap();
+    let mut last = first;
+    for _ in 0..8 {
+        let l = loss(&model);
+        last = l.to_scalar::<f32>().unwrap();
+        opt.backward_step(&l).unwrap();
+    }
+    let after = loss(&model).to_scalar::<f32>().unwrap();
+    assert!(
+        after < first * 0.9,
+        "loss {first} -> {last} -> {after} did not drop"
+    );
+}
+
+#[test]
+fn fused_inference_kernels_would_drop_gradients() {
+    // Why the training path exists: candle's fused RMSNorm has no backward.
+    let x = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 8), &Device::Cpu).unwrap())
+        .unwrap();
+    let w = Tensor::ones(8, DType::F32, &Device::Cpu).unwrap();
+    let fused = candle_nn::ops::rms_norm(x.as_tensor(), &w, 1e-6)
+        .unwrap()
+        .sum_all()
+        .unwrap();
+    assert!(fused.backward().unwrap().get(x.as_tensor()).is_none());
+    let ours = low_level::nn::gemma_rms_norm(x.as_tensor(), &w, 1e-6, Mode::Train)
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .sum_all()
+        .unwrap();
+    assert!(ours.backward().unwrap().get(x.as_tensor()).is_some());
+}
+
+#[test]
+fn checkpoint_round_trips_and_hub_layout_loads() {
+    let g = Golden::load(&golden_dir()).unwrap();
+    let inputs = g.model_inputs().unwrap();
+    let noise = g.input("sample_noise").unwrap();
+    let want = flow::sample_actions(&g.model, &inputs, noise).unwrap();
+
+    // Our own layout.
+    let dir = tmp("ckpt");
+    checkpoint::save(&dir, &g.model, None, None).unwrap();
+    for f in ["model.safetensors", "config.json"] {
+        assert!(dir.join(f).is_file(), "{f}");
+    }
+    let back = checkpoint::load_model(&dir, &Device::Cpu).unwrap();
+    assert_eq!(back.cfg, g.model.cfg);
+    assert_eq!(
+        max_diff(&flow::sample_actions(&back, &inputs, noise).unwrap(), &want),
+        0.0
+    );
+
+    // The hub layout: no `model.` prefix, no embed_tokens (the LM head stands in).
+    let hub = tmp("hub");
+    let mut tensors: HashMap<String, Tensor> = HashMap::new();
+    for (k, t) in g.model.params().unwrap() {
+        if k.ends_with("language_model.embed_tokens.weight") {
+            tensors.insert(checkpoint::keys::LM_HEAD.to_string(), t);
+        } else {
+            tensors.insert(k, t);
+        }
+    }
+    candle_core::safetensors::save(&tensors, hub.join("model.safetensors")).unwrap();
+    let mut src = SafetensorsSource::open(&hub.join("model.safetensors"), &Device::Cpu).unwrap();
+    let m = Pi0Model::new(&g.model.cfg, &mut src).unwrap();
+    assert_eq!(
+        max_diff(&flow::sample_actions(&m, &inputs, noise).unwrap(), &want),
+        0.0
+    );
+
+    // A missing key and a wrong shape are named.
+    let key = "paligemma_with_expert.gemma_expert.model.layers.1.mlp.up_proj.weight";
+    let t = tensors.remove(key).unwrap();
+    candle_core::safetensors::save(&tensors, hub.join("model.safetensors")).unwrap();
+    let mut src = SafetensorsSource::open(&hub.join("model.safetensors"), &Device::Cpu).unwrap();
+    let err = Pi0Model::new(&g.model.cfg, &mut src).unwrap_err();
+    assert!(
+        matches!(&err, Error::MissingKey { key: k, .. } if k == key),
+        "{err}"
+    );
+    assert!(err.to_string().contains(key));
+    tensors.insert(
+        key.to_string(),
+        t.narrow(0, 0, 3).unwrap().contiguous().unwrap(),
+    );
+    candle_core::safetensors::save(&tensors, hub.join("model.safetensors")).unwrap();
+    let mut src = SafetensorsSource::open(&hub.join("model.safetensors"), &Device::Cpu).unwrap();
+    let err = Pi0Model::new(&g.model.cfg, &mut src).unwrap_err();
+    assert!(
+        matches!(&err, Error::ShapeMismatch { key: k, .. } if k == key),
+        "{err}"
+    );
+}
+
+#[test]
+fn lerobot_config_without_hf_configs_takes_sizes_from_weights() {
+    let dir = tmp("nohf");
+    let policy = golden_dir().join("policy");
+    std::fs::copy(policy.join("config.json"), dir.join("config.json")).unwrap();
+    std::fs::copy(
+        policy.join("model.safetensors"),
+        dir.join("model.safetensors"),
+    )
+    .unwrap();
+    let m = checkpoint::load_model(&dir, &Device::Cpu).unwrap();
+    let g = Golden::load(&golden_dir()).unwrap();
+    // The vision head count is the one size the weights cannot show; everything else matches.
+    let mut want = g.model.cfg.clone();
+    want.vision.num_heads = m.cfg.vision.num_heads;
+    assert_eq!(m.cfg, want);
+}
+
+#[test]
+fn policy_infers_a_chunk_with_norm_stats_tokenizer_and_a_missing_camera() {
+    let cfg = Pi0Config::tiny();
+    let model = Pi0Model::new(
+        &cfg,
+        &mut RandomSource::new(7, WeightDtype::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let dir = tmp("policy");
+    let tok = dir.join("tok.json");
+    std::fs::write(&tok, r#"{"version":"1.0","truncation":null,"padding":null,"added_tokens":[],"normalizer":null,
+      "pre_tokenizer":{"type":"Whitespace"},"post_processor":null,"decoder":null,
+      "model":{"type":"WordLevel","vocab":{"<pad>":0,"<unk>":1,"pick":2,"cup":3},"unk_token":"<unk>"}}"#).unwrap();
+    let stats = low_level::normalize::Stats {
+        mean: vec![0.5; cfg.action_dim],
+        std: vec![2.0; cfg.action_dim],
+        q01: None,
+        q99: None,
+    };
+    let ns = NormStats {
+        state: stats.clone(),
+        actions: stats,
+    };
+    let policy = Policy::new(model, Some(ns), Some(&tok)).unwrap();
+    let img = Image::U8 {
+        height: 24,
+        width: 40,
+        data: (0..24 * 40 * 3).map(|i| (i % 251) as u8).collect(),
+    };
+    let obs = Observation {
+        images: BTreeMap::from([("base_0_rgb".to_string(), img)]),
+        state: vec![0.1; cfg.state_dim],
+        prompt: "pick cup".into(),
+    };
+    let noise: Vec<f32> = (0..cfg.chunk_size * cfg.max_action_dim)
+        .map(|i| ((i as f32) * 0.37).sin())
+        .collect();
+    let a = policy.infer(&obs, Some(&noise)).unwrap();
+    assert_eq!(a.actions.len(), cfg.chunk_size);
+    assert!(a
+        .actions
+        .iter()
+        .all(|r| r.len() == cfg.action_dim && r.iter().all(|x| x.is_finite())));
+    assert_eq!(
+        policy.infer(&obs, Some(&noise)).unwrap(),
+        a,
+        "fixed noise is reproducible"
+    );
+
+    // Saved and reloaded, the policy gives the same chunk.
+    let ck = dir.join("ckpt");
+    policy.save(&ck).unwrap();
+    for f in [
+        "model.safetensors",
+        "config.json",
+        "norm_stats.json",
+        "tokenizer.json",
+    ] {
+        assert!(ck.join(f).is_file(), "{f}");
+    }
+    assert_eq!(
+        Policy::load(&ck, &Device::Cpu)
+            .unwrap()
+            .infer(&obs, Some(&noise))
+            .unwrap(),
+        a
+    );
+
+    // Bad input is an error naming what was wrong.
+    let mut bad = obs.clone();
+    bad.state.push(0.0);
+    assert!(policy
+        .infer(&bad, None)
+        .unwrap_err()
+        .to_string()
+        .contains("state"));
+    let mut bad = obs.clone();
+    bad.images.insert(
+        "top".into(),
+        Image::F32 {
+            height: 1,
+            width: 1,
+            data: vec![0.0; 3],
+        },
+    );
+    assert!(policy
+        .infer(&bad, None)
+        .unwrap_err()
+        .to_string()
+        .contains("top"));
+    assert!(policy
+        .infer(&obs, Some(&[0.0; 3]))
+        .unwrap_err()
+        .to_string()
+        .contains("noise"));
+}
+
+#[test]
+fn bf16_weights_run_and_stay_close_to_f32() {
+    let cfg = Pi0Config::tiny();
+    let f32m = Pi0Model::new(
+        &cfg,
+        &mut RandomSource::new(3, WeightDtype::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let bf = Pi0Model::new(
+        &cfg,
+        &mut RandomSource::new(3, WeightDtype::Bf16, &Device::Cpu),
+    )
+    .unwrap();
+    let n_bf16 = bf
+        .params()
+        .unwrap()
+        .iter()
+        .filter(|(_, t)| t.dtype() == DType::BF16)
+        .count();
+    assert!(n_bf16 > 0);
+    let inputs = tiny_batch(&cfg, 2);
+    let noise = Tensor::randn(
+        0f32,
+        1.0,
+        (2, cfg.chunk_size, cfg.max_action_dim),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let a = flow::sample_actions(&f32m, &inputs, &noise).unwrap();
+    let b = flow::sample_actions(&bf, &inputs, &noise).unwrap();
+    let d = max_diff(&a, &b);
+    assert!(d.is_finite() && d < 0.2, "bf16 vs f32: {d}");
+    // And a bf16 checkpoint keeps its dtype through save/load.
+    let dir = tmp("bf16");
+    checkpoint::save(&dir, &bf, None, None).unwrap();
+    let back = checkpoint::load_model(&dir, &Device::Cpu).unwrap();
+    assert_eq!(
+        max_diff(&flow::sample_actions(&back, &inputs, &noise).unwrap(), &b),
+        0.0
+    );
+}
