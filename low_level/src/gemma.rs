@@ -106,8 +106,8 @@ impl GemmaStack {
 }
 
 impl GemmaLayer {
-    fn mlp(&self, x: &Tensor) -> Result<Tensor> {
-        let g = gelu_tanh(&self.gate_proj.forward(x)?)?;
+    fn mlp(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        let g = gelu_tanh(&self.gate_proj.forward(x)?, mode)?;
         self.down_proj.forward(&(g * self.up_proj.forward(x)?)?)
     }
 }
@@ -167,8 +167,8 @@ pub fn forward_shared(
             ks.push(heads(&layer.k_proj.forward(&h)?, nkv, hd)?);
             vs.push(heads(&layer.v_proj.forward(&h)?, nkv, hd)?);
         }
-        let q = rope.apply(&Tensor::cat(&qs, 2)?)?;
-        let k = rope.apply(&Tensor::cat(&ks, 2)?)?;
+        let q = rope.apply(&Tensor::cat(&qs, 2)?, mode)?;
+        let k = rope.apply(&Tensor::cat(&ks, 2)?, mode)?;
         let v = Tensor::cat(&vs, 2)?;
         let (k_all, v_all) = match prefix_kv {
             Some(c) => (
@@ -194,7 +194,7 @@ pub fn forward_shared(
                 stack.cfg.rms_norm_eps,
                 mode,
             )?;
-            xs[s] = (&h + layer.mlp(&n)?)?;
+            xs[s] = (&h + layer.mlp(&n, mode)?)?;
         }
     }
     let outs = stacks

@@ -1,12 +1,14 @@
 //! The π0 low-level policy (knows no MuJoCo): the model in candle, flow matching, checkpoints,
 //! pre/post-processing and the `Policy` API.
 
+pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod embed;
 pub mod error;
 pub mod flow;
 pub mod gemma;
+pub mod kernels;
 pub mod mask;
 pub mod model;
 pub mod nn;

@@ -5,6 +5,7 @@
 use candle_core::{DType, Tensor, D};
 
 use crate::error::Result;
+use crate::kernels;
 
 /// Which kernels a forward pass uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -61,37 +62,23 @@ pub fn cast(t: &Tensor, dtype: DType) -> Result<Tensor> {
     }
 }
 
-/// The fused kernels exist for f32/f16/bf16 only; f64 (reference checks) takes the composed form.
-fn fused(mode: Mode, x: &Tensor) -> Mode {
-    if x.dtype() == DType::F64 {
-        Mode::Train
-    } else {
-        mode
-    }
+/// Whether a pass may use the fused kernels of `kernels` (f32 inference on CPU only).
+fn fused(mode: Mode, x: &Tensor) -> bool {
+    mode == Mode::Infer && x.dtype() == DType::F32 && x.device().is_cpu()
 }
 
 /// Gemma RMSNorm: `x * rsqrt(mean(x²) + eps) * (1 + w)`; the stored weight is zero-centred.
-/// The composed form multiplies by the reciprocal root, in PyTorch's order.
 pub fn gemma_rms_norm(x: &Tensor, weight: &Tensor, eps: f64, mode: Mode) -> Result<Tensor> {
     let alpha = (cast(weight, x.dtype())? + 1.0)?;
-    Ok(match fused(mode, x) {
-        Mode::Infer if FUSED_NORMS => {
-            candle_nn::ops::rms_norm(&x.contiguous()?, &alpha, eps as f32)?
-        }
-        _ => {
-            let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
-            x.broadcast_mul(&(ms + eps)?.sqrt()?.recip()?)?
-                .broadcast_mul(&alpha)?
-        }
-    })
+    if fused(mode, x) {
+        return kernels::rms_norm(x, &alpha, eps);
+    }
+    let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
+    Ok(x.broadcast_mul(&(ms + eps)?.sqrt()?.recip()?)?
+        .broadcast_mul(&alpha)?)
 }
 
-/// Whether inference uses candle's fused norm/softmax kernels. They round differently from
-/// PyTorch (division instead of reciprocal multiply, one-pass variance), which costs parity
-/// with the golden tensors; the composed forms follow PyTorch's order.
-const FUSED_NORMS: bool = false;
-
-/// LayerNorm with the biased variance, as `(x * rstd - mean * rstd) * w + b` like PyTorch's CPU kernel.
+/// LayerNorm with the biased variance, as `(x * rstd - mean * rstd) * w + b`.
 pub fn layer_norm(
     x: &Tensor,
     weight: &Tensor,
@@ -100,45 +87,39 @@ pub fn layer_norm(
     mode: Mode,
 ) -> Result<Tensor> {
     let (w, b) = (cast(weight, x.dtype())?, cast(bias, x.dtype())?);
-    Ok(match fused(mode, x) {
-        Mode::Infer if FUSED_NORMS => {
-            candle_nn::ops::layer_norm(&x.contiguous()?, &w, &b, eps as f32)?
-        }
-        _ => {
-            let mean = x.mean_keepdim(D::Minus1)?;
-            let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(D::Minus1)?;
-            let rstd = (var + eps)?.sqrt()?.recip()?;
-            let shift = (mean * &rstd)?.neg()?;
-            x.broadcast_mul(&rstd)?
-                .broadcast_add(&shift)?
-                .broadcast_mul(&w)?
-                .broadcast_add(&b)?
-        }
-    })
-}
-
-/// Softmax over the last dim: `exp(x - max) * (1 / sum)` as PyTorch's CPU kernel computes it.
-pub fn softmax_last(x: &Tensor, mode: Mode) -> Result<Tensor> {
-    Ok(match fused(mode, x) {
-        Mode::Infer if FUSED_NORMS => candle_nn::ops::softmax_last_dim(&x.contiguous()?)?,
-        _ => {
-            let max = x.max_keepdim(D::Minus1)?;
-            let e = x.broadcast_sub(&max)?.exp()?;
-            let inv = e.sum_keepdim(D::Minus1)?.recip()?;
-            e.broadcast_mul(&inv)?
-        }
-    })
-}
-
-/// GELU with the tanh approximation (`gelu_pytorch_tanh`), associated as PyTorch does:
-/// `0.5 * x * (1 + tanh(sqrt(2/pi) * (x + 0.044715 * x³)))`.
-pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    if !FUSED_NORMS {
-        let cube = (x.sqr()? * x)?;
-        let inner = ((x + (cube * 0.044715)?)? * 0.797_884_560_802_865_4)?;
-        return Ok(((x * 0.5)? * (inner.tanh()? + 1.0)?)?);
+    if fused(mode, x) {
+        return kernels::layer_norm(x, &w, &b, eps);
     }
-    Ok(x.gelu()?)
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(D::Minus1)?;
+    let rstd = (var + eps)?.sqrt()?.recip()?;
+    let shift = (mean * &rstd)?.neg()?;
+    Ok(x.broadcast_mul(&rstd)?
+        .broadcast_add(&shift)?
+        .broadcast_mul(&w)?
+        .broadcast_add(&b)?)
+}
+
+/// Softmax over the last dim: `exp(x - max) * (1 / sum)`.
+pub fn softmax_last(x: &Tensor, mode: Mode) -> Result<Tensor> {
+    if fused(mode, x) {
+        return kernels::softmax_last(x);
+    }
+    let max = x.max_keepdim(D::Minus1)?;
+    let e = x.broadcast_sub(&max)?.exp()?;
+    let inv = e.sum_keepdim(D::Minus1)?.recip()?;
+    Ok(e.broadcast_mul(&inv)?)
+}
+
+/// GELU with the tanh approximation (`gelu_pytorch_tanh`):
+/// `0.5 * x * (1 + tanh(sqrt(2/pi) * (x + 0.044715 * x³)))`.
+pub fn gelu_tanh(x: &Tensor, mode: Mode) -> Result<Tensor> {
+    if fused(mode, x) {
+        return kernels::gelu_tanh(x);
+    }
+    let cube = (x.sqr()? * x)?;
+    let inner = ((x + (cube * 0.044715)?)? * 0.797_884_560_802_865_4)?;
+    Ok(((x * 0.5)? * (inner.tanh()? + 1.0)?)?)
 }
 
 /// Multi-head attention with grouped K/V (`num_kv_heads` may be smaller than `num_heads`).
@@ -163,6 +144,10 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, mode: Mode) 
 pub struct Rope {
     pub cos: Tensor,
     pub sin: Tensor,
+    /// (B, L, hd/2) halves for candle's fused rope, which computes `x1*cos - x2*sin`,
+    /// `x1*sin + x2*cos`: the same roundings as the composed form.
+    cos_half: Tensor,
+    sin_half: Tensor,
 }
 
 impl Rope {
@@ -194,14 +179,28 @@ impl Rope {
                 }
             }
         }
+        let cos = Tensor::from_vec(cos, (b, 1, l, head_dim), dev)?.to_dtype(dtype)?;
+        let sin = Tensor::from_vec(sin, (b, 1, l, head_dim), dev)?.to_dtype(dtype)?;
+        let half_of = |t: &Tensor| -> Result<Tensor> {
+            Ok(t.narrow(3, 0, half)?.reshape((b, l, half))?.contiguous()?)
+        };
         Ok(Rope {
-            cos: Tensor::from_vec(cos, (b, 1, l, head_dim), dev)?.to_dtype(dtype)?,
-            sin: Tensor::from_vec(sin, (b, 1, l, head_dim), dev)?.to_dtype(dtype)?,
+            cos_half: half_of(&cos)?,
+            sin_half: half_of(&sin)?,
+            cos,
+            sin,
         })
     }
 
     /// `x*cos + rotate_half(x)*sin` with `rotate_half(x) = [-x2, x1]`; x: (B, H, L, hd).
-    pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
+    pub fn apply(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        if fused(mode, x) {
+            return Ok(candle_nn::rotary_emb::rope(
+                &x.contiguous()?,
+                &self.cos_half,
+                &self.sin_half,
+            )?);
+        }
         let hd = x.dim(D::Minus1)?;
         let x1 = x.narrow(D::Minus1, 0, hd / 2)?;
         let x2 = x.narrow(D::Minus1, hd / 2, hd / 2)?;

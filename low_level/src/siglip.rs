@@ -197,7 +197,7 @@ impl VisionTower {
             let a = attention(&q, &k, &v, &no_mask, mode)?;
             x = (x + l.out_proj.forward(&a)?)?;
             let h = layer_norm(&x, &l.layer_norm2.weight, &l.layer_norm2.bias, eps, mode)?;
-            x = (&x + l.fc2.forward(&gelu_tanh(&l.fc1.forward(&h)?)?)?)?;
+            x = (&x + l.fc2.forward(&gelu_tanh(&l.fc1.forward(&h)?, mode)?)?)?;
         }
         layer_norm(
             &x,

@@ -1,0 +1,234 @@
+//! Fused f32 CPU kernels for inference that round like PyTorch's CPU kernels (softmax as
+//! `exp(x - max) * (1 / sum)`, RMSNorm as `x * rsqrt(mean + eps)`, LayerNorm as
+//! `(x * rstd - mean * rstd) * w + b`, tanh-GELU as `0.5x(1 + tanh(c(x + k x³)))`), which
+//! candle's own fused kernels do not; one pass instead of the five or six ops of the composed
+//! forms. They have no backward: training uses `nn`'s composed forms.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Shape, Tensor};
+use rayon::prelude::*;
+
+use crate::error::Result;
+
+/// Rows are processed in parallel only when there is enough work to beat the thread hand-off.
+const PAR_MIN: usize = 1 << 16;
+
+fn rows_map(src: &[f32], dim: usize, f: impl Fn(&[f32], &mut [f32]) + Sync) -> Vec<f32> {
+    let mut dst = vec![0f32; src.len()];
+    if src.len() >= PAR_MIN {
+        dst.par_chunks_mut(dim)
+            .zip(src.par_chunks(dim))
+            .for_each(|(d, s)| f(s, d));
+    } else {
+        dst.chunks_mut(dim)
+            .zip(src.chunks(dim))
+            .for_each(|(d, s)| f(s, d));
+    }
+    dst
+}
+
+fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
+    let data = match s {
+        CpuStorage::F32(v) => v,
+        _ => candle_core::bail!("{what}: f32 only"),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("{what}: input must be contiguous"),
+    }
+}
+
+struct Softmax;
+
+impl CustomOp1 for Softmax {
+    fn name(&self) -> &'static str {
+        "pi0-softmax"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let src = contiguous(s, l, "softmax")?;
+        let dim = l.dims()[l.dims().len() - 1];
+        let dst = rows_map(src, dim, |x, y| {
+            let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0f32;
+            for (o, &v) in y.iter_mut().zip(x) {
+                *o = (v - max).exp();
+                sum += *o;
+            }
+            let inv = 1.0 / sum;
+            y.iter_mut().for_each(|o| *o *= inv);
+        });
+        Ok((CpuStorage::F32(dst), l.shape().clone()))
+    }
+}
+
+struct RmsNorm(f32);
+
+impl CustomOp2 for RmsNorm {
+    fn name(&self) -> &'static str {
+        "pi0-rms-norm"
+    }
+    fn cpu_fwd(
+        &self,
+        s: &CpuStorage,
+        l: &Layout,
+        a: &CpuStorage,
+        al: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let src = contiguous(s, l, "rms_norm")?;
+        let alpha = contiguous(a, al, "rms_norm alpha")?;
+        let dim = alpha.len();
+        let eps = self.0;
+        let dst = rows_map(src, dim, |x, y| {
+            let ms = x.iter().map(|v| v * v).sum::<f32>() / dim as f32;
+            let r = 1.0 / (ms + eps).sqrt();
+            for ((o, &v), &w) in y.iter_mut().zip(x).zip(alpha) {
+                *o = v * r * w;
+            }
+        });
+        Ok((CpuStorage::F32(dst), l.shape().clone()))
+    }
+}
+
+struct LayerNorm(f32);
+
+impl CustomOp3 for LayerNorm {
+    fn name(&self) -> &'static str {
+        "pi0-layer-norm"
+    }
+    fn cpu_fwd(
+        &self,
+        s: &CpuStorage,
+        l: &Layout,
+        w: &CpuStorage,
+        wl: &Layout,
+        b: &CpuStorage,
+        bl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let src = contiguous(s, l, "layer_norm")?;
+        let (w, b) = (
+            contiguous(w, wl, "layer_norm weight")?,
+            contiguous(b, bl, "layer_norm bias")?,
+        );
+        let dim = w.len();
+        let eps = self.0;
+        let dst = rows_map(src, dim, |x, y| {
+            let mean = x.iter().sum::<f32>() / dim as f32;
+            let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / dim as f32;
+            let rstd = 1.0 / (var.max(0.0) + eps).sqrt();
+            let shift = -rstd * mean;
+            for (i, (o, &v)) in y.iter_mut().zip(x).enumerate() {
+                *o = (v * rstd + shift) * w[i] + b[i];
+            }
+        });
+        Ok((CpuStorage::F32(dst), l.shape().clone()))
+    }
+}
+
+struct GeluTanh;
+
+impl CustomOp1 for GeluTanh {
+    fn name(&self) -> &'static str {
+        "pi0-gelu-tanh"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let src = contiguous(s, l, "gelu")?;
+        const BETA: f32 = 0.797_884_6; // sqrt(2/pi)
+        const KAPPA: f32 = 0.044715;
+        let f = |x: f32| {
+            let inner = BETA * (x + KAPPA * (x * x * x));
+            0.5 * x * (1.0 + inner.tanh())
+        };
+        let dst: Vec<f32> = if src.len() >= PAR_MIN {
+            src.par_iter().map(|&x| f(x)).collect()
+        } else {
+            src.iter().map(|&x| f(x)).collect()
+        };
+        Ok((CpuStorage::F32(dst), l.shape().clone()))
+    }
+}
+
+pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
+    Ok(x.contiguous()?.apply_op1_no_bwd(&Softmax)?)
+}
+
+/// `alpha` is the full scale (for Gemma, `1 + w`).
+pub fn rms_norm(x: &Tensor, alpha: &Tensor, eps: f64) -> Result<Tensor> {
+    Ok(x.contiguous()?
+        .apply_op2_no_bwd(&alpha.contiguous()?, &RmsNorm(eps as f32))?)
+}
+
+pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    Ok(x.contiguous()?.apply_op3_no_bwd(
+        &w.contiguous()?,
+        &b.contiguous()?,
+        &LayerNorm(eps as f32),
+    )?)
+}
+
+pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    Ok(x.contiguous()?.apply_op1_no_bwd(&GeluTanh)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::{self, Mode};
+    use candle_core::Device;
+
+    fn close(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    #[test]
+    fn fused_kernels_equal_the_composed_forms() {
+        let dev = Device::Cpu;
+        // Large enough to take the parallel path too.
+        for rows in [3usize, 1200] {
+            let x = (Tensor::randn(0f32, 2.0, (rows, 64), &dev).unwrap() + 0.5).unwrap();
+            let w = Tensor::randn(0f32, 0.1, 64, &dev).unwrap();
+            let b = Tensor::randn(0f32, 0.1, 64, &dev).unwrap();
+            let pairs = [
+                (
+                    nn::softmax_last(&x, Mode::Infer).unwrap(),
+                    nn::softmax_last(&x, Mode::Train).unwrap(),
+                ),
+                (
+                    nn::gemma_rms_norm(&x, &w, 1e-6, Mode::Infer).unwrap(),
+                    nn::gemma_rms_norm(&x, &w, 1e-6, Mode::Train).unwrap(),
+                ),
+                (
+                    nn::layer_norm(&x, &w, &b, 1e-6, Mode::Infer).unwrap(),
+                    nn::layer_norm(&x, &w, &b, 1e-6, Mode::Train).unwrap(),
+                ),
+                (
+                    nn::gelu_tanh(&x, Mode::Infer).unwrap(),
+                    nn::gelu_tanh(&x, Mode::Train).unwrap(),
+                ),
+            ];
+            for (i, (f, c)) in pairs.iter().enumerate() {
+                assert!(
+                    close(f, c) < 2e-6,
+                    "kernel {i} rows {rows}: {}",
+                    close(f, c)
+                );
+            }
+            let pos: Vec<Vec<i64>> = vec![(0..5).collect(), (3..8).collect()];
+            let rope = nn::Rope::new(&pos, 16, 10000.0, candle_core::DType::F32, &dev).unwrap();
+            let q = Tensor::randn(0f32, 1.0, (2, 4, 5, 16), &dev).unwrap();
+            assert!(
+                close(
+                    &rope.apply(&q, Mode::Infer).unwrap(),
+                    &rope.apply(&q, Mode::Train).unwrap()
+                ) < 1e-6
+            );
+        }
+    }
+}
