@@ -150,18 +150,13 @@ pub fn policy(
         let t1 = Instant::now();
         let (_, cache) = model.prefill(&prefix, Mode::Infer)?;
         let t2 = Instant::now();
+        let ctx = model.step_context(&prefix.flags.pad)?;
         let dt = -1.0 / cfg.num_steps as f64;
         let mut x = noise.clone();
         for step in 0..cfg.num_steps {
             let tt = (1.0 + step as f64 * dt) as f32;
-            let (v, _, _) = model.denoise_step(
-                &inputs.state,
-                &prefix.flags.pad,
-                &cache,
-                &x,
-                &[tt],
-                Mode::Infer,
-            )?;
+            let (v, _, _) =
+                model.denoise_step(&inputs.state, &ctx, &cache, &x, &[tt], Mode::Infer)?;
             x = (x + (v * dt)?)?;
         }
         let _ = x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;

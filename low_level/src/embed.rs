@@ -39,6 +39,15 @@ pub fn sincos(
     Ok(Tensor::from_vec(out, (t.len(), 2 * half), dev)?)
 }
 
+/// The suffix's flags: all valid; [state] then [actions], the first action opening the second block.
+pub fn suffix_flags(b: usize, chunk: usize) -> TokenFlags {
+    let ar_row: Vec<bool> = (0..1 + chunk).map(|i| i < 2).collect();
+    TokenFlags {
+        pad: vec![vec![true; 1 + chunk]; b],
+        ar: vec![ar_row; b],
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct SuffixEmbedding {
     pub state_proj: Linear,
@@ -126,12 +135,7 @@ impl SuffixEmbedding {
             .action_time_mlp_out
             .forward(&self.action_time_mlp_in.forward(&x)?.silu()?)?;
         let embs = Tensor::cat(&[&state_emb.unsqueeze(1)?, &action_time_emb], 1)?;
-        // Blocks: [state] then [actions]; the first action opens the second block.
-        let ar_row: Vec<bool> = (0..1 + h).map(|i| i < 2).collect();
-        let flags = TokenFlags {
-            pad: vec![vec![true; 1 + h]; b],
-            ar: vec![ar_row; b],
-        };
+        let flags = suffix_flags(b, h);
         Ok(Suffix {
             embs,
             flags,

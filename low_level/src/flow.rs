@@ -45,6 +45,7 @@ pub fn sample_actions_traced(
     let n = cfg.num_steps;
     let dt = -1.0 / n as f64;
     let b = inputs.batch();
+    let ctx = model.step_context(&prefix.flags.pad)?;
     let mut x = crate::nn::cast(noise, model.compute)?;
     if let Some(tr) = trace.as_deref_mut() {
         tr.x.push(x.clone());
@@ -52,14 +53,8 @@ pub fn sample_actions_traced(
     for step in 0..n {
         // The time grid is recomputed per step in f64 (as lerobot does), not accumulated.
         let t = (1.0 + step as f64 * dt) as f32;
-        let (v, suffix, out) = model.denoise_step(
-            &inputs.state,
-            &prefix.flags.pad,
-            &cache,
-            &x,
-            &vec![t; b],
-            Mode::Infer,
-        )?;
+        let (v, suffix, out) =
+            model.denoise_step(&inputs.state, &ctx, &cache, &x, &vec![t; b], Mode::Infer)?;
         x = (x + (&v * dt)?)?;
         if let Some(tr) = trace.as_deref_mut() {
             tr.times.push(t);

@@ -167,9 +167,17 @@ pub fn forward_shared(
             ks.push(heads(&layer.k_proj.forward(&h)?, nkv, hd)?);
             vs.push(heads(&layer.v_proj.forward(&h)?, nkv, hd)?);
         }
-        let q = rope.apply(&Tensor::cat(&qs, 2)?, mode)?;
-        let k = rope.apply(&Tensor::cat(&ks, 2)?, mode)?;
-        let v = Tensor::cat(&vs, 2)?;
+        let join = |t: Vec<Tensor>| -> Result<Tensor> {
+            let mut t = t;
+            Ok(if t.len() == 1 {
+                t.remove(0)
+            } else {
+                Tensor::cat(&t, 2)?
+            })
+        };
+        let q = rope.apply(&join(qs)?, mode)?;
+        let k = rope.apply(&join(ks)?, mode)?;
+        let v = join(vs)?;
         let (k_all, v_all) = match prefix_kv {
             Some(c) => (
                 Tensor::cat(&[&c.k[i], &k], 2)?,

@@ -60,6 +60,70 @@ impl CustomOp1 for Softmax {
     }
 }
 
+/// `softmax(scores * scale + mask)` over the last dim; scores (B, H, Lq, Lk), mask (B, 1, Lq, Lk)
+/// shared by the heads. The roundings are those of scale-multiply, mask-add, then softmax.
+struct MaskedSoftmax {
+    scale: f32,
+}
+
+impl CustomOp2 for MaskedSoftmax {
+    fn name(&self) -> &'static str {
+        "pi0-masked-softmax"
+    }
+    fn cpu_fwd(
+        &self,
+        s: &CpuStorage,
+        l: &Layout,
+        m: &CpuStorage,
+        ml: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let src = contiguous(s, l, "masked softmax")?;
+        let mask = contiguous(m, ml, "masked softmax mask")?;
+        let [b, h, lq, lk] = l.dims() else {
+            candle_core::bail!("masked softmax: scores must be 4-D, got {:?}", l.dims())
+        };
+        let (b, h, lq, lk) = (*b, *h, *lq, *lk);
+        if ml.dims() != [b, 1, lq, lk] {
+            candle_core::bail!(
+                "masked softmax: mask {:?} does not fit scores {:?}",
+                ml.dims(),
+                l.dims()
+            );
+        }
+        let scale = self.scale;
+        let row = |r: usize, x: &[f32], y: &mut [f32]| {
+            // row r of (B, H, Lq) -> mask row (b, q)
+            let (bi, qi) = (r / (h * lq), r % lq);
+            let mrow = &mask[(bi * lq + qi) * lk..(bi * lq + qi + 1) * lk];
+            let mut max = f32::NEG_INFINITY;
+            for ((o, &v), &mv) in y.iter_mut().zip(x).zip(mrow) {
+                *o = v * scale + mv;
+                max = max.max(*o);
+            }
+            let mut sum = 0f32;
+            for o in y.iter_mut() {
+                *o = (*o - max).exp();
+                sum += *o;
+            }
+            let inv = 1.0 / sum;
+            y.iter_mut().for_each(|o| *o *= inv);
+        };
+        let mut dst = vec![0f32; src.len()];
+        if src.len() >= PAR_MIN {
+            dst.par_chunks_mut(lk)
+                .zip(src.par_chunks(lk))
+                .enumerate()
+                .for_each(|(r, (y, x))| row(r, x, y));
+        } else {
+            dst.chunks_mut(lk)
+                .zip(src.chunks(lk))
+                .enumerate()
+                .for_each(|(r, (y, x))| row(r, x, y));
+        }
+        Ok((CpuStorage::F32(dst), l.shape().clone()))
+    }
+}
+
 struct RmsNorm(f32);
 
 impl CustomOp2 for RmsNorm {
@@ -135,7 +199,7 @@ impl CustomOp1 for GeluTanh {
         const KAPPA: f32 = 0.044715;
         let f = |x: f32| {
             let inner = BETA * (x + KAPPA * (x * x * x));
-            0.5 * x * (1.0 + inner.tanh())
+            0.5 * x * (1.0 + tanh(inner))
         };
         let dst: Vec<f32> = if src.len() >= PAR_MIN {
             src.par_iter().map(|&x| f(x)).collect()
@@ -144,6 +208,22 @@ impl CustomOp1 for GeluTanh {
         };
         Ok((CpuStorage::F32(dst), l.shape().clone()))
     }
+}
+
+/// tanh through one `exp` (libm's `tanhf` is several times slower and dominated the GELU);
+/// absolute error ~1e-7, which is what `1 + tanh` in the GELU sees.
+fn tanh(x: f32) -> f32 {
+    let e = (2.0 * x.abs().min(15.0)).exp();
+    (1.0 - 2.0 / (e + 1.0)).copysign(x)
+}
+
+pub fn masked_softmax(scores: &Tensor, mask: &Tensor, scale: f64) -> Result<Tensor> {
+    Ok(scores.contiguous()?.apply_op2_no_bwd(
+        &mask.contiguous()?,
+        &MaskedSoftmax {
+            scale: scale as f32,
+        },
+    )?)
 }
 
 pub fn softmax_last(x: &Tensor) -> Result<Tensor> {

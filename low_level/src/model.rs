@@ -47,6 +47,13 @@ pub struct Prefix {
     pub lang_emb: Tensor,
 }
 
+/// What every denoising step of one chunk shares.
+#[derive(Debug, Clone)]
+pub struct StepContext {
+    pub mask: Tensor,
+    pub rope: Rope,
+}
+
 #[derive(Debug, Clone)]
 pub struct Pi0Model {
     pub cfg: Pi0Config,
@@ -233,31 +240,40 @@ impl Pi0Model {
         Ok((outs.remove(0), cache))
     }
 
+    /// The suffix mask over [prefix ; suffix] keys and the suffix positions: the same at every
+    /// denoising step, so built once per chunk.
+    pub fn step_context(&self, prefix_pad: &[Vec<bool>]) -> Result<StepContext> {
+        let b = prefix_pad.len();
+        let flags = crate::embed::suffix_flags(b, self.cfg.chunk_size);
+        let ls = flags.len();
+        let lp = prefix_pad.first().map_or(0, |r| r.len());
+        let allowed = mask::suffix_mask(prefix_pad, &flags);
+        let mask =
+            mask::additive(&allowed, b, ls, lp + ls, &self.device)?.to_dtype(self.compute)?;
+        let c = &self.cfg.expert;
+        let pos = mask::suffix_positions(prefix_pad, &flags.pad);
+        let rope = Rope::new(&pos, c.head_dim, c.rope_theta, self.compute, &self.device)?;
+        Ok(StepContext { mask, rope })
+    }
+
     /// One Euler-step evaluation: the expert alone over the suffix, attending the cached prefix.
     /// Returns the velocity (B, H, max_action_dim), the suffix and the expert's final norm.
     pub fn denoise_step(
         &self,
         state: &Tensor,
-        prefix_pad: &[Vec<bool>],
+        ctx: &StepContext,
         cache: &KvCache,
         x_t: &Tensor,
         t: &[f32],
         mode: Mode,
     ) -> Result<(Tensor, Suffix, Tensor)> {
         let suffix = self.embed_suffix(state, x_t, t)?;
-        let (b, ls, _) = suffix.embs.dims3()?;
-        let lp = prefix_pad.first().map_or(0, |r| r.len());
-        let allowed = mask::suffix_mask(prefix_pad, &suffix.flags);
-        let m = mask::additive(&allowed, b, ls, lp + ls, &self.device)?.to_dtype(self.compute)?;
-        let c = &self.cfg.expert;
-        let pos = mask::suffix_positions(prefix_pad, &suffix.flags.pad);
-        let rope = Rope::new(&pos, c.head_dim, c.rope_theta, self.compute, &self.device)?;
         let (mut outs, _) = forward_shared(
             &[&self.expert],
             &[suffix.embs.clone()],
             Some(cache),
-            &m,
-            &rope,
+            &ctx.mask,
+            &ctx.rope,
             mode,
             false,
         )?;

@@ -131,9 +131,17 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, mode: Mode) 
     let (_, hkv, lk, _) = k.dims4()?;
     let groups = h / hkv;
     let q = q.contiguous()?.reshape((b, hkv, groups * lq, hd))?;
-    let scores = (q.matmul(&k.contiguous()?.t()?)? * (hd as f64).powf(-0.5))?;
-    let scores = scores.reshape((b, h, lq, lk))?.broadcast_add(mask)?;
-    let probs = softmax_last(&scores, mode)?.reshape((b, hkv, groups * lq, lk))?;
+    let raw = q.matmul(&k.contiguous()?.t()?)?;
+    let scale = (hd as f64).powf(-0.5);
+    let probs = if fused(mode, &raw) {
+        kernels::masked_softmax(&raw.reshape((b, h, lq, lk))?, mask, scale)?
+    } else {
+        let scores = (raw * scale)?
+            .reshape((b, h, lq, lk))?
+            .broadcast_add(mask)?;
+        softmax_last(&scores, mode)?
+    };
+    let probs = probs.reshape((b, hkv, groups * lq, lk))?;
     let out = probs.matmul(&v.contiguous()?)?.reshape((b, h, lq, hd))?;
     Ok(out.transpose(1, 2)?.reshape((b, lq, h * hd))?)
 }

@@ -1,0 +1,132 @@
+#!/usr/bin/env python
+"""Times lerobot 0.6.1's PI0 `sample_actions` on CPU for the configurations of the Rust bench
+(`cargo run --release -p low_level --example bench_policy`): one observation, every camera
+present, a full prompt, random weights.
+
+Setup (Python 3.12):  python -m venv .venv-lerobot && .venv-lerobot/bin/pip install "lerobot[pi]==0.6.1" torch==2.11.0
+Usage:  .venv-lerobot/bin/python tools/bench_lerobot.py --preset small|pi0 --dtype float32|bfloat16 [--iters N] [--threads T]
+
+Nothing is downloaded. For `small`, the sizes lerobot hard-codes (Gemma variants, vocab, SigLIP) are replaced
+just before its modules are built, the way shared/pi0-reference/make_golden.py does; `pi0` is lerobot's default
+3.3B configuration with its own random initialisation.
+"""
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+import torch  # noqa: E402
+
+from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
+from lerobot.policies.pi0 import modeling_pi0  # noqa: E402
+from lerobot.policies.pi0.configuration_pi0 import PI0Config  # noqa: E402
+
+# Mirrors low_level's Pi0Config::small() (DESIGN.md's CPU comparison configuration).
+SMALL = {
+    "vocab": 1000,
+    "image": 96,
+    "patch": 12,
+    "vision": dict(hidden_size=128, num_hidden_layers=4, num_attention_heads=4, intermediate_size=512),
+    "lm": modeling_pi0.GemmaConfig(width=256, depth=4, mlp_dim=1024, num_heads=8, num_kv_heads=1, head_dim=32),
+    "expert": modeling_pi0.GemmaConfig(width=128, depth=4, mlp_dim=512, num_heads=8, num_kv_heads=1, head_dim=32),
+    "cameras": ["base_0_rgb", "left_wrist_0_rgb"],
+    "tokens": 16,
+}
+PI0 = {"image": 224, "cameras": ["base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"], "tokens": 48}
+
+
+def inject_small_sizes():
+    base_pg = modeling_pi0.PaliGemmaForConditionalGenerationWithPiGemma
+    base_ex = modeling_pi0.PiGemmaForCausalLM
+    s = SMALL
+
+    def paligemma(config):
+        config.vocab_size = s["vocab"]
+        config._vocab_size = s["vocab"]  # noqa: SLF001
+        config.image_token_index = s["vocab"]
+        config.text_config.vocab_size = s["vocab"]
+        for k, v in s["vision"].items():
+            setattr(config.vision_config, k, v)
+        config.vision_config.patch_size = s["patch"]
+        config.vision_config.projection_dim = s["lm"].width
+        config.projection_dim = s["lm"].width
+        config.text_config.num_image_tokens = (s["image"] // s["patch"]) ** 2
+        return base_pg(config=config)
+
+    def expert(config):
+        config.vocab_size = s["vocab"]
+        return base_ex(config=config)
+
+    modeling_pi0.get_gemma_config = lambda variant: {"gemma_2b": s["lm"], "gemma_300m": s["expert"]}[variant]
+    modeling_pi0.PaliGemmaForConditionalGenerationWithPiGemma = paligemma
+    modeling_pi0.PiGemmaForCausalLM = expert
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--preset", choices=["small", "pi0"], default="small")
+    ap.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
+    ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=os.cpu_count())
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    p = SMALL if args.preset == "small" else PI0
+    if args.preset == "small":
+        inject_small_sizes()
+
+    cfg = PI0Config(
+        device="cpu",
+        dtype=args.dtype,
+        chunk_size=50,
+        n_action_steps=50,
+        num_inference_steps=10,
+        image_resolution=(p["image"], p["image"]),
+        tokenizer_max_length=p["tokens"],
+    )
+    cfg.input_features = {
+        **{f"observation.images.{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, p["image"], p["image"])) for c in p["cameras"]},
+        "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(32,)),
+    }
+    cfg.output_features = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(32,))}
+    t0 = time.perf_counter()
+    policy = modeling_pi0.PI0Policy(cfg).eval()
+    build_s = time.perf_counter() - t0
+    model = policy.model
+    n_params = sum(x.numel() for x in model.parameters())
+
+    g = torch.Generator().manual_seed(0)
+    images = [torch.rand((1, 3, p["image"], p["image"]), generator=g) * 2 - 1 for _ in p["cameras"]]
+    masks = [torch.ones(1, dtype=torch.bool) for _ in p["cameras"]]
+    vocab = SMALL["vocab"] if args.preset == "small" else 257152
+    tokens = torch.randint(1, vocab, (1, p["tokens"]), generator=g)
+    tok_masks = torch.ones((1, p["tokens"]), dtype=torch.bool)
+    state = torch.randn((1, 32), generator=g)
+    noise = torch.randn((1, 50, 32), generator=g)
+
+    times = []
+    with torch.no_grad():
+        for i in range(args.iters + 1):
+            t = time.perf_counter()
+            model.sample_actions(images, masks, tokens, tok_masks, state, noise=noise)
+            if i > 0:
+                times.append((time.perf_counter() - t) * 1e3)
+    print(json.dumps({
+        "preset": args.preset,
+        "dtype": args.dtype,
+        "threads": args.threads,
+        "params_m": round(n_params / 1e6, 1),
+        "build_s": round(build_s, 1),
+        "iters": args.iters,
+        "sample_actions_median_ms": round(statistics.median(times), 1),
+        "sample_actions_min_ms": round(min(times), 1),
+        "torch": torch.__version__,
+    }))
+
+
+if __name__ == "__main__":
+    main()
