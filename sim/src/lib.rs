@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod error;
+pub mod expert;
 pub mod objects;
 pub mod scene;
 pub mod task;

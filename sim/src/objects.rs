@@ -119,6 +119,47 @@ impl Shape {
     }
 }
 
+/// How far an open finger reaches from the grasp axis, plus a margin: the space an elongated
+/// object needs free on both sides of its narrow axis to be picked up.
+pub const FINGER_REACH: f64 = 0.078;
+
+impl Shape {
+    /// Whether the gripper must close across one particular axis (the narrow one).
+    pub fn is_elongated(&self) -> bool {
+        match *self {
+            Shape::Box { half } => (half[0] - half[1]).abs() > 1e-3,
+            Shape::Capsule { .. } => true,
+            _ => false,
+        }
+    }
+
+    /// Like `footprint_half`, with room for the open fingers: across an elongated object's
+    /// narrow side, and along x for a round one (the expert grips it along whichever axis is
+    /// free, so one free axis is enough).
+    pub fn clearance_half(&self, yaw: f64) -> [f64; 2] {
+        let (a, b) = match *self {
+            Shape::Cylinder { radius, .. } | Shape::Sphere { radius } => {
+                return [radius.max(FINGER_REACH), radius]
+            }
+            Shape::Box { half } if self.is_elongated() => {
+                (half[0].max(half[1]), half[0].min(half[1]).max(FINGER_REACH))
+            }
+            Shape::Capsule {
+                radius,
+                half_length,
+            } => (radius + half_length, FINGER_REACH),
+            _ => return self.footprint_half(yaw),
+        };
+        // The long side of a box is along its local x when half[0] > half[1].
+        let yaw = match *self {
+            Shape::Box { half } if half[1] > half[0] => yaw + std::f64::consts::FRAC_PI_2,
+            _ => yaw,
+        };
+        let (s, c) = (yaw.sin().abs(), yaw.cos().abs());
+        [a * c + b * s, a * s + b * c]
+    }
+}
+
 impl ObjectKind {
     pub fn name(self) -> &'static str {
         match self {
@@ -220,7 +261,7 @@ impl ReceptacleKind {
             ReceptacleKind::TrashBin => ([0.085, 0.085], 0.070),
             ReceptacleKind::GroceryBag => ([0.100, 0.090], 0.110),
             ReceptacleKind::PlaceMat => ([0.140, 0.095], 0.0),
-            ReceptacleKind::SupplyBin => ([0.140, 0.125], 0.030),
+            ReceptacleKind::SupplyBin => ([0.160, 0.140], 0.030),
         }
     }
 

@@ -53,7 +53,7 @@ pub fn mjcf(layout: &Layout) -> String {
     </default>
     <default class="finger">
       <joint type="slide" damping="5" armature="0.01" range="0 {travel}"/>
-      <geom type="box" rgba="0.15 0.15 0.17 1" friction="1.5 0.02 0.0001" condim="4" group="1"/>
+      <geom type="box" rgba="0.15 0.15 0.17 1" friction="1.5 0.05 0.001" condim="6" group="1"/>
       <position kp="400" kv="20" forcerange="-25 25" ctrlrange="0 {travel}"/>
     </default>
     <default class="object">
@@ -67,7 +67,7 @@ pub fn mjcf(layout: &Layout) -> String {
     <light pos="0.2 0.2 1.6" dir="-0.1 0.2 -1" diffuse="0.55 0.55 0.55" castshadow="false"/>
     <geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.1" rgba="0.32 0.33 0.36 1"/>
     <geom name="back_wall" type="box" pos="0 1.6 0.2" size="3 0.02 1.2" rgba="0.78 0.78 0.74 1"/>
-    <body name="table" pos="0 0.55 0">
+    <body name="table" pos="0 0.50 0">
       <geom name="table_top" class="fixture" pos="0 0 -0.02" size="0.62 0.42 0.02" rgba="0.66 0.56 0.44 1"/>
       <geom class="fixture" pos="0 0 -0.39" size="0.05 0.05 0.35" rgba="0.3 0.3 0.3 1"/>
     </body>
@@ -77,7 +77,7 @@ pub fn mjcf(layout: &Layout) -> String {
         task = layout.task.name(),
         buf = MAX_IMAGE_SIZE,
         travel = FINGER_TRAVEL,
-        base_cam = look_at([0.16, -0.02, 1.12], [-0.01, 0.56, 0.0]),
+        base_cam = look_at([0.16, -0.08, 1.10], [-0.01, 0.47, 0.0]),
     );
     arm(&mut x);
     for r in &layout.receptacles {

@@ -99,7 +99,7 @@ impl Spot {
             Spot::OnMat => [0.0, 0.0],
             Spot::LeftOfMat => [-0.20, 0.0],
             Spot::RightOfMat => [0.195, 0.0],
-            Spot::BehindMat => [0.0, 0.165],
+            Spot::BehindMat => [0.0, 0.155],
         }
     }
 }
@@ -244,7 +244,7 @@ pub struct Layout {
 }
 
 /// Table region (x range, y range) where loose objects start.
-const LOOSE_REGION: ([f64; 2], [f64; 2]) = ([-0.19, 0.17], [0.36, 0.70]);
+const LOOSE_REGION: ([f64; 2], [f64; 2]) = ([-0.19, 0.17], [0.29, 0.61]);
 /// Gap kept between loose objects' footprints at the start.
 const LAYOUT_GAP: f64 = 0.025;
 
@@ -284,11 +284,11 @@ impl Layout {
         let receptacles = vec![
             ReceptacleSpec {
                 kind: ReceptacleKind::DishBin,
-                pos: [0.31, 0.50],
+                pos: [0.31, 0.44],
             },
             ReceptacleSpec {
                 kind: ReceptacleKind::TrashBin,
-                pos: [-0.33, 0.50],
+                pos: [-0.32, 0.44],
             },
         ];
         let objects = place_objects(rng, &kinds, LOOSE_REGION.0, LOOSE_REGION.1, 0.0, LAYOUT_GAP);
@@ -315,7 +315,7 @@ impl Layout {
             .into_iter()
             .map(|(k, s)| (k, Destination::Spot(s)))
             .collect();
-        let supply = [0.36, 0.38];
+        let supply = [0.36, 0.32];
         let ([hx, hy], _) = ReceptacleKind::SupplyBin.inner_half_and_wall();
         let objects = place_objects(
             rng,
@@ -332,7 +332,7 @@ impl Layout {
             receptacles: vec![
                 ReceptacleSpec {
                     kind: ReceptacleKind::PlaceMat,
-                    pos: [-0.10, 0.55],
+                    pos: [-0.10, 0.47],
                 },
                 ReceptacleSpec {
                     kind: ReceptacleKind::SupplyBin,
@@ -366,7 +366,7 @@ impl Layout {
             objects,
             receptacles: vec![ReceptacleSpec {
                 kind: ReceptacleKind::GroceryBag,
-                pos: [0.29, 0.56],
+                pos: [0.29, 0.47],
             }],
         }
     }
@@ -611,9 +611,17 @@ fn place_objects(
     floor: f64,
     gap: f64,
 ) -> Vec<ObjectSpec> {
+    let mut kinds = kinds.to_vec();
+    let mut attempts = 0;
     'attempt: loop {
+        attempts += 1;
+        // A draw that cannot be packed is retried; one that keeps failing loses its last object,
+        // so that every seed terminates with a valid layout.
+        if attempts % 100 == 0 && kinds.len() > 1 {
+            kinds.pop();
+        }
         let mut placed: Vec<ObjectSpec> = Vec::with_capacity(kinds.len());
-        for &(kind, goal) in kinds {
+        for &(kind, goal) in &kinds {
             let used: Vec<Colour> = placed
                 .iter()
                 .filter(|o| o.kind == kind)
@@ -629,15 +637,23 @@ fn place_objects(
             let mut ok = None;
             for _ in 0..200 {
                 let yaw = rng.gen_range(-FRAC_PI_2..FRAC_PI_2);
-                let [hx, hy] = shape.footprint_half(yaw);
-                if xr[1] - xr[0] < 2.0 * hx || yr[1] - yr[0] < 2.0 * hy {
+                let [cx, cy] = shape.clearance_half(yaw);
+                if xr[1] - xr[0] < 2.0 * cx || yr[1] - yr[0] < 2.0 * cy {
                     continue;
                 }
-                let x = rng.gen_range(xr[0] + hx..=xr[1] - hx);
-                let y = rng.gen_range(yr[0] + hy..=yr[1] - hy);
+                let x = rng.gen_range(xr[0] + cx..=xr[1] - cx);
+                let y = rng.gen_range(yr[0] + cy..=yr[1] - cy);
+                let [fx, fy] = shape.footprint_half(yaw);
+                // Bodies keep a gap, and no body lies where another's fingers must go.
+                let apart = |a: [f64; 2], b: [f64; 2], p: &ObjectSpec, g: f64| {
+                    (p.pos[0] - x).abs() > a[0] + b[0] + g || (p.pos[1] - y).abs() > a[1] + b[1] + g
+                };
                 let clear = placed.iter().all(|p| {
-                    let [px, py] = p.shape().footprint_half(p.yaw);
-                    (p.pos[0] - x).abs() > hx + px + gap || (p.pos[1] - y).abs() > hy + py + gap
+                    let pf = p.shape().footprint_half(p.yaw);
+                    let pc = p.shape().clearance_half(p.yaw);
+                    apart([fx, fy], pf, p, gap)
+                        && apart([cx, cy], pf, p, 0.0)
+                        && apart([fx, fy], pc, p, 0.0)
                 });
                 if clear {
                     ok = Some((x, y, yaw));

@@ -374,7 +374,7 @@ impl World {
                     .join(", "),
             })?;
         let adr = self.ids.objects[index].0;
-        let model = self.data.model().clone();
+        let model = self.data.model_clone();
         let dof = model.jnt_dofadr()[model
             .name_to_id(MjtObjBase::mjOBJ_JOINT, &format!("obj{index}_joint"))
             .expect("looked up at construction")] as usize;
@@ -385,8 +385,24 @@ impl World {
         Ok(())
     }
 
-    /// Physics steps per second of the model alone, for benchmarks.
+    /// The physics time step in seconds.
     pub fn physics_dt() -> f64 {
         PHYSICS_DT
+    }
+
+    /// The compiled model, for kinematics on a scratch copy (the expert's IK).
+    pub(crate) fn model(&self) -> Arc<MjModel> {
+        self.data.model_clone()
+    }
+
+    /// The joint targets the arm was last commanded (what a new trajectory continues from).
+    pub fn commanded(&self) -> [f32; ACTION_DIM] {
+        let ctrl = self.data.ctrl();
+        let mut a = [0f32; ACTION_DIM];
+        for i in 0..6 {
+            a[i] = ctrl[i] as f32;
+        }
+        a[6] = (ctrl[6] / FINGER_TRAVEL) as f32;
+        a
     }
 }

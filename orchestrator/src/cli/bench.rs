@@ -8,6 +8,22 @@ use clap::{Args, Subcommand};
 pub enum BenchCommand {
     /// Control steps per second (physics + both cameras), physics alone, renderer start time.
     Sim(SimBenchArgs),
+    /// The scripted expert's success table: complete-task and per-command success over seeds.
+    Expert(ExpertBenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ExpertBenchArgs {
+    #[arg(long, value_delimiter = ',', default_values_t = ["bussing".to_string(), "table_setting".to_string(), "grocery_bagging".to_string()])]
+    tasks: Vec<String>,
+    /// Seeds 0..N per task.
+    #[arg(long, default_value_t = 50)]
+    seeds: u64,
+    #[arg(long, default_value_t = 0)]
+    first_seed: u64,
+    /// Print every failed command.
+    #[arg(long)]
+    verbose: bool,
 }
 
 #[derive(Debug, Args)]
@@ -51,5 +67,38 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<ExitCode> {
             println!("{}", serde_json::to_string(&b)?);
             Ok(ExitCode::SUCCESS)
         }
+        BenchCommand::Expert(a) => expert(a),
     }
+}
+
+fn expert(a: ExpertBenchArgs) -> anyhow::Result<ExitCode> {
+    println!(
+        "| task | episodes | task success | mean score | commands | command success | retried |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- |");
+    let mut reports = Vec::new();
+    for t in &a.tasks {
+        let task: sim::TaskKind = t.parse()?;
+        let start = std::time::Instant::now();
+        let r = sim::expert::evaluate(task, a.first_seed..a.first_seed + a.seeds)?;
+        println!(
+            "| {} | {} | {:.1}% | {:.3} | {} | {:.1}% | {} |",
+            task,
+            r.episodes,
+            100.0 * r.task_success,
+            r.mean_score,
+            r.commands,
+            100.0 * r.command_success,
+            r.retried
+        );
+        tracing::info!("{task}: {:.1} s", start.elapsed().as_secs_f64());
+        if a.verbose {
+            for f in &r.failures {
+                println!("    {f}");
+            }
+        }
+        reports.push(r);
+    }
+    println!("{}", serde_json::to_string(&reports)?);
+    Ok(ExitCode::SUCCESS)
 }
