@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod dataset;
 pub mod embed;
 pub mod error;
 pub mod flow;

@@ -1,0 +1,545 @@
+//! Reads a LeRobot v3.0 dataset for training: every column in memory (images as their PNG bytes,
+//! decoded on access), random access to frames, action chunks of H future actions padded at the
+//! episode end with a validity mask, and a prompt per sample from the task or the segment.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use arrow_array::cast::AsArray;
+use arrow_array::types::{Float32Type, Int64Type};
+use arrow_array::{Array, RecordBatch};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use rand::Rng;
+
+use super::info::Info;
+use super::{chunk_path, DatasetError, Result, ACTION_KEY, ANNOTATION_KEY, STATE_KEY};
+
+/// Where a sample's prompt comes from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PromptSource {
+    /// Probability of the segment annotation ("pick up the blue cup") rather than the task name
+    /// ("bus the table"); the paper trains on both.
+    pub annotation_prob: f64,
+}
+
+impl Default for PromptSource {
+    fn default() -> Self {
+        PromptSource {
+            annotation_prob: 0.5,
+        }
+    }
+}
+
+/// One training sample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sample {
+    /// (feature key, HWC RGB bytes) per camera, in the dataset's key order.
+    pub images: Vec<(String, Vec<u8>)>,
+    pub image_size: (u32, u32),
+    pub state: Vec<f32>,
+    /// H actions from this frame on; past the episode's end, copies of its last action.
+    pub actions: Vec<Vec<f32>>,
+    /// Which of the H actions are real.
+    pub action_mask: Vec<bool>,
+    pub prompt: String,
+    pub task: String,
+    pub annotation: String,
+    pub episode_index: usize,
+    pub frame_index: usize,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeMeta {
+    pub episode_index: usize,
+    pub tasks: Vec<String>,
+    pub length: usize,
+    pub from: usize,
+    pub to: usize,
+}
+
+pub struct LeRobotDataset {
+    pub root: PathBuf,
+    pub info: Info,
+    pub tasks: Vec<String>,
+    pub episodes: Vec<EpisodeMeta>,
+    image_keys: Vec<String>,
+    images: Vec<Vec<Vec<u8>>>,
+    state: Vec<f32>,
+    action: Vec<f32>,
+    state_dim: usize,
+    action_dim: usize,
+    episode_index: Vec<usize>,
+    frame_index: Vec<usize>,
+    task_index: Vec<usize>,
+    timestamp: Vec<f32>,
+    annotation: Vec<String>,
+    /// Raw `meta/stats.json`.
+    pub stats: serde_json::Value,
+}
+
+impl std::fmt::Debug for LeRobotDataset {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LeRobotDataset")
+            .field("root", &self.root)
+            .field("episodes", &self.episodes.len())
+            .field("frames", &self.len())
+            .finish()
+    }
+}
+
+impl LeRobotDataset {
+    pub fn open(root: &Path) -> Result<LeRobotDataset> {
+        let info = Info::read(root)?;
+        let info_path = root.join("meta/info.json");
+        let state_dim = info.vector_len(STATE_KEY).ok_or_else(|| {
+            DatasetError::field(&info_path, STATE_KEY, "missing or not a float32 vector")
+        })?;
+        let action_dim = info.vector_len(ACTION_KEY).ok_or_else(|| {
+            DatasetError::field(&info_path, ACTION_KEY, "missing or not a float32 vector")
+        })?;
+        let image_keys = info.image_keys();
+        if let Some(k) = image_keys
+            .iter()
+            .find(|k| info.features[*k].dtype == "video")
+        {
+            return Err(DatasetError::field(
+                &info_path,
+                k,
+                "video features are not supported; store images in the parquet (dtype image)",
+            ));
+        }
+
+        let tasks = read_tasks(&root.join("meta/tasks.parquet"))?;
+        let episodes = read_episodes(root)?;
+
+        let mut ds = LeRobotDataset {
+            root: root.to_path_buf(),
+            images: vec![Vec::new(); image_keys.len()],
+            image_keys,
+            state: Vec::new(),
+            action: Vec::new(),
+            state_dim,
+            action_dim,
+            episode_index: Vec::new(),
+            frame_index: Vec::new(),
+            task_index: Vec::new(),
+            timestamp: Vec::new(),
+            annotation: Vec::new(),
+            stats: serde_json::Value::Null,
+            tasks,
+            episodes,
+            info,
+        };
+        let mut files: Vec<(usize, usize)> = Vec::new();
+        for e in read_episode_files(root)? {
+            if !files.contains(&e) {
+                files.push(e);
+            }
+        }
+        for (chunk, file) in files {
+            let path = root.join(chunk_path(&ds.info.data_path, chunk, file));
+            for batch in read_batches(&path)? {
+                ds.append(&path, &batch)?;
+            }
+        }
+        ds.validate()?;
+        let stats_path = root.join("meta/stats.json");
+        let text =
+            std::fs::read_to_string(&stats_path).map_err(|e| DatasetError::io(&stats_path, e))?;
+        ds.stats = serde_json::from_str(&text).map_err(|e| DatasetError::Json {
+            path: stats_path,
+            message: e.to_string(),
+        })?;
+        Ok(ds)
+    }
+
+    fn append(&mut self, path: &Path, b: &RecordBatch) -> Result<()> {
+        for (c, key) in self.image_keys.clone().iter().enumerate() {
+            let col = column(path, b, key)?;
+            let s = col.as_struct_opt().ok_or_else(|| {
+                DatasetError::field(path, key, "expected a struct of {bytes, path}")
+            })?;
+            let bytes = s
+                .column_by_name("bytes")
+                .and_then(|a| a.as_binary_opt::<i32>())
+                .ok_or_else(|| DatasetError::field(path, key, "no binary `bytes` field"))?;
+            for i in 0..bytes.len() {
+                if bytes.is_null(i) {
+                    return Err(DatasetError::field(
+                        path,
+                        key,
+                        format!("row {i} has no image bytes"),
+                    ));
+                }
+                self.images[c].push(bytes.value(i).to_vec());
+            }
+        }
+        for (key, dim, out) in [
+            (STATE_KEY, self.state_dim, &mut self.state),
+            (ACTION_KEY, self.action_dim, &mut self.action),
+        ] {
+            let col = column(path, b, key)?;
+            let list = col.as_fixed_size_list_opt().ok_or_else(|| {
+                DatasetError::field(
+                    path,
+                    key,
+                    format!("expected a fixed-size list of {dim} float32"),
+                )
+            })?;
+            if list.value_length() as usize != dim {
+                return Err(DatasetError::field(
+                    path,
+                    key,
+                    format!(
+                        "rows have {} values, info.json says {dim}",
+                        list.value_length()
+                    ),
+                ));
+            }
+            let values = list
+                .values()
+                .as_primitive_opt::<Float32Type>()
+                .ok_or_else(|| DatasetError::field(path, key, "values are not float32"))?;
+            out.extend_from_slice(&values.values()[..list.len() * dim]);
+        }
+        for (key, out) in [
+            ("episode_index", &mut self.episode_index),
+            ("frame_index", &mut self.frame_index),
+            ("task_index", &mut self.task_index),
+        ] {
+            let col = column(path, b, key)?;
+            let v = col
+                .as_primitive_opt::<Int64Type>()
+                .ok_or_else(|| DatasetError::field(path, key, "expected int64"))?;
+            out.extend(v.values().iter().map(|&x| x.max(0) as usize));
+        }
+        let ts = column(path, b, "timestamp")?;
+        let ts = ts
+            .as_primitive_opt::<Float32Type>()
+            .ok_or_else(|| DatasetError::field(path, "timestamp", "expected float32"))?;
+        self.timestamp.extend_from_slice(ts.values());
+        match b.column_by_name(ANNOTATION_KEY) {
+            Some(col) => {
+                let s = col
+                    .as_string_opt::<i32>()
+                    .ok_or_else(|| DatasetError::field(path, ANNOTATION_KEY, "expected strings"))?;
+                self.annotation
+                    .extend((0..s.len()).map(|i| s.value(i).to_string()));
+            }
+            // A foreign dataset without segment labels: its task stands in for the annotation.
+            None => self
+                .annotation
+                .extend(std::iter::repeat_n(String::new(), b.num_rows())),
+        }
+        Ok(())
+    }
+
+    fn validate(&self) -> Result<()> {
+        let n = self.episode_index.len();
+        let info_path = self.root.join("meta/info.json");
+        if n != self.info.total_frames {
+            return Err(DatasetError::field(
+                &info_path,
+                "total_frames",
+                format!(
+                    "says {}, the data files hold {n} rows",
+                    self.info.total_frames
+                ),
+            ));
+        }
+        for e in &self.episodes {
+            if e.to > n || e.from > e.to || e.to - e.from != e.length {
+                return Err(DatasetError::Invalid(format!(
+                    "episode {} spans rows {}..{} (length {}), but the data has {n} rows",
+                    e.episode_index, e.from, e.to, e.length
+                )));
+            }
+            if self.episode_index[e.from..e.to]
+                .iter()
+                .any(|&x| x != e.episode_index)
+            {
+                return Err(DatasetError::Invalid(format!(
+                    "rows {}..{} do not all belong to episode {}",
+                    e.from, e.to, e.episode_index
+                )));
+            }
+        }
+        if let Some(&t) = self.task_index.iter().find(|&&t| t >= self.tasks.len()) {
+            return Err(DatasetError::Invalid(format!(
+                "a frame has task_index {t}, but meta/tasks.parquet lists {} tasks",
+                self.tasks.len()
+            )));
+        }
+        Ok(())
+    }
+
+    pub fn len(&self) -> usize {
+        self.episode_index.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn image_keys(&self) -> &[String] {
+        &self.image_keys
+    }
+
+    pub fn state_dim(&self) -> usize {
+        self.state_dim
+    }
+
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
+    pub fn state(&self, i: usize) -> &[f32] {
+        &self.state[i * self.state_dim..(i + 1) * self.state_dim]
+    }
+
+    pub fn action(&self, i: usize) -> &[f32] {
+        &self.action[i * self.action_dim..(i + 1) * self.action_dim]
+    }
+
+    pub fn annotation(&self, i: usize) -> &str {
+        &self.annotation[i]
+    }
+
+    pub fn task(&self, i: usize) -> &str {
+        &self.tasks[self.task_index[i]]
+    }
+
+    pub fn episode_of(&self, i: usize) -> &EpisodeMeta {
+        let e = self.episode_index[i];
+        self.episodes
+            .iter()
+            .find(|m| m.episode_index == e)
+            .expect("validated: every row's episode is listed")
+    }
+
+    pub fn timestamp(&self, i: usize) -> f32 {
+        self.timestamp[i]
+    }
+
+    /// The PNG bytes of camera `c` at frame `i`.
+    pub fn image_png(&self, c: usize, i: usize) -> &[u8] {
+        &self.images[c][i]
+    }
+
+    /// Decodes camera `c` at frame `i` to HWC RGB.
+    pub fn image(&self, c: usize, i: usize) -> Result<(Vec<u8>, (u32, u32))> {
+        decode_png(&self.images[c][i])
+            .map_err(|m| DatasetError::Invalid(format!("frame {i}, {}: {m}", self.image_keys[c])))
+    }
+
+    /// Frame `i` with an action chunk of `horizon` and a prompt drawn by `source`.
+    pub fn sample<R: Rng>(
+        &self,
+        i: usize,
+        horizon: usize,
+        source: PromptSource,
+        rng: &mut R,
+    ) -> Result<Sample> {
+        if i >= self.len() {
+            return Err(DatasetError::Invalid(format!(
+                "frame {i} is out of range: the dataset has {} frames",
+                self.len()
+            )));
+        }
+        let ep = self.episode_of(i);
+        let last = ep.to - 1;
+        let mut actions = Vec::with_capacity(horizon);
+        let mut mask = Vec::with_capacity(horizon);
+        for k in 0..horizon {
+            let j = i + k;
+            mask.push(j <= last);
+            actions.push(self.action(j.min(last)).to_vec());
+        }
+        let mut images = Vec::with_capacity(self.image_keys.len());
+        let mut size = (0, 0);
+        for (c, key) in self.image_keys.iter().enumerate() {
+            let (rgb, s) = self.image(c, i)?;
+            size = s;
+            images.push((key.clone(), rgb));
+        }
+        let annotation = self.annotation(i).to_string();
+        let task = self.task(i).to_string();
+        let use_annotation =
+            !annotation.is_empty() && rng.gen_bool(source.annotation_prob.clamp(0.0, 1.0));
+        Ok(Sample {
+            images,
+            image_size: size,
+            state: self.state(i).to_vec(),
+            actions,
+            action_mask: mask,
+            prompt: if use_annotation {
+                annotation.clone()
+            } else {
+                task.clone()
+            },
+            task,
+            annotation,
+            episode_index: ep.episode_index,
+            frame_index: self.frame_index[i],
+        })
+    }
+
+    /// Distinct annotations with their frame counts.
+    pub fn annotation_counts(&self) -> BTreeMap<String, usize> {
+        let mut m = BTreeMap::new();
+        for a in &self.annotation {
+            *m.entry(a.clone()).or_insert(0) += 1;
+        }
+        m
+    }
+}
+
+fn column<'a>(path: &Path, b: &'a RecordBatch, key: &str) -> Result<&'a dyn Array> {
+    b.column_by_name(key)
+        .map(|c| c.as_ref())
+        .ok_or_else(|| DatasetError::field(path, key, "column missing"))
+}
+
+fn read_batches(path: &Path) -> Result<Vec<RecordBatch>> {
+    let f = File::open(path).map_err(|e| DatasetError::io(path, e))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
+        .map_err(|e| DatasetError::parquet(path, e))?
+        .build()
+        .map_err(|e| DatasetError::parquet(path, e))?;
+    reader
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| DatasetError::parquet(path, e))
+}
+
+fn read_tasks(path: &Path) -> Result<Vec<String>> {
+    let mut tasks: Vec<(usize, String)> = Vec::new();
+    for b in read_batches(path)? {
+        let idx = column(path, &b, "task_index")?
+            .as_primitive_opt::<Int64Type>()
+            .ok_or_else(|| DatasetError::field(path, "task_index", "expected int64"))?
+            .clone();
+        let names = column(path, &b, "task")?;
+        let names = names
+            .as_string_opt::<i32>()
+            .ok_or_else(|| DatasetError::field(path, "task", "expected strings"))?;
+        for i in 0..b.num_rows() {
+            tasks.push((idx.value(i).max(0) as usize, names.value(i).to_string()));
+        }
+    }
+    tasks.sort();
+    for (k, (i, _)) in tasks.iter().enumerate() {
+        if *i != k {
+            return Err(DatasetError::field(
+                path,
+                "task_index",
+                "task indices are not 0..n",
+            ));
+        }
+    }
+    Ok(tasks.into_iter().map(|(_, t)| t).collect())
+}
+
+fn episode_files(root: &Path) -> Result<Vec<PathBuf>> {
+    let dir = root.join("meta/episodes");
+    let mut files = Vec::new();
+    let chunks = std::fs::read_dir(&dir).map_err(|e| DatasetError::io(&dir, e))?;
+    for chunk in chunks {
+        let chunk = chunk.map_err(|e| DatasetError::io(&dir, e))?.path();
+        if !chunk.is_dir() {
+            continue;
+        }
+        for f in std::fs::read_dir(&chunk).map_err(|e| DatasetError::io(&chunk, e))? {
+            let f = f.map_err(|e| DatasetError::io(&chunk, e))?.path();
+            if f.extension().is_some_and(|e| e == "parquet") {
+                files.push(f);
+            }
+        }
+    }
+    files.sort();
+    if files.is_empty() {
+        return Err(DatasetError::Missing {
+            path: dir.join("chunk-000/file-000.parquet"),
+        });
+    }
+    Ok(files)
+}
+
+fn int_col(path: &Path, b: &RecordBatch, key: &str) -> Result<Vec<usize>> {
+    Ok(column(path, b, key)?
+        .as_primitive_opt::<Int64Type>()
+        .ok_or_else(|| DatasetError::field(path, key, "expected int64"))?
+        .values()
+        .iter()
+        .map(|&v| v.max(0) as usize)
+        .collect())
+}
+
+fn read_episodes(root: &Path) -> Result<Vec<EpisodeMeta>> {
+    let mut out = Vec::new();
+    for path in episode_files(root)? {
+        for b in read_batches(&path)? {
+            let idx = int_col(&path, &b, "episode_index")?;
+            let len = int_col(&path, &b, "length")?;
+            let from = int_col(&path, &b, "dataset_from_index")?;
+            let to = int_col(&path, &b, "dataset_to_index")?;
+            let tasks = column(&path, &b, "tasks")?
+                .as_list_opt::<i32>()
+                .ok_or_else(|| DatasetError::field(&path, "tasks", "expected a list of strings"))?
+                .clone();
+            for i in 0..b.num_rows() {
+                let t = tasks.value(i);
+                let t = t
+                    .as_string_opt::<i32>()
+                    .ok_or_else(|| DatasetError::field(&path, "tasks", "expected strings"))?;
+                out.push(EpisodeMeta {
+                    episode_index: idx[i],
+                    tasks: (0..t.len()).map(|k| t.value(k).to_string()).collect(),
+                    length: len[i],
+                    from: from[i],
+                    to: to[i],
+                });
+            }
+        }
+    }
+    out.sort_by_key(|e| e.episode_index);
+    Ok(out)
+}
+
+fn read_episode_files(root: &Path) -> Result<Vec<(usize, usize)>> {
+    let mut out = Vec::new();
+    for path in episode_files(root)? {
+        for b in read_batches(&path)? {
+            let c = int_col(&path, &b, "data/chunk_index")?;
+            let f = int_col(&path, &b, "data/file_index")?;
+            out.extend(c.into_iter().zip(f));
+        }
+    }
+    Ok(out)
+}
+
+fn decode_png(bytes: &[u8]) -> std::result::Result<(Vec<u8>, (u32, u32)), String> {
+    let decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+    let mut reader = decoder
+        .read_info()
+        .map_err(|e| format!("not a PNG image ({e})"))?;
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader
+        .next_frame(&mut buf)
+        .map_err(|e| format!("corrupt PNG ({e})"))?;
+    buf.truncate(info.buffer_size());
+    let (w, h) = (info.width, info.height);
+    let rgb = match info.color_type {
+        png::ColorType::Rgb => buf,
+        png::ColorType::Rgba => buf
+            .chunks_exact(4)
+            .flat_map(|p| [p[0], p[1], p[2]])
+            .collect(),
+        png::ColorType::Grayscale => buf.iter().flat_map(|&g| [g, g, g]).collect(),
+        other => return Err(format!("unsupported PNG colour type {other:?}")),
+    };
+    if info.bit_depth != png::BitDepth::Eight {
+        return Err(format!("unsupported PNG bit depth {:?}", info.bit_depth));
+    }
+    Ok((rgb, (h, w)))
+}

@@ -1,0 +1,269 @@
+//! LeRobot v3.0 datasets: a written dataset reads back bit-identically, chunks are padded at
+//! episode ends, stats match a direct computation, and bad files give errors naming file and field.
+
+use low_level::dataset::{DatasetSpec, DatasetWriter, Frame, LeRobotDataset, PromptSource};
+use rand::SeedableRng;
+
+fn spec() -> DatasetSpec {
+    DatasetSpec {
+        robot_type: "ur5e_sim".into(),
+        fps: 20,
+        cameras: vec!["base_0_rgb".into(), "wrist_0_rgb".into()],
+        image_size: (8, 6),
+        state_names: (0..7).map(|i| format!("s{i}")).collect(),
+        action_names: (0..7).map(|i| format!("a{i}")).collect(),
+    }
+}
+
+fn frame(ep: usize, k: usize) -> Frame {
+    let v = |off: f32| {
+        (0..7)
+            .map(|d| ep as f32 * 10.0 + k as f32 + d as f32 * 0.1 + off)
+            .collect()
+    };
+    Frame {
+        images: (0..2)
+            .map(|c| {
+                (0..8 * 6 * 3)
+                    .map(|p| ((p * 7 + k * 13 + ep * 31 + c * 101) % 256) as u8)
+                    .collect()
+            })
+            .collect(),
+        state: v(0.0),
+        action: v(0.5),
+        annotation: format!("segment {}", k / 3),
+    }
+}
+
+/// Two episodes of lengths 5 and 4 with two tasks.
+fn write(dir: &std::path::Path) -> Vec<Vec<Frame>> {
+    let mut w = DatasetWriter::create(dir, spec()).unwrap();
+    let mut all = Vec::new();
+    for (ep, (len, task)) in [(5, "bus the table"), (4, "set the table")]
+        .into_iter()
+        .enumerate()
+    {
+        let frames: Vec<Frame> = (0..len).map(|k| frame(ep, k)).collect();
+        for f in &frames {
+            w.add_frame(f.clone()).unwrap();
+        }
+        w.save_episode(task).unwrap();
+        all.push(frames);
+    }
+    let info = w.finish().unwrap();
+    assert_eq!(info.total_episodes, 2);
+    assert_eq!(info.total_frames, 9);
+    all
+}
+
+#[test]
+fn written_dataset_reads_back_bit_identically() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = write(dir.path());
+    let ds = LeRobotDataset::open(dir.path()).unwrap();
+    assert_eq!(ds.len(), 9);
+    assert_eq!(ds.tasks, vec!["bus the table", "set the table"]);
+    assert_eq!(ds.episodes.len(), 2);
+    assert_eq!((ds.episodes[1].from, ds.episodes[1].to), (5, 9));
+    assert_eq!(
+        ds.image_keys(),
+        [
+            "observation.images.base_0_rgb",
+            "observation.images.wrist_0_rgb"
+        ]
+    );
+    let mut i = 0;
+    for (ep, fs) in frames.iter().enumerate() {
+        for (k, f) in fs.iter().enumerate() {
+            assert_eq!(ds.state(i), f.state.as_slice());
+            assert_eq!(ds.action(i), f.action.as_slice());
+            assert_eq!(ds.annotation(i), f.annotation);
+            assert_eq!(ds.task(i), ["bus the table", "set the table"][ep]);
+            assert_eq!(ds.timestamp(i), k as f32 / 20.0);
+            for c in 0..2 {
+                let (rgb, size) = ds.image(c, i).unwrap();
+                assert_eq!(size, (8, 6));
+                assert_eq!(rgb, f.images[c], "episode {ep} frame {k} camera {c}");
+            }
+            i += 1;
+        }
+    }
+    for f in [
+        "meta/info.json",
+        "meta/stats.json",
+        "meta/tasks.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "data/chunk-000/file-000.parquet",
+    ] {
+        assert!(dir.path().join(f).is_file(), "{f}");
+    }
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("meta/info.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["codebase_version"], "v3.0");
+    assert_eq!(
+        info["features"]["observation.images.base_0_rgb"]["dtype"],
+        "image"
+    );
+    assert_eq!(
+        info["features"]["observation.state"]["shape"],
+        serde_json::json!([7])
+    );
+    assert_eq!(info["splits"]["train"], "0:2");
+}
+
+#[test]
+fn action_chunks_are_padded_at_episode_ends() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = write(dir.path());
+    let ds = LeRobotDataset::open(dir.path()).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    // Frame 3 of episode 0 (length 5): 2 real actions, then the last one repeated.
+    let s = ds.sample(3, 4, PromptSource::default(), &mut rng).unwrap();
+    assert_eq!(s.action_mask, vec![true, true, false, false]);
+    assert_eq!(s.actions[0], frames[0][3].action);
+    assert_eq!(s.actions[1], frames[0][4].action);
+    assert_eq!(s.actions[2], frames[0][4].action);
+    assert_eq!(s.actions[3], frames[0][4].action);
+    // The chunk never crosses into the next episode.
+    let s = ds.sample(4, 3, PromptSource::default(), &mut rng).unwrap();
+    assert_eq!(s.actions[2], frames[0][4].action);
+    // First frame of episode 1 sees only its own actions.
+    let s = ds.sample(5, 2, PromptSource::default(), &mut rng).unwrap();
+    assert_eq!(
+        s.actions,
+        vec![frames[1][0].action.clone(), frames[1][1].action.clone()]
+    );
+    assert_eq!(s.action_mask, vec![true, true]);
+    assert!(ds.sample(9, 2, PromptSource::default(), &mut rng).is_err());
+}
+
+#[test]
+fn prompts_mix_task_and_annotation_by_the_configured_probability() {
+    let dir = tempfile::tempdir().unwrap();
+    write(dir.path());
+    let ds = LeRobotDataset::open(dir.path()).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let count = |p: f64, rng: &mut rand_chacha::ChaCha8Rng| {
+        (0..2000)
+            .filter(|_| {
+                let s = ds
+                    .sample(0, 1, PromptSource { annotation_prob: p }, rng)
+                    .unwrap();
+                s.prompt == "segment 0"
+            })
+            .count()
+    };
+    assert_eq!(count(0.0, &mut rng), 0);
+    assert_eq!(count(1.0, &mut rng), 2000);
+    let half = count(0.5, &mut rng);
+    assert!((850..1150).contains(&half), "{half} of 2000");
+}
+
+#[test]
+fn stats_match_a_direct_computation() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = write(dir.path());
+    let ds = LeRobotDataset::open(dir.path()).unwrap();
+    let all: Vec<&Frame> = frames.iter().flatten().collect();
+    for d in 0..7 {
+        let mut v: Vec<f64> = all.iter().map(|f| f.state[d] as f64).collect();
+        let n = v.len() as f64;
+        let mean = v.iter().sum::<f64>() / n;
+        let std = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
+        v.sort_by(f64::total_cmp);
+        let q = |q: f64| {
+            let pos = q * (v.len() - 1) as f64;
+            let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+            v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
+        };
+        let st = &ds.stats["observation.state"];
+        let close = |a: &serde_json::Value, b: f64| (a.as_f64().unwrap() - b).abs() < 1e-5;
+        assert!(close(&st["mean"][d], mean));
+        assert!(close(&st["std"][d], std));
+        assert!(close(&st["min"][d], v[0]));
+        assert!(close(&st["max"][d], v[v.len() - 1]));
+        assert!(close(&st["q01"][d], q(0.01)));
+        assert!(close(&st["q99"][d], q(0.99)));
+        assert_eq!(st["count"][0], 9);
+    }
+    let img = &ds.stats["observation.images.wrist_0_rgb"];
+    let px: Vec<f64> = all
+        .iter()
+        .flat_map(|f| f.images[1].chunks(3).map(|p| p[2] as f64 / 255.0))
+        .collect();
+    let mean = px.iter().sum::<f64>() / px.len() as f64;
+    assert!((img["mean"][2][0][0].as_f64().unwrap() - mean).abs() < 1e-9);
+}
+
+#[test]
+fn bad_files_give_errors_naming_the_file_and_field() {
+    let dir = tempfile::tempdir().unwrap();
+    write(dir.path());
+    let data = dir.path().join("data/chunk-000/file-000.parquet");
+
+    // Truncated parquet.
+    let bytes = std::fs::read(&data).unwrap();
+    std::fs::write(&data, &bytes[..bytes.len() / 2]).unwrap();
+    let e = LeRobotDataset::open(dir.path()).unwrap_err().to_string();
+    assert!(
+        e.contains("file-000.parquet") && e.contains("parquet"),
+        "{e}"
+    );
+
+    // A foreign parquet (the tasks table) in place of the data file.
+    std::fs::copy(dir.path().join("meta/tasks.parquet"), &data).unwrap();
+    let e = LeRobotDataset::open(dir.path()).unwrap_err().to_string();
+    assert!(
+        e.contains("file-000.parquet") && e.contains("observation.images.base_0_rgb"),
+        "{e}"
+    );
+
+    // Missing meta file.
+    let dir = tempfile::tempdir().unwrap();
+    write(dir.path());
+    std::fs::remove_file(dir.path().join("meta/tasks.parquet")).unwrap();
+    let e = LeRobotDataset::open(dir.path()).unwrap_err().to_string();
+    assert!(e.contains("tasks.parquet") && e.contains("missing"), "{e}");
+
+    // Mismatched shapes: info.json says the state has 6 values.
+    let dir = tempfile::tempdir().unwrap();
+    write(dir.path());
+    let p = dir.path().join("meta/info.json");
+    let text = std::fs::read_to_string(&p).unwrap().replacen(
+        "\"shape\": [\n        7\n      ]",
+        "\"shape\": [\n        6\n      ]",
+        1,
+    );
+    std::fs::write(&p, text).unwrap();
+    let e = LeRobotDataset::open(dir.path()).unwrap_err().to_string();
+    assert!(
+        e.contains("file-000.parquet")
+            && (e.contains("action") || e.contains("observation.state"))
+            && e.contains("info.json says 6"),
+        "{e}"
+    );
+
+    // Writing over an existing dataset is refused; bad frames are refused.
+    assert!(DatasetWriter::create(dir.path(), spec()).is_err());
+    let fresh = tempfile::tempdir().unwrap();
+    let mut w = DatasetWriter::create(fresh.path(), spec()).unwrap();
+    let mut f = frame(0, 0);
+    f.state.pop();
+    assert!(w
+        .add_frame(f)
+        .unwrap_err()
+        .to_string()
+        .contains("observation.state has 6 values"));
+    let mut f = frame(0, 0);
+    f.images[1].truncate(10);
+    assert!(w
+        .add_frame(f)
+        .unwrap_err()
+        .to_string()
+        .contains("wrist_0_rgb"));
+    let mut f = frame(0, 0);
+    f.action[2] = f32::NAN;
+    assert!(w.add_frame(f).is_err());
+    assert!(w.save_episode("x").is_err(), "no frames");
+}
