@@ -180,3 +180,28 @@ pub fn sample_noise(
         dev,
     )?)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn flow_time_is_the_shifted_beta() {
+        let cfg = Pi0Config::tiny();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let t = sample_time(&cfg, 20000, &mut rng).unwrap();
+        assert!(t.iter().all(|&x| (0.001..=1.0).contains(&x)));
+        // E[0.001 + 0.999 * Beta(1.5, 1)] = 0.001 + 0.999 * 0.6
+        let mean = t.iter().map(|&x| x as f64).sum::<f64>() / t.len() as f64;
+        assert!((mean - 0.6004).abs() < 0.01, "mean {mean}");
+        let bad = Pi0Config {
+            time_beta_alpha: -1.0,
+            ..cfg
+        };
+        assert!(sample_time(&bad, 1, &mut rng)
+            .unwrap_err()
+            .to_string()
+            .contains("time_beta_alpha"));
+    }
+}

@@ -169,23 +169,29 @@ impl Pi0Model {
                 inputs.image_masks.len()
             )));
         }
-        let (mut vision_hidden, mut image_embs) = (Vec::new(), Vec::new());
         let mut pad: Vec<Vec<bool>> = vec![Vec::new(); b];
-        for (img, m) in inputs.images.iter().zip(&inputs.image_masks) {
+        for m in &inputs.image_masks {
             if m.len() != b {
                 return Err(Error::Input(format!(
                     "image mask has {} entries for a batch of {b}",
                     m.len()
                 )));
             }
-            let hidden = self.vision.encode(&cast(img, self.compute)?, mode)?;
-            let emb = self.vision.project(&hidden)?;
-            let n = emb.dim(1)?;
+        }
+        // All cameras go through the tower as one batch: bigger matmuls, same per-image result.
+        let n_cam = inputs.images.len();
+        let all = Tensor::cat(&inputs.images, 0)?;
+        let hidden = self.vision.encode(&cast(&all, self.compute)?, mode)?;
+        let emb = self.vision.project(&hidden)?;
+        let n = emb.dim(1)?;
+        let (mut vision_hidden, mut image_embs) =
+            (Vec::with_capacity(n_cam), Vec::with_capacity(n_cam));
+        for (c, m) in inputs.image_masks.iter().enumerate() {
             for (row, &valid) in pad.iter_mut().zip(m) {
                 row.extend(std::iter::repeat_n(valid, n));
             }
-            vision_hidden.push(hidden);
-            image_embs.push(emb);
+            vision_hidden.push(hidden.narrow(0, c * b, b)?);
+            image_embs.push(emb.narrow(0, c * b, b)?);
         }
         let lang_emb = self.embed_language(&inputs.tokens)?;
         for (row, tm) in pad.iter_mut().zip(&inputs.token_masks) {

@@ -444,3 +444,34 @@ fn sizes_come_from_hf_configs() {
         (8, 4, 6, 2)
     );
 }
+
+#[test]
+fn reference_check_works_for_other_sizes_cameras_chunks_and_steps() {
+    // Made by tests/data/make_golden_gqa_3cam.sh: 3 cameras, 2 KV heads, chunk 5, 3 steps.
+    let dir = PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/golden_gqa_3cam"
+    ));
+    let diffs = reference::check(&dir).unwrap();
+    assert_eq!(diffs.len(), 8);
+    for d in &diffs {
+        eprintln!("{:40} max|diff| = {:.3e}", d.name, d.max_abs_diff);
+        let tol = if d.name.ends_with("loss_per_element") {
+            1e-4
+        } else {
+            TOL
+        };
+        assert!(d.max_abs_diff <= tol, "{}: {:e}", d.name, d.max_abs_diff);
+    }
+    let g = Golden::load(&dir).unwrap();
+    let c = &g.model.cfg;
+    assert_eq!(
+        (
+            c.cameras.len(),
+            c.backbone.num_kv_heads,
+            c.chunk_size,
+            c.num_steps
+        ),
+        (3, 2, 5, 3)
+    );
+}
