@@ -259,7 +259,7 @@ impl ReceptacleKind {
         match self {
             ReceptacleKind::DishBin => ([0.095, 0.095], 0.060),
             ReceptacleKind::TrashBin => ([0.085, 0.085], 0.070),
-            ReceptacleKind::GroceryBag => ([0.100, 0.090], 0.110),
+            ReceptacleKind::GroceryBag => ([0.120, 0.105], 0.110),
             ReceptacleKind::PlaceMat => ([0.140, 0.095], 0.0),
             ReceptacleKind::SupplyBin => ([0.160, 0.140], 0.030),
         }

@@ -1,6 +1,8 @@
 //! Subcommands of `pi0`.
 
 mod bench;
+mod collect;
+mod dataset;
 mod demo;
 mod sim;
 
@@ -26,6 +28,11 @@ enum Command {
     Sim(sim::SimCommand),
     /// The main job: set up a task scene, roll the arm through a short motion, write frames.
     Demo(demo::DemoArgs),
+    /// Scripted-expert demonstrations written as a LeRobot v3.0 dataset.
+    Collect(collect::CollectArgs),
+    /// Inspect LeRobot datasets.
+    #[command(subcommand)]
+    Dataset(dataset::DatasetCommand),
     /// Benchmarks (never timed tests).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -36,5 +43,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Sim(c) => sim::run(c),
         Command::Demo(a) => demo::run(a),
         Command::Bench(c) => bench::run(c),
+        Command::Collect(a) => collect::run(a),
+        Command::Dataset(c) => dataset::run(c),
     }
 }

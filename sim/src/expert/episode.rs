@@ -24,6 +24,7 @@ pub enum Order {
 #[derive(Debug, Clone, Serialize)]
 pub struct CommandRecord {
     pub command: String,
+    pub object: String,
     pub start_tick: u64,
     pub end_tick: u64,
     pub outcome: Outcome,
@@ -51,7 +52,7 @@ where
     F: FnMut(&mut World, &Command, &[f32; ACTION_DIM]) -> Result<(), SimError>,
 {
     let mut expert = Expert::new(world);
-    let mut records = Vec::new();
+    let mut records: Vec<CommandRecord> = Vec::new();
     let planned: Option<Vec<Command>> = match order {
         Order::Oracle => None,
         Order::Objects(idx) => Some(
@@ -99,13 +100,17 @@ where
             events.push("cut off at the command's tick limit".into());
         }
         let outcome = world.outcome(&cmd, &start);
-        // The oracle would name the same command again: a second failure of it ends the episode.
+        // The oracle keeps naming commands for an object the expert cannot handle: a third
+        // failed command on the same object ends the episode.
         let repeated_failure = outcome != Outcome::Done
-            && records.last().is_some_and(|r: &CommandRecord| {
-                r.command == cmd.to_string() && r.outcome != Outcome::Done
-            });
+            && records
+                .iter()
+                .filter(|r| r.object == cmd.object() && r.outcome != Outcome::Done)
+                .count()
+                >= 2;
         records.push(CommandRecord {
             command: cmd.to_string(),
+            object: cmd.object().to_string(),
             start_tick,
             end_tick: world.tick(),
             outcome,
