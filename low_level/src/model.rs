@@ -47,6 +47,20 @@ pub struct Prefix {
     pub lang_emb: Tensor,
 }
 
+/// candle's CPU matmul asks for the thread count on every call, and without
+/// `RAYON_NUM_THREADS` that re-reads /proc/cpuinfo each time (about 15% of a small model's
+/// chunk). Fixing the variable once, before any model runs, makes it a lookup.
+fn pin_thread_count() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+            let n = candle_core::utils::get_num_threads();
+            // Done once, at the first model construction, before inference starts threads.
+            std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+        }
+    });
+}
+
 /// What every denoising step of one chunk shares.
 #[derive(Debug, Clone)]
 pub struct StepContext {
@@ -71,6 +85,7 @@ pub struct Pi0Model {
 impl Pi0Model {
     pub fn new(cfg: &Pi0Config, src: &mut dyn WeightSource) -> Result<Self> {
         cfg.validate()?;
+        pin_thread_count();
         let vision = VisionTower::new(&cfg.vision, cfg.image_size, cfg.backbone.width, src)?;
         let embed_tokens = src.get(
             &format!("{}embed_tokens.weight", keys::LM),
