@@ -93,3 +93,62 @@ fn bad_input_exits_nonzero_with_a_clear_message() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("larger than the offscreen buffer"));
 }
+
+#[test]
+fn reference_check_matches_lerobot_golden_tensors() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/pi0-reference");
+    let o = pi0(&["reference-check", dir]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{out}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        out.contains("sample_actions") && out.contains("within 1e-4"),
+        "{out}"
+    );
+    let o = pi0(&["reference-check", "/nonexistent/golden"]);
+    assert!(!o.status.success());
+}
+
+#[test]
+fn collect_writes_a_dataset_that_dataset_info_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bus");
+    let o = pi0(&[
+        "collect",
+        "--task",
+        "bussing",
+        "--episodes",
+        "1",
+        "--seed",
+        "1",
+        "--image-size",
+        "32",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = pi0(&["dataset", "info", out.to_str().unwrap(), "--annotations"]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(text.contains("episodes  1"), "{text}");
+    assert!(text.contains("\"bus the table\""), "{text}");
+    assert!(text.contains("pick up the "), "{text}");
+    // The same folder again is refused rather than overwritten.
+    let o = pi0(&[
+        "collect",
+        "--task",
+        "bussing",
+        "--episodes",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("already holds a dataset"));
+    let o = pi0(&["dataset", "info", dir.path().to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("info.json"));
+}

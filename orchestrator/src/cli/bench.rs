@@ -8,8 +8,21 @@ use clap::{Args, Subcommand};
 pub enum BenchCommand {
     /// Control steps per second (physics + both cameras), physics alone, renderer start time.
     Sim(SimBenchArgs),
+    /// π0 chunk latency split as the paper's table (image encoders, prefix, suffix steps), peak
+    /// memory and FLOPs per chunk, random weights in f32 and bf16.
+    Policy(PolicyBenchArgs),
     /// The scripted expert's success table: complete-task and per-command success over seeds.
     Expert(ExpertBenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct PolicyBenchArgs {
+    /// Presets to time (`small`, `pi0`).
+    #[arg(long, value_delimiter = ',', default_values_t = ["small".to_string()])]
+    presets: Vec<String>,
+    /// Timed chunks per configuration, after one warm-up.
+    #[arg(long, default_value_t = 3)]
+    iters: usize,
 }
 
 #[derive(Debug, Args)]
@@ -68,7 +81,22 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         BenchCommand::Expert(a) => expert(a),
+        BenchCommand::Policy(a) => policy(a),
     }
+}
+
+fn policy(a: PolicyBenchArgs) -> anyhow::Result<ExitCode> {
+    use low_level::{bench, Pi0Config, WeightDtype};
+    let mut rows = Vec::new();
+    for name in &a.presets {
+        let cfg = Pi0Config::preset(name)?;
+        for dtype in [WeightDtype::F32, WeightDtype::Bf16] {
+            rows.push(bench::policy(name, &cfg, dtype, a.iters)?);
+        }
+    }
+    let gflops = bench::matmul_gflops(2048)?;
+    print!("{}", bench::format_table(&rows, gflops));
+    Ok(ExitCode::SUCCESS)
 }
 
 fn expert(a: ExpertBenchArgs) -> anyhow::Result<ExitCode> {

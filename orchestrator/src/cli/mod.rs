@@ -4,6 +4,7 @@ mod bench;
 mod collect;
 mod dataset;
 mod demo;
+mod reference_check;
 mod sim;
 
 use std::process::ExitCode;
@@ -33,6 +34,8 @@ enum Command {
     /// Inspect LeRobot datasets.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
+    /// Compare the Rust π0 with lerobot's golden tensors (exit status 1 beyond 1e-4).
+    ReferenceCheck(reference_check::ReferenceCheckArgs),
     /// Benchmarks (never timed tests).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -44,6 +47,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Demo(a) => demo::run(a),
         Command::Bench(c) => bench::run(c),
         Command::Collect(a) => collect::run(a),
+        Command::ReferenceCheck(a) => reference_check::run(a),
         Command::Dataset(c) => dataset::run(c),
     }
 }
