@@ -107,8 +107,17 @@ impl GemmaStack {
 
 impl GemmaLayer {
     fn mlp(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        let g = gelu_tanh(&self.gate_proj.forward(x)?, mode)?;
-        self.down_proj.forward(&(g * self.up_proj.forward(x)?)?)
+        let gate = self.gate_proj.forward(x)?;
+        let up = self.up_proj.forward(x)?;
+        let fused = mode == Mode::Infer
+            && gate.dtype() == candle_core::DType::F32
+            && gate.device().is_cpu();
+        let h = if fused {
+            crate::kernels::geglu(&gate, &up)?
+        } else {
+            (gelu_tanh(&gate, mode)? * up)?
+        };
+        self.down_proj.forward(&h)
     }
 }
 

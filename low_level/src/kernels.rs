@@ -124,7 +124,9 @@ impl CustomOp2 for MaskedSoftmax {
     }
 }
 
-struct RmsNorm(f32);
+/// `plus_one`: the weight is Gemma's zero-centred one, used as `(1 + w)` (rounded to f32 first,
+/// as PyTorch does).
+struct RmsNorm(f32, bool);
 
 impl CustomOp2 for RmsNorm {
     fn name(&self) -> &'static str {
@@ -140,12 +142,12 @@ impl CustomOp2 for RmsNorm {
         let src = contiguous(s, l, "rms_norm")?;
         let alpha = contiguous(a, al, "rms_norm alpha")?;
         let dim = alpha.len();
-        let eps = self.0;
+        let (eps, shift) = (self.0, if self.1 { 1.0 } else { 0.0 });
         let dst = rows_map(src, dim, |x, y| {
             let ms = x.iter().map(|v| v * v).sum::<f32>() / dim as f32;
             let r = 1.0 / (ms + eps).sqrt();
             for ((o, &v), &w) in y.iter_mut().zip(x).zip(alpha) {
-                *o = v * r * w;
+                *o = v * r * (shift + w);
             }
         });
         Ok((CpuStorage::F32(dst), l.shape().clone()))
@@ -195,19 +197,20 @@ impl CustomOp1 for GeluTanh {
     }
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let src = contiguous(s, l, "gelu")?;
-        const BETA: f32 = 0.797_884_6; // sqrt(2/pi)
-        const KAPPA: f32 = 0.044715;
-        let f = |x: f32| {
-            let inner = BETA * (x + KAPPA * (x * x * x));
-            0.5 * x * (1.0 + tanh(inner))
-        };
         let dst: Vec<f32> = if src.len() >= PAR_MIN {
-            src.par_iter().map(|&x| f(x)).collect()
+            src.par_iter().map(|&x| gelu_scalar(x)).collect()
         } else {
-            src.iter().map(|&x| f(x)).collect()
+            src.iter().map(|&x| gelu_scalar(x)).collect()
         };
         Ok((CpuStorage::F32(dst), l.shape().clone()))
     }
+}
+
+fn gelu_scalar(x: f32) -> f32 {
+    const BETA: f32 = 0.797_884_6; // sqrt(2/pi)
+    const KAPPA: f32 = 0.044715;
+    let inner = BETA * (x + KAPPA * (x * x * x));
+    0.5 * x * (1.0 + tanh(inner))
 }
 
 /// tanh through one `exp` (libm's `tanhf` is several times slower and dominated the GELU);
@@ -230,10 +233,45 @@ pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
     Ok(x.contiguous()?.apply_op1_no_bwd(&Softmax)?)
 }
 
-/// `alpha` is the full scale (for Gemma, `1 + w`).
-pub fn rms_norm(x: &Tensor, alpha: &Tensor, eps: f64) -> Result<Tensor> {
+/// Gemma's RMSNorm with the stored zero-centred weight `w` (scale `1 + w`).
+pub fn gemma_rms_norm(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
     Ok(x.contiguous()?
-        .apply_op2_no_bwd(&alpha.contiguous()?, &RmsNorm(eps as f32))?)
+        .apply_op2_no_bwd(&w.contiguous()?, &RmsNorm(eps as f32, true))?)
+}
+
+/// `gelu_tanh(gate) * up` in one pass (Gemma's GeGLU), rounding as the two separate ops do.
+pub fn geglu(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
+    Ok(gate
+        .contiguous()?
+        .apply_op2_no_bwd(&up.contiguous()?, &GeGlu)?)
+}
+
+struct GeGlu;
+
+impl CustomOp2 for GeGlu {
+    fn name(&self) -> &'static str {
+        "pi0-geglu"
+    }
+    fn cpu_fwd(
+        &self,
+        g: &CpuStorage,
+        gl: &Layout,
+        u: &CpuStorage,
+        ul: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let gate = contiguous(g, gl, "geglu gate")?;
+        let up = contiguous(u, ul, "geglu up")?;
+        if gl.dims() != ul.dims() {
+            candle_core::bail!("geglu: gate {:?} and up {:?} differ", gl.dims(), ul.dims());
+        }
+        let f = |(&x, &u): (&f32, &f32)| gelu_scalar(x) * u;
+        let dst: Vec<f32> = if gate.len() >= PAR_MIN {
+            gate.par_iter().zip(up.par_iter()).map(f).collect()
+        } else {
+            gate.iter().zip(up).map(f).collect()
+        };
+        Ok((CpuStorage::F32(dst), gl.shape().clone()))
+    }
 }
 
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
@@ -293,6 +331,12 @@ mod tests {
                     nn::gelu_tanh(&x, Mode::Train).unwrap(),
                 ),
             ];
+            let up = Tensor::randn(0f32, 1.0, (rows, 64), &dev).unwrap();
+            let composed = (nn::gelu_tanh(&x, Mode::Train).unwrap() * &up).unwrap();
+            assert!(
+                close(&geglu(&x, &up).unwrap(), &composed) < 2e-6,
+                "geglu rows {rows}"
+            );
             for (i, (f, c)) in pairs.iter().enumerate() {
                 assert!(
                     close(f, c) < 2e-6,

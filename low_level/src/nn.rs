@@ -69,10 +69,10 @@ fn fused(mode: Mode, x: &Tensor) -> bool {
 
 /// Gemma RMSNorm: `x * rsqrt(mean(x²) + eps) * (1 + w)`; the stored weight is zero-centred.
 pub fn gemma_rms_norm(x: &Tensor, weight: &Tensor, eps: f64, mode: Mode) -> Result<Tensor> {
-    let alpha = (cast(weight, x.dtype())? + 1.0)?;
     if fused(mode, x) {
-        return kernels::rms_norm(x, &alpha, eps);
+        return kernels::gemma_rms_norm(x, &cast(weight, x.dtype())?, eps);
     }
+    let alpha = (cast(weight, x.dtype())? + 1.0)?;
     let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
     Ok(x.broadcast_mul(&(ms + eps)?.sqrt()?.recip()?)?
         .broadcast_mul(&alpha)?)
