@@ -588,7 +588,7 @@ impl Pi0Config {
                 )));
             }
             let heads = 8;
-            if q[0] % heads != 0 || k[0] % (q[0] / heads) != 0 {
+            if q[0] < heads || q[0] % heads != 0 || k[0] % (q[0] / heads) != 0 {
                 return Err(Error::Config(format!(
                     "{prefix}: q_proj out {} / k_proj out {} do not fit 8 query heads",
                     q[0], k[0]

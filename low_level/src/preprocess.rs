@@ -61,15 +61,8 @@ fn taps(out: usize, inp: usize) -> Vec<(usize, usize, f32, f32)> {
         .collect()
 }
 
-/// Bilinear resize of an HWC image with `c` channels.
-pub fn resize_bilinear(
-    img: &[f32],
-    h: usize,
-    w: usize,
-    c: usize,
-    oh: usize,
-    ow: usize,
-) -> Vec<f32> {
+/// Bilinear resize of an HWC image with `c` channels (non-empty, `img.len() == h * w * c`).
+fn resize_bilinear(img: &[f32], h: usize, w: usize, c: usize, oh: usize, ow: usize) -> Vec<f32> {
     let (ty, tx) = (taps(oh, h), taps(ow, w));
     let mut out = vec![0.0; oh * ow * c];
     for (y, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
@@ -96,6 +89,10 @@ pub fn resize_with_pad(
 ) -> Vec<f32> {
     if h == oh && w == ow {
         return img.to_vec();
+    }
+    if h == 0 || w == 0 || oh == 0 || ow == 0 || img.len() < h * w * c {
+        // Nothing to interpolate from: an all-black (padding) image.
+        return vec![0.0; oh * ow * c];
     }
     let ratio = f64::max(w as f64 / ow as f64, h as f64 / oh as f64);
     let rh = ((h as f64 / ratio) as usize).clamp(1, oh);
