@@ -1,2 +1,200 @@
-//! High-level policies that turn a task and the robot's view into the next low-level command.
-//! It builds on `low_level`'s blocks; the command sources arrive with the orchestrator.
+//! High-level policies: what to tell the low-level policy next. One command source per condition
+//! of the paper's language-following experiment:
+//!
+//! - `flat`: the task prompt itself, every time;
+//! - `human`: commands typed by a person, from a queue (in automated runs the oracle plays the
+//!   expert human);
+//! - `hl`: a high-level planner. Until the VLM planner lands, the oracle stands in and says so in
+//!   its name; it is never presented as a VLM.
+//!
+//! The planner knows nothing of the simulator: the episode loop hands it the task, the images,
+//! the command history, and (for the oracle only) the privileged next command.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex};
+
+/// What the source sees when it is asked for a command.
+#[derive(Debug, Clone, Default)]
+pub struct PlanContext {
+    /// The whole-task prompt ("bus the table").
+    pub task_prompt: String,
+    /// Commands issued so far in this episode, oldest first.
+    pub history: Vec<String>,
+    /// The command the privileged oracle would give now; `None` when the task is done. Only
+    /// oracle sources read it.
+    pub oracle_next: Option<String>,
+    /// Camera images (name, HWC RGB, width, height), for sources that look.
+    pub images: Vec<(String, Vec<u8>, u32, u32)>,
+}
+
+/// What a source answers.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Proposal {
+    /// Carry out this command (equal to the current one: keep going).
+    Command(String),
+    /// Nothing new yet (a person has not typed anything): keep the current command.
+    Wait,
+    /// The source considers the task finished.
+    Done,
+}
+
+/// A source of low-level commands, asked when the current command ends, stalls, or on a period.
+pub trait CommandSource: Send {
+    /// Recorded as each command's source ("flat", "human", "oracle", ...).
+    fn name(&self) -> &str;
+    fn propose(&mut self, ctx: &PlanContext) -> Proposal;
+}
+
+/// `flat`: the task prompt, every time.
+#[derive(Debug, Default)]
+pub struct Flat;
+
+impl CommandSource for Flat {
+    fn name(&self) -> &str {
+        "flat"
+    }
+    fn propose(&mut self, ctx: &PlanContext) -> Proposal {
+        Proposal::Command(ctx.task_prompt.clone())
+    }
+}
+
+/// The privileged oracle: the next correct command. Labelled by role, so that reports tell an
+/// oracle playing the human or the planner from the real thing.
+#[derive(Debug)]
+pub struct Oracle {
+    label: String,
+}
+
+impl Oracle {
+    /// The oracle in the `human` condition of automated runs.
+    pub fn as_human() -> Oracle {
+        Oracle {
+            label: "oracle (expert human)".into(),
+        }
+    }
+
+    /// The oracle standing in for the high-level planner until the VLM planner exists.
+    pub fn as_planner_standin() -> Oracle {
+        Oracle {
+            label: "oracle (planner stand-in, not a VLM)".into(),
+        }
+    }
+}
+
+impl CommandSource for Oracle {
+    fn name(&self) -> &str {
+        &self.label
+    }
+    fn propose(&mut self, ctx: &PlanContext) -> Proposal {
+        match &ctx.oracle_next {
+            Some(c) => Proposal::Command(c.clone()),
+            None => Proposal::Done,
+        }
+    }
+}
+
+/// A person's commands, pushed from a console or an HTTP request while the episode runs.
+#[derive(Debug, Clone, Default)]
+pub struct HumanQueue {
+    inner: Arc<Mutex<VecDeque<String>>>,
+}
+
+impl HumanQueue {
+    pub fn new() -> HumanQueue {
+        HumanQueue::default()
+    }
+
+    /// Queues a command; the episode takes it at its next decision point.
+    pub fn push(&self, text: impl Into<String>) {
+        self.lock().push_back(text.into());
+    }
+
+    pub fn pending(&self) -> usize {
+        self.lock().len()
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, VecDeque<String>> {
+        // A poisoned queue still holds valid strings; keep serving them.
+        self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// `human` with a person typing: the oldest queued command, or wait.
+#[derive(Debug)]
+pub struct Human {
+    queue: HumanQueue,
+}
+
+impl Human {
+    pub fn new(queue: HumanQueue) -> Human {
+        Human { queue }
+    }
+}
+
+impl CommandSource for Human {
+    fn name(&self) -> &str {
+        "human"
+    }
+    fn propose(&mut self, _ctx: &PlanContext) -> Proposal {
+        match self.queue.lock().pop_front() {
+            Some(c) => Proposal::Command(c),
+            None => Proposal::Wait,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ctx(next: Option<&str>) -> PlanContext {
+        PlanContext {
+            task_prompt: "bus the table".into(),
+            oracle_next: next.map(str::to_string),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn flat_always_gives_the_task_prompt() {
+        let mut f = Flat;
+        assert_eq!(
+            f.propose(&ctx(Some("pick up the red cup"))),
+            Proposal::Command("bus the table".into())
+        );
+        assert_eq!(
+            f.propose(&ctx(None)),
+            Proposal::Command("bus the table".into())
+        );
+    }
+
+    #[test]
+    fn oracle_relays_the_privileged_command_and_says_what_it_is() {
+        let mut o = Oracle::as_planner_standin();
+        assert!(o.name().contains("not a VLM"));
+        assert_eq!(
+            o.propose(&ctx(Some("pick up the red cup"))),
+            Proposal::Command("pick up the red cup".into())
+        );
+        assert_eq!(o.propose(&ctx(None)), Proposal::Done);
+    }
+
+    #[test]
+    fn human_serves_queued_commands_in_order_then_waits() {
+        let q = HumanQueue::new();
+        let mut h = Human::new(q.clone());
+        assert_eq!(h.propose(&ctx(None)), Proposal::Wait);
+        q.push("pick up the red cup");
+        q.push("put the red cup in the dish bin");
+        assert_eq!(q.pending(), 2);
+        assert_eq!(
+            h.propose(&ctx(None)),
+            Proposal::Command("pick up the red cup".into())
+        );
+        assert_eq!(
+            h.propose(&ctx(None)),
+            Proposal::Command("put the red cup in the dish bin".into())
+        );
+        assert_eq!(h.propose(&ctx(None)), Proposal::Wait);
+    }
+}

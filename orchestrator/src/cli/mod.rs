@@ -5,6 +5,7 @@ mod collect;
 mod dataset;
 mod demo;
 mod reference_check;
+mod run;
 mod sim;
 
 use std::process::ExitCode;
@@ -24,6 +25,8 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Run one episode end to end under a condition and write its report.
+    Run(run::RunArgs),
     /// The simulated world: render a task scene, print its layout.
     #[command(subcommand)]
     Sim(sim::SimCommand),
@@ -44,6 +47,7 @@ enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Sim(c) => sim::run(c),
+        Command::Run(a) => run::run(a),
         Command::Demo(a) => demo::run(a),
         Command::Bench(c) => bench::run(c),
         Command::Collect(a) => collect::run(a),

@@ -1,0 +1,84 @@
+//! `pi0 run`: one episode end to end under a condition, with a report written to disk.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Args;
+use orchestrator::episode::{self, Condition, EpisodeConfig, Event};
+use orchestrator::policies;
+use planner::{CommandSource, Flat, Oracle};
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// bussing, table_setting or grocery_bagging (or its prompt: "bus the table").
+    #[arg(long, default_value = "bussing")]
+    task: String,
+    #[arg(long, value_enum, default_value_t = Condition::Human)]
+    condition: Condition,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// `expert` (the scripted stand-in) or `pi0:CHECKPOINT_DIR`.
+    #[arg(long, default_value = "expert")]
+    policy: String,
+    #[arg(long, default_value_t = 3000)]
+    max_steps: u64,
+    /// Folder for report.json.
+    #[arg(long, default_value = "reports/run")]
+    out: PathBuf,
+}
+
+pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
+    let task: sim::TaskKind = a.task.parse()?;
+    let mut cfg = EpisodeConfig::new(task.name(), a.condition, a.seed);
+    cfg.max_steps = a.max_steps;
+    let mut policy = policies::from_spec(&a.policy)?;
+    let mut source: Box<dyn CommandSource> = match a.condition {
+        Condition::Flat => Box::new(Flat),
+        // Automated runs: the oracle plays the expert human.
+        Condition::Human => Box::new(Oracle::as_human()),
+        Condition::Hl => Box::new(Oracle::as_planner_standin()),
+    };
+    let stop = episode::stop_flag();
+    let report = episode::run(
+        &cfg,
+        policy.as_mut(),
+        source.as_mut(),
+        &stop,
+        |ev| match ev {
+            Event::Command { tick, text, source } => println!("[{tick:>5}] {source}: {text}"),
+            Event::CommandEnded {
+                tick,
+                outcome,
+                ended_by,
+                ..
+            } => {
+                println!(
+                    "[{tick:>5}]   -> {} ({ended_by})",
+                    outcome.as_ref().map_or("n/a".into(), |o| format!("{o:?}"))
+                )
+            }
+            Event::Finished { tick, score, end } => {
+                println!("[{tick:>5}] finished: {end:?}, score {score:.2}")
+            }
+            _ => {}
+        },
+    )?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let path = a.out.join("report.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    println!(
+        "{} under {} with {}: score {:.2}, language following {}, {} ticks ({:.1} s simulated, {:.1} s wall)",
+        report.prompt,
+        a.condition.name(),
+        report.policy,
+        report.score,
+        report.language_following.map_or("n/a".into(), |v| format!("{:.0}%", v * 100.0)),
+        report.ticks,
+        report.ticks as f64 / sim::CONTROL_HZ,
+        report.wall_s
+    );
+    println!("report: {}", path.display());
+    Ok(ExitCode::SUCCESS)
+}

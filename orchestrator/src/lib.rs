@@ -1,0 +1,5 @@
+//! The orchestrator: the episode loop that glues the simulator, the command sources and the
+//! low-level policies, and (in `main.rs`'s `cli/`) everything a user touches.
+
+pub mod episode;
+pub mod policies;

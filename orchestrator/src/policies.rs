@@ -1,0 +1,187 @@
+//! Low-level policies behind one trait: the scripted expert (a privileged stand-in until a trained
+//! checkpoint exists) and a local π0 checkpoint. Each turns (observation, command) into a chunk of
+//! joint-position actions.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::Context;
+use sim::expert::{Expert, ExpertStatus};
+use sim::{Command, Observation, World, ACTION_DIM};
+
+pub type Action = [f32; ACTION_DIM];
+
+pub trait LowLevelPolicy {
+    /// Recorded in episode reports ("expert", "pi0:checkpoints/pi0_sim").
+    fn name(&self) -> String;
+    /// The image size the policy wants its observations at.
+    fn image_size(&self) -> u32;
+    /// Up to `horizon` actions for `command` from this observation. The caller executes the
+    /// first `executes` of them and then asks again, so a stateful policy must not consume more
+    /// than that. An empty chunk means the policy considers the command finished.
+    fn chunk(
+        &mut self,
+        world: &World,
+        obs: &Observation,
+        command: &str,
+        horizon: usize,
+        executes: usize,
+    ) -> anyhow::Result<Vec<Action>>;
+}
+
+/// The scripted expert. A command from the task's vocabulary is carried out as given; any other
+/// text (the flat condition's task prompt) is read as "do the task", one oracle command at a time.
+pub struct ExpertPolicy {
+    expert: Option<Expert>,
+    /// The text the expert's current motion was started for.
+    current: Option<String>,
+}
+
+impl ExpertPolicy {
+    pub fn new() -> ExpertPolicy {
+        ExpertPolicy {
+            expert: None,
+            current: None,
+        }
+    }
+}
+
+impl Default for ExpertPolicy {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl LowLevelPolicy for ExpertPolicy {
+    fn name(&self) -> String {
+        "expert".into()
+    }
+
+    fn image_size(&self) -> u32 {
+        // The expert reads privileged state; observations are rendered for the record only.
+        96
+    }
+
+    fn chunk(
+        &mut self,
+        world: &World,
+        _obs: &Observation,
+        command: &str,
+        horizon: usize,
+        executes: usize,
+    ) -> anyhow::Result<Vec<Action>> {
+        let expert = self.expert.get_or_insert_with(|| Expert::new(world));
+        let parsed = world.layout().parse_command(command).ok();
+        let idle = !matches!(expert.status(), ExpertStatus::Running);
+        let new_text = self.current.as_deref() != Some(command);
+        match parsed {
+            Some(cmd) => {
+                if new_text {
+                    expert.set_command(cmd);
+                    self.current = Some(command.to_string());
+                }
+            }
+            // Whole-task prompt: keep taking the oracle's next command.
+            None => {
+                if new_text || idle {
+                    match world.oracle_next() {
+                        Some(next) => expert.set_command(next),
+                        None => return Ok(Vec::new()),
+                    }
+                    self.current = Some(command.to_string());
+                }
+            }
+        }
+        // The expert's plan is open loop between stage boundaries: hand out only what will run.
+        Ok(expert.next_chunk(world, executes.min(horizon)))
+    }
+}
+
+/// A π0 checkpoint run in-process on the CPU.
+pub struct Pi0Policy {
+    policy: low_level::Policy,
+    label: String,
+    image_size: u32,
+}
+
+impl Pi0Policy {
+    pub fn load(dir: &Path) -> anyhow::Result<Pi0Policy> {
+        let policy = low_level::Policy::load(dir, &candle_core::Device::Cpu)
+            .with_context(|| format!("loading the π0 checkpoint in {}", dir.display()))?;
+        let image_size = policy.model.cfg.image_size as u32;
+        Ok(Pi0Policy {
+            policy,
+            label: format!("pi0:{}", dir.display()),
+            image_size: image_size.min(sim::scene::MAX_IMAGE_SIZE),
+        })
+    }
+}
+
+impl LowLevelPolicy for Pi0Policy {
+    fn name(&self) -> String {
+        self.label.clone()
+    }
+
+    fn image_size(&self) -> u32 {
+        self.image_size
+    }
+
+    fn chunk(
+        &mut self,
+        _world: &World,
+        obs: &Observation,
+        command: &str,
+        horizon: usize,
+        _executes: usize,
+    ) -> anyhow::Result<Vec<Action>> {
+        let images: BTreeMap<String, low_level::Image> = obs
+            .images
+            .iter()
+            .map(|(name, img)| {
+                (
+                    name.clone(),
+                    low_level::Image::U8 {
+                        height: img.height as usize,
+                        width: img.width as usize,
+                        data: img.data.clone(),
+                    },
+                )
+            })
+            .collect();
+        let chunk = self.policy.infer(
+            &low_level::Observation {
+                images,
+                state: obs.state.to_vec(),
+                prompt: command.to_string(),
+            },
+            None,
+        )?;
+        chunk
+            .actions
+            .iter()
+            .take(horizon)
+            .map(|a| {
+                a.as_slice().try_into().map_err(|_| {
+                    anyhow::anyhow!(
+                        "the checkpoint produces {}-dim actions; this robot takes {ACTION_DIM}",
+                        a.len()
+                    )
+                })
+            })
+            .collect()
+    }
+}
+
+/// Picks a policy by name: `expert`, or `pi0:DIR` for a checkpoint folder.
+pub fn from_spec(spec: &str) -> anyhow::Result<Box<dyn LowLevelPolicy>> {
+    match spec {
+        "expert" => Ok(Box::new(ExpertPolicy::new())),
+        s if s.starts_with("pi0:") => Ok(Box::new(Pi0Policy::load(Path::new(&s[4..]))?)),
+        other => anyhow::bail!("unknown policy {other:?}: use `expert` or `pi0:CHECKPOINT_DIR`"),
+    }
+}
+
+/// Parses a typed command against a world's vocabulary, for sources that read free text.
+pub fn parse_in(world: &World, text: &str) -> Option<Command> {
+    world.layout().parse_command(text).ok()
+}

@@ -1,0 +1,115 @@
+//! Whole episodes across sim, planner and orchestrator with the scripted expert as the policy.
+
+use orchestrator::episode::{self, Condition, EndReason, EpisodeConfig, Event};
+use orchestrator::policies::ExpertPolicy;
+use planner::{Flat, Human, HumanQueue, Oracle};
+use sim::Outcome;
+
+#[test]
+fn flat_and_oracle_episodes_complete_with_the_expert() {
+    let stop = episode::stop_flag();
+    let cfg = EpisodeConfig::new("bussing", Condition::Flat, 2);
+    let flat = episode::run(&cfg, &mut ExpertPolicy::new(), &mut Flat, &stop, |_| {}).unwrap();
+    assert_eq!(flat.score, 1.0, "{:#?}", flat.commands);
+    assert_eq!(flat.end, EndReason::Completed);
+    assert!(flat
+        .commands
+        .iter()
+        .all(|c| c.text == "bus the table" && c.outcome.is_none()));
+    assert_eq!(flat.language_following, None);
+
+    let cfg = EpisodeConfig::new("table_setting", Condition::Hl, 2);
+    let mut events = Vec::new();
+    let hl = episode::run(
+        &cfg,
+        &mut ExpertPolicy::new(),
+        &mut Oracle::as_planner_standin(),
+        &stop,
+        |e| events.push(e.clone()),
+    )
+    .unwrap();
+    assert_eq!(hl.score, 1.0, "{:#?}", hl.commands);
+    assert_eq!(hl.language_following, Some(1.0));
+    assert!(hl.commands.iter().all(|c| c.source.contains("not a VLM")));
+    assert!(hl.commands.iter().all(|c| c.outcome == Some(Outcome::Done)));
+    // Events come in order: started first, finished last, commands before their end.
+    assert!(matches!(events.first(), Some(Event::Started { .. })));
+    assert!(matches!(events.last(), Some(Event::Finished { score, .. }) if *score == 1.0));
+    let ticks: Vec<u64> = events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Command { tick, .. }
+            | Event::CommandEnded { tick, .. }
+            | Event::Chunk { tick, .. } => Some(*tick),
+            _ => None,
+        })
+        .collect();
+    assert!(
+        ticks.windows(2).all(|w| w[0] <= w[1]),
+        "event ticks go back in time"
+    );
+}
+
+#[test]
+fn human_commands_typed_mid_run_drive_the_episode() {
+    let stop = episode::stop_flag();
+    let queue = HumanQueue::new();
+    let mut source = Human::new(queue.clone());
+    let layout = sim::Layout::generate(sim::TaskKind::GroceryBagging, 1);
+    let first = &layout.objects[0];
+    let plan = [
+        format!("pick up the {}", first.name),
+        format!("put the {} in the bag", first.name),
+    ];
+    let mut cfg = EpisodeConfig::new("grocery_bagging", Condition::Human, 1);
+    cfg.max_steps = 400;
+    let mut typed = 0;
+    let report = episode::run(&cfg, &mut ExpertPolicy::new(), &mut source, &stop, |e| {
+        // A person types a command whenever the robot waits for one.
+        let due = matches!(e, Event::Started { .. } | Event::Waiting { .. });
+        if due && typed < plan.len() {
+            queue.push(plan[typed].clone());
+            typed += 1;
+        }
+    })
+    .unwrap();
+    let issued: Vec<&str> = report.commands.iter().map(|c| c.text.as_str()).collect();
+    assert_eq!(issued, plan.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(report
+        .commands
+        .iter()
+        .all(|c| c.source == "human" && c.outcome == Some(Outcome::Done)));
+    assert!(
+        (report.score - 1.0 / layout.objects.len() as f64).abs() < 1e-9,
+        "score {} of {} objects: {:#?}",
+        report.score,
+        layout.objects.len(),
+        report.commands
+    );
+    assert_eq!(
+        report.end,
+        EndReason::StepLimit,
+        "nobody typed more, so the episode runs out"
+    );
+}
+
+#[test]
+fn a_stop_request_ends_the_episode() {
+    let stop = episode::stop_flag();
+    let cfg = EpisodeConfig::new("bussing", Condition::Human, 0);
+    let flag = stop.clone();
+    let report = episode::run(
+        &cfg,
+        &mut ExpertPolicy::new(),
+        &mut Oracle::as_human(),
+        &stop,
+        |e| {
+            if matches!(e, Event::Chunk { tick, .. } if *tick >= 32) {
+                flag.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
+        },
+    )
+    .unwrap();
+    assert_eq!(report.end, EndReason::Stopped);
+    assert!(report.ticks < 80);
+}
