@@ -7,7 +7,7 @@ use std::path::Path;
 
 use anyhow::Context;
 use sim::expert::{Expert, ExpertStatus};
-use sim::{Command, Observation, World, ACTION_DIM};
+use sim::{Observation, World, ACTION_DIM};
 
 pub type Action = [f32; ACTION_DIM];
 
@@ -179,9 +179,4 @@ pub fn from_spec(spec: &str) -> anyhow::Result<Box<dyn LowLevelPolicy>> {
         s if s.starts_with("pi0:") => Ok(Box::new(Pi0Policy::load(Path::new(&s[4..]))?)),
         other => anyhow::bail!("unknown policy {other:?}: use `expert` or `pi0:CHECKPOINT_DIR`"),
     }
-}
-
-/// Parses a typed command against a world's vocabulary, for sources that read free text.
-pub fn parse_in(world: &World, text: &str) -> Option<Command> {
-    world.layout().parse_command(text).ok()
 }

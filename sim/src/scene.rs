@@ -23,6 +23,8 @@ pub const ARM_MAX_VELOCITY: f64 = std::f64::consts::PI;
 pub const HOME: [f64; 6] = [0.0, 1.35, -1.95, -0.9708, 0.0, 0.0];
 /// Travel of each finger's slide joint from open (0) to closed.
 pub const FINGER_TRAVEL: f64 = 0.055;
+/// Physics step (s); a control tick at 20 Hz is `world::SUBSTEPS` of them.
+pub const PHYSICS_DT: f64 = 0.002;
 /// The offscreen buffer is square, sized to the largest camera image we render (π0's 224).
 pub const MAX_IMAGE_SIZE: u32 = 224;
 pub const CAMERAS: [&str; 2] = ["base_0_rgb", "wrist_0_rgb"];
@@ -37,7 +39,7 @@ pub fn mjcf(layout: &Layout) -> String {
         x,
         r#"<mujoco model="pi0_tabletop_{task}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <option timestep="{dt}" integrator="implicitfast" cone="elliptic" impratio="10"/>
   <visual>
     <global offwidth="{buf}" offheight="{buf}"/>
     <quality shadowsize="0" offsamples="0"/>
@@ -75,6 +77,7 @@ pub fn mjcf(layout: &Layout) -> String {
     <camera name="base_0_rgb" {base_cam} fovy="62"/>
 "#,
         task = layout.task.name(),
+        dt = PHYSICS_DT,
         buf = MAX_IMAGE_SIZE,
         travel = FINGER_TRAVEL,
         base_cam = look_at([0.16, -0.08, 1.10], [-0.01, 0.47, 0.0]),

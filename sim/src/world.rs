@@ -16,8 +16,7 @@ use crate::task::{Command, Layout, ObjectState, Outcome, TaskKind, TaskState};
 pub const STATE_DIM: usize = 7;
 pub const ACTION_DIM: usize = 7;
 pub const CONTROL_HZ: f64 = 20.0;
-const PHYSICS_DT: f64 = 0.002;
-/// Physics steps per control tick: 50 ms / 2 ms.
+/// Physics steps per control tick: 50 ms / `scene::PHYSICS_DT`.
 pub const SUBSTEPS: usize = 25;
 /// Physics time let pass before the first observation, so that objects rest on the table.
 const SETTLE_STEPS: usize = 150;
@@ -383,11 +382,6 @@ impl World {
         self.data.qvel_mut()[dof..dof + 6].fill(0.0);
         self.data.forward();
         Ok(())
-    }
-
-    /// The physics time step in seconds.
-    pub fn physics_dt() -> f64 {
-        PHYSICS_DT
     }
 
     /// The compiled model, for kinematics on a scratch copy (the expert's IK).

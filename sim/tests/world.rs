@@ -419,3 +419,14 @@ fn bad_inputs_error_cleanly() {
     // Out-of-range targets are clamped, not refused.
     w.step(&[100.0, 0.0, 0.0, 0.0, 0.0, 0.0, 5.0]).unwrap();
 }
+
+#[test]
+fn control_tick_is_twenty_hertz_of_two_millisecond_steps() {
+    let tick = sim::world::SUBSTEPS as f64 * sim::scene::PHYSICS_DT;
+    assert!((tick - 1.0 / sim::CONTROL_HZ).abs() < 1e-12);
+    let mut w = World::new("bussing", 0).unwrap();
+    let t0 = w.time();
+    let hold = w.state();
+    w.step(&hold).unwrap();
+    assert!((w.time() - t0 - 0.05).abs() < 1e-9);
+}

@@ -92,11 +92,10 @@ impl RunningStats {
 
     pub fn finish(&self) -> FeatureStats {
         match self {
-            RunningStats::Vector { dims, values } => {
+            RunningStats::Vector { values, .. } => {
                 let per_dim: Vec<[f64; 6]> = values.iter().map(|v| summarize(v)).collect();
                 let col = |k: usize| Value::from(per_dim.iter().map(|s| s[k]).collect::<Vec<_>>());
                 let n = values.first().map_or(0, |v| v.len());
-                let _ = dims;
                 FeatureStats {
                     mean: col(0),
                     std: col(1),

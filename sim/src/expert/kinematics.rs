@@ -206,10 +206,3 @@ fn normalize(a: [f64; 3]) -> [f64; 3] {
     let n = norm(a).max(1e-12);
     [a[0] / n, a[1] / n, a[2] / n]
 }
-
-impl Kinematics {
-    /// Kinematics of a world's arm.
-    pub fn new_for(world: &crate::World) -> Kinematics {
-        Kinematics::new(world.model())
-    }
-}

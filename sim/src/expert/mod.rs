@@ -245,7 +245,7 @@ impl Expert {
             }
             Stage::VerifyGrasp { then_place } => {
                 if !held {
-                    self.retry(world, "grasp missed", held)?;
+                    self.retry("grasp missed", held)?;
                 } else if then_place {
                     self.stages.extend(PLACE);
                 }
@@ -253,7 +253,7 @@ impl Expert {
             Stage::Carry => {
                 if !held {
                     // A place command given while the object lies somewhere: pick it first.
-                    return self.retry(world, "object not in hand", held);
+                    return self.retry("object not in hand", held);
                 }
                 let dest = self.destination()?;
                 let [x, y] = self.drop_point(world, dest, &spec.name)?;
@@ -268,7 +268,7 @@ impl Expert {
             }
             Stage::Lower => {
                 if !held {
-                    return self.retry(world, "object dropped while carrying", held);
+                    return self.retry("object dropped while carrying", held);
                 }
                 let dest = self.destination()?;
                 let floor = floor_height(dest);
@@ -288,7 +288,7 @@ impl Expert {
             Stage::VerifyPlace => {
                 let dest = self.destination()?;
                 if !world.layout().is_at(dest, &obj) {
-                    self.retry(world, "object not at its destination", held)?;
+                    self.retry("object not at its destination", held)?;
                 }
             }
         }
@@ -296,14 +296,13 @@ impl Expert {
     }
 
     /// Starts the command over (a re-pick, then the place if it was a place), once.
-    fn retry(&mut self, world: &World, why: &str, held: bool) -> Result<(), String> {
+    fn retry(&mut self, why: &str, held: bool) -> Result<(), String> {
         if self.attempts >= MAX_ATTEMPTS {
             return Err(format!("{why} after {} attempts", self.attempts));
         }
         self.attempts += 1;
         self.log
             .push(format!("{why}; retrying (attempt {})", self.attempts));
-        let _ = world;
         let is_place = matches!(self.command, Some(Command::Place { .. }));
         self.stages.clear();
         if held && is_place {
