@@ -221,7 +221,8 @@ mod tests {
         let red: Vec<f32> = pixels.chunks(3).map(|p| p[0] as f32 / 255.0).collect();
         let direct = summarize(&red);
         let got = |v: &Value| v[0][0][0].as_f64().unwrap();
-        assert!((got(&st.mean) - direct[0]).abs() < 1e-9);
+        // The direct side rounds each value to f32 first.
+        assert!((got(&st.mean) - direct[0]).abs() < 1e-6);
         assert!((got(&st.std) - direct[1]).abs() < 1e-6);
         assert!((got(&st.q01) - direct[4]).abs() < 1e-6);
         assert!((got(&st.q99) - direct[5]).abs() < 1e-6);
