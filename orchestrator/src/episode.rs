@@ -191,7 +191,7 @@ pub fn run(
         if stop.load(Ordering::Relaxed) {
             break EndReason::Stopped;
         }
-        if world.layout().is_complete(&world.task_state()) {
+        if last_score >= 1.0 {
             break EndReason::Completed;
         }
         if world.tick() >= cfg.max_steps {
@@ -300,14 +300,16 @@ pub fn run(
         }
         let action = queue.pop_front().expect("queue filled above");
         world.step(&action)?;
+        // Read the privileged state once per tick: progress, then the score.
+        let state = world.task_state();
         if let Some(a) = active.as_mut() {
-            let mark = progress_mark(&world.task_state());
+            let mark = progress_mark(&state);
             if (mark - a.progress_mark).abs() > 0.01 {
                 a.progress_mark = mark;
                 a.progress_tick = world.tick();
             }
         }
-        let score = world.score();
+        let score = world.layout().score(&state);
         if (score - last_score).abs() > 1e-9 {
             last_score = score;
             on_event(&Event::Progress {
