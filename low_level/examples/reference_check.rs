@@ -10,7 +10,8 @@ fn main() {
             let mut bad = false;
             for d in &diffs {
                 println!("{:40} max|diff| = {:.3e}", d.name, d.max_abs_diff);
-                bad |= !(d.max_abs_diff <= 1e-4);
+                // NaN counts as a failure.
+                bad |= d.max_abs_diff.is_nan() || d.max_abs_diff > 1e-4;
             }
             std::process::exit(bad as i32);
         }

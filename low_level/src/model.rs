@@ -250,7 +250,7 @@ impl Pi0Model {
         )?;
         let (mut outs, cache) = forward_shared(
             &[&self.lm],
-            &[prefix.embs.clone()],
+            std::slice::from_ref(&prefix.embs),
             None,
             &m,
             &rope,
@@ -291,7 +291,7 @@ impl Pi0Model {
         let suffix = self.embed_suffix(state, x_t, t)?;
         let (mut outs, _) = forward_shared(
             &[&self.expert],
-            &[suffix.embs.clone()],
+            std::slice::from_ref(&suffix.embs),
             Some(cache),
             &ctx.mask,
             &ctx.rope,

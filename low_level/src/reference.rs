@@ -157,11 +157,18 @@ fn max_abs_diff(name: &str, got: &Tensor, want: &Tensor) -> Result<f32> {
             want.dims()
         )));
     }
-    let d = (got.to_dtype(DType::F64)? - want.to_dtype(DType::F64)?)?
+    let d: Vec<f64> = (got.to_dtype(DType::F64)? - want.to_dtype(DType::F64)?)?
         .abs()?
         .flatten_all()?
-        .max(0)?;
-    Ok(d.to_scalar::<f64>()? as f32)
+        .to_vec1()?;
+    // A NaN anywhere must show, not be skipped by a max.
+    Ok(d.iter().fold(0f64, |m, &x| {
+        if x.is_nan() || m.is_nan() {
+            f64::NAN
+        } else {
+            m.max(x)
+        }
+    }) as f32)
 }
 
 /// Runs every tensor of `DIR/outputs.safetensors` and returns its max abs difference, in name order.
