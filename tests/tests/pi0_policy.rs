@@ -1,0 +1,95 @@
+//! The π0 checkpoint path of the episode loop: a tiny random-weight π0 configured for this robot
+//! (two cameras, 7-dim state and action), saved as a checkpoint folder, loaded by the orchestrator
+//! and driven through an episode. Random weights do not solve the task; this proves the plumbing
+//! (observation conversion, tokenization, chunking, action shapes) end to end.
+
+use candle_core::Device;
+use low_level::checkpoint::RandomSource;
+use low_level::{Pi0Config, Pi0Model, Policy, WeightDtype};
+use orchestrator::episode::{self, Condition, EndReason, EpisodeConfig, Event};
+use orchestrator::policies::{LowLevelPolicy, Pi0Policy};
+use planner::Oracle;
+
+fn tiny_checkpoint(dir: &std::path::Path) {
+    let mut cfg = Pi0Config::tiny();
+    cfg.cameras = vec!["base_0_rgb".into(), "wrist_0_rgb".into()];
+    cfg.state_dim = sim::STATE_DIM;
+    cfg.action_dim = sim::ACTION_DIM;
+    cfg.max_token_len = 16;
+    let model = Pi0Model::new(
+        &cfg,
+        &mut RandomSource::new(11, WeightDtype::F32, &Device::Cpu),
+    )
+    .unwrap();
+    // A word-level tokenizer over the task's command words.
+    let layout = sim::Layout::generate(sim::TaskKind::Bussing, 0);
+    let mut words: Vec<String> = layout
+        .vocabulary()
+        .iter()
+        .flat_map(|c| {
+            c.to_string()
+                .split(' ')
+                .map(str::to_string)
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    words.sort();
+    words.dedup();
+    let mut vocab = serde_json::Map::new();
+    vocab.insert("<pad>".into(), 0.into());
+    vocab.insert("<unk>".into(), 1.into());
+    for (i, w) in words.iter().enumerate() {
+        vocab.insert(w.clone(), (i + 2).into());
+    }
+    let tok = serde_json::json!({
+        "version": "1.0", "truncation": null, "padding": null, "added_tokens": [],
+        "normalizer": null, "pre_tokenizer": {"type": "Whitespace"}, "post_processor": null,
+        "decoder": null, "model": {"type": "WordLevel", "vocab": vocab, "unk_token": "<unk>"}
+    });
+    let tok_path = dir.join("tokenizer_src.json");
+    std::fs::write(&tok_path, tok.to_string()).unwrap();
+    let policy = Policy::new(model, None, Some(&tok_path)).unwrap();
+    policy.save(&dir.join("ckpt")).unwrap();
+}
+
+#[test]
+fn a_pi0_checkpoint_drives_an_episode() {
+    let dir = tempfile::tempdir().unwrap();
+    tiny_checkpoint(dir.path());
+    let mut policy = Pi0Policy::load(&dir.path().join("ckpt")).unwrap();
+    assert_eq!(policy.image_size(), 32);
+    assert!(policy.name().starts_with("pi0:"));
+    let mut cfg = EpisodeConfig::new("bussing", Condition::Human, 0);
+    cfg.max_steps = 40;
+    let stop = episode::stop_flag();
+    let mut chunk_sizes = Vec::new();
+    let report = episode::run(&cfg, &mut policy, &mut Oracle::as_human(), &stop, |e| {
+        if let Event::Chunk { actions, .. } = e {
+            chunk_sizes.push(*actions);
+        }
+    })
+    .unwrap();
+    assert_eq!(report.end, EndReason::StepLimit);
+    assert_eq!(report.ticks, 40);
+    // Chunks of the checkpoint's H = 8, all executed (n_exec 16 > H).
+    assert!(
+        chunk_sizes.len() >= 5 && chunk_sizes.iter().all(|&n| n == 8),
+        "{chunk_sizes:?}"
+    );
+    assert_eq!(
+        report.commands[0].text,
+        sim::Layout::generate(sim::TaskKind::Bussing, 0).oracle_plan()[0].to_string()
+    );
+}
+
+#[test]
+fn a_missing_checkpoint_is_a_clear_error() {
+    let err = orchestrator::policies::from_spec("pi0:/nonexistent/ckpt")
+        .err()
+        .unwrap();
+    assert!(format!("{err:#}").contains("/nonexistent/ckpt"), "{err:#}");
+    let err = orchestrator::policies::from_spec("diffusion")
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("unknown policy"));
+}
