@@ -149,6 +149,21 @@ pub enum Event {
     },
 }
 
+impl Event {
+    /// The control tick the event happened at (0 for the start).
+    pub fn tick(&self) -> u64 {
+        match self {
+            Event::Started { .. } => 0,
+            Event::Command { tick, .. }
+            | Event::CommandEnded { tick, .. }
+            | Event::Chunk { tick, .. }
+            | Event::Progress { tick, .. }
+            | Event::Waiting { tick, .. }
+            | Event::Finished { tick, .. } => *tick,
+        }
+    }
+}
+
 struct Active {
     text: String,
     source: String,

@@ -3,3 +3,4 @@
 
 pub mod episode;
 pub mod policies;
+pub mod store;

@@ -1,0 +1,379 @@
+//! The episode store: episodes, their commands and their event stream in SQLite (a file under the
+//! data dir, WAL so that concurrent episodes never block or corrupt each other), camera frames as
+//! PNG files beside it. It goes through `sqlx`, so a PostgreSQL URL can be added without a
+//! rewrite; the schema lives in `orchestrator/migrations/`.
+//!
+//! Every write is its own committed transaction, so a killed server loses nothing that was
+//! finished; on open, episodes left `running` or `queued` by a dead server become `interrupted`.
+
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use serde::Serialize;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{Row, SqlitePool};
+
+use crate::episode::{CommandLog, EpisodeConfig, EpisodeReport, Event};
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("database {path}: {source}")]
+    Db {
+        path: PathBuf,
+        #[source]
+        source: sqlx::Error,
+    },
+    #[error("migrating {path}: {source}")]
+    Migrate {
+        path: PathBuf,
+        #[source]
+        source: sqlx::migrate::MigrateError,
+    },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("no episode with id {0:?}")]
+    NotFound(String),
+}
+
+pub type Result<T> = std::result::Result<T, StoreError>;
+
+/// An episode as listed and fetched.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct EpisodeRow {
+    pub id: String,
+    pub task: String,
+    pub condition: String,
+    pub seed: i64,
+    pub policy: String,
+    pub status: String,
+    pub score: Option<f64>,
+    pub language_following: Option<f64>,
+    pub error: Option<String>,
+    pub created_at: String,
+    pub started_at: Option<String>,
+    pub finished_at: Option<String>,
+}
+
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct StoredEvent {
+    pub seq: i64,
+    pub tick: i64,
+    pub kind: String,
+    pub body: serde_json::Value,
+}
+
+/// Filters for listing episodes; `None` matches anything.
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeFilter {
+    pub status: Option<String>,
+    pub task: Option<String>,
+    pub condition: Option<String>,
+    pub limit: i64,
+    pub offset: i64,
+}
+
+#[derive(Clone)]
+pub struct Store {
+    pool: SqlitePool,
+    db_path: PathBuf,
+    frames_dir: PathBuf,
+}
+
+impl Store {
+    /// Opens (creating if needed) the store in `data_dir`: `pi0.sqlite` and `frames/`.
+    pub async fn open(data_dir: &Path) -> Result<Store> {
+        std::fs::create_dir_all(data_dir).map_err(|source| StoreError::Io {
+            path: data_dir.to_path_buf(),
+            source,
+        })?;
+        let db_path = data_dir.join("pi0.sqlite");
+        let db = |source| StoreError::Db {
+            path: db_path.clone(),
+            source,
+        };
+        let opts = SqliteConnectOptions::from_str(&format!("sqlite://{}", db_path.display()))
+            .map_err(db)?
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            // With WAL, NORMAL still never corrupts the file and loses no committed row on a
+            // process crash (only on power loss).
+            .synchronous(SqliteSynchronous::Normal)
+            .busy_timeout(std::time::Duration::from_secs(10))
+            .foreign_keys(true);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(4)
+            .connect_with(opts)
+            .await
+            .map_err(db)?;
+        sqlx::migrate!("./migrations")
+            .run(&pool)
+            .await
+            .map_err(|source| StoreError::Migrate {
+                path: db_path.clone(),
+                source,
+            })?;
+        let store = Store {
+            pool,
+            frames_dir: data_dir.join("frames"),
+            db_path,
+        };
+        store.mark_interrupted().await?;
+        Ok(store)
+    }
+
+    fn db(&self, source: sqlx::Error) -> StoreError {
+        StoreError::Db {
+            path: self.db_path.clone(),
+            source,
+        }
+    }
+
+    /// Episodes a previous server left unfinished.
+    async fn mark_interrupted(&self) -> Result<u64> {
+        let r = sqlx::query(
+            "UPDATE episodes SET status = 'interrupted', finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now')
+             WHERE status IN ('running', 'queued')",
+        )
+        .execute(&self.pool)
+        .await
+        .map_err(|e| self.db(e))?;
+        Ok(r.rows_affected())
+    }
+
+    pub async fn create_episode(&self, id: &str, cfg: &EpisodeConfig, policy: &str) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO episodes (id, task, condition, seed, policy, status, config_json)
+             VALUES (?, ?, ?, ?, ?, 'queued', ?)",
+        )
+        .bind(id)
+        .bind(&cfg.task)
+        .bind(cfg.condition.name())
+        .bind(cfg.seed as i64)
+        .bind(policy)
+        .bind(serde_json::to_string(cfg).expect("config serializes"))
+        .execute(&self.pool)
+        .await
+        .map_err(|e| self.db(e))?;
+        Ok(())
+    }
+
+    pub async fn set_running(&self, id: &str) -> Result<()> {
+        self.update(
+            "UPDATE episodes SET status = 'running', started_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ?",
+            id,
+        )
+        .await
+    }
+
+    async fn update(&self, sql: &str, id: &str) -> Result<()> {
+        let r = sqlx::query(sql)
+            .bind(id)
+            .execute(&self.pool)
+            .await
+            .map_err(|e| self.db(e))?;
+        if r.rows_affected() == 0 {
+            return Err(StoreError::NotFound(id.to_string()));
+        }
+        Ok(())
+    }
+
+    /// Appends an event (and, for a command's end, its command row) in one transaction.
+    pub async fn append_event(&self, id: &str, seq: i64, ev: &Event) -> Result<()> {
+        let body = serde_json::to_value(ev).expect("events serialize");
+        let kind = body["event"].as_str().unwrap_or("unknown").to_string();
+        let mut tx = self.pool.begin().await.map_err(|e| self.db(e))?;
+        sqlx::query(
+            "INSERT INTO events (episode_id, seq, tick, kind, body_json) VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(id)
+        .bind(seq)
+        .bind(ev.tick() as i64)
+        .bind(&kind)
+        .bind(body.to_string())
+        .execute(&mut *tx)
+        .await
+        .map_err(|e| self.db(e))?;
+        tx.commit().await.map_err(|e| self.db(e))?;
+        Ok(())
+    }
+
+    /// Writes the final report: status, score, commands.
+    pub async fn finish_episode(
+        &self,
+        id: &str,
+        status: &str,
+        report: Option<&EpisodeReport>,
+        error: Option<&str>,
+    ) -> Result<()> {
+        let mut tx = self.pool.begin().await.map_err(|e| self.db(e))?;
+        if let Some(r) = report {
+            for (seq, c) in r.commands.iter().enumerate() {
+                insert_command(&mut tx, id, seq as i64, c)
+                    .await
+                    .map_err(|e| self.db(e))?;
+            }
+        }
+        let res = sqlx::query(
+            "UPDATE episodes SET status = ?, report_json = ?, score = ?, language_following = ?, error = ?,
+             finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ?",
+        )
+        .bind(status)
+        .bind(report.map(|r| serde_json::to_string(r).expect("report serializes")))
+        .bind(report.map(|r| r.score))
+        .bind(report.and_then(|r| r.language_following))
+        .bind(error)
+        .bind(id)
+        .execute(&mut *tx)
+        .await
+        .map_err(|e| self.db(e))?;
+        if res.rows_affected() == 0 {
+            return Err(StoreError::NotFound(id.to_string()));
+        }
+        tx.commit().await.map_err(|e| self.db(e))?;
+        Ok(())
+    }
+
+    pub async fn episode(&self, id: &str) -> Result<EpisodeRow> {
+        let row = sqlx::query(&format!("{SELECT_EPISODE} WHERE id = ?"))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(|e| self.db(e))?
+            .ok_or_else(|| StoreError::NotFound(id.to_string()))?;
+        Ok(episode_row(&row))
+    }
+
+    pub async fn list(&self, f: &EpisodeFilter) -> Result<Vec<EpisodeRow>> {
+        let rows = sqlx::query(&format!(
+            "{SELECT_EPISODE} WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR task = ?2)
+             AND (?3 IS NULL OR condition = ?3) ORDER BY created_at DESC, id LIMIT ?4 OFFSET ?5"
+        ))
+        .bind(&f.status)
+        .bind(&f.task)
+        .bind(&f.condition)
+        .bind(if f.limit > 0 { f.limit } else { 50 })
+        .bind(f.offset.max(0))
+        .fetch_all(&self.pool)
+        .await
+        .map_err(|e| self.db(e))?;
+        Ok(rows.iter().map(episode_row).collect())
+    }
+
+    pub async fn commands(&self, id: &str) -> Result<Vec<serde_json::Value>> {
+        let rows = sqlx::query(
+            "SELECT seq, text, source, start_tick, end_tick, outcome_json, ended_by FROM commands
+             WHERE episode_id = ? ORDER BY seq",
+        )
+        .bind(id)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(|e| self.db(e))?;
+        Ok(rows
+            .iter()
+            .map(|r| {
+                let outcome: Option<String> = r.get("outcome_json");
+                serde_json::json!({
+                    "seq": r.get::<i64, _>("seq"),
+                    "text": r.get::<String, _>("text"),
+                    "source": r.get::<String, _>("source"),
+                    "start_tick": r.get::<i64, _>("start_tick"),
+                    "end_tick": r.get::<i64, _>("end_tick"),
+                    "outcome": outcome.and_then(|o| serde_json::from_str::<serde_json::Value>(&o).ok()),
+                    "ended_by": r.get::<String, _>("ended_by"),
+                })
+            })
+            .collect())
+    }
+
+    /// Events after `after_seq`, in order.
+    pub async fn events(&self, id: &str, after_seq: i64) -> Result<Vec<StoredEvent>> {
+        let rows = sqlx::query(
+            "SELECT seq, tick, kind, body_json FROM events WHERE episode_id = ? AND seq > ? ORDER BY seq",
+        )
+        .bind(id)
+        .bind(after_seq)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(|e| self.db(e))?;
+        Ok(rows
+            .iter()
+            .map(|r| StoredEvent {
+                seq: r.get("seq"),
+                tick: r.get("tick"),
+                kind: r.get("kind"),
+                body: serde_json::from_str(&r.get::<String, _>("body_json")).unwrap_or_default(),
+            })
+            .collect())
+    }
+
+    /// Where a camera frame of an episode lives.
+    pub fn frame_path(&self, id: &str, tick: u64, camera: &str) -> PathBuf {
+        self.frames_dir
+            .join(id)
+            .join(format!("{tick:06}_{camera}.png"))
+    }
+
+    pub fn save_frame(&self, id: &str, tick: u64, camera: &str, png: &[u8]) -> Result<PathBuf> {
+        let path = self.frame_path(id, tick, camera);
+        let io = |source| StoreError::Io {
+            path: path.clone(),
+            source,
+        };
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(io)?;
+        }
+        // Write then rename, so a reader never sees half a PNG.
+        let tmp = path.with_extension("png.tmp");
+        std::fs::write(&tmp, png).map_err(io)?;
+        std::fs::rename(&tmp, &path).map_err(io)?;
+        Ok(path)
+    }
+}
+
+const SELECT_EPISODE: &str =
+    "SELECT id, task, condition, seed, policy, status, score, language_following, error,
+    created_at, started_at, finished_at FROM episodes";
+
+fn episode_row(r: &sqlx::sqlite::SqliteRow) -> EpisodeRow {
+    EpisodeRow {
+        id: r.get("id"),
+        task: r.get("task"),
+        condition: r.get("condition"),
+        seed: r.get("seed"),
+        policy: r.get("policy"),
+        status: r.get("status"),
+        score: r.get("score"),
+        language_following: r.get("language_following"),
+        error: r.get("error"),
+        created_at: r.get("created_at"),
+        started_at: r.get("started_at"),
+        finished_at: r.get("finished_at"),
+    }
+}
+
+async fn insert_command(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    id: &str,
+    seq: i64,
+    c: &CommandLog,
+) -> std::result::Result<(), sqlx::Error> {
+    sqlx::query(
+        "INSERT INTO commands (episode_id, seq, text, source, start_tick, end_tick, outcome_json, ended_by)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(id)
+    .bind(seq)
+    .bind(&c.text)
+    .bind(&c.source)
+    .bind(c.start_tick as i64)
+    .bind(c.end_tick as i64)
+    .bind(c.outcome.as_ref().map(|o| serde_json::to_string(o).expect("outcome serializes")))
+    .bind(&c.ended_by)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
