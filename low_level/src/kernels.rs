@@ -9,14 +9,48 @@ use rayon::prelude::*;
 
 use crate::error::Result;
 
-/// Rows are processed in parallel only when there is enough work to beat the thread hand-off.
+/// Rows are processed in parallel only when there is enough work to beat the thread hand-off,
+/// and in pieces of at least `PAR_PIECE` values so a task is never a single short row.
 const PAR_MIN: usize = 1 << 16;
+const PAR_PIECE: usize = 1 << 14;
+
+/// `exp` by range reduction to [-ln2/2, ln2/2] and Cephes' polynomial (~1 ulp), written
+/// branch-free so the row loops vectorise; libm's scalar `expf` was the largest cost of the
+/// small model's softmax and GELU. Inputs below -87 (masked scores) give exactly 0, as expf does
+/// after underflow.
+#[inline(always)]
+fn fast_exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
+    let xc = x.clamp(-87.0, 88.0);
+    let k = (xc * LOG2E + ROUND) - ROUND;
+    let r = (xc - k * LN2_HI) - k * LN2_LO;
+    // Cephes' expf minimax polynomial.
+    let p = ((((((1.987_569_2e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2)
+        * r
+        + 1.666_666_5e-1)
+        * r
+        + 5.000_000_1e-1)
+        * r)
+        * r
+        + r
+        + 1.0;
+    let scale = f32::from_bits(((k as i32 + 127) << 23) as u32);
+    if x < -87.0 {
+        0.0
+    } else {
+        p * scale
+    }
+}
 
 fn rows_map(src: &[f32], dim: usize, f: impl Fn(&[f32], &mut [f32]) + Sync) -> Vec<f32> {
     let mut dst = vec![0f32; src.len()];
     if src.len() >= PAR_MIN {
         dst.par_chunks_mut(dim)
             .zip(src.par_chunks(dim))
+            .with_min_len((PAR_PIECE / dim.max(1)).max(1))
             .for_each(|(d, s)| f(s, d));
     } else {
         dst.chunks_mut(dim)
@@ -48,12 +82,10 @@ impl CustomOp1 for Softmax {
         let dim = l.dims()[l.dims().len() - 1];
         let dst = rows_map(src, dim, |x, y| {
             let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0f32;
-            for (o, &v) in y.iter_mut().zip(x) {
-                *o = (v - max).exp();
-                sum += *o;
-            }
-            let inv = 1.0 / sum;
+            y.iter_mut()
+                .zip(x)
+                .for_each(|(o, &v)| *o = fast_exp(v - max));
+            let inv = 1.0 / y.iter().sum::<f32>();
             y.iter_mut().for_each(|o| *o *= inv);
         });
         Ok((CpuStorage::F32(dst), l.shape().clone()))
@@ -100,18 +132,15 @@ impl CustomOp2 for MaskedSoftmax {
                 *o = v * scale + mv;
                 max = max.max(*o);
             }
-            let mut sum = 0f32;
-            for o in y.iter_mut() {
-                *o = (*o - max).exp();
-                sum += *o;
-            }
-            let inv = 1.0 / sum;
+            y.iter_mut().for_each(|o| *o = fast_exp(*o - max));
+            let inv = 1.0 / y.iter().sum::<f32>();
             y.iter_mut().for_each(|o| *o *= inv);
         };
         let mut dst = vec![0f32; src.len()];
         if src.len() >= PAR_MIN {
             dst.par_chunks_mut(lk)
                 .zip(src.par_chunks(lk))
+                .with_min_len((PAR_PIECE / lk.max(1)).max(1))
                 .enumerate()
                 .for_each(|(r, (y, x))| row(r, x, y));
         } else {
@@ -216,7 +245,7 @@ fn gelu_scalar(x: f32) -> f32 {
 /// tanh through one `exp` (libm's `tanhf` is several times slower and dominated the GELU);
 /// absolute error ~1e-7, which is what `1 + tanh` in the GELU sees.
 fn tanh(x: f32) -> f32 {
-    let e = (2.0 * x.abs().min(15.0)).exp();
+    let e = fast_exp(2.0 * x.abs().min(15.0));
     (1.0 - 2.0 / (e + 1.0)).copysign(x)
 }
 
@@ -354,5 +383,22 @@ mod tests {
                 ) < 1e-6
             );
         }
+    }
+}
+
+#[cfg(test)]
+mod exp_tests {
+    #[test]
+    fn fast_exp_is_within_two_ulp_of_expf() {
+        let mut worst = 0f32;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let (a, b) = (super::fast_exp(x), x.exp());
+            worst = worst.max(((a - b) / b).abs());
+            x += 0.0137;
+        }
+        assert!(worst < 2.5e-7, "relative error {worst:e}");
+        assert_eq!(super::fast_exp(-1e30), 0.0);
+        assert_eq!(super::fast_exp(0.0), 1.0);
     }
 }
