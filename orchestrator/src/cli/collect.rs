@@ -11,7 +11,7 @@ use low_level::dataset::{DatasetSpec, DatasetWriter, Frame};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use sim::expert::{run_episode, Order};
-use sim::{SimError, World};
+use sim::World;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum OrderArg {
@@ -77,16 +77,15 @@ pub fn run(a: CollectArgs) -> anyhow::Result<ExitCode> {
             }
         };
         let size = a.image_size;
-        let ep = run_episode(&mut world, &order, |w, cmd, action| {
+        let ep = run_episode(&mut world, &order, |w, cmd, action| -> anyhow::Result<()> {
             let obs = w.observe(size, size)?;
-            writer
-                .add_frame(Frame {
-                    images: obs.images.into_iter().map(|(_, i)| i.data).collect(),
-                    state: obs.state.to_vec(),
-                    action: action.to_vec(),
-                    annotation: cmd.to_string(),
-                })
-                .map_err(|e| SimError::Model(format!("dataset: {e}")))
+            writer.add_frame(Frame {
+                images: obs.images.into_iter().map(|(_, i)| i.data).collect(),
+                state: obs.state.to_vec(),
+                action: action.to_vec(),
+                annotation: cmd.to_string(),
+            })?;
+            Ok(())
         })?;
         let ok = ep.commands.iter().all(|c| c.outcome == sim::Outcome::Done);
         if ok || a.keep_failed {

@@ -43,13 +43,14 @@ pub struct EpisodeRecord {
 
 /// Runs the expert until the commands run out. `on_tick(world, command, action)` sees each
 /// action before it is applied, with the world as the action's observation.
-pub fn run_episode<F>(
+pub fn run_episode<F, E>(
     world: &mut World,
     order: &Order,
     mut on_tick: F,
-) -> Result<EpisodeRecord, SimError>
+) -> Result<EpisodeRecord, E>
 where
-    F: FnMut(&mut World, &Command, &[f32; ACTION_DIM]) -> Result<(), SimError>,
+    F: FnMut(&mut World, &Command, &[f32; ACTION_DIM]) -> Result<(), E>,
+    E: From<SimError>,
 {
     let mut expert = Expert::new(world);
     let mut records: Vec<CommandRecord> = Vec::new();
@@ -151,7 +152,7 @@ pub fn evaluate(task: TaskKind, seeds: std::ops::Range<u64>) -> Result<ExpertRep
     let mut failures = Vec::new();
     for seed in seeds {
         let mut world = World::new(task.name(), seed)?;
-        let ep = run_episode(&mut world, &Order::Oracle, |_, _, _| Ok(()))?;
+        let ep = run_episode(&mut world, &Order::Oracle, |_, _, _| Ok::<(), SimError>(()))?;
         episodes += 1;
         score += ep.score;
         if ep.score >= 1.0 {
