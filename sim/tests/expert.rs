@@ -15,7 +15,7 @@ fn expert_solves_fixed_seeds_of_each_task() {
         let ep = run_episode(&mut w, &Order::Oracle, |_, _, a| {
             ticks += 1;
             assert!(a.iter().all(|v| v.is_finite()));
-            Ok(())
+            Ok::<(), sim::SimError>(())
         })
         .unwrap();
         assert_eq!(ep.score, 1.0, "{task} seed {seed}: {:#?}", ep.commands);
@@ -35,7 +35,10 @@ fn expert_follows_a_given_order() {
     let mut w = World::new("grocery_bagging", 3).unwrap();
     let n = w.layout().objects.len();
     let order: Vec<usize> = (0..n).rev().collect();
-    let ep = run_episode(&mut w, &Order::Objects(order.clone()), |_, _, _| Ok(())).unwrap();
+    let ep = run_episode(&mut w, &Order::Objects(order.clone()), |_, _, _| {
+        Ok::<(), sim::SimError>(())
+    })
+    .unwrap();
     let picked: Vec<String> = ep
         .commands
         .iter()
