@@ -572,8 +572,14 @@ impl Layout {
 
     /// The oracle's full plan from the start: pick then place, object by object.
     pub fn oracle_plan(&self) -> Vec<Command> {
-        self.objects
+        self.plan_in_order(&(0..self.objects.len()).collect::<Vec<_>>())
+    }
+
+    /// Pick then place for each object in `order` (indices into `objects`; unknown ones skipped).
+    pub fn plan_in_order(&self, order: &[usize]) -> Vec<Command> {
+        order
             .iter()
+            .filter_map(|&i| self.objects.get(i))
             .flat_map(|o| {
                 [
                     Command::Pick {

@@ -56,22 +56,7 @@ where
     let mut records: Vec<CommandRecord> = Vec::new();
     let planned: Option<Vec<Command>> = match order {
         Order::Oracle => None,
-        Order::Objects(idx) => Some(
-            idx.iter()
-                .filter_map(|&i| world.layout().objects.get(i))
-                .flat_map(|o| {
-                    [
-                        Command::Pick {
-                            object: o.name.clone(),
-                        },
-                        Command::Place {
-                            object: o.name.clone(),
-                            destination: o.goal,
-                        },
-                    ]
-                })
-                .collect(),
-        ),
+        Order::Objects(idx) => Some(world.layout().plan_in_order(idx)),
     };
     // The oracle can ask again after a failure; bound the episode all the same.
     let max_commands = 3 * world.layout().oracle_plan().len();
