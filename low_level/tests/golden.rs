@@ -103,9 +103,14 @@ fn reference_check_covers_every_output() {
     ] {
         assert!(names.contains(&want), "{want} not checked");
     }
-    for d in &diffs {
+    assert_outputs_within(&diffs);
+}
+
+/// Every output at TOL; the per-element squared errors at 1e-4 here (they are checked
+/// element-wise with a scaled tolerance where the raw tensors are at hand).
+fn assert_outputs_within(diffs: &[reference::TensorDiff]) {
+    for d in diffs {
         eprintln!("{:40} max|diff| = {:.3e}", d.name, d.max_abs_diff);
-        // Per-element squared errors are checked element-wise with a scaled tolerance below.
         let tol = if d.name.ends_with("loss_per_element") {
             1e-4
         } else {
@@ -454,15 +459,7 @@ fn reference_check_works_for_other_sizes_cameras_chunks_and_steps() {
     ));
     let diffs = reference::check(&dir).unwrap();
     assert_eq!(diffs.len(), 8);
-    for d in &diffs {
-        eprintln!("{:40} max|diff| = {:.3e}", d.name, d.max_abs_diff);
-        let tol = if d.name.ends_with("loss_per_element") {
-            1e-4
-        } else {
-            TOL
-        };
-        assert!(d.max_abs_diff <= tol, "{}: {:e}", d.name, d.max_abs_diff);
-    }
+    assert_outputs_within(&diffs);
     let g = Golden::load(&dir).unwrap();
     let c = &g.model.cfg;
     assert_eq!(
