@@ -322,16 +322,7 @@ mod tests {
     use candle_core::Device;
 
     fn close(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
+        crate::reference::max_abs_diff("kernel", a, b).unwrap()
     }
 
     #[test]

@@ -149,7 +149,9 @@ impl Golden {
     }
 }
 
-fn max_abs_diff(name: &str, got: &Tensor, want: &Tensor) -> Result<f32> {
+/// Max |got - want| over all elements (in f64; a NaN anywhere gives NaN), or an error naming
+/// `name` when the shapes differ.
+pub fn max_abs_diff(name: &str, got: &Tensor, want: &Tensor) -> Result<f32> {
     if got.dims() != want.dims() {
         return Err(Error::Reference(format!(
             "`{name}`: computed shape {:?}, golden shape {:?}",

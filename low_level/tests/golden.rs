@@ -46,17 +46,7 @@ fn intermediates() -> HashMap<String, Tensor> {
 }
 
 fn diff(got: &Tensor, want: &Tensor) -> f32 {
-    assert_eq!(got.dims(), want.dims(), "shape");
-    (got.to_dtype(DType::F32).unwrap() - want.to_dtype(DType::F32).unwrap())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
+    low_level::reference::max_abs_diff("tensor", got, want).unwrap()
 }
 
 fn assert_close(name: &str, got: &Tensor, want: &Tensor) {

@@ -28,16 +28,7 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
+    low_level::reference::max_abs_diff("tensor", a, b).unwrap()
 }
 
 #[test]
