@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# One-time (idempotent) setup of a fresh machine: system packages for headless rendering and the
-# MuJoCo 3.17.0 C library, taken from its PyPI wheel (the build never downloads anything itself).
+# One-time (idempotent) setup of a fresh machine: system packages for headless rendering, the
+# eval charts' font and the web page's browser test, and the MuJoCo 3.17.0 C library, taken from
+# its PyPI wheel (the build never downloads anything itself).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -11,9 +12,11 @@ dest="$root/third_party/mujoco"
 
 log() { printf '[setup] %s\n' "$*" >&2; }
 
-# --- Mesa's software EGL for the offscreen renderer -------------------------------------------
+# --- Debian packages -------------------------------------------------------------------------
+# Mesa's software EGL for the offscreen renderer; DejaVu for the text in `pi0 eval`'s chart;
+# Chromium for the test that loads the server's web page headless.
 need_pkgs=()
-for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri; do
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core chromium; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need_pkgs+=("$pkg")
 done
 if [ ${#need_pkgs[@]} -gt 0 ]; then

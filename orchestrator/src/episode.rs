@@ -8,14 +8,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
-use planner::{CommandSource, PlanContext, Proposal};
-use serde::Serialize;
-use sim::{Outcome, TaskState, World};
+use planner::{CommandSource, Flat, Human, HumanQueue, Oracle, PlanContext, Proposal};
+use serde::{Deserialize, Serialize};
+use sim::{Observation, Outcome, TaskState, World};
 
 use crate::policies::{Action, LowLevelPolicy};
 
 /// The paper's three command conditions.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Condition {
     /// The task prompt alone.
@@ -34,6 +34,26 @@ impl Condition {
             Condition::Hl => "hl",
         }
     }
+
+    /// The command source of this condition. Under `human`, `person` is the queue a person
+    /// types into; without one (automated runs) the oracle plays the expert human. Under `hl`
+    /// the oracle stands in for the planner, labelled as such, until the VLM planner lands.
+    pub fn source(self, person: Option<HumanQueue>) -> Box<dyn CommandSource> {
+        match (self, person) {
+            (Condition::Flat, _) => Box::new(Flat),
+            (Condition::Human, Some(queue)) => Box::new(Human::new(queue)),
+            (Condition::Human, None) => Box::new(Oracle::as_human()),
+            (Condition::Hl, _) => Box::new(Oracle::as_planner_standin()),
+        }
+    }
+}
+
+impl std::str::FromStr for Condition {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Condition, String> {
+        <Condition as clap::ValueEnum>::from_str(s, true)
+            .map_err(|_| format!("unknown condition {s:?}: use flat, human or hl"))
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -51,6 +71,9 @@ pub struct EpisodeConfig {
     pub stall_ticks: u64,
     /// Ask the source again after this many chunks even if nothing ended (0 = never).
     pub replan_chunks: usize,
+    /// Pace the simulation at the robot's 20 Hz instead of as fast as it goes, so that a person
+    /// typing commands watches the robot at its real speed.
+    pub realtime: bool,
 }
 
 impl EpisodeConfig {
@@ -64,6 +87,7 @@ impl EpisodeConfig {
             horizon: 50,
             stall_ticks: 200,
             replan_chunks: 0,
+            realtime: false,
         }
     }
 }
@@ -125,6 +149,8 @@ pub enum Event {
     CommandEnded {
         tick: u64,
         text: String,
+        source: String,
+        start_tick: u64,
         outcome: Option<Outcome>,
         ended_by: String,
     },
@@ -142,11 +168,33 @@ pub enum Event {
         tick: u64,
         after: Option<String>,
     },
+    /// Camera frames of this tick went to the observer (every `frame_every` ticks).
+    Frame {
+        tick: u64,
+        cameras: Vec<String>,
+    },
     Finished {
         tick: u64,
         score: f64,
         end: EndReason,
     },
+}
+
+/// Who watches an episode: every event in order and, if it asks, the camera frames every
+/// `frame_every()` ticks. A closure over events is an observer that wants no frames.
+pub trait EpisodeObserver {
+    fn event(&mut self, ev: &Event);
+    /// Ticks between frames; 0 for none.
+    fn frame_every(&self) -> u64 {
+        0
+    }
+    fn frame(&mut self, _tick: u64, _obs: &Observation) {}
+}
+
+impl<F: FnMut(&Event)> EpisodeObserver for F {
+    fn event(&mut self, ev: &Event) {
+        self(ev)
+    }
 }
 
 impl Event {
@@ -159,6 +207,7 @@ impl Event {
             | Event::Chunk { tick, .. }
             | Event::Progress { tick, .. }
             | Event::Waiting { tick, .. }
+            | Event::Frame { tick, .. }
             | Event::Finished { tick, .. } => *tick,
         }
     }
@@ -183,12 +232,23 @@ pub fn run(
     policy: &mut dyn LowLevelPolicy,
     source: &mut dyn CommandSource,
     stop: &AtomicBool,
-    mut on_event: impl FnMut(&Event),
+    on_event: impl FnMut(&Event),
+) -> anyhow::Result<EpisodeReport> {
+    run_observed(cfg, policy, source, stop, on_event)
+}
+
+/// [`run`] with an observer that may also take camera frames.
+pub fn run_observed(
+    cfg: &EpisodeConfig,
+    policy: &mut dyn LowLevelPolicy,
+    source: &mut dyn CommandSource,
+    stop: &AtomicBool,
+    mut observer: impl EpisodeObserver,
 ) -> anyhow::Result<EpisodeReport> {
     let started = Instant::now();
     let mut world = World::new(&cfg.task, cfg.seed)?;
     let prompt = world.prompt().to_string();
-    on_event(&Event::Started {
+    observer.event(&Event::Started {
         task: world.task().name().into(),
         condition: cfg.condition,
         seed: cfg.seed,
@@ -201,6 +261,7 @@ pub fn run(
     let (mut chunks, mut policy_ms) = (0usize, 0f64);
     let mut last_score = world.score();
     let mut waiting = false;
+    let frame_every = observer.frame_every();
 
     let end = loop {
         if stop.load(Ordering::Relaxed) {
@@ -211,6 +272,16 @@ pub fn run(
         }
         if world.tick() >= cfg.max_steps {
             break EndReason::StepLimit;
+        }
+        let mut frame_obs = None;
+        if frame_every > 0 && world.tick() % frame_every == 0 {
+            let obs = world.observe(size, size)?;
+            observer.frame(world.tick(), &obs);
+            observer.event(&Event::Frame {
+                tick: world.tick(),
+                cameras: obs.images.iter().map(|(name, _)| name.clone()).collect(),
+            });
+            frame_obs = Some(obs);
         }
         if queue.is_empty() {
             // A decision point: between chunks.
@@ -251,10 +322,10 @@ pub fn run(
                             } else {
                                 "replaced"
                             };
-                            close(&world, &mut active, &mut log, why, &mut on_event);
+                            close(&world, &mut active, &mut log, why, &mut observer);
                             waiting = false;
                             let now = world.task_state();
-                            on_event(&Event::Command {
+                            observer.event(&Event::Command {
                                 tick: world.tick(),
                                 text: text.clone(),
                                 source: source.name().into(),
@@ -278,7 +349,7 @@ pub fn run(
                         if finished && !waiting {
                             waiting = true;
                             let after = active.as_ref().map(|a| a.text.clone());
-                            on_event(&Event::Waiting {
+                            observer.event(&Event::Waiting {
                                 tick: world.tick(),
                                 after,
                             });
@@ -289,7 +360,10 @@ pub fn run(
             }
             match active.as_mut() {
                 Some(a) if !a.policy_finished => {
-                    let obs = world.observe(size, size)?;
+                    let obs = match frame_obs.take() {
+                        Some(obs) => obs,
+                        None => world.observe(size, size)?,
+                    };
                     let t0 = Instant::now();
                     let chunk = policy.chunk(&world, &obs, &a.text, cfg.horizon, cfg.n_exec)?;
                     let ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -300,7 +374,7 @@ pub fn run(
                         a.policy_finished = true;
                     }
                     queue.extend(chunk.into_iter().take(cfg.n_exec));
-                    on_event(&Event::Chunk {
+                    observer.event(&Event::Chunk {
                         tick: world.tick(),
                         actions: queue.len(),
                         policy_ms: ms,
@@ -315,6 +389,12 @@ pub fn run(
         }
         let action = queue.pop_front().expect("queue filled above");
         world.step(&action)?;
+        if cfg.realtime {
+            let due = started + std::time::Duration::from_secs_f64(world.tick() as f64 / sim::CONTROL_HZ);
+            if let Some(ahead) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(ahead);
+            }
+        }
         // Read the privileged state once per tick: progress, then the score.
         let state = world.task_state();
         if let Some(a) = active.as_mut() {
@@ -327,15 +407,15 @@ pub fn run(
         let score = world.layout().score(&state);
         if (score - last_score).abs() > 1e-9 {
             last_score = score;
-            on_event(&Event::Progress {
+            observer.event(&Event::Progress {
                 tick: world.tick(),
                 score,
             });
         }
     };
-    close(&world, &mut active, &mut log, "episode_end", &mut on_event);
+    close(&world, &mut active, &mut log, "episode_end", &mut observer);
     let score = world.score();
-    on_event(&Event::Finished {
+    observer.event(&Event::Finished {
         tick: world.tick(),
         score,
         end: end.clone(),
@@ -388,7 +468,7 @@ fn close(
     active: &mut Option<Active>,
     log: &mut Vec<CommandLog>,
     why: &str,
-    on_event: &mut impl FnMut(&Event),
+    observer: &mut impl EpisodeObserver,
 ) {
     let Some(a) = active.take() else { return };
     let outcome = predicate(world, &a);
@@ -403,11 +483,13 @@ fn close(
     let ev = Event::CommandEnded {
         tick: entry.end_tick,
         text: entry.text.clone(),
+        source: entry.source.clone(),
+        start_tick: entry.start_tick,
         outcome: entry.outcome.clone(),
         ended_by: entry.ended_by.clone(),
     };
     log.push(entry);
-    on_event(&ev);
+    observer.event(&ev);
 }
 
 /// A stop flag shared with whoever may end the episode early.

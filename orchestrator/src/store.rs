@@ -181,7 +181,8 @@ impl Store {
         Ok(())
     }
 
-    /// Appends an event (and, for a command's end, its command row) in one transaction.
+    /// Appends an event (and, for a command's end, its command row) in one transaction, so a
+    /// command is readable as soon as it has ended, and survives a crash of the server.
     pub async fn append_event(&self, id: &str, seq: i64, ev: &Event) -> Result<()> {
         let body = serde_json::to_value(ev).expect("events serialize");
         let kind = body["event"].as_str().unwrap_or("unknown").to_string();
@@ -197,11 +198,38 @@ impl Store {
         .execute(&mut *tx)
         .await
         .map_err(|e| self.db(e))?;
+        if let Event::CommandEnded {
+            tick,
+            text,
+            source,
+            start_tick,
+            outcome,
+            ended_by,
+        } = ev
+        {
+            let seq: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM commands WHERE episode_id = ?")
+                .bind(id)
+                .fetch_one(&mut *tx)
+                .await
+                .map_err(|e| self.db(e))?;
+            let c = CommandLog {
+                text: text.clone(),
+                source: source.clone(),
+                start_tick: *start_tick,
+                end_tick: *tick,
+                outcome: outcome.clone(),
+                ended_by: ended_by.clone(),
+            };
+            insert_command(&mut tx, id, seq, &c)
+                .await
+                .map_err(|e| self.db(e))?;
+        }
         tx.commit().await.map_err(|e| self.db(e))?;
         Ok(())
     }
 
-    /// Writes the final report: status, score, commands.
+    /// Writes the final report: status, score, and the commands (those already stored from
+    /// their events are kept as they are).
     pub async fn finish_episode(
         &self,
         id: &str,
@@ -245,6 +273,18 @@ impl Store {
             .map_err(|e| self.db(e))?
             .ok_or_else(|| StoreError::NotFound(id.to_string()))?;
         Ok(episode_row(&row))
+    }
+
+    /// The final report of a finished episode, as stored.
+    pub async fn report(&self, id: &str) -> Result<Option<serde_json::Value>> {
+        let row = sqlx::query("SELECT report_json FROM episodes WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(|e| self.db(e))?
+            .ok_or_else(|| StoreError::NotFound(id.to_string()))?;
+        let json: Option<String> = row.get("report_json");
+        Ok(json.and_then(|j| serde_json::from_str(&j).ok()))
     }
 
     pub async fn list(&self, f: &EpisodeFilter) -> Result<Vec<EpisodeRow>> {
@@ -362,7 +402,7 @@ async fn insert_command(
     c: &CommandLog,
 ) -> std::result::Result<(), sqlx::Error> {
     sqlx::query(
-        "INSERT INTO commands (episode_id, seq, text, source, start_tick, end_tick, outcome_json, ended_by)
+        "INSERT OR IGNORE INTO commands (episode_id, seq, text, source, start_tick, end_tick, outcome_json, ended_by)
          VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(id)

@@ -152,3 +152,85 @@ fn collect_writes_a_dataset_that_dataset_info_reads() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("info.json"));
 }
+
+#[test]
+fn console_starts_an_episode_takes_typed_commands_and_reports_outcomes() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let layout = sim::Layout::generate(sim::TaskKind::GroceryBagging, 1);
+    let plan = layout.plan_in_order(&[0]);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_pi0"))
+        .args(["console", "--data-dir"])
+        .arg(dir.path())
+        .env("RUST_LOG", "warn")
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let script = format!(
+        "help\ncondition human\nseed 1\ntask bag the groceries\nsay {}\nwait\nstatus\nsay {}\nwait\nstatus\nsay\nfly away\nstop\nwait\nstatus\nlist\nquit\n",
+        plan[0], plan[1]
+    );
+    child.stdin.take().unwrap().write_all(script.as_bytes()).unwrap();
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("under human, seed 1 (you give the commands"), "{stdout}");
+    assert!(stdout.contains(&format!("now: {} (from human)", plan[0])), "{stdout}");
+    assert!(stdout.contains(&format!("last: {} -> done", plan[0])), "{stdout}");
+    assert!(stdout.contains(&format!("last: {} -> done", plan[1])), "{stdout}");
+    assert!(stdout.contains("error: unknown command \"fly\""), "{stdout}");
+    assert!(stdout.contains("error: 400 invalid_field (text)"), "{stdout}");
+    let score = 1.0 / layout.objects.len() as f64;
+    assert!(stdout.contains(&format!(": stopped, score {score:.2}")), "{stdout}");
+    assert!(stdout.contains("language following 100%"), "{stdout}");
+    // The episode is in the console's store.
+    assert!(dir.path().join("pi0.sqlite").is_file());
+}
+
+#[test]
+fn eval_writes_results_a_table_and_a_chart() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("eval");
+    let o = pi0(&[
+        "eval",
+        "--tasks",
+        "grocery_bagging",
+        "--conditions",
+        "flat,human,hl",
+        "--episodes",
+        "2",
+        "--seed",
+        "5",
+        "--jobs",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
+    let cells = r["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 3);
+    for c in cells {
+        assert_eq!(c["episodes"], 2);
+        assert_eq!(c["failed"], 0);
+        // The scripted expert finishes every scene; the oracle never misleads it.
+        assert_eq!(c["progress"]["mean"], 1.0, "{c}");
+        match c["condition"].as_str().unwrap() {
+            "flat" => assert!(c["language_following"].is_null()),
+            _ => assert_eq!(c["language_following"]["mean"], 1.0, "{c}"),
+        }
+    }
+    assert_eq!(r["episodes"].as_array().unwrap().len(), 6);
+    let seeds: Vec<u64> = r["episodes"].as_array().unwrap().iter().map(|e| e["seed"].as_u64().unwrap()).collect();
+    assert_eq!(seeds, [5, 6, 5, 6, 5, 6]);
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(md.contains("| grocery_bagging | hl | 100% [100, 100] | 100% [100, 100] | 2/2 | 0 |"), "{md}");
+    assert!(md.contains("planner stand-in, not a VLM"));
+    let png = std::fs::read(out.join("results.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    assert_eq!(u32::from_be_bytes(png[16..20].try_into().unwrap()), 1200);
+}

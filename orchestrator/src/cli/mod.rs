@@ -2,10 +2,13 @@
 
 mod bench;
 mod collect;
+mod console;
 mod dataset;
 mod demo;
+mod eval;
 mod reference_check;
 mod run;
+mod serve;
 mod sim;
 
 use std::process::ExitCode;
@@ -27,6 +30,12 @@ pub struct Cli {
 enum Command {
     /// Run one episode end to end under a condition and write its report.
     Run(run::RunArgs),
+    /// The HTTP API and web page: submit, follow, command and stop episodes.
+    Serve(serve::ServeArgs),
+    /// An interactive prompt: start episodes, give commands, watch outcomes.
+    Console(console::ConsoleArgs),
+    /// The language-following evaluation: tasks x conditions x episodes, with a table and chart.
+    Eval(eval::EvalArgs),
     /// The simulated world: render a task scene, print its layout.
     #[command(subcommand)]
     Sim(sim::SimCommand),
@@ -48,6 +57,9 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Sim(c) => sim::run(c),
         Command::Run(a) => run::run(a),
+        Command::Serve(a) => serve::run(a),
+        Command::Console(a) => console::run(a),
+        Command::Eval(a) => eval::run(a),
         Command::Demo(a) => demo::run(a),
         Command::Bench(c) => bench::run(c),
         Command::Collect(a) => collect::run(a),

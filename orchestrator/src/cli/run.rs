@@ -7,7 +7,6 @@ use anyhow::Context;
 use clap::Args;
 use orchestrator::episode::{self, Condition, EpisodeConfig, Event};
 use orchestrator::policies;
-use planner::{CommandSource, Flat, Oracle};
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -33,12 +32,8 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
     let mut cfg = EpisodeConfig::new(task.name(), a.condition, a.seed);
     cfg.max_steps = a.max_steps;
     let mut policy = policies::from_spec(&a.policy)?;
-    let mut source: Box<dyn CommandSource> = match a.condition {
-        Condition::Flat => Box::new(Flat),
-        // Automated runs: the oracle plays the expert human.
-        Condition::Human => Box::new(Oracle::as_human()),
-        Condition::Hl => Box::new(Oracle::as_planner_standin()),
-    };
+    // Automated runs: the oracle plays the expert human.
+    let mut source = a.condition.source(None);
     let stop = episode::stop_flag();
     let report = episode::run(
         &cfg,

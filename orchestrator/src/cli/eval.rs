@@ -1,0 +1,71 @@
+//! `pi0 eval`: the language-following evaluation over tasks and conditions.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use orchestrator::episode::Condition;
+use orchestrator::eval::{self, EvalSpec};
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Comma-separated tasks.
+    #[arg(long, value_delimiter = ',', default_value = "bussing,table_setting,grocery_bagging")]
+    tasks: Vec<String>,
+    /// Comma-separated conditions.
+    #[arg(long, value_delimiter = ',', default_value = "flat,human,hl")]
+    conditions: Vec<Condition>,
+    /// Episodes per (task, condition).
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    /// Layout seed of the first episode (episode i uses seed + i under every condition).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// `expert` (the scripted stand-in) or `pi0:CHECKPOINT_DIR`.
+    #[arg(long, default_value = "expert")]
+    policy: String,
+    #[arg(long, default_value_t = 3000)]
+    max_steps: u64,
+    /// Episodes simulated at once (default: the CPU count).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Folder for results.json, results.md and results.png.
+    #[arg(long, default_value = "reports/eval")]
+    out: PathBuf,
+}
+
+pub fn run(a: EvalArgs) -> anyhow::Result<ExitCode> {
+    let tasks = a
+        .tasks
+        .iter()
+        .map(|t| t.parse::<sim::TaskKind>())
+        .collect::<Result<Vec<_>, _>>()?;
+    if a.episodes == 0 {
+        anyhow::bail!("--episodes must be at least 1");
+    }
+    let spec = EvalSpec {
+        tasks,
+        conditions: a.conditions.clone(),
+        episodes: a.episodes,
+        seed: a.seed,
+        policy: a.policy.clone(),
+        max_steps: a.max_steps,
+        jobs: a
+            .jobs
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get())),
+    };
+    let total = spec.tasks.len() * spec.conditions.len() * spec.episodes;
+    let bar = ProgressBar::new(total as u64).with_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} episodes, {elapsed} elapsed, eta {eta}")
+            .expect("a valid template"),
+    );
+    let results = eval::run(&spec, |done, _| bar.set_position(done as u64))?;
+    bar.finish_and_clear();
+    let files = eval::write(&results, &a.out)?;
+    print!("{}", eval::markdown(&results));
+    for f in files {
+        println!("wrote {}", f.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,79 @@
+//! `pi0 serve`: the HTTP API and web page over the episode store.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Args;
+use orchestrator::server::{self, ServerConfig};
+
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Address to listen on. Loopback by default; another address exposes the robot to the
+    /// network, so pair it with --token.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub addr: SocketAddr,
+    /// Folder of the episode store (pi0.sqlite and frames/).
+    #[arg(long, default_value = "data/server")]
+    pub data_dir: PathBuf,
+    /// Episodes simulated at once.
+    #[arg(long, default_value_t = 2)]
+    pub max_running: usize,
+    /// Episodes accepted beyond those running before new ones get 429.
+    #[arg(long, default_value_t = 16)]
+    pub max_queued: usize,
+    /// Bearer token required on every mutating route (also from PI0_API_TOKEN).
+    #[arg(long, env = "PI0_API_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// Low-level policy for requests that name none: `expert` or `pi0:CHECKPOINT_DIR`.
+    #[arg(long, default_value = "expert")]
+    pub policy: String,
+    /// Ticks between saved camera frames (0: none).
+    #[arg(long, default_value_t = 16)]
+    pub frame_every: u64,
+}
+
+impl ServeArgs {
+    pub fn config(&self) -> anyhow::Result<ServerConfig> {
+        server::manager::check_policy_spec(&self.policy).map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
+        if self.max_running == 0 {
+            anyhow::bail!("--max-running must be at least 1");
+        }
+        let mut cfg = ServerConfig::new(self.data_dir.clone());
+        cfg.addr = self.addr;
+        cfg.token = self.token.clone().filter(|t| !t.is_empty());
+        cfg.manager.max_running = self.max_running;
+        cfg.manager.max_queued = self.max_queued;
+        cfg.manager.default_policy = self.policy.clone();
+        cfg.manager.frame_every = self.frame_every;
+        Ok(cfg)
+    }
+}
+
+pub fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
+    let cfg = a.config()?;
+    let rt = tokio::runtime::Runtime::new()?;
+    rt.block_on(async move {
+        let running = server::start(cfg.clone()).await?;
+        if !running.addr.ip().is_loopback() && cfg.token.is_none() {
+            tracing::warn!("listening on {} with no token: anyone who reaches it can move the robot", running.addr);
+        }
+        println!("pi0 server on http://{} (store in {})", running.addr, cfg.data_dir.display());
+        shutdown_signal().await;
+        println!("shutting down: stopping live episodes");
+        running.shutdown().await
+    })?;
+    Ok(ExitCode::SUCCESS)
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .expect("installing the SIGTERM handler");
+        tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
+}

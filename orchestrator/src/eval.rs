@@ -1,0 +1,322 @@
+//! Language-following evaluations, as the paper's experiment: every (task, condition) pair over
+//! the same seeded layouts, the task progress (mean score) and the language-following accuracy
+//! (commands whose outcome matched their object and destination / commands with a predicate) per
+//! episode, then means with 95% intervals over episodes. Automated runs: under `human` the oracle
+//! plays the expert human; under `hl` the oracle stands in for the planner until the VLM lands.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::Context;
+use serde::Serialize;
+use sim::TaskKind;
+
+use crate::episode::{self, Condition, EndReason, EpisodeConfig, EpisodeReport};
+use crate::policies;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalSpec {
+    pub tasks: Vec<TaskKind>,
+    pub conditions: Vec<Condition>,
+    /// Episodes per (task, condition); episode i uses layout seed `seed + i` under every
+    /// condition, so conditions are compared on the same scenes.
+    pub episodes: usize,
+    pub seed: u64,
+    pub policy: String,
+    pub max_steps: u64,
+    /// Episodes simulated at once.
+    pub jobs: usize,
+}
+
+/// One episode of the evaluation.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeResult {
+    pub task: String,
+    pub condition: Condition,
+    pub seed: u64,
+    pub score: Option<f64>,
+    pub language_following: Option<f64>,
+    pub commands: usize,
+    pub end: Option<EndReason>,
+    pub ticks: u64,
+    pub wall_s: f64,
+    pub error: Option<String>,
+}
+
+/// A mean over episodes with its 95% interval (Student t; clipped to [0, 1]).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Stat {
+    pub n: usize,
+    pub mean: f64,
+    pub std: f64,
+    pub ci95: [f64; 2],
+}
+
+impl Stat {
+    pub fn of(xs: &[f64]) -> Option<Stat> {
+        let n = xs.len();
+        if n == 0 {
+            return None;
+        }
+        let mean = xs.iter().sum::<f64>() / n as f64;
+        let std = if n > 1 {
+            (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt()
+        } else {
+            0.0
+        };
+        let half = if n > 1 {
+            t975(n - 1) * std / (n as f64).sqrt()
+        } else {
+            0.0
+        };
+        Some(Stat {
+            n,
+            mean,
+            std,
+            ci95: [(mean - half).max(0.0), (mean + half).min(1.0)],
+        })
+    }
+}
+
+/// The 97.5% quantile of Student's t with `df` degrees of freedom.
+fn t975(df: usize) -> f64 {
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+        2.052, 2.048, 2.045, 2.042,
+    ];
+    match df {
+        0 => f64::INFINITY,
+        1..=30 => T[df - 1],
+        31..=60 => 2.000,
+        61..=120 => 1.980,
+        _ => 1.960,
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Cell {
+    pub task: String,
+    pub condition: Condition,
+    pub episodes: usize,
+    pub failed: usize,
+    pub completed: usize,
+    /// Task progress: the episode's final score.
+    pub progress: Option<Stat>,
+    /// `None` under `flat`, which issues no step commands to judge.
+    pub language_following: Option<Stat>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalResults {
+    pub spec: EvalSpec,
+    /// Who gave the `human` and `hl` commands, as recorded in the episodes.
+    pub sources: Vec<(Condition, String)>,
+    pub cells: Vec<Cell>,
+    pub episodes: Vec<EpisodeResult>,
+    pub wall_s: f64,
+}
+
+/// Runs every episode of the spec, `jobs` at a time; `tick` is called after each episode with
+/// (episodes done, total).
+pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Result<EvalResults> {
+    crate::server::manager::check_policy_spec(&spec.policy).map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
+    let started = Instant::now();
+    let mut work = Vec::new();
+    for &task in &spec.tasks {
+        for &condition in &spec.conditions {
+            for i in 0..spec.episodes {
+                work.push((task, condition, spec.seed + i as u64));
+            }
+        }
+    }
+    let total = work.len();
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<EpisodeResult>>> = Mutex::new(vec![None; total]);
+    std::thread::scope(|s| {
+        for _ in 0..spec.jobs.clamp(1, total.max(1)) {
+            s.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                let Some(&(task, condition, seed)) = work.get(i) else {
+                    break;
+                };
+                let r = one(spec, task, condition, seed);
+                results.lock().unwrap_or_else(|p| p.into_inner())[i] = Some(r);
+                tick(done.fetch_add(1, Ordering::Relaxed) + 1, total);
+            });
+        }
+    });
+    let episodes: Vec<EpisodeResult> = results
+        .into_inner()
+        .unwrap_or_else(|p| p.into_inner())
+        .into_iter()
+        .flatten()
+        .collect();
+    let mut cells = Vec::new();
+    for &task in &spec.tasks {
+        for &condition in &spec.conditions {
+            let mine: Vec<&EpisodeResult> = episodes
+                .iter()
+                .filter(|e| e.task == task.name() && e.condition == condition)
+                .collect();
+            let scores: Vec<f64> = mine.iter().filter_map(|e| e.score).collect();
+            let lf: Vec<f64> = mine.iter().filter_map(|e| e.language_following).collect();
+            cells.push(Cell {
+                task: task.name().to_string(),
+                condition,
+                episodes: mine.len(),
+                failed: mine.iter().filter(|e| e.error.is_some()).count(),
+                completed: mine
+                    .iter()
+                    .filter(|e| e.end == Some(EndReason::Completed))
+                    .count(),
+                progress: Stat::of(&scores),
+                language_following: Stat::of(&lf),
+            });
+        }
+    }
+    let sources = spec
+        .conditions
+        .iter()
+        .map(|&c| (c, c.source(None).name().to_string()))
+        .collect();
+    Ok(EvalResults {
+        spec: spec.clone(),
+        sources,
+        cells,
+        episodes,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+fn one(spec: &EvalSpec, task: TaskKind, condition: Condition, seed: u64) -> EpisodeResult {
+    let mut cfg = EpisodeConfig::new(task.name(), condition, seed);
+    cfg.max_steps = spec.max_steps;
+    let stop = episode::stop_flag();
+    let report: anyhow::Result<EpisodeReport> = (|| {
+        let mut policy = policies::from_spec(&spec.policy)?;
+        let mut source = condition.source(None);
+        episode::run(&cfg, policy.as_mut(), source.as_mut(), &stop, |_| {})
+    })();
+    match report {
+        Ok(r) => EpisodeResult {
+            task: task.name().to_string(),
+            condition,
+            seed,
+            score: Some(r.score),
+            language_following: r.language_following,
+            commands: r.commands.len(),
+            end: Some(r.end),
+            ticks: r.ticks,
+            wall_s: r.wall_s,
+            error: None,
+        },
+        Err(e) => EpisodeResult {
+            task: task.name().to_string(),
+            condition,
+            seed,
+            score: None,
+            language_following: None,
+            commands: 0,
+            end: None,
+            ticks: 0,
+            wall_s: 0.0,
+            error: Some(format!("{e:#}")),
+        },
+    }
+}
+
+fn pct(s: &Option<Stat>) -> String {
+    match s {
+        Some(s) => format!(
+            "{:.0}% [{:.0}, {:.0}]",
+            s.mean * 100.0,
+            s.ci95[0] * 100.0,
+            s.ci95[1] * 100.0
+        ),
+        None => "n/a".into(),
+    }
+}
+
+/// The Markdown table of the results.
+pub fn markdown(r: &EvalResults) -> String {
+    let mut out = String::new();
+    out.push_str(&format!(
+        "# Language-following evaluation\n\npolicy `{}`, {} episodes per cell (layout seeds {}..{}), max {} ticks, {:.0} s wall\n\n",
+        r.spec.policy,
+        r.spec.episodes,
+        r.spec.seed,
+        r.spec.seed + r.spec.episodes as u64,
+        r.spec.max_steps,
+        r.wall_s
+    ));
+    out.push_str("| task | condition | task progress | language following | completed | failed |\n");
+    out.push_str("| --- | --- | --- | --- | --- | --- |\n");
+    for c in &r.cells {
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {}/{} | {} |\n",
+            c.task,
+            c.condition.name(),
+            pct(&c.progress),
+            pct(&c.language_following),
+            c.completed,
+            c.episodes,
+            c.failed
+        ));
+    }
+    out.push_str("\nMeans over episodes with 95% intervals (Student t). Language following: commands whose outcome matched their object and destination / commands with a predicate; `flat` issues no step commands, so it has none.\n\nCommand sources:\n");
+    for (c, s) in &r.sources {
+        out.push_str(&format!("- `{}`: {s}\n", c.name()));
+    }
+    let failures: Vec<&EpisodeResult> = r.episodes.iter().filter(|e| e.error.is_some()).collect();
+    if !failures.is_empty() {
+        out.push_str("\nFailed episodes:\n");
+        for e in failures {
+            out.push_str(&format!(
+                "- {} / {} / seed {}: {}\n",
+                e.task,
+                e.condition.name(),
+                e.seed,
+                e.error.as_deref().unwrap_or("")
+            ));
+        }
+    }
+    out
+}
+
+/// Writes `results.json`, `results.md` and `results.png` into `out`.
+pub fn write(r: &EvalResults, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let json = out.join("results.json");
+    std::fs::write(&json, serde_json::to_string_pretty(r)?)
+        .with_context(|| format!("writing {}", json.display()))?;
+    let md = out.join("results.md");
+    std::fs::write(&md, markdown(r)).with_context(|| format!("writing {}", md.display()))?;
+    let png = out.join("results.png");
+    crate::eval_chart::draw(r, &png)?;
+    Ok(vec![json, md, png])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn intervals_widen_with_spread_and_shrink_with_episodes() {
+        let same = Stat::of(&[0.5; 10]).unwrap();
+        assert_eq!(same.ci95, [0.5, 0.5]);
+        let few = Stat::of(&[0.2, 0.8, 0.4, 0.6]).unwrap();
+        let many = Stat::of(&[0.2, 0.8, 0.4, 0.6].repeat(5)).unwrap();
+        assert!((few.mean - 0.5).abs() < 1e-12 && (many.mean - 0.5).abs() < 1e-12);
+        assert!(few.ci95[1] - few.ci95[0] > many.ci95[1] - many.ci95[0]);
+        // Hand-computed: sd = 0.2582, t(3) = 3.182, half-width = 0.4108.
+        assert!((few.ci95[1] - 0.9108).abs() < 1e-3, "{:?}", few.ci95);
+        assert!(Stat::of(&[]).is_none());
+        // Clipped to the [0, 1] range of a rate.
+        let edge = Stat::of(&[1.0, 1.0, 0.0]).unwrap();
+        assert!(edge.ci95[0] == 0.0 && edge.ci95[1] == 1.0);
+    }
+}

@@ -1,0 +1,178 @@
+//! The evaluation's bar chart, in the style of the paper's language-following figure: one panel
+//! for task progress and one for language-following accuracy; per task a group of bars, one per
+//! condition, each with its 95% interval.
+
+use std::path::Path;
+
+use anyhow::Context;
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+
+use crate::episode::Condition;
+use crate::eval::{EvalResults, Stat};
+
+/// Debian's fonts-dejavu-core, which `scripts/setup.sh` installs.
+const FONT: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
+const SIZE: (u32, u32) = (1200, 480);
+
+fn colour(c: Condition) -> RGBColor {
+    match c {
+        Condition::Flat => RGBColor(0x9e, 0x9e, 0x9e),
+        Condition::Human => RGBColor(0x3b, 0x6f, 0xb6),
+        Condition::Hl => RGBColor(0xe0, 0x8a, 0x1e),
+    }
+}
+
+fn register_font() -> anyhow::Result<()> {
+    static ONCE: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    ONCE.get_or_init(|| {
+        let bytes = std::fs::read(FONT)
+            .map_err(|e| format!("{FONT}: {e} (scripts/setup.sh installs fonts-dejavu-core)"))?;
+        // plotters keeps fonts for the life of the process.
+        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+            .map_err(|_| format!("{FONT} is not a font plotters can read"))
+    })
+    .clone()
+    .map_err(|e| anyhow::anyhow!(e))
+}
+
+pub fn draw(r: &EvalResults, path: &Path) -> anyhow::Result<()> {
+    register_font()?;
+    let (w, h) = SIZE;
+    let mut rgb = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let (body, legend) = root.split_vertically(h - 40);
+        let panels = body.split_evenly((1, 2));
+        type Pick = fn(&crate::eval::Cell) -> &Option<Stat>;
+        let picks: [(&str, Pick); 2] = [
+            ("Task progress", |c| &c.progress),
+            ("Language following", |c| &c.language_following),
+        ];
+        for (area, (title, pick)) in panels.iter().zip(picks) {
+            panel(area, r, title, pick)?;
+        }
+        let style = TextStyle::from(("sans-serif", 16).into_font()).color(&BLACK);
+        let mut x = 40;
+        for &c in &r.spec.conditions {
+            legend
+                .draw(&Rectangle::new(
+                    [(x, 12), (x + 18, 28)],
+                    colour(c).filled(),
+                ))
+                .map_err(plot_err)?;
+            let label = r
+                .sources
+                .iter()
+                .find(|(k, _)| *k == c)
+                .map_or(c.name().to_string(), |(_, s)| format!("{} ({s})", c.name()));
+            legend
+                .draw(&Text::new(label.clone(), (x + 24, 12), style.clone()))
+                .map_err(plot_err)?;
+            x += 34 + 9 * label.chars().count() as i32;
+        }
+        root.present().map_err(plot_err)?;
+    }
+    let mut png_bytes = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut png_bytes, w, h);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut writer = enc.write_header()?;
+        writer.write_image_data(&rgb)?;
+    }
+    std::fs::write(path, png_bytes).with_context(|| format!("writing {}", path.display()))
+}
+
+fn panel(
+    area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    r: &EvalResults,
+    title: &str,
+    pick: fn(&crate::eval::Cell) -> &Option<Stat>,
+) -> anyhow::Result<()> {
+    let tasks: Vec<String> = r.spec.tasks.iter().map(|t| t.name().to_string()).collect();
+    let n_tasks = tasks.len().max(1) as f64;
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(48)
+        .build_cartesian_2d(-0.5f64..(n_tasks - 0.5), 0f64..1.05f64)
+        .map_err(plot_err)?;
+    let names = tasks.clone();
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(tasks.len().max(1))
+        .x_label_formatter(&move |x| {
+            let i = x.round();
+            if (x - i).abs() < 1e-6 && i >= 0.0 {
+                names.get(i as usize).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
+        })
+        .y_labels(6)
+        .y_label_formatter(&|y| format!("{:.0}%", y * 100.0))
+        .label_style(("sans-serif", 15))
+        .draw()
+        .map_err(plot_err)?;
+    let k = r.spec.conditions.len().max(1) as f64;
+    let group = 0.8;
+    let bar = group / k;
+    for (ti, task) in tasks.iter().enumerate() {
+        for (ci, &cond) in r.spec.conditions.iter().enumerate() {
+            let Some(cell) = r
+                .cells
+                .iter()
+                .find(|c| &c.task == task && c.condition == cond)
+            else {
+                continue;
+            };
+            let x0 = ti as f64 - group / 2.0 + ci as f64 * bar;
+            let x1 = x0 + bar * 0.9;
+            let mid = (x0 + x1) / 2.0;
+            match pick(cell) {
+                Some(s) => {
+                    chart
+                        .draw_series(std::iter::once(Rectangle::new(
+                            [(x0, 0.0), (x1, s.mean)],
+                            colour(cond).filled(),
+                        )))
+                        .map_err(plot_err)?;
+                    let whisker = BLACK.stroke_width(2);
+                    let cap = bar * 0.2;
+                    chart
+                        .draw_series([
+                            PathElement::new(vec![(mid, s.ci95[0]), (mid, s.ci95[1])], whisker),
+                            PathElement::new(
+                                vec![(mid - cap, s.ci95[0]), (mid + cap, s.ci95[0])],
+                                whisker,
+                            ),
+                            PathElement::new(
+                                vec![(mid - cap, s.ci95[1]), (mid + cap, s.ci95[1])],
+                                whisker,
+                            ),
+                        ])
+                        .map_err(plot_err)?;
+                }
+                None => {
+                    chart
+                        .draw_series(std::iter::once(Text::new(
+                            "n/a",
+                            (x0, 0.04),
+                            ("sans-serif", 13).into_font().color(&colour(cond)),
+                        )))
+                        .map_err(plot_err)?;
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn plot_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow::anyhow!("drawing the chart: {e:?}")
+}

@@ -1,0 +1,352 @@
+//! The episode manager behind the API: a bounded queue of submitted episodes, at most
+//! `max_running` of them simulated at once (each on a blocking thread, since an episode is CPU
+//! work), their events written to the store in order as they happen, and the live state a
+//! running episode exposes (tick, current command, a person's command queue, the stop flag).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use planner::HumanQueue;
+use serde::Serialize;
+use sim::Observation;
+use tokio::sync::{mpsc, watch, OwnedSemaphorePermit, Semaphore};
+
+use crate::episode::{self, Condition, EndReason, EpisodeConfig, EpisodeObserver, Event};
+use crate::policies;
+use crate::store::Store;
+
+/// How many episodes may wait and run, and how they are recorded.
+#[derive(Debug, Clone)]
+pub struct ManagerConfig {
+    pub max_running: usize,
+    /// Episodes accepted beyond those running; more are refused with 429.
+    pub max_queued: usize,
+    /// Policy for requests that name none.
+    pub default_policy: String,
+    /// Ticks between saved camera frames (0: none).
+    pub frame_every: u64,
+}
+
+/// A validated request to run an episode.
+#[derive(Debug, Clone)]
+pub struct Submission {
+    pub config: EpisodeConfig,
+    pub policy: String,
+    /// Under `human`: a person posts the commands (true) or the oracle plays the expert human.
+    pub person: bool,
+}
+
+/// What a running episode shows besides its stored events.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct LiveState {
+    pub tick: u64,
+    pub score: f64,
+    pub command: Option<String>,
+    pub source: Option<String>,
+    /// Commands the episode has taken so far.
+    pub commands_issued: usize,
+    /// A person's commands not yet taken by the episode.
+    pub pending_commands: usize,
+    pub waiting_for_command: bool,
+    pub last_frame_tick: Option<u64>,
+}
+
+pub struct Live {
+    pub condition: Condition,
+    stop: Arc<AtomicBool>,
+    person: Option<HumanQueue>,
+    state: Mutex<LiveState>,
+    /// The seq of the last stored event, and whether the episode has ended and all its events
+    /// are stored: what a live event stream waits on.
+    progress: watch::Sender<(i64, bool)>,
+}
+
+impl Live {
+    pub fn state(&self) -> LiveState {
+        let mut s = lock(&self.state).clone();
+        s.pending_commands = self.person.as_ref().map_or(0, HumanQueue::pending);
+        s
+    }
+
+    pub fn subscribe(&self) -> watch::Receiver<(i64, bool)> {
+        self.progress.subscribe()
+    }
+
+    /// Queues a person's command; `None` if this episode takes no typed commands.
+    pub fn say(&self, text: &str) -> Option<usize> {
+        let q = self.person.as_ref()?;
+        q.push(text);
+        Some(q.pending())
+    }
+
+    pub fn stop(&self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+pub struct Manager {
+    pub store: Store,
+    pub cfg: ManagerConfig,
+    live: Mutex<HashMap<String, Arc<Live>>>,
+    /// Permits for queued + running episodes.
+    slots: Arc<Semaphore>,
+    running: Arc<Semaphore>,
+}
+
+/// Why a submission was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum SubmitError {
+    #[error("{queued} episodes are queued or running, the most this server takes; retry later")]
+    Full { queued: usize },
+    #[error(transparent)]
+    Store(#[from] crate::store::StoreError),
+}
+
+impl Manager {
+    pub fn new(store: Store, cfg: ManagerConfig) -> Arc<Manager> {
+        Arc::new(Manager {
+            slots: Arc::new(Semaphore::new(cfg.max_running + cfg.max_queued)),
+            running: Arc::new(Semaphore::new(cfg.max_running.max(1))),
+            live: Mutex::new(HashMap::new()),
+            store,
+            cfg,
+        })
+    }
+
+    pub fn live(&self, id: &str) -> Option<Arc<Live>> {
+        lock(&self.live).get(id).cloned()
+    }
+
+    /// Episodes queued or running now.
+    pub fn active(&self) -> usize {
+        lock(&self.live).len()
+    }
+
+    /// Accepts an episode into the queue and returns its id; it starts when a runner is free.
+    pub async fn submit(self: &Arc<Self>, sub: Submission) -> Result<String, SubmitError> {
+        let permit = self
+            .slots
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| SubmitError::Full {
+                queued: self.active(),
+            })?;
+        let id = new_id();
+        self.store
+            .create_episode(&id, &sub.config, &sub.policy)
+            .await?;
+        let person = (sub.config.condition == Condition::Human && sub.person).then(HumanQueue::new);
+        let live = Arc::new(Live {
+            condition: sub.config.condition,
+            stop: episode::stop_flag(),
+            person,
+            state: Mutex::new(LiveState::default()),
+            progress: watch::Sender::new((0, false)),
+        });
+        lock(&self.live).insert(id.clone(), live.clone());
+        tokio::spawn(self.clone().drive(id.clone(), sub, live, permit));
+        Ok(id)
+    }
+
+    /// Asks every live episode to stop and waits (up to `patience`) for them to be stored.
+    pub async fn stop_all(&self, patience: std::time::Duration) {
+        let all: Vec<Arc<Live>> = lock(&self.live).values().cloned().collect();
+        for l in &all {
+            l.stop();
+        }
+        let deadline = tokio::time::Instant::now() + patience;
+        while self.active() > 0 && tokio::time::Instant::now() < deadline {
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+    }
+
+    async fn drive(
+        self: Arc<Self>,
+        id: String,
+        sub: Submission,
+        live: Arc<Live>,
+        _slot: OwnedSemaphorePermit,
+    ) {
+        let result = self.run_one(&id, sub, &live).await;
+        let (status, report, error) = match result {
+            Ok(None) => ("stopped", None, None),
+            Ok(Some(report)) => {
+                let status = if report.end == EndReason::Stopped {
+                    "stopped"
+                } else {
+                    "finished"
+                };
+                (status, Some(report), None)
+            }
+            Err(e) => {
+                tracing::warn!(episode = %id, "episode failed: {e:#}");
+                ("failed", None, Some(format!("{e:#}")))
+            }
+        };
+        if let Err(e) = self
+            .store
+            .finish_episode(&id, status, report.as_ref(), error.as_deref())
+            .await
+        {
+            tracing::error!(episode = %id, "storing the end of the episode: {e}");
+        }
+        if let Some(r) = &report {
+            tracing::info!(episode = %id, task = %r.config.task, condition = r.config.condition.name(),
+                score = r.score, ticks = r.ticks, wall_s = r.wall_s, "episode {status}");
+        }
+        lock(&self.live).remove(&id);
+        live.progress.send_modify(|p| p.1 = true);
+    }
+
+    /// Waits for a runner, then simulates the episode; `None` if it was stopped while queued.
+    async fn run_one(
+        &self,
+        id: &str,
+        sub: Submission,
+        live: &Arc<Live>,
+    ) -> anyhow::Result<Option<episode::EpisodeReport>> {
+        let _runner = self.running.clone().acquire_owned().await?;
+        if live.stop.load(Ordering::Relaxed) {
+            return Ok(None);
+        }
+        self.store.set_running(id).await?;
+
+        // Events go from the simulation thread to one writer, which stores them in order and
+        // then tells the subscribers.
+        let (tx, mut rx) = mpsc::unbounded_channel::<Event>();
+        let store = self.store.clone();
+        let writer_live = live.clone();
+        let writer_id = id.to_string();
+        let writer = tokio::spawn(async move {
+            let mut seq = 0i64;
+            while let Some(ev) = rx.recv().await {
+                seq += 1;
+                if let Err(e) = store.append_event(&writer_id, seq, &ev).await {
+                    tracing::error!(episode = %writer_id, "storing event {seq}: {e}");
+                }
+                writer_live.progress.send_modify(|p| p.0 = seq);
+            }
+        });
+
+        let recorder = Recorder {
+            tx,
+            store: self.store.clone(),
+            id: id.to_string(),
+            frame_every: self.cfg.frame_every,
+            live: live.clone(),
+        };
+        let sim_live = live.clone();
+        let report = tokio::task::spawn_blocking(move || {
+            let mut policy = policies::from_spec(&sub.policy)?;
+            let mut source = sub
+                .config
+                .condition
+                .source(sim_live.person.clone());
+            episode::run_observed(
+                &sub.config,
+                policy.as_mut(),
+                source.as_mut(),
+                &sim_live.stop,
+                recorder,
+            )
+        })
+        .await;
+        // The recorder (and its sender) is gone with the thread: the writer drains and ends.
+        let _ = writer.await;
+        match report {
+            Ok(r) => r.map(Some),
+            Err(join) => anyhow::bail!("the episode thread panicked: {join}"),
+        }
+    }
+}
+
+/// The observer of a server-run episode: events to the writer and the live state, frames to PNG
+/// files in the store.
+struct Recorder {
+    tx: mpsc::UnboundedSender<Event>,
+    store: Store,
+    id: String,
+    frame_every: u64,
+    live: Arc<Live>,
+}
+
+impl EpisodeObserver for Recorder {
+    fn event(&mut self, ev: &Event) {
+        {
+            let mut s = lock(&self.live.state);
+            s.tick = ev.tick();
+            match ev {
+                Event::Command { text, source, .. } => {
+                    s.command = Some(text.clone());
+                    s.source = Some(source.clone());
+                    s.commands_issued += 1;
+                    s.waiting_for_command = false;
+                }
+                Event::Waiting { .. } => s.waiting_for_command = true,
+                Event::Progress { score, .. } | Event::Finished { score, .. } => s.score = *score,
+                Event::Frame { tick, .. } => s.last_frame_tick = Some(*tick),
+                _ => {}
+            }
+        }
+        // The writer outlives the episode thread, so the channel is open.
+        let _ = self.tx.send(ev.clone());
+    }
+
+    fn frame_every(&self) -> u64 {
+        self.frame_every
+    }
+
+    fn frame(&mut self, tick: u64, obs: &Observation) {
+        for (camera, image) in &obs.images {
+            if let Err(e) = self.store.save_frame(&self.id, tick, camera, &image.to_png()) {
+                tracing::warn!(episode = %self.id, "saving a frame: {e}");
+            }
+        }
+    }
+}
+
+/// Episode ids: time-ordered and unguessable enough for a lab server ("ep_18c2f3a1b_7f3a9c").
+fn new_id() -> String {
+    use rand::Rng;
+    let ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis());
+    format!("ep_{ms:x}_{:06x}", rand::thread_rng().gen::<u32>() & 0xff_ffff)
+}
+
+/// Whether `id` could be one of ours (and is safe inside a path).
+pub fn plausible_id(id: &str) -> bool {
+    !id.is_empty()
+        && id.len() <= 64
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+}
+
+/// Checks a policy spec before an episode is queued with it, so a typo fails the request and not
+/// the episode.
+pub fn check_policy_spec(spec: &str) -> Result<(), String> {
+    match spec {
+        "expert" => Ok(()),
+        s if s.starts_with("pi0:") => {
+            let dir = Path::new(&s[4..]);
+            if dir.join("config.json").is_file() {
+                Ok(())
+            } else {
+                Err(format!(
+                    "{}: no config.json there, so not a π0 checkpoint folder",
+                    PathBuf::from(dir).display()
+                ))
+            }
+        }
+        other => Err(format!(
+            "unknown policy {other:?}: use \"expert\" or \"pi0:CHECKPOINT_DIR\""
+        )),
+    }
+}

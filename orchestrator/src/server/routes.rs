@@ -1,0 +1,392 @@
+//! The handlers of the HTTP API, one per route of `openapi.json`.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use axum::extract::{Path, Query, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{Html, IntoResponse, Response};
+use axum::Json;
+use serde::Deserialize;
+use serde_json::{json, Value};
+
+use super::error::{ApiError, ApiJson};
+use super::manager::{check_policy_spec, plausible_id, Manager, SubmitError, Submission};
+use crate::episode::{Condition, EpisodeConfig};
+use crate::store::EpisodeFilter;
+
+pub type AppState = Arc<Manager>;
+
+/// The most control ticks one request may ask for (10 minutes of simulated time at 20 Hz).
+pub const MAX_STEPS_LIMIT: u64 = 12_000;
+const MAX_COMMAND_CHARS: usize = 256;
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeRequest {
+    task: String,
+    condition: Condition,
+    seed: Option<u64>,
+    max_steps: Option<u64>,
+    policy: Option<String>,
+    /// Under `human`: "person" (commands come from POST .../commands, the default) or "oracle"
+    /// (the oracle plays the expert human, as in automated runs).
+    human: Option<HumanDriver>,
+    /// Pace the episode at the robot's 20 Hz; default: on when a person gives the commands.
+    realtime: Option<bool>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum HumanDriver {
+    Person,
+    Oracle,
+}
+
+pub async fn submit(
+    State(m): State<AppState>,
+    ApiJson(req): ApiJson<EpisodeRequest>,
+) -> Result<Response, ApiError> {
+    let task: sim::TaskKind = req
+        .task
+        .parse()
+        .map_err(|e: sim::SimError| ApiError::field("task", e.to_string()))?;
+    let seed = req.seed.unwrap_or_else(|| rand::random::<u32>() as u64);
+    let mut config = EpisodeConfig::new(task.name(), req.condition, seed);
+    if let Some(n) = req.max_steps {
+        if n == 0 || n > MAX_STEPS_LIMIT {
+            return Err(ApiError::field(
+                "max_steps",
+                format!("max_steps must be 1 to {MAX_STEPS_LIMIT}, not {n}"),
+            ));
+        }
+        config.max_steps = n;
+    }
+    let policy = req.policy.unwrap_or_else(|| m.cfg.default_policy.clone());
+    check_policy_spec(&policy).map_err(|e| ApiError::field("policy", e))?;
+    let person = match (req.condition, req.human) {
+        (Condition::Human, h) => h != Some(HumanDriver::Oracle),
+        (_, None) => false,
+        (c, Some(_)) => {
+            return Err(ApiError::field(
+                "human",
+                format!("`human` applies to the human condition only, not {}", c.name()),
+            ))
+        }
+    };
+    config.realtime = req.realtime.unwrap_or(person);
+    let sub = Submission {
+        config,
+        policy,
+        person,
+    };
+    let id = m.submit(sub).await.map_err(|e| match e {
+        SubmitError::Full { .. } => {
+            ApiError::new(StatusCode::TOO_MANY_REQUESTS, "queue_full", e.to_string())
+        }
+        SubmitError::Store(s) => s.into(),
+    })?;
+    let body = json!({
+        "id": id,
+        "status": "queued",
+        "task": task.name(),
+        "condition": req.condition.name(),
+        "seed": seed,
+        "url": format!("/v1/episodes/{id}"),
+        "events": format!("/v1/episodes/{id}/events"),
+    });
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, format!("/v1/episodes/{id}"))],
+        Json(body),
+    )
+        .into_response())
+}
+
+const STATUSES: &[&str] = &[
+    "queued",
+    "running",
+    "finished",
+    "stopped",
+    "failed",
+    "interrupted",
+];
+
+pub async fn list(
+    State(m): State<AppState>,
+    Query(q): Query<HashMap<String, String>>,
+) -> Result<Json<Value>, ApiError> {
+    let mut f = EpisodeFilter {
+        limit: 50,
+        ..Default::default()
+    };
+    for (k, v) in &q {
+        match k.as_str() {
+            "status" => {
+                if !STATUSES.contains(&v.as_str()) {
+                    return Err(ApiError::field(
+                        "status",
+                        format!("unknown status {v:?}: one of {}", STATUSES.join(", ")),
+                    ));
+                }
+                f.status = Some(v.clone());
+            }
+            "task" => {
+                let t: sim::TaskKind = v
+                    .parse()
+                    .map_err(|e: sim::SimError| ApiError::field("task", e.to_string()))?;
+                f.task = Some(t.name().to_string());
+            }
+            "condition" => {
+                let c: Condition = v.parse().map_err(|e| ApiError::field("condition", e))?;
+                f.condition = Some(c.name().to_string());
+            }
+            "limit" => {
+                f.limit = v
+                    .parse()
+                    .ok()
+                    .filter(|n| (1..=500).contains(n))
+                    .ok_or_else(|| ApiError::field("limit", "limit must be 1 to 500"))?
+            }
+            "offset" => {
+                f.offset = v
+                    .parse()
+                    .ok()
+                    .filter(|n: &i64| *n >= 0)
+                    .ok_or_else(|| {
+                        ApiError::field("offset", "offset must be a non-negative integer")
+                    })?
+            }
+            other => {
+                return Err(ApiError::field(
+                    other,
+                    format!(
+                        "unknown query parameter {other:?}: status, task, condition, limit, offset"
+                    ),
+                ))
+            }
+        }
+    }
+    let rows = m.store.list(&f).await?;
+    let next = (rows.len() as i64 == f.limit).then_some(f.offset + f.limit);
+    Ok(Json(json!({
+        "episodes": rows,
+        "limit": f.limit,
+        "offset": f.offset,
+        "next_offset": next,
+    })))
+}
+
+fn check_id(id: &str) -> Result<(), ApiError> {
+    if plausible_id(id) {
+        Ok(())
+    } else {
+        Err(ApiError::not_found(format!("no episode with id {id:?}")))
+    }
+}
+
+pub async fn get_one(
+    State(m): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, ApiError> {
+    check_id(&id)?;
+    let row = m.store.episode(&id).await?;
+    let commands = m.store.commands(&id).await?;
+    let report = m.store.report(&id).await?;
+    let mut body = serde_json::to_value(&row).map_err(ApiError::internal)?;
+    let timings = report.as_ref().map(|r| {
+        json!({
+            "wall_s": r["wall_s"],
+            "ticks": r["ticks"],
+            "simulated_s": r["ticks"].as_f64().map(|t| t / sim::CONTROL_HZ),
+            "chunks": r["chunks"],
+            "policy_ms_mean": r["policy_ms_mean"],
+        })
+    });
+    body["commands"] = Value::Array(commands);
+    body["end"] = report.as_ref().map_or(Value::Null, |r| r["end"].clone());
+    body["timings"] = timings.unwrap_or(Value::Null);
+    body["live"] = match m.live(&id) {
+        Some(l) => serde_json::to_value(l.state()).map_err(ApiError::internal)?,
+        None => Value::Null,
+    };
+    body["frame_every"] = json!(m.cfg.frame_every);
+    Ok(Json(body))
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CommandRequest {
+    text: String,
+}
+
+pub async fn post_command(
+    State(m): State<AppState>,
+    Path(id): Path<String>,
+    ApiJson(req): ApiJson<CommandRequest>,
+) -> Result<Response, ApiError> {
+    check_id(&id)?;
+    let text = req.text.trim();
+    if text.is_empty() {
+        return Err(ApiError::field("text", "the command is empty"));
+    }
+    if text.chars().count() > MAX_COMMAND_CHARS {
+        return Err(ApiError::field(
+            "text",
+            format!("the command is over {MAX_COMMAND_CHARS} characters"),
+        ));
+    }
+    let Some(live) = m.live(&id) else {
+        let row = m.store.episode(&id).await?;
+        return Err(ApiError::conflict(format!(
+            "episode {id} is {}: it takes no more commands",
+            row.status
+        )));
+    };
+    let Some(pending) = live.say(text) else {
+        return Err(ApiError::conflict(format!(
+            "episode {id} runs under the {} condition{}: it takes no typed commands",
+            live.condition.name(),
+            if live.condition == Condition::Human {
+                " with the oracle as the human"
+            } else {
+                ""
+            }
+        )));
+    };
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(json!({"id": id, "text": text, "pending": pending})),
+    )
+        .into_response())
+}
+
+pub async fn stop(
+    State(m): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    check_id(&id)?;
+    match m.live(&id) {
+        Some(live) => {
+            live.stop();
+            Ok((
+                StatusCode::ACCEPTED,
+                Json(json!({"id": id, "status": "stopping"})),
+            )
+                .into_response())
+        }
+        None => {
+            let row = m.store.episode(&id).await?;
+            Err(ApiError::conflict(format!(
+                "episode {id} is already {}",
+                row.status
+            )))
+        }
+    }
+}
+
+pub async fn frames(
+    State(m): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, ApiError> {
+    check_id(&id)?;
+    m.store.episode(&id).await?;
+    let dir = m.store.frame_path(&id, 0, "x");
+    let dir = dir.parent().expect("frame paths sit in a folder");
+    let mut ticks = std::collections::BTreeSet::new();
+    if let Ok(rd) = std::fs::read_dir(dir) {
+        for e in rd.flatten() {
+            let name = e.file_name().to_string_lossy().to_string();
+            if let Some(t) = name
+                .strip_suffix(".png")
+                .and_then(|n| n.split_once('_'))
+                .and_then(|(t, _)| t.parse::<u64>().ok())
+            {
+                ticks.insert(t);
+            }
+        }
+    }
+    Ok(Json(json!({
+        "id": id,
+        "cameras": sim::scene::CAMERAS,
+        "frame_every": m.cfg.frame_every,
+        "ticks": ticks,
+    })))
+}
+
+pub async fn frame(
+    State(m): State<AppState>,
+    Path((id, tick, file)): Path<(String, String, String)>,
+) -> Result<Response, ApiError> {
+    check_id(&id)?;
+    let tick: u64 = tick
+        .parse()
+        .map_err(|_| ApiError::field("tick", format!("tick must be an integer, not {tick:?}")))?;
+    let camera = file.strip_suffix(".png").ok_or_else(|| {
+        ApiError::not_found(format!("frames are PNG files: {file:?} should end in .png"))
+    })?;
+    if !sim::scene::CAMERAS.contains(&camera) {
+        return Err(ApiError::field(
+            "camera",
+            format!(
+                "unknown camera {camera:?}: one of {}",
+                sim::scene::CAMERAS.join(", ")
+            ),
+        ));
+    }
+    m.store.episode(&id).await?;
+    let path = m.store.frame_path(&id, tick, camera);
+    match tokio::fs::read(&path).await {
+        Ok(png) => Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response()),
+        Err(_) => Err(ApiError::not_found(format!(
+            "episode {id} has no {camera} frame at tick {tick} (frames are kept every {} ticks)",
+            m.cfg.frame_every
+        ))),
+    }
+}
+
+pub async fn healthz(State(m): State<AppState>) -> Json<Value> {
+    Json(json!({"status": "ok", "active_episodes": m.active()}))
+}
+
+pub async fn openapi() -> Response {
+    (
+        [(header::CONTENT_TYPE, "application/json")],
+        include_str!("openapi.json"),
+    )
+        .into_response()
+}
+
+pub async fn page() -> Html<&'static str> {
+    Html(include_str!("page.html"))
+}
+
+pub async fn no_route(method: axum::http::Method, uri: axum::http::Uri) -> ApiError {
+    ApiError::not_found(format!("no route {method} {}", uri.path()))
+}
+
+pub async fn wrong_method(method: axum::http::Method, uri: axum::http::Uri) -> ApiError {
+    ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        format!("{} does not take {method}", uri.path()),
+    )
+}
+
+/// Mutating routes need `Authorization: Bearer <token>` when the server has a token.
+pub fn authorized(headers: &HeaderMap, token: &str) -> bool {
+    let Some(given) = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+    else {
+        return false;
+    };
+    // Constant time in the token's length, so the comparison leaks no prefix.
+    given.len() == token.len()
+        && given
+            .bytes()
+            .zip(token.bytes())
+            .fold(0u8, |acc, (a, b)| acc | (a ^ b))
+            == 0
+}

@@ -1,0 +1,349 @@
+//! The HTTP API end to end: a real server on a loopback port (in this process), driven over HTTP
+//! with the project's client, the scripted expert as the low-level policy.
+
+use std::time::{Duration, Instant};
+
+use orchestrator::client::{Client, StreamEvent};
+use orchestrator::server::{self, ServerConfig};
+use serde_json::{json, Value};
+
+struct TestServer {
+    _rt: tokio::runtime::Runtime,
+    _dir: tempfile::TempDir,
+    client: Client,
+    base: String,
+}
+
+fn start(tweak: impl FnOnce(&mut ServerConfig)) -> TestServer {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = ServerConfig::new(dir.path().to_path_buf());
+    cfg.addr = ([127, 0, 0, 1], 0).into();
+    tweak(&mut cfg);
+    let token = cfg.token.clone();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let running = rt.block_on(server::start(cfg)).unwrap();
+    let base = format!("http://{}", running.addr);
+    // The server lives as long as the runtime.
+    std::mem::forget(running);
+    TestServer {
+        _rt: rt,
+        _dir: dir,
+        client: Client::new(&base, token),
+        base,
+    }
+}
+
+/// Polls the episode until `done` holds (or fails after `secs`).
+fn until(c: &Client, id: &str, secs: u64, what: &str, done: impl Fn(&Value) -> bool) -> Value {
+    let t0 = Instant::now();
+    loop {
+        let e = c.episode(id).unwrap();
+        if done(&e) {
+            return e;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(secs),
+            "timed out waiting for {what}: {e:#}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn waiting_after(n: u64) -> impl Fn(&Value) -> bool {
+    move |e: &Value| {
+        e["live"]["waiting_for_command"] == true
+            && e["live"]["commands_issued"].as_u64() == Some(n)
+            && e["live"]["pending_commands"] == 0
+    }
+}
+
+fn finished(e: &Value) -> bool {
+    !matches!(e["status"].as_str(), Some("queued" | "running"))
+}
+
+#[test]
+fn a_person_drives_a_human_episode_over_http_and_the_stream_is_in_order() {
+    let s = start(|_| {});
+    let c = &s.client;
+    let layout = sim::Layout::generate(sim::TaskKind::GroceryBagging, 1);
+    let first = layout.objects[0].name.clone();
+    let accepted = c
+        .submit(&json!({"task": "bag the groceries", "condition": "human", "seed": 1, "max_steps": 2000}))
+        .unwrap();
+    let id = accepted["id"].as_str().unwrap().to_string();
+    assert_eq!(accepted["task"], "grocery_bagging");
+
+    // Follow the live stream from the start, on its own thread.
+    let follower = {
+        let c = c.clone();
+        let id = id.clone();
+        std::thread::spawn(move || {
+            c.events(&id, 0)
+                .unwrap()
+                .collect::<Result<Vec<StreamEvent>, _>>()
+                .unwrap()
+        })
+    };
+
+    // The episode waits for a person; the commands are posted mid-run.
+    until(c, &id, 60, "the first wait", waiting_after(0));
+    c.say(&id, &format!("pick up the {first}")).unwrap();
+    until(c, &id, 120, "the pick", waiting_after(1));
+    c.say(&id, &format!("put the {first} in the bag")).unwrap();
+    let live = until(c, &id, 120, "the place", waiting_after(2));
+    assert!(live["live"]["score"].as_f64().unwrap() > 0.0, "{live:#}");
+    c.stop(&id).unwrap();
+    let e = until(c, &id, 30, "the stop", finished);
+
+    assert_eq!(e["status"], "stopped");
+    assert_eq!(e["end"], "stopped");
+    let commands = e["commands"].as_array().unwrap();
+    let texts: Vec<&str> = commands.iter().map(|c| c["text"].as_str().unwrap()).collect();
+    assert_eq!(
+        texts,
+        [format!("pick up the {first}"), format!("put the {first} in the bag")]
+    );
+    for cmd in commands {
+        assert_eq!(cmd["source"], "human");
+        assert_eq!(cmd["outcome"]["outcome"], "done", "{cmd:#}");
+        assert!(cmd["end_tick"].as_i64() > cmd["start_tick"].as_i64());
+    }
+    let n = layout.objects.len() as f64;
+    assert!((e["score"].as_f64().unwrap() - 1.0 / n).abs() < 1e-9, "{e:#}");
+    assert_eq!(e["language_following"], 1.0);
+    assert!(e["timings"]["wall_s"].as_f64().unwrap() > 0.0);
+
+    // The stream: every stored event once, in order, from `started` to `finished`.
+    let events = follower.join().unwrap();
+    let seqs: Vec<i64> = events.iter().map(|e| e.seq).collect();
+    assert_eq!(seqs, (1..=events.len() as i64).collect::<Vec<_>>());
+    assert_eq!(events.first().unwrap().kind, "started");
+    assert_eq!(events.last().unwrap().kind, "finished");
+    let ticks: Vec<u64> = events
+        .iter()
+        .map(|e| e.data["tick"].as_u64().unwrap_or(0))
+        .collect();
+    assert!(ticks.windows(2).all(|w| w[0] <= w[1]), "ticks go back: {ticks:?}");
+    let kinds: Vec<&str> = events.iter().map(|e| e.kind.as_str()).collect();
+    let cmd_at = kinds.iter().position(|k| *k == "command").unwrap();
+    let end_at = kinds.iter().position(|k| *k == "command_ended").unwrap();
+    assert!(cmd_at < end_at);
+    assert!(kinds.contains(&"waiting") && kinds.contains(&"frame") && kinds.contains(&"chunk"));
+
+    // Resuming after an event replays the rest only.
+    let rest: Vec<StreamEvent> = c.events(&id, 5).unwrap().map(Result::unwrap).collect();
+    assert_eq!(rest.first().unwrap().seq, 6);
+    assert_eq!(rest.len(), events.len() - 5);
+
+    // Frames: both cameras as PNG at the ticks listed.
+    let frames = c.call("GET", &format!("/v1/episodes/{id}/frames"), None).unwrap();
+    let tick = frames["ticks"][1].as_u64().unwrap();
+    assert_eq!(tick, 16, "a frame every 16 ticks: {frames}");
+    for cam in ["base_0_rgb", "wrist_0_rgb"] {
+        let r = c
+            .raw("GET", &format!("/v1/episodes/{id}/frames/{tick}/{cam}.png"), None)
+            .unwrap();
+        assert_eq!(r.status, 200);
+        assert_eq!(r.content_type, "image/png");
+        assert_eq!(&r.body[1..4], b"PNG");
+    }
+
+    // Listing filters.
+    let listed = c
+        .call("GET", "/v1/episodes?status=stopped&condition=human&task=grocery_bagging", None)
+        .unwrap();
+    assert_eq!(listed["episodes"][0]["id"], id.as_str());
+    let none = c.call("GET", "/v1/episodes?status=finished", None).unwrap();
+    assert_eq!(none["episodes"].as_array().unwrap().len(), 0);
+}
+
+#[test]
+fn flat_and_oracle_episodes_over_http_complete_with_the_expert() {
+    let s = start(|cfg| cfg.manager.max_running = 2);
+    let c = &s.client;
+    let flat = c
+        .submit(&json!({"task": "bussing", "condition": "flat", "seed": 2}))
+        .unwrap();
+    let hl = c
+        .submit(&json!({"task": "table_setting", "condition": "hl", "seed": 2}))
+        .unwrap();
+    let oracle_human = c
+        .submit(&json!({"task": "grocery_bagging", "condition": "human", "seed": 3, "human": "oracle"}))
+        .unwrap();
+    for (r, source) in [
+        (flat, "flat"),
+        (hl, "oracle (planner stand-in, not a VLM)"),
+        (oracle_human, "oracle (expert human)"),
+    ] {
+        let id = r["id"].as_str().unwrap();
+        let e = until(c, id, 300, "the episode to end", finished);
+        assert_eq!(e["status"], "finished", "{e:#}");
+        assert_eq!(e["score"], 1.0, "{e:#}");
+        assert_eq!(e["end"], "completed");
+        let commands = e["commands"].as_array().unwrap();
+        assert!(!commands.is_empty());
+        assert!(commands.iter().all(|c| c["source"] == source), "{commands:#?}");
+        if source != "flat" {
+            assert_eq!(e["language_following"], 1.0);
+        }
+    }
+}
+
+/// Asserts a JSON error with this status, code and field.
+fn refused(c: &Client, method: &str, path: &str, body: Option<&str>, status: u16, field: Option<&str>) {
+    let r = c
+        .raw(method, path, body.map(|b| ("application/json", b.as_bytes().to_vec())))
+        .unwrap();
+    assert_eq!(r.status, status, "{method} {path} {body:?}: {}", String::from_utf8_lossy(&r.body));
+    assert!(r.content_type.starts_with("application/json"), "{method} {path}: {}", r.content_type);
+    let v = r.json().unwrap();
+    assert!(v["error"].is_string() && v["message"].is_string(), "{v}");
+    if let Some(f) = field {
+        assert_eq!(v["field"], f, "{method} {path} {body:?}: {v}");
+    }
+}
+
+#[test]
+fn bad_input_on_every_route_gets_a_json_4xx_naming_the_field() {
+    let s = start(|_| {});
+    let c = &s.client;
+    let post = |body: &str, field: &str| refused(c, "POST", "/v1/episodes", Some(body), 400, Some(field));
+    post("{\"task\": ", "body");
+    post("not json", "body");
+    post(r#"{"condition": "flat"}"#, "task");
+    post(r#"{"task": "juggle", "condition": "flat"}"#, "task");
+    post(r#"{"task": "bussing", "condition": "telepathy"}"#, "condition");
+    post(r#"{"task": "bussing"}"#, "condition");
+    post(r#"{"task": "bussing", "condition": "flat", "seed": "x"}"#, "seed");
+    post(r#"{"task": "bussing", "condition": "flat", "seed": -1}"#, "seed");
+    post(r#"{"task": "bussing", "condition": "flat", "max_steps": 0}"#, "max_steps");
+    post(r#"{"task": "bussing", "condition": "flat", "max_steps": 99999999}"#, "max_steps");
+    post(r#"{"task": "bussing", "condition": "flat", "policy": "magic"}"#, "policy");
+    post(r#"{"task": "bussing", "condition": "flat", "policy": "pi0:/nonexistent"}"#, "policy");
+    post(r#"{"task": "bussing", "condition": "flat", "human": "person"}"#, "human");
+    post(r#"{"task": "bussing", "condition": "human", "human": "robot"}"#, "human");
+    post(r#"{"task": "bussing", "condition": "flat", "colour": "red"}"#, "colour");
+    let huge = format!(r#"{{"task": "{}", "condition": "flat"}}"#, "x".repeat(100_000));
+    refused(c, "POST", "/v1/episodes", Some(&huge), 413, Some("body"));
+
+    refused(c, "GET", "/v1/episodes?status=bogus", None, 400, Some("status"));
+    refused(c, "GET", "/v1/episodes?task=juggle", None, 400, Some("task"));
+    refused(c, "GET", "/v1/episodes?condition=x", None, 400, Some("condition"));
+    refused(c, "GET", "/v1/episodes?limit=0", None, 400, Some("limit"));
+    refused(c, "GET", "/v1/episodes?offset=-3", None, 400, Some("offset"));
+    refused(c, "GET", "/v1/episodes?colour=red", None, 400, Some("colour"));
+
+    refused(c, "GET", "/v1/episodes/ep_nope", None, 404, None);
+    refused(c, "GET", "/v1/episodes/..%2F..%2Fetc", None, 404, None);
+    refused(c, "GET", "/v1/episodes/ep_nope/events", None, 404, None);
+    refused(c, "POST", "/v1/episodes/ep_nope/commands", Some(r#"{"text": "hi"}"#), 404, None);
+    refused(c, "POST", "/v1/episodes/ep_nope/stop", None, 404, None);
+    refused(c, "GET", "/v1/episodes/ep_nope/frames", None, 404, None);
+    refused(c, "GET", "/v1/episodes/ep_nope/frames/0/base_0_rgb.png", None, 404, None);
+    refused(c, "GET", "/v1/nothing", None, 404, None);
+    refused(c, "DELETE", "/v1/episodes", None, 405, None);
+
+    // A live human episode (a person drives it) and a finished one.
+    let live = c
+        .submit(&json!({"task": "bussing", "condition": "human", "seed": 0}))
+        .unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let cmd = format!("/v1/episodes/{live}/commands");
+    refused(c, "POST", &cmd, Some(r#"{"text": "   "}"#), 400, Some("text"));
+    refused(c, "POST", &cmd, Some(r#"{}"#), 400, Some("text"));
+    refused(c, "POST", &cmd, Some(r#"{"text": 5}"#), 400, Some("text"));
+    refused(c, "POST", &cmd, Some(&format!(r#"{{"text": "{}"}}"#, "a".repeat(300))), 400, Some("text"));
+    refused(c, "POST", &cmd, Some("[1,"), 400, Some("body"));
+    refused(c, "GET", &format!("/v1/episodes/{live}/events?after=x"), None, 400, Some("after"));
+    refused(c, "GET", &format!("/v1/episodes/{live}/events?from=3"), None, 400, Some("from"));
+    let frames = format!("/v1/episodes/{live}/frames");
+    refused(c, "GET", &format!("{frames}/x/base_0_rgb.png"), None, 400, Some("tick"));
+    refused(c, "GET", &format!("{frames}/0/head_cam.png"), None, 400, Some("camera"));
+    refused(c, "GET", &format!("{frames}/0/base_0_rgb.jpg"), None, 404, None);
+    refused(c, "GET", &format!("{frames}/7/base_0_rgb.png"), None, 404, None);
+
+    c.stop(&live).unwrap();
+    until(c, &live, 30, "the stop", finished);
+    refused(c, "POST", &cmd, Some(r#"{"text": "pick up the red cup"}"#), 409, None);
+    refused(c, "POST", &format!("/v1/episodes/{live}/stop"), None, 409, None);
+
+    // Commands go to person-driven human episodes only.
+    let hl = c
+        .submit(&json!({"task": "bussing", "condition": "hl", "seed": 0, "max_steps": 5000}))
+        .unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    refused(c, "POST", &format!("/v1/episodes/{hl}/commands"), Some(r#"{"text": "hi"}"#), 409, None);
+    c.stop(&hl).unwrap();
+    until(c, &hl, 30, "the stop", finished);
+
+    // Nothing above took the server down.
+    assert_eq!(c.call("GET", "/healthz", None).unwrap()["status"], "ok");
+}
+
+#[test]
+fn the_token_guards_mutations_and_a_full_queue_says_429() {
+    let s = start(|cfg| {
+        cfg.token = Some("s3cret".into());
+        cfg.manager.max_running = 1;
+        cfg.manager.max_queued = 1;
+    });
+    let anonymous = Client::new(&s.base, None);
+    let wrong = Client::new(&s.base, Some("guess".into()));
+    let body = r#"{"task": "bussing", "condition": "human"}"#;
+    refused(&anonymous, "POST", "/v1/episodes", Some(body), 401, Some("Authorization"));
+    refused(&wrong, "POST", "/v1/episodes", Some(body), 401, Some("Authorization"));
+    // Reads need no token.
+    assert!(anonymous.call("GET", "/v1/episodes", None).is_ok());
+    assert_eq!(anonymous.raw("GET", "/", None).unwrap().status, 200);
+
+    let c = &s.client;
+    let req = json!({"task": "bussing", "condition": "human"});
+    let a = c.submit(&req).unwrap()["id"].as_str().unwrap().to_string();
+    let b = c.submit(&req).unwrap()["id"].as_str().unwrap().to_string();
+    refused(c, "POST", "/v1/episodes", Some(body), 429, None);
+    refused(&anonymous, "POST", &format!("/v1/episodes/{a}/stop"), None, 401, None);
+    until(c, &a, 30, "the first to run", |e| e["status"] == "running");
+    assert_eq!(c.episode(&b).unwrap()["status"], "queued");
+    c.stop(&b).unwrap();
+    c.stop(&a).unwrap();
+    assert_eq!(until(c, &b, 30, "b to stop", finished)["status"], "stopped");
+    assert_eq!(until(c, &a, 30, "a to stop", finished)["status"], "stopped");
+    // Room again.
+    let again = c.submit(&req).unwrap()["id"].as_str().unwrap().to_string();
+    c.stop(&again).unwrap();
+    until(c, &again, 30, "the stop", finished);
+}
+
+#[test]
+fn the_openapi_document_covers_every_route_and_the_page_is_served() {
+    let s = start(|_| {});
+    let doc = s.client.call("GET", "/openapi.json", None).unwrap();
+    assert_eq!(doc["openapi"], "3.1.0");
+    let paths = doc["paths"].as_object().unwrap();
+    for (path, method) in [
+        ("/", "get"),
+        ("/healthz", "get"),
+        ("/openapi.json", "get"),
+        ("/v1/episodes", "get"),
+        ("/v1/episodes", "post"),
+        ("/v1/episodes/{id}", "get"),
+        ("/v1/episodes/{id}/events", "get"),
+        ("/v1/episodes/{id}/commands", "post"),
+        ("/v1/episodes/{id}/stop", "post"),
+        ("/v1/episodes/{id}/frames", "get"),
+        ("/v1/episodes/{id}/frames/{tick}/{camera}.png", "get"),
+    ] {
+        assert!(paths[path][method].is_object(), "{method} {path} missing from openapi.json");
+    }
+    let page = s.client.raw("GET", "/", None).unwrap();
+    assert!(page.content_type.starts_with("text/html"));
+    assert!(String::from_utf8_lossy(&page.body).contains("EventSource"));
+}
