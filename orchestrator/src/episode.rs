@@ -390,7 +390,8 @@ pub fn run_observed(
         let action = queue.pop_front().expect("queue filled above");
         world.step(&action)?;
         if cfg.realtime {
-            let due = started + std::time::Duration::from_secs_f64(world.tick() as f64 / sim::CONTROL_HZ);
+            let due =
+                started + std::time::Duration::from_secs_f64(world.tick() as f64 / sim::CONTROL_HZ);
             if let Some(ahead) = due.checked_duration_since(Instant::now()) {
                 std::thread::sleep(ahead);
             }

@@ -122,7 +122,8 @@ pub struct EvalResults {
 /// Runs every episode of the spec, `jobs` at a time; `tick` is called after each episode with
 /// (episodes done, total).
 pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Result<EvalResults> {
-    crate::server::manager::check_policy_spec(&spec.policy).map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
+    crate::server::manager::check_policy_spec(&spec.policy)
+        .map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
     let started = Instant::now();
     let mut work = Vec::new();
     for &task in &spec.tasks {
@@ -253,7 +254,9 @@ pub fn markdown(r: &EvalResults) -> String {
         r.spec.max_steps,
         r.wall_s
     ));
-    out.push_str("| task | condition | task progress | language following | completed | failed |\n");
+    out.push_str(
+        "| task | condition | task progress | language following | completed | failed |\n",
+    );
     out.push_str("| --- | --- | --- | --- | --- | --- |\n");
     for c in &r.cells {
         out.push_str(&format!(

@@ -58,16 +58,14 @@ pub fn draw(r: &EvalResults, path: &Path) -> anyhow::Result<()> {
         let mut x = 40;
         for &c in &r.spec.conditions {
             legend
-                .draw(&Rectangle::new(
-                    [(x, 12), (x + 18, 28)],
-                    colour(c).filled(),
-                ))
+                .draw(&Rectangle::new([(x, 12), (x + 18, 28)], colour(c).filled()))
                 .map_err(plot_err)?;
             let label = r
                 .sources
                 .iter()
                 .find(|(k, _)| *k == c)
-                .map_or(c.name().to_string(), |(_, s)| format!("{} ({s})", c.name()));
+                .filter(|(_, s)| s != c.name())
+                .map_or(c.name().to_string(), |(_, s)| format!("{}: {s}", c.name()));
             legend
                 .draw(&Text::new(label.clone(), (x + 24, 12), style.clone()))
                 .map_err(plot_err)?;

@@ -6,5 +6,5 @@ pub mod episode;
 pub mod eval;
 mod eval_chart;
 pub mod policies;
-pub mod store;
 pub mod server;
+pub mod store;

@@ -172,18 +172,48 @@ fn console_starts_an_episode_takes_typed_commands_and_reports_outcomes() {
         "help\ncondition human\nseed 1\ntask bag the groceries\nsay {}\nwait\nstatus\nsay {}\nwait\nstatus\nsay\nfly away\nstop\nwait\nstatus\nlist\nquit\n",
         plan[0], plan[1]
     );
-    child.stdin.take().unwrap().write_all(script.as_bytes()).unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(script.as_bytes())
+        .unwrap();
     let out = child.wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    assert!(stdout.contains("under human, seed 1 (you give the commands"), "{stdout}");
-    assert!(stdout.contains(&format!("now: {} (from human)", plan[0])), "{stdout}");
-    assert!(stdout.contains(&format!("last: {} -> done", plan[0])), "{stdout}");
-    assert!(stdout.contains(&format!("last: {} -> done", plan[1])), "{stdout}");
-    assert!(stdout.contains("error: unknown command \"fly\""), "{stdout}");
-    assert!(stdout.contains("error: 400 invalid_field (text)"), "{stdout}");
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("under human, seed 1 (you give the commands"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains(&format!("now: {} (from human)", plan[0])),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains(&format!("last: {} -> done", plan[0])),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains(&format!("last: {} -> done", plan[1])),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("error: unknown command \"fly\""),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("error: 400 invalid_field (text)"),
+        "{stdout}"
+    );
     let score = 1.0 / layout.objects.len() as f64;
-    assert!(stdout.contains(&format!(": stopped, score {score:.2}")), "{stdout}");
+    assert!(
+        stdout.contains(&format!(": stopped, score {score:.2}")),
+        "{stdout}"
+    );
     assert!(stdout.contains("language following 100%"), "{stdout}");
     // The episode is in the console's store.
     assert!(dir.path().join("pi0.sqlite").is_file());
@@ -209,7 +239,11 @@ fn eval_writes_results_a_table_and_a_chart() {
         out.to_str().unwrap(),
     ]);
     let stdout = String::from_utf8_lossy(&o.stdout);
-    assert!(o.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let r: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
     let cells = r["cells"].as_array().unwrap();
@@ -225,10 +259,18 @@ fn eval_writes_results_a_table_and_a_chart() {
         }
     }
     assert_eq!(r["episodes"].as_array().unwrap().len(), 6);
-    let seeds: Vec<u64> = r["episodes"].as_array().unwrap().iter().map(|e| e["seed"].as_u64().unwrap()).collect();
+    let seeds: Vec<u64> = r["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["seed"].as_u64().unwrap())
+        .collect();
     assert_eq!(seeds, [5, 6, 5, 6, 5, 6]);
     let md = std::fs::read_to_string(out.join("results.md")).unwrap();
-    assert!(md.contains("| grocery_bagging | hl | 100% [100, 100] | 100% [100, 100] | 2/2 | 0 |"), "{md}");
+    assert!(
+        md.contains("| grocery_bagging | hl | 100% [100, 100] | 100% [100, 100] | 2/2 | 0 |"),
+        "{md}"
+    );
     assert!(md.contains("planner stand-in, not a VLM"));
     let png = std::fs::read(out.join("results.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");

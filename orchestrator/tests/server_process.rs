@@ -54,7 +54,10 @@ fn until(c: &Client, id: &str, secs: u64, what: &str, done: impl Fn(&Value) -> b
         if done(&e) {
             return e;
         }
-        assert!(t0.elapsed() < Duration::from_secs(secs), "timed out waiting for {what}: {e:#}");
+        assert!(
+            t0.elapsed() < Duration::from_secs(secs),
+            "timed out waiting for {what}: {e:#}"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
 }
@@ -74,7 +77,9 @@ fn a_killed_server_loses_no_rows_and_marks_the_running_episode_interrupted() {
     let c = first.client.clone();
 
     // One finished episode, and one a person is driving when the server dies.
-    let done = c.submit(&json!({"task": "bussing", "condition": "hl", "seed": 0})).unwrap();
+    let done = c
+        .submit(&json!({"task": "bussing", "condition": "hl", "seed": 0}))
+        .unwrap();
     let done = done["id"].as_str().unwrap().to_string();
     let before = until(&c, &done, 120, "the hl episode", finished);
     assert_eq!(before["status"], "finished");
@@ -91,11 +96,21 @@ fn a_killed_server_loses_no_rows_and_marks_the_running_episode_interrupted() {
         let c = c.clone();
         let id = live.clone();
         // Reads until the server dies under it.
-        std::thread::spawn(move || c.events(&id, 0).unwrap().map_while(Result::ok).collect::<Vec<_>>())
+        std::thread::spawn(move || {
+            c.events(&id, 0)
+                .unwrap()
+                .map_while(Result::ok)
+                .collect::<Vec<_>>()
+        })
     };
-    until(&c, &live, 60, "the wait for a person", |e| e["live"]["waiting_for_command"] == true);
-    c.say(&live, &format!("pick up the {}", layout.objects[0].name)).unwrap();
-    until(&c, &live, 60, "the command to start", |e| e["live"]["commands_issued"] == 1);
+    until(&c, &live, 60, "the wait for a person", |e| {
+        e["live"]["waiting_for_command"] == true
+    });
+    c.say(&live, &format!("pick up the {}", layout.objects[0].name))
+        .unwrap();
+    until(&c, &live, 60, "the command to start", |e| {
+        e["live"]["commands_issued"] == 1
+    });
     std::thread::sleep(Duration::from_millis(500));
 
     drop(first); // SIGKILL: no graceful anything
@@ -116,7 +131,9 @@ fn a_killed_server_loses_no_rows_and_marks_the_running_episode_interrupted() {
     assert_eq!(again["status"], "finished");
     assert_eq!(again["commands"], before["commands"]);
     assert_eq!(all_events(c, &done), done_events);
-    let listed = c.call("GET", "/v1/episodes?status=interrupted", None).unwrap();
+    let listed = c
+        .call("GET", "/v1/episodes?status=interrupted", None)
+        .unwrap();
     assert_eq!(listed["episodes"].as_array().unwrap().len(), 1);
 }
 
@@ -177,12 +194,17 @@ impl Browser {
                 .as_array()
                 .unwrap()
                 .iter()
-                .find(|t| t["type"] == "page" && t["url"].as_str().is_some_and(|u| u.starts_with("http")))
+                .find(|t| {
+                    t["type"] == "page" && t["url"].as_str().is_some_and(|u| u.starts_with("http"))
+                })
                 .and_then(|t| t["webSocketDebuggerUrl"].as_str().map(str::to_string));
             if let Some(ws) = page {
                 break ws;
             }
-            assert!(t0.elapsed() < Duration::from_secs(20), "no page target: {targets}");
+            assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "no page target: {targets}"
+            );
             std::thread::sleep(Duration::from_millis(100));
         };
         let stream = std::net::TcpStream::connect(format!("127.0.0.1:{port}")).unwrap();
@@ -225,7 +247,10 @@ impl Browser {
             if ready(&dom) {
                 return dom;
             }
-            assert!(t0.elapsed() < Duration::from_secs(secs), "the page never showed {what}: {dom}");
+            assert!(
+                t0.elapsed() < Duration::from_secs(secs),
+                "the page never showed {what}: {dom}"
+            );
             std::thread::sleep(Duration::from_millis(100));
         }
     }
@@ -245,7 +270,9 @@ fn the_web_page_shows_a_submitted_episode_and_follows_it_in_chromium() {
         .as_str()
         .unwrap()
         .to_string();
-    until(c, &id, 60, "the wait for a person", |e| e["live"]["waiting_for_command"] == true);
+    until(c, &id, 60, "the wait for a person", |e| {
+        e["live"]["waiting_for_command"] == true
+    });
 
     // The list shows it, and the detail follows it over the event stream.
     let mut page = Browser::open(&format!("{}/?episode={id}", s.base));
@@ -253,21 +280,31 @@ fn the_web_page_shows_a_submitted_episode_and_follows_it_in_chromium() {
     let running = format!("id=\"detail\" data-id=\"{id}\" data-status=\"running\"");
     let frames = format!("src=\"/v1/episodes/{id}/frames/");
     page.dom_when(30, "the running episode", |d| {
-        d.contains(&row) && d.contains(&running) && d.contains("(waiting for a command)") && d.contains(&frames)
+        d.contains(&row)
+            && d.contains(&running)
+            && d.contains("(waiting for a command)")
+            && d.contains(&frames)
     });
 
     // Commands typed elsewhere show up on the open page as the robot carries them out.
     c.say(&id, &pick).unwrap();
     c.say(&id, &place).unwrap();
-    let done = |cmd: &str| format!("<td>{cmd}</td><td class=\"open\">human</td><td class=\"done\">done</td>");
+    let done = |cmd: &str| {
+        format!("<td>{cmd}</td><td class=\"open\">human</td><td class=\"done\">done</td>")
+    };
     let now = format!("<b id=\"command\">{place}</b>");
-    page.dom_when(60, "the pick done and the place under way", |d| d.contains(&done(&pick)) && d.contains(&now));
+    page.dom_when(60, "the pick done and the place under way", |d| {
+        d.contains(&done(&pick)) && d.contains(&now)
+    });
     until(c, &id, 60, "the place", |e| {
         e["live"]["waiting_for_command"] == true && e["live"]["commands_issued"] == 2
     });
     c.stop(&id).unwrap();
     let stopped = format!("id=\"detail\" data-id=\"{id}\" data-status=\"stopped\"");
-    let score = format!("<span id=\"score\">{:.2}</span>", 1.0 / layout.objects.len() as f64);
+    let score = format!(
+        "<span id=\"score\">{:.2}</span>",
+        1.0 / layout.objects.len() as f64
+    );
     page.dom_when(30, "the stopped episode with both commands done", |d| {
         d.contains(&stopped) && d.contains(&done(&place)) && d.contains(&score)
     });

@@ -102,10 +102,16 @@ fn a_person_drives_a_human_episode_over_http_and_the_stream_is_in_order() {
     assert_eq!(e["status"], "stopped");
     assert_eq!(e["end"], "stopped");
     let commands = e["commands"].as_array().unwrap();
-    let texts: Vec<&str> = commands.iter().map(|c| c["text"].as_str().unwrap()).collect();
+    let texts: Vec<&str> = commands
+        .iter()
+        .map(|c| c["text"].as_str().unwrap())
+        .collect();
     assert_eq!(
         texts,
-        [format!("pick up the {first}"), format!("put the {first} in the bag")]
+        [
+            format!("pick up the {first}"),
+            format!("put the {first} in the bag")
+        ]
     );
     for cmd in commands {
         assert_eq!(cmd["source"], "human");
@@ -113,7 +119,10 @@ fn a_person_drives_a_human_episode_over_http_and_the_stream_is_in_order() {
         assert!(cmd["end_tick"].as_i64() > cmd["start_tick"].as_i64());
     }
     let n = layout.objects.len() as f64;
-    assert!((e["score"].as_f64().unwrap() - 1.0 / n).abs() < 1e-9, "{e:#}");
+    assert!(
+        (e["score"].as_f64().unwrap() - 1.0 / n).abs() < 1e-9,
+        "{e:#}"
+    );
     assert_eq!(e["language_following"], 1.0);
     assert!(e["timings"]["wall_s"].as_f64().unwrap() > 0.0);
 
@@ -127,7 +136,10 @@ fn a_person_drives_a_human_episode_over_http_and_the_stream_is_in_order() {
         .iter()
         .map(|e| e.data["tick"].as_u64().unwrap_or(0))
         .collect();
-    assert!(ticks.windows(2).all(|w| w[0] <= w[1]), "ticks go back: {ticks:?}");
+    assert!(
+        ticks.windows(2).all(|w| w[0] <= w[1]),
+        "ticks go back: {ticks:?}"
+    );
     let kinds: Vec<&str> = events.iter().map(|e| e.kind.as_str()).collect();
     let cmd_at = kinds.iter().position(|k| *k == "command").unwrap();
     let end_at = kinds.iter().position(|k| *k == "command_ended").unwrap();
@@ -140,12 +152,18 @@ fn a_person_drives_a_human_episode_over_http_and_the_stream_is_in_order() {
     assert_eq!(rest.len(), events.len() - 5);
 
     // Frames: both cameras as PNG at the ticks listed.
-    let frames = c.call("GET", &format!("/v1/episodes/{id}/frames"), None).unwrap();
+    let frames = c
+        .call("GET", &format!("/v1/episodes/{id}/frames"), None)
+        .unwrap();
     let tick = frames["ticks"][1].as_u64().unwrap();
     assert_eq!(tick, 16, "a frame every 16 ticks: {frames}");
     for cam in ["base_0_rgb", "wrist_0_rgb"] {
         let r = c
-            .raw("GET", &format!("/v1/episodes/{id}/frames/{tick}/{cam}.png"), None)
+            .raw(
+                "GET",
+                &format!("/v1/episodes/{id}/frames/{tick}/{cam}.png"),
+                None,
+            )
             .unwrap();
         assert_eq!(r.status, 200);
         assert_eq!(r.content_type, "image/png");
@@ -154,7 +172,11 @@ fn a_person_drives_a_human_episode_over_http_and_the_stream_is_in_order() {
 
     // Listing filters.
     let listed = c
-        .call("GET", "/v1/episodes?status=stopped&condition=human&task=grocery_bagging", None)
+        .call(
+            "GET",
+            "/v1/episodes?status=stopped&condition=human&task=grocery_bagging",
+            None,
+        )
         .unwrap();
     assert_eq!(listed["episodes"][0]["id"], id.as_str());
     let none = c.call("GET", "/v1/episodes?status=finished", None).unwrap();
@@ -172,7 +194,9 @@ fn flat_and_oracle_episodes_over_http_complete_with_the_expert() {
         .submit(&json!({"task": "table_setting", "condition": "hl", "seed": 2}))
         .unwrap();
     let oracle_human = c
-        .submit(&json!({"task": "grocery_bagging", "condition": "human", "seed": 3, "human": "oracle"}))
+        .submit(
+            &json!({"task": "grocery_bagging", "condition": "human", "seed": 3, "human": "oracle"}),
+        )
         .unwrap();
     for (r, source) in [
         (flat, "flat"),
@@ -186,7 +210,10 @@ fn flat_and_oracle_episodes_over_http_complete_with_the_expert() {
         assert_eq!(e["end"], "completed");
         let commands = e["commands"].as_array().unwrap();
         assert!(!commands.is_empty());
-        assert!(commands.iter().all(|c| c["source"] == source), "{commands:#?}");
+        assert!(
+            commands.iter().all(|c| c["source"] == source),
+            "{commands:#?}"
+        );
         if source != "flat" {
             assert_eq!(e["language_following"], 1.0);
         }
@@ -194,12 +221,32 @@ fn flat_and_oracle_episodes_over_http_complete_with_the_expert() {
 }
 
 /// Asserts a JSON error with this status, code and field.
-fn refused(c: &Client, method: &str, path: &str, body: Option<&str>, status: u16, field: Option<&str>) {
+fn refused(
+    c: &Client,
+    method: &str,
+    path: &str,
+    body: Option<&str>,
+    status: u16,
+    field: Option<&str>,
+) {
     let r = c
-        .raw(method, path, body.map(|b| ("application/json", b.as_bytes().to_vec())))
+        .raw(
+            method,
+            path,
+            body.map(|b| ("application/json", b.as_bytes().to_vec())),
+        )
         .unwrap();
-    assert_eq!(r.status, status, "{method} {path} {body:?}: {}", String::from_utf8_lossy(&r.body));
-    assert!(r.content_type.starts_with("application/json"), "{method} {path}: {}", r.content_type);
+    assert_eq!(
+        r.status,
+        status,
+        "{method} {path} {body:?}: {}",
+        String::from_utf8_lossy(&r.body)
+    );
+    assert!(
+        r.content_type.starts_with("application/json"),
+        "{method} {path}: {}",
+        r.content_type
+    );
     let v = r.json().unwrap();
     assert!(v["error"].is_string() && v["message"].is_string(), "{v}");
     if let Some(f) = field {
@@ -211,39 +258,122 @@ fn refused(c: &Client, method: &str, path: &str, body: Option<&str>, status: u16
 fn bad_input_on_every_route_gets_a_json_4xx_naming_the_field() {
     let s = start(|_| {});
     let c = &s.client;
-    let post = |body: &str, field: &str| refused(c, "POST", "/v1/episodes", Some(body), 400, Some(field));
+    let post =
+        |body: &str, field: &str| refused(c, "POST", "/v1/episodes", Some(body), 400, Some(field));
     post("{\"task\": ", "body");
     post("not json", "body");
     post(r#"{"condition": "flat"}"#, "task");
     post(r#"{"task": "juggle", "condition": "flat"}"#, "task");
-    post(r#"{"task": "bussing", "condition": "telepathy"}"#, "condition");
+    post(
+        r#"{"task": "bussing", "condition": "telepathy"}"#,
+        "condition",
+    );
     post(r#"{"task": "bussing"}"#, "condition");
-    post(r#"{"task": "bussing", "condition": "flat", "seed": "x"}"#, "seed");
-    post(r#"{"task": "bussing", "condition": "flat", "seed": -1}"#, "seed");
-    post(r#"{"task": "bussing", "condition": "flat", "max_steps": 0}"#, "max_steps");
-    post(r#"{"task": "bussing", "condition": "flat", "max_steps": 99999999}"#, "max_steps");
-    post(r#"{"task": "bussing", "condition": "flat", "policy": "magic"}"#, "policy");
-    post(r#"{"task": "bussing", "condition": "flat", "policy": "pi0:/nonexistent"}"#, "policy");
-    post(r#"{"task": "bussing", "condition": "flat", "human": "person"}"#, "human");
-    post(r#"{"task": "bussing", "condition": "human", "human": "robot"}"#, "human");
-    post(r#"{"task": "bussing", "condition": "flat", "colour": "red"}"#, "colour");
-    let huge = format!(r#"{{"task": "{}", "condition": "flat"}}"#, "x".repeat(100_000));
+    post(
+        r#"{"task": "bussing", "condition": "flat", "seed": "x"}"#,
+        "seed",
+    );
+    post(
+        r#"{"task": "bussing", "condition": "flat", "seed": -1}"#,
+        "seed",
+    );
+    post(
+        r#"{"task": "bussing", "condition": "flat", "max_steps": 0}"#,
+        "max_steps",
+    );
+    post(
+        r#"{"task": "bussing", "condition": "flat", "max_steps": 99999999}"#,
+        "max_steps",
+    );
+    post(
+        r#"{"task": "bussing", "condition": "flat", "policy": "magic"}"#,
+        "policy",
+    );
+    post(
+        r#"{"task": "bussing", "condition": "flat", "policy": "pi0:/nonexistent"}"#,
+        "policy",
+    );
+    post(
+        r#"{"task": "bussing", "condition": "flat", "human": "person"}"#,
+        "human",
+    );
+    post(
+        r#"{"task": "bussing", "condition": "human", "human": "robot"}"#,
+        "human",
+    );
+    post(
+        r#"{"task": "bussing", "condition": "flat", "colour": "red"}"#,
+        "colour",
+    );
+    let huge = format!(
+        r#"{{"task": "{}", "condition": "flat"}}"#,
+        "x".repeat(100_000)
+    );
     refused(c, "POST", "/v1/episodes", Some(&huge), 413, Some("body"));
 
-    refused(c, "GET", "/v1/episodes?status=bogus", None, 400, Some("status"));
-    refused(c, "GET", "/v1/episodes?task=juggle", None, 400, Some("task"));
-    refused(c, "GET", "/v1/episodes?condition=x", None, 400, Some("condition"));
+    refused(
+        c,
+        "GET",
+        "/v1/episodes?status=bogus",
+        None,
+        400,
+        Some("status"),
+    );
+    refused(
+        c,
+        "GET",
+        "/v1/episodes?task=juggle",
+        None,
+        400,
+        Some("task"),
+    );
+    refused(
+        c,
+        "GET",
+        "/v1/episodes?condition=x",
+        None,
+        400,
+        Some("condition"),
+    );
     refused(c, "GET", "/v1/episodes?limit=0", None, 400, Some("limit"));
-    refused(c, "GET", "/v1/episodes?offset=-3", None, 400, Some("offset"));
-    refused(c, "GET", "/v1/episodes?colour=red", None, 400, Some("colour"));
+    refused(
+        c,
+        "GET",
+        "/v1/episodes?offset=-3",
+        None,
+        400,
+        Some("offset"),
+    );
+    refused(
+        c,
+        "GET",
+        "/v1/episodes?colour=red",
+        None,
+        400,
+        Some("colour"),
+    );
 
     refused(c, "GET", "/v1/episodes/ep_nope", None, 404, None);
     refused(c, "GET", "/v1/episodes/..%2F..%2Fetc", None, 404, None);
     refused(c, "GET", "/v1/episodes/ep_nope/events", None, 404, None);
-    refused(c, "POST", "/v1/episodes/ep_nope/commands", Some(r#"{"text": "hi"}"#), 404, None);
+    refused(
+        c,
+        "POST",
+        "/v1/episodes/ep_nope/commands",
+        Some(r#"{"text": "hi"}"#),
+        404,
+        None,
+    );
     refused(c, "POST", "/v1/episodes/ep_nope/stop", None, 404, None);
     refused(c, "GET", "/v1/episodes/ep_nope/frames", None, 404, None);
-    refused(c, "GET", "/v1/episodes/ep_nope/frames/0/base_0_rgb.png", None, 404, None);
+    refused(
+        c,
+        "GET",
+        "/v1/episodes/ep_nope/frames/0/base_0_rgb.png",
+        None,
+        404,
+        None,
+    );
     refused(c, "GET", "/v1/nothing", None, 404, None);
     refused(c, "DELETE", "/v1/episodes", None, 405, None);
 
@@ -255,23 +385,93 @@ fn bad_input_on_every_route_gets_a_json_4xx_naming_the_field() {
         .unwrap()
         .to_string();
     let cmd = format!("/v1/episodes/{live}/commands");
-    refused(c, "POST", &cmd, Some(r#"{"text": "   "}"#), 400, Some("text"));
+    refused(
+        c,
+        "POST",
+        &cmd,
+        Some(r#"{"text": "   "}"#),
+        400,
+        Some("text"),
+    );
     refused(c, "POST", &cmd, Some(r#"{}"#), 400, Some("text"));
     refused(c, "POST", &cmd, Some(r#"{"text": 5}"#), 400, Some("text"));
-    refused(c, "POST", &cmd, Some(&format!(r#"{{"text": "{}"}}"#, "a".repeat(300))), 400, Some("text"));
+    refused(
+        c,
+        "POST",
+        &cmd,
+        Some(&format!(r#"{{"text": "{}"}}"#, "a".repeat(300))),
+        400,
+        Some("text"),
+    );
     refused(c, "POST", &cmd, Some("[1,"), 400, Some("body"));
-    refused(c, "GET", &format!("/v1/episodes/{live}/events?after=x"), None, 400, Some("after"));
-    refused(c, "GET", &format!("/v1/episodes/{live}/events?from=3"), None, 400, Some("from"));
+    refused(
+        c,
+        "GET",
+        &format!("/v1/episodes/{live}/events?after=x"),
+        None,
+        400,
+        Some("after"),
+    );
+    refused(
+        c,
+        "GET",
+        &format!("/v1/episodes/{live}/events?from=3"),
+        None,
+        400,
+        Some("from"),
+    );
     let frames = format!("/v1/episodes/{live}/frames");
-    refused(c, "GET", &format!("{frames}/x/base_0_rgb.png"), None, 400, Some("tick"));
-    refused(c, "GET", &format!("{frames}/0/head_cam.png"), None, 400, Some("camera"));
-    refused(c, "GET", &format!("{frames}/0/base_0_rgb.jpg"), None, 404, None);
-    refused(c, "GET", &format!("{frames}/7/base_0_rgb.png"), None, 404, None);
+    refused(
+        c,
+        "GET",
+        &format!("{frames}/x/base_0_rgb.png"),
+        None,
+        400,
+        Some("tick"),
+    );
+    refused(
+        c,
+        "GET",
+        &format!("{frames}/0/head_cam.png"),
+        None,
+        400,
+        Some("camera"),
+    );
+    refused(
+        c,
+        "GET",
+        &format!("{frames}/0/base_0_rgb.jpg"),
+        None,
+        404,
+        None,
+    );
+    refused(
+        c,
+        "GET",
+        &format!("{frames}/7/base_0_rgb.png"),
+        None,
+        404,
+        None,
+    );
 
     c.stop(&live).unwrap();
     until(c, &live, 30, "the stop", finished);
-    refused(c, "POST", &cmd, Some(r#"{"text": "pick up the red cup"}"#), 409, None);
-    refused(c, "POST", &format!("/v1/episodes/{live}/stop"), None, 409, None);
+    refused(
+        c,
+        "POST",
+        &cmd,
+        Some(r#"{"text": "pick up the red cup"}"#),
+        409,
+        None,
+    );
+    refused(
+        c,
+        "POST",
+        &format!("/v1/episodes/{live}/stop"),
+        None,
+        409,
+        None,
+    );
 
     // Commands go to person-driven human episodes only.
     let hl = c
@@ -280,7 +480,14 @@ fn bad_input_on_every_route_gets_a_json_4xx_naming_the_field() {
         .as_str()
         .unwrap()
         .to_string();
-    refused(c, "POST", &format!("/v1/episodes/{hl}/commands"), Some(r#"{"text": "hi"}"#), 409, None);
+    refused(
+        c,
+        "POST",
+        &format!("/v1/episodes/{hl}/commands"),
+        Some(r#"{"text": "hi"}"#),
+        409,
+        None,
+    );
     c.stop(&hl).unwrap();
     until(c, &hl, 30, "the stop", finished);
 
@@ -298,8 +505,22 @@ fn the_token_guards_mutations_and_a_full_queue_says_429() {
     let anonymous = Client::new(&s.base, None);
     let wrong = Client::new(&s.base, Some("guess".into()));
     let body = r#"{"task": "bussing", "condition": "human"}"#;
-    refused(&anonymous, "POST", "/v1/episodes", Some(body), 401, Some("Authorization"));
-    refused(&wrong, "POST", "/v1/episodes", Some(body), 401, Some("Authorization"));
+    refused(
+        &anonymous,
+        "POST",
+        "/v1/episodes",
+        Some(body),
+        401,
+        Some("Authorization"),
+    );
+    refused(
+        &wrong,
+        "POST",
+        "/v1/episodes",
+        Some(body),
+        401,
+        Some("Authorization"),
+    );
     // Reads need no token.
     assert!(anonymous.call("GET", "/v1/episodes", None).is_ok());
     assert_eq!(anonymous.raw("GET", "/", None).unwrap().status, 200);
@@ -309,7 +530,14 @@ fn the_token_guards_mutations_and_a_full_queue_says_429() {
     let a = c.submit(&req).unwrap()["id"].as_str().unwrap().to_string();
     let b = c.submit(&req).unwrap()["id"].as_str().unwrap().to_string();
     refused(c, "POST", "/v1/episodes", Some(body), 429, None);
-    refused(&anonymous, "POST", &format!("/v1/episodes/{a}/stop"), None, 401, None);
+    refused(
+        &anonymous,
+        "POST",
+        &format!("/v1/episodes/{a}/stop"),
+        None,
+        401,
+        None,
+    );
     until(c, &a, 30, "the first to run", |e| e["status"] == "running");
     assert_eq!(c.episode(&b).unwrap()["status"], "queued");
     c.stop(&b).unwrap();
@@ -341,7 +569,10 @@ fn the_openapi_document_covers_every_route_and_the_page_is_served() {
         ("/v1/episodes/{id}/frames", "get"),
         ("/v1/episodes/{id}/frames/{tick}/{camera}.png", "get"),
     ] {
-        assert!(paths[path][method].is_object(), "{method} {path} missing from openapi.json");
+        assert!(
+            paths[path][method].is_object(),
+            "{method} {path} missing from openapi.json"
+        );
     }
     let page = s.client.raw("GET", "/", None).unwrap();
     assert!(page.content_type.starts_with("text/html"));

@@ -13,6 +13,9 @@ pub enum BenchCommand {
     Policy(PolicyBenchArgs),
     /// The scripted expert's success table: complete-task and per-command success over seeds.
     Expert(ExpertBenchArgs),
+    /// The HTTP API under load: concurrent episodes, live followers and readers; throughput,
+    /// latency percentiles, and a check that nothing was lost.
+    Api(super::bench_api::ApiBenchArgs),
 }
 
 #[derive(Debug, Args)]
@@ -82,6 +85,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<ExitCode> {
         }
         BenchCommand::Expert(a) => expert(a),
         BenchCommand::Policy(a) => policy(a),
+        BenchCommand::Api(a) => super::bench_api::run(a),
     }
 }
 

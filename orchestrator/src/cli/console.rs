@@ -220,13 +220,21 @@ impl Session {
                 return;
             };
             for ev in events.flatten() {
-                if seen.lock().unwrap_or_else(|p| p.into_inner()).episode.as_deref() != Some(&id) {
+                if seen
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .episode
+                    .as_deref()
+                    != Some(&id)
+                {
                     return; // a newer episode took over
                 }
                 let d = &ev.data;
                 let tick = d["tick"].as_u64().unwrap_or(0);
                 let line = match ev.kind.as_str() {
-                    "command" => format!("[{:>5}] {}: {}", tick, text(&d["source"]), text(&d["text"])),
+                    "command" => {
+                        format!("[{:>5}] {}: {}", tick, text(&d["source"]), text(&d["text"]))
+                    }
                     "command_ended" => format!(
                         "[{:>5}]   -> {} ({})",
                         tick,
@@ -369,7 +377,9 @@ impl Session {
                 text(&e["task"]),
                 text(&e["condition"]),
                 text(&e["status"]),
-                e["score"].as_f64().map_or("–".into(), |s| format!("{s:.2}"))
+                e["score"]
+                    .as_f64()
+                    .map_or("–".into(), |s| format!("{s:.2}"))
             );
         }
         Ok(())

@@ -11,7 +11,11 @@ use orchestrator::eval::{self, EvalSpec};
 #[derive(Debug, Args)]
 pub struct EvalArgs {
     /// Comma-separated tasks.
-    #[arg(long, value_delimiter = ',', default_value = "bussing,table_setting,grocery_bagging")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "bussing,table_setting,grocery_bagging"
+    )]
     tasks: Vec<String>,
     /// Comma-separated conditions.
     #[arg(long, value_delimiter = ',', default_value = "flat,human,hl")]

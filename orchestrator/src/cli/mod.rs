@@ -1,6 +1,7 @@
 //! Subcommands of `pi0`.
 
 mod bench;
+mod bench_api;
 mod collect;
 mod console;
 mod dataset;

@@ -35,7 +35,8 @@ pub struct ServeArgs {
 
 impl ServeArgs {
     pub fn config(&self) -> anyhow::Result<ServerConfig> {
-        server::manager::check_policy_spec(&self.policy).map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
+        server::manager::check_policy_spec(&self.policy)
+            .map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
         if self.max_running == 0 {
             anyhow::bail!("--max-running must be at least 1");
         }
@@ -56,9 +57,16 @@ pub fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
     rt.block_on(async move {
         let running = server::start(cfg.clone()).await?;
         if !running.addr.ip().is_loopback() && cfg.token.is_none() {
-            tracing::warn!("listening on {} with no token: anyone who reaches it can move the robot", running.addr);
+            tracing::warn!(
+                "listening on {} with no token: anyone who reaches it can move the robot",
+                running.addr
+            );
         }
-        println!("pi0 server on http://{} (store in {})", running.addr, cfg.data_dir.display());
+        println!(
+            "pi0 server on http://{} (store in {})",
+            running.addr,
+            cfg.data_dir.display()
+        );
         shutdown_signal().await;
         println!("shutting down: stopping live episodes");
         running.shutdown().await

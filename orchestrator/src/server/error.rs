@@ -108,7 +108,11 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
         if !value.is_object() {
             return Err(ApiError {
                 field: Some("body".into()),
-                ..ApiError::new(StatusCode::BAD_REQUEST, "invalid_body", "the body must be a JSON object")
+                ..ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    "invalid_body",
+                    "the body must be a JSON object",
+                )
             });
         }
         serde_path_to_error::deserialize(value)

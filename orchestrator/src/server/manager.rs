@@ -244,10 +244,7 @@ impl Manager {
         let sim_live = live.clone();
         let report = tokio::task::spawn_blocking(move || {
             let mut policy = policies::from_spec(&sub.policy)?;
-            let mut source = sub
-                .config
-                .condition
-                .source(sim_live.person.clone());
+            let mut source = sub.config.condition.source(sim_live.person.clone());
             episode::run_observed(
                 &sub.config,
                 policy.as_mut(),
@@ -304,7 +301,10 @@ impl EpisodeObserver for Recorder {
 
     fn frame(&mut self, tick: u64, obs: &Observation) {
         for (camera, image) in &obs.images {
-            if let Err(e) = self.store.save_frame(&self.id, tick, camera, &image.to_png()) {
+            if let Err(e) = self
+                .store
+                .save_frame(&self.id, tick, camera, &image.to_png())
+            {
                 tracing::warn!(episode = %self.id, "saving a frame: {e}");
             }
         }
@@ -317,7 +317,10 @@ fn new_id() -> String {
     let ms = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_millis());
-    format!("ep_{ms:x}_{:06x}", rand::thread_rng().gen::<u32>() & 0xff_ffff)
+    format!(
+        "ep_{ms:x}_{:06x}",
+        rand::thread_rng().gen::<u32>() & 0xff_ffff
+    )
 }
 
 /// Whether `id` could be one of ours (and is safe inside a path).

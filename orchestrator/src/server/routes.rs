@@ -11,7 +11,7 @@ use serde::Deserialize;
 use serde_json::{json, Value};
 
 use super::error::{ApiError, ApiJson};
-use super::manager::{check_policy_spec, plausible_id, Manager, SubmitError, Submission};
+use super::manager::{check_policy_spec, plausible_id, Manager, Submission, SubmitError};
 use crate::episode::{Condition, EpisodeConfig};
 use crate::store::EpisodeFilter;
 
@@ -70,7 +70,10 @@ pub async fn submit(
         (c, Some(_)) => {
             return Err(ApiError::field(
                 "human",
-                format!("`human` applies to the human condition only, not {}", c.name()),
+                format!(
+                    "`human` applies to the human condition only, not {}",
+                    c.name()
+                ),
             ))
         }
     };
@@ -149,13 +152,9 @@ pub async fn list(
                     .ok_or_else(|| ApiError::field("limit", "limit must be 1 to 500"))?
             }
             "offset" => {
-                f.offset = v
-                    .parse()
-                    .ok()
-                    .filter(|n: &i64| *n >= 0)
-                    .ok_or_else(|| {
-                        ApiError::field("offset", "offset must be a non-negative integer")
-                    })?
+                f.offset = v.parse().ok().filter(|n: &i64| *n >= 0).ok_or_else(|| {
+                    ApiError::field("offset", "offset must be a non-negative integer")
+                })?
             }
             other => {
                 return Err(ApiError::field(
@@ -261,10 +260,7 @@ pub async fn post_command(
         .into_response())
 }
 
-pub async fn stop(
-    State(m): State<AppState>,
-    Path(id): Path<String>,
-) -> Result<Response, ApiError> {
+pub async fn stop(State(m): State<AppState>, Path(id): Path<String>) -> Result<Response, ApiError> {
     check_id(&id)?;
     match m.live(&id) {
         Some(live) => {
