@@ -53,3 +53,12 @@ PY
 fi
 # The crate links against libmujoco.so; the loader asks for the versioned soname.
 ln -sf "libmujoco.so.$MUJOCO_VERSION" "$dest/lib/libmujoco.so"
+
+# --- openpi's own client, for the test that drives `pi0 serve-policy` with it -----------------
+OPENPI_VENV="$root/.venv-openpi"
+if ! "$OPENPI_VENV/bin/python" -c "import openpi_client.websocket_client_policy" 2>/dev/null; then
+  log "installing openpi-client 0.1.2 into $OPENPI_VENV"
+  python3 -m venv "$OPENPI_VENV"
+  # 0.1.2 imports typing_extensions without declaring it.
+  "$OPENPI_VENV/bin/pip" install --quiet openpi-client==0.1.2 typing_extensions==4.16.0
+fi

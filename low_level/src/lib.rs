@@ -17,6 +17,7 @@ pub mod normalize;
 pub mod policy;
 pub mod preprocess;
 pub mod reference;
+pub mod serving;
 pub mod siglip;
 pub mod tokenize;
 

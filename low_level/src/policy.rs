@@ -88,6 +88,23 @@ impl Policy {
         )
     }
 
+    /// Refuses a prompt longer than the model's token budget (which `infer` would truncate).
+    pub fn check_prompt(&self, prompt: &str) -> Result<()> {
+        let tok = self.tokenizer.as_ref().ok_or_else(|| {
+            Error::Input(
+                "the policy has no tokenizer.json, so it cannot tokenize the prompt".into(),
+            )
+        })?;
+        let n = tok.count(prompt)?;
+        if n > self.model.cfg.max_token_len {
+            return Err(Error::Input(format!(
+                "the prompt has {n} tokens; the model takes at most {}",
+                self.model.cfg.max_token_len
+            )));
+        }
+        Ok(())
+    }
+
     /// The model inputs for a batch of one.
     pub fn prepare(&self, obs: &Observation) -> Result<ModelInputs> {
         let cfg = &self.model.cfg;

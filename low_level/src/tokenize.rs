@@ -44,6 +44,18 @@ impl PromptTokenizer {
         self.max_len
     }
 
+    /// Tokens of the prompt as `encode` sees it (with its "\n"), before padding or truncation.
+    pub fn count(&self, prompt: &str) -> Result<usize> {
+        let enc = self
+            .inner
+            .encode(format!("{prompt}\n"), true)
+            .map_err(|e| Error::Tokenizer {
+                path: self.path.clone(),
+                message: format!("cannot encode prompt {prompt:?}: {e}"),
+            })?;
+        Ok(enc.get_ids().len())
+    }
+
     pub fn encode(&self, prompt: &str) -> Result<Tokens> {
         let text = format!("{prompt}\n");
         let enc = self
@@ -114,4 +126,51 @@ mod tests {
         assert!(short.mask.iter().all(|&m| m));
         assert!(PromptTokenizer::from_file(&dir.join("missing.json"), 4).is_err());
     }
+}
+
+/// Trains a word-level tokenizer (`tokenizers`' WordLevel trainer, whitespace pre-tokenizer,
+/// `<bos>` prepended) on `corpus` and writes its `tokenizer.json` to `out`: the tokenizer of
+/// in-house checkpoints, whose prompts come from a closed command vocabulary. Ids 0, 1, 2 are
+/// `<pad>`, `<unk>`, `<bos>`.
+pub fn train_word_level(corpus: &[String], out: &Path) -> Result<()> {
+    use tokenizers::models::wordlevel::{WordLevel, WordLevelTrainerBuilder};
+    use tokenizers::pre_tokenizers::whitespace::Whitespace;
+    use tokenizers::processors::template::TemplateProcessing;
+    use tokenizers::AddedToken;
+    let fail = |message: String| Error::Tokenizer {
+        path: out.to_path_buf(),
+        message,
+    };
+    let specials = ["<pad>", "<unk>", "<bos>"];
+    let mut trainer: tokenizers::models::TrainerWrapper = WordLevelTrainerBuilder::default()
+        .show_progress(false)
+        .special_tokens(
+            specials
+                .iter()
+                .map(|s| AddedToken::from(*s, true))
+                .collect(),
+        )
+        .build()
+        .map_err(|e| fail(e.to_string()))?
+        .into();
+    let model = WordLevel::builder()
+        .unk_token("<unk>".into())
+        .build()
+        .map_err(|e| fail(e.to_string()))?;
+    let mut tok = tokenizers::Tokenizer::new(model);
+    tok.with_pre_tokenizer(Some(Whitespace {}));
+    tok.train(&mut trainer, corpus.iter())
+        .map_err(|e| fail(format!("training: {e}")))?;
+    let bos = tok
+        .token_to_id("<bos>")
+        .ok_or_else(|| fail("no <bos> after training".into()))?;
+    let post = TemplateProcessing::builder()
+        .try_single("<bos> $A")
+        .map_err(|e| fail(e.to_string()))?
+        .special_tokens(vec![("<bos>", bos)])
+        .build()
+        .map_err(|e| fail(e.to_string()))?;
+    tok.with_post_processor(Some(post));
+    tok.save(out, false).map_err(|e| fail(e.to_string()))?;
+    Ok(())
 }

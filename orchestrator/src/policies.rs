@@ -1,6 +1,6 @@
 //! Low-level policies behind one trait: the scripted expert (a privileged stand-in until a trained
-//! checkpoint exists) and a local π0 checkpoint. Each turns (observation, command) into a chunk of
-//! joint-position actions.
+//! checkpoint exists), a local π0 checkpoint, and a remote policy server speaking openpi's
+//! websocket protocol. Each turns (observation, command) into a chunk of joint-position actions.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -134,49 +134,107 @@ impl LowLevelPolicy for Pi0Policy {
         horizon: usize,
         _executes: usize,
     ) -> anyhow::Result<Vec<Action>> {
-        let images: BTreeMap<String, low_level::Image> = obs
-            .images
-            .iter()
-            .map(|(name, img)| {
-                (
-                    name.clone(),
-                    low_level::Image::U8 {
-                        height: img.height as usize,
-                        width: img.width as usize,
-                        data: img.data.clone(),
-                    },
-                )
-            })
-            .collect();
-        let chunk = self.policy.infer(
-            &low_level::Observation {
-                images,
-                state: obs.state.to_vec(),
-                prompt: command.to_string(),
-            },
-            None,
-        )?;
-        chunk
-            .actions
-            .iter()
-            .take(horizon)
-            .map(|a| {
-                a.as_slice().try_into().map_err(|_| {
-                    anyhow::anyhow!(
-                        "the checkpoint produces {}-dim actions; this robot takes {ACTION_DIM}",
-                        a.len()
-                    )
-                })
-            })
-            .collect()
+        let chunk = self.policy.infer(&model_observation(obs, command), None)?;
+        robot_actions(&chunk, horizon)
     }
 }
 
-/// Picks a policy by name: `expert`, or `pi0:DIR` for a checkpoint folder.
+/// The sim's observation as the model's: camera images by name, state, the command as prompt.
+fn model_observation(obs: &Observation, command: &str) -> low_level::Observation {
+    let images: BTreeMap<String, low_level::Image> = obs
+        .images
+        .iter()
+        .map(|(name, img)| {
+            (
+                name.clone(),
+                low_level::Image::U8 {
+                    height: img.height as usize,
+                    width: img.width as usize,
+                    data: img.data.clone(),
+                },
+            )
+        })
+        .collect();
+    low_level::Observation {
+        images,
+        state: obs.state.to_vec(),
+        prompt: command.to_string(),
+    }
+}
+
+fn robot_actions(chunk: &low_level::ActionChunk, horizon: usize) -> anyhow::Result<Vec<Action>> {
+    chunk
+        .actions
+        .iter()
+        .take(horizon)
+        .map(|a| {
+            a.as_slice().try_into().map_err(|_| {
+                anyhow::anyhow!(
+                    "the policy produces {}-dim actions; this robot takes {ACTION_DIM}",
+                    a.len()
+                )
+            })
+        })
+        .collect()
+}
+
+/// A policy server (this project's `pi0 serve-policy`, or openpi's own) over the websocket
+/// protocol; the API key comes from `PI0_POLICY_API_KEY`.
+pub struct RemotePi0Policy {
+    remote: low_level::serving::RemotePolicy,
+    label: String,
+    image_size: u32,
+}
+
+impl RemotePi0Policy {
+    pub fn connect(url: &str) -> anyhow::Result<RemotePi0Policy> {
+        let key = std::env::var("PI0_POLICY_API_KEY")
+            .ok()
+            .filter(|k| !k.is_empty());
+        let remote = low_level::serving::RemotePolicy::connect(url, key.as_deref())?;
+        // openpi's own servers send no image size: render at the model's usual 224.
+        let image_size = remote.metadata_int("image_size").map_or(224, |s| {
+            s.clamp(1, sim::scene::MAX_IMAGE_SIZE as i64) as u32
+        });
+        Ok(RemotePi0Policy {
+            remote,
+            label: url.to_string(),
+            image_size,
+        })
+    }
+}
+
+impl LowLevelPolicy for RemotePi0Policy {
+    fn name(&self) -> String {
+        self.label.clone()
+    }
+
+    fn image_size(&self) -> u32 {
+        self.image_size
+    }
+
+    fn chunk(
+        &mut self,
+        _world: &World,
+        obs: &Observation,
+        command: &str,
+        horizon: usize,
+        _executes: usize,
+    ) -> anyhow::Result<Vec<Action>> {
+        let chunk = self.remote.infer(&model_observation(obs, command))?;
+        robot_actions(&chunk, horizon)
+    }
+}
+
+/// Picks a policy by name: `expert`, `pi0:DIR` for a checkpoint folder, or `ws://HOST:PORT`
+/// for a policy server.
 pub fn from_spec(spec: &str) -> anyhow::Result<Box<dyn LowLevelPolicy>> {
     match spec {
         "expert" => Ok(Box::new(ExpertPolicy::new())),
         s if s.starts_with("pi0:") => Ok(Box::new(Pi0Policy::load(Path::new(&s[4..]))?)),
-        other => anyhow::bail!("unknown policy {other:?}: use `expert` or `pi0:CHECKPOINT_DIR`"),
+        s if s.starts_with("ws://") => Ok(Box::new(RemotePi0Policy::connect(s)?)),
+        other => anyhow::bail!(
+            "unknown policy {other:?}: use `expert`, `pi0:CHECKPOINT_DIR` or `ws://HOST:PORT`"
+        ),
     }
 }

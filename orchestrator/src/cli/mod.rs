@@ -2,6 +2,7 @@
 
 mod bench;
 mod bench_api;
+mod checkpoint;
 mod collect;
 mod console;
 mod dataset;
@@ -10,6 +11,7 @@ mod eval;
 mod reference_check;
 mod run;
 mod serve;
+mod serve_policy;
 mod sim;
 
 use std::process::ExitCode;
@@ -33,6 +35,11 @@ enum Command {
     Run(run::RunArgs),
     /// The HTTP API and web page: submit, follow, command and stop episodes.
     Serve(serve::ServeArgs),
+    /// A π0 checkpoint served over openpi's websocket policy protocol.
+    ServePolicy(serve_policy::ServePolicyArgs),
+    /// Checkpoint folders: a random-weight one for this robot.
+    #[command(subcommand)]
+    Checkpoint(checkpoint::CheckpointCommand),
     /// An interactive prompt: start episodes, give commands, watch outcomes.
     Console(console::ConsoleArgs),
     /// The language-following evaluation: tasks x conditions x episodes, with a table and chart.
@@ -59,6 +66,8 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Sim(c) => sim::run(c),
         Command::Run(a) => run::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::ServePolicy(a) => serve_policy::run(a),
+        Command::Checkpoint(c) => checkpoint::run(c),
         Command::Console(a) => console::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Demo(a) => demo::run(a),

@@ -348,8 +348,9 @@ pub fn check_policy_spec(spec: &str) -> Result<(), String> {
                 ))
             }
         }
+        s if s.starts_with("ws://") && s.len() > 5 => Ok(()),
         other => Err(format!(
-            "unknown policy {other:?}: use \"expert\" or \"pi0:CHECKPOINT_DIR\""
+            "unknown policy {other:?}: use \"expert\", \"pi0:CHECKPOINT_DIR\" or \"ws://HOST:PORT\""
         )),
     }
 }

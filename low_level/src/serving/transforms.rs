@@ -1,0 +1,420 @@
+//! Per-robot input transforms, as openpi's `policies/*_policy.py`: which keys of an observation
+//! dict hold which camera, the state and the prompt, and how images are laid out. Cameras go to
+//! the model's camera slots in order; a slot with no image is masked by the policy.
+//!
+//! | robot | images | state | prompt |
+//! | --- | --- | --- | --- |
+//! | `libero` | `observation/image`, `observation/wrist_image`: HxWx3 uint8 | `observation/state` | `prompt` |
+//! | `aloha` | `images` = {`cam_high`, `cam_left_wrist`, `cam_right_wrist`}: 3xHxW uint8 | `state` | `prompt` |
+//! | `native` | `images` = {model camera name: HxWx3 uint8} | `state` | `prompt` |
+//!
+//! Float images in [0, 1] are taken too and converted as openpi does (x255 to uint8).
+//! ALOHA's joint-sign and gripper conversions (openpi's `adapt_to_pi`) are not applied: a
+//! checkpoint served for ALOHA must have been trained on the raw ALOHA convention.
+
+use std::collections::BTreeMap;
+use std::str::FromStr;
+
+use super::numpy::{Dtype, Item, NdArray};
+use crate::policy::Observation;
+use crate::preprocess::Image;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Robot {
+    Libero,
+    Aloha,
+    Native,
+}
+
+impl FromStr for Robot {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Robot, String> {
+        match s {
+            "libero" => Ok(Robot::Libero),
+            "aloha" => Ok(Robot::Aloha),
+            "native" => Ok(Robot::Native),
+            other => Err(format!("unknown robot {other:?}: libero, aloha or native")),
+        }
+    }
+}
+
+impl Robot {
+    pub fn name(self) -> &'static str {
+        match self {
+            Robot::Libero => "libero",
+            Robot::Aloha => "aloha",
+            Robot::Native => "native",
+        }
+    }
+
+    /// Which layout a dict is in, from its keys.
+    pub fn detect(obs: &BTreeMap<String, Item>) -> Result<Robot, String> {
+        if obs.contains_key("observation/image") || obs.contains_key("observation/state") {
+            return Ok(Robot::Libero);
+        }
+        match obs.get("images") {
+            Some(Item::Map(m)) if m.keys().any(|k| k.starts_with("cam_")) => Ok(Robot::Aloha),
+            Some(Item::Map(_)) => Ok(Robot::Native),
+            _ => Err(format!(
+                "observation keys {:?} match no robot layout: libero (`observation/image`, `observation/state`, `prompt`), aloha or native (`images`, `state`, `prompt`)",
+                obs.keys().collect::<Vec<_>>()
+            )),
+        }
+    }
+
+    /// The observation dict for the model, whose cameras are `cameras`.
+    pub fn to_observation(
+        self,
+        obs: &BTreeMap<String, Item>,
+        cameras: &[String],
+    ) -> Result<Observation, String> {
+        let (images, state_key) = match self {
+            Robot::Libero => {
+                let mut images = BTreeMap::new();
+                for (slot, key) in ["observation/image", "observation/wrist_image"]
+                    .iter()
+                    .enumerate()
+                {
+                    if let (Some(item), Some(cam)) = (obs.get(*key), cameras.get(slot)) {
+                        images.insert(cam.clone(), image(item, key, Layout::Hwc)?);
+                    }
+                }
+                if !obs.contains_key("observation/image") {
+                    return Err("missing key `observation/image`".into());
+                }
+                (images, "observation/state")
+            }
+            Robot::Aloha => {
+                let m = images_map(obs)?;
+                let mut images = BTreeMap::new();
+                for key in m.keys() {
+                    if !["cam_high", "cam_left_wrist", "cam_right_wrist", "cam_low"]
+                        .contains(&key.as_str())
+                    {
+                        return Err(format!("unknown ALOHA camera `images.{key}`"));
+                    }
+                }
+                for (slot, key) in ["cam_high", "cam_left_wrist", "cam_right_wrist"]
+                    .iter()
+                    .enumerate()
+                {
+                    if let (Some(item), Some(cam)) = (m.get(*key), cameras.get(slot)) {
+                        images.insert(
+                            cam.clone(),
+                            image(item, &format!("images.{key}"), Layout::Chw)?,
+                        );
+                    }
+                }
+                (images, "state")
+            }
+            Robot::Native => {
+                let m = images_map(obs)?;
+                let mut images = BTreeMap::new();
+                for (key, item) in m {
+                    if !cameras.contains(key) {
+                        return Err(format!(
+                            "camera `images.{key}` is not one of the model's {cameras:?}"
+                        ));
+                    }
+                    images.insert(
+                        key.clone(),
+                        image(item, &format!("images.{key}"), Layout::Hwc)?,
+                    );
+                }
+                (images, "state")
+            }
+        };
+        if images.is_empty() {
+            return Err("the observation has no camera image".into());
+        }
+        let state = match obs.get(state_key) {
+            Some(Item::Array(a)) if a.shape.len() == 1 => a.to_f32(),
+            Some(Item::Array(a)) => {
+                return Err(format!(
+                    "`{state_key}` must be 1-D, not of shape {:?}",
+                    a.shape
+                ))
+            }
+            Some(Item::List(l)) => l
+                .iter()
+                .map(|x| match x {
+                    Item::Float(f) => Ok(*f as f32),
+                    Item::Int(i) => Ok(*i as f32),
+                    _ => Err(format!("`{state_key}` must hold numbers")),
+                })
+                .collect::<Result<_, _>>()?,
+            Some(other) => {
+                return Err(format!(
+                    "`{state_key}` must be an ndarray, not {}",
+                    other.kind()
+                ))
+            }
+            None => return Err(format!("missing key `{state_key}`")),
+        };
+        if state.iter().any(|v| !v.is_finite()) {
+            return Err(format!("`{state_key}` has NaN or infinite values"));
+        }
+        let prompt = match obs.get("prompt") {
+            Some(Item::Str(s)) => s.clone(),
+            Some(Item::Bytes(b)) => {
+                String::from_utf8(b.clone()).map_err(|_| "`prompt` is not UTF-8".to_string())?
+            }
+            Some(other) => return Err(format!("`prompt` must be a string, not {}", other.kind())),
+            None => return Err("missing key `prompt`".into()),
+        };
+        Ok(Observation {
+            images,
+            state,
+            prompt,
+        })
+    }
+}
+
+fn images_map(obs: &BTreeMap<String, Item>) -> Result<&BTreeMap<String, Item>, String> {
+    match obs.get("images") {
+        Some(Item::Map(m)) => Ok(m),
+        Some(other) => Err(format!(
+            "`images` must be a map of camera name to image, not {}",
+            other.kind()
+        )),
+        None => Err("missing key `images`".into()),
+    }
+}
+
+#[derive(Clone, Copy)]
+enum Layout {
+    Hwc,
+    Chw,
+}
+
+const MAX_SIDE: usize = 4096;
+
+fn image(item: &Item, key: &str, layout: Layout) -> Result<Image, String> {
+    let Item::Array(a) = item else {
+        return Err(format!(
+            "`{key}` must be an image ndarray, not {}",
+            item.kind()
+        ));
+    };
+    let (h, w, c) = match (layout, a.shape.as_slice()) {
+        (Layout::Hwc, &[h, w, c]) => (h, w, c),
+        (Layout::Chw, &[c, h, w]) => (h, w, c),
+        _ => {
+            let want = match layout {
+                Layout::Hwc => "HxWx3",
+                Layout::Chw => "3xHxW",
+            };
+            return Err(format!(
+                "`{key}` must be {want}, not of shape {:?}",
+                a.shape
+            ));
+        }
+    };
+    if c != 3 || h == 0 || w == 0 || h > MAX_SIDE || w > MAX_SIDE {
+        return Err(format!(
+            "`{key}` of shape {:?} is not a 3-channel image up to {MAX_SIDE} px",
+            a.shape
+        ));
+    }
+    let values: Vec<u8> = match a.dtype {
+        Dtype::U8 => a.data.clone(),
+        Dtype::F32 | Dtype::F64 | Dtype::F16 => a
+            .to_f32()
+            .into_iter()
+            .map(|v| (v * 255.0).round().clamp(0.0, 255.0) as u8)
+            .collect(),
+        other => {
+            return Err(format!(
+                "`{key}` has dtype {}; images are uint8 (or float in [0, 1])",
+                other.as_str()
+            ))
+        }
+    };
+    let data = match layout {
+        Layout::Hwc => values,
+        Layout::Chw => {
+            let mut hwc = vec![0u8; h * w * 3];
+            for ch in 0..3 {
+                for i in 0..h * w {
+                    hwc[i * 3 + ch] = values[ch * h * w + i];
+                }
+            }
+            hwc
+        }
+    };
+    Ok(Image::U8 {
+        height: h,
+        width: w,
+        data,
+    })
+}
+
+/// The native dict of an observation (what `RemotePolicy` sends).
+pub fn native_dict(obs: &Observation) -> Result<Item, String> {
+    let mut images = BTreeMap::new();
+    for (cam, img) in &obs.images {
+        let Image::U8 {
+            height,
+            width,
+            data,
+        } = img
+        else {
+            return Err(format!("camera {cam}: the wire carries uint8 images"));
+        };
+        let a = NdArray::from_u8(vec![*height, *width, 3], data.clone())
+            .map_err(|e| format!("camera {cam}: {e}"))?;
+        images.insert(cam.clone(), Item::Array(a));
+    }
+    let state = NdArray::from_f32(vec![obs.state.len()], &obs.state).map_err(|e| e.to_string())?;
+    Ok(Item::map([
+        ("images", Item::Map(images)),
+        ("state", Item::Array(state)),
+        ("prompt", Item::Str(obs.prompt.clone())),
+    ]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cams() -> Vec<String> {
+        vec![
+            "base_0_rgb".into(),
+            "left_wrist_0_rgb".into(),
+            "right_wrist_0_rgb".into(),
+        ]
+    }
+
+    fn dict(entries: Vec<(&'static str, Item)>) -> BTreeMap<String, Item> {
+        entries
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect()
+    }
+
+    #[test]
+    fn libero_maps_image_and_wrist_to_the_first_two_cameras() {
+        let img = Item::Array(NdArray::from_u8(vec![2, 2, 3], vec![7; 12]).unwrap());
+        let obs = dict(vec![
+            ("observation/image", img.clone()),
+            ("observation/wrist_image", img),
+            (
+                "observation/state",
+                Item::Array(NdArray::from_f32(vec![2], &[1.0, 2.0]).unwrap()),
+            ),
+            ("prompt", Item::Str("pick".into())),
+        ]);
+        assert_eq!(Robot::detect(&obs).unwrap(), Robot::Libero);
+        let o = Robot::Libero.to_observation(&obs, &cams()).unwrap();
+        assert_eq!(
+            o.images.keys().collect::<Vec<_>>(),
+            ["base_0_rgb", "left_wrist_0_rgb"]
+        );
+        assert_eq!(o.state, [1.0, 2.0]);
+    }
+
+    #[test]
+    fn aloha_images_are_chw_and_become_hwc() {
+        // Channel c of pixel i holds 10c + i.
+        let chw: Vec<u8> = (0..3)
+            .flat_map(|c| (0..4).map(move |i| 10 * c + i))
+            .collect();
+        let images = Item::map([(
+            "cam_high",
+            Item::Array(NdArray::from_u8(vec![3, 2, 2], chw).unwrap()),
+        )]);
+        let obs = dict(vec![
+            ("images", images),
+            (
+                "state",
+                Item::Array(NdArray::from_f32(vec![1], &[0.0]).unwrap()),
+            ),
+            ("prompt", Item::Str("fold".into())),
+        ]);
+        assert_eq!(Robot::detect(&obs).unwrap(), Robot::Aloha);
+        let o = Robot::Aloha.to_observation(&obs, &cams()).unwrap();
+        let Image::U8 { data, .. } = &o.images["base_0_rgb"] else {
+            panic!()
+        };
+        assert_eq!(&data[..6], &[0, 10, 20, 1, 11, 21]);
+    }
+
+    #[test]
+    fn bad_observations_say_what_is_wrong() {
+        let img = |shape: Vec<usize>| {
+            Item::Array(
+                NdArray::new(Dtype::U8, shape.clone(), vec![0; shape.iter().product()]).unwrap(),
+            )
+        };
+        let state = Item::Array(NdArray::from_f32(vec![1], &[0.0]).unwrap());
+        let cases: Vec<(BTreeMap<String, Item>, &str)> = vec![
+            (
+                dict(vec![
+                    ("observation/state", state.clone()),
+                    ("prompt", Item::Str("x".into())),
+                ]),
+                "observation/image",
+            ),
+            (
+                dict(vec![
+                    ("observation/image", img(vec![2, 2, 4])),
+                    ("observation/state", state.clone()),
+                    ("prompt", Item::Str("x".into())),
+                ]),
+                "3-channel",
+            ),
+            (
+                dict(vec![
+                    ("observation/image", img(vec![2, 2])),
+                    ("observation/state", state.clone()),
+                    ("prompt", Item::Str("x".into())),
+                ]),
+                "HxWx3",
+            ),
+            (
+                dict(vec![
+                    ("observation/image", img(vec![2, 2, 3])),
+                    ("prompt", Item::Str("x".into())),
+                ]),
+                "observation/state",
+            ),
+            (
+                dict(vec![
+                    ("observation/image", img(vec![2, 2, 3])),
+                    ("observation/state", state.clone()),
+                ]),
+                "prompt",
+            ),
+            (
+                dict(vec![
+                    ("observation/image", img(vec![2, 2, 3])),
+                    ("observation/state", state.clone()),
+                    ("prompt", Item::Int(3)),
+                ]),
+                "prompt",
+            ),
+            (
+                dict(vec![
+                    ("observation/image", Item::Str("x".into())),
+                    ("observation/state", state.clone()),
+                    ("prompt", Item::Str("x".into())),
+                ]),
+                "image ndarray",
+            ),
+        ];
+        for (obs, why) in cases {
+            let e = Robot::Libero.to_observation(&obs, &cams()).unwrap_err();
+            assert!(e.contains(why), "{e:?} should mention {why}");
+        }
+        let native = dict(vec![
+            ("images", Item::map([("head", img(vec![2, 2, 3]))])),
+            ("state", state),
+            ("prompt", Item::Str("x".into())),
+        ]);
+        assert!(Robot::Native
+            .to_observation(&native, &cams())
+            .unwrap_err()
+            .contains("not one of the model's"));
+        assert!(Robot::detect(&dict(vec![("foo", Item::Nil)])).is_err());
+    }
+}

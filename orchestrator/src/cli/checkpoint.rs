@@ -1,0 +1,90 @@
+//! `pi0 checkpoint init`: a random-weight π0 checkpoint for this robot (the sim's two cameras,
+//! 7-dim state and action) with a tokenizer trained on the tasks' command vocabulary. Random
+//! weights do not do the task; the folder serves to exercise loading, serving and episodes
+//! before a trained checkpoint exists, and as the starting point of training.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use low_level::checkpoint::RandomSource;
+use low_level::{Pi0Config, Pi0Model, Policy, WeightDtype};
+
+#[derive(Debug, Subcommand)]
+pub enum CheckpointCommand {
+    /// Write a random-weight checkpoint folder for this robot.
+    Init(InitArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct InitArgs {
+    /// `tiny`, `small` or `pi0`.
+    #[arg(long, default_value = "small")]
+    preset: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Store bf16 weights instead of f32.
+    #[arg(long)]
+    bf16: bool,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// Every command and prompt of the three tasks over many layouts: the tokenizer's corpus.
+pub fn command_corpus() -> Vec<String> {
+    let mut corpus = Vec::new();
+    for task in sim::TaskKind::ALL {
+        corpus.push(task.prompt().to_string());
+        for seed in 0..300 {
+            let layout = sim::Layout::generate(task, seed);
+            corpus.extend(layout.vocabulary().iter().map(|c| c.to_string()));
+        }
+    }
+    corpus.sort();
+    corpus.dedup();
+    corpus
+}
+
+pub fn run(cmd: CheckpointCommand) -> anyhow::Result<ExitCode> {
+    let CheckpointCommand::Init(a) = cmd;
+    let mut cfg = Pi0Config::preset(&a.preset)?;
+    cfg.cameras = sim::scene::CAMERAS.iter().map(|c| c.to_string()).collect();
+    cfg.state_dim = sim::STATE_DIM;
+    cfg.action_dim = sim::ACTION_DIM;
+    let dtype = if a.bf16 {
+        WeightDtype::Bf16
+    } else {
+        WeightDtype::F32
+    };
+    let device = candle_core::Device::Cpu;
+    let model = Pi0Model::new(&cfg, &mut RandomSource::new(a.seed, dtype, &device))?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    // Trained beside the folder, then copied in by `save` with the rest.
+    let tok = a.out.join(".tokenizer.trained.json");
+    let corpus = command_corpus();
+    low_level::tokenize::train_word_level(&corpus, &tok)?;
+    let policy = Policy::new(model, None, Some(&tok))?;
+    let longest = corpus
+        .iter()
+        .map(|c| policy.check_prompt(c).map(|_| ()))
+        .find(|r| r.is_err());
+    if let Some(Err(e)) = longest {
+        anyhow::bail!(
+            "the {} preset's token budget is too short for the commands: {e}",
+            a.preset
+        );
+    }
+    policy.save(&a.out)?;
+    std::fs::remove_file(&tok).with_context(|| format!("removing {}", tok.display()))?;
+    println!(
+        "random-weight {} checkpoint in {} (cameras {:?}, state/action {}/{}, {} words in the tokenizer)",
+        a.preset,
+        a.out.display(),
+        cfg.cameras,
+        cfg.state_dim,
+        cfg.action_dim,
+        corpus.iter().flat_map(|c| c.split(' ')).collect::<std::collections::BTreeSet<_>>().len()
+    );
+    Ok(ExitCode::SUCCESS)
+}
