@@ -93,3 +93,51 @@ fn a_missing_checkpoint_is_a_clear_error() {
         .unwrap();
     assert!(err.to_string().contains("unknown policy"));
 }
+
+#[test]
+fn an_episode_runs_on_a_policy_server_by_configuration() {
+    let dir = tempfile::tempdir().unwrap();
+    tiny_checkpoint(dir.path());
+    let policy = Policy::load(&dir.path().join("ckpt"), &Device::Cpu).unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let cfg = low_level::serving::ServeConfig {
+        addr: ([127, 0, 0, 1], 0).into(),
+        ..Default::default()
+    };
+    rt.spawn(low_level::serving::serve(
+        std::sync::Arc::new(policy),
+        cfg,
+        move |a| tx.send(a).unwrap(),
+    ));
+    let addr = rx.recv_timeout(std::time::Duration::from_secs(10)).unwrap();
+
+    // The same spec string a run, the API or an eval takes.
+    let mut policy = orchestrator::policies::from_spec(&format!("ws://{addr}")).unwrap();
+    assert_eq!(
+        policy.image_size(),
+        32,
+        "the server's metadata gives the image size"
+    );
+    let mut cfg = EpisodeConfig::new("bussing", Condition::Hl, 0);
+    cfg.max_steps = 24;
+    let mut chunks = 0;
+    let report = episode::run(
+        &cfg,
+        policy.as_mut(),
+        &mut Oracle::as_planner_standin(),
+        &episode::stop_flag(),
+        |e| chunks += matches!(e, Event::Chunk { actions: 8, .. }) as usize,
+    )
+    .unwrap();
+    assert_eq!(report.ticks, 24);
+    assert_eq!(chunks, 3);
+    assert!(report.policy.starts_with("ws://"));
+    let err = orchestrator::policies::from_spec("ws://127.0.0.1:1")
+        .err()
+        .unwrap();
+    assert!(
+        err.to_string().contains("connecting to ws://127.0.0.1:1"),
+        "{err}"
+    );
+}

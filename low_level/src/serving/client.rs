@@ -30,6 +30,8 @@ pub struct Timing {
     pub round_trip_ms: f64,
     /// The server's own `server_timing.infer_ms` (decode, transform, infer, encode).
     pub server_infer_ms: f64,
+    /// `server_timing.queue_ms`: waiting for a free inference slot (this project's servers).
+    pub server_queue_ms: f64,
     /// The model's time, `policy_timing.infer_ms`.
     pub policy_infer_ms: f64,
 }
@@ -146,8 +148,8 @@ impl RemotePolicy {
                 a.shape
             )));
         };
-        let timing = |outer: &str| match m.get(outer) {
-            Some(Item::Map(t)) => match t.get("infer_ms") {
+        let timing = |outer: &str, inner: &str| match m.get(outer) {
+            Some(Item::Map(t)) => match t.get(inner) {
                 Some(Item::Float(f)) => *f,
                 Some(Item::Int(i)) => *i as f64,
                 _ => f64::NAN,
@@ -156,8 +158,9 @@ impl RemotePolicy {
         };
         self.last = Timing {
             round_trip_ms,
-            server_infer_ms: timing("server_timing"),
-            policy_infer_ms: timing("policy_timing"),
+            server_infer_ms: timing("server_timing", "infer_ms"),
+            server_queue_ms: timing("server_timing", "queue_ms"),
+            policy_infer_ms: timing("policy_timing", "infer_ms"),
         };
         let values = a.to_f32();
         Ok(ActionChunk {

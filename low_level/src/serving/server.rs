@@ -212,7 +212,9 @@ async fn handle(
     s.policy
         .check_prompt(&obs.prompt)
         .map_err(|e| e.to_string())?;
+    let queued = Instant::now();
     let _slot = s.slots.acquire().await.map_err(|e| e.to_string())?;
+    let queue_ms = queued.elapsed().as_secs_f64() * 1e3;
     let policy = s.policy.clone();
     let (chunk, infer_ms) = tokio::task::spawn_blocking(move || {
         let t = Instant::now();
@@ -228,10 +230,15 @@ async fn handle(
     );
     let flat: Vec<f32> = chunk.actions.into_iter().flatten().collect();
     let actions = NdArray::from_f32(vec![h, d], &flat).map_err(|e| e.to_string())?;
-    let mut server_timing = BTreeMap::from([(
-        "infer_ms".to_string(),
-        Item::Float(t0.elapsed().as_secs_f64() * 1e3),
-    )]);
+    // As openpi's: the request's own work (decode, transform, infer, encode), not the wait for
+    // a free inference slot, which is reported beside it.
+    let mut server_timing = BTreeMap::from([
+        (
+            "infer_ms".to_string(),
+            Item::Float(t0.elapsed().as_secs_f64() * 1e3 - queue_ms),
+        ),
+        ("queue_ms".to_string(), Item::Float(queue_ms)),
+    ]);
     if let Some(p) = prev_total_ms {
         server_timing.insert("prev_total_ms".into(), Item::Float(p));
     }

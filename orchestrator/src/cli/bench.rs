@@ -16,6 +16,8 @@ pub enum BenchCommand {
     /// The HTTP API under load: concurrent episodes, live followers and readers; throughput,
     /// latency percentiles, and a check that nothing was lost.
     Api(super::bench_api::ApiBenchArgs),
+    /// The websocket policy server: round trip vs server and model time, 1 and N clients.
+    PolicyServer(super::bench_policy_server::PolicyServerBenchArgs),
 }
 
 #[derive(Debug, Args)]
@@ -86,6 +88,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<ExitCode> {
         BenchCommand::Expert(a) => expert(a),
         BenchCommand::Policy(a) => policy(a),
         BenchCommand::Api(a) => super::bench_api::run(a),
+        BenchCommand::PolicyServer(a) => super::bench_policy_server::run(a),
     }
 }
 

@@ -48,43 +48,56 @@ pub fn command_corpus() -> Vec<String> {
 
 pub fn run(cmd: CheckpointCommand) -> anyhow::Result<ExitCode> {
     let CheckpointCommand::Init(a) = cmd;
-    let mut cfg = Pi0Config::preset(&a.preset)?;
-    cfg.cameras = sim::scene::CAMERAS.iter().map(|c| c.to_string()).collect();
-    cfg.state_dim = sim::STATE_DIM;
-    cfg.action_dim = sim::ACTION_DIM;
-    let dtype = if a.bf16 {
-        WeightDtype::Bf16
-    } else {
-        WeightDtype::F32
-    };
-    let device = candle_core::Device::Cpu;
-    let model = Pi0Model::new(&cfg, &mut RandomSource::new(a.seed, dtype, &device))?;
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    // Trained beside the folder, then copied in by `save` with the rest.
-    let tok = a.out.join(".tokenizer.trained.json");
-    let corpus = command_corpus();
-    low_level::tokenize::train_word_level(&corpus, &tok)?;
-    let policy = Policy::new(model, None, Some(&tok))?;
-    let longest = corpus
-        .iter()
-        .map(|c| policy.check_prompt(c).map(|_| ()))
-        .find(|r| r.is_err());
-    if let Some(Err(e)) = longest {
-        anyhow::bail!(
-            "the {} preset's token budget is too short for the commands: {e}",
-            a.preset
-        );
-    }
-    policy.save(&a.out)?;
-    std::fs::remove_file(&tok).with_context(|| format!("removing {}", tok.display()))?;
+    let (cfg, words) = init_random(&a.preset, a.seed, a.bf16, &a.out)?;
     println!(
-        "random-weight {} checkpoint in {} (cameras {:?}, state/action {}/{}, {} words in the tokenizer)",
+        "random-weight {} checkpoint in {} (cameras {:?}, state/action {}/{}, {words} words in the tokenizer)",
         a.preset,
         a.out.display(),
         cfg.cameras,
         cfg.state_dim,
         cfg.action_dim,
-        corpus.iter().flat_map(|c| c.split(' ')).collect::<std::collections::BTreeSet<_>>().len()
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// Writes a random-weight checkpoint of `preset` for this robot into `out`; returns its config
+/// and the tokenizer's word count.
+pub fn init_random(
+    preset: &str,
+    seed: u64,
+    bf16: bool,
+    out: &std::path::Path,
+) -> anyhow::Result<(Pi0Config, usize)> {
+    let mut cfg = Pi0Config::preset(preset)?;
+    cfg.cameras = sim::scene::CAMERAS.iter().map(|c| c.to_string()).collect();
+    cfg.state_dim = sim::STATE_DIM;
+    cfg.action_dim = sim::ACTION_DIM;
+    let dtype = if bf16 {
+        WeightDtype::Bf16
+    } else {
+        WeightDtype::F32
+    };
+    let device = candle_core::Device::Cpu;
+    let model = Pi0Model::new(&cfg, &mut RandomSource::new(seed, dtype, &device))?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    // Trained beside the folder, then copied in by `save` with the rest.
+    let tok = out.join(".tokenizer.trained.json");
+    let corpus = command_corpus();
+    low_level::tokenize::train_word_level(&corpus, &tok)?;
+    let policy = Policy::new(model, None, Some(&tok))?;
+    if let Some(Err(e)) = corpus
+        .iter()
+        .map(|c| policy.check_prompt(c))
+        .find(|r| r.is_err())
+    {
+        anyhow::bail!("the {preset} preset's token budget is too short for the commands: {e}");
+    }
+    policy.save(out)?;
+    std::fs::remove_file(&tok).with_context(|| format!("removing {}", tok.display()))?;
+    let words = corpus
+        .iter()
+        .flat_map(|c| c.split(' '))
+        .collect::<std::collections::BTreeSet<_>>()
+        .len();
+    Ok((cfg, words))
 }

@@ -2,6 +2,7 @@
 
 mod bench;
 mod bench_api;
+mod bench_policy_server;
 mod checkpoint;
 mod collect;
 mod console;
