@@ -20,6 +20,7 @@ pub mod reference;
 pub mod serving;
 pub mod siglip;
 pub mod tokenize;
+pub mod train;
 
 pub use config::{GemmaConfig, Pi0Config, VisionConfig, WeightDtype};
 pub use error::{Error, Result};

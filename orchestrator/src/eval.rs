@@ -299,7 +299,7 @@ pub fn write(r: &EvalResults, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let md = out.join("results.md");
     std::fs::write(&md, markdown(r)).with_context(|| format!("writing {}", md.display()))?;
     let png = out.join("results.png");
-    crate::eval_chart::draw(r, &png)?;
+    crate::charts::eval_bars(r, &png)?;
     Ok(vec![json, md, png])
 }
 

@@ -179,7 +179,8 @@ fn robot_actions(chunk: &low_level::ActionChunk, horizon: usize) -> anyhow::Resu
 }
 
 /// A policy server (this project's `pi0 serve-policy`, or openpi's own) over the websocket
-/// protocol; the API key comes from `PI0_POLICY_API_KEY`.
+/// protocol; the API key comes from `PI0_POLICY_API_KEY`. `ws://HOST:PORT?robot=libero` (or
+/// `aloha`) sends that robot's dict, base camera first, for servers that expect one.
 pub struct RemotePi0Policy {
     remote: low_level::serving::RemotePolicy,
     label: String,

@@ -276,3 +276,114 @@ fn eval_writes_results_a_table_and_a_chart() {
     assert_eq!(&png[1..4], b"PNG");
     assert_eq!(u32::from_be_bytes(png[16..20].try_into().unwrap()), 1200);
 }
+
+#[test]
+fn train_checkpoints_and_resumes_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("bus");
+    let o = pi0(&[
+        "collect",
+        "--task",
+        "bussing",
+        "--episodes",
+        "3",
+        "--seed",
+        "1",
+        "--image-size",
+        "32",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let train = |out: &std::path::Path, steps: &str, extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "--preset",
+            "tiny",
+            "--data",
+            data.to_str().unwrap(),
+            "--steps",
+            steps,
+            "--batch",
+            "2",
+            "--warmup",
+            "2",
+            "--save-every",
+            "3",
+            "--val-every",
+            "3",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let o = pi0(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).to_string()
+    };
+    // Six steps straight, and three steps then a resume to six.
+    let straight = dir.path().join("straight");
+    train(&straight, "6", &[]);
+    let split = dir.path().join("split");
+    train(&split, "6", &["--stop-at", "3"]);
+    let state = std::fs::read_to_string(split.join("latest/train_state.json")).unwrap();
+    assert!(state.contains("\"step\": 3"), "{state}");
+    train(&split, "6", &["--resume"]);
+
+    let lines = |p: &std::path::Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(p.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let (a, b) = (lines(&straight), lines(&split));
+    assert_eq!(a.len(), 6);
+    assert_eq!(b.len(), 6);
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x["step"], y["step"]);
+        assert_eq!(x["lr"], y["lr"], "step {}", x["step"]);
+        assert_eq!(x["loss"], y["loss"], "step {}: {x} vs {y}", x["step"]);
+        assert_eq!(x["val_loss"], y["val_loss"]);
+    }
+    let first = a[0]["loss"].as_f64().unwrap();
+    assert!(a.iter().all(|l| l["loss"].as_f64().unwrap().is_finite()));
+    assert!(a[5]["val_loss"].as_f64().unwrap() < first, "{a:?}");
+    // Same final weights, EMA and optimizer state, byte for byte.
+    for f in [
+        "model.safetensors",
+        "ema/model.safetensors",
+        "optimizer.safetensors",
+    ] {
+        assert_eq!(
+            std::fs::read(straight.join("latest").join(f)).unwrap(),
+            std::fs::read(split.join("latest").join(f)).unwrap(),
+            "{f} differs after the resume"
+        );
+    }
+    for f in [
+        "config.json",
+        "norm_stats.json",
+        "tokenizer.json",
+        "train_state.json",
+    ] {
+        assert!(straight.join("latest").join(f).is_file(), "{f}");
+    }
+    let png = std::fs::read(straight.join("loss.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    // The checkpoint is a policy the episode loop can load.
+    let ckpt = format!("pi0:{}", straight.join("latest").display());
+    let o = pi0(&[
+        "run",
+        "--task",
+        "bussing",
+        "--condition",
+        "hl",
+        "--policy",
+        &ckpt,
+        "--max-steps",
+        "20",
+        "--out",
+        dir.path().join("report").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}

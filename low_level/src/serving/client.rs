@@ -10,7 +10,7 @@ use tungstenite::client::IntoClientRequest;
 use tungstenite::{Message, WebSocket};
 
 use super::numpy::{self, Item};
-use super::transforms::native_dict;
+use super::transforms::{robot_dict, Robot};
 use crate::policy::{ActionChunk, Observation};
 
 #[derive(Debug, thiserror::Error)]
@@ -40,12 +40,28 @@ pub struct RemotePolicy {
     url: String,
     ws: WebSocket<TcpStream>,
     metadata: Item,
+    /// The dict layout sent, and the camera order of its slots.
+    robot: Robot,
+    cameras: Vec<String>,
     pub last: Timing,
 }
 
 impl RemotePolicy {
-    /// Connects to `ws://host:port` and reads the metadata frame.
+    /// Connects to `ws://host:port` and reads the metadata frame; observations go out as the
+    /// native dict (camera names as the model's).
     pub fn connect(url: &str, api_key: Option<&str>) -> Result<RemotePolicy, RemoteError> {
+        Self::connect_as(url, api_key, Robot::Native, Vec::new())
+    }
+
+    /// As [`connect`](Self::connect), sending observations in `robot`'s layout (for a server
+    /// that expects LIBERO or ALOHA dicts, such as openpi's own), with `cameras` giving which
+    /// camera fills which slot.
+    pub fn connect_as(
+        url: &str,
+        api_key: Option<&str>,
+        robot: Robot,
+        cameras: Vec<String>,
+    ) -> Result<RemotePolicy, RemoteError> {
         let connect_err = |message: String| RemoteError::Connect {
             url: url.to_string(),
             message,
@@ -83,6 +99,8 @@ impl RemotePolicy {
             url: url.to_string(),
             ws,
             metadata,
+            robot,
+            cameras,
             last: Timing::default(),
         })
     }
@@ -107,7 +125,7 @@ impl RemotePolicy {
             url: self.url.clone(),
             message,
         };
-        let dict = native_dict(obs).map_err(protocol)?;
+        let dict = robot_dict(self.robot, obs, &self.cameras).map_err(protocol)?;
         self.infer_dict(&dict)
     }
 

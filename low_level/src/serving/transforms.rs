@@ -249,28 +249,92 @@ fn image(item: &Item, key: &str, layout: Layout) -> Result<Image, String> {
     })
 }
 
-/// The native dict of an observation (what `RemotePolicy` sends).
-pub fn native_dict(obs: &Observation) -> Result<Item, String> {
-    let mut images = BTreeMap::new();
-    for (cam, img) in &obs.images {
-        let Image::U8 {
-            height,
-            width,
-            data,
-        } = img
-        else {
-            return Err(format!("camera {cam}: the wire carries uint8 images"));
-        };
-        let a = NdArray::from_u8(vec![*height, *width, 3], data.clone())
-            .map_err(|e| format!("camera {cam}: {e}"))?;
-        images.insert(cam.clone(), Item::Array(a));
+fn hwc_array(cam: &str, img: &Image) -> Result<NdArray, String> {
+    let Image::U8 {
+        height,
+        width,
+        data,
+    } = img
+    else {
+        return Err(format!("camera {cam}: the wire carries uint8 images"));
+    };
+    NdArray::from_u8(vec![*height, *width, 3], data.clone())
+        .map_err(|e| format!("camera {cam}: {e}"))
+}
+
+fn chw_array(cam: &str, img: &Image) -> Result<NdArray, String> {
+    let hwc = hwc_array(cam, img)?;
+    let (h, w) = (hwc.shape[0], hwc.shape[1]);
+    let mut chw = vec![0u8; h * w * 3];
+    for i in 0..h * w {
+        for ch in 0..3 {
+            chw[ch * h * w + i] = hwc.data[i * 3 + ch];
+        }
     }
-    let state = NdArray::from_f32(vec![obs.state.len()], &obs.state).map_err(|e| e.to_string())?;
-    Ok(Item::map([
-        ("images", Item::Map(images)),
-        ("state", Item::Array(state)),
-        ("prompt", Item::Str(obs.prompt.clone())),
-    ]))
+    NdArray::from_u8(vec![3, h, w], chw).map_err(|e| format!("camera {cam}: {e}"))
+}
+
+/// The observation as `robot`'s dict, the inverse of [`Robot::to_observation`]: what a client
+/// sends. `cameras` orders the images into the robot's slots (libero: image, wrist image;
+/// aloha: high, left wrist, right wrist); native keeps the names.
+pub fn robot_dict(robot: Robot, obs: &Observation, cameras: &[String]) -> Result<Item, String> {
+    let state = Item::Array(
+        NdArray::from_f32(vec![obs.state.len()], &obs.state).map_err(|e| e.to_string())?,
+    );
+    let prompt = Item::Str(obs.prompt.clone());
+    let slot = |i: usize| {
+        cameras
+            .get(i)
+            .and_then(|c| obs.images.get(c).map(|img| (c, img)))
+    };
+    Ok(match robot {
+        Robot::Native => {
+            let mut images = BTreeMap::new();
+            for (cam, img) in &obs.images {
+                images.insert(cam.clone(), Item::Array(hwc_array(cam, img)?));
+            }
+            Item::map([
+                ("images", Item::Map(images)),
+                ("state", state),
+                ("prompt", prompt),
+            ])
+        }
+        Robot::Libero => {
+            let mut m = BTreeMap::new();
+            for (i, key) in ["observation/image", "observation/wrist_image"]
+                .iter()
+                .enumerate()
+            {
+                if let Some((cam, img)) = slot(i) {
+                    m.insert(key.to_string(), Item::Array(hwc_array(cam, img)?));
+                }
+            }
+            m.insert("observation/state".into(), state);
+            m.insert("prompt".into(), prompt);
+            Item::Map(m)
+        }
+        Robot::Aloha => {
+            let mut images = BTreeMap::new();
+            for (i, key) in ["cam_high", "cam_left_wrist", "cam_right_wrist"]
+                .iter()
+                .enumerate()
+            {
+                if let Some((cam, img)) = slot(i) {
+                    images.insert(key.to_string(), Item::Array(chw_array(cam, img)?));
+                }
+            }
+            Item::map([
+                ("images", Item::Map(images)),
+                ("state", state),
+                ("prompt", prompt),
+            ])
+        }
+    })
+}
+
+/// The native dict of an observation.
+pub fn native_dict(obs: &Observation) -> Result<Item, String> {
+    robot_dict(Robot::Native, obs, &[])
 }
 
 #[cfg(test)]
@@ -416,5 +480,30 @@ mod tests {
             .unwrap_err()
             .contains("not one of the model's"));
         assert!(Robot::detect(&dict(vec![("foo", Item::Nil)])).is_err());
+    }
+
+    #[test]
+    fn robot_dicts_invert_the_transforms() {
+        let img = |v: u8| Image::U8 {
+            height: 2,
+            width: 3,
+            data: (0..18).map(|i| i as u8 ^ v).collect(),
+        };
+        let obs = Observation {
+            images: [
+                ("base_0_rgb".to_string(), img(0)),
+                ("left_wrist_0_rgb".to_string(), img(9)),
+            ]
+            .into(),
+            state: vec![1.0, -2.0],
+            prompt: "pick up the red cup".into(),
+        };
+        for robot in [Robot::Native, Robot::Libero, Robot::Aloha] {
+            let Item::Map(d) = robot_dict(robot, &obs, &cams()).unwrap() else {
+                panic!()
+            };
+            assert_eq!(Robot::detect(&d).unwrap(), robot);
+            assert_eq!(robot.to_observation(&d, &cams()).unwrap(), obs, "{robot:?}");
+        }
     }
 }

@@ -14,6 +14,7 @@ mod run;
 mod serve;
 mod serve_policy;
 mod sim;
+mod train;
 
 use std::process::ExitCode;
 
@@ -38,6 +39,8 @@ enum Command {
     Serve(serve::ServeArgs),
     /// A π0 checkpoint served over openpi's websocket policy protocol.
     ServePolicy(serve_policy::ServePolicyArgs),
+    /// Train π0 on LeRobot datasets (fresh, fine-tuning, or resuming).
+    Train(train::TrainArgs),
     /// Checkpoint folders: a random-weight one for this robot.
     #[command(subcommand)]
     Checkpoint(checkpoint::CheckpointCommand),
@@ -69,6 +72,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Serve(a) => serve::run(a),
         Command::ServePolicy(a) => serve_policy::run(a),
         Command::Checkpoint(c) => checkpoint::run(c),
+        Command::Train(a) => train::run(a),
         Command::Console(a) => console::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Demo(a) => demo::run(a),

@@ -1,6 +1,6 @@
-//! The evaluation's bar chart, in the style of the paper's language-following figure: one panel
-//! for task progress and one for language-following accuracy; per task a group of bars, one per
-//! condition, each with its 95% interval.
+//! Charts as PNG: the evaluation's bar chart, in the style of the paper's language-following
+//! figure (one panel for task progress and one for language-following accuracy; per task a group
+//! of bars, one per condition, each with its 95% interval), and a training run's loss curve.
 
 use std::path::Path;
 
@@ -37,7 +37,7 @@ fn register_font() -> anyhow::Result<()> {
     .map_err(|e| anyhow::anyhow!(e))
 }
 
-pub fn draw(r: &EvalResults, path: &Path) -> anyhow::Result<()> {
+pub fn eval_bars(r: &EvalResults, path: &Path) -> anyhow::Result<()> {
     register_font()?;
     let (w, h) = SIZE;
     let mut rgb = vec![255u8; (w * h * 3) as usize];
@@ -73,15 +73,92 @@ pub fn draw(r: &EvalResults, path: &Path) -> anyhow::Result<()> {
         }
         root.present().map_err(plot_err)?;
     }
+    write_png(&rgb, SIZE, path)
+}
+
+fn write_png(rgb: &[u8], (w, h): (u32, u32), path: &Path) -> anyhow::Result<()> {
     let mut png_bytes = Vec::new();
     {
         let mut enc = png::Encoder::new(&mut png_bytes, w, h);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
         let mut writer = enc.write_header()?;
-        writer.write_image_data(&rgb)?;
+        writer.write_image_data(rgb)?;
     }
     std::fs::write(path, png_bytes).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Training and validation loss over steps (log scale) from a run's `metrics.jsonl`.
+pub fn loss_curve(metrics: &Path, path: &Path) -> anyhow::Result<()> {
+    register_font()?;
+    let text = std::fs::read_to_string(metrics)
+        .with_context(|| format!("reading {}", metrics.display()))?;
+    let (mut train, mut val) = (Vec::new(), Vec::new());
+    for (n, line) in text.lines().enumerate() {
+        let v: serde_json::Value = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}", metrics.display(), n + 1))?;
+        let step = v["step"].as_f64().unwrap_or(0.0);
+        if let Some(l) = v["loss"].as_f64().filter(|l| *l > 0.0) {
+            train.push((step, l));
+        }
+        if let Some(l) = v["val_loss"].as_f64().filter(|l| *l > 0.0) {
+            val.push((step, l));
+        }
+    }
+    anyhow::ensure!(
+        !train.is_empty(),
+        "{} has no loss values",
+        metrics.display()
+    );
+    let size = (900u32, 480u32);
+    let mut rgb = vec![255u8; (size.0 * size.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let all = train.iter().chain(&val).map(|p| p.1);
+        let lo = all.clone().fold(f64::INFINITY, f64::min) * 0.8;
+        let hi = all.fold(0.0, f64::max) * 1.25;
+        let last = train.last().map_or(1.0, |p| p.0).max(1.0);
+        let mut chart = ChartBuilder::on(&root)
+            .caption("Flow-matching loss", ("sans-serif", 22))
+            .margin(14)
+            .x_label_area_size(36)
+            .y_label_area_size(64)
+            .build_cartesian_2d(0f64..last, (lo..hi).log_scale())
+            .map_err(plot_err)?;
+        chart
+            .configure_mesh()
+            .x_desc("step")
+            .label_style(("sans-serif", 14))
+            .draw()
+            .map_err(plot_err)?;
+        chart
+            .draw_series(LineSeries::new(
+                train,
+                colour(Condition::Human).stroke_width(1),
+            ))
+            .map_err(plot_err)?
+            .label("train")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour(Condition::Human)));
+        if !val.is_empty() {
+            chart
+                .draw_series(LineSeries::new(val, colour(Condition::Hl).stroke_width(2)))
+                .map_err(plot_err)?
+                .label("held-out")
+                .legend(|(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], colour(Condition::Hl))
+                });
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE)
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()
+            .map_err(plot_err)?;
+        root.present().map_err(plot_err)?;
+    }
+    write_png(&rgb, size, path)
 }
 
 fn panel(

@@ -1,0 +1,429 @@
+//! Training π0 on LeRobot datasets, the paper's recipe at the scale of these machines: several
+//! datasets mixed with weights proportional to n^0.43, each sample's prompt the task name or the
+//! segment annotation, H-step action chunks with their validity mask at episode ends, the
+//! flow-matching loss over the robot's real action dims, AdamW with warmup + cosine decay,
+//! clipping at a global norm of 1, an EMA of the weights, a held-out split of episodes with a
+//! validation loss, and checkpoints that resume exactly (weights, EMA, optimizer moments, step,
+//! RNG position).
+
+pub mod data;
+pub mod optim;
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, Var};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::{self, keys, MapSource};
+use crate::error::{Error, Result};
+use crate::flow;
+use crate::model::Pi0Model;
+use crate::nn::Mode;
+use crate::normalize::NormStats;
+use crate::Pi0Config;
+use data::Mixture;
+use optim::{AdamW, AdamWConfig, Ema};
+
+/// Which weights train.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Trainable {
+    #[default]
+    All,
+    /// Everything but the SigLIP tower (the projector still trains).
+    FreezeVision,
+    /// The action expert and the state/action/time projections only.
+    ExpertOnly,
+}
+
+impl Trainable {
+    fn includes(self, key: &str) -> bool {
+        match self {
+            Trainable::All => true,
+            Trainable::FreezeVision => !key.starts_with(keys::VISION),
+            Trainable::ExpertOnly => {
+                key.starts_with(keys::EXPERT) || !key.starts_with("paligemma_with_expert.")
+            }
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub steps: u64,
+    pub batch: usize,
+    pub peak_lr: f64,
+    pub end_lr: f64,
+    pub warmup: u64,
+    pub adamw: AdamWConfig,
+    pub clip_norm: f64,
+    pub ema_decay: f64,
+    pub save_every: u64,
+    pub val_every: u64,
+    pub val_batches: usize,
+    /// Share of each dataset's episodes held out for validation.
+    pub val_fraction: f64,
+    /// Probability that a sample's prompt is its segment annotation rather than the task.
+    pub annotation_prob: f64,
+    /// Dataset weights are proportional to frames^exponent (the paper's 0.43).
+    pub mixture_exponent: f64,
+    pub trainable: Trainable,
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    /// Values for the small presets on CPU; openpi's π0 uses peak 2.5e-5 over 30k steps.
+    fn default() -> Self {
+        TrainConfig {
+            steps: 1000,
+            batch: 8,
+            peak_lr: 1e-3,
+            end_lr: 1e-4,
+            warmup: 100,
+            adamw: AdamWConfig::default(),
+            clip_norm: 1.0,
+            ema_decay: 0.99,
+            save_every: 500,
+            val_every: 100,
+            val_batches: 4,
+            val_fraction: 0.05,
+            annotation_prob: 0.5,
+            mixture_exponent: 0.43,
+            trainable: Trainable::All,
+            seed: 0,
+        }
+    }
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct StepLog {
+    pub step: u64,
+    pub loss: f64,
+    pub lr: f64,
+    pub grad_norm: f64,
+    pub samples_per_s: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub val_loss: Option<f64>,
+}
+
+/// What is saved beside the weights so that a run resumes exactly.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainState {
+    step: u64,
+    rng_seed: u64,
+    rng_word_pos: u128,
+    config: TrainConfig,
+    datasets: Vec<PathBuf>,
+}
+
+pub struct Run {
+    pub cfg: TrainConfig,
+    pub model_cfg: Pi0Config,
+    pub data: Mixture,
+    pub out: PathBuf,
+    model: Pi0Model,
+    vars: Vec<(String, Var)>,
+    /// Indices into `vars` of the weights that train.
+    train_idx: Vec<usize>,
+    opt: AdamW,
+    ema: Ema,
+    norm: NormStats,
+    tokenizer: PathBuf,
+    tok: crate::tokenize::PromptTokenizer,
+    rng: ChaCha8Rng,
+    pub step: u64,
+}
+
+fn io(path: &Path, e: std::io::Error) -> Error {
+    Error::io(path, e)
+}
+
+impl Run {
+    /// A new run over `datasets`: from `init` (a checkpoint to fine-tune) or random weights of
+    /// `model_cfg`; norm stats from the training episodes; the tokenizer given, or one trained on
+    /// the datasets' tasks and annotations.
+    pub fn new(
+        cfg: TrainConfig,
+        model_cfg: Pi0Config,
+        datasets: &[PathBuf],
+        out: &Path,
+        init: Option<&Path>,
+        tokenizer: Option<&Path>,
+    ) -> Result<Run> {
+        std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
+        let data = Mixture::open(datasets, &cfg, &model_cfg)?;
+        let tok = out.join("tokenizer.json");
+        match tokenizer {
+            Some(t) if t != tok => {
+                std::fs::copy(t, &tok).map_err(|e| io(t, e))?;
+            }
+            Some(_) => {}
+            None => crate::tokenize::train_word_level(&data.prompts(), &tok)?,
+        }
+        let dev = Device::Cpu;
+        let base = match init {
+            Some(dir) => checkpoint::load_model(dir, &dev)?,
+            None => {
+                // A fresh model's token budget fits the longest prompt of the data (the text
+                // positions carry no weights, so this changes no shapes).
+                let mut model_cfg = model_cfg;
+                let counter = crate::tokenize::PromptTokenizer::from_file(&tok, usize::MAX)?;
+                let longest = data
+                    .prompts()
+                    .iter()
+                    .map(|p| counter.count(p))
+                    .collect::<Result<Vec<_>>>()?
+                    .into_iter()
+                    .max()
+                    .unwrap_or(0);
+                if longest > model_cfg.max_token_len {
+                    tracing::info!(
+                        "max_token_len {} -> {longest} to fit the data's prompts",
+                        model_cfg.max_token_len
+                    );
+                    model_cfg.max_token_len = longest;
+                }
+                Pi0Model::new(
+                    &model_cfg,
+                    &mut checkpoint::RandomSource::new(cfg.seed, crate::WeightDtype::F32, &dev),
+                )?
+            }
+        };
+        let model_cfg = base.cfg.clone();
+        data.check_model(&model_cfg)?;
+        let norm = data.norm_stats();
+        let (model, vars) = base.to_trainable()?;
+        let train_idx = (0..vars.len())
+            .filter(|&i| cfg.trainable.includes(&vars[i].0))
+            .collect::<Vec<_>>();
+        let trained: Vec<(String, Var)> = train_idx.iter().map(|&i| vars[i].clone()).collect();
+        let opt = AdamW::new(cfg.adamw, &trained)?;
+        let ema = Ema::new(cfg.ema_decay, &vars)?;
+        let prompt_tok =
+            crate::tokenize::PromptTokenizer::from_file(&tok, model_cfg.max_token_len)?;
+        Ok(Run {
+            tok: prompt_tok,
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+            cfg,
+            model_cfg,
+            data,
+            out: out.to_path_buf(),
+            model,
+            vars,
+            train_idx,
+            opt,
+            ema,
+            norm,
+            tokenizer: tok,
+            step: 0,
+        })
+    }
+
+    /// Continues the run saved in `out/latest`.
+    pub fn resume(out: &Path) -> Result<Run> {
+        let dir = out.join("latest");
+        let state_path = dir.join("train_state.json");
+        let text = std::fs::read_to_string(&state_path).map_err(|e| io(&state_path, e))?;
+        let st: TrainState =
+            serde_json::from_str(&text).map_err(|e| Error::json(&state_path, e))?;
+        let mut run = Run::new(
+            st.config.clone(),
+            checkpoint::load_model(&dir, &Device::Cpu)?.cfg,
+            &st.datasets,
+            out,
+            Some(&dir),
+            Some(&dir.join("tokenizer.json")),
+        )?;
+        run.norm = NormStats::load(&dir.join("norm_stats.json"))?;
+        let ema = checkpoint::load_model(&dir.join("ema"), &Device::Cpu)?;
+        let ema_params: HashMap<String, Tensor> = ema.params()?.into_iter().collect();
+        for (i, (k, _)) in run.vars.iter().enumerate() {
+            run.ema.weights[i] = ema_params
+                .get(k)
+                .ok_or_else(|| Error::Input(format!("{}: EMA weights lack {k}", dir.display())))?
+                .to_dtype(DType::F32)?;
+        }
+        let opt_path = dir.join("optimizer.safetensors");
+        let opt_state = candle_core::safetensors::load(&opt_path, &Device::Cpu)?;
+        let trained = run.trained_vars();
+        run.opt.restore(&trained, &opt_state, st.step, &opt_path)?;
+        run.rng = ChaCha8Rng::seed_from_u64(st.rng_seed);
+        run.rng.set_word_pos(st.rng_word_pos);
+        run.step = st.step;
+        Ok(run)
+    }
+
+    fn trained_vars(&self) -> Vec<(String, Var)> {
+        self.train_idx
+            .iter()
+            .map(|&i| self.vars[i].clone())
+            .collect()
+    }
+
+    fn loss_on(
+        &self,
+        picks: &[(usize, usize)],
+        rng: &mut ChaCha8Rng,
+        mode: Mode,
+    ) -> Result<Tensor> {
+        let b = self
+            .data
+            .batch(picks, &self.model_cfg, &self.tok, &self.norm, rng)?;
+        let noise = flow::sample_noise(&self.model_cfg, picks.len(), rng, &Device::Cpu)?;
+        let t = flow::sample_time(&self.model_cfg, picks.len(), rng)?;
+        let out = flow::loss(&self.model, &b.inputs, &b.actions, &noise, &t, mode)?;
+        data::masked_mean(&out.per_element, &b.mask, self.model_cfg.action_dim)
+    }
+
+    /// One optimizer step; returns its log line (without validation).
+    pub fn step_once(&mut self) -> Result<StepLog> {
+        let t0 = Instant::now();
+        let mut rng = self.rng.clone();
+        let picks = self.data.draw_train(self.cfg.batch, &mut rng);
+        let loss = self.loss_on(&picks, &mut rng, Mode::Train)?;
+        self.rng = rng;
+        let grads = loss.backward()?;
+        let trained = self.trained_vars();
+        let (norm, scale) = optim::clip_scale(&trained, &grads, self.cfg.clip_norm)?;
+        let lr = optim::learning_rate(
+            self.step,
+            self.cfg.warmup,
+            self.cfg.steps,
+            self.cfg.peak_lr,
+            self.cfg.end_lr,
+        );
+        self.opt.update(&trained, &grads, scale, lr)?;
+        self.ema.update(&self.vars)?;
+        self.step += 1;
+        Ok(StepLog {
+            step: self.step,
+            loss: loss.to_scalar::<f32>()? as f64,
+            lr,
+            grad_norm: norm,
+            samples_per_s: self.cfg.batch as f64 / t0.elapsed().as_secs_f64(),
+            val_loss: None,
+        })
+    }
+
+    /// Mean loss over held-out batches drawn with a fixed seed (the same batches every time).
+    pub fn validate(&self) -> Result<Option<f64>> {
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0x5eed_0fa1);
+        let mut total = 0f64;
+        for _ in 0..self.cfg.val_batches {
+            let Some(picks) = self.data.draw_val(self.cfg.batch, &mut rng) else {
+                return Ok(None);
+            };
+            total += self
+                .loss_on(&picks, &mut rng, Mode::Infer)?
+                .to_scalar::<f32>()? as f64;
+        }
+        Ok((self.cfg.val_batches > 0).then(|| total / self.cfg.val_batches as f64))
+    }
+
+    /// Saves weights, EMA weights, optimizer state and run state into `out/step_N` and
+    /// `out/latest` (written aside, then swapped in, so a crash leaves the previous one).
+    pub fn save(&self) -> Result<PathBuf> {
+        let dir = self.out.join(format!("step_{:06}", self.step));
+        self.save_into(&dir)?;
+        let latest = self.out.join("latest");
+        let tmp = self.out.join(".latest.tmp");
+        let _ = std::fs::remove_dir_all(&tmp);
+        self.save_into(&tmp)?;
+        let _ = std::fs::remove_dir_all(&latest);
+        std::fs::rename(&tmp, &latest).map_err(|e| io(&latest, e))?;
+        Ok(dir)
+    }
+
+    fn save_into(&self, dir: &Path) -> Result<()> {
+        checkpoint::save(dir, &self.model, Some(&self.norm), Some(&self.tokenizer))?;
+        let ema: HashMap<String, Tensor> = self
+            .vars
+            .iter()
+            .zip(&self.ema.weights)
+            .map(|((k, _), w)| (k.clone(), w.clone()))
+            .collect();
+        let ema_model = Pi0Model::new(&self.model_cfg, &mut MapSource { tensors: ema })?;
+        checkpoint::save(
+            &dir.join("ema"),
+            &ema_model,
+            Some(&self.norm),
+            Some(&self.tokenizer),
+        )?;
+        let opt_path = dir.join("optimizer.safetensors");
+        candle_core::safetensors::save(&self.opt.state(&self.trained_vars()), &opt_path)?;
+        let st = TrainState {
+            step: self.step,
+            rng_seed: self.cfg.seed,
+            rng_word_pos: self.rng.get_word_pos(),
+            config: self.cfg.clone(),
+            datasets: self.data.roots.clone(),
+        };
+        let p = dir.join("train_state.json");
+        std::fs::write(
+            &p,
+            serde_json::to_string_pretty(&st).expect("state serializes"),
+        )
+        .map_err(|e| io(&p, e))
+    }
+
+    /// Runs to `cfg.steps`, validating and saving on their periods and at the end, appending
+    /// to `metrics.jsonl`; `on_step` sees every log line.
+    pub fn run(&mut self, on_step: impl FnMut(&StepLog)) -> Result<()> {
+        self.run_until(self.cfg.steps, on_step)
+    }
+
+    /// As [`run`](Self::run), but stops (saved) at `stop_at` if that comes first, to be
+    /// continued by [`resume`](Self::resume) with the same schedule.
+    pub fn run_until(&mut self, stop_at: u64, mut on_step: impl FnMut(&StepLog)) -> Result<()> {
+        let stop_at = stop_at.min(self.cfg.steps);
+        let metrics = self.out.join("metrics.jsonl");
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&metrics)
+            .map_err(|e| io(&metrics, e))?;
+        while self.step < stop_at {
+            let mut log = self.step_once()?;
+            if !log.loss.is_finite() {
+                return Err(Error::Input(format!(
+                    "the loss is {} at step {}",
+                    log.loss, log.step
+                )));
+            }
+            let last = self.step == self.cfg.steps;
+            if (self.cfg.val_every > 0 && self.step % self.cfg.val_every == 0) || last {
+                log.val_loss = self.validate()?;
+            }
+            use std::io::Write;
+            writeln!(
+                f,
+                "{}",
+                serde_json::to_string(&log).expect("log serializes")
+            )
+            .map_err(|e| io(&metrics, e))?;
+            on_step(&log);
+            if (self.cfg.save_every > 0 && self.step % self.cfg.save_every == 0)
+                || last
+                || self.step == stop_at
+            {
+                self.save()?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A random draw that is the same for a seed: used by `Mixture` for the episode split.
+pub(crate) fn shuffled(n: usize, seed: u64) -> Vec<usize> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut v: Vec<usize> = (0..n).collect();
+    for i in (1..n).rev() {
+        v.swap(i, rng.gen_range(0..=i));
+    }
+    v
+}
