@@ -5,6 +5,8 @@ present, a full prompt, random weights.
 
 Setup (Python 3.12):  python -m venv .venv-lerobot && .venv-lerobot/bin/pip install "lerobot[pi]==0.6.1" torch==2.11.0
 Usage:  .venv-lerobot/bin/python tools/bench_lerobot.py --preset small|pi0 --dtype float32|bfloat16 [--iters N] [--threads T]
+        .venv-lerobot/bin/python tools/bench_lerobot.py --mode train --preset small --batch 8 [--iters N]
+            (one training step: PI0's flow-matching forward, backward, torch AdamW, as `pi0 bench train`)
 
 Nothing is downloaded. For `small`, the sizes lerobot hard-codes (Gemma variants, vocab, SigLIP) are replaced
 just before its modules are built, the way shared/pi0-reference/make_golden.py does; `pi0` is lerobot's default
@@ -73,6 +75,8 @@ def main():
     ap.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--mode", choices=["infer", "train"], default="infer")
+    ap.add_argument("--batch", type=int, default=8)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     p = SMALL if args.preset == "small" else PI0
@@ -108,6 +112,9 @@ def main():
     state = torch.randn((1, 32), generator=g)
     noise = torch.randn((1, 50, 32), generator=g)
 
+    if args.mode == "train":
+        return train(args, model, p, n_params)
+
     times = []
     with torch.no_grad():
         for i in range(args.iters + 1):
@@ -124,6 +131,52 @@ def main():
         "iters": args.iters,
         "sample_actions_median_ms": round(statistics.median(times), 1),
         "sample_actions_min_ms": round(min(times), 1),
+        "torch": torch.__version__,
+    }))
+
+
+def train(args, model, p, n_params):
+    """Times forward + backward + AdamW on a random batch, split like the Rust bench."""
+    model.train()
+    b = args.batch
+    g = torch.Generator().manual_seed(0)
+    images = [torch.rand((b, 3, p["image"], p["image"]), generator=g) * 2 - 1 for _ in p["cameras"]]
+    masks = [torch.ones(b, dtype=torch.bool) for _ in p["cameras"]]
+    vocab = SMALL["vocab"] if args.preset == "small" else 257152
+    tokens = torch.randint(1, vocab, (b, p["tokens"]), generator=g)
+    tok_masks = torch.ones((b, p["tokens"]), dtype=torch.bool)
+    state = torch.randn((b, 32), generator=g)
+    actions = torch.randn((b, 50, 32), generator=g)
+    noise = torch.randn((b, 50, 32), generator=g)
+    t = torch.linspace(0.1, 0.9, b)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.9, 0.95), weight_decay=1e-10)
+    fwd, bwd, upd = [], [], []
+    for i in range(args.iters + 1):
+        t0 = time.perf_counter()
+        losses = model.forward(images, masks, tokens, tok_masks, state, actions, noise=noise, time=t)
+        loss = losses[:, :, :7].mean()
+        t1 = time.perf_counter()
+        opt.zero_grad()
+        loss.backward()
+        t2 = time.perf_counter()
+        opt.step()
+        t3 = time.perf_counter()
+        if i > 0:
+            fwd.append(t1 - t0)
+            bwd.append(t2 - t1)
+            upd.append(t3 - t2)
+    f, bw, u = statistics.median(fwd), statistics.median(bwd), statistics.median(upd)
+    print(json.dumps({
+        "mode": "train",
+        "preset": args.preset,
+        "batch": b,
+        "threads": args.threads,
+        "params_m": round(n_params / 1e6, 1),
+        "forward_ms": round(f * 1e3, 1),
+        "backward_ms": round(bw * 1e3, 1),
+        "optimizer_ms": round(u * 1e3, 1),
+        "step_ms": round((f + bw + u) * 1e3, 1),
+        "samples_per_s": round(b / (f + bw + u), 2),
         "torch": torch.__version__,
     }))
 

@@ -223,3 +223,85 @@ pub fn format_table(rows: &[PolicyBench], matmul_gflops: f64) -> String {
     ));
     s
 }
+
+/// One training step's times: the flow-matching forward, the backward, the AdamW update.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TrainBench {
+    pub preset: String,
+    pub batch: usize,
+    pub forward_ms: f64,
+    pub backward_ms: f64,
+    pub optimizer_ms: f64,
+    pub step_ms: f64,
+    pub samples_per_s: f64,
+    /// Matmul FLOPs of the step (forward + 2x for the backward) over its time.
+    pub gflops: f64,
+}
+
+/// Times `iters` training steps (after one warm-up) of `cfg` with random weights on a random
+/// batch of `batch`: the same work as `pi0 train`'s step without the data loading.
+pub fn train_step(name: &str, cfg: &Pi0Config, batch: usize, iters: usize) -> Result<TrainBench> {
+    use crate::train::optim::{AdamW, AdamWConfig};
+    let dev = Device::Cpu;
+    let base = Pi0Model::new(cfg, &mut RandomSource::new(0, WeightDtype::F32, &dev))?;
+    let (model, vars) = base.to_trainable()?;
+    let mut opt = AdamW::new(AdamWConfig::default(), &vars)?;
+    let one = example_inputs(cfg, &dev)?;
+    let cat = |t: &Tensor| Tensor::cat(&vec![t.clone(); batch], 0);
+    let inputs = ModelInputs {
+        images: one
+            .images
+            .iter()
+            .map(cat)
+            .collect::<candle_core::Result<_>>()?,
+        image_masks: vec![vec![true; batch]; cfg.cameras.len()],
+        tokens: cat(&one.tokens)?,
+        token_masks: vec![one.token_masks[0].clone(); batch],
+        state: cat(&one.state)?,
+    };
+    let shape = (batch, cfg.chunk_size, cfg.max_action_dim);
+    let actions = Tensor::randn(0f32, 1.0, shape, &dev)?;
+    let noise = Tensor::randn(0f32, 1.0, shape, &dev)?;
+    let t: Vec<f32> = (0..batch)
+        .map(|i| 0.1 + 0.8 * i as f32 / batch as f32)
+        .collect();
+    let (mut fwd, mut bwd, mut upd) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..=iters {
+        let t0 = Instant::now();
+        let out = crate::flow::loss(
+            &model,
+            &inputs,
+            &actions,
+            &noise,
+            &t,
+            crate::nn::Mode::Train,
+        )?;
+        let loss = crate::flow::mean_over_dims(&out.per_element, cfg.action_dim)?;
+        let _ = loss.to_scalar::<f32>()?;
+        let t1 = Instant::now();
+        let grads = loss.backward()?;
+        let t2 = Instant::now();
+        opt.update(&vars, &grads, 1.0, 1e-4)?;
+        let t3 = Instant::now();
+        if i > 0 {
+            fwd.push((t1 - t0).as_secs_f64());
+            bwd.push((t2 - t1).as_secs_f64());
+            upd.push((t3 - t2).as_secs_f64());
+        }
+    }
+    let (f, b, u) = (median(fwd), median(bwd), median(upd));
+    let step = f + b + u;
+    let mut one_step = cfg.clone();
+    one_step.num_steps = 1;
+    let flops = 3.0 * batch as f64 * flops_per_chunk(&one_step);
+    Ok(TrainBench {
+        preset: name.to_string(),
+        batch,
+        forward_ms: f * 1e3,
+        backward_ms: b * 1e3,
+        optimizer_ms: u * 1e3,
+        step_ms: step * 1e3,
+        samples_per_s: batch as f64 / step,
+        gflops: flops / step / 1e9,
+    })
+}

@@ -185,6 +185,7 @@ impl Mixture {
         cfg: &Pi0Config,
         tok: &PromptTokenizer,
         norm: &NormStats,
+        augment: bool,
         rng: &mut R,
     ) -> Result<Batch> {
         let dev = Device::Cpu;
@@ -213,10 +214,14 @@ impl Mixture {
                     .find(|(k, _)| k.strip_prefix(IMAGE_PREFIX).unwrap_or(k) == cam);
                 match found {
                     Some((_, rgb)) => {
+                        let mut rgb = rgb.clone();
+                        if augment {
+                            super::augment::augment(&mut rgb, hh as usize, w as usize, cam, rng);
+                        }
                         let img = Image::U8 {
                             height: hh as usize,
                             width: w as usize,
-                            data: rgb.clone(),
+                            data: rgb,
                         };
                         images[c].extend(preprocess::image_to_model(&img, cam, s)?);
                         image_masks[c].push(true);

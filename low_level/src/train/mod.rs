@@ -6,6 +6,7 @@
 //! validation loss, and checkpoints that resume exactly (weights, EMA, optimizer moments, step,
 //! RNG position).
 
+pub mod augment;
 pub mod data;
 pub mod optim;
 
@@ -71,6 +72,9 @@ pub struct TrainConfig {
     pub annotation_prob: f64,
     /// Dataset weights are proportional to frames^exponent (the paper's 0.43).
     pub mixture_exponent: f64,
+    /// openpi's image augmentation on training batches (never on validation ones).
+    #[serde(default = "yes")]
+    pub augment: bool,
     pub trainable: Trainable,
     pub seed: u64,
 }
@@ -93,10 +97,15 @@ impl Default for TrainConfig {
             val_fraction: 0.05,
             annotation_prob: 0.5,
             mixture_exponent: 0.43,
+            augment: true,
             trainable: Trainable::All,
             seed: 0,
         }
     }
+}
+
+fn yes() -> bool {
+    true
 }
 
 /// One line of `metrics.jsonl`.
@@ -271,9 +280,10 @@ impl Run {
         rng: &mut ChaCha8Rng,
         mode: Mode,
     ) -> Result<Tensor> {
+        let augment = self.cfg.augment && mode == Mode::Train;
         let b = self
             .data
-            .batch(picks, &self.model_cfg, &self.tok, &self.norm, rng)?;
+            .batch(picks, &self.model_cfg, &self.tok, &self.norm, augment, rng)?;
         let noise = flow::sample_noise(&self.model_cfg, picks.len(), rng, &Device::Cpu)?;
         let t = flow::sample_time(&self.model_cfg, picks.len(), rng)?;
         let out = flow::loss(&self.model, &b.inputs, &b.actions, &noise, &t, mode)?;
@@ -355,7 +365,7 @@ impl Run {
             Some(&self.tokenizer),
         )?;
         let opt_path = dir.join("optimizer.safetensors");
-        candle_core::safetensors::save(&self.opt.state(&self.trained_vars()), &opt_path)?;
+        candle_core::safetensors::save(&self.opt.state(&self.trained_vars())?, &opt_path)?;
         let st = TrainState {
             step: self.step,
             rng_seed: self.cfg.seed,

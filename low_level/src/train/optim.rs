@@ -41,29 +41,25 @@ pub fn learning_rate(step: u64, warmup: u64, total: u64, peak: f64, end: f64) ->
     end + (peak - end) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
 }
 
-/// AdamW over named variables.
+/// AdamW over named variables. The moments live as plain f32 vectors and the update is one
+/// fused pass per weight: as ten tensor ops per weight it took 7x torch's time on the small
+/// preset (see docs/perf.md).
 pub struct AdamW {
     pub cfg: AdamWConfig,
     /// Steps taken (bias correction uses it).
     pub step: u64,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
+    m: Vec<Vec<f32>>,
+    v: Vec<Vec<f32>>,
 }
 
 impl AdamW {
     pub fn new(cfg: AdamWConfig, vars: &[(String, Var)]) -> Result<AdamW> {
-        let zeros = |v: &Var| v.as_tensor().zeros_like();
+        let zeros = |v: &Var| vec![0f32; v.as_tensor().elem_count()];
         Ok(AdamW {
             cfg,
             step: 0,
-            m: vars
-                .iter()
-                .map(|(_, v)| zeros(v))
-                .collect::<candle_core::Result<_>>()?,
-            v: vars
-                .iter()
-                .map(|(_, v)| zeros(v))
-                .collect::<candle_core::Result<_>>()?,
+            m: vars.iter().map(|(_, v)| zeros(v)).collect(),
+            v: vars.iter().map(|(_, v)| zeros(v)).collect(),
         })
     }
 
@@ -79,35 +75,42 @@ impl AdamW {
         let c = self.cfg;
         let bc1 = 1.0 - c.beta1.powi(self.step as i32);
         let bc2 = 1.0 - c.beta2.powi(self.step as i32);
+        let (b1, b2, eps) = (c.beta1 as f32, c.beta2 as f32, c.eps as f32);
+        let (decay, lr, scale) = ((1.0 - lr * c.weight_decay) as f32, lr as f32, scale as f32);
+        let (c1, c2) = (1.0 / bc1 as f32, 1.0 / bc2 as f32);
         for (i, (_, var)) in vars.iter().enumerate() {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            let g = if scale != 1.0 {
-                (g * scale)?
-            } else {
-                g.clone()
-            };
-            let m = ((&self.m[i] * c.beta1)? + (&g * (1.0 - c.beta1))?)?;
-            let v = ((&self.v[i] * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
-            let update = ((&m / bc1)? / ((&v / bc2)?.sqrt()? + c.eps)?)?;
+            let g = g
+                .flatten_all()?
+                .to_dtype(candle_core::DType::F32)?
+                .to_vec1::<f32>()?;
             let w = var.as_tensor();
-            let next = ((w * (1.0 - lr * c.weight_decay))? - (update * lr)?)?;
-            var.set(&next)?;
-            self.m[i] = m;
-            self.v[i] = v;
+            let mut wv = w.flatten_all()?.to_vec1::<f32>()?;
+            let (m, v) = (&mut self.m[i], &mut self.v[i]);
+            for j in 0..wv.len() {
+                let gj = g[j] * scale;
+                m[j] = b1 * m[j] + (1.0 - b1) * gj;
+                v[j] = b2 * v[j] + (1.0 - b2) * gj * gj;
+                wv[j] = wv[j] * decay - lr * (m[j] * c1) / ((v[j] * c2).sqrt() + eps);
+            }
+            var.set(&Tensor::from_vec(wv, w.dims(), w.device())?)?;
         }
         Ok(())
     }
 
     /// The moments as named tensors (`m.<name>`, `v.<name>`), for a checkpoint.
-    pub fn state(&self, vars: &[(String, Var)]) -> HashMap<String, Tensor> {
+    pub fn state(&self, vars: &[(String, Var)]) -> Result<HashMap<String, Tensor>> {
         let mut out = HashMap::new();
-        for (i, (k, _)) in vars.iter().enumerate() {
-            out.insert(format!("m.{k}"), self.m[i].clone());
-            out.insert(format!("v.{k}"), self.v[i].clone());
+        for (i, (k, var)) in vars.iter().enumerate() {
+            let t = var.as_tensor();
+            for (name, data) in [("m", &self.m[i]), ("v", &self.v[i])] {
+                let tensor = Tensor::from_vec(data.clone(), t.dims(), t.device())?;
+                out.insert(format!("{name}.{k}"), tensor);
+            }
         }
-        out
+        Ok(out)
     }
 
     /// Restores moments saved by [`state`](Self::state).
@@ -135,7 +138,7 @@ impl AdamW {
                         var.as_tensor().dims()
                     )));
                 }
-                *slot = t.clone();
+                *slot = t.flatten_all()?.to_vec1::<f32>()?;
             }
         }
         self.step = step;
@@ -231,15 +234,12 @@ mod tests {
             "{got:?}"
         );
         // Its state restores exactly.
-        let state = opt.state(&vars);
+        let state = opt.state(&vars).unwrap();
         let mut again = AdamW::new(opt.cfg, &vars).unwrap();
         again
             .restore(&vars, &state, opt.step, Path::new("x"))
             .unwrap();
         assert_eq!(again.step, 1);
-        assert_eq!(
-            again.m[0].to_vec1::<f32>().unwrap(),
-            opt.m[0].to_vec1::<f32>().unwrap()
-        );
+        assert_eq!(again.m[0], opt.m[0]);
     }
 }

@@ -16,6 +16,8 @@ pub enum BenchCommand {
     /// The HTTP API under load: concurrent episodes, live followers and readers; throughput,
     /// latency percentiles, and a check that nothing was lost.
     Api(super::bench_api::ApiBenchArgs),
+    /// One training step (forward, backward, AdamW) of a preset on a random batch.
+    Train(TrainBenchArgs),
     /// The websocket policy server: round trip vs server and model time, 1 and N clients.
     PolicyServer(super::bench_policy_server::PolicyServerBenchArgs),
 }
@@ -26,6 +28,17 @@ pub struct PolicyBenchArgs {
     #[arg(long, value_delimiter = ',', default_values_t = ["small".to_string()])]
     presets: Vec<String>,
     /// Timed chunks per configuration, after one warm-up.
+    #[arg(long, default_value_t = 3)]
+    iters: usize,
+}
+
+#[derive(Debug, Args)]
+pub struct TrainBenchArgs {
+    #[arg(long, default_value = "small")]
+    preset: String,
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// Timed steps, after one warm-up.
     #[arg(long, default_value_t = 3)]
     iters: usize,
 }
@@ -88,6 +101,18 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<ExitCode> {
         BenchCommand::Expert(a) => expert(a),
         BenchCommand::Policy(a) => policy(a),
         BenchCommand::Api(a) => super::bench_api::run(a),
+        BenchCommand::Train(a) => {
+            let cfg = low_level::Pi0Config::preset(&a.preset)?;
+            let b = low_level::bench::train_step(&a.preset, &cfg, a.batch, a.iters)?;
+            let peak = low_level::bench::matmul_gflops(2048)?;
+            println!(
+                "{} batch {}: forward {:.0} ms, backward {:.0} ms, AdamW {:.0} ms; step {:.0} ms = {:.1} samples/s, {:.1} GFLOP/s ({:.0}% of a 2048^3 matmul's {:.0})",
+                b.preset, b.batch, b.forward_ms, b.backward_ms, b.optimizer_ms, b.step_ms, b.samples_per_s, b.gflops,
+                100.0 * b.gflops / peak, peak
+            );
+            println!("{}", serde_json::to_string(&b)?);
+            Ok(ExitCode::SUCCESS)
+        }
         BenchCommand::PolicyServer(a) => super::bench_policy_server::run(a),
     }
 }
