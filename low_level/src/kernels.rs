@@ -315,6 +315,68 @@ pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
     Ok(x.contiguous()?.apply_op1_no_bwd(&GeluTanh)?)
 }
 
+/// The GELU of training: the same forward pass with a one-pass backward. As a composition of
+/// tensor ops it was ~8 ops forward and ~12 backward, each a full pass and an allocation.
+struct GeluTanhTrain;
+
+impl CustomOp1 for GeluTanhTrain {
+    fn name(&self) -> &'static str {
+        "pi0-gelu-tanh-train"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        GeluTanh.cpu_fwd(s, l)
+    }
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(arg.contiguous()?.apply_op2_no_bwd(
+            &grad_res.contiguous()?,
+            &GeluTanhGrad,
+        )?))
+    }
+}
+
+/// `grad * gelu'(x)`, with gelu'(x) = (1 + t)/2 + x (1 - t²) β (1 + 3κx²)/2, t = tanh(β(x + κx³)).
+struct GeluTanhGrad;
+
+impl CustomOp2 for GeluTanhGrad {
+    fn name(&self) -> &'static str {
+        "pi0-gelu-tanh-grad"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous(s1, l1, "gelu grad x")?;
+        let g = contiguous(s2, l2, "gelu grad")?;
+        if x.len() != g.len() {
+            candle_core::bail!("gelu grad: {} values and {} gradients", x.len(), g.len());
+        }
+        let f = |(&x, &g): (&f32, &f32)| {
+            const BETA: f32 = 0.797_884_6;
+            const KAPPA: f32 = 0.044715;
+            let t = tanh(BETA * (x + KAPPA * x * x * x));
+            g * (0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * BETA * (1.0 + 3.0 * KAPPA * x * x))
+        };
+        let dst: Vec<f32> = if x.len() >= PAR_MIN {
+            x.par_iter().zip(g.par_iter()).map(f).collect()
+        } else {
+            x.iter().zip(g.iter()).map(f).collect()
+        };
+        Ok((CpuStorage::F32(dst), l1.shape().clone()))
+    }
+}
+
+pub fn gelu_tanh_train(x: &Tensor) -> Result<Tensor> {
+    Ok(x.contiguous()?.apply_op1(GeluTanhTrain)?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -364,6 +426,35 @@ mod tests {
                     close(f, c)
                 );
             }
+            // Training's fused GELU: the same values and the composition's gradient.
+            let v = candle_core::Var::from_tensor(&x).unwrap();
+            let up_grad = Tensor::randn(0f32, 1.0, (rows, 64), &dev).unwrap();
+            let composed_x = v.as_tensor();
+            let cube = (composed_x.sqr().unwrap() * composed_x).unwrap();
+            let inner = ((composed_x + (cube * 0.044715).unwrap()).unwrap()
+                * 0.797_884_560_802_865_4)
+                .unwrap();
+            let slow =
+                ((composed_x * 0.5).unwrap() * (inner.tanh().unwrap() + 1.0).unwrap()).unwrap();
+            let fast = gelu_tanh_train(v.as_tensor()).unwrap();
+            assert!(close(&fast, &slow) < 2e-6, "gelu train rows {rows}");
+            let g_slow = (slow * &up_grad)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let g_fast = (fast * &up_grad)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let (a, b) = (
+                g_fast.get(v.as_tensor()).unwrap(),
+                g_slow.get(v.as_tensor()).unwrap(),
+            );
+            assert!(close(a, b) < 1e-5, "gelu grad rows {rows}: {}", close(a, b));
             let pos: Vec<Vec<i64>> = vec![(0..5).collect(), (3..8).collect()];
             let rope = nn::Rope::new(&pos, 16, 10000.0, candle_core::DType::F32, &dev).unwrap();
             let q = Tensor::randn(0f32, 1.0, (2, 4, 5, 16), &dev).unwrap();

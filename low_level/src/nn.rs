@@ -117,6 +117,9 @@ pub fn gelu_tanh(x: &Tensor, mode: Mode) -> Result<Tensor> {
     if fused(mode, x) {
         return kernels::gelu_tanh(x);
     }
+    if x.dtype() == DType::F32 && x.device().is_cpu() {
+        return kernels::gelu_tanh_train(x);
+    }
     let cube = (x.sqr()? * x)?;
     let inner = ((x + (cube * 0.044715)?)? * 0.797_884_560_802_865_4)?;
     Ok(((x * 0.5)? * (inner.tanh()? + 1.0)?)?)
