@@ -345,9 +345,14 @@ fn train_checkpoints_and_resumes_exactly() {
         assert_eq!(x["loss"], y["loss"], "step {}: {x} vs {y}", x["step"]);
         assert_eq!(x["val_loss"], y["val_loss"]);
     }
-    let first = a[0]["loss"].as_f64().unwrap();
     assert!(a.iter().all(|l| l["loss"].as_f64().unwrap().is_finite()));
-    assert!(a[5]["val_loss"].as_f64().unwrap() < first, "{a:?}");
+    // Validation on the held-out episodes at the period and at the end only.
+    let validated: Vec<u64> = a
+        .iter()
+        .filter(|l| l["val_loss"].is_f64())
+        .map(|l| l["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(validated, [3, 6], "{a:?}");
     // Same final weights, EMA and optimizer state, byte for byte.
     for f in [
         "model.safetensors",

@@ -77,10 +77,12 @@ pub fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
 async fn shutdown_signal() {
     let ctrl_c = tokio::signal::ctrl_c();
     #[cfg(unix)]
-    {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-            .expect("installing the SIGTERM handler");
-        tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
+    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+        Ok(mut term) => tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} },
+        Err(e) => {
+            tracing::warn!("no SIGTERM handler ({e}); stop with Ctrl-C");
+            let _ = ctrl_c.await;
+        }
     }
     #[cfg(not(unix))]
     let _ = ctrl_c.await;

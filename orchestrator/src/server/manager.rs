@@ -4,7 +4,7 @@
 //! running episode exposes (tick, current command, a person's command queue, the stop flag).
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
@@ -344,7 +344,7 @@ pub fn check_policy_spec(spec: &str) -> Result<(), String> {
             } else {
                 Err(format!(
                     "{}: no config.json there, so not a π0 checkpoint folder",
-                    PathBuf::from(dir).display()
+                    dir.display()
                 ))
             }
         }
