@@ -26,5 +26,5 @@ pub use config::{GemmaConfig, Pi0Config, VisionConfig, WeightDtype};
 pub use error::{Error, Result};
 pub use model::{ModelInputs, Pi0Model};
 pub use normalize::{NormMode, NormStats};
-pub use policy::{ActionChunk, Observation, Policy};
+pub use policy::{ActionChunk, ChunkPolicy, Observation, Policy};
 pub use preprocess::Image;

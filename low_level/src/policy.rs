@@ -31,6 +31,23 @@ pub struct ActionChunk {
     pub actions: Vec<Vec<f32>>,
 }
 
+/// What local and remote π0 policies share: an observation in, an action chunk out, and what
+/// the caller must know to build observations.
+pub trait ChunkPolicy: Send {
+    fn infer_chunk(&mut self, obs: &Observation) -> Result<ActionChunk>;
+    /// The square image size the model wants (`None` when the server does not say).
+    fn image_size(&self) -> Option<usize>;
+}
+
+impl ChunkPolicy for Policy {
+    fn infer_chunk(&mut self, obs: &Observation) -> Result<ActionChunk> {
+        self.infer(obs, None)
+    }
+    fn image_size(&self) -> Option<usize> {
+        Some(self.model.cfg.image_size)
+    }
+}
+
 pub struct Policy {
     pub model: Pi0Model,
     pub norm_stats: Option<NormStats>,

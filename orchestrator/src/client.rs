@@ -143,6 +143,32 @@ impl Client {
         self.call("POST", &format!("/v1/episodes/{id}/stop"), None)
     }
 
+    /// Polls the episode until `done` holds of it, and returns it; an error naming `what` after
+    /// `timeout`.
+    pub fn wait_until(
+        &self,
+        id: &str,
+        timeout: Duration,
+        what: &str,
+        done: impl Fn(&Value) -> bool,
+    ) -> anyhow::Result<Value> {
+        let t0 = std::time::Instant::now();
+        loop {
+            let e = self.episode(id)?;
+            if done(&e) {
+                return Ok(e);
+            }
+            if t0.elapsed() > timeout {
+                anyhow::bail!(
+                    "waited {:.0} s for {what}; episode {id} is {}",
+                    timeout.as_secs_f64(),
+                    e["status"]
+                );
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
     /// The episode's events after `after`, following it live until it ends.
     pub fn events(
         &self,

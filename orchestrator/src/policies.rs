@@ -97,9 +97,10 @@ impl LowLevelPolicy for ExpertPolicy {
     }
 }
 
-/// A π0 checkpoint run in-process on the CPU.
+/// π0 as the low-level policy: a checkpoint run in-process on the CPU, or a policy server
+/// (this project's `pi0 serve-policy`, or openpi's own) over the websocket protocol.
 pub struct Pi0Policy {
-    policy: low_level::Policy,
+    policy: Box<dyn low_level::ChunkPolicy>,
     label: String,
     image_size: u32,
 }
@@ -108,12 +109,40 @@ impl Pi0Policy {
     pub fn load(dir: &Path) -> anyhow::Result<Pi0Policy> {
         let policy = low_level::Policy::load(dir, &candle_core::Device::Cpu)
             .with_context(|| format!("loading the π0 checkpoint in {}", dir.display()))?;
-        let image_size = policy.model.cfg.image_size as u32;
-        Ok(Pi0Policy {
+        Ok(Pi0Policy::new(
+            Box::new(policy),
+            format!("pi0:{}", dir.display()),
+        ))
+    }
+
+    /// A policy server; the API key comes from `PI0_POLICY_API_KEY`. `ws://HOST:PORT?robot=libero`
+    /// (or `aloha`) sends that robot's dict, base camera first, for servers that expect one.
+    pub fn connect(url: &str) -> anyhow::Result<Pi0Policy> {
+        let key = std::env::var("PI0_POLICY_API_KEY")
+            .ok()
+            .filter(|k| !k.is_empty());
+        let (addr, robot) = match url.split_once("?robot=") {
+            Some((addr, r)) => (
+                addr,
+                r.parse()
+                    .map_err(|e: String| anyhow::anyhow!("{url}: {e}"))?,
+            ),
+            None => (url, low_level::serving::Robot::Native),
+        };
+        let cameras = sim::scene::CAMERAS.iter().map(|c| c.to_string()).collect();
+        let remote =
+            low_level::serving::RemotePolicy::connect_as(addr, key.as_deref(), robot, cameras)?;
+        Ok(Pi0Policy::new(Box::new(remote), url.to_string()))
+    }
+
+    fn new(policy: Box<dyn low_level::ChunkPolicy>, label: String) -> Pi0Policy {
+        // openpi's own servers send no image size: render at the model's usual 224.
+        let size = policy.image_size().unwrap_or(224);
+        Pi0Policy {
+            image_size: (size as u32).clamp(1, sim::scene::MAX_IMAGE_SIZE),
             policy,
-            label: format!("pi0:{}", dir.display()),
-            image_size: image_size.min(sim::scene::MAX_IMAGE_SIZE),
-        })
+            label,
+        }
     }
 }
 
@@ -134,7 +163,7 @@ impl LowLevelPolicy for Pi0Policy {
         horizon: usize,
         _executes: usize,
     ) -> anyhow::Result<Vec<Action>> {
-        let chunk = self.policy.infer(&model_observation(obs, command), None)?;
+        let chunk = self.policy.infer_chunk(&model_observation(obs, command))?;
         robot_actions(&chunk, horizon)
     }
 }
@@ -178,62 +207,13 @@ fn robot_actions(chunk: &low_level::ActionChunk, horizon: usize) -> anyhow::Resu
         .collect()
 }
 
-/// A policy server (this project's `pi0 serve-policy`, or openpi's own) over the websocket
-/// protocol; the API key comes from `PI0_POLICY_API_KEY`. `ws://HOST:PORT?robot=libero` (or
-/// `aloha`) sends that robot's dict, base camera first, for servers that expect one.
-pub struct RemotePi0Policy {
-    remote: low_level::serving::RemotePolicy,
-    label: String,
-    image_size: u32,
-}
-
-impl RemotePi0Policy {
-    pub fn connect(url: &str) -> anyhow::Result<RemotePi0Policy> {
-        let key = std::env::var("PI0_POLICY_API_KEY")
-            .ok()
-            .filter(|k| !k.is_empty());
-        let remote = low_level::serving::RemotePolicy::connect(url, key.as_deref())?;
-        // openpi's own servers send no image size: render at the model's usual 224.
-        let image_size = remote.metadata_int("image_size").map_or(224, |s| {
-            s.clamp(1, sim::scene::MAX_IMAGE_SIZE as i64) as u32
-        });
-        Ok(RemotePi0Policy {
-            remote,
-            label: url.to_string(),
-            image_size,
-        })
-    }
-}
-
-impl LowLevelPolicy for RemotePi0Policy {
-    fn name(&self) -> String {
-        self.label.clone()
-    }
-
-    fn image_size(&self) -> u32 {
-        self.image_size
-    }
-
-    fn chunk(
-        &mut self,
-        _world: &World,
-        obs: &Observation,
-        command: &str,
-        horizon: usize,
-        _executes: usize,
-    ) -> anyhow::Result<Vec<Action>> {
-        let chunk = self.remote.infer(&model_observation(obs, command))?;
-        robot_actions(&chunk, horizon)
-    }
-}
-
 /// Picks a policy by name: `expert`, `pi0:DIR` for a checkpoint folder, or `ws://HOST:PORT`
 /// for a policy server.
 pub fn from_spec(spec: &str) -> anyhow::Result<Box<dyn LowLevelPolicy>> {
     match spec {
         "expert" => Ok(Box::new(ExpertPolicy::new())),
         s if s.starts_with("pi0:") => Ok(Box::new(Pi0Policy::load(Path::new(&s[4..]))?)),
-        s if s.starts_with("ws://") => Ok(Box::new(RemotePi0Policy::connect(s)?)),
+        s if s.starts_with("ws://") => Ok(Box::new(Pi0Policy::connect(s)?)),
         other => anyhow::bail!(
             "unknown policy {other:?}: use `expert`, `pi0:CHECKPOINT_DIR` or `ws://HOST:PORT`"
         ),

@@ -48,18 +48,8 @@ fn serve(data: &Path) -> Server {
 }
 
 fn until(c: &Client, id: &str, secs: u64, what: &str, done: impl Fn(&Value) -> bool) -> Value {
-    let t0 = Instant::now();
-    loop {
-        let e = c.episode(id).unwrap();
-        if done(&e) {
-            return e;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(secs),
-            "timed out waiting for {what}: {e:#}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    c.wait_until(id, Duration::from_secs(secs), what, done)
+        .unwrap()
 }
 
 fn finished(e: &Value) -> bool {

@@ -1,7 +1,7 @@
 //! The HTTP API end to end: a real server on a loopback port (in this process), driven over HTTP
 //! with the project's client, the scripted expert as the low-level policy.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use orchestrator::client::{Client, StreamEvent};
 use orchestrator::server::{self, ServerConfig};
@@ -39,18 +39,8 @@ fn start(tweak: impl FnOnce(&mut ServerConfig)) -> TestServer {
 
 /// Polls the episode until `done` holds (or fails after `secs`).
 fn until(c: &Client, id: &str, secs: u64, what: &str, done: impl Fn(&Value) -> bool) -> Value {
-    let t0 = Instant::now();
-    loop {
-        let e = c.episode(id).unwrap();
-        if done(&e) {
-            return e;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(secs),
-            "timed out waiting for {what}: {e:#}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    c.wait_until(id, Duration::from_secs(secs), what, done)
+        .unwrap()
 }
 
 fn waiting_after(n: u64) -> impl Fn(&Value) -> bool {

@@ -11,7 +11,7 @@ use tungstenite::{Message, WebSocket};
 
 use super::numpy::{self, Item};
 use super::transforms::{robot_dict, Robot};
-use crate::policy::{ActionChunk, Observation};
+use crate::policy::{ActionChunk, ChunkPolicy, Observation};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RemoteError {
@@ -186,5 +186,16 @@ impl RemotePolicy {
                 .map(|i| values[i * d..(i + 1) * d].to_vec())
                 .collect(),
         })
+    }
+}
+
+impl ChunkPolicy for RemotePolicy {
+    fn infer_chunk(&mut self, obs: &Observation) -> crate::Result<ActionChunk> {
+        self.infer(obs)
+            .map_err(|e| crate::Error::Input(e.to_string()))
+    }
+    fn image_size(&self) -> Option<usize> {
+        self.metadata_int("image_size")
+            .and_then(|s| usize::try_from(s).ok())
     }
 }

@@ -6,7 +6,7 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use clap::Args;
 use orchestrator::client::Client;
@@ -284,27 +284,18 @@ impl Session {
 
     fn wait(&self) -> anyhow::Result<()> {
         let id = self.current()?;
-        let started = Instant::now();
-        loop {
-            let e = self.client.episode(id)?;
-            let status = e["status"].as_str().unwrap_or("");
-            if !matches!(status, "queued" | "running") {
-                return Ok(());
-            }
-            let live = &e["live"];
-            let taken = live["commands_issued"].as_u64().unwrap_or(0) as usize;
-            if e["condition"] == "human"
-                && taken >= self.said
-                && live["pending_commands"] == 0
-                && live["waiting_for_command"] == true
-            {
-                return Ok(());
-            }
-            if started.elapsed() > Duration::from_secs(600) {
-                anyhow::bail!("still running after 10 minutes; `status` tells where it is");
-            }
-            std::thread::sleep(Duration::from_millis(200));
-        }
+        let said = self.said;
+        self.client
+            .wait_until(id, Duration::from_secs(600), "the robot", |e| {
+                let live = &e["live"];
+                let taken = live["commands_issued"].as_u64().unwrap_or(0) as usize;
+                !matches!(e["status"].as_str(), Some("queued" | "running"))
+                    || (e["condition"] == "human"
+                        && taken >= said
+                        && live["pending_commands"] == 0
+                        && live["waiting_for_command"] == true)
+            })?;
+        Ok(())
     }
 
     fn status(&self) -> anyhow::Result<()> {
@@ -316,10 +307,7 @@ impl Session {
             text(&e["task"]),
             text(&e["condition"]),
             text(&e["status"]),
-            e["score"]
-                .as_f64()
-                .or(live["score"].as_f64())
-                .map_or("–".into(), |s| format!("{s:.2}")),
+            score(e["score"].as_f64().or(live["score"].as_f64())),
             live["tick"]
                 .as_u64()
                 .or(e["timings"]["ticks"].as_u64())
@@ -354,18 +342,13 @@ impl Session {
     fn stop(&self) -> anyhow::Result<()> {
         let id = self.current()?;
         self.client.stop(id)?;
-        let started = Instant::now();
-        loop {
-            let e = self.client.episode(id)?;
-            if !matches!(e["status"].as_str(), Some("queued" | "running")) {
-                println!("{}", text(&e["status"]));
-                return Ok(());
-            }
-            if started.elapsed() > Duration::from_secs(30) {
-                anyhow::bail!("asked to stop, still {} after 30 s", text(&e["status"]));
-            }
-            std::thread::sleep(Duration::from_millis(100));
-        }
+        let e = self
+            .client
+            .wait_until(id, Duration::from_secs(30), "the stop", |e| {
+                !matches!(e["status"].as_str(), Some("queued" | "running"))
+            })?;
+        println!("{}", text(&e["status"]));
+        Ok(())
     }
 
     fn list(&self) -> anyhow::Result<()> {
@@ -377,13 +360,15 @@ impl Session {
                 text(&e["task"]),
                 text(&e["condition"]),
                 text(&e["status"]),
-                e["score"]
-                    .as_f64()
-                    .map_or("–".into(), |s| format!("{s:.2}"))
+                score(e["score"].as_f64())
             );
         }
         Ok(())
     }
+}
+
+fn score(s: Option<f64>) -> String {
+    s.map_or("–".into(), |s| format!("{s:.2}"))
 }
 
 fn text(v: &Value) -> String {
