@@ -343,7 +343,9 @@ impl Run {
         let latest = self.out.join("latest");
         let tmp = self.out.join(".latest.tmp");
         let _ = std::fs::remove_dir_all(&tmp);
-        self.save_into(&tmp)?;
+        // `latest` is the step's files again; hard links, so a 3.3B run does not write 13 GB
+        // twice (a copy where the filesystem has no links).
+        link_tree(&dir, &tmp)?;
         let _ = std::fs::remove_dir_all(&latest);
         std::fs::rename(&tmp, &latest).map_err(|e| io(&latest, e))?;
         Ok(dir)
@@ -426,6 +428,20 @@ impl Run {
         }
         Ok(())
     }
+}
+
+fn link_tree(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to).map_err(|e| io(to, e))?;
+    for entry in std::fs::read_dir(from).map_err(|e| io(from, e))? {
+        let entry = entry.map_err(|e| io(from, e))?;
+        let (src, dst) = (entry.path(), to.join(entry.file_name()));
+        if src.is_dir() {
+            link_tree(&src, &dst)?;
+        } else if std::fs::hard_link(&src, &dst).is_err() {
+            std::fs::copy(&src, &dst).map_err(|e| io(&src, e))?;
+        }
+    }
+    Ok(())
 }
 
 /// A random draw that is the same for a seed: used by `Mixture` for the episode split.
