@@ -122,8 +122,7 @@ pub struct EvalResults {
 /// Runs every episode of the spec, `jobs` at a time; `tick` is called after each episode with
 /// (episodes done, total).
 pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Result<EvalResults> {
-    crate::server::manager::check_policy_spec(&spec.policy)
-        .map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
+    crate::policies::check_spec(&spec.policy).map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
     let started = Instant::now();
     let mut work = Vec::new();
     for &task in &spec.tasks {

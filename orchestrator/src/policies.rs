@@ -219,3 +219,26 @@ pub fn from_spec(spec: &str) -> anyhow::Result<Box<dyn LowLevelPolicy>> {
         ),
     }
 }
+
+/// Checks a policy spec without loading it, so a typo fails a request or a command up front and
+/// not each episode.
+pub fn check_spec(spec: &str) -> Result<(), String> {
+    match spec {
+        "expert" => Ok(()),
+        s if s.starts_with("pi0:") => {
+            let dir = Path::new(&s[4..]);
+            if dir.join("config.json").is_file() {
+                Ok(())
+            } else {
+                Err(format!(
+                    "{}: no config.json there, so not a π0 checkpoint folder",
+                    dir.display()
+                ))
+            }
+        }
+        s if s.starts_with("ws://") && s.len() > 5 => Ok(()),
+        other => Err(format!(
+            "unknown policy {other:?}: use \"expert\", \"pi0:CHECKPOINT_DIR\" or \"ws://HOST:PORT\""
+        )),
+    }
+}

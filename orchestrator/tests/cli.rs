@@ -10,6 +10,25 @@ fn pi0(args: &[&str]) -> std::process::Output {
         .expect("pi0 runs")
 }
 
+/// A 32 px bussing dataset of `episodes` scripted demonstrations (seed 1) in `out`.
+fn collect_bussing(episodes: usize, out: &std::path::Path) {
+    let n = episodes.to_string();
+    let o = pi0(&[
+        "collect",
+        "--task",
+        "bussing",
+        "--episodes",
+        &n,
+        "--seed",
+        "1",
+        "--image-size",
+        "32",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
 #[test]
 fn sim_render_writes_one_png_per_camera() {
     let dir = tempfile::tempdir().unwrap();
@@ -116,20 +135,7 @@ fn reference_check_matches_lerobot_golden_tensors() {
 fn collect_writes_a_dataset_that_dataset_info_reads() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("bus");
-    let o = pi0(&[
-        "collect",
-        "--task",
-        "bussing",
-        "--episodes",
-        "1",
-        "--seed",
-        "1",
-        "--image-size",
-        "32",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    collect_bussing(1, &out);
     let o = pi0(&["dataset", "info", out.to_str().unwrap(), "--annotations"]);
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -281,20 +287,7 @@ fn eval_writes_results_a_table_and_a_chart() {
 fn train_checkpoints_and_resumes_exactly() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("bus");
-    let o = pi0(&[
-        "collect",
-        "--task",
-        "bussing",
-        "--episodes",
-        "3",
-        "--seed",
-        "1",
-        "--image-size",
-        "32",
-        "--out",
-        data.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    collect_bussing(3, &data);
     let train = |out: &std::path::Path, steps: &str, extra: &[&str]| {
         let mut args = vec![
             "train",

@@ -167,12 +167,13 @@ impl Run {
         std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
         let data = Mixture::open(datasets, &cfg, &model_cfg)?;
         let tok = out.join("tokenizer.json");
+        let prompts = data.prompts();
         match tokenizer {
             Some(t) if t != tok => {
                 std::fs::copy(t, &tok).map_err(|e| io(t, e))?;
             }
             Some(_) => {}
-            None => crate::tokenize::train_word_level(&data.prompts(), &tok)?,
+            None => crate::tokenize::train_word_level(&prompts, &tok)?,
         }
         let dev = Device::Cpu;
         let base = match init {
@@ -182,8 +183,7 @@ impl Run {
                 // positions carry no weights, so this changes no shapes).
                 let mut model_cfg = model_cfg;
                 let counter = crate::tokenize::PromptTokenizer::from_file(&tok, usize::MAX)?;
-                let longest = data
-                    .prompts()
+                let longest = prompts
                     .iter()
                     .map(|p| counter.count(p))
                     .collect::<Result<Vec<_>>>()?

@@ -46,7 +46,8 @@ fn timed<T>(lat: &Mutex<Latencies>, route: &'static str, f: impl FnOnce() -> T) 
     out
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
+/// The `p` quantile (nearest rank) of `sorted`; NaN when empty.
+pub(super) fn percentile(sorted: &[f64], p: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
     }

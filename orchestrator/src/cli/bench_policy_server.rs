@@ -30,7 +30,7 @@ pub struct PolicyServerBenchArgs {
 
 fn pct(v: &mut [f64], p: f64) -> f64 {
     v.sort_by(f64::total_cmp);
-    v[((v.len() as f64 - 1.0) * p).round() as usize]
+    super::bench_api::percentile(v, p)
 }
 
 pub fn run(a: PolicyServerBenchArgs) -> anyhow::Result<ExitCode> {

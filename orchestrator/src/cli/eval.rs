@@ -26,11 +26,8 @@ pub struct EvalArgs {
     /// Layout seed of the first episode (episode i uses seed + i under every condition).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// `expert` (the scripted stand-in) or `pi0:CHECKPOINT_DIR`.
-    #[arg(long, default_value = "expert")]
-    policy: String,
-    #[arg(long, default_value_t = 3000)]
-    max_steps: u64,
+    #[command(flatten)]
+    low_level: super::run::PolicyArgs,
     /// Episodes simulated at once (default: the CPU count).
     #[arg(long)]
     jobs: Option<usize>,
@@ -53,8 +50,8 @@ pub fn run(a: EvalArgs) -> anyhow::Result<ExitCode> {
         conditions: a.conditions.clone(),
         episodes: a.episodes,
         seed: a.seed,
-        policy: a.policy.clone(),
-        max_steps: a.max_steps,
+        policy: a.low_level.policy.clone(),
+        max_steps: a.low_level.max_steps,
         jobs: a
             .jobs
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get())),

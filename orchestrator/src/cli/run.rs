@@ -8,6 +8,17 @@ use clap::Args;
 use orchestrator::episode::{self, Condition, EpisodeConfig, Event};
 use orchestrator::policies;
 
+/// The low-level policy and the episode length, as `run` and `eval` take them.
+#[derive(Debug, Args)]
+pub struct PolicyArgs {
+    /// `expert` (the scripted stand-in), `pi0:CHECKPOINT_DIR` or `ws://HOST:PORT`.
+    #[arg(long, default_value = "expert")]
+    pub policy: String,
+    /// Control ticks (20 Hz) before an episode ends unfinished.
+    #[arg(long, default_value_t = 3000)]
+    pub max_steps: u64,
+}
+
 #[derive(Debug, Args)]
 pub struct RunArgs {
     /// bussing, table_setting or grocery_bagging (or its prompt: "bus the table").
@@ -17,11 +28,8 @@ pub struct RunArgs {
     condition: Condition,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// `expert` (the scripted stand-in) or `pi0:CHECKPOINT_DIR`.
-    #[arg(long, default_value = "expert")]
-    policy: String,
-    #[arg(long, default_value_t = 3000)]
-    max_steps: u64,
+    #[command(flatten)]
+    low_level: PolicyArgs,
     /// Folder for report.json.
     #[arg(long, default_value = "reports/run")]
     out: PathBuf,
@@ -30,8 +38,8 @@ pub struct RunArgs {
 pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
     let task: sim::TaskKind = a.task.parse()?;
     let mut cfg = EpisodeConfig::new(task.name(), a.condition, a.seed);
-    cfg.max_steps = a.max_steps;
-    let mut policy = policies::from_spec(&a.policy)?;
+    cfg.max_steps = a.low_level.max_steps;
+    let mut policy = policies::from_spec(&a.low_level.policy)?;
     // Automated runs: the oracle plays the expert human.
     let mut source = a.condition.source(None);
     let stop = episode::stop_flag();

@@ -35,7 +35,7 @@ pub struct ServeArgs {
 
 impl ServeArgs {
     pub fn config(&self) -> anyhow::Result<ServerConfig> {
-        server::manager::check_policy_spec(&self.policy)
+        orchestrator::policies::check_spec(&self.policy)
             .map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
         if self.max_running == 0 {
             anyhow::bail!("--max-running must be at least 1");

@@ -4,7 +4,6 @@
 //! running episode exposes (tick, current command, a person's command queue, the stop flag).
 
 use std::collections::HashMap;
-use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
@@ -330,27 +329,4 @@ pub fn plausible_id(id: &str) -> bool {
         && id
             .bytes()
             .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
-}
-
-/// Checks a policy spec before an episode is queued with it, so a typo fails the request and not
-/// the episode.
-pub fn check_policy_spec(spec: &str) -> Result<(), String> {
-    match spec {
-        "expert" => Ok(()),
-        s if s.starts_with("pi0:") => {
-            let dir = Path::new(&s[4..]);
-            if dir.join("config.json").is_file() {
-                Ok(())
-            } else {
-                Err(format!(
-                    "{}: no config.json there, so not a π0 checkpoint folder",
-                    dir.display()
-                ))
-            }
-        }
-        s if s.starts_with("ws://") && s.len() > 5 => Ok(()),
-        other => Err(format!(
-            "unknown policy {other:?}: use \"expert\", \"pi0:CHECKPOINT_DIR\" or \"ws://HOST:PORT\""
-        )),
-    }
 }

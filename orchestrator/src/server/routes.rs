@@ -11,7 +11,7 @@ use serde::Deserialize;
 use serde_json::{json, Value};
 
 use super::error::{ApiError, ApiJson};
-use super::manager::{check_policy_spec, plausible_id, Manager, Submission, SubmitError};
+use super::manager::{plausible_id, Manager, Submission, SubmitError};
 use crate::episode::{Condition, EpisodeConfig};
 use crate::store::EpisodeFilter;
 
@@ -63,7 +63,7 @@ pub async fn submit(
         config.max_steps = n;
     }
     let policy = req.policy.unwrap_or_else(|| m.cfg.default_policy.clone());
-    check_policy_spec(&policy).map_err(|e| ApiError::field("policy", e))?;
+    crate::policies::check_spec(&policy).map_err(|e| ApiError::field("policy", e))?;
     let person = match (req.condition, req.human) {
         (Condition::Human, h) => h != Some(HumanDriver::Oracle),
         (_, None) => false,
