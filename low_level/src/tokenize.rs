@@ -133,6 +133,11 @@ mod tests {
 /// in-house checkpoints, whose prompts come from a closed command vocabulary. Ids 0, 1, 2 are
 /// `<pad>`, `<unk>`, `<bos>`.
 pub fn train_word_level(corpus: &[String], out: &Path) -> Result<()> {
+    train_word_level_with(corpus, &[], out)
+}
+
+/// As [`train_word_level`], with more special tokens after `<bos>` (the planner's `<eos>`).
+pub fn train_word_level_with(corpus: &[String], extra_specials: &[&str], out: &Path) -> Result<()> {
     use tokenizers::models::wordlevel::{WordLevel, WordLevelTrainerBuilder};
     use tokenizers::pre_tokenizers::whitespace::Whitespace;
     use tokenizers::processors::template::TemplateProcessing;
@@ -141,7 +146,8 @@ pub fn train_word_level(corpus: &[String], out: &Path) -> Result<()> {
         path: out.to_path_buf(),
         message,
     };
-    let specials = ["<pad>", "<unk>", "<bos>"];
+    let mut specials = vec!["<pad>", "<unk>", "<bos>"];
+    specials.extend_from_slice(extra_specials);
     let mut trainer: tokenizers::models::TrainerWrapper = WordLevelTrainerBuilder::default()
         .show_progress(false)
         .special_tokens(

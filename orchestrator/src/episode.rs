@@ -8,6 +8,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
+use anyhow::Context;
+
 use planner::{CommandSource, Flat, Human, HumanQueue, Oracle, PlanContext, Proposal};
 use serde::{Deserialize, Serialize};
 use sim::{Observation, Outcome, TaskState, World};
@@ -36,15 +38,19 @@ impl Condition {
     }
 
     /// The command source of this condition. Under `human`, `person` is the queue a person
-    /// types into; without one (automated runs) the oracle plays the expert human. Under `hl`
-    /// the oracle stands in for the planner, labelled as such, until the VLM planner lands.
-    pub fn source(self, person: Option<HumanQueue>) -> Box<dyn CommandSource> {
-        match (self, person) {
+    /// types into; without one (automated runs) the oracle plays the expert human. Under `hl`,
+    /// `planner` is a planner spec (`crate::planners`).
+    pub fn source(
+        self,
+        person: Option<HumanQueue>,
+        planner: &str,
+    ) -> anyhow::Result<Box<dyn CommandSource>> {
+        Ok(match (self, person) {
             (Condition::Flat, _) => Box::new(Flat),
             (Condition::Human, Some(queue)) => Box::new(Human::new(queue)),
             (Condition::Human, None) => Box::new(Oracle::as_human()),
-            (Condition::Hl, _) => Box::new(Oracle::as_planner_standin()),
-        }
+            (Condition::Hl, _) => crate::planners::from_spec(planner)?,
+        })
     }
 }
 
@@ -69,7 +75,8 @@ pub struct EpisodeConfig {
     pub horizon: usize,
     /// Ticks without progress after which the command counts as stalled.
     pub stall_ticks: u64,
-    /// Ask the source again after this many chunks even if nothing ended (0 = never).
+    /// Ask the source again after this many chunks even if nothing ended (0: the source's own
+    /// period, `CommandSource::replan_chunks`).
     pub replan_chunks: usize,
     /// Pace the simulation at the robot's 20 Hz instead of as fast as it goes, so that a person
     /// typing commands watches the robot at its real speed.
@@ -262,6 +269,17 @@ pub fn run_observed(
     let mut last_score = world.score();
     let mut waiting = false;
     let frame_every = observer.frame_every();
+    let vocabulary: Vec<String> = world
+        .layout()
+        .vocabulary()
+        .iter()
+        .map(|c| c.to_string())
+        .collect();
+    let replan_chunks = if cfg.replan_chunks > 0 {
+        cfg.replan_chunks
+    } else {
+        source.replan_chunks()
+    };
 
     let end = loop {
         if stop.load(Ordering::Relaxed) {
@@ -292,18 +310,33 @@ pub fn run_observed(
                     (
                         a.policy_finished || outcome == Some(Outcome::Done),
                         world.tick() - a.progress_tick >= cfg.stall_ticks,
-                        cfg.replan_chunks > 0 && a.chunks >= cfg.replan_chunks,
+                        replan_chunks > 0 && a.chunks >= replan_chunks,
                     )
                 }
             };
             if active.is_none() || done || stalled || replan {
+                let images = match source.image_size() {
+                    Some(s) => world
+                        .observe(s, s)?
+                        .images
+                        .into_iter()
+                        .map(|(name, img)| (name, img.data, img.width, img.height))
+                        .collect(),
+                    None => Vec::new(),
+                };
                 let ctx = PlanContext {
                     task_prompt: prompt.clone(),
                     history: log.iter().map(|c| c.text.clone()).collect(),
+                    current: active.as_ref().map(|a| a.text.clone()),
+                    current_ended: done || stalled,
+                    vocabulary: vocabulary.clone(),
                     oracle_next: world.oracle_next().map(|c| c.to_string()),
-                    images: Vec::new(),
+                    images,
                 };
-                match source.propose(&ctx) {
+                let proposal = source
+                    .propose(&ctx)
+                    .with_context(|| format!("the {} command source", source.name()))?;
+                match proposal {
                     Proposal::Command(text) => {
                         let same = active.as_ref().is_some_and(|a| a.text == text);
                         if same && !done {

@@ -25,6 +25,8 @@ pub struct EvalSpec {
     pub episodes: usize,
     pub seed: u64,
     pub policy: String,
+    /// The `hl` condition's planner spec (`crate::planners`).
+    pub planner: String,
     pub max_steps: u64,
     /// Episodes simulated at once.
     pub jobs: usize,
@@ -123,6 +125,10 @@ pub struct EvalResults {
 /// (episodes done, total).
 pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Result<EvalResults> {
     crate::policies::check_spec(&spec.policy).map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
+    if spec.conditions.contains(&Condition::Hl) {
+        crate::planners::check_spec(&spec.planner)
+            .map_err(|e| anyhow::anyhow!("--planner: {e}"))?;
+    }
     let started = Instant::now();
     let mut work = Vec::new();
     for &task in &spec.tasks {
@@ -181,8 +187,8 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
     let sources = spec
         .conditions
         .iter()
-        .map(|&c| (c, c.source(None).name().to_string()))
-        .collect();
+        .map(|&c| Ok((c, c.source(None, &spec.planner)?.name().to_string())))
+        .collect::<anyhow::Result<_>>()?;
     Ok(EvalResults {
         spec: spec.clone(),
         sources,
@@ -198,7 +204,7 @@ fn one(spec: &EvalSpec, task: TaskKind, condition: Condition, seed: u64) -> Epis
     let stop = episode::stop_flag();
     let report: anyhow::Result<EpisodeReport> = (|| {
         let mut policy = policies::from_spec(&spec.policy)?;
-        let mut source = condition.source(None);
+        let mut source = condition.source(None, &spec.planner)?;
         episode::run(&cfg, policy.as_mut(), source.as_mut(), &stop, |_| {})
     })();
     match report {

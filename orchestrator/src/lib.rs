@@ -5,6 +5,8 @@ pub mod charts;
 pub mod client;
 pub mod episode;
 pub mod eval;
+pub mod planner_server;
+pub mod planners;
 pub mod policies;
 pub mod server;
 pub mod store;

@@ -68,7 +68,7 @@ fn a_killed_server_loses_no_rows_and_marks_the_running_episode_interrupted() {
 
     // One finished episode, and one a person is driving when the server dies.
     let done = c
-        .submit(&json!({"task": "bussing", "condition": "hl", "seed": 0}))
+        .submit(&json!({"task": "bussing", "condition": "hl", "planner": "oracle", "seed": 0}))
         .unwrap();
     let done = done["id"].as_str().unwrap().to_string();
     let before = until(&c, &done, 120, "the hl episode", finished);

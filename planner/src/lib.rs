@@ -4,27 +4,59 @@
 //! - `flat`: the task prompt itself, every time;
 //! - `human`: commands typed by a person, from a queue (in automated runs the oracle plays the
 //!   expert human);
-//! - `hl`: a high-level planner. Until the VLM planner lands, the oracle stands in and says so in
-//!   its name; it is never presented as a VLM.
+//! - `hl`: a high-level planner: the in-house VLM ([`vlm`]), any OpenAI-compatible served VLM
+//!   ([`openai`]), or, for checks of the pipeline, the oracle standing in (and saying so in its
+//!   name; it is never presented as a VLM).
 //!
 //! The planner knows nothing of the simulator: the episode loop hands it the task, the images,
-//! the command history, and (for the oracle only) the privileged next command.
+//! the command history, the commands the scene understands, and (for the oracle only) the
+//! privileged next command.
+
+pub mod openai;
+pub mod vlm;
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error(transparent)]
+    Vlm(#[from] vlm::VlmError),
+    #[error("{0}")]
+    Backend(String),
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
 
 /// What the source sees when it is asked for a command.
 #[derive(Debug, Clone, Default)]
 pub struct PlanContext {
     /// The whole-task prompt ("bus the table").
     pub task_prompt: String,
-    /// Commands issued so far in this episode, oldest first.
+    /// Commands that have ended in this episode, oldest first (the one in force is `current`).
     pub history: Vec<String>,
+    /// The command in force, if any, and whether it has just ended (done or stalled): the
+    /// source is asked then, and on a period while it runs.
+    pub current: Option<String>,
+    pub current_ended: bool,
+    /// Every command this scene understands (for backends that must answer one of them).
+    pub vocabulary: Vec<String>,
     /// The command the privileged oracle would give now; `None` when the task is done. Only
     /// oracle sources read it.
     pub oracle_next: Option<String>,
     /// Camera images (name, HWC RGB, width, height), for sources that look.
     pub images: Vec<(String, Vec<u8>, u32, u32)>,
+}
+
+impl PlanContext {
+    /// The commands carried out so far: the history, and the current one once it has ended.
+    pub fn finished(&self) -> Vec<String> {
+        let mut f = self.history.clone();
+        if let (Some(c), true) = (&self.current, self.current_ended) {
+            f.push(c.clone());
+        }
+        f
+    }
 }
 
 /// What a source answers.
@@ -42,8 +74,20 @@ pub enum Proposal {
 pub trait CommandSource: Send {
     /// Recorded as each command's source ("flat", "human", "oracle", ...).
     fn name(&self) -> &str;
-    fn propose(&mut self, ctx: &PlanContext) -> Proposal;
+    /// The size (square) of the camera images this source looks at; `None`: it does not look.
+    fn image_size(&self) -> Option<u32> {
+        None
+    }
+    /// Chunks after which the source is asked again while a command runs (Hi Robot's fixed
+    /// period; 0: only when a command ends).
+    fn replan_chunks(&self) -> usize {
+        0
+    }
+    fn propose(&mut self, ctx: &PlanContext) -> Result<Proposal>;
 }
+
+/// The re-planning period of the looking planners: 10 chunks of 16 actions, 8 s at 20 Hz.
+pub const PLANNER_REPLAN_CHUNKS: usize = 10;
 
 /// `flat`: the task prompt, every time.
 #[derive(Debug, Default)]
@@ -53,8 +97,8 @@ impl CommandSource for Flat {
     fn name(&self) -> &str {
         "flat"
     }
-    fn propose(&mut self, ctx: &PlanContext) -> Proposal {
-        Proposal::Command(ctx.task_prompt.clone())
+    fn propose(&mut self, ctx: &PlanContext) -> Result<Proposal> {
+        Ok(Proposal::Command(ctx.task_prompt.clone()))
     }
 }
 
@@ -85,11 +129,11 @@ impl CommandSource for Oracle {
     fn name(&self) -> &str {
         &self.label
     }
-    fn propose(&mut self, ctx: &PlanContext) -> Proposal {
-        match &ctx.oracle_next {
+    fn propose(&mut self, ctx: &PlanContext) -> Result<Proposal> {
+        Ok(match &ctx.oracle_next {
             Some(c) => Proposal::Command(c.clone()),
             None => Proposal::Done,
-        }
+        })
     }
 }
 
@@ -135,11 +179,11 @@ impl CommandSource for Human {
     fn name(&self) -> &str {
         "human"
     }
-    fn propose(&mut self, _ctx: &PlanContext) -> Proposal {
-        match self.queue.lock().pop_front() {
+    fn propose(&mut self, _ctx: &PlanContext) -> Result<Proposal> {
+        Ok(match self.queue.lock().pop_front() {
             Some(c) => Proposal::Command(c),
             None => Proposal::Wait,
-        }
+        })
     }
 }
 
@@ -159,11 +203,11 @@ mod tests {
     fn flat_always_gives_the_task_prompt() {
         let mut f = Flat;
         assert_eq!(
-            f.propose(&ctx(Some("pick up the red cup"))),
+            f.propose(&ctx(Some("pick up the red cup"))).unwrap(),
             Proposal::Command("bus the table".into())
         );
         assert_eq!(
-            f.propose(&ctx(None)),
+            f.propose(&ctx(None)).unwrap(),
             Proposal::Command("bus the table".into())
         );
     }
@@ -173,28 +217,28 @@ mod tests {
         let mut o = Oracle::as_planner_standin();
         assert!(o.name().contains("not a VLM"));
         assert_eq!(
-            o.propose(&ctx(Some("pick up the red cup"))),
+            o.propose(&ctx(Some("pick up the red cup"))).unwrap(),
             Proposal::Command("pick up the red cup".into())
         );
-        assert_eq!(o.propose(&ctx(None)), Proposal::Done);
+        assert_eq!(o.propose(&ctx(None)).unwrap(), Proposal::Done);
     }
 
     #[test]
     fn human_serves_queued_commands_in_order_then_waits() {
         let q = HumanQueue::new();
         let mut h = Human::new(q.clone());
-        assert_eq!(h.propose(&ctx(None)), Proposal::Wait);
+        assert_eq!(h.propose(&ctx(None)).unwrap(), Proposal::Wait);
         q.push("pick up the red cup");
         q.push("put the red cup in the dish bin");
         assert_eq!(q.pending(), 2);
         assert_eq!(
-            h.propose(&ctx(None)),
+            h.propose(&ctx(None)).unwrap(),
             Proposal::Command("pick up the red cup".into())
         );
         assert_eq!(
-            h.propose(&ctx(None)),
+            h.propose(&ctx(None)).unwrap(),
             Proposal::Command("put the red cup in the dish bin".into())
         );
-        assert_eq!(h.propose(&ctx(None)), Proposal::Wait);
+        assert_eq!(h.propose(&ctx(None)).unwrap(), Proposal::Wait);
     }
 }

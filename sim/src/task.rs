@@ -253,11 +253,16 @@ impl Layout {
     pub fn generate(task: TaskKind, seed: u64) -> Layout {
         // Mix the task in so that seed 3 of two tasks are unrelated draws.
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ ((task as u64 + 1) << 56));
-        match task {
+        let mut layout = match task {
             TaskKind::Bussing => Self::bussing(&mut rng, seed),
             TaskKind::TableSetting => Self::table_setting(&mut rng, seed),
             TaskKind::GroceryBagging => Self::grocery_bagging(&mut rng, seed),
-        }
+        };
+        // The oracle works through `objects` in order. A fixed order of kinds, then colours, is
+        // one that a planner looking at the scene can know (the draw order cannot be seen, and
+        // positions tie); names are unique, so there are no ties.
+        layout.objects.sort_by_key(|o| (o.kind, o.colour));
+        layout
     }
 
     fn bussing(rng: &mut ChaCha8Rng, seed: u64) -> Layout {

@@ -181,7 +181,7 @@ fn flat_and_oracle_episodes_over_http_complete_with_the_expert() {
         .submit(&json!({"task": "bussing", "condition": "flat", "seed": 2}))
         .unwrap();
     let hl = c
-        .submit(&json!({"task": "table_setting", "condition": "hl", "seed": 2}))
+        .submit(&json!({"task": "table_setting", "condition": "hl", "planner": "oracle", "seed": 2}))
         .unwrap();
     let oracle_human = c
         .submit(
@@ -465,7 +465,7 @@ fn bad_input_on_every_route_gets_a_json_4xx_naming_the_field() {
 
     // Commands go to person-driven human episodes only.
     let hl = c
-        .submit(&json!({"task": "bussing", "condition": "hl", "seed": 0, "max_steps": 5000}))
+        .submit(&json!({"task": "bussing", "condition": "hl", "planner": "oracle", "seed": 0, "max_steps": 5000}))
         .unwrap()["id"]
         .as_str()
         .unwrap()

@@ -21,7 +21,7 @@ mod writer;
 use std::path::{Path, PathBuf};
 
 pub use info::{Feature, Info};
-pub use reader::{EpisodeMeta, LeRobotDataset, PromptSource, Sample};
+pub use reader::{decode_png, EpisodeMeta, LeRobotDataset, PromptSource, Sample};
 pub use stats::{FeatureStats, RunningStats};
 pub use writer::{DatasetSpec, DatasetWriter, Frame};
 

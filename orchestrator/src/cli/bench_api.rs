@@ -95,7 +95,7 @@ pub fn run(a: ApiBenchArgs) -> anyhow::Result<ExitCode> {
 
     let tasks = ["bussing", "table_setting", "grocery_bagging"];
     let conditions = [
-        json!({"condition": "hl"}),
+        json!({"condition": "hl", "planner": "oracle"}),
         json!({"condition": "human", "human": "oracle"}),
         json!({"condition": "flat"}),
     ];

@@ -29,6 +29,9 @@ pub struct ConsoleArgs {
     /// Low-level policy of the episodes started here.
     #[arg(long, default_value = "expert")]
     policy: String,
+    /// Planner of `hl` episodes started here (`vlm:DIR`, `openai:URL[#MODEL]`, `oracle`).
+    #[arg(long, default_value = orchestrator::planners::DEFAULT_PLANNER)]
+    planner: String,
 }
 
 const HELP: &str = "\
@@ -132,6 +135,7 @@ fn start_in_process(a: &ConsoleArgs) -> anyhow::Result<String> {
     let mut cfg = ServerConfig::new(a.data_dir.clone());
     cfg.addr = ([127, 0, 0, 1], 0).into();
     cfg.manager.default_policy = a.policy.clone();
+    cfg.manager.default_planner = a.planner.clone();
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
         let rt = match tokio::runtime::Runtime::new() {

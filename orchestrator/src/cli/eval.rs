@@ -51,6 +51,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<ExitCode> {
         episodes: a.episodes,
         seed: a.seed,
         policy: a.low_level.policy.clone(),
+        planner: a.low_level.planner.clone(),
         max_steps: a.low_level.max_steps,
         jobs: a
             .jobs

@@ -15,6 +15,9 @@ mod serve;
 mod serve_policy;
 mod sim;
 mod train;
+mod train_planner;
+mod eval_planner;
+mod serve_planner;
 
 use std::process::ExitCode;
 
@@ -41,6 +44,12 @@ enum Command {
     ServePolicy(serve_policy::ServePolicyArgs),
     /// Train π0 on LeRobot datasets (fresh, fine-tuning, or resuming).
     Train(train::TrainArgs),
+    /// Train the in-house VLM planner on the datasets' segment commands.
+    TrainPlanner(train_planner::TrainPlannerArgs),
+    /// The planner's offline accuracy: its command against the oracle's on dataset frames.
+    EvalPlanner(eval_planner::EvalPlannerArgs),
+    /// A planner checkpoint served as an OpenAI-compatible chat-completions endpoint.
+    ServePlanner(serve_planner::ServePlannerArgs),
     /// Checkpoint folders: a random-weight one for this robot.
     #[command(subcommand)]
     Checkpoint(checkpoint::CheckpointCommand),
@@ -73,6 +82,9 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::ServePolicy(a) => serve_policy::run(a),
         Command::Checkpoint(c) => checkpoint::run(c),
         Command::Train(a) => train::run(a),
+        Command::TrainPlanner(a) => train_planner::run(a),
+        Command::EvalPlanner(a) => eval_planner::run(a),
+        Command::ServePlanner(a) => serve_planner::run(a),
         Command::Console(a) => console::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Demo(a) => demo::run(a),

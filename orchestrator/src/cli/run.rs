@@ -14,6 +14,10 @@ pub struct PolicyArgs {
     /// `expert` (the scripted stand-in), `pi0:CHECKPOINT_DIR` or `ws://HOST:PORT`.
     #[arg(long, default_value = "expert")]
     pub policy: String,
+    /// The `hl` condition's planner: `vlm:CHECKPOINT_DIR`, `openai:URL[#MODEL]` (an
+    /// OpenAI-compatible server; key from PI0_PLANNER_API_KEY) or `oracle`.
+    #[arg(long, default_value = orchestrator::planners::DEFAULT_PLANNER)]
+    pub planner: String,
     /// Control ticks (20 Hz) before an episode ends unfinished.
     #[arg(long, default_value_t = 3000)]
     pub max_steps: u64,
@@ -41,7 +45,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
     cfg.max_steps = a.low_level.max_steps;
     let mut policy = policies::from_spec(&a.low_level.policy)?;
     // Automated runs: the oracle plays the expert human.
-    let mut source = a.condition.source(None);
+    let mut source = a.condition.source(None, &a.low_level.planner)?;
     let stop = episode::stop_flag();
     let report = episode::run(
         &cfg,

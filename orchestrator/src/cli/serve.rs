@@ -28,6 +28,9 @@ pub struct ServeArgs {
     /// Low-level policy for requests that name none: `expert` or `pi0:CHECKPOINT_DIR`.
     #[arg(long, default_value = "expert")]
     pub policy: String,
+    /// Planner of `hl` requests that name none: `vlm:DIR`, `openai:URL[#MODEL]` or `oracle`.
+    #[arg(long, default_value = orchestrator::planners::DEFAULT_PLANNER)]
+    pub planner: String,
     /// Ticks between saved camera frames (0: none).
     #[arg(long, default_value_t = 16)]
     pub frame_every: u64,
@@ -46,6 +49,7 @@ impl ServeArgs {
         cfg.manager.max_running = self.max_running;
         cfg.manager.max_queued = self.max_queued;
         cfg.manager.default_policy = self.policy.clone();
+        cfg.manager.default_planner = self.planner.clone();
         cfg.manager.frame_every = self.frame_every;
         Ok(cfg)
     }

@@ -24,6 +24,8 @@ pub struct ManagerConfig {
     pub max_queued: usize,
     /// Policy for requests that name none.
     pub default_policy: String,
+    /// The `hl` planner for requests that name none.
+    pub default_planner: String,
     /// Ticks between saved camera frames (0: none).
     pub frame_every: u64,
 }
@@ -33,6 +35,8 @@ pub struct ManagerConfig {
 pub struct Submission {
     pub config: EpisodeConfig,
     pub policy: String,
+    /// The planner spec under `hl`.
+    pub planner: String,
     /// Under `human`: a person posts the commands (true) or the oracle plays the expert human.
     pub person: bool,
 }
@@ -243,7 +247,10 @@ impl Manager {
         let sim_live = live.clone();
         let report = tokio::task::spawn_blocking(move || {
             let mut policy = policies::from_spec(&sub.policy)?;
-            let mut source = sub.config.condition.source(sim_live.person.clone());
+            let mut source = sub
+                .config
+                .condition
+                .source(sim_live.person.clone(), &sub.planner)?;
             episode::run_observed(
                 &sub.config,
                 policy.as_mut(),

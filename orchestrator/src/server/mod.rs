@@ -46,6 +46,7 @@ impl ServerConfig {
                 max_running: 2,
                 max_queued: 16,
                 default_policy: "expert".into(),
+                default_planner: crate::planners::DEFAULT_PLANNER.into(),
                 frame_every: 16,
             },
             token: None,

@@ -29,6 +29,8 @@ pub struct EpisodeRequest {
     seed: Option<u64>,
     max_steps: Option<u64>,
     policy: Option<String>,
+    /// Under `hl`: the planner spec (`vlm:DIR`, `openai:URL[#MODEL]`, `oracle`).
+    planner: Option<String>,
     /// Under `human`: "person" (commands come from POST .../commands, the default) or "oracle"
     /// (the oracle plays the expert human, as in automated runs).
     human: Option<HumanDriver>,
@@ -64,6 +66,19 @@ pub async fn submit(
     }
     let policy = req.policy.unwrap_or_else(|| m.cfg.default_policy.clone());
     crate::policies::check_spec(&policy).map_err(|e| ApiError::field("policy", e))?;
+    let planner = match (req.condition, req.planner) {
+        (Condition::Hl, p) => p.unwrap_or_else(|| m.cfg.default_planner.clone()),
+        (_, None) => String::new(),
+        (c, Some(_)) => {
+            return Err(ApiError::field(
+                "planner",
+                format!("`planner` applies to the hl condition only, not {}", c.name()),
+            ))
+        }
+    };
+    if req.condition == Condition::Hl {
+        crate::planners::check_spec(&planner).map_err(|e| ApiError::field("planner", e))?;
+    }
     let person = match (req.condition, req.human) {
         (Condition::Human, h) => h != Some(HumanDriver::Oracle),
         (_, None) => false,
@@ -81,6 +96,7 @@ pub async fn submit(
     let sub = Submission {
         config,
         policy,
+        planner,
         person,
     };
     let id = m.submit(sub).await.map_err(|e| match e {

@@ -1,0 +1,239 @@
+//! A planner checkpoint behind the OpenAI chat-completions shape (`pi0 serve-planner`), so that
+//! any OpenAI-compatible client, and the project's own `openai` backend, can use the in-house
+//! VLM: `POST /v1/chat/completions` (the user message's `Task:` and `Finished so far:` lines of
+//! `prompts/planner_user.txt`, images as PNG data URLs, each after a `camera: NAME` text part or
+//! in the planner's camera order), `GET /v1/models`, `GET /healthz`. Loopback by default; an
+//! API key, when set, is wanted as `Authorization: Bearer KEY`.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use axum::extract::{DefaultBodyLimit, State};
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use base64::Engine;
+use planner::vlm::VlmPlanner;
+use serde_json::{json, Value};
+
+#[derive(Clone)]
+struct App {
+    planner: Arc<VlmPlanner>,
+    model: Arc<str>,
+    api_key: Option<Arc<str>>,
+}
+
+/// An OpenAI-style error body.
+fn error(status: StatusCode, kind: &str, message: impl Into<String>) -> Response {
+    let body = json!({"error": {"message": message.into(), "type": kind, "param": null, "code": null}});
+    (status, Json(body)).into_response()
+}
+
+fn bad(message: impl Into<String>) -> Response {
+    error(StatusCode::BAD_REQUEST, "invalid_request_error", message)
+}
+
+/// What the planner needs, read out of a chat request.
+#[derive(Debug, PartialEq)]
+pub struct PlannerQuery {
+    pub task: String,
+    pub finished: Vec<String>,
+    /// (camera or "" when unnamed, PNG bytes)
+    pub images: Vec<(String, Vec<u8>)>,
+}
+
+/// Reads the last user message of a chat-completions request.
+pub fn parse_request(body: &Value) -> Result<PlannerQuery, String> {
+    let messages = body["messages"]
+        .as_array()
+        .ok_or("`messages` must be an array of chat messages")?;
+    let user = messages
+        .iter()
+        .rev()
+        .find(|m| m["role"] == "user")
+        .ok_or("no message with role `user`")?;
+    let (mut text, mut images, mut camera) = (String::new(), Vec::new(), String::new());
+    match &user["content"] {
+        Value::String(s) => text = s.clone(),
+        Value::Array(parts) => {
+            for p in parts {
+                match p["type"].as_str() {
+                    Some("text") => {
+                        let t = p["text"].as_str().unwrap_or_default();
+                        match t.trim().strip_prefix("camera:") {
+                            Some(name) => camera = name.trim().to_string(),
+                            None => {
+                                text.push_str(t);
+                                text.push('\n');
+                            }
+                        }
+                    }
+                    Some("image_url") => {
+                        let url = p["image_url"]["url"]
+                            .as_str()
+                            .ok_or("an image_url part without `image_url.url`")?;
+                        let b64 = url
+                            .strip_prefix("data:image/png;base64,")
+                            .ok_or("images must be PNG data URLs (data:image/png;base64,...)")?;
+                        let png = base64::engine::general_purpose::STANDARD
+                            .decode(b64)
+                            .map_err(|e| format!("an image is not valid base64: {e}"))?;
+                        images.push((std::mem::take(&mut camera), png));
+                    }
+                    other => return Err(format!("unsupported content part type {other:?}")),
+                }
+            }
+        }
+        _ => return Err("the user message's `content` must be a string or an array".into()),
+    }
+    let line = |prefix: &str| {
+        text.lines()
+            .find_map(|l| l.trim().strip_prefix(prefix).map(|r| r.trim().to_string()))
+    };
+    let task = line("Task:").ok_or("the user message has no `Task:` line")?;
+    if task.is_empty() {
+        return Err("the `Task:` line is empty".into());
+    }
+    let finished = match line("Finished so far:").as_deref() {
+        None | Some("") | Some("none") => Vec::new(),
+        Some(list) => list
+            .split(';')
+            .map(|c| c.trim().to_string())
+            .filter(|c| !c.is_empty())
+            .collect(),
+    };
+    Ok(PlannerQuery {
+        task,
+        finished,
+        images,
+    })
+}
+
+async fn completions(State(app): State<App>, headers: HeaderMap, body: axum::body::Bytes) -> Response {
+    if let Some(key) = &app.api_key {
+        let given = headers
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "));
+        if given != Some(key.as_ref()) {
+            return error(StatusCode::UNAUTHORIZED, "invalid_api_key", "a valid API key is required");
+        }
+    }
+    let body: Value = match serde_json::from_slice(&body) {
+        Ok(v) => v,
+        Err(e) => return bad(format!("the body is not JSON: {e}")),
+    };
+    let query = match parse_request(&body) {
+        Ok(q) => q,
+        Err(e) => return bad(e),
+    };
+    let planner = app.planner.clone();
+    let t0 = std::time::Instant::now();
+    let answer = tokio::task::spawn_blocking(move || -> Result<String, String> {
+        let cams = &planner.config().cameras;
+        let mut images = Vec::new();
+        for (i, (name, png)) in query.images.iter().enumerate() {
+            let (rgb, (w, h)) = low_level::dataset::decode_png(png)
+                .map_err(|e| format!("image {i}: {e}"))?;
+            let name = if name.is_empty() {
+                cams.get(i).cloned().unwrap_or_default()
+            } else {
+                name.clone()
+            };
+            images.push((name, rgb, w, h));
+        }
+        planner
+            .next_command(&query.task, &query.finished, &images)
+            .map_err(|e| e.to_string())
+    })
+    .await;
+    let text = match answer {
+        Ok(Ok(t)) => t,
+        Ok(Err(e)) => return bad(e),
+        Err(e) => return error(StatusCode::INTERNAL_SERVER_ERROR, "server_error", e.to_string()),
+    };
+    tracing::info!("planned {text:?} in {:.1} ms", t0.elapsed().as_secs_f64() * 1e3);
+    let created = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let model = body["model"].as_str().unwrap_or(&app.model).to_string();
+    Json(json!({
+        "id": format!("chatcmpl-{}", rand::random::<u64>()),
+        "object": "chat.completion",
+        "created": created,
+        "model": model,
+        "choices": [{
+            "index": 0,
+            "message": {"role": "assistant", "content": text},
+            "finish_reason": "stop",
+        }],
+        "usage": {"prompt_tokens": 0, "completion_tokens": 0, "total_tokens": 0},
+    }))
+    .into_response()
+}
+
+pub fn router(planner: VlmPlanner, model: &str, api_key: Option<String>) -> Router {
+    let app = App {
+        planner: Arc::new(planner),
+        model: model.into(),
+        api_key: api_key.map(Into::into),
+    };
+    Router::new()
+        .route("/healthz", get(|| async { "OK" }))
+        .route(
+            "/v1/models",
+            get(|State(app): State<App>| async move {
+                Json(json!({"object": "list", "data": [
+                    {"id": app.model.as_ref(), "object": "model", "owned_by": "pi0"}
+                ]}))
+            }),
+        )
+        .route("/v1/chat/completions", post(completions))
+        .layer(DefaultBodyLimit::max(16 * 1024 * 1024))
+        .with_state(app)
+}
+
+/// Binds `addr` and serves until the process ends; returns the bound address through `bound`.
+pub async fn serve(
+    addr: SocketAddr,
+    router: Router,
+    bound: impl FnOnce(SocketAddr),
+) -> anyhow::Result<()> {
+    let listener = tokio::net::TcpListener::bind(addr).await?;
+    bound(listener.local_addr()?);
+    axum::serve(listener, router).await?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn requests_are_read_into_queries() {
+        let body = json!({"model": "m", "messages": [
+            {"role": "system", "content": "rules"},
+            {"role": "user", "content": [
+                {"type": "text", "text": "Task: bus the table\nFinished so far: pick up the red cup; put the red cup in the dish bin\n"},
+                {"type": "text", "text": "camera: base_0_rgb"},
+                {"type": "image_url", "image_url": {"url": "data:image/png;base64,AAAA"}},
+            ]},
+        ]});
+        let q = parse_request(&body).unwrap();
+        assert_eq!(q.task, "bus the table");
+        assert_eq!(q.finished.len(), 2);
+        assert_eq!(q.images, vec![("base_0_rgb".to_string(), vec![0, 0, 0])]);
+        let none = json!({"messages": [{"role": "user", "content": "Task: set the table\nFinished so far: none"}]});
+        assert!(parse_request(&none).unwrap().finished.is_empty());
+        for bad in [
+            json!({}),
+            json!({"messages": [{"role": "system", "content": "x"}]}),
+            json!({"messages": [{"role": "user", "content": "no task here"}]}),
+            json!({"messages": [{"role": "user", "content": [{"type": "image_url", "image_url": {"url": "http://x/y.png"}}]}]}),
+            json!({"messages": [{"role": "user", "content": [{"type": "audio"}]}]}),
+        ] {
+            assert!(parse_request(&bad).is_err(), "{bad}");
+        }
+    }
+}

@@ -1,0 +1,68 @@
+//! High-level planners for the `hl` condition, named by a spec wherever a planner is taken (the
+//! CLI's `--planner`, the API's `planner` field): `vlm:DIR` (the in-house VLM checkpoint, the
+//! default), `openai:URL[#MODEL]` (an OpenAI-compatible chat-completions server; the key, if it
+//! wants one, from `PI0_PLANNER_API_KEY`), or `oracle` (the privileged oracle standing in, for
+//! checks of the pipeline; labelled as such in every report).
+
+use std::path::Path;
+
+use anyhow::Context;
+use planner::openai::{OpenAiConfig, OpenAiPlanner, Templates};
+use planner::vlm::VlmPlanner;
+use planner::{CommandSource, Oracle};
+
+/// The shipped planner checkpoint.
+pub const DEFAULT_PLANNER: &str = "vlm:checkpoints/planner";
+
+/// Where `--planner-prompts` is unset, the templates compiled in from `prompts/`.
+pub fn from_spec(spec: &str) -> anyhow::Result<Box<dyn CommandSource>> {
+    from_spec_with(spec, None)
+}
+
+pub fn from_spec_with(spec: &str, prompts: Option<&Path>) -> anyhow::Result<Box<dyn CommandSource>> {
+    check_spec(spec).map_err(anyhow::Error::msg)?;
+    if spec == "oracle" {
+        return Ok(Box::new(Oracle::as_planner_standin()));
+    }
+    if let Some(dir) = spec.strip_prefix("vlm:") {
+        let p = VlmPlanner::load(Path::new(dir))
+            .with_context(|| format!("loading the planner checkpoint {dir}"))?;
+        return Ok(Box::new(p));
+    }
+    let rest = spec.strip_prefix("openai:").expect("checked above");
+    let (url, model) = rest.split_once('#').unwrap_or((rest, "pi0-planner"));
+    let mut cfg = OpenAiConfig::new(url, model);
+    cfg.api_key = std::env::var("PI0_PLANNER_API_KEY").ok().filter(|k| !k.is_empty());
+    let templates = match prompts {
+        Some(dir) => Templates::from_dir(dir)?,
+        None => Templates::default(),
+    };
+    Ok(Box::new(OpenAiPlanner::new(cfg, templates)))
+}
+
+/// Whether a spec is well formed (and a `vlm:` folder exists), with the reason if not.
+pub fn check_spec(spec: &str) -> Result<(), String> {
+    if spec == "oracle" {
+        return Ok(());
+    }
+    if let Some(dir) = spec.strip_prefix("vlm:") {
+        let p = Path::new(dir);
+        if dir.is_empty() || !p.is_dir() {
+            return Err(format!("planner checkpoint folder {dir:?} does not exist"));
+        }
+        return Ok(());
+    }
+    if let Some(rest) = spec.strip_prefix("openai:") {
+        let url = rest.split_once('#').map_or(rest, |(u, _)| u);
+        if url.starts_with("http://") || url.starts_with("https://") {
+            return Ok(());
+        }
+        return Err(format!(
+            "openai planner URL {url:?} must start with http:// or https:// (e.g. \
+             openai:http://127.0.0.1:8090/v1#pi0-planner)"
+        ));
+    }
+    Err(format!(
+        "unknown planner {spec:?}: use vlm:DIR, openai:URL[#MODEL] or oracle"
+    ))
+}

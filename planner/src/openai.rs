@@ -1,0 +1,319 @@
+//! `openai`: any OpenAI-compatible chat-completions endpoint with image input (a served VLM) as
+//! the planner. Each turn sends the system and user prompts of `prompts/` with the cameras as
+//! base64 PNG data URLs, and reads the reply back into one command of the scene's vocabulary
+//! (or `done`). Transport failures, 5xx answers and replies that are not a command are retried;
+//! past the retries the error names what came back.
+
+use std::path::Path;
+use std::time::Duration;
+
+use base64::Engine;
+use serde_json::{json, Value};
+
+use crate::{CommandSource, Error, PlanContext, Proposal, Result};
+
+/// The templates compiled in, from the repository's `prompts/`.
+const SYSTEM: &str = include_str!("../../prompts/planner_system.txt");
+const USER: &str = include_str!("../../prompts/planner_user.txt");
+
+#[derive(Debug, Clone)]
+pub struct Templates {
+    pub system: String,
+    pub user: String,
+}
+
+impl Default for Templates {
+    fn default() -> Self {
+        Templates {
+            system: SYSTEM.to_string(),
+            user: USER.to_string(),
+        }
+    }
+}
+
+impl Templates {
+    /// `planner_system.txt` and `planner_user.txt` from `dir`.
+    pub fn from_dir(dir: &Path) -> Result<Templates> {
+        let read = |name: &str| {
+            let p = dir.join(name);
+            std::fs::read_to_string(&p)
+                .map_err(|e| Error::Backend(format!("cannot read {}: {e}", p.display())))
+        };
+        Ok(Templates {
+            system: read("planner_system.txt")?,
+            user: read("planner_user.txt")?,
+        })
+    }
+
+    /// The user message for a context.
+    pub fn user_message(&self, ctx: &PlanContext) -> String {
+        let finished = ctx.finished();
+        let list = |v: &[String]| {
+            if v.is_empty() {
+                "none".to_string()
+            } else {
+                v.join("; ")
+            }
+        };
+        let current = match (&ctx.current, ctx.current_ended) {
+            (Some(c), false) => c.clone(),
+            _ => "none".into(),
+        };
+        let cameras: Vec<&str> = ctx.images.iter().map(|(n, ..)| n.as_str()).collect();
+        self.user
+            .replace("{task}", &ctx.task_prompt)
+            .replace("{finished}", &list(&finished))
+            .replace("{current}", &current)
+            .replace("{vocabulary}", &ctx.vocabulary.join("\n"))
+            .replace("{cameras}", &cameras.join(", "))
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct OpenAiConfig {
+    /// The API root, e.g. `http://127.0.0.1:8090/v1`; requests go to `{base}/chat/completions`.
+    pub base_url: String,
+    pub model: String,
+    pub api_key: Option<String>,
+    pub timeout: Duration,
+    /// Tries after the first one.
+    pub retries: usize,
+    /// Square size the camera images are sent at.
+    pub image_size: u32,
+}
+
+impl OpenAiConfig {
+    pub fn new(base_url: &str, model: &str) -> OpenAiConfig {
+        OpenAiConfig {
+            base_url: base_url.trim_end_matches('/').to_string(),
+            model: model.to_string(),
+            api_key: None,
+            timeout: Duration::from_secs(30),
+            retries: 2,
+            image_size: 224,
+        }
+    }
+}
+
+pub struct OpenAiPlanner {
+    cfg: OpenAiConfig,
+    templates: Templates,
+    agent: ureq::Agent,
+    label: String,
+}
+
+/// One PNG of an HWC RGB image.
+pub fn png_bytes(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, width, height);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc
+            .write_header()
+            .map_err(|e| Error::Backend(format!("PNG encoding: {e}")))?;
+        w.write_image_data(rgb)
+            .map_err(|e| Error::Backend(format!("PNG encoding: {e}")))?;
+    }
+    Ok(out)
+}
+
+/// The command a reply names: the vocabulary entry it equals after dropping case, quotes,
+/// trailing punctuation and a leading "command:"; or `done`.
+pub fn parse_reply(reply: &str, vocabulary: &[String]) -> Option<Proposal> {
+    let norm = |s: &str| {
+        s.trim()
+            .trim_matches(|c: char| c == '"' || c == '\'' || c == '`' || c == '.' || c == '*')
+            .trim()
+            .to_lowercase()
+            .split_whitespace()
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    let first = reply.lines().map(str::trim).find(|l| !l.is_empty())?;
+    let mut text = norm(first);
+    for prefix in ["command:", "next command:", "answer:"] {
+        if let Some(rest) = text.strip_prefix(prefix) {
+            text = norm(rest);
+        }
+    }
+    if text == crate::vlm::text::DONE {
+        return Some(Proposal::Done);
+    }
+    vocabulary
+        .iter()
+        .find(|v| norm(v) == text)
+        .map(|v| Proposal::Command(v.clone()))
+}
+
+impl OpenAiPlanner {
+    pub fn new(cfg: OpenAiConfig, templates: Templates) -> OpenAiPlanner {
+        let agent = ureq::Agent::config_builder()
+            .http_status_as_error(false)
+            .timeout_global(Some(cfg.timeout))
+            .build()
+            .into();
+        OpenAiPlanner {
+            label: format!("openai ({} at {})", cfg.model, cfg.base_url),
+            cfg,
+            templates,
+            agent,
+        }
+    }
+
+    /// The chat-completions request body for a context.
+    pub fn request(&self, ctx: &PlanContext) -> Result<Value> {
+        let mut content = vec![json!({"type": "text", "text": self.templates.user_message(ctx)})];
+        for (name, rgb, w, h) in &ctx.images {
+            let b64 = base64::engine::general_purpose::STANDARD.encode(png_bytes(rgb, *w, *h)?);
+            content.push(json!({"type": "text", "text": format!("camera: {name}")}));
+            content.push(json!({
+                "type": "image_url",
+                "image_url": {"url": format!("data:image/png;base64,{b64}")}
+            }));
+        }
+        Ok(json!({
+            "model": self.cfg.model,
+            "temperature": 0,
+            "max_tokens": 32,
+            "messages": [
+                {"role": "system", "content": self.templates.system},
+                {"role": "user", "content": content},
+            ],
+        }))
+    }
+
+    /// One round trip: the reply's text, or why there is none.
+    fn ask(&self, body: &Value) -> std::result::Result<String, String> {
+        let url = format!("{}/chat/completions", self.cfg.base_url);
+        let mut req = ureq::http::Request::builder()
+            .method("POST")
+            .uri(&url)
+            .header("Content-Type", "application/json");
+        if let Some(k) = &self.cfg.api_key {
+            req = req.header("Authorization", format!("Bearer {k}"));
+        }
+        let req = req
+            .body(body.to_string().into_bytes())
+            .map_err(|e| e.to_string())?;
+        let mut resp = self
+            .agent
+            .run(req)
+            .map_err(|e| format!("POST {url}: {e}"))?;
+        let status = resp.status().as_u16();
+        let text = resp
+            .body_mut()
+            .with_config()
+            .limit(16 * 1024 * 1024)
+            .read_to_string()
+            .map_err(|e| format!("reading the reply of {url}: {e}"))?;
+        if status >= 400 {
+            return Err(format!("{url} answered {status}: {}", clip(&text)));
+        }
+        let v: Value = serde_json::from_str(&text)
+            .map_err(|e| format!("{url} answered invalid JSON ({e}): {}", clip(&text)))?;
+        v["choices"][0]["message"]["content"]
+            .as_str()
+            .map(str::to_string)
+            .ok_or_else(|| format!("{url}: no choices[0].message.content in {}", clip(&text)))
+    }
+}
+
+fn clip(s: &str) -> String {
+    let t: String = s.chars().take(300).collect();
+    if t.len() < s.len() {
+        format!("{t}…")
+    } else {
+        t
+    }
+}
+
+impl CommandSource for OpenAiPlanner {
+    fn name(&self) -> &str {
+        &self.label
+    }
+
+    fn replan_chunks(&self) -> usize {
+        crate::PLANNER_REPLAN_CHUNKS
+    }
+
+    fn image_size(&self) -> Option<u32> {
+        Some(self.cfg.image_size)
+    }
+
+    fn propose(&mut self, ctx: &PlanContext) -> Result<Proposal> {
+        let body = self.request(ctx)?;
+        let mut last = String::new();
+        for attempt in 0..=self.cfg.retries {
+            if attempt > 0 {
+                std::thread::sleep(Duration::from_millis(200 * attempt as u64));
+            }
+            match self.ask(&body) {
+                Ok(reply) => match parse_reply(&reply, &ctx.vocabulary) {
+                    Some(p) => return Ok(p),
+                    None => {
+                        last = format!(
+                            "the planner's reply {:?} is not `done` nor one of the scene's {} \
+                             commands",
+                            clip(&reply),
+                            ctx.vocabulary.len()
+                        )
+                    }
+                },
+                Err(e) => last = e,
+            }
+            tracing::warn!("planner attempt {} failed: {last}", attempt + 1);
+        }
+        Err(Error::Backend(format!(
+            "no valid command after {} tries: {last}",
+            self.cfg.retries + 1
+        )))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn replies_are_read_into_commands() {
+        let vocab = vec![
+            "pick up the red cup".to_string(),
+            "put the red cup in the dish bin".to_string(),
+        ];
+        let cmd = |s: &str| Some(Proposal::Command(s.to_string()));
+        assert_eq!(parse_reply("pick up the red cup", &vocab), cmd("pick up the red cup"));
+        assert_eq!(
+            parse_reply("  \"Put the red cup in the dish bin.\"\nbecause…", &vocab),
+            cmd("put the red cup in the dish bin")
+        );
+        assert_eq!(parse_reply("Command: pick up the red cup", &vocab), cmd("pick up the red cup"));
+        assert_eq!(parse_reply("Done.", &vocab), Some(Proposal::Done));
+        assert_eq!(parse_reply("pick up the blue cup", &vocab), None);
+        assert_eq!(parse_reply("", &vocab), None);
+    }
+
+    #[test]
+    fn the_user_message_fills_the_template() {
+        let ctx = PlanContext {
+            task_prompt: "bus the table".into(),
+            history: vec!["pick up the red cup".into()],
+            current: Some("put the red cup in the dish bin".into()),
+            current_ended: true,
+            vocabulary: vec!["pick up the red cup".into()],
+            images: vec![("base_0_rgb".into(), vec![0; 12], 2, 2)],
+            ..Default::default()
+        };
+        let m = Templates::default().user_message(&ctx);
+        assert!(m.contains("Task: bus the table"));
+        assert!(m.contains(
+            "Finished so far: pick up the red cup; put the red cup in the dish bin"
+        ));
+        assert!(m.contains("Current command: none"));
+        assert!(m.contains("(base_0_rgb)"));
+        let p = OpenAiPlanner::new(OpenAiConfig::new("http://127.0.0.1:9/v1", "m"), Templates::default());
+        let body = p.request(&ctx).unwrap();
+        let url = body["messages"][1]["content"][2]["image_url"]["url"].as_str().unwrap();
+        assert!(url.starts_with("data:image/png;base64,iVBOR"));
+    }
+}

@@ -1,0 +1,224 @@
+//! Planner examples from the demonstration datasets: at every frame the target is the segment
+//! command being carried out (its `annotation`), the prompt the task and the commands finished
+//! before it; after an episode's last segment the target is `done`. Frames where a new command
+//! starts are where the planner is asked in an episode, so half of each batch is drawn from them.
+
+use std::path::PathBuf;
+
+use candle_core::{Device, Tensor};
+use low_level::dataset::{LeRobotDataset, IMAGE_PREFIX};
+use low_level::preprocess::{image_to_model, Image};
+use rand::Rng;
+
+use super::config::VlmConfig;
+use super::model::VlmInputs;
+use super::text::{self, PlannerTokenizer, DONE};
+use super::{Result, VlmError};
+
+/// One example: a frame of a dataset, what was finished before it, and the answer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Example {
+    pub dataset: usize,
+    pub frame: usize,
+    pub task: String,
+    pub finished: Vec<String>,
+    pub target: String,
+    /// The first frame of a segment (or the `done` frame): a decision point.
+    pub decision: bool,
+}
+
+pub struct PlannerData {
+    pub roots: Vec<PathBuf>,
+    pub datasets: Vec<LeRobotDataset>,
+    pub train: Vec<Example>,
+    pub val: Vec<Example>,
+}
+
+/// Every example of one episode (frames `from..to` of `ds`).
+fn episode_examples(ds: &LeRobotDataset, d: usize, from: usize, to: usize) -> Vec<Example> {
+    let mut out = Vec::with_capacity(to - from + 1);
+    let mut finished: Vec<String> = Vec::new();
+    let mut current: Option<String> = None;
+    for i in from..to {
+        let a = ds.annotation(i).to_string();
+        let decision = current.as_deref() != Some(a.as_str());
+        if decision {
+            if let Some(prev) = current.replace(a.clone()) {
+                finished.push(prev);
+            }
+        }
+        out.push(Example {
+            dataset: d,
+            frame: i,
+            task: ds.task(i).to_string(),
+            finished: finished.clone(),
+            target: a,
+            decision,
+        });
+    }
+    if let (Some(last), true) = (current, to > from) {
+        finished.push(last);
+        out.push(Example {
+            dataset: d,
+            frame: to - 1,
+            task: ds.task(to - 1).to_string(),
+            finished,
+            target: DONE.to_string(),
+            decision: true,
+        });
+    }
+    out
+}
+
+impl PlannerData {
+    /// Opens the datasets; `val_fraction` of each one's episodes (a seeded choice) are held out.
+    pub fn open(roots: &[PathBuf], val_fraction: f64, seed: u64) -> Result<PlannerData> {
+        if roots.is_empty() {
+            return Err(VlmError::Input("no datasets to train the planner on".into()));
+        }
+        let (mut datasets, mut train, mut val) = (Vec::new(), Vec::new(), Vec::new());
+        for (d, root) in roots.iter().enumerate() {
+            let ds = LeRobotDataset::open(root)
+                .map_err(|e| VlmError::Input(format!("{}: {e}", root.display())))?;
+            let n = ds.episodes.len();
+            let n_val = if n > 1 {
+                ((n as f64 * val_fraction).ceil() as usize).min(n - 1)
+            } else {
+                0
+            };
+            let mut order: Vec<usize> = (0..n).collect();
+            let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(
+                seed ^ (d as u64) << 32,
+            );
+            for i in (1..n).rev() {
+                order.swap(i, rng.gen_range(0..=i));
+            }
+            for (e, ep) in ds.episodes.iter().enumerate() {
+                let ex = episode_examples(&ds, d, ep.from, ep.to);
+                if order[..n_val].contains(&e) {
+                    val.extend(ex);
+                } else {
+                    train.extend(ex);
+                }
+            }
+            datasets.push(ds);
+        }
+        if train.is_empty() {
+            return Err(VlmError::Input("the datasets hold no frames".into()));
+        }
+        Ok(PlannerData {
+            roots: roots.to_vec(),
+            datasets,
+            train,
+            val,
+        })
+    }
+
+    /// Every prompt and target text, for training a tokenizer.
+    pub fn corpus(&self, window: usize) -> Vec<String> {
+        let mut c: Vec<String> = self
+            .train
+            .iter()
+            .chain(&self.val)
+            .flat_map(|e| [text::prompt(&e.task, &e.finished, window), e.target.clone()])
+            .collect();
+        c.sort();
+        c.dedup();
+        c
+    }
+
+    /// Half uniform over frames, half over decision points.
+    pub fn draw<R: Rng>(&self, n: usize, rng: &mut R) -> Vec<usize> {
+        let decisions: Vec<usize> = (0..self.train.len())
+            .filter(|&i| self.train[i].decision)
+            .collect();
+        (0..n)
+            .map(|_| {
+                if !decisions.is_empty() && rng.gen_bool(0.5) {
+                    decisions[rng.gen_range(0..decisions.len())]
+                } else {
+                    rng.gen_range(0..self.train.len())
+                }
+            })
+            .collect()
+    }
+
+    /// The camera images of an example, HWC RGB with their size, in the planner's camera order
+    /// (`None` where the dataset has no such camera).
+    pub fn images(&self, ex: &Example, cfg: &VlmConfig) -> Result<Vec<Option<Image>>> {
+        let ds = &self.datasets[ex.dataset];
+        cfg.cameras
+            .iter()
+            .map(|cam| {
+                let Some(c) = ds
+                    .image_keys()
+                    .iter()
+                    .position(|k| k.strip_prefix(IMAGE_PREFIX).unwrap_or(k) == cam)
+                else {
+                    return Ok(None);
+                };
+                let (rgb, (w, h)) = ds
+                    .image(c, ex.frame)
+                    .map_err(|e| VlmError::Input(e.to_string()))?;
+                Ok(Some(Image::U8 {
+                    height: h as usize,
+                    width: w as usize,
+                    data: rgb,
+                }))
+            })
+            .collect()
+    }
+
+    /// A batch of examples as model inputs; `augment` applies openpi's image augmentation.
+    pub fn batch<R: Rng>(
+        &self,
+        examples: &[&Example],
+        cfg: &VlmConfig,
+        tok: &PlannerTokenizer,
+        augment: bool,
+        rng: &mut R,
+    ) -> Result<VlmInputs> {
+        let (b, s) = (examples.len(), cfg.image_size);
+        let mut images = vec![Vec::with_capacity(b * 3 * s * s); cfg.cameras.len()];
+        let (mut ids, mut valid, mut is_target) = (Vec::new(), Vec::new(), Vec::new());
+        for ex in examples {
+            for (c, img) in self.images(ex, cfg)?.into_iter().enumerate() {
+                let cam = &cfg.cameras[c];
+                match img {
+                    Some(Image::U8 {
+                        height,
+                        width,
+                        mut data,
+                    }) => {
+                        if augment {
+                            low_level::train::augment::augment(&mut data, height, width, cam, rng);
+                        }
+                        let img = Image::U8 {
+                            height,
+                            width,
+                            data,
+                        };
+                        images[c].extend(image_to_model(&img, cam, s)?);
+                    }
+                    _ => images[c].extend(low_level::preprocess::missing_image(s)),
+                }
+            }
+            let prompt = text::prompt(&ex.task, &ex.finished, cfg.history);
+            let row = tok.row(&prompt, &ex.target, cfg.max_prompt_len, cfg.max_target_len)?;
+            ids.extend(row.ids);
+            valid.push(row.valid);
+            is_target.push(row.is_target);
+        }
+        let dev = Device::Cpu;
+        let l = cfg.max_prompt_len + cfg.max_target_len;
+        Ok(VlmInputs {
+            images: images
+                .into_iter()
+                .map(|v| Tensor::from_vec(v, (b, 3, s, s), &dev))
+                .collect::<candle_core::Result<_>>()?,
+            tokens: Tensor::from_vec(ids, (b, l), &dev)?,
+            valid,
+            is_target,
+        })
+    }
+}

@@ -1,0 +1,133 @@
+//! The in-house high-level planner: a PaliGemma-style VLM (SigLIP tower, projector, Gemma decoder
+//! with its token embedding as the language-model head) that looks at the cameras, reads the task
+//! and the commands finished so far, and writes the next command, or `done`.
+//!
+//! - [`config`]: sizes and presets (`paligemma` is the real 3B shape; `small` trains on a CPU);
+//! - [`model`]: the network, its loss and greedy decoding with a KV cache;
+//! - [`text`]: the prompt and the token layout;
+//! - [`data`]: examples from the demonstration datasets (targets are segment annotations);
+//! - [`train`]: the training run, on π0's optimizer machinery;
+//! - [`checkpoint`]: the project's checkpoints and Hugging Face PaliGemma folders;
+//! - [`VlmPlanner`]: the command source the orchestrator runs.
+
+pub mod accuracy;
+pub mod checkpoint;
+pub mod config;
+pub mod data;
+pub mod model;
+pub mod text;
+pub mod train;
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use low_level::preprocess::{image_to_model, missing_image, Image};
+
+pub use config::VlmConfig;
+pub use model::Vlm;
+pub use text::PlannerTokenizer;
+
+use crate::{CommandSource, PlanContext, Proposal};
+
+#[derive(Debug, thiserror::Error)]
+pub enum VlmError {
+    #[error("planner config: {0}")]
+    Config(String),
+    #[error("planner tokenizer: {0}")]
+    Tokenizer(String),
+    #[error("planner input: {0}")]
+    Input(String),
+    #[error("cannot read or write {0}: {1}")]
+    Io(PathBuf, #[source] std::io::Error),
+    #[error(transparent)]
+    Model(#[from] low_level::Error),
+    #[error("tensor op failed: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+pub type Result<T> = std::result::Result<T, VlmError>;
+
+/// The trained VLM as a command source.
+pub struct VlmPlanner {
+    model: Vlm,
+    tok: PlannerTokenizer,
+    label: String,
+}
+
+impl VlmPlanner {
+    pub fn load(dir: &Path) -> Result<VlmPlanner> {
+        let (model, tok) = checkpoint::load(dir, &Device::Cpu)?;
+        let tok = PlannerTokenizer::from_file(&tok)?;
+        if tok.vocab_size() > model.cfg.vocab_size {
+            return Err(VlmError::Config(format!(
+                "{}: the tokenizer has {} tokens, the model's vocabulary {}",
+                dir.display(),
+                tok.vocab_size(),
+                model.cfg.vocab_size
+            )));
+        }
+        Ok(VlmPlanner {
+            label: format!("vlm ({})", dir.display()),
+            model,
+            tok,
+        })
+    }
+
+    pub fn config(&self) -> &VlmConfig {
+        &self.model.cfg
+    }
+
+    /// The next command (or [`text::DONE`]) for a task, the commands finished so far and the
+    /// camera images (name, HWC RGB, width, height); missing cameras are blank.
+    pub fn next_command(
+        &self,
+        task: &str,
+        finished: &[String],
+        images: &[(String, Vec<u8>, u32, u32)],
+    ) -> Result<String> {
+        let cfg = &self.model.cfg;
+        let s = cfg.image_size;
+        let mut tensors = Vec::with_capacity(cfg.cameras.len());
+        for cam in &cfg.cameras {
+            let chw = match images.iter().find(|(n, ..)| n == cam) {
+                Some((_, rgb, w, h)) => {
+                    let img = Image::U8 {
+                        height: *h as usize,
+                        width: *w as usize,
+                        data: rgb.clone(),
+                    };
+                    image_to_model(&img, cam, s)?
+                }
+                None => missing_image(s),
+            };
+            tensors.push(Tensor::from_vec(chw, (1, 3, s, s), self.model.device())?);
+        }
+        let prompt = text::prompt(task, finished, cfg.history);
+        let ids = self.tok.prompt_ids(&prompt, cfg.max_prompt_len)?;
+        let out = self.model.generate(&tensors, &ids, self.tok.eos)?;
+        self.tok.decode(&out)
+    }
+}
+
+impl CommandSource for VlmPlanner {
+    fn name(&self) -> &str {
+        &self.label
+    }
+
+    fn replan_chunks(&self) -> usize {
+        crate::PLANNER_REPLAN_CHUNKS
+    }
+
+    fn image_size(&self) -> Option<u32> {
+        Some(self.model.cfg.image_size as u32)
+    }
+
+    fn propose(&mut self, ctx: &PlanContext) -> crate::Result<Proposal> {
+        let text = self.next_command(&ctx.task_prompt, &ctx.finished(), &ctx.images)?;
+        Ok(if text == text::DONE {
+            Proposal::Done
+        } else {
+            Proposal::Command(text)
+        })
+    }
+}

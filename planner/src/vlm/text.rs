@@ -1,0 +1,166 @@
+//! What the planner reads and writes as text: the prompt (the task and the most recent finished
+//! commands), the command it answers (or `done`), and their tokens as PaliGemma lays them out:
+//! `<bos> prompt "\n"` then `command <eos>`, right-padded.
+
+use std::path::{Path, PathBuf};
+
+use super::{Result, VlmError};
+
+/// The answer that ends the task.
+pub const DONE: &str = "done";
+
+/// The prompt for a task and the commands finished so far (only the last `window` are kept:
+/// what is left to do is in the images).
+pub fn prompt(task: &str, finished: &[String], window: usize) -> String {
+    let recent = &finished[finished.len().saturating_sub(window)..];
+    if recent.is_empty() {
+        format!("{task} | start")
+    } else {
+        format!("{task} | {}", recent.join(" | "))
+    }
+}
+
+pub struct PlannerTokenizer {
+    inner: tokenizers::Tokenizer,
+    path: PathBuf,
+    pub pad: u32,
+    pub eos: u32,
+}
+
+/// One row of text tokens with its flags (see `model::VlmInputs`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TextRow {
+    pub ids: Vec<u32>,
+    pub valid: Vec<bool>,
+    pub is_target: Vec<bool>,
+}
+
+impl PlannerTokenizer {
+    pub fn from_file(path: &Path) -> Result<PlannerTokenizer> {
+        let inner = tokenizers::Tokenizer::from_file(path)
+            .map_err(|e| VlmError::Tokenizer(format!("{}: {e}", path.display())))?;
+        let id = |names: &[&str]| names.iter().find_map(|n| inner.token_to_id(n));
+        let eos = id(&["<eos>", "</s>"]).ok_or_else(|| {
+            VlmError::Tokenizer(format!("{}: no <eos> token to stop on", path.display()))
+        })?;
+        let pad = id(&["<pad>"]).unwrap_or(0);
+        Ok(PlannerTokenizer {
+            inner,
+            path: path.to_path_buf(),
+            pad,
+            eos,
+        })
+    }
+
+    /// Trains a word-level tokenizer on the prompts and commands (ids 0-3: `<pad> <unk> <bos>
+    /// <eos>`) and writes it to `out`.
+    pub fn train(corpus: &[String], out: &Path) -> Result<PlannerTokenizer> {
+        let mut corpus = corpus.to_vec();
+        // "| start" and "done" appear in prompts and answers whatever the data holds.
+        corpus.push(format!("{DONE} | start"));
+        low_level::tokenize::train_word_level_with(&corpus, &["<eos>"], out)?;
+        Self::from_file(out)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn vocab_size(&self) -> usize {
+        self.inner.get_vocab_size(true)
+    }
+
+    fn encode(&self, text: &str, special: bool) -> Result<Vec<u32>> {
+        Ok(self
+            .inner
+            .encode(text, special)
+            .map_err(|e| VlmError::Tokenizer(format!("cannot encode {text:?}: {e}")))?
+            .get_ids()
+            .to_vec())
+    }
+
+    /// `<bos> prompt "\n"`, as the prefix of generation.
+    pub fn prompt_ids(&self, prompt: &str, max_len: usize) -> Result<Vec<u32>> {
+        let ids = self.encode(&format!("{prompt}\n"), true)?;
+        if ids.len() > max_len {
+            return Err(VlmError::Input(format!(
+                "the prompt {prompt:?} has {} tokens; the planner reads at most {max_len}",
+                ids.len()
+            )));
+        }
+        Ok(ids)
+    }
+
+    /// The training row: prompt, then the command and `<eos>`, padded to both budgets.
+    pub fn row(
+        &self,
+        prompt: &str,
+        target: &str,
+        max_prompt: usize,
+        max_target: usize,
+    ) -> Result<TextRow> {
+        let p = self.prompt_ids(prompt, max_prompt)?;
+        let mut t = self.encode(target, false)?;
+        t.push(self.eos);
+        if t.len() > max_target {
+            return Err(VlmError::Input(format!(
+                "the command {target:?} has {} tokens with <eos>; the planner writes at most \
+                 {max_target}",
+                t.len()
+            )));
+        }
+        let len = max_prompt + max_target;
+        let n = p.len() + t.len();
+        let mut ids = p.clone();
+        ids.extend(&t);
+        ids.resize(len, self.pad);
+        Ok(TextRow {
+            ids,
+            valid: (0..len).map(|i| i < n).collect(),
+            is_target: (0..len).map(|i| i >= p.len() && i < n).collect(),
+        })
+    }
+
+    pub fn decode(&self, ids: &[u32]) -> Result<String> {
+        let text = self
+            .inner
+            .decode(ids, true)
+            .map_err(|e| VlmError::Tokenizer(format!("cannot decode {ids:?}: {e}")))?;
+        Ok(text.split_whitespace().collect::<Vec<_>>().join(" "))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn prompt_keeps_the_last_commands() {
+        let h: Vec<String> = ["a", "b", "c"].map(String::from).to_vec();
+        assert_eq!(prompt("bus the table", &[], 2), "bus the table | start");
+        assert_eq!(prompt("bus the table", &h, 2), "bus the table | b | c");
+    }
+
+    #[test]
+    fn rows_are_prompt_then_command_then_eos() {
+        let dir = tempfile::tempdir().unwrap();
+        let corpus = vec![
+            "bus the table | pick up the red cup".to_string(),
+            "put the red cup in the dish bin".to_string(),
+        ];
+        let tok = PlannerTokenizer::train(&corpus, &dir.path().join("tokenizer.json")).unwrap();
+        assert_eq!((tok.pad, tok.eos), (0, 3));
+        let row = tok
+            .row("bus the table | start", "pick up the red cup", 10, 7)
+            .unwrap();
+        // <bos> bus the table | start = 6 prompt tokens, then 5 words + <eos>.
+        assert_eq!(row.ids.len(), 17);
+        assert_eq!(row.valid.iter().filter(|&&v| v).count(), 12);
+        assert_eq!(row.is_target.iter().filter(|&&v| v).count(), 6);
+        assert!(row.is_target[6] && !row.is_target[5]);
+        assert_eq!(row.ids[11], tok.eos);
+        assert_eq!(tok.decode(&row.ids[6..11]).unwrap(), "pick up the red cup");
+        assert!(tok.row("bus the table | start", "pick up the red cup", 4, 7).is_err());
+        assert!(tok.row("bus the table", "pick up the red cup", 10, 3).is_err());
+    }
+}

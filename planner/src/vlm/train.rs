@@ -1,0 +1,314 @@
+//! Training the planner VLM with π0's machinery (`low_level::train::optim`: AdamW, warmup +
+//! cosine, clipping, EMA; the same `metrics.jsonl` lines): next-token cross-entropy on the
+//! command, checkpoints every K steps that resume exactly (weights, EMA, moments, step, RNG).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor, Var};
+use low_level::checkpoint::{MapSource, RandomSource};
+use low_level::nn::Mode;
+use low_level::train::optim::{self, AdamW, AdamWConfig, Ema};
+use low_level::train::StepLog;
+use low_level::WeightDtype;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::checkpoint;
+use super::config::VlmConfig;
+use super::data::PlannerData;
+use super::model::Vlm;
+use super::text::PlannerTokenizer;
+use super::{Result, VlmError};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlannerTrainConfig {
+    pub steps: u64,
+    pub batch: usize,
+    pub peak_lr: f64,
+    pub end_lr: f64,
+    pub warmup: u64,
+    pub adamw: AdamWConfig,
+    pub clip_norm: f64,
+    pub ema_decay: f64,
+    pub save_every: u64,
+    pub val_every: u64,
+    pub val_batches: usize,
+    pub val_fraction: f64,
+    pub augment: bool,
+    pub seed: u64,
+}
+
+impl Default for PlannerTrainConfig {
+    fn default() -> Self {
+        PlannerTrainConfig {
+            steps: 2000,
+            batch: 16,
+            peak_lr: 1e-3,
+            end_lr: 1e-4,
+            warmup: 100,
+            adamw: AdamWConfig::default(),
+            clip_norm: 1.0,
+            ema_decay: 0.99,
+            save_every: 500,
+            val_every: 100,
+            val_batches: 4,
+            val_fraction: 0.05,
+            augment: true,
+            seed: 0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainState {
+    step: u64,
+    rng_seed: u64,
+    rng_word_pos: u128,
+    config: PlannerTrainConfig,
+    datasets: Vec<PathBuf>,
+}
+
+pub struct PlannerRun {
+    pub cfg: PlannerTrainConfig,
+    pub model_cfg: VlmConfig,
+    pub data: PlannerData,
+    pub out: PathBuf,
+    model: Vlm,
+    vars: Vec<(String, Var)>,
+    opt: AdamW,
+    ema: Ema,
+    tok: PlannerTokenizer,
+    rng: ChaCha8Rng,
+    pub step: u64,
+}
+
+fn io(path: &Path, e: std::io::Error) -> VlmError {
+    VlmError::Io(path.to_path_buf(), e)
+}
+
+impl PlannerRun {
+    /// A new run: random weights of `model_cfg` (its vocabulary sized to a tokenizer trained on
+    /// the data) or `init`, a planner checkpoint to fine-tune.
+    pub fn new(
+        cfg: PlannerTrainConfig,
+        mut model_cfg: VlmConfig,
+        datasets: &[PathBuf],
+        out: &Path,
+        init: Option<&Path>,
+    ) -> Result<PlannerRun> {
+        std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
+        let data = PlannerData::open(datasets, cfg.val_fraction, cfg.seed)?;
+        let tok_path = out.join("tokenizer.json");
+        let base = match init {
+            Some(dir) => {
+                std::fs::copy(dir.join("tokenizer.json"), &tok_path)
+                    .map_err(|e| io(&dir.join("tokenizer.json"), e))?;
+                checkpoint::load(dir, &Device::Cpu)?.0
+            }
+            None => {
+                let corpus = data.corpus(model_cfg.history);
+                let tok = PlannerTokenizer::train(&corpus, &tok_path)?;
+                model_cfg.vocab_size = tok.vocab_size();
+                Vlm::new(
+                    &model_cfg,
+                    &mut RandomSource::new(cfg.seed, WeightDtype::F32, &Device::Cpu),
+                    super::model::LM,
+                )?
+            }
+        };
+        let tok = PlannerTokenizer::from_file(&tok_path)?;
+        let (model, vars) = base.to_trainable()?;
+        let opt = AdamW::new(cfg.adamw, &vars)?;
+        let ema = Ema::new(cfg.ema_decay, &vars)?;
+        Ok(PlannerRun {
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+            model_cfg: model.cfg.clone(),
+            cfg,
+            data,
+            out: out.to_path_buf(),
+            model,
+            vars,
+            opt,
+            ema,
+            tok,
+            step: 0,
+        })
+    }
+
+    /// Continues the run saved in `out/latest`.
+    pub fn resume(out: &Path) -> Result<PlannerRun> {
+        let dir = out.join("latest");
+        let state_path = dir.join("train_state.json");
+        let text = std::fs::read_to_string(&state_path).map_err(|e| io(&state_path, e))?;
+        let st: TrainState = serde_json::from_str(&text)
+            .map_err(|e| VlmError::Input(format!("{}: {e}", state_path.display())))?;
+        let (model, _) = checkpoint::load(&dir, &Device::Cpu)?;
+        let mut run = PlannerRun::new(
+            st.config.clone(),
+            model.cfg.clone(),
+            &st.datasets,
+            out,
+            Some(&dir),
+        )?;
+        let (ema, _) = checkpoint::load(&dir.join("ema"), &Device::Cpu)?;
+        let ema: HashMap<String, Tensor> = ema.params()?.into_iter().collect();
+        for (i, (k, _)) in run.vars.iter().enumerate() {
+            run.ema.weights[i] = ema
+                .get(k)
+                .ok_or_else(|| VlmError::Input(format!("{}: EMA lacks {k}", dir.display())))?
+                .clone();
+        }
+        let opt_path = dir.join("optimizer.safetensors");
+        let state = candle_core::safetensors::load(&opt_path, &Device::Cpu)?;
+        run.opt.restore(&run.vars, &state, st.step, &opt_path)?;
+        run.rng = ChaCha8Rng::seed_from_u64(st.rng_seed);
+        run.rng.set_word_pos(st.rng_word_pos);
+        run.step = st.step;
+        Ok(run)
+    }
+
+    pub fn tokenizer(&self) -> &PlannerTokenizer {
+        &self.tok
+    }
+
+    pub fn model(&self) -> &Vlm {
+        &self.model
+    }
+
+    pub fn step_once(&mut self) -> Result<StepLog> {
+        let t0 = Instant::now();
+        let mut rng = self.rng.clone();
+        let picks = self.data.draw(self.cfg.batch, &mut rng);
+        let examples: Vec<_> = picks.iter().map(|&i| &self.data.train[i]).collect();
+        let inputs = self.data.batch(
+            &examples,
+            &self.model_cfg,
+            &self.tok,
+            self.cfg.augment,
+            &mut rng,
+        )?;
+        self.rng = rng;
+        let loss = self.model.loss(&inputs, Mode::Train)?;
+        let grads = loss.backward()?;
+        let (norm, scale) = optim::clip_scale(&self.vars, &grads, self.cfg.clip_norm)?;
+        let lr = optim::learning_rate(
+            self.step,
+            self.cfg.warmup,
+            self.cfg.steps,
+            self.cfg.peak_lr,
+            self.cfg.end_lr,
+        );
+        self.opt.update(&self.vars, &grads, scale, lr)?;
+        self.ema.update(&self.vars)?;
+        self.step += 1;
+        Ok(StepLog {
+            step: self.step,
+            loss: loss.to_scalar::<f32>()? as f64,
+            lr,
+            grad_norm: norm,
+            samples_per_s: self.cfg.batch as f64 / t0.elapsed().as_secs_f64(),
+            val_loss: None,
+        })
+    }
+
+    /// Mean loss over held-out examples, the same ones every time.
+    pub fn validate(&self) -> Result<Option<f64>> {
+        if self.data.val.is_empty() || self.cfg.val_batches == 0 {
+            return Ok(None);
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0x5eed_0fa1);
+        let mut total = 0.0;
+        for _ in 0..self.cfg.val_batches {
+            let examples: Vec<_> = (0..self.cfg.batch)
+                .map(|_| {
+                    &self.data.val[rand::Rng::gen_range(&mut rng, 0..self.data.val.len())]
+                })
+                .collect();
+            let inputs = self
+                .data
+                .batch(&examples, &self.model_cfg, &self.tok, false, &mut rng)?;
+            total += self.model.loss(&inputs, Mode::Infer)?.to_scalar::<f32>()? as f64;
+        }
+        Ok(Some(total / self.cfg.val_batches as f64))
+    }
+
+    /// `out/step_N` and `out/latest` (written aside, then swapped in).
+    pub fn save(&self) -> Result<PathBuf> {
+        let dir = self.out.join(format!("step_{:06}", self.step));
+        self.save_into(&dir)?;
+        let latest = self.out.join("latest");
+        let tmp = self.out.join(".latest.tmp");
+        let _ = std::fs::remove_dir_all(&tmp);
+        self.save_into(&tmp)?;
+        let _ = std::fs::remove_dir_all(&latest);
+        std::fs::rename(&tmp, &latest).map_err(|e| io(&latest, e))?;
+        Ok(dir)
+    }
+
+    fn save_into(&self, dir: &Path) -> Result<()> {
+        checkpoint::save(dir, &self.model, self.tok.path())?;
+        let ema: HashMap<String, Tensor> = self
+            .vars
+            .iter()
+            .zip(&self.ema.weights)
+            .map(|((k, _), w)| (k.clone(), w.clone()))
+            .collect();
+        let ema = Vlm::new(
+            &self.model_cfg,
+            &mut MapSource { tensors: ema },
+            super::model::LM,
+        )?;
+        checkpoint::save(&dir.join("ema"), &ema, self.tok.path())?;
+        let opt_path = dir.join("optimizer.safetensors");
+        candle_core::safetensors::save(&self.opt.state(&self.vars)?, &opt_path)?;
+        let st = TrainState {
+            step: self.step,
+            rng_seed: self.cfg.seed,
+            rng_word_pos: self.rng.get_word_pos(),
+            config: self.cfg.clone(),
+            datasets: self.data.roots.clone(),
+        };
+        let p = dir.join("train_state.json");
+        std::fs::write(&p, serde_json::to_string_pretty(&st).expect("serializes"))
+            .map_err(|e| io(&p, e))
+    }
+
+    /// Trains to `stop_at` (at most `cfg.steps`), validating and saving on their periods and
+    /// at the end, appending to `metrics.jsonl`.
+    pub fn run_until(&mut self, stop_at: u64, mut on_step: impl FnMut(&StepLog)) -> Result<()> {
+        let stop_at = stop_at.min(self.cfg.steps);
+        let metrics = self.out.join("metrics.jsonl");
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&metrics)
+            .map_err(|e| io(&metrics, e))?;
+        while self.step < stop_at {
+            let mut log = self.step_once()?;
+            if !log.loss.is_finite() {
+                return Err(VlmError::Input(format!(
+                    "the loss is {} at step {}",
+                    log.loss, log.step
+                )));
+            }
+            let last = self.step == self.cfg.steps;
+            if (self.cfg.val_every > 0 && self.step % self.cfg.val_every == 0) || last {
+                log.val_loss = self.validate()?;
+            }
+            use std::io::Write;
+            writeln!(f, "{}", serde_json::to_string(&log).expect("serializes"))
+                .map_err(|e| io(&metrics, e))?;
+            on_step(&log);
+            if (self.cfg.save_every > 0 && self.step % self.cfg.save_every == 0)
+                || last
+                || self.step == stop_at
+            {
+                self.save()?;
+            }
+        }
+        Ok(())
+    }
+}

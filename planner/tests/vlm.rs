@@ -1,0 +1,146 @@
+//! The planner VLM end to end on a tiny fixture dataset: cached greedy decoding equals a full
+//! recomputation, training lowers the loss and resumes bit-exactly, and the trained checkpoint
+//! answers each scene with its command.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use low_level::checkpoint::RandomSource;
+use low_level::dataset::{DatasetSpec, DatasetWriter, Frame};
+use low_level::nn::Mode;
+use planner::vlm::data::PlannerData;
+use planner::vlm::model::{Vlm, VlmInputs, LM};
+use planner::vlm::train::{PlannerRun, PlannerTrainConfig};
+use planner::vlm::{PlannerTokenizer, VlmConfig, VlmPlanner};
+
+const SIZE: u32 = 32;
+
+/// A scene whose colour says which command comes next.
+fn image(rgb: [u8; 3]) -> Vec<u8> {
+    rgb.iter().copied().cycle().take((SIZE * SIZE * 3) as usize).collect()
+}
+
+const SEGMENTS: [(&str, [u8; 3]); 3] = [
+    ("pick up the red cup", [220, 30, 30]),
+    ("put the red cup in the dish bin", [30, 220, 30]),
+    ("pick up the blue bowl", [30, 30, 220]),
+];
+
+fn fixture(dir: &Path) -> PathBuf {
+    let root = dir.join("ds");
+    let spec = DatasetSpec {
+        robot_type: "test".into(),
+        fps: 20,
+        cameras: vec!["base_0_rgb".into()],
+        image_size: (SIZE, SIZE),
+        state_names: vec!["j".into()],
+        action_names: vec!["j".into()],
+    };
+    let mut w = DatasetWriter::create(&root, spec).unwrap();
+    for _ in 0..4 {
+        for (text, rgb) in SEGMENTS {
+            for _ in 0..4 {
+                w.add_frame(Frame {
+                    images: vec![image(rgb)],
+                    state: vec![0.0],
+                    action: vec![0.0],
+                    annotation: text.into(),
+                })
+                .unwrap();
+            }
+        }
+        w.save_episode("bus the table").unwrap();
+    }
+    w.finish().unwrap();
+    root
+}
+
+fn tiny(vocab: usize) -> VlmConfig {
+    VlmConfig {
+        vocab_size: vocab,
+        ..VlmConfig::tiny()
+    }
+}
+
+#[test]
+fn cached_greedy_decoding_equals_full_recomputation() {
+    let cfg = tiny(40);
+    let m = Vlm::new(&cfg, &mut RandomSource::new(3, low_level::WeightDtype::F32, &Device::Cpu), LM)
+        .unwrap();
+    let img = Tensor::randn(0f32, 1.0, (1, 3, 32, 32), &Device::Cpu).unwrap();
+    let prompt = vec![2u32, 7, 9, 11, 5];
+    // A stop token the model cannot produce: it writes to the length bound.
+    let out = m.generate(&[img.clone()], &prompt, 1000).unwrap();
+    assert_eq!(out.len(), cfg.max_target_len);
+    // Recompute the whole sequence at once: each generated token is the argmax after its prefix.
+    let mut ids = prompt.clone();
+    ids.extend(&out);
+    let l = ids.len();
+    let inputs = VlmInputs {
+        images: vec![img],
+        tokens: Tensor::from_vec(ids.clone(), (1, l), &Device::Cpu).unwrap(),
+        valid: vec![vec![true; l]],
+        is_target: vec![(0..l).map(|i| i >= prompt.len()).collect()],
+    };
+    let hidden = m.forward_text(&inputs, Mode::Train).unwrap();
+    let logits = m.logits(&hidden).unwrap();
+    for (k, &tok) in out.iter().enumerate() {
+        let p = prompt.len() - 1 + k;
+        let arg = logits.get(0).unwrap().get(p).unwrap().argmax(0).unwrap();
+        assert_eq!(arg.to_scalar::<u32>().unwrap(), tok, "token {k}");
+    }
+}
+
+#[test]
+fn training_lowers_the_loss_resumes_exactly_and_plans() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = fixture(dir.path());
+    let data = PlannerData::open(&[ds.clone()], 0.0, 0).unwrap();
+    // 4 episodes x (3 segments + done): decision points are flagged.
+    assert_eq!(data.train.iter().filter(|e| e.decision).count(), 16);
+    let done = data.train.iter().filter(|e| e.target == "done").count();
+    assert_eq!(done, 4);
+    let ex = &data.train[4];
+    assert_eq!(ex.finished, vec!["pick up the red cup".to_string()]);
+
+    let cfg = PlannerTrainConfig {
+        steps: 120,
+        batch: 8,
+        peak_lr: 3e-3,
+        end_lr: 3e-4,
+        warmup: 10,
+        save_every: 60,
+        val_every: 0,
+        val_fraction: 0.0,
+        augment: false,
+        ..Default::default()
+    };
+    let out = dir.path().join("run");
+    let mut run = PlannerRun::new(cfg.clone(), VlmConfig::tiny(), &[ds.clone()], &out, None).unwrap();
+    let mut losses = Vec::new();
+    run.run_until(60, |l| losses.push(l.loss)).unwrap();
+    // Resume from step 60 in a second run and compare the next steps with the first.
+    let mut resumed = PlannerRun::resume(&out).unwrap();
+    assert_eq!(resumed.step, 60);
+    let a = run.step_once().unwrap();
+    let b = resumed.step_once().unwrap();
+    assert_eq!(a.loss.to_bits(), b.loss.to_bits(), "resumed step differs");
+    run.run_until(120, |l| losses.push(l.loss)).unwrap();
+    let first: f64 = losses[..10].iter().sum::<f64>() / 10.0;
+    let last: f64 = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+    assert!(last < first * 0.3, "loss {first} -> {last}");
+
+    // The checkpoint plans: each scene's command, then done.
+    let planner = VlmPlanner::load(&out.join("latest")).unwrap();
+    let mut finished: Vec<String> = Vec::new();
+    for (text, rgb) in SEGMENTS {
+        let images = vec![("base_0_rgb".to_string(), image(rgb), SIZE, SIZE)];
+        let got = planner.next_command("bus the table", &finished, &images).unwrap();
+        assert_eq!(got, text);
+        finished.push(text.to_string());
+    }
+    let images = vec![("base_0_rgb".to_string(), image(SEGMENTS[2].1), SIZE, SIZE)];
+    assert_eq!(planner.next_command("bus the table", &finished, &images).unwrap(), "done");
+    // A tokenizer from the run reads back.
+    assert!(PlannerTokenizer::from_file(&out.join("latest/tokenizer.json")).is_ok());
+}

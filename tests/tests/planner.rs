@@ -1,0 +1,103 @@
+//! The hierarchy's top with the shipped planner checkpoint: the in-house VLM as a command source,
+//! and the `openai` backend driving an HL episode through `pi0 serve-planner`'s real HTTP server
+//! (the project's own VLM behind the chat-completions shape), not a mock.
+
+use std::path::{Path, PathBuf};
+
+use orchestrator::episode::{self, Condition, EpisodeConfig};
+use orchestrator::policies::ExpertPolicy;
+use planner::openai::{OpenAiConfig, OpenAiPlanner, Templates};
+use planner::vlm::VlmPlanner;
+use planner::{CommandSource, PlanContext, Proposal};
+
+fn shipped() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/planner")
+}
+
+/// `pi0 serve-planner` in-process on a free loopback port; returns its `/v1` URL.
+fn serve(api_key: Option<&str>) -> String {
+    let planner = VlmPlanner::load(&shipped()).unwrap();
+    let router = orchestrator::planner_server::router(planner, "pi0-planner", api_key.map(Into::into));
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        rt.block_on(orchestrator::planner_server::serve(
+            "127.0.0.1:0".parse().unwrap(),
+            router,
+            move |addr| tx.send(addr).unwrap(),
+        ))
+        .unwrap();
+    });
+    format!("http://{}/v1", rx.recv().unwrap())
+}
+
+#[test]
+fn the_openai_backend_drives_an_hl_episode_through_serve_planner() {
+    let url = serve(None);
+    let mut source = OpenAiPlanner::new(OpenAiConfig::new(&url, "pi0-planner"), Templates::default());
+    // Seed 1000 and up are never used for training.
+    let cfg = EpisodeConfig::new("bussing", Condition::Hl, 1000);
+    let layout = sim::Layout::generate(sim::TaskKind::Bussing, 1000);
+    let vocab: Vec<String> = layout.vocabulary().iter().map(|c| c.to_string()).collect();
+    let stop = episode::stop_flag();
+    let r = episode::run(&cfg, &mut ExpertPolicy::new(), &mut source, &stop, |_| {}).unwrap();
+    assert!(!r.commands.is_empty());
+    for c in &r.commands {
+        assert!(c.source.starts_with("openai (pi0-planner at http://127.0.0.1"), "{}", c.source);
+        assert!(vocab.contains(&c.text), "{} is not a command of the scene", c.text);
+    }
+    // The learned planner over the expert gets the table (partly) bussed.
+    assert!(r.score > 0.0, "{:#?}", r.commands);
+}
+
+#[test]
+fn a_wrong_key_or_a_dead_server_is_a_clear_error() {
+    let url = serve(Some("sesame"));
+    let ctx = PlanContext {
+        task_prompt: "bus the table".into(),
+        vocabulary: vec!["pick up the red cup".into()],
+        ..Default::default()
+    };
+    let mut cfg = OpenAiConfig::new(&url, "pi0-planner");
+    cfg.retries = 0;
+    let err = OpenAiPlanner::new(cfg.clone(), Templates::default())
+        .propose(&ctx)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("401"), "{err}");
+    cfg.api_key = Some("sesame".into());
+    // With the key the server answers; without images the planner still gives a command or
+    // done, and the backend accepts only what is in the vocabulary.
+    match OpenAiPlanner::new(cfg.clone(), Templates::default()).propose(&ctx) {
+        Ok(Proposal::Command(c)) => assert_eq!(c, "pick up the red cup"),
+        Ok(p) => assert_eq!(p, Proposal::Done),
+        Err(e) => assert!(e.to_string().contains("not `done` nor one of"), "{e}"),
+    }
+    cfg.base_url = "http://127.0.0.1:9/v1".into();
+    let err = OpenAiPlanner::new(cfg, Templates::default())
+        .propose(&ctx)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("127.0.0.1:9"), "{err}");
+}
+
+#[test]
+fn the_vlm_planner_starts_each_task_with_the_oracles_first_command() {
+    let mut planner = VlmPlanner::load(&shipped()).unwrap();
+    for task in [sim::TaskKind::Bussing, sim::TaskKind::TableSetting, sim::TaskKind::GroceryBagging] {
+        let mut world = sim::World::new(task.name(), 1001).unwrap();
+        let s = planner.image_size().unwrap();
+        let obs = world.observe(s, s).unwrap();
+        let ctx = PlanContext {
+            task_prompt: world.prompt().to_string(),
+            images: obs
+                .images
+                .into_iter()
+                .map(|(n, i)| (n, i.data, i.width, i.height))
+                .collect(),
+            ..Default::default()
+        };
+        let want = world.oracle_next().unwrap().to_string();
+        assert_eq!(planner.propose(&ctx).unwrap(), Proposal::Command(want), "{}", task.name());
+    }
+}
