@@ -141,3 +141,21 @@ fn an_episode_runs_on_a_policy_server_by_configuration() {
         "{err}"
     );
 }
+
+/// The checkpoint the repository ships (`checkpoints/pi0`, trained by `pi0 train`): it loads and
+/// gives finite actions of the robot's shape for a held-out scene.
+#[test]
+fn the_shipped_checkpoint_loads_and_acts() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/pi0");
+    let mut policy = Pi0Policy::load(&dir).unwrap();
+    let mut world = sim::World::new("bussing", 1000).unwrap();
+    let s = policy.image_size();
+    assert_eq!(s, 96);
+    let obs = world.observe(s, s).unwrap();
+    let command = world.oracle_next().unwrap().to_string();
+    let chunk = policy.chunk(&world, &obs, &command, 50, 16).unwrap();
+    assert_eq!(chunk.len(), 50);
+    assert!(chunk.iter().flatten().all(|a| a.is_finite()));
+    // Joint targets stay near the robot's reach (radians), the gripper in [0, 1] give or take.
+    assert!(chunk.iter().flatten().all(|a| a.abs() < 7.0));
+}

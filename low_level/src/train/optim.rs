@@ -176,14 +176,18 @@ impl Ema {
             decay,
             weights: vars
                 .iter()
-                .map(|(_, v)| v.as_tensor().copy())
+                .map(|(_, v)| v.as_tensor().detach().copy())
                 .collect::<candle_core::Result<_>>()?,
         })
     }
 
     pub fn update(&mut self, vars: &[(String, Var)]) -> Result<()> {
         for (e, (_, v)) in self.weights.iter_mut().zip(vars) {
-            *e = ((&*e * self.decay)? + (v.as_tensor() * (1.0 - self.decay))?)?;
+            // Detached: an op on a variable records its inputs for backprop, so each average
+            // would hold the one before it and a copy of the weights, a model's worth of memory
+            // per step (a 6M-parameter run reached 21 GB by step 222).
+            let w = v.as_tensor().detach();
+            *e = ((&*e * self.decay)? + (w * (1.0 - self.decay))?)?.detach();
         }
         Ok(())
     }
@@ -192,6 +196,21 @@ impl Ema {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_ema_keeps_no_graph_of_its_history() {
+        let dev = candle_core::Device::Cpu;
+        let v = Var::from_tensor(&Tensor::ones(4, candle_core::DType::F32, &dev).unwrap()).unwrap();
+        let vars = vec![("w".to_string(), v.clone())];
+        let mut ema = Ema::new(0.5, &vars).unwrap();
+        for _ in 0..3 {
+            v.set(&(v.as_tensor() * 3.0).unwrap().detach()).unwrap();
+            ema.update(&vars).unwrap();
+        }
+        // 1 -> (1+3)/2 = 2 -> (2+9)/2 = 5.5 -> (5.5+27)/2 = 16.25
+        assert_eq!(ema.weights[0].to_vec1::<f32>().unwrap()[0], 16.25);
+        assert!(!ema.weights[0].track_op(), "the average records ops (a leak per step)");
+    }
     use candle_core::Device;
 
     #[test]
