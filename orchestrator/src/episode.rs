@@ -328,7 +328,7 @@ pub fn run_observed(
                     task_prompt: prompt.clone(),
                     history: log.iter().map(|c| c.text.clone()).collect(),
                     current: active.as_ref().map(|a| a.text.clone()),
-                    current_ended: done || stalled,
+                    current_done: done,
                     vocabulary: vocabulary.clone(),
                     oracle_next: world.oracle_next().map(|c| c.to_string()),
                     images,

@@ -35,10 +35,10 @@ pub struct PlanContext {
     pub task_prompt: String,
     /// Commands that have ended in this episode, oldest first (the one in force is `current`).
     pub history: Vec<String>,
-    /// The command in force, if any, and whether it has just ended (done or stalled): the
-    /// source is asked then, and on a period while it runs.
+    /// The command in force, if any, and whether it has just been carried out (its predicate
+    /// says done). Sources are asked then, when it stalls, and on a period while it runs.
     pub current: Option<String>,
-    pub current_ended: bool,
+    pub current_done: bool,
     /// Every command this scene understands (for backends that must answer one of them).
     pub vocabulary: Vec<String>,
     /// The command the privileged oracle would give now; `None` when the task is done. Only
@@ -49,10 +49,11 @@ pub struct PlanContext {
 }
 
 impl PlanContext {
-    /// The commands carried out so far: the history, and the current one once it has ended.
+    /// The commands finished so far: the history, and the current one once it is done (a stalled
+    /// command is not: what it asked for has not happened).
     pub fn finished(&self) -> Vec<String> {
         let mut f = self.history.clone();
-        if let (Some(c), true) = (&self.current, self.current_ended) {
+        if let (Some(c), true) = (&self.current, self.current_done) {
             f.push(c.clone());
         }
         f

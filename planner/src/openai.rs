@@ -55,7 +55,7 @@ impl Templates {
                 v.join("; ")
             }
         };
-        let current = match (&ctx.current, ctx.current_ended) {
+        let current = match (&ctx.current, ctx.current_done) {
             (Some(c), false) => c.clone(),
             _ => "none".into(),
         };
@@ -299,7 +299,7 @@ mod tests {
             task_prompt: "bus the table".into(),
             history: vec!["pick up the red cup".into()],
             current: Some("put the red cup in the dish bin".into()),
-            current_ended: true,
+            current_done: true,
             vocabulary: vec!["pick up the red cup".into()],
             images: vec![("base_0_rgb".into(), vec![0; 12], 2, 2)],
             ..Default::default()

@@ -284,6 +284,22 @@ fn bad_input_on_every_route_gets_a_json_4xx_naming_the_field() {
         "policy",
     );
     post(
+        r#"{"task": "bussing", "condition": "flat", "planner": "oracle"}"#,
+        "planner",
+    );
+    post(
+        r#"{"task": "bussing", "condition": "hl", "planner": "gpt"}"#,
+        "planner",
+    );
+    post(
+        r#"{"task": "bussing", "condition": "hl", "planner": "vlm:/nonexistent"}"#,
+        "planner",
+    );
+    post(
+        r#"{"task": "bussing", "condition": "hl", "planner": "openai:ftp://x"}"#,
+        "planner",
+    );
+    post(
         r#"{"task": "bussing", "condition": "flat", "human": "person"}"#,
         "human",
     );
