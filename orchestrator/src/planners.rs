@@ -1,7 +1,8 @@
 //! High-level planners for the `hl` condition, named by a spec wherever a planner is taken (the
 //! CLI's `--planner`, the API's `planner` field): `vlm:DIR` (the in-house VLM checkpoint, the
-//! default), `openai:URL[#MODEL]` (an OpenAI-compatible chat-completions server; the key, if it
-//! wants one, from `PI0_PLANNER_API_KEY`), or `oracle` (the privileged oracle standing in, for
+//! default), `openai:URL[#MODEL[@SIZE]]` (an OpenAI-compatible chat-completions server, images
+//! sent at SIZE px, 224 by default; the key, if it wants one, from `PI0_PLANNER_API_KEY`), or
+//! `oracle` (the privileged oracle standing in, for
 //! checks of the pipeline; labelled as such in every report).
 
 use std::path::Path;
@@ -31,7 +32,14 @@ pub fn from_spec_with(spec: &str, prompts: Option<&Path>) -> anyhow::Result<Box<
     }
     let rest = spec.strip_prefix("openai:").expect("checked above");
     let (url, model) = rest.split_once('#').unwrap_or((rest, "pi0-planner"));
+    let (model, size) = match model.split_once('@') {
+        Some((m, s)) => (m, Some(s.parse::<u32>().expect("checked above"))),
+        None => (model, None),
+    };
     let mut cfg = OpenAiConfig::new(url, model);
+    if let Some(s) = size {
+        cfg.image_size = s;
+    }
     cfg.api_key = std::env::var("PI0_PLANNER_API_KEY").ok().filter(|k| !k.is_empty());
     let templates = match prompts {
         Some(dir) => Templates::from_dir(dir)?,
@@ -53,16 +61,23 @@ pub fn check_spec(spec: &str) -> Result<(), String> {
         return Ok(());
     }
     if let Some(rest) = spec.strip_prefix("openai:") {
-        let url = rest.split_once('#').map_or(rest, |(u, _)| u);
+        let (url, model) = rest.split_once('#').unwrap_or((rest, ""));
+        if let Some((_, size)) = model.split_once('@') {
+            if !size.parse::<u32>().is_ok_and(|s| (16..=1024).contains(&s)) {
+                return Err(format!(
+                    "openai planner image size {size:?} must be a number of pixels, 16 to 1024"
+                ));
+            }
+        }
         if url.starts_with("http://") || url.starts_with("https://") {
             return Ok(());
         }
         return Err(format!(
             "openai planner URL {url:?} must start with http:// or https:// (e.g. \
-             openai:http://127.0.0.1:8090/v1#pi0-planner)"
+             openai:http://127.0.0.1:8090/v1#pi0-planner@96)"
         ));
     }
     Err(format!(
-        "unknown planner {spec:?}: use vlm:DIR, openai:URL[#MODEL] or oracle"
+        "unknown planner {spec:?}: use vlm:DIR, openai:URL[#MODEL[@SIZE]] or oracle"
     ))
 }

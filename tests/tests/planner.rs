@@ -34,7 +34,10 @@ fn serve(api_key: Option<&str>) -> String {
 #[test]
 fn the_openai_backend_drives_an_hl_episode_through_serve_planner() {
     let url = serve(None);
-    let mut source = OpenAiPlanner::new(OpenAiConfig::new(&url, "pi0-planner"), Templates::default());
+    let mut cfg = OpenAiConfig::new(&url, "pi0-planner");
+    // The size the planner was trained at (`#pi0-planner@96` in a --planner spec).
+    cfg.image_size = 96;
+    let mut source = OpenAiPlanner::new(cfg, Templates::default());
     // Seed 1000 and up are never used for training.
     let cfg = EpisodeConfig::new("bussing", Condition::Hl, 1000);
     let layout = sim::Layout::generate(sim::TaskKind::Bussing, 1000);

@@ -32,6 +32,8 @@ pub struct PlannerData {
     pub datasets: Vec<LeRobotDataset>,
     pub train: Vec<Example>,
     pub val: Vec<Example>,
+    /// Indices into `train` of the decision points.
+    decisions: Vec<usize>,
 }
 
 /// Every example of one episode (frames `from..to` of `ds`).
@@ -106,11 +108,13 @@ impl PlannerData {
         if train.is_empty() {
             return Err(VlmError::Input("the datasets hold no frames".into()));
         }
+        let decisions = (0..train.len()).filter(|&i| train[i].decision).collect();
         Ok(PlannerData {
             roots: roots.to_vec(),
             datasets,
             train,
             val,
+            decisions,
         })
     }
 
@@ -129,9 +133,7 @@ impl PlannerData {
 
     /// Half uniform over frames, half over decision points.
     pub fn draw<R: Rng>(&self, n: usize, rng: &mut R) -> Vec<usize> {
-        let decisions: Vec<usize> = (0..self.train.len())
-            .filter(|&i| self.train[i].decision)
-            .collect();
+        let decisions = &self.decisions;
         (0..n)
             .map(|_| {
                 if !decisions.is_empty() && rng.gen_bool(0.5) {
