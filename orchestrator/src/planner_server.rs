@@ -1,7 +1,7 @@
 //! A planner checkpoint behind the OpenAI chat-completions shape (`pi0 serve-planner`), so that
 //! any OpenAI-compatible client, and the project's own `openai` backend, can use the in-house
-//! VLM: `POST /v1/chat/completions` (the user message's `Task:` and `Finished so far:` lines of
-//! `prompts/planner_user.txt`, images as PNG data URLs, each after a `camera: NAME` text part or
+//! VLM: `POST /v1/chat/completions` (the user message's `Task:` and `Finished so far:` lines and
+//! the listed commands of `prompts/planner_user.txt`, images as PNG data URLs, each after a `camera: NAME` text part or
 //! in the planner's camera order), `GET /v1/models`, `GET /healthz`. Loopback by default; an
 //! API key, when set, is wanted as `Authorization: Bearer KEY`.
 
@@ -38,6 +38,8 @@ fn bad(message: impl Into<String>) -> Response {
 #[derive(Debug, PartialEq)]
 pub struct PlannerQuery {
     pub task: String,
+    /// The scene's objects, from the listed commands ("pick up the X" lines).
+    pub objects: Vec<String>,
     pub finished: Vec<String>,
     /// (camera or "" when unnamed, PNG bytes)
     pub images: Vec<(String, Vec<u8>)>,
@@ -103,8 +105,11 @@ pub fn parse_request(body: &Value) -> Result<PlannerQuery, String> {
             .filter(|c| !c.is_empty())
             .collect(),
     };
+    let listed: Vec<String> = text.lines().map(|l| l.trim().to_string()).collect();
+    let objects = planner::vlm::text::scene_objects(&listed);
     Ok(PlannerQuery {
         task,
+        objects,
         finished,
         images,
     })
@@ -144,7 +149,7 @@ async fn completions(State(app): State<App>, headers: HeaderMap, body: axum::bod
             images.push((name, rgb, w, h));
         }
         planner
-            .next_command(&query.task, &query.finished, &images)
+            .next_command(&query.task, &query.objects, &query.finished, &images)
             .map_err(|e| e.to_string())
     })
     .await;
@@ -215,7 +220,7 @@ mod tests {
         let body = json!({"model": "m", "messages": [
             {"role": "system", "content": "rules"},
             {"role": "user", "content": [
-                {"type": "text", "text": "Task: bus the table\nFinished so far: pick up the red cup; put the red cup in the dish bin\n"},
+                {"type": "text", "text": "Task: bus the table\nFinished so far: pick up the red cup; put the red cup in the dish bin\nCommands you may give, in order:\npick up the red cup\npick up the blue bowl\nput the red cup in the dish bin\n"},
                 {"type": "text", "text": "camera: base_0_rgb"},
                 {"type": "image_url", "image_url": {"url": "data:image/png;base64,AAAA"}},
             ]},
@@ -223,6 +228,7 @@ mod tests {
         let q = parse_request(&body).unwrap();
         assert_eq!(q.task, "bus the table");
         assert_eq!(q.finished.len(), 2);
+        assert_eq!(q.objects, vec!["red cup".to_string(), "blue bowl".to_string()]);
         assert_eq!(q.images, vec![("base_0_rgb".to_string(), vec![0, 0, 0])]);
         let none = json!({"messages": [{"role": "user", "content": "Task: set the table\nFinished so far: none"}]});
         assert!(parse_request(&none).unwrap().finished.is_empty());

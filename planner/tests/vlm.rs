@@ -102,6 +102,7 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
     assert_eq!(done, 4);
     let ex = &data.train[4];
     assert_eq!(ex.finished, vec!["pick up the red cup".to_string()]);
+    assert_eq!(ex.objects, vec!["red cup".to_string(), "blue bowl".to_string()]);
 
     let cfg = PlannerTrainConfig {
         steps: 120,
@@ -132,15 +133,16 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
 
     // The checkpoint plans: each scene's command, then done.
     let planner = VlmPlanner::load(&out.join("latest")).unwrap();
+    let objects: Vec<String> = ["red cup", "blue bowl"].map(String::from).to_vec();
     let mut finished: Vec<String> = Vec::new();
     for (text, rgb) in SEGMENTS {
         let images = vec![("base_0_rgb".to_string(), image(rgb), SIZE, SIZE)];
-        let got = planner.next_command("bus the table", &finished, &images).unwrap();
+        let got = planner.next_command("bus the table", &objects, &finished, &images).unwrap();
         assert_eq!(got, text);
         finished.push(text.to_string());
     }
     let images = vec![("base_0_rgb".to_string(), image(SEGMENTS[2].1), SIZE, SIZE)];
-    assert_eq!(planner.next_command("bus the table", &finished, &images).unwrap(), "done");
+    assert_eq!(planner.next_command("bus the table", &objects, &finished, &images).unwrap(), "done");
     // A tokenizer from the run reads back.
     assert!(PlannerTokenizer::from_file(&out.join("latest/tokenizer.json")).is_ok());
 }

@@ -93,6 +93,7 @@ fn the_vlm_planner_starts_each_task_with_the_oracles_first_command() {
         let obs = world.observe(s, s).unwrap();
         let ctx = PlanContext {
             task_prompt: world.prompt().to_string(),
+            vocabulary: world.layout().vocabulary().iter().map(|c| c.to_string()).collect(),
             images: obs
                 .images
                 .into_iter()

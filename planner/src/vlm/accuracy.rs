@@ -113,7 +113,7 @@ pub fn evaluate(
                 _ => None,
             })
             .collect();
-        let got = planner.next_command(&ex.task, &ex.finished, &images)?;
+        let got = planner.next_command(&ex.task, &ex.objects, &ex.finished, &images)?;
         let ok = got == ex.target;
         let acc = &mut out[ex.dataset];
         let tally = if ex.decision {

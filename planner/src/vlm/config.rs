@@ -15,12 +15,10 @@ pub struct VlmConfig {
     pub image_size: usize,
     /// Cameras the planner looks at, in prefix order.
     pub cameras: Vec<String>,
-    /// Token slots of the prompt (task and recent commands), BOS and "\n" included.
+    /// Token slots of the prompt (task, objects left, last command), BOS and "\n" included.
     pub max_prompt_len: usize,
     /// Most tokens a generated command may have, the stop token included.
     pub max_target_len: usize,
-    /// How many of the most recent finished commands the prompt carries.
-    pub history: usize,
 }
 
 impl VlmConfig {
@@ -35,7 +33,6 @@ impl VlmConfig {
             cameras: vec!["base_0_rgb".into()],
             max_prompt_len: 64,
             max_target_len: 24,
-            history: 2,
         }
     }
 
@@ -64,9 +61,8 @@ impl VlmConfig {
             vocab_size: 0,
             image_size: 96,
             cameras: vec!["base_0_rgb".into(), "left_wrist_0_rgb".into()],
-            max_prompt_len: 32,
+            max_prompt_len: 48,
             max_target_len: 14,
-            history: 2,
         }
     }
 
@@ -94,9 +90,8 @@ impl VlmConfig {
             vocab_size: 0,
             image_size: 32,
             cameras: vec!["base_0_rgb".into()],
-            max_prompt_len: 32,
+            max_prompt_len: 48,
             max_target_len: 14,
-            history: 2,
         }
     }
 

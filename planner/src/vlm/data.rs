@@ -1,6 +1,7 @@
 //! Planner examples from the demonstration datasets: at every frame the target is the segment
-//! command being carried out (its `annotation`), the prompt the task and the commands finished
-//! before it; after an episode's last segment the target is `done`. Frames where a new command
+//! command being carried out (its `annotation`), the prompt built from the task, the episode's
+//! objects and the commands finished before it; after an episode's last segment the target is
+//! `done`. Frames where a new command
 //! starts are where the planner is asked in an episode, so half of each batch is drawn from them.
 
 use std::path::PathBuf;
@@ -21,6 +22,8 @@ pub struct Example {
     pub dataset: usize,
     pub frame: usize,
     pub task: String,
+    /// The scene's objects (every object an episode picks up).
+    pub objects: Vec<String>,
     pub finished: Vec<String>,
     pub target: String,
     /// The first frame of a segment (or the `done` frame): a decision point.
@@ -39,6 +42,14 @@ pub struct PlannerData {
 /// Every example of one episode (frames `from..to` of `ds`).
 fn episode_examples(ds: &LeRobotDataset, d: usize, from: usize, to: usize) -> Vec<Example> {
     let mut out = Vec::with_capacity(to - from + 1);
+    let mut objects: Vec<String> = Vec::new();
+    for i in from..to {
+        if let Some(o) = ds.annotation(i).strip_prefix("pick up the ") {
+            if !objects.iter().any(|x| x == o) {
+                objects.push(o.to_string());
+            }
+        }
+    }
     let mut finished: Vec<String> = Vec::new();
     let mut current: Option<String> = None;
     for i in from..to {
@@ -53,6 +64,7 @@ fn episode_examples(ds: &LeRobotDataset, d: usize, from: usize, to: usize) -> Ve
             dataset: d,
             frame: i,
             task: ds.task(i).to_string(),
+            objects: objects.clone(),
             finished: finished.clone(),
             target: a,
             decision,
@@ -64,6 +76,7 @@ fn episode_examples(ds: &LeRobotDataset, d: usize, from: usize, to: usize) -> Ve
             dataset: d,
             frame: to - 1,
             task: ds.task(to - 1).to_string(),
+            objects,
             finished,
             target: DONE.to_string(),
             decision: true,
@@ -119,12 +132,12 @@ impl PlannerData {
     }
 
     /// Every prompt and target text, for training a tokenizer.
-    pub fn corpus(&self, window: usize) -> Vec<String> {
+    pub fn corpus(&self) -> Vec<String> {
         let mut c: Vec<String> = self
             .train
             .iter()
             .chain(&self.val)
-            .flat_map(|e| [text::prompt(&e.task, &e.finished, window), e.target.clone()])
+            .flat_map(|e| [text::prompt(&e.task, &e.objects, &e.finished), e.target.clone()])
             .collect();
         c.sort();
         c.dedup();
@@ -205,7 +218,7 @@ impl PlannerData {
                     _ => images[c].extend(low_level::preprocess::missing_image(s)),
                 }
             }
-            let prompt = text::prompt(&ex.task, &ex.finished, cfg.history);
+            let prompt = text::prompt(&ex.task, &ex.objects, &ex.finished);
             let row = tok.row(&prompt, &ex.target, cfg.max_prompt_len, cfg.max_target_len)?;
             ids.extend(row.ids);
             valid.push(row.valid);

@@ -1,6 +1,7 @@
 //! The in-house high-level planner: a PaliGemma-style VLM (SigLIP tower, projector, Gemma decoder
-//! with its token embedding as the language-model head) that looks at the cameras, reads the task
-//! and the commands finished so far, and writes the next command, or `done`.
+//! with its token embedding as the language-model head) that looks at the cameras, reads the task,
+//! the scene's objects still to put away and the last finished command, and writes the next
+//! command, or `done`.
 //!
 //! - [`config`]: sizes and presets (`paligemma` is the real 3B shape; `small` trains on a CPU);
 //! - [`model`]: the network, its loss and greedy decoding with a KV cache;
@@ -77,11 +78,13 @@ impl VlmPlanner {
         &self.model.cfg
     }
 
-    /// The next command (or [`text::DONE`]) for a task, the commands finished so far and the
-    /// camera images (name, HWC RGB, width, height); missing cameras are blank.
+    /// The next command (or [`text::DONE`]) for a task, the scene's objects, the commands
+    /// finished so far and the camera images (name, HWC RGB, width, height); missing cameras
+    /// are blank.
     pub fn next_command(
         &self,
         task: &str,
+        objects: &[String],
         finished: &[String],
         images: &[(String, Vec<u8>, u32, u32)],
     ) -> Result<String> {
@@ -102,7 +105,7 @@ impl VlmPlanner {
             };
             tensors.push(Tensor::from_vec(chw, (1, 3, s, s), self.model.device())?);
         }
-        let prompt = text::prompt(task, finished, cfg.history);
+        let prompt = text::prompt(task, objects, finished);
         let ids = self.tok.prompt_ids(&prompt, cfg.max_prompt_len)?;
         let out = self.model.generate(&tensors, &ids, self.tok.eos)?;
         self.tok.decode(&out)
@@ -123,7 +126,8 @@ impl CommandSource for VlmPlanner {
     }
 
     fn propose(&mut self, ctx: &PlanContext) -> crate::Result<Proposal> {
-        let text = self.next_command(&ctx.task_prompt, &ctx.finished(), &ctx.images)?;
+        let objects = text::scene_objects(&ctx.vocabulary);
+        let text = self.next_command(&ctx.task_prompt, &objects, &ctx.finished(), &ctx.images)?;
         Ok(if text == text::DONE {
             Proposal::Done
         } else {

@@ -9,15 +9,35 @@ use super::{Result, VlmError};
 /// The answer that ends the task.
 pub const DONE: &str = "done";
 
-/// The prompt for a task and the commands finished so far (only the last `window` are kept:
-/// what is left to do is in the images).
-pub fn prompt(task: &str, finished: &[String], window: usize) -> String {
-    let recent = &finished[finished.len().saturating_sub(window)..];
-    if recent.is_empty() {
-        format!("{task} | start")
+/// The objects a scene's command vocabulary names ("pick up the X" entries), in its order.
+pub fn scene_objects(vocabulary: &[String]) -> Vec<String> {
+    vocabulary
+        .iter()
+        .filter_map(|c| c.strip_prefix("pick up the ").map(str::to_string))
+        .collect()
+}
+
+/// The prompt: the task, the scene's objects not yet put away (named in alphabetical order, so
+/// the prompt does not give away the order to take them in), and the last finished command.
+/// Which object comes next, and whether a pick or a place did happen, the planner has to read
+/// off the images and its training.
+pub fn prompt(task: &str, objects: &[String], finished: &[String]) -> String {
+    let mut left: Vec<&String> = objects
+        .iter()
+        .filter(|o| {
+            !finished
+                .iter()
+                .any(|c| c.strip_prefix("put the ").is_some_and(|r| r.starts_with(&format!("{o} "))))
+        })
+        .collect();
+    left.sort();
+    let left = if left.is_empty() {
+        "nothing".to_string()
     } else {
-        format!("{task} | {}", recent.join(" | "))
-    }
+        left.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(" , ")
+    };
+    let last = finished.last().map_or("start", |s| s.as_str());
+    format!("{task} | left : {left} | last : {last}")
 }
 
 pub struct PlannerTokenizer {
@@ -56,8 +76,8 @@ impl PlannerTokenizer {
     /// <eos>`) and writes it to `out`.
     pub fn train(corpus: &[String], out: &Path) -> Result<PlannerTokenizer> {
         let mut corpus = corpus.to_vec();
-        // "| start" and "done" appear in prompts and answers whatever the data holds.
-        corpus.push(format!("{DONE} | start"));
+        // Words that appear in prompts and answers whatever the data holds.
+        corpus.push(format!("{DONE} | left : nothing , last : start"));
         low_level::tokenize::train_word_level_with(&corpus, &["<eos>"], out)?;
         Self::from_file(out)
     }
@@ -135,10 +155,27 @@ mod tests {
     use super::*;
 
     #[test]
-    fn prompt_keeps_the_last_commands() {
-        let h: Vec<String> = ["a", "b", "c"].map(String::from).to_vec();
-        assert_eq!(prompt("bus the table", &[], 2), "bus the table | start");
-        assert_eq!(prompt("bus the table", &h, 2), "bus the table | b | c");
+    fn the_prompt_names_what_is_left_and_the_last_command() {
+        let objects: Vec<String> = ["red cup", "blue bowl"].map(String::from).to_vec();
+        assert_eq!(
+            prompt("bus the table", &objects, &[]),
+            "bus the table | left : blue bowl , red cup | last : start"
+        );
+        let done: Vec<String> = ["pick up the red cup", "put the red cup in the dish bin"]
+            .map(String::from)
+            .to_vec();
+        assert_eq!(
+            prompt("bus the table", &objects, &done[..1]),
+            "bus the table | left : blue bowl , red cup | last : pick up the red cup"
+        );
+        assert_eq!(
+            prompt("bus the table", &objects, &done),
+            "bus the table | left : blue bowl | last : put the red cup in the dish bin"
+        );
+        let vocab: Vec<String> = ["pick up the red cup", "put the red cup in the dish bin"]
+            .map(String::from)
+            .to_vec();
+        assert_eq!(scene_objects(&vocab), vec!["red cup".to_string()]);
     }
 
     #[test]

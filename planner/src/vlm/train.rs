@@ -109,7 +109,7 @@ impl PlannerRun {
                 checkpoint::load(dir, &Device::Cpu)?.0
             }
             None => {
-                let corpus = data.corpus(model_cfg.history);
+                let corpus = data.corpus();
                 let tok = PlannerTokenizer::train(&corpus, &tok_path)?;
                 model_cfg.vocab_size = tok.vocab_size();
                 Vlm::new(
