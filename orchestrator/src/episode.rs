@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 
-use planner::{CommandSource, Flat, Human, HumanQueue, Oracle, PlanContext, Proposal};
+use planner::{CommandSource, Ended, Flat, Human, HumanQueue, Oracle, PlanContext, Proposal};
 use serde::{Deserialize, Serialize};
 use sim::{Observation, Outcome, TaskState, World};
 
@@ -326,7 +326,13 @@ pub fn run_observed(
                 };
                 let ctx = PlanContext {
                     task_prompt: prompt.clone(),
-                    history: log.iter().map(|c| c.text.clone()).collect(),
+                    history: log
+                        .iter()
+                        .map(|c| Ended {
+                            text: c.text.clone(),
+                            done: c.outcome == Some(Outcome::Done),
+                        })
+                        .collect(),
                     current: active.as_ref().map(|a| a.text.clone()),
                     current_done: done,
                     vocabulary: vocabulary.clone(),

@@ -28,13 +28,20 @@ pub enum Error {
 
 pub type Result<T> = std::result::Result<T, Error>;
 
+/// A command that has ended, and whether it was carried out (its predicate said done).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Ended {
+    pub text: String,
+    pub done: bool,
+}
+
 /// What the source sees when it is asked for a command.
 #[derive(Debug, Clone, Default)]
 pub struct PlanContext {
     /// The whole-task prompt ("bus the table").
     pub task_prompt: String,
     /// Commands that have ended in this episode, oldest first (the one in force is `current`).
-    pub history: Vec<String>,
+    pub history: Vec<Ended>,
     /// The command in force, if any, and whether it has just been carried out (its predicate
     /// says done). Sources are asked then, when it stalls, and on a period while it runs.
     pub current: Option<String>,
@@ -49,10 +56,15 @@ pub struct PlanContext {
 }
 
 impl PlanContext {
-    /// The commands finished so far: the history, and the current one once it is done (a stalled
-    /// command is not: what it asked for has not happened).
+    /// The commands carried out so far, the current one included once it is done (a stalled or
+    /// replaced command is not: what it asked for has not happened).
     pub fn finished(&self) -> Vec<String> {
-        let mut f = self.history.clone();
+        let mut f: Vec<String> = self
+            .history
+            .iter()
+            .filter(|e| e.done)
+            .map(|e| e.text.clone())
+            .collect();
         if let (Some(c), true) = (&self.current, self.current_done) {
             f.push(c.clone());
         }

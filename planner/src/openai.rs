@@ -297,7 +297,16 @@ mod tests {
     fn the_user_message_fills_the_template() {
         let ctx = PlanContext {
             task_prompt: "bus the table".into(),
-            history: vec!["pick up the red cup".into()],
+            history: vec![
+                crate::Ended {
+                    text: "pick up the blue cup".into(),
+                    done: false,
+                },
+                crate::Ended {
+                    text: "pick up the red cup".into(),
+                    done: true,
+                },
+            ],
             current: Some("put the red cup in the dish bin".into()),
             current_done: true,
             vocabulary: vec!["pick up the red cup".into()],
