@@ -60,7 +60,7 @@ impl VlmConfig {
             },
             vocab_size: 0,
             image_size: 96,
-            cameras: vec!["base_0_rgb".into(), "left_wrist_0_rgb".into()],
+            cameras: vec!["base_0_rgb".into(), "wrist_0_rgb".into()],
             max_prompt_len: 48,
             max_target_len: 14,
         }

@@ -91,7 +91,7 @@ fn io(path: &Path, e: std::io::Error) -> VlmError {
 
 impl PlannerRun {
     /// A new run: random weights of `model_cfg` (its vocabulary sized to a tokenizer trained on
-    /// the data) or `init`, a planner checkpoint to fine-tune.
+    /// the data, its cameras the first dataset's) or `init`, a planner checkpoint to fine-tune.
     pub fn new(
         cfg: PlannerTrainConfig,
         mut model_cfg: VlmConfig,
@@ -109,6 +109,17 @@ impl PlannerRun {
                 checkpoint::load(dir, &Device::Cpu)?.0
             }
             None => {
+                // The planner looks at the cameras the data has (the preset's names are
+                // PaliGemma-era defaults).
+                model_cfg.cameras = data.datasets[0]
+                    .image_keys()
+                    .iter()
+                    .map(|k| {
+                        k.strip_prefix(low_level::dataset::IMAGE_PREFIX)
+                            .unwrap_or(k)
+                            .to_string()
+                    })
+                    .collect();
                 let corpus = data.corpus();
                 let tok = PlannerTokenizer::train(&corpus, &tok_path)?;
                 model_cfg.vocab_size = tok.vocab_size();
