@@ -267,3 +267,33 @@ fn bad_files_give_errors_naming_the_file_and_field() {
     assert!(w.add_frame(f).is_err());
     assert!(w.save_episode("x").is_err(), "no frames");
 }
+
+/// Datasets are mixed with weights proportional to (training frames)^0.43, and draws follow them.
+#[test]
+fn datasets_mix_by_frames_to_the_power_0_43() {
+    let dir = tempfile::tempdir().unwrap();
+    let (big, small) = (dir.path().join("big"), dir.path().join("small"));
+    for (root, episodes) in [(&big, 8), (&small, 1)] {
+        let mut w = DatasetWriter::create(root, spec()).unwrap();
+        for ep in 0..episodes {
+            for k in 0..9 {
+                w.add_frame(frame(ep, k)).unwrap();
+            }
+            w.save_episode("bus the table").unwrap();
+        }
+        w.finish().unwrap();
+    }
+    let cfg = low_level::train::TrainConfig {
+        val_fraction: 0.0,
+        ..Default::default()
+    };
+    let mut model = low_level::Pi0Config::tiny();
+    model.cameras = vec!["base_0_rgb".into(), "wrist_0_rgb".into()];
+    let mix = low_level::train::data::Mixture::open(&[big, small], &cfg, &model).unwrap();
+    let (a, b) = (72f64.powf(0.43), 9f64.powf(0.43));
+    assert!((mix.weights[0] - a / (a + b)).abs() < 1e-12, "{:?}", mix.weights);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let draws = mix.draw_train(20_000, &mut rng);
+    let share = draws.iter().filter(|(d, _)| *d == 0).count() as f64 / 20_000.0;
+    assert!((share - mix.weights[0]).abs() < 0.015, "{share} vs {}", mix.weights[0]);
+}
