@@ -26,34 +26,12 @@ pub struct EvalPlannerArgs {
     out: PathBuf,
 }
 
-pub fn run(a: EvalPlannerArgs) -> anyhow::Result<ExitCode> {
-    let planner = VlmPlanner::load(&a.checkpoint)
-        .with_context(|| format!("loading {}", a.checkpoint.display()))?;
-    let data = PlannerData::open(&a.data, 0.0, 0)?;
-    let bar = ProgressBar::new(0).with_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} frames [{elapsed} < {eta}]")
-            .expect("a valid template"),
-    );
-    let t0 = std::time::Instant::now();
-    let results = accuracy::evaluate(&planner, &data, a.every, |done, total| {
-        bar.set_length(total as u64);
-        bar.set_position(done as u64);
-    })?;
-    bar.finish_and_clear();
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let json = serde_json::json!({
-        "checkpoint": a.checkpoint,
-        "data": a.data,
-        "every": a.every,
-        "wall_s": t0.elapsed().as_secs_f64(),
-        "datasets": results,
-    });
-    std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&json)?)?;
+fn table(results: &[accuracy::DatasetAccuracy]) -> String {
     let mut md = String::from(
         "| task | episodes | decision points | accuracy | frames | accuracy | misses by kind |\n\
          | --- | --- | --- | --- | --- | --- | --- |\n",
     );
-    for r in &results {
+    for r in results {
         let kinds: Vec<String> = r.miss_kinds.iter().map(|(k, n)| format!("{k} {n}")).collect();
         md += &format!(
             "| {} | {} | {} | {:.1}% | {} | {:.1}% | {} |\n",
@@ -72,6 +50,43 @@ pub fn run(a: EvalPlannerArgs) -> anyhow::Result<ExitCode> {
             md += &format!("- {n} x oracle \"{want}\", planner \"{got}\"\n");
         }
     }
+    md
+}
+
+pub fn run(a: EvalPlannerArgs) -> anyhow::Result<ExitCode> {
+    let planner = VlmPlanner::load(&a.checkpoint)
+        .with_context(|| format!("loading {}", a.checkpoint.display()))?;
+    let data = PlannerData::open(&a.data, 0.0, 0)?;
+    let bar = ProgressBar::new(0).with_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} frames [{elapsed} < {eta}]")
+            .expect("a valid template"),
+    );
+    let t0 = std::time::Instant::now();
+    let mut runs = Vec::new();
+    for constrained in [true, false] {
+        let results = accuracy::evaluate(&planner, &data, a.every, constrained, |done, total| {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64);
+        })?;
+        runs.push((constrained, results));
+    }
+    bar.finish_and_clear();
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let json = serde_json::json!({
+        "checkpoint": a.checkpoint,
+        "data": a.data,
+        "every": a.every,
+        "wall_s": t0.elapsed().as_secs_f64(),
+        "constrained": runs[0].1,
+        "free": runs[1].1,
+    });
+    std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&json)?)?;
+    let md = format!(
+        "Decoding held to the scene's commands and `done` (as in an episode):\n\n{}\n\
+         Free greedy decoding:\n\n{}",
+        table(&runs[0].1),
+        table(&runs[1].1)
+    );
     std::fs::write(a.out.join("results.md"), &md)?;
     print!("{md}");
     println!("\nwritten to {}", a.out.display());

@@ -68,14 +68,50 @@ pub fn miss_kind(want: &str, got: &str) -> &'static str {
     }
 }
 
+/// The commands an episode's scene understands, as far as a dataset shows them: a pick of each of
+/// its objects, a place of each into every destination the dataset's places name, and `done`.
+fn scene_answers(ex: &Example, destinations: &[String]) -> Vec<String> {
+    let mut v: Vec<String> = ex.objects.iter().map(|o| format!("pick up the {o}")).collect();
+    for o in &ex.objects {
+        for d in destinations {
+            v.push(format!("put the {o} {d}"));
+        }
+    }
+    v.push(DONE.to_string());
+    v
+}
+
 /// Scores `planner` on every dataset of `data` (all of whose examples are read: open it with
 /// no validation split); frames are sampled every `every` (decision points always count).
+/// `constrained`: decoding held to the scene's commands, as in an episode; otherwise free.
 pub fn evaluate(
     planner: &VlmPlanner,
     data: &PlannerData,
     every: usize,
+    constrained: bool,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Vec<DatasetAccuracy>> {
+    // Destination phrases per dataset ("in the dish bin", "left of the place mat", ...).
+    let destinations: Vec<Vec<String>> = data
+        .datasets
+        .iter()
+        .enumerate()
+        .map(|(d, _)| {
+            let mut v: Vec<String> = data
+                .train
+                .iter()
+                .filter(|e| e.dataset == d)
+                .filter_map(|e| {
+                    let rest = e.target.strip_prefix("put the ")?;
+                    let o = e.objects.iter().find(|o| rest.starts_with(&format!("{o} ")))?;
+                    Some(rest[o.len() + 1..].to_string())
+                })
+                .collect();
+            v.sort();
+            v.dedup();
+            v
+        })
+        .collect();
     let every = every.max(1);
     let picked: Vec<&Example> = data
         .train
@@ -113,7 +149,14 @@ pub fn evaluate(
                 _ => None,
             })
             .collect();
-        let got = planner.next_command(&ex.task, &ex.objects, &ex.finished, &images)?;
+        let answers = constrained.then(|| scene_answers(ex, &destinations[ex.dataset]));
+        let got = planner.next_command_within(
+            &ex.task,
+            &ex.objects,
+            &ex.finished,
+            &images,
+            answers.as_deref(),
+        )?;
         let ok = got == ex.target;
         let acc = &mut out[ex.dataset];
         let tally = if ex.decision {

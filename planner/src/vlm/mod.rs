@@ -80,13 +80,26 @@ impl VlmPlanner {
 
     /// The next command (or [`text::DONE`]) for a task, the scene's objects, the commands
     /// finished so far and the camera images (name, HWC RGB, width, height); missing cameras
-    /// are blank.
+    /// are blank. Free greedy decoding.
     pub fn next_command(
         &self,
         task: &str,
         objects: &[String],
         finished: &[String],
         images: &[(String, Vec<u8>, u32, u32)],
+    ) -> Result<String> {
+        self.next_command_within(task, objects, finished, images, None)
+    }
+
+    /// [`next_command`](Self::next_command) with decoding held to `answers` (the scene's
+    /// commands and `done`) when given.
+    pub fn next_command_within(
+        &self,
+        task: &str,
+        objects: &[String],
+        finished: &[String],
+        images: &[(String, Vec<u8>, u32, u32)],
+        answers: Option<&[String]>,
     ) -> Result<String> {
         let cfg = &self.model.cfg;
         let s = cfg.image_size;
@@ -107,7 +120,10 @@ impl VlmPlanner {
         }
         let prompt = text::prompt(task, objects, finished);
         let ids = self.tok.prompt_ids(&prompt, cfg.max_prompt_len)?;
-        let out = self.model.generate(&tensors, &ids, self.tok.eos)?;
+        let allowed = answers.map(|a| self.tok.answers(a)).transpose()?;
+        let out = self
+            .model
+            .generate_within(&tensors, &ids, self.tok.eos, allowed.as_deref())?;
         self.tok.decode(&out)
     }
 }
@@ -127,7 +143,21 @@ impl CommandSource for VlmPlanner {
 
     fn propose(&mut self, ctx: &PlanContext) -> crate::Result<Proposal> {
         let objects = text::scene_objects(&ctx.vocabulary);
-        let text = self.next_command(&ctx.task_prompt, &objects, &ctx.finished(), &ctx.images)?;
+        // In an episode the scene's commands are known: the answer is held to them (or done).
+        let answers: Vec<String> = ctx
+            .vocabulary
+            .iter()
+            .cloned()
+            .chain([text::DONE.to_string()])
+            .collect();
+        let within = (!ctx.vocabulary.is_empty()).then_some(answers.as_slice());
+        let text = self.next_command_within(
+            &ctx.task_prompt,
+            &objects,
+            &ctx.finished(),
+            &ctx.images,
+            within,
+        )?;
         Ok(if text == text::DONE {
             Proposal::Done
         } else {

@@ -221,6 +221,19 @@ impl Vlm {
     /// through the decoder once into a KV cache, then one token at a time until `eos` or the
     /// length bound. Returns the generated ids without the stop token.
     pub fn generate(&self, images: &[Tensor], prompt: &[u32], eos: u32) -> Result<Vec<u32>> {
+        self.generate_within(images, prompt, eos, None)
+    }
+
+    /// [`generate`](Self::generate), with each step's argmax taken only over the tokens that
+    /// continue one of `allowed` (token sequences ending in `eos`) when it is given: the answer
+    /// is then always one of them.
+    pub fn generate_within(
+        &self,
+        images: &[Tensor],
+        prompt: &[u32],
+        eos: u32,
+        allowed: Option<&[Vec<u32>]>,
+    ) -> Result<Vec<u32>> {
         let img = self.embed_images(images, Mode::Infer)?;
         let n_img = img.dim(1)?;
         let ids = Tensor::from_vec(prompt.to_vec(), (1, prompt.len()), &self.device)?;
@@ -242,11 +255,26 @@ impl Vlm {
         let mut out = Vec::new();
         debug_assert_eq!(lp, n_img + prompt.len());
         for step in 0..self.cfg.max_target_len {
-            let next = self
-                .logits(&last)?
-                .flatten_all()?
-                .argmax(0)?
-                .to_scalar::<u32>()?;
+            let logits = self.logits(&last)?.flatten_all()?;
+            let next = match allowed {
+                None => logits.argmax(0)?.to_scalar::<u32>()?,
+                Some(seqs) => {
+                    let scores = logits.to_vec1::<f32>()?;
+                    let mut best: Option<(u32, f32)> = None;
+                    for s in seqs.iter().filter(|s| s.len() > step && s[..step] == out[..]) {
+                        let (t, v) = (s[step], scores.get(s[step] as usize).copied());
+                        let v = v.unwrap_or(f32::NEG_INFINITY);
+                        if best.is_none_or(|(_, b)| v > b) {
+                            best = Some((t, v));
+                        }
+                    }
+                    match best {
+                        Some((t, _)) => t,
+                        // Nothing allowed continues this prefix: stop here.
+                        None => eos,
+                    }
+                }
+            };
             if next == eos || step + 1 == self.cfg.max_target_len {
                 if next != eos {
                     out.push(next);

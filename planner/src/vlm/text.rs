@@ -141,6 +141,18 @@ impl PlannerTokenizer {
         })
     }
 
+    /// Each answer's tokens with `<eos>`, for constrained decoding.
+    pub fn answers(&self, answers: &[String]) -> Result<Vec<Vec<u32>>> {
+        answers
+            .iter()
+            .map(|a| {
+                let mut t = self.encode(a, false)?;
+                t.push(self.eos);
+                Ok(t)
+            })
+            .collect()
+    }
+
     pub fn decode(&self, ids: &[u32]) -> Result<String> {
         let text = self
             .inner
