@@ -92,6 +92,21 @@ fn cached_greedy_decoding_equals_full_recomputation() {
 }
 
 #[test]
+fn constrained_decoding_answers_one_of_the_allowed_sequences() {
+    let cfg = tiny(40);
+    let m = Vlm::new(&cfg, &mut RandomSource::new(5, low_level::WeightDtype::F32, &Device::Cpu), LM)
+        .unwrap();
+    let allowed = vec![vec![7u32, 8, 3], vec![7, 9, 10, 3], vec![11, 3]];
+    for seed in 0..6u64 {
+        let img = Tensor::randn(seed as f32 * 0.1, 1.0, (1, 3, 32, 32), &Device::Cpu).unwrap();
+        let out = m.generate_within(&[img], &[2, 5, 6], 3, Some(&allowed)).unwrap();
+        let mut with_eos = out.clone();
+        with_eos.push(3);
+        assert!(allowed.contains(&with_eos), "{out:?}");
+    }
+}
+
+#[test]
 fn training_lowers_the_loss_resumes_exactly_and_plans() {
     let dir = tempfile::tempdir().unwrap();
     let ds = fixture(dir.path());
