@@ -40,6 +40,8 @@ pub struct PlannerQuery {
     pub task: String,
     /// The scene's objects, from the listed commands ("pick up the X" lines).
     pub objects: Vec<String>,
+    /// The listed commands (pick and put lines): the answer is held to them and `done`.
+    pub commands: Vec<String>,
     pub finished: Vec<String>,
     /// (camera or "" when unnamed, PNG bytes)
     pub images: Vec<(String, Vec<u8>)>,
@@ -105,11 +107,16 @@ pub fn parse_request(body: &Value) -> Result<PlannerQuery, String> {
             .filter(|c| !c.is_empty())
             .collect(),
     };
-    let listed: Vec<String> = text.lines().map(|l| l.trim().to_string()).collect();
-    let objects = planner::vlm::text::scene_objects(&listed);
+    let commands: Vec<String> = text
+        .lines()
+        .map(|l| l.trim().to_string())
+        .filter(|l| l.starts_with("pick up the ") || l.starts_with("put the "))
+        .collect();
+    let objects = planner::vlm::text::scene_objects(&commands);
     Ok(PlannerQuery {
         task,
         objects,
+        commands,
         finished,
         images,
     })
@@ -148,8 +155,16 @@ async fn completions(State(app): State<App>, headers: HeaderMap, body: axum::bod
             };
             images.push((name, rgb, w, h));
         }
+        // With the scene's commands listed, the answer is one of them or done; without, free.
+        let answers: Vec<String> = query
+            .commands
+            .iter()
+            .cloned()
+            .chain([planner::vlm::text::DONE.to_string()])
+            .collect();
+        let within = (!query.commands.is_empty()).then_some(answers.as_slice());
         planner
-            .next_command(&query.task, &query.objects, &query.finished, &images)
+            .next_command_within(&query.task, &query.objects, &query.finished, &images, within)
             .map_err(|e| e.to_string())
     })
     .await;
@@ -229,6 +244,7 @@ mod tests {
         assert_eq!(q.task, "bus the table");
         assert_eq!(q.finished.len(), 2);
         assert_eq!(q.objects, vec!["red cup".to_string(), "blue bowl".to_string()]);
+        assert_eq!(q.commands.len(), 3);
         assert_eq!(q.images, vec![("base_0_rgb".to_string(), vec![0, 0, 0])]);
         let none = json!({"messages": [{"role": "user", "content": "Task: set the table\nFinished so far: none"}]});
         assert!(parse_request(&none).unwrap().finished.is_empty());
