@@ -17,12 +17,12 @@ pub fn scene_objects(vocabulary: &[String]) -> Vec<String> {
         .collect()
 }
 
-/// The prompt: the task, the scene's objects not yet put away (named in alphabetical order, so
-/// the prompt does not give away the order to take them in), and the last finished command.
-/// Which object comes next, and whether a pick or a place did happen, the planner has to read
-/// off the images and its training.
+/// The prompt: the task, the scene's objects not yet put away, in the order given (the house
+/// order of kinds then colours, which the oracle follows), and the last finished command. The
+/// planner decides the step: put away what was just picked (and where), pick the next object,
+/// or done; a task's order is a convention it is told, not something to guess from the scene.
 pub fn prompt(task: &str, objects: &[String], finished: &[String]) -> String {
-    let mut left: Vec<&String> = objects
+    let left: Vec<&String> = objects
         .iter()
         .filter(|o| {
             !finished
@@ -30,7 +30,6 @@ pub fn prompt(task: &str, objects: &[String], finished: &[String]) -> String {
                 .any(|c| c.strip_prefix("put the ").is_some_and(|r| r.starts_with(&format!("{o} "))))
         })
         .collect();
-    left.sort();
     let left = if left.is_empty() {
         "nothing".to_string()
     } else {
@@ -171,14 +170,14 @@ mod tests {
         let objects: Vec<String> = ["red cup", "blue bowl"].map(String::from).to_vec();
         assert_eq!(
             prompt("bus the table", &objects, &[]),
-            "bus the table | left : blue bowl , red cup | last : start"
+            "bus the table | left : red cup , blue bowl | last : start"
         );
         let done: Vec<String> = ["pick up the red cup", "put the red cup in the dish bin"]
             .map(String::from)
             .to_vec();
         assert_eq!(
             prompt("bus the table", &objects, &done[..1]),
-            "bus the table | left : blue bowl , red cup | last : pick up the red cup"
+            "bus the table | left : red cup , blue bowl | last : pick up the red cup"
         );
         assert_eq!(
             prompt("bus the table", &objects, &done),
