@@ -47,6 +47,10 @@ impl WeightSource for Renamed<'_> {
     }
 }
 
+fn no_cache() -> super::VlmError {
+    super::VlmError::Input("the decoder returned no KV cache".into())
+}
+
 /// One batch: images per camera, and the text rows already laid out by `text::layout`.
 #[derive(Debug, Clone)]
 pub struct VlmInputs {
@@ -235,7 +239,6 @@ impl Vlm {
         allowed: Option<&[Vec<u32>]>,
     ) -> Result<Vec<u32>> {
         let img = self.embed_images(images, Mode::Infer)?;
-        let n_img = img.dim(1)?;
         let ids = Tensor::from_vec(prompt.to_vec(), (1, prompt.len()), &self.device)?;
         let x = Tensor::cat(&[&img, &self.embed_text(&ids)?], 1)?;
         let lp = x.dim(1)?;
@@ -250,10 +253,9 @@ impl Vlm {
         )?;
         let (mut outs, cache) =
             forward_shared(&[&self.decoder], &[x], None, &zeros, &rope, Mode::Infer, true)?;
-        let mut cache: KvCache = cache.expect("keep_kv asks for the cache");
+        let mut cache: KvCache = cache.ok_or_else(no_cache)?;
         let mut last = outs.remove(0).narrow(1, lp - 1, 1)?;
         let mut out = Vec::new();
-        debug_assert_eq!(lp, n_img + prompt.len());
         for step in 0..self.cfg.max_target_len {
             let logits = self.logits(&last)?.flatten_all()?;
             let next = match allowed {
@@ -296,7 +298,7 @@ impl Vlm {
                 Mode::Infer,
                 true,
             )?;
-            let new = new.expect("keep_kv asks for the cache");
+            let new = new.ok_or_else(no_cache)?;
             for (i, (k, v)) in new.k.iter().zip(&new.v).enumerate() {
                 cache.k[i] = Tensor::cat(&[&cache.k[i], k], 2)?;
                 cache.v[i] = Tensor::cat(&[&cache.v[i], v], 2)?;
