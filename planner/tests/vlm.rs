@@ -129,6 +129,7 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
         val_every: 0,
         val_fraction: 0.0,
         augment: false,
+        image_dropout: 0.0,
         ..Default::default()
     };
     let out = dir.path().join("run");

@@ -42,6 +42,9 @@ pub struct TrainPlannerArgs {
     /// No image augmentation.
     #[arg(long)]
     no_augment: bool,
+    /// Share of training examples shown with blank cameras.
+    #[arg(long, default_value_t = 0.0)]
+    image_dropout: f64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Stop (saved) at this step, to continue later with --resume.
@@ -64,6 +67,7 @@ pub fn run(a: TrainPlannerArgs) -> anyhow::Result<ExitCode> {
             save_every: a.save_every,
             val_every: a.val_every,
             augment: !a.no_augment,
+            image_dropout: a.image_dropout,
             seed: a.seed,
             ..PlannerTrainConfig::default()
         };

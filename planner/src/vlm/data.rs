@@ -184,20 +184,24 @@ impl PlannerData {
             .collect()
     }
 
-    /// A batch of examples as model inputs; `augment` applies openpi's image augmentation.
+    /// A batch of examples as model inputs; `augment` applies openpi's image augmentation, and
+    /// blanks all of an example's cameras with probability `image_dropout`.
     pub fn batch<R: Rng>(
         &self,
         examples: &[&Example],
         cfg: &VlmConfig,
         tok: &PlannerTokenizer,
         augment: bool,
+        image_dropout: f64,
         rng: &mut R,
     ) -> Result<VlmInputs> {
         let (b, s) = (examples.len(), cfg.image_size);
         let mut images = vec![Vec::with_capacity(b * 3 * s * s); cfg.cameras.len()];
         let (mut ids, mut valid, mut is_target) = (Vec::new(), Vec::new(), Vec::new());
         for ex in examples {
+            let blank = image_dropout > 0.0 && rng.gen_bool(image_dropout.min(1.0));
             for (c, img) in self.images(ex, cfg)?.into_iter().enumerate() {
+                let img = if blank { None } else { img };
                 let cam = &cfg.cameras[c];
                 match img {
                     Some(Image::U8 {

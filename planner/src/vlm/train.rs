@@ -38,6 +38,10 @@ pub struct PlannerTrainConfig {
     pub val_batches: usize,
     pub val_fraction: f64,
     pub augment: bool,
+    /// Share of training examples shown with blank cameras, so that the planner learns what
+    /// the prompt says instead of memorising scenes (the datasets hold only a few hundred).
+    #[serde(default)]
+    pub image_dropout: f64,
     pub seed: u64,
 }
 
@@ -57,6 +61,7 @@ impl Default for PlannerTrainConfig {
             val_batches: 4,
             val_fraction: 0.05,
             augment: true,
+            image_dropout: 0.0,
             seed: 0,
         }
     }
@@ -199,6 +204,7 @@ impl PlannerRun {
             &self.model_cfg,
             &self.tok,
             self.cfg.augment,
+            self.cfg.image_dropout,
             &mut rng,
         )?;
         self.rng = rng;
@@ -240,7 +246,7 @@ impl PlannerRun {
                 .collect();
             let inputs = self
                 .data
-                .batch(&examples, &self.model_cfg, &self.tok, false, &mut rng)?;
+                .batch(&examples, &self.model_cfg, &self.tok, false, 0.0, &mut rng)?;
             total += self.model.loss(&inputs, Mode::Infer)?.to_scalar::<f32>()? as f64;
         }
         Ok(Some(total / self.cfg.val_batches as f64))
