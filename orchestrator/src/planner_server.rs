@@ -146,7 +146,7 @@ async fn completions(State(app): State<App>, headers: HeaderMap, body: axum::bod
         let cams = &planner.config().cameras;
         let mut images = Vec::new();
         for (i, (name, png)) in query.images.iter().enumerate() {
-            let (rgb, (w, h)) = low_level::dataset::decode_png(png)
+            let (rgb, (h, w)) = low_level::dataset::decode_png(png)
                 .map_err(|e| format!("image {i}: {e}"))?;
             let name = if name.is_empty() {
                 cams.get(i).cloned().unwrap_or_default()

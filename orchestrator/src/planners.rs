@@ -1,9 +1,10 @@
 //! High-level planners for the `hl` condition, named by a spec wherever a planner is taken (the
 //! CLI's `--planner`, the API's `planner` field): `vlm:DIR` (the in-house VLM checkpoint, the
 //! default), `openai:URL[#MODEL[@SIZE]]` (an OpenAI-compatible chat-completions server, images
-//! sent at SIZE px, 224 by default; the key, if it wants one, from `PI0_PLANNER_API_KEY`), or
-//! `oracle` (the privileged oracle standing in, for
-//! checks of the pipeline; labelled as such in every report).
+//! sent at SIZE px, 224 by default; the key, if it wants one, from `PI0_PLANNER_API_KEY`; prompt
+//! templates from the folder `PI0_PLANNER_PROMPTS` names, else those compiled in from
+//! `prompts/`), or `oracle` (the privileged oracle standing in, for checks of the pipeline;
+//! labelled as such in every report).
 
 use std::path::Path;
 
@@ -15,12 +16,7 @@ use planner::{CommandSource, Oracle};
 /// The shipped planner checkpoint.
 pub const DEFAULT_PLANNER: &str = "vlm:checkpoints/planner";
 
-/// Where `--planner-prompts` is unset, the templates compiled in from `prompts/`.
 pub fn from_spec(spec: &str) -> anyhow::Result<Box<dyn CommandSource>> {
-    from_spec_with(spec, None)
-}
-
-pub fn from_spec_with(spec: &str, prompts: Option<&Path>) -> anyhow::Result<Box<dyn CommandSource>> {
     check_spec(spec).map_err(anyhow::Error::msg)?;
     if spec == "oracle" {
         return Ok(Box::new(Oracle::as_planner_standin()));
@@ -30,10 +26,10 @@ pub fn from_spec_with(spec: &str, prompts: Option<&Path>) -> anyhow::Result<Box<
             .with_context(|| format!("loading the planner checkpoint {dir}"))?;
         return Ok(Box::new(p));
     }
-    let rest = spec.strip_prefix("openai:").expect("checked above");
+    let rest = spec.strip_prefix("openai:").unwrap_or(spec);
     let (url, model) = rest.split_once('#').unwrap_or((rest, "pi0-planner"));
     let (model, size) = match model.split_once('@') {
-        Some((m, s)) => (m, Some(s.parse::<u32>().expect("checked above"))),
+        Some((m, s)) => (m, Some(s.parse::<u32>().context("the planner image size")?)),
         None => (model, None),
     };
     let mut cfg = OpenAiConfig::new(url, model);
@@ -41,8 +37,8 @@ pub fn from_spec_with(spec: &str, prompts: Option<&Path>) -> anyhow::Result<Box<
         cfg.image_size = s;
     }
     cfg.api_key = std::env::var("PI0_PLANNER_API_KEY").ok().filter(|k| !k.is_empty());
-    let templates = match prompts {
-        Some(dir) => Templates::from_dir(dir)?,
+    let templates = match std::env::var_os("PI0_PLANNER_PROMPTS") {
+        Some(dir) => Templates::from_dir(Path::new(&dir))?,
         None => Templates::default(),
     };
     Ok(Box::new(OpenAiPlanner::new(cfg, templates)))

@@ -36,7 +36,7 @@ impl Default for PromptSource {
 pub struct Sample {
     /// (feature key, HWC RGB bytes) per camera, in the dataset's key order.
     pub images: Vec<(String, Vec<u8>)>,
-    /// (width, height).
+    /// (height, width), as `DatasetSpec::image_size`.
     pub image_size: (u32, u32),
     pub state: Vec<f32>,
     /// H actions from this frame on; past the episode's end, copies of its last action.
@@ -328,7 +328,7 @@ impl LeRobotDataset {
         &self.images[c][i]
     }
 
-    /// Decodes camera `c` at frame `i` to HWC RGB, with (width, height).
+    /// Decodes camera `c` at frame `i` to HWC RGB, with (height, width).
     pub fn image(&self, c: usize, i: usize) -> Result<(Vec<u8>, (u32, u32))> {
         decode_png(&self.images[c][i])
             .map_err(|m| DatasetError::Invalid(format!("frame {i}, {}: {m}", self.image_keys[c])))
@@ -519,7 +519,7 @@ fn read_episode_files(root: &Path) -> Result<Vec<(usize, usize)>> {
     Ok(out)
 }
 
-/// An 8-bit RGB, RGBA or grey PNG as HWC RGB bytes with (width, height).
+/// An 8-bit RGB, RGBA or grey PNG as HWC RGB bytes with (height, width).
 pub fn decode_png(bytes: &[u8]) -> std::result::Result<(Vec<u8>, (u32, u32)), String> {
     let decoder = png::Decoder::new(std::io::Cursor::new(bytes));
     let mut reader = decoder
@@ -543,5 +543,5 @@ pub fn decode_png(bytes: &[u8]) -> std::result::Result<(Vec<u8>, (u32, u32)), St
     if info.bit_depth != png::BitDepth::Eight {
         return Err(format!("unsupported PNG bit depth {:?}", info.bit_depth));
     }
-    Ok((rgb, (w, h)))
+    Ok((rgb, (h, w)))
 }

@@ -206,7 +206,7 @@ impl Mixture {
                     rng,
                 )
                 .map_err(dataset_err)?;
-            let (w, hh) = sample.image_size;
+            let (hh, w) = sample.image_size;
             for (c, cam) in cfg.cameras.iter().enumerate() {
                 let found = sample
                     .images

@@ -172,7 +172,7 @@ impl PlannerData {
                 else {
                     return Ok(None);
                 };
-                let (rgb, (w, h)) = ds
+                let (rgb, (h, w)) = ds
                     .image(c, ex.frame)
                     .map_err(|e| VlmError::Input(e.to_string()))?;
                 Ok(Some(Image::U8 {
