@@ -162,3 +162,60 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
     // A tokenizer from the run reads back.
     assert!(PlannerTokenizer::from_file(&out.join("latest/tokenizer.json")).is_ok());
 }
+
+/// A Hugging Face PaliGemma folder (`config.json` with `model_type: paligemma`, weights under the
+/// hub's names, or nested as newer transformers exports write them) loads through the same code.
+#[test]
+fn paligemma_folders_load_in_both_key_layouts() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = VlmConfig {
+        vocab_size: 40,
+        image_size: 32,
+        ..VlmConfig::tiny()
+    };
+    let m = Vlm::new(&cfg, &mut RandomSource::new(9, low_level::WeightDtype::F32, &Device::Cpu), LM)
+        .unwrap();
+    let tok = PlannerTokenizer::train(&["pick up the red cup".to_string()], &dir.path().join("t.json"))
+        .unwrap();
+    let hf = serde_json::json!({
+        "model_type": "paligemma",
+        "text_config": {"hidden_size": cfg.decoder.width, "intermediate_size": cfg.decoder.mlp_dim,
+            "num_hidden_layers": cfg.decoder.depth, "num_attention_heads": cfg.decoder.num_heads,
+            "num_key_value_heads": cfg.decoder.num_kv_heads, "head_dim": cfg.decoder.head_dim},
+        "vision_config": {"hidden_size": cfg.vision.hidden_size, "intermediate_size": cfg.vision.intermediate_size,
+            "num_hidden_layers": cfg.vision.num_layers, "num_attention_heads": cfg.vision.num_heads,
+            "patch_size": cfg.vision.patch_size, "image_size": cfg.image_size},
+    });
+    for nested in [false, true] {
+        let d = dir.path().join(if nested { "nested" } else { "hub" });
+        std::fs::create_dir_all(&d).unwrap();
+        let tensors: std::collections::HashMap<String, Tensor> = m
+            .params()
+            .unwrap()
+            .into_iter()
+            .map(|(k, t)| {
+                let k = if nested {
+                    // transformers >= 4.52: model.vision_tower…, model.language_model.layers…
+                    format!("model.{}", k.replace("language_model.model.", "language_model."))
+                } else {
+                    k
+                };
+                (k, t)
+            })
+            .collect();
+        candle_core::safetensors::save(&tensors, d.join("model.safetensors")).unwrap();
+        std::fs::write(d.join("config.json"), hf.to_string()).unwrap();
+        std::fs::copy(tok.path(), d.join("tokenizer.json")).unwrap();
+        let (loaded, _) = planner::vlm::checkpoint::load(&d, &Device::Cpu).unwrap();
+        assert_eq!(loaded.cfg.vocab_size, 40);
+        assert_eq!(loaded.cfg.decoder, cfg.decoder);
+        let img = Tensor::zeros((1, 3, 32, 32), candle_core::DType::F32, &Device::Cpu).unwrap();
+        // The PaliGemma preset writes longer answers than `tiny`; the tokens they share agree.
+        let (a, b) = (
+            loaded.generate(&[img.clone()], &[2, 5], 3).unwrap(),
+            m.generate(&[img], &[2, 5], 3).unwrap(),
+        );
+        let n = a.len().min(b.len());
+        assert_eq!(a[..n], b[..n]);
+    }
+}
