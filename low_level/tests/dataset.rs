@@ -291,9 +291,17 @@ fn datasets_mix_by_frames_to_the_power_0_43() {
     model.cameras = vec!["base_0_rgb".into(), "wrist_0_rgb".into()];
     let mix = low_level::train::data::Mixture::open(&[big, small], &cfg, &model).unwrap();
     let (a, b) = (72f64.powf(0.43), 9f64.powf(0.43));
-    assert!((mix.weights[0] - a / (a + b)).abs() < 1e-12, "{:?}", mix.weights);
+    assert!(
+        (mix.weights[0] - a / (a + b)).abs() < 1e-12,
+        "{:?}",
+        mix.weights
+    );
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     let draws = mix.draw_train(20_000, &mut rng);
     let share = draws.iter().filter(|(d, _)| *d == 0).count() as f64 / 20_000.0;
-    assert!((share - mix.weights[0]).abs() < 0.015, "{share} vs {}", mix.weights[0]);
+    assert!(
+        (share - mix.weights[0]).abs() < 0.015,
+        "{share} vs {}",
+        mix.weights[0]
+    );
 }

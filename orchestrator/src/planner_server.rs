@@ -26,7 +26,8 @@ struct App {
 
 /// An OpenAI-style error body.
 fn error(status: StatusCode, kind: &str, message: impl Into<String>) -> Response {
-    let body = json!({"error": {"message": message.into(), "type": kind, "param": null, "code": null}});
+    let body =
+        json!({"error": {"message": message.into(), "type": kind, "param": null, "code": null}});
     (status, Json(body)).into_response()
 }
 
@@ -122,14 +123,22 @@ pub fn parse_request(body: &Value) -> Result<PlannerQuery, String> {
     })
 }
 
-async fn completions(State(app): State<App>, headers: HeaderMap, body: axum::body::Bytes) -> Response {
+async fn completions(
+    State(app): State<App>,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> Response {
     if let Some(key) = &app.api_key {
         let given = headers
             .get("authorization")
             .and_then(|v| v.to_str().ok())
             .and_then(|v| v.strip_prefix("Bearer "));
         if given != Some(key.as_ref()) {
-            return error(StatusCode::UNAUTHORIZED, "invalid_api_key", "a valid API key is required");
+            return error(
+                StatusCode::UNAUTHORIZED,
+                "invalid_api_key",
+                "a valid API key is required",
+            );
         }
     }
     let body: Value = match serde_json::from_slice(&body) {
@@ -146,8 +155,8 @@ async fn completions(State(app): State<App>, headers: HeaderMap, body: axum::bod
         let cams = &planner.config().cameras;
         let mut images = Vec::new();
         for (i, (name, png)) in query.images.iter().enumerate() {
-            let (rgb, (h, w)) = low_level::dataset::decode_png(png)
-                .map_err(|e| format!("image {i}: {e}"))?;
+            let (rgb, (h, w)) =
+                low_level::dataset::decode_png(png).map_err(|e| format!("image {i}: {e}"))?;
             let name = if name.is_empty() {
                 cams.get(i).cloned().unwrap_or_default()
             } else {
@@ -164,16 +173,31 @@ async fn completions(State(app): State<App>, headers: HeaderMap, body: axum::bod
             .collect();
         let within = (!query.commands.is_empty()).then_some(answers.as_slice());
         planner
-            .next_command_within(&query.task, &query.objects, &query.finished, &images, within)
+            .next_command_within(
+                &query.task,
+                &query.objects,
+                &query.finished,
+                &images,
+                within,
+            )
             .map_err(|e| e.to_string())
     })
     .await;
     let text = match answer {
         Ok(Ok(t)) => t,
         Ok(Err(e)) => return bad(e),
-        Err(e) => return error(StatusCode::INTERNAL_SERVER_ERROR, "server_error", e.to_string()),
+        Err(e) => {
+            return error(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                "server_error",
+                e.to_string(),
+            )
+        }
     };
-    tracing::info!("planned {text:?} in {:.1} ms", t0.elapsed().as_secs_f64() * 1e3);
+    tracing::info!(
+        "planned {text:?} in {:.1} ms",
+        t0.elapsed().as_secs_f64() * 1e3
+    );
     let created = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
@@ -243,7 +267,10 @@ mod tests {
         let q = parse_request(&body).unwrap();
         assert_eq!(q.task, "bus the table");
         assert_eq!(q.finished.len(), 2);
-        assert_eq!(q.objects, vec!["red cup".to_string(), "blue bowl".to_string()]);
+        assert_eq!(
+            q.objects,
+            vec!["red cup".to_string(), "blue bowl".to_string()]
+        );
         assert_eq!(q.commands.len(), 3);
         assert_eq!(q.images, vec![("base_0_rgb".to_string(), vec![0, 0, 0])]);
         let none = json!({"messages": [{"role": "user", "content": "Task: set the table\nFinished so far: none"}]});

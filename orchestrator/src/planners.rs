@@ -36,7 +36,9 @@ pub fn from_spec(spec: &str) -> anyhow::Result<Box<dyn CommandSource>> {
     if let Some(s) = size {
         cfg.image_size = s;
     }
-    cfg.api_key = std::env::var("PI0_PLANNER_API_KEY").ok().filter(|k| !k.is_empty());
+    cfg.api_key = std::env::var("PI0_PLANNER_API_KEY")
+        .ok()
+        .filter(|k| !k.is_empty());
     let templates = match std::env::var_os("PI0_PLANNER_PROMPTS") {
         Some(dir) => Templates::from_dir(Path::new(&dir))?,
         None => Templates::default(),

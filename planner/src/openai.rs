@@ -282,12 +282,18 @@ mod tests {
             "put the red cup in the dish bin".to_string(),
         ];
         let cmd = |s: &str| Some(Proposal::Command(s.to_string()));
-        assert_eq!(parse_reply("pick up the red cup", &vocab), cmd("pick up the red cup"));
+        assert_eq!(
+            parse_reply("pick up the red cup", &vocab),
+            cmd("pick up the red cup")
+        );
         assert_eq!(
             parse_reply("  \"Put the red cup in the dish bin.\"\nbecause…", &vocab),
             cmd("put the red cup in the dish bin")
         );
-        assert_eq!(parse_reply("Command: pick up the red cup", &vocab), cmd("pick up the red cup"));
+        assert_eq!(
+            parse_reply("Command: pick up the red cup", &vocab),
+            cmd("pick up the red cup")
+        );
         assert_eq!(parse_reply("Done.", &vocab), Some(Proposal::Done));
         assert_eq!(parse_reply("pick up the blue cup", &vocab), None);
         assert_eq!(parse_reply("", &vocab), None);
@@ -315,14 +321,17 @@ mod tests {
         };
         let m = Templates::default().user_message(&ctx);
         assert!(m.contains("Task: bus the table"));
-        assert!(m.contains(
-            "Finished so far: pick up the red cup; put the red cup in the dish bin"
-        ));
+        assert!(m.contains("Finished so far: pick up the red cup; put the red cup in the dish bin"));
         assert!(m.contains("Current command: none"));
         assert!(m.contains("(base_0_rgb)"));
-        let p = OpenAiPlanner::new(OpenAiConfig::new("http://127.0.0.1:9/v1", "m"), Templates::default());
+        let p = OpenAiPlanner::new(
+            OpenAiConfig::new("http://127.0.0.1:9/v1", "m"),
+            Templates::default(),
+        );
         let body = p.request(&ctx).unwrap();
-        let url = body["messages"][1]["content"][2]["image_url"]["url"].as_str().unwrap();
+        let url = body["messages"][1]["content"][2]["image_url"]["url"]
+            .as_str()
+            .unwrap();
         assert!(url.starts_with("data:image/png;base64,iVBOR"));
     }
 }

@@ -17,7 +17,11 @@ const SIZE: u32 = 32;
 
 /// A scene whose colour says which command comes next.
 fn image(rgb: [u8; 3]) -> Vec<u8> {
-    rgb.iter().copied().cycle().take((SIZE * SIZE * 3) as usize).collect()
+    rgb.iter()
+        .copied()
+        .cycle()
+        .take((SIZE * SIZE * 3) as usize)
+        .collect()
 }
 
 const SEGMENTS: [(&str, [u8; 3]); 3] = [
@@ -65,8 +69,12 @@ fn tiny(vocab: usize) -> VlmConfig {
 #[test]
 fn cached_greedy_decoding_equals_full_recomputation() {
     let cfg = tiny(40);
-    let m = Vlm::new(&cfg, &mut RandomSource::new(3, low_level::WeightDtype::F32, &Device::Cpu), LM)
-        .unwrap();
+    let m = Vlm::new(
+        &cfg,
+        &mut RandomSource::new(3, low_level::WeightDtype::F32, &Device::Cpu),
+        LM,
+    )
+    .unwrap();
     let img = Tensor::randn(0f32, 1.0, (1, 3, 32, 32), &Device::Cpu).unwrap();
     let prompt = vec![2u32, 7, 9, 11, 5];
     // A stop token the model cannot produce: it writes to the length bound.
@@ -94,12 +102,18 @@ fn cached_greedy_decoding_equals_full_recomputation() {
 #[test]
 fn constrained_decoding_answers_one_of_the_allowed_sequences() {
     let cfg = tiny(40);
-    let m = Vlm::new(&cfg, &mut RandomSource::new(5, low_level::WeightDtype::F32, &Device::Cpu), LM)
-        .unwrap();
+    let m = Vlm::new(
+        &cfg,
+        &mut RandomSource::new(5, low_level::WeightDtype::F32, &Device::Cpu),
+        LM,
+    )
+    .unwrap();
     let allowed = vec![vec![7u32, 8, 3], vec![7, 9, 10, 3], vec![11, 3]];
     for seed in 0..6u64 {
         let img = Tensor::randn(seed as f32 * 0.1, 1.0, (1, 3, 32, 32), &Device::Cpu).unwrap();
-        let out = m.generate_within(&[img], &[2, 5, 6], 3, Some(&allowed)).unwrap();
+        let out = m
+            .generate_within(&[img], &[2, 5, 6], 3, Some(&allowed))
+            .unwrap();
         let mut with_eos = out.clone();
         with_eos.push(3);
         assert!(allowed.contains(&with_eos), "{out:?}");
@@ -117,7 +131,10 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
     assert_eq!(done, 4);
     let ex = &data.train[4];
     assert_eq!(ex.finished, vec!["pick up the red cup".to_string()]);
-    assert_eq!(ex.objects, vec!["red cup".to_string(), "blue bowl".to_string()]);
+    assert_eq!(
+        ex.objects,
+        vec!["red cup".to_string(), "blue bowl".to_string()]
+    );
 
     let cfg = PlannerTrainConfig {
         steps: 120,
@@ -133,7 +150,8 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
         ..Default::default()
     };
     let out = dir.path().join("run");
-    let mut run = PlannerRun::new(cfg.clone(), VlmConfig::tiny(), &[ds.clone()], &out, None).unwrap();
+    let mut run =
+        PlannerRun::new(cfg.clone(), VlmConfig::tiny(), &[ds.clone()], &out, None).unwrap();
     let mut losses = Vec::new();
     run.run_until(60, |l| losses.push(l.loss)).unwrap();
     // Resume from step 60 in a second run and compare the next steps with the first.
@@ -153,12 +171,19 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
     let mut finished: Vec<String> = Vec::new();
     for (text, rgb) in SEGMENTS {
         let images = vec![("base_0_rgb".to_string(), image(rgb), SIZE, SIZE)];
-        let got = planner.next_command("bus the table", &objects, &finished, &images).unwrap();
+        let got = planner
+            .next_command("bus the table", &objects, &finished, &images)
+            .unwrap();
         assert_eq!(got, text);
         finished.push(text.to_string());
     }
     let images = vec![("base_0_rgb".to_string(), image(SEGMENTS[2].1), SIZE, SIZE)];
-    assert_eq!(planner.next_command("bus the table", &objects, &finished, &images).unwrap(), "done");
+    assert_eq!(
+        planner
+            .next_command("bus the table", &objects, &finished, &images)
+            .unwrap(),
+        "done"
+    );
     // A tokenizer from the run reads back.
     assert!(PlannerTokenizer::from_file(&out.join("latest/tokenizer.json")).is_ok());
 }
@@ -173,10 +198,17 @@ fn paligemma_folders_load_in_both_key_layouts() {
         image_size: 32,
         ..VlmConfig::tiny()
     };
-    let m = Vlm::new(&cfg, &mut RandomSource::new(9, low_level::WeightDtype::F32, &Device::Cpu), LM)
-        .unwrap();
-    let tok = PlannerTokenizer::train(&["pick up the red cup".to_string()], &dir.path().join("t.json"))
-        .unwrap();
+    let m = Vlm::new(
+        &cfg,
+        &mut RandomSource::new(9, low_level::WeightDtype::F32, &Device::Cpu),
+        LM,
+    )
+    .unwrap();
+    let tok = PlannerTokenizer::train(
+        &["pick up the red cup".to_string()],
+        &dir.path().join("t.json"),
+    )
+    .unwrap();
     let hf = serde_json::json!({
         "model_type": "paligemma",
         "text_config": {"hidden_size": cfg.decoder.width, "intermediate_size": cfg.decoder.mlp_dim,
@@ -196,7 +228,10 @@ fn paligemma_folders_load_in_both_key_layouts() {
             .map(|(k, t)| {
                 let k = if nested {
                     // transformers >= 4.52: model.vision_tower…, model.language_model.layers…
-                    format!("model.{}", k.replace("language_model.model.", "language_model."))
+                    format!(
+                        "model.{}",
+                        k.replace("language_model.model.", "language_model.")
+                    )
                 } else {
                     k
                 };

@@ -181,7 +181,9 @@ fn flat_and_oracle_episodes_over_http_complete_with_the_expert() {
         .submit(&json!({"task": "bussing", "condition": "flat", "seed": 2}))
         .unwrap();
     let hl = c
-        .submit(&json!({"task": "table_setting", "condition": "hl", "planner": "oracle", "seed": 2}))
+        .submit(
+            &json!({"task": "table_setting", "condition": "hl", "planner": "oracle", "seed": 2}),
+        )
         .unwrap();
     let oracle_human = c
         .submit(

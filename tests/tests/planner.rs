@@ -17,7 +17,8 @@ fn shipped() -> PathBuf {
 /// `pi0 serve-planner` in-process on a free loopback port; returns its `/v1` URL.
 fn serve(api_key: Option<&str>) -> String {
     let planner = VlmPlanner::load(&shipped()).unwrap();
-    let router = orchestrator::planner_server::router(planner, "pi0-planner", api_key.map(Into::into));
+    let router =
+        orchestrator::planner_server::router(planner, "pi0-planner", api_key.map(Into::into));
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
         let rt = tokio::runtime::Runtime::new().unwrap();
@@ -46,8 +47,17 @@ fn the_openai_backend_drives_an_hl_episode_through_serve_planner() {
     let r = episode::run(&cfg, &mut ExpertPolicy::new(), &mut source, &stop, |_| {}).unwrap();
     assert!(!r.commands.is_empty());
     for c in &r.commands {
-        assert!(c.source.starts_with("openai (pi0-planner at http://127.0.0.1"), "{}", c.source);
-        assert!(vocab.contains(&c.text), "{} is not a command of the scene", c.text);
+        assert!(
+            c.source
+                .starts_with("openai (pi0-planner at http://127.0.0.1"),
+            "{}",
+            c.source
+        );
+        assert!(
+            vocab.contains(&c.text),
+            "{} is not a command of the scene",
+            c.text
+        );
     }
     // The learned planner over the expert gets the table (partly) bussed.
     assert!(r.score > 0.0, "{:#?}", r.commands);
@@ -87,13 +97,22 @@ fn a_wrong_key_or_a_dead_server_is_a_clear_error() {
 #[test]
 fn the_vlm_planner_starts_each_task_with_the_oracles_first_command() {
     let mut planner = VlmPlanner::load(&shipped()).unwrap();
-    for task in [sim::TaskKind::Bussing, sim::TaskKind::TableSetting, sim::TaskKind::GroceryBagging] {
+    for task in [
+        sim::TaskKind::Bussing,
+        sim::TaskKind::TableSetting,
+        sim::TaskKind::GroceryBagging,
+    ] {
         let mut world = sim::World::new(task.name(), 1001).unwrap();
         let s = planner.image_size().unwrap();
         let obs = world.observe(s, s).unwrap();
         let ctx = PlanContext {
             task_prompt: world.prompt().to_string(),
-            vocabulary: world.layout().vocabulary().iter().map(|c| c.to_string()).collect(),
+            vocabulary: world
+                .layout()
+                .vocabulary()
+                .iter()
+                .map(|c| c.to_string())
+                .collect(),
             images: obs
                 .images
                 .into_iter()
@@ -102,6 +121,11 @@ fn the_vlm_planner_starts_each_task_with_the_oracles_first_command() {
             ..Default::default()
         };
         let want = world.oracle_next().unwrap().to_string();
-        assert_eq!(planner.propose(&ctx).unwrap(), Proposal::Command(want), "{}", task.name());
+        assert_eq!(
+            planner.propose(&ctx).unwrap(),
+            Proposal::Command(want),
+            "{}",
+            task.name()
+        );
     }
 }

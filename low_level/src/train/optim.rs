@@ -209,7 +209,10 @@ mod tests {
         }
         // 1 -> (1+3)/2 = 2 -> (2+9)/2 = 5.5 -> (5.5+27)/2 = 16.25
         assert_eq!(ema.weights[0].to_vec1::<f32>().unwrap()[0], 16.25);
-        assert!(!ema.weights[0].track_op(), "the average records ops (a leak per step)");
+        assert!(
+            !ema.weights[0].track_op(),
+            "the average records ops (a leak per step)"
+        );
     }
     use candle_core::Device;
 

@@ -32,7 +32,11 @@ fn table(results: &[accuracy::DatasetAccuracy]) -> String {
          | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for r in results {
-        let kinds: Vec<String> = r.miss_kinds.iter().map(|(k, n)| format!("{k} {n}")).collect();
+        let kinds: Vec<String> = r
+            .miss_kinds
+            .iter()
+            .map(|(k, n)| format!("{k} {n}"))
+            .collect();
         md += &format!(
             "| {} | {} | {} | {:.1}% | {} | {:.1}% | {} |\n",
             r.task,
@@ -41,7 +45,11 @@ fn table(results: &[accuracy::DatasetAccuracy]) -> String {
             100.0 * r.decisions.rate(),
             r.frames.n,
             100.0 * r.frames.rate(),
-            if kinds.is_empty() { "none".into() } else { kinds.join(", ") }
+            if kinds.is_empty() {
+                "none".into()
+            } else {
+                kinds.join(", ")
+            }
         );
     }
     for r in results.iter().filter(|r| !r.top_misses.is_empty()) {
@@ -80,7 +88,10 @@ pub fn run(a: EvalPlannerArgs) -> anyhow::Result<ExitCode> {
         "constrained": runs[0].1,
         "free": runs[1].1,
     });
-    std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&json)?)?;
+    std::fs::write(
+        a.out.join("results.json"),
+        serde_json::to_string_pretty(&json)?,
+    )?;
     let md = format!(
         "Decoding held to the scene's commands and `done` (as in an episode):\n\n{}\n\
          Free greedy decoding:\n\n{}",

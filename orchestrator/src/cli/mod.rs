@@ -9,15 +9,15 @@ mod console;
 mod dataset;
 mod demo;
 mod eval;
+mod eval_planner;
 mod reference_check;
 mod run;
 mod serve;
+mod serve_planner;
 mod serve_policy;
 mod sim;
 mod train;
 mod train_planner;
-mod eval_planner;
-mod serve_planner;
 
 use std::process::ExitCode;
 

@@ -72,7 +72,13 @@ pub fn run(a: TrainPlannerArgs) -> anyhow::Result<ExitCode> {
             ..PlannerTrainConfig::default()
         };
         anyhow::ensure!(!a.data.is_empty(), "--data names no dataset");
-        PlannerRun::new(cfg, VlmConfig::preset(&a.preset)?, &a.data, &a.out, a.init.as_deref())?
+        PlannerRun::new(
+            cfg,
+            VlmConfig::preset(&a.preset)?,
+            &a.data,
+            &a.out,
+            a.init.as_deref(),
+        )?
     };
     println!(
         "training the planner to step {} from step {} (batch {}, {} examples, {} held out, {} \
@@ -99,7 +105,8 @@ pub fn run(a: TrainPlannerArgs) -> anyhow::Result<ExitCode> {
             log.loss,
             log.lr,
             log.samples_per_s,
-            log.val_loss.map_or(String::new(), |v| format!(" val {v:.4}"))
+            log.val_loss
+                .map_or(String::new(), |v| format!(" val {v:.4}"))
         ));
     })?;
     bar.finish();
@@ -110,7 +117,10 @@ pub fn run(a: TrainPlannerArgs) -> anyhow::Result<ExitCode> {
     if run.step < run.cfg.steps {
         println!("stopped at step {}: continue with --resume", run.step);
     }
-    println!("checkpoint: {} (EMA weights in ema/)", a.out.join("latest").display());
+    println!(
+        "checkpoint: {} (EMA weights in ema/)",
+        a.out.join("latest").display()
+    );
     println!("metrics: {}, curve: {}", metrics.display(), png.display());
     Ok(ExitCode::SUCCESS)
 }

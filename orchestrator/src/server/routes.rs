@@ -72,7 +72,10 @@ pub async fn submit(
         (c, Some(_)) => {
             return Err(ApiError::field(
                 "planner",
-                format!("`planner` applies to the hl condition only, not {}", c.name()),
+                format!(
+                    "`planner` applies to the hl condition only, not {}",
+                    c.name()
+                ),
             ))
         }
     };

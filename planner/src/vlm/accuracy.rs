@@ -48,7 +48,13 @@ pub fn miss_kind(want: &str, got: &str) -> &'static str {
             return Some(("pick", o.to_string(), String::new()));
         }
         let rest = s.strip_prefix("put the ")?;
-        for sep in [" in the ", " on the ", " left of the ", " right of the ", " behind the "] {
+        for sep in [
+            " in the ",
+            " on the ",
+            " left of the ",
+            " right of the ",
+            " behind the ",
+        ] {
             if let Some((o, d)) = rest.split_once(sep) {
                 return Some(("place", o.to_string(), format!("{sep}{d}")));
             }
@@ -71,7 +77,11 @@ pub fn miss_kind(want: &str, got: &str) -> &'static str {
 /// The commands an episode's scene understands, as far as a dataset shows them: a pick of each of
 /// its objects, a place of each into every destination the dataset's places name, and `done`.
 fn scene_answers(ex: &Example, destinations: &[String]) -> Vec<String> {
-    let mut v: Vec<String> = ex.objects.iter().map(|o| format!("pick up the {o}")).collect();
+    let mut v: Vec<String> = ex
+        .objects
+        .iter()
+        .map(|o| format!("pick up the {o}"))
+        .collect();
     for o in &ex.objects {
         for d in destinations {
             v.push(format!("put the {o} {d}"));
@@ -103,7 +113,10 @@ pub fn evaluate(
                 .filter(|e| e.dataset == d)
                 .filter_map(|e| {
                     let rest = e.target.strip_prefix("put the ")?;
-                    let o = e.objects.iter().find(|o| rest.starts_with(&format!("{o} ")))?;
+                    let o = e
+                        .objects
+                        .iter()
+                        .find(|o| rest.starts_with(&format!("{o} ")))?;
                     Some(rest[o.len() + 1..].to_string())
                 })
                 .collect();
@@ -200,9 +213,15 @@ mod tests {
         let k = miss_kind;
         assert_eq!(k("pick up the red cup", "done"), "early done");
         assert_eq!(k("done", "pick up the red cup"), "missed done");
-        assert_eq!(k("pick up the red cup", "pick up the blue cup"), "wrong object");
         assert_eq!(
-            k("put the red cup in the dish bin", "put the red cup in the trash bin"),
+            k("pick up the red cup", "pick up the blue cup"),
+            "wrong object"
+        );
+        assert_eq!(
+            k(
+                "put the red cup in the dish bin",
+                "put the red cup in the trash bin"
+            ),
             "wrong destination"
         );
         assert_eq!(

@@ -83,7 +83,8 @@ fn open_weights(dir: &Path, dev: &Device) -> Result<(Shards, HashMap<String, Vec
 /// A PaliGemma `config.json`'s sizes over the `paligemma` preset.
 fn paligemma_config(json: &serde_json::Value, shapes: &HashMap<String, Vec<usize>>) -> VlmConfig {
     let mut c = VlmConfig::paligemma();
-    let get = |v: &serde_json::Value, k: &str| v.get(k).and_then(|x| x.as_u64()).map(|x| x as usize);
+    let get =
+        |v: &serde_json::Value, k: &str| v.get(k).and_then(|x| x.as_u64()).map(|x| x as usize);
     if let Some(t) = json.get("text_config") {
         let d = &mut c.decoder;
         d.width = get(t, "hidden_size").unwrap_or(d.width);
@@ -107,7 +108,9 @@ fn paligemma_config(json: &serde_json::Value, shapes: &HashMap<String, Vec<usize
         .iter()
         .find(|(k, _)| k.ends_with("embed_tokens.weight"))
         .map(|(_, s)| s[0]);
-    c.vocab_size = embed.or_else(|| get(json, "vocab_size")).unwrap_or(c.vocab_size);
+    c.vocab_size = embed
+        .or_else(|| get(json, "vocab_size"))
+        .unwrap_or(c.vocab_size);
     c
 }
 

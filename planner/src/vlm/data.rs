@@ -89,7 +89,9 @@ impl PlannerData {
     /// Opens the datasets; `val_fraction` of each one's episodes (a seeded choice) are held out.
     pub fn open(roots: &[PathBuf], val_fraction: f64, seed: u64) -> Result<PlannerData> {
         if roots.is_empty() {
-            return Err(VlmError::Input("no datasets to train the planner on".into()));
+            return Err(VlmError::Input(
+                "no datasets to train the planner on".into(),
+            ));
         }
         let (mut datasets, mut train, mut val) = (Vec::new(), Vec::new(), Vec::new());
         for (d, root) in roots.iter().enumerate() {
@@ -137,7 +139,12 @@ impl PlannerData {
             .train
             .iter()
             .chain(&self.val)
-            .flat_map(|e| [text::prompt(&e.task, &e.objects, &e.finished), e.target.clone()])
+            .flat_map(|e| {
+                [
+                    text::prompt(&e.task, &e.objects, &e.finished),
+                    e.target.clone(),
+                ]
+            })
             .collect();
         c.sort();
         c.dedup();

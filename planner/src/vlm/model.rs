@@ -80,12 +80,8 @@ impl Vlm {
     pub fn new(cfg: &VlmConfig, src: &mut dyn WeightSource, lm: &str) -> Result<Vlm> {
         cfg.validate()?;
         let mut renamed = Renamed { inner: src };
-        let vision = VisionTower::new(
-            &cfg.vision,
-            cfg.image_size,
-            cfg.decoder.width,
-            &mut renamed,
-        )?;
+        let vision =
+            VisionTower::new(&cfg.vision, cfg.image_size, cfg.decoder.width, &mut renamed)?;
         let embed_tokens = src.get(
             &format!("{lm}embed_tokens.weight"),
             &[cfg.vocab_size, cfg.decoder.width],
@@ -112,7 +108,10 @@ impl Vlm {
             .into_iter()
             .map(|(k, t)| (pi0_to_paligemma(&k), t))
             .collect();
-        out.push((format!("{LM}embed_tokens.weight"), self.embed_tokens.clone()));
+        out.push((
+            format!("{LM}embed_tokens.weight"),
+            self.embed_tokens.clone(),
+        ));
         self.decoder.params(LM, &mut out);
         Ok(out)
     }
@@ -142,7 +141,10 @@ impl Vlm {
         let (b, l) = tokens.dims2()?;
         let ids = tokens.flatten_all()?;
         let w = self.cfg.decoder.width;
-        let e = self.embed_tokens.index_select(&ids, 0)?.to_dtype(DType::F32)?;
+        let e = self
+            .embed_tokens
+            .index_select(&ids, 0)?
+            .to_dtype(DType::F32)?;
         Ok((e.reshape((b, l, w))? * (w as f64).sqrt())?)
     }
 
@@ -177,12 +179,20 @@ impl Vlm {
             pad: inputs
                 .valid
                 .iter()
-                .map(|v| std::iter::repeat_n(true, n_img).chain(v.iter().copied()).collect())
+                .map(|v| {
+                    std::iter::repeat_n(true, n_img)
+                        .chain(v.iter().copied())
+                        .collect()
+                })
                 .collect(),
             ar: inputs
                 .is_target
                 .iter()
-                .map(|t| std::iter::repeat_n(false, n_img).chain(t.iter().copied()).collect())
+                .map(|t| {
+                    std::iter::repeat_n(false, n_img)
+                        .chain(t.iter().copied())
+                        .collect()
+                })
                 .collect(),
         };
         let total = n_img + l;
@@ -251,8 +261,15 @@ impl Vlm {
             DType::F32,
             &self.device,
         )?;
-        let (mut outs, cache) =
-            forward_shared(&[&self.decoder], &[x], None, &zeros, &rope, Mode::Infer, true)?;
+        let (mut outs, cache) = forward_shared(
+            &[&self.decoder],
+            &[x],
+            None,
+            &zeros,
+            &rope,
+            Mode::Infer,
+            true,
+        )?;
         let mut cache: KvCache = cache.ok_or_else(no_cache)?;
         let mut last = outs.remove(0).narrow(1, lp - 1, 1)?;
         let mut out = Vec::new();
@@ -263,7 +280,10 @@ impl Vlm {
                 Some(seqs) => {
                     let scores = logits.to_vec1::<f32>()?;
                     let mut best: Option<(u32, f32)> = None;
-                    for s in seqs.iter().filter(|s| s.len() > step && s[..step] == out[..]) {
+                    for s in seqs
+                        .iter()
+                        .filter(|s| s.len() > step && s[..step] == out[..])
+                    {
                         let (t, v) = (s[step], scores.get(s[step] as usize).copied());
                         let v = v.unwrap_or(f32::NEG_INFINITY);
                         if best.is_none_or(|(_, b)| v > b) {
@@ -288,7 +308,13 @@ impl Vlm {
             let tok = Tensor::from_vec(vec![next], (1, 1), &self.device)?;
             let keys = lp + step + 1;
             let m = Tensor::zeros((1, 1, 1, keys), DType::F32, &self.device)?;
-            let rope = Rope::new(&[vec![pos]], c.head_dim, c.rope_theta, DType::F32, &self.device)?;
+            let rope = Rope::new(
+                &[vec![pos]],
+                c.head_dim,
+                c.rope_theta,
+                DType::F32,
+                &self.device,
+            )?;
             let (mut o, new) = forward_shared(
                 &[&self.decoder],
                 &[self.embed_text(&tok)?],

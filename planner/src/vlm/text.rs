@@ -25,15 +25,19 @@ pub fn prompt(task: &str, objects: &[String], finished: &[String]) -> String {
     let left: Vec<&String> = objects
         .iter()
         .filter(|o| {
-            !finished
-                .iter()
-                .any(|c| c.strip_prefix("put the ").is_some_and(|r| r.starts_with(&format!("{o} "))))
+            !finished.iter().any(|c| {
+                c.strip_prefix("put the ")
+                    .is_some_and(|r| r.starts_with(&format!("{o} ")))
+            })
         })
         .collect();
     let left = if left.is_empty() {
         "nothing".to_string()
     } else {
-        left.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(" , ")
+        left.iter()
+            .map(|s| s.as_str())
+            .collect::<Vec<_>>()
+            .join(" , ")
     };
     let last = finished.last().map_or("start", |s| s.as_str());
     format!("{task} | left : {left} | last : {last}")
@@ -208,7 +212,11 @@ mod tests {
         assert!(row.is_target[6] && !row.is_target[5]);
         assert_eq!(row.ids[11], tok.eos);
         assert_eq!(tok.decode(&row.ids[6..11]).unwrap(), "pick up the red cup");
-        assert!(tok.row("bus the table | start", "pick up the red cup", 4, 7).is_err());
-        assert!(tok.row("bus the table", "pick up the red cup", 10, 3).is_err());
+        assert!(tok
+            .row("bus the table | start", "pick up the red cup", 4, 7)
+            .is_err());
+        assert!(tok
+            .row("bus the table", "pick up the red cup", 10, 3)
+            .is_err());
     }
 }

@@ -240,13 +240,11 @@ impl PlannerRun {
         let mut total = 0.0;
         for _ in 0..self.cfg.val_batches {
             let examples: Vec<_> = (0..self.cfg.batch)
-                .map(|_| {
-                    &self.data.val[rand::Rng::gen_range(&mut rng, 0..self.data.val.len())]
-                })
+                .map(|_| &self.data.val[rand::Rng::gen_range(&mut rng, 0..self.data.val.len())])
                 .collect();
-            let inputs = self
-                .data
-                .batch(&examples, &self.model_cfg, &self.tok, false, 0.0, &mut rng)?;
+            let inputs =
+                self.data
+                    .batch(&examples, &self.model_cfg, &self.tok, false, 0.0, &mut rng)?;
             total += self.model.loss(&inputs, Mode::Infer)?.to_scalar::<f32>()? as f64;
         }
         Ok(Some(total / self.cfg.val_batches as f64))
