@@ -102,22 +102,6 @@ pub struct OpenAiPlanner {
     label: String,
 }
 
-/// One PNG of an HWC RGB image.
-pub fn png_bytes(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>> {
-    let mut out = Vec::new();
-    {
-        let mut enc = png::Encoder::new(&mut out, width, height);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        let mut w = enc
-            .write_header()
-            .map_err(|e| Error::Backend(format!("PNG encoding: {e}")))?;
-        w.write_image_data(rgb)
-            .map_err(|e| Error::Backend(format!("PNG encoding: {e}")))?;
-    }
-    Ok(out)
-}
-
 /// The command a reply names: the vocabulary entry it equals after dropping case, quotes,
 /// trailing punctuation and a leading "command:"; or `done`.
 pub fn parse_reply(reply: &str, vocabulary: &[String]) -> Option<Proposal> {
@@ -165,7 +149,10 @@ impl OpenAiPlanner {
     pub fn request(&self, ctx: &PlanContext) -> Result<Value> {
         let mut content = vec![json!({"type": "text", "text": self.templates.user_message(ctx)})];
         for (name, rgb, w, h) in &ctx.images {
-            let b64 = base64::engine::general_purpose::STANDARD.encode(png_bytes(rgb, *w, *h)?);
+            let b64 = base64::engine::general_purpose::STANDARD.encode(
+                low_level::dataset::encode_png(rgb, *w, *h)
+                    .map_err(|e| Error::Backend(format!("camera {name}: {e}")))?,
+            );
             content.push(json!({"type": "text", "text": format!("camera: {name}")}));
             content.push(json!({
                 "type": "image_url",

@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 pub use info::{Feature, Info};
 pub use reader::{decode_png, EpisodeMeta, LeRobotDataset, PromptSource, Sample};
 pub use stats::{FeatureStats, RunningStats};
-pub use writer::{DatasetSpec, DatasetWriter, Frame};
+pub use writer::{encode_png, DatasetSpec, DatasetWriter, Frame};
 
 pub const CODEBASE_VERSION: &str = "v3.0";
 pub const STATE_KEY: &str = "observation.state";

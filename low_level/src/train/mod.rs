@@ -340,14 +340,8 @@ impl Run {
     pub fn save(&self) -> Result<PathBuf> {
         let dir = self.out.join(format!("step_{:06}", self.step));
         self.save_into(&dir)?;
-        let latest = self.out.join("latest");
-        let tmp = self.out.join(".latest.tmp");
-        let _ = std::fs::remove_dir_all(&tmp);
-        // `latest` is the step's files again; hard links, so a 3.3B run does not write 13 GB
-        // twice (a copy where the filesystem has no links).
-        link_tree(&dir, &tmp)?;
-        let _ = std::fs::remove_dir_all(&latest);
-        std::fs::rename(&tmp, &latest).map_err(|e| io(&latest, e))?;
+        // Hard links, so a 3.3B run does not write 13 GB twice.
+        publish_latest(&self.out, &dir)?;
         Ok(dir)
     }
 
@@ -391,43 +385,107 @@ impl Run {
 
     /// As [`run`](Self::run), but stops (saved) at `stop_at` if that comes first, to be
     /// continued by [`resume`](Self::resume) with the same schedule.
-    pub fn run_until(&mut self, stop_at: u64, mut on_step: impl FnMut(&StepLog)) -> Result<()> {
-        let stop_at = stop_at.min(self.cfg.steps);
-        let metrics = self.out.join("metrics.jsonl");
-        let mut f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&metrics)
-            .map_err(|e| io(&metrics, e))?;
-        while self.step < stop_at {
-            let mut log = self.step_once()?;
-            if !log.loss.is_finite() {
-                return Err(Error::Input(format!(
-                    "the loss is {} at step {}",
-                    log.loss, log.step
-                )));
-            }
-            let last = self.step == self.cfg.steps;
-            if (self.cfg.val_every > 0 && self.step % self.cfg.val_every == 0) || last {
-                log.val_loss = self.validate()?;
-            }
-            use std::io::Write;
-            writeln!(
-                f,
-                "{}",
-                serde_json::to_string(&log).expect("log serializes")
-            )
-            .map_err(|e| io(&metrics, e))?;
-            on_step(&log);
-            if (self.cfg.save_every > 0 && self.step % self.cfg.save_every == 0)
-                || last
-                || self.step == stop_at
-            {
-                self.save()?;
-            }
-        }
-        Ok(())
+    pub fn run_until(&mut self, stop_at: u64, on_step: impl FnMut(&StepLog)) -> Result<()> {
+        train_until(self, stop_at, on_step)
     }
+}
+
+/// A training run as the shared loop drives it: π0's [`Run`] and the planner's.
+pub trait Schedule {
+    type Error: From<Error>;
+    /// Steps taken, and the schedule's length.
+    fn step(&self) -> u64;
+    fn total_steps(&self) -> u64;
+    fn val_every(&self) -> u64;
+    fn save_every(&self) -> u64;
+    /// The run's folder (`metrics.jsonl` goes there).
+    fn out(&self) -> &Path;
+    fn step_once(&mut self) -> std::result::Result<StepLog, Self::Error>;
+    fn validate(&self) -> std::result::Result<Option<f64>, Self::Error>;
+    fn save(&self) -> std::result::Result<PathBuf, Self::Error>;
+}
+
+impl Schedule for Run {
+    type Error = Error;
+    fn step(&self) -> u64 {
+        self.step
+    }
+    fn total_steps(&self) -> u64 {
+        self.cfg.steps
+    }
+    fn val_every(&self) -> u64 {
+        self.cfg.val_every
+    }
+    fn save_every(&self) -> u64 {
+        self.cfg.save_every
+    }
+    fn out(&self) -> &Path {
+        &self.out
+    }
+    fn step_once(&mut self) -> Result<StepLog> {
+        Run::step_once(self)
+    }
+    fn validate(&self) -> Result<Option<f64>> {
+        Run::validate(self)
+    }
+    fn save(&self) -> Result<PathBuf> {
+        Run::save(self)
+    }
+}
+
+/// Trains to `stop_at` (at most the schedule's length), validating and saving on their periods
+/// and at the end (and at `stop_at`, so that a resume continues there), appending each step's
+/// line to `metrics.jsonl`; `on_step` sees every line.
+pub fn train_until<T: Schedule>(
+    run: &mut T,
+    stop_at: u64,
+    mut on_step: impl FnMut(&StepLog),
+) -> std::result::Result<(), T::Error> {
+    let total = run.total_steps();
+    let stop_at = stop_at.min(total);
+    let metrics = run.out().join("metrics.jsonl");
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics)
+        .map_err(|e| io(&metrics, e))?;
+    while run.step() < stop_at {
+        let mut log = run.step_once()?;
+        if !log.loss.is_finite() {
+            return Err(
+                Error::Input(format!("the loss is {} at step {}", log.loss, log.step)).into(),
+            );
+        }
+        let step = run.step();
+        let last = step == total;
+        let every = |n: u64| n > 0 && step % n == 0;
+        if every(run.val_every()) || last {
+            log.val_loss = run.validate()?;
+        }
+        use std::io::Write;
+        writeln!(
+            f,
+            "{}",
+            serde_json::to_string(&log).expect("log serializes")
+        )
+        .map_err(|e| io(&metrics, e))?;
+        on_step(&log);
+        if every(run.save_every()) || last || step == stop_at {
+            run.save()?;
+        }
+    }
+    Ok(())
+}
+
+/// Makes `out/latest` the files of `dir` (hard links, a copy where the filesystem has none),
+/// written aside and then swapped in, so a crash leaves the previous one.
+pub fn publish_latest(out: &Path, dir: &Path) -> Result<()> {
+    let latest = out.join("latest");
+    let tmp = out.join(".latest.tmp");
+    let _ = std::fs::remove_dir_all(&tmp);
+    link_tree(dir, &tmp)?;
+    let _ = std::fs::remove_dir_all(&latest);
+    std::fs::rename(&tmp, &latest).map_err(|e| io(&latest, e))
 }
 
 fn link_tree(from: &Path, to: &Path) -> Result<()> {

@@ -121,24 +121,9 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             .collect::<Vec<_>>(),
         run.out.display()
     );
-    let bar = ProgressBar::new(run.cfg.steps)
-        .with_position(run.step)
-        .with_style(
-            ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed} < {eta}]")
-                .expect("a valid template"),
-        );
+    let bar = progress_bar(run.cfg.steps, run.step);
     let stop_at = a.stop_at.unwrap_or(run.cfg.steps);
-    run.run_until(stop_at, |log: &StepLog| {
-        bar.set_position(log.step);
-        bar.set_message(format!(
-            "loss {:.4} lr {:.2e} {:.1} samples/s{}",
-            log.loss,
-            log.lr,
-            log.samples_per_s,
-            log.val_loss
-                .map_or(String::new(), |v| format!(" val {v:.4}"))
-        ));
-    })?;
+    run.run_until(stop_at, |log: &StepLog| show_step(&bar, log))?;
     bar.finish();
     let metrics = a.out.join("metrics.jsonl");
     let png = a.out.join("loss.png");
@@ -149,4 +134,25 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
     println!("checkpoint: {}", a.out.join("latest").display());
     println!("metrics: {}, curve: {}", metrics.display(), png.display());
     Ok(ExitCode::SUCCESS)
+}
+
+/// The training progress bar, at `pos` of `total` steps (π0's and the planner's).
+pub(super) fn progress_bar(total: u64, pos: u64) -> ProgressBar {
+    ProgressBar::new(total).with_position(pos).with_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed} < {eta}]")
+            .expect("a valid template"),
+    )
+}
+
+/// One step's loss, learning rate, throughput and validation loss on the bar.
+pub(super) fn show_step(bar: &ProgressBar, log: &StepLog) {
+    bar.set_position(log.step);
+    bar.set_message(format!(
+        "loss {:.4} lr {:.2e} {:.1} samples/s{}",
+        log.loss,
+        log.lr,
+        log.samples_per_s,
+        log.val_loss
+            .map_or(String::new(), |v| format!(" val {v:.4}"))
+    ));
 }

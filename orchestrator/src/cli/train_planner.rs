@@ -7,7 +7,6 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use planner::vlm::train::{PlannerRun, PlannerTrainConfig};
 use planner::vlm::VlmConfig;
 
@@ -91,24 +90,9 @@ pub fn run(a: TrainPlannerArgs) -> anyhow::Result<ExitCode> {
         run.model().num_params()?,
         run.out.display()
     );
-    let bar = ProgressBar::new(run.cfg.steps)
-        .with_position(run.step)
-        .with_style(
-            ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed} < {eta}]")
-                .expect("a valid template"),
-        );
+    let bar = super::train::progress_bar(run.cfg.steps, run.step);
     let stop_at = a.stop_at.unwrap_or(run.cfg.steps);
-    run.run_until(stop_at, |log| {
-        bar.set_position(log.step);
-        bar.set_message(format!(
-            "loss {:.4} lr {:.2e} {:.1} samples/s{}",
-            log.loss,
-            log.lr,
-            log.samples_per_s,
-            log.val_loss
-                .map_or(String::new(), |v| format!(" val {v:.4}"))
-        ));
-    })?;
+    run.run_until(stop_at, |log| super::train::show_step(&bar, log))?;
     bar.finish();
     let metrics = a.out.join("metrics.jsonl");
     let png = a.out.join("loss.png");

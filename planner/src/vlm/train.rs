@@ -10,7 +10,7 @@ use candle_core::{Device, Tensor, Var};
 use low_level::checkpoint::{MapSource, RandomSource};
 use low_level::nn::Mode;
 use low_level::train::optim::{self, AdamW, AdamWConfig, Ema};
-use low_level::train::StepLog;
+use low_level::train::{Schedule, StepLog};
 use low_level::WeightDtype;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -250,16 +250,11 @@ impl PlannerRun {
         Ok(Some(total / self.cfg.val_batches as f64))
     }
 
-    /// `out/step_N` and `out/latest` (written aside, then swapped in).
+    /// `out/step_N`, and `out/latest` as links to it.
     pub fn save(&self) -> Result<PathBuf> {
         let dir = self.out.join(format!("step_{:06}", self.step));
         self.save_into(&dir)?;
-        let latest = self.out.join("latest");
-        let tmp = self.out.join(".latest.tmp");
-        let _ = std::fs::remove_dir_all(&tmp);
-        self.save_into(&tmp)?;
-        let _ = std::fs::remove_dir_all(&latest);
-        std::fs::rename(&tmp, &latest).map_err(|e| io(&latest, e))?;
+        low_level::train::publish_latest(&self.out, &dir)?;
         Ok(dir)
     }
 
@@ -291,39 +286,37 @@ impl PlannerRun {
             .map_err(|e| io(&p, e))
     }
 
-    /// Trains to `stop_at` (at most `cfg.steps`), validating and saving on their periods and
-    /// at the end, appending to `metrics.jsonl`.
-    pub fn run_until(&mut self, stop_at: u64, mut on_step: impl FnMut(&StepLog)) -> Result<()> {
-        let stop_at = stop_at.min(self.cfg.steps);
-        let metrics = self.out.join("metrics.jsonl");
-        let mut f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&metrics)
-            .map_err(|e| io(&metrics, e))?;
-        while self.step < stop_at {
-            let mut log = self.step_once()?;
-            if !log.loss.is_finite() {
-                return Err(VlmError::Input(format!(
-                    "the loss is {} at step {}",
-                    log.loss, log.step
-                )));
-            }
-            let last = self.step == self.cfg.steps;
-            if (self.cfg.val_every > 0 && self.step % self.cfg.val_every == 0) || last {
-                log.val_loss = self.validate()?;
-            }
-            use std::io::Write;
-            writeln!(f, "{}", serde_json::to_string(&log).expect("serializes"))
-                .map_err(|e| io(&metrics, e))?;
-            on_step(&log);
-            if (self.cfg.save_every > 0 && self.step % self.cfg.save_every == 0)
-                || last
-                || self.step == stop_at
-            {
-                self.save()?;
-            }
-        }
-        Ok(())
+    /// Trains to `stop_at` (at most `cfg.steps`) with π0's loop
+    /// (`low_level::train::train_until`).
+    pub fn run_until(&mut self, stop_at: u64, on_step: impl FnMut(&StepLog)) -> Result<()> {
+        low_level::train::train_until(self, stop_at, on_step)
+    }
+}
+
+impl Schedule for PlannerRun {
+    type Error = VlmError;
+    fn step(&self) -> u64 {
+        self.step
+    }
+    fn total_steps(&self) -> u64 {
+        self.cfg.steps
+    }
+    fn val_every(&self) -> u64 {
+        self.cfg.val_every
+    }
+    fn save_every(&self) -> u64 {
+        self.cfg.save_every
+    }
+    fn out(&self) -> &Path {
+        &self.out
+    }
+    fn step_once(&mut self) -> Result<StepLog> {
+        PlannerRun::step_once(self)
+    }
+    fn validate(&self) -> Result<Option<f64>> {
+        PlannerRun::validate(self)
+    }
+    fn save(&self) -> Result<PathBuf> {
+        PlannerRun::save(self)
     }
 }
