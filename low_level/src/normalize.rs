@@ -156,9 +156,8 @@ mod tests {
 
     #[test]
     fn openpi_layout_and_errors() {
-        let dir = std::env::temp_dir().join(format!("pi0-norm-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join("norm_stats.json");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("norm_stats.json");
         std::fs::write(&p, r#"{"norm_stats": {"state": {"mean": [0.0], "std": [1.0]}, "actions": {"mean": [0.0], "std": [2.0], "q01": [-1.0], "q99": [1.0]}}}"#).unwrap();
         let ns = NormStats::load(&p).unwrap();
         assert_eq!(ns.actions.std, vec![2.0]);

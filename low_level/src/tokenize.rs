@@ -108,7 +108,8 @@ mod tests {
 
     #[test]
     fn appends_newline_pads_right_and_masks() {
-        let dir = std::env::temp_dir().join(format!("pi0-tok-{}", std::process::id()));
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().to_path_buf();
         let p = write_test_tokenizer(&dir);
         let tok = PromptTokenizer::from_file(&p, 10).unwrap();
         let t = tok.encode("pick up the cup").unwrap();

@@ -20,11 +20,12 @@ fn golden_dir() -> PathBuf {
     ))
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("pi0-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// A fresh folder removed when the returned guard drops.
+fn tmp(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix(&format!("pi0-test-{name}-"))
+        .tempdir()
+        .unwrap()
 }
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
@@ -202,7 +203,8 @@ fn checkpoint_round_trips_and_hub_layout_loads() {
     let want = flow::sample_actions(&g.model, &inputs, noise).unwrap();
 
     // Our own layout.
-    let dir = tmp("ckpt");
+    let dir_guard = tmp("ckpt");
+    let dir = dir_guard.path().to_path_buf();
     checkpoint::save(&dir, &g.model, None, None).unwrap();
     for f in ["model.safetensors", "config.json"] {
         assert!(dir.join(f).is_file(), "{f}");
@@ -215,7 +217,8 @@ fn checkpoint_round_trips_and_hub_layout_loads() {
     );
 
     // The hub layout: no `model.` prefix, no embed_tokens (the LM head stands in).
-    let hub = tmp("hub");
+    let hub_guard = tmp("hub");
+    let hub = hub_guard.path().to_path_buf();
     let mut tensors: HashMap<String, Tensor> = HashMap::new();
     for (k, t) in g.model.params().unwrap() {
         if k.ends_with("language_model.embed_tokens.weight") {
@@ -258,7 +261,8 @@ fn checkpoint_round_trips_and_hub_layout_loads() {
 
 #[test]
 fn lerobot_config_without_hf_configs_takes_sizes_from_weights() {
-    let dir = tmp("nohf");
+    let dir_guard = tmp("nohf");
+    let dir = dir_guard.path().to_path_buf();
     let policy = golden_dir().join("policy");
     std::fs::copy(policy.join("config.json"), dir.join("config.json")).unwrap();
     std::fs::copy(
@@ -282,7 +286,8 @@ fn policy_infers_a_chunk_with_norm_stats_tokenizer_and_a_missing_camera() {
         &mut RandomSource::new(7, WeightDtype::F32, &Device::Cpu),
     )
     .unwrap();
-    let dir = tmp("policy");
+    let dir_guard = tmp("policy");
+    let dir = dir_guard.path().to_path_buf();
     let tok = dir.join("tok.json");
     std::fs::write(&tok, r#"{"version":"1.0","truncation":null,"padding":null,"added_tokens":[],"normalizer":null,
       "pre_tokenizer":{"type":"Whitespace"},"post_processor":null,"decoder":null,
@@ -404,7 +409,8 @@ fn bf16_weights_run_and_stay_close_to_f32() {
     let d = max_diff(&a, &b);
     assert!(d.is_finite() && d < 0.2, "bf16 vs f32: {d}");
     // And a bf16 checkpoint keeps its dtype through save/load.
-    let dir = tmp("bf16");
+    let dir_guard = tmp("bf16");
+    let dir = dir_guard.path().to_path_buf();
     checkpoint::save(&dir, &bf, None, None).unwrap();
     let back = checkpoint::load_model(&dir, &Device::Cpu).unwrap();
     assert_eq!(

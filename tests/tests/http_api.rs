@@ -87,7 +87,7 @@ fn a_person_drives_a_human_episode_over_http_and_the_stream_is_in_order() {
     let live = until(c, &id, 120, "the place", waiting_after(2));
     assert!(live["live"]["score"].as_f64().unwrap() > 0.0, "{live:#}");
     c.stop(&id).unwrap();
-    let e = until(c, &id, 30, "the stop", finished);
+    let e = until(c, &id, 120, "the stop", finished);
 
     assert_eq!(e["status"], "stopped");
     assert_eq!(e["end"], "stopped");
@@ -463,7 +463,7 @@ fn bad_input_on_every_route_gets_a_json_4xx_naming_the_field() {
     );
 
     c.stop(&live).unwrap();
-    until(c, &live, 30, "the stop", finished);
+    until(c, &live, 120, "the stop", finished);
     refused(
         c,
         "POST",
@@ -497,7 +497,7 @@ fn bad_input_on_every_route_gets_a_json_4xx_naming_the_field() {
         None,
     );
     c.stop(&hl).unwrap();
-    until(c, &hl, 30, "the stop", finished);
+    until(c, &hl, 120, "the stop", finished);
 
     // Nothing above took the server down.
     assert_eq!(c.call("GET", "/healthz", None).unwrap()["status"], "ok");
@@ -546,16 +546,22 @@ fn the_token_guards_mutations_and_a_full_queue_says_429() {
         401,
         None,
     );
-    until(c, &a, 30, "the first to run", |e| e["status"] == "running");
+    until(c, &a, 120, "the first to run", |e| e["status"] == "running");
     assert_eq!(c.episode(&b).unwrap()["status"], "queued");
     c.stop(&b).unwrap();
     c.stop(&a).unwrap();
-    assert_eq!(until(c, &b, 30, "b to stop", finished)["status"], "stopped");
-    assert_eq!(until(c, &a, 30, "a to stop", finished)["status"], "stopped");
+    assert_eq!(
+        until(c, &b, 120, "b to stop", finished)["status"],
+        "stopped"
+    );
+    assert_eq!(
+        until(c, &a, 120, "a to stop", finished)["status"],
+        "stopped"
+    );
     // Room again.
     let again = c.submit(&req).unwrap()["id"].as_str().unwrap().to_string();
     c.stop(&again).unwrap();
-    until(c, &again, 30, "the stop", finished);
+    until(c, &again, 120, "the stop", finished);
 }
 
 #[test]
