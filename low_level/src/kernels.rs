@@ -2,7 +2,9 @@
 //! `exp(x - max) * (1 / sum)`, RMSNorm as `x * rsqrt(mean + eps)`, LayerNorm as
 //! `(x * rstd - mean * rstd) * w + b`, tanh-GELU as `0.5x(1 + tanh(c(x + k x³)))`), which
 //! candle's own fused kernels do not; one pass instead of the five or six ops of the composed
-//! forms. They have no backward: training uses `nn`'s composed forms.
+//! forms. The inference kernels record no graph; the `*_train` ones have the same forward and a
+//! fused backward (candle's own fused softmax and norms have none, and their compositions cost a
+//! pass and an allocation per op in both directions).
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
@@ -377,6 +379,503 @@ pub fn gelu_tanh_train(x: &Tensor) -> Result<Tensor> {
     Ok(x.contiguous()?.apply_op1(GeluTanhTrain)?)
 }
 
+/// Per-row work in parallel over fixed blocks of rows, with per-block column partial sums added
+/// in block order afterwards: the result does not depend on the thread count or on scheduling,
+/// which the bit-exact resume of training relies on.
+const COL_BLOCK_ROWS: usize = 64;
+
+fn column_sums(
+    rows: usize,
+    dim: usize,
+    width: usize,
+    f: impl Fn(usize, &mut [f32]) + Sync,
+) -> Vec<f32> {
+    let blocks: Vec<usize> = (0..rows.div_ceil(COL_BLOCK_ROWS)).collect();
+    let partial = |&blk: &usize| {
+        let mut acc = vec![0f32; width * dim];
+        for r in blk * COL_BLOCK_ROWS..((blk + 1) * COL_BLOCK_ROWS).min(rows) {
+            f(r, &mut acc);
+        }
+        acc
+    };
+    let parts: Vec<Vec<f32>> = if rows * dim >= PAR_MIN {
+        blocks.par_iter().map(partial).collect()
+    } else {
+        blocks.iter().map(partial).collect()
+    };
+    let mut out = vec![0f32; width * dim];
+    for p in parts {
+        out.iter_mut().zip(p).for_each(|(o, v)| *o += v);
+    }
+    out
+}
+
+fn rms_rstd(x: &[f32], eps: f32) -> f32 {
+    let ms = x.iter().map(|v| v * v).sum::<f32>() / x.len() as f32;
+    1.0 / (ms + eps).sqrt()
+}
+
+/// Gemma's RMSNorm for training: `x r (1 + w)`, r = rsqrt(mean(x²) + eps).
+struct RmsNormTrain(f32);
+
+impl CustomOp2 for RmsNormTrain {
+    fn name(&self) -> &'static str {
+        "pi0-rms-norm-train"
+    }
+    fn cpu_fwd(
+        &self,
+        s: &CpuStorage,
+        l: &Layout,
+        a: &CpuStorage,
+        al: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        RmsNorm(self.0, true).cpu_fwd(s, l, a, al)
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (x, w, g) = (x.contiguous()?, w.contiguous()?, g.contiguous()?);
+        let dx = x.apply_op3_no_bwd(&w, &g, &RmsNormGradX(self.0))?;
+        let dw = x.apply_op2_no_bwd(&g, &RmsNormGradW(self.0))?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+/// dx = r (g a - x r² mean(g a x)), a = 1 + w.
+struct RmsNormGradX(f32);
+
+impl CustomOp3 for RmsNormGradX {
+    fn name(&self) -> &'static str {
+        "pi0-rms-norm-grad-x"
+    }
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous(xs, xl, "rms_norm grad x")?;
+        let w = contiguous(ws, wl, "rms_norm grad weight")?;
+        let g = contiguous(gs, gl, "rms_norm grad")?;
+        let dim = w.len();
+        if x.len() != g.len() || dim == 0 || x.len() % dim != 0 {
+            candle_core::bail!(
+                "rms_norm grad: shapes {:?} {:?} {:?}",
+                xl.dims(),
+                wl.dims(),
+                gl.dims()
+            );
+        }
+        let eps = self.0;
+        let row = |x: &[f32], g: &[f32], d: &mut [f32]| {
+            let r = rms_rstd(x, eps);
+            let dot = x
+                .iter()
+                .zip(g)
+                .zip(w)
+                .map(|((&x, &g), &w)| g * (1.0 + w) * x)
+                .sum::<f32>()
+                / dim as f32;
+            let c = r * r * dot;
+            for (((d, &x), &g), &w) in d.iter_mut().zip(x).zip(g).zip(w) {
+                *d = r * (g * (1.0 + w) - x * c);
+            }
+        };
+        let mut dst = vec![0f32; x.len()];
+        if x.len() >= PAR_MIN {
+            dst.par_chunks_mut(dim)
+                .zip(x.par_chunks(dim).zip(g.par_chunks(dim)))
+                .with_min_len((PAR_PIECE / dim).max(1))
+                .for_each(|(d, (x, g))| row(x, g, d));
+        } else {
+            dst.chunks_mut(dim)
+                .zip(x.chunks(dim).zip(g.chunks(dim)))
+                .for_each(|(d, (x, g))| row(x, g, d));
+        }
+        Ok((CpuStorage::F32(dst), xl.shape().clone()))
+    }
+}
+
+/// dw = Σ_rows g x r.
+struct RmsNormGradW(f32);
+
+impl CustomOp2 for RmsNormGradW {
+    fn name(&self) -> &'static str {
+        "pi0-rms-norm-grad-w"
+    }
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous(xs, xl, "rms_norm grad x")?;
+        let g = contiguous(gs, gl, "rms_norm grad")?;
+        let dim = xl.dims()[xl.dims().len() - 1];
+        if x.len() != g.len() || dim == 0 {
+            candle_core::bail!("rms_norm grad: shapes {:?} {:?}", xl.dims(), gl.dims());
+        }
+        let eps = self.0;
+        let dw = column_sums(x.len() / dim, dim, 1, |r, acc| {
+            let (x, g) = (&x[r * dim..(r + 1) * dim], &g[r * dim..(r + 1) * dim]);
+            let rs = rms_rstd(x, eps);
+            for ((a, &x), &g) in acc.iter_mut().zip(x).zip(g) {
+                *a += g * x * rs;
+            }
+        });
+        Ok((CpuStorage::F32(dw), Shape::from(dim)))
+    }
+}
+
+/// Training's LayerNorm: the inference kernel's forward with a fused backward.
+struct LayerNormTrain(f32);
+
+impl CustomOp3 for LayerNormTrain {
+    fn name(&self) -> &'static str {
+        "pi0-layer-norm-train"
+    }
+    fn cpu_fwd(
+        &self,
+        s: &CpuStorage,
+        l: &Layout,
+        w: &CpuStorage,
+        wl: &Layout,
+        b: &CpuStorage,
+        bl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        LayerNorm(self.0).cpu_fwd(s, l, w, wl, b, bl)
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (x, w, g) = (x.contiguous()?, w.contiguous()?, g.contiguous()?);
+        let dx = x.apply_op3_no_bwd(&w, &g, &LayerNormGradX(self.0))?;
+        let dwb = x.apply_op2_no_bwd(&g, &LayerNormGradWb(self.0))?;
+        Ok((Some(dx), Some(dwb.get(0)?), Some(dwb.get(1)?)))
+    }
+}
+
+fn layer_norm_stats(x: &[f32], eps: f32) -> (f32, f32) {
+    let n = x.len() as f32;
+    let mean = x.iter().sum::<f32>() / n;
+    let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    (mean, 1.0 / (var.max(0.0) + eps).sqrt())
+}
+
+/// dx = rstd (gw - mean(gw) - x̂ mean(gw x̂)), x̂ = (x - mean) rstd.
+struct LayerNormGradX(f32);
+
+impl CustomOp3 for LayerNormGradX {
+    fn name(&self) -> &'static str {
+        "pi0-layer-norm-grad-x"
+    }
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous(xs, xl, "layer_norm grad x")?;
+        let w = contiguous(ws, wl, "layer_norm grad weight")?;
+        let g = contiguous(gs, gl, "layer_norm grad")?;
+        let dim = w.len();
+        if x.len() != g.len() || dim == 0 || x.len() % dim != 0 {
+            candle_core::bail!(
+                "layer_norm grad: shapes {:?} {:?} {:?}",
+                xl.dims(),
+                wl.dims(),
+                gl.dims()
+            );
+        }
+        let eps = self.0;
+        let row = |x: &[f32], g: &[f32], d: &mut [f32]| {
+            let (mean, rstd) = layer_norm_stats(x, eps);
+            let (mut s1, mut s2) = (0f32, 0f32);
+            for ((&x, &g), &w) in x.iter().zip(g).zip(w) {
+                let gw = g * w;
+                s1 += gw;
+                s2 += gw * (x - mean) * rstd;
+            }
+            let (m1, m2) = (s1 / dim as f32, s2 / dim as f32);
+            for (((d, &x), &g), &w) in d.iter_mut().zip(x).zip(g).zip(w) {
+                let xh = (x - mean) * rstd;
+                *d = rstd * (g * w - m1 - xh * m2);
+            }
+        };
+        let mut dst = vec![0f32; x.len()];
+        if x.len() >= PAR_MIN {
+            dst.par_chunks_mut(dim)
+                .zip(x.par_chunks(dim).zip(g.par_chunks(dim)))
+                .with_min_len((PAR_PIECE / dim).max(1))
+                .for_each(|(d, (x, g))| row(x, g, d));
+        } else {
+            dst.chunks_mut(dim)
+                .zip(x.chunks(dim).zip(g.chunks(dim)))
+                .for_each(|(d, (x, g))| row(x, g, d));
+        }
+        Ok((CpuStorage::F32(dst), xl.shape().clone()))
+    }
+}
+
+/// [dw; db] = [Σ_rows g x̂; Σ_rows g], as a (2, dim) tensor.
+struct LayerNormGradWb(f32);
+
+impl CustomOp2 for LayerNormGradWb {
+    fn name(&self) -> &'static str {
+        "pi0-layer-norm-grad-wb"
+    }
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous(xs, xl, "layer_norm grad x")?;
+        let g = contiguous(gs, gl, "layer_norm grad")?;
+        let dim = xl.dims()[xl.dims().len() - 1];
+        if x.len() != g.len() || dim == 0 {
+            candle_core::bail!("layer_norm grad: shapes {:?} {:?}", xl.dims(), gl.dims());
+        }
+        let eps = self.0;
+        let out = column_sums(x.len() / dim, dim, 2, |r, acc| {
+            let (x, g) = (&x[r * dim..(r + 1) * dim], &g[r * dim..(r + 1) * dim]);
+            let (mean, rstd) = layer_norm_stats(x, eps);
+            let (dw, db) = acc.split_at_mut(dim);
+            for (((a, b), &x), &g) in dw.iter_mut().zip(db.iter_mut()).zip(x).zip(g) {
+                *a += g * (x - mean) * rstd;
+                *b += g;
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((2, dim))))
+    }
+}
+
+/// Training's masked softmax: the inference kernel's forward; d scores = scale p (g - Σ g p).
+struct MaskedSoftmaxTrain {
+    scale: f32,
+}
+
+impl CustomOp2 for MaskedSoftmaxTrain {
+    fn name(&self) -> &'static str {
+        "pi0-masked-softmax-train"
+    }
+    fn cpu_fwd(
+        &self,
+        s: &CpuStorage,
+        l: &Layout,
+        m: &CpuStorage,
+        ml: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        MaskedSoftmax { scale: self.scale }.cpu_fwd(s, l, m, ml)
+    }
+    fn bwd(
+        &self,
+        _scores: &Tensor,
+        _mask: &Tensor,
+        res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let d = res
+            .contiguous()?
+            .apply_op2_no_bwd(&g.contiguous()?, &SoftmaxGrad(self.scale))?;
+        Ok((Some(d), None))
+    }
+}
+
+struct SoftmaxGrad(f32);
+
+impl CustomOp2 for SoftmaxGrad {
+    fn name(&self) -> &'static str {
+        "pi0-softmax-grad"
+    }
+    fn cpu_fwd(
+        &self,
+        ps: &CpuStorage,
+        pl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let p = contiguous(ps, pl, "softmax grad probs")?;
+        let g = contiguous(gs, gl, "softmax grad")?;
+        let dim = pl.dims()[pl.dims().len() - 1];
+        if p.len() != g.len() || dim == 0 {
+            candle_core::bail!("softmax grad: shapes {:?} {:?}", pl.dims(), gl.dims());
+        }
+        let scale = self.0;
+        let row = |p: &[f32], g: &[f32], d: &mut [f32]| {
+            let dot = p.iter().zip(g).map(|(p, g)| p * g).sum::<f32>();
+            for ((d, &p), &g) in d.iter_mut().zip(p).zip(g) {
+                *d = scale * p * (g - dot);
+            }
+        };
+        let mut dst = vec![0f32; p.len()];
+        if p.len() >= PAR_MIN {
+            dst.par_chunks_mut(dim)
+                .zip(p.par_chunks(dim).zip(g.par_chunks(dim)))
+                .with_min_len((PAR_PIECE / dim).max(1))
+                .for_each(|(d, (p, g))| row(p, g, d));
+        } else {
+            dst.chunks_mut(dim)
+                .zip(p.chunks(dim).zip(g.chunks(dim)))
+                .for_each(|(d, (p, g))| row(p, g, d));
+        }
+        Ok((CpuStorage::F32(dst), pl.shape().clone()))
+    }
+}
+
+/// Rotary embedding for training, in the split-half layout: `y1 = x1 c - x2 s`,
+/// `y2 = x2 c + x1 s` (candle's fused rope has no backward). The backward is the rotation by
+/// the opposite angle: the same kernel with `-sin`.
+struct RopeTrain;
+
+fn rope_cpu(
+    x: &[f32],
+    dims: &[usize],
+    cos: &[f32],
+    sin: &[f32],
+    sign: f32,
+) -> candle_core::Result<Vec<f32>> {
+    let [b, h, l, hd] = dims else {
+        candle_core::bail!("rope: x must be (B, H, L, hd), got {dims:?}")
+    };
+    let (b, h, l, hd) = (*b, *h, *l, *hd);
+    let half = hd / 2;
+    if hd % 2 != 0 || cos.len() != b * l * half || sin.len() != cos.len() {
+        candle_core::bail!("rope: tables of {} values do not fit x {dims:?}", cos.len());
+    }
+    let mut dst = vec![0f32; x.len()];
+    let head = |(i, (d, x)): (usize, (&mut [f32], &[f32]))| {
+        // i indexes (b, h) pairs; each holds L rows of hd.
+        let bi = i / h;
+        for t in 0..l {
+            let tab = (bi * l + t) * half;
+            let (c, s) = (&cos[tab..tab + half], &sin[tab..tab + half]);
+            let (xr, dr) = (&x[t * hd..(t + 1) * hd], &mut d[t * hd..(t + 1) * hd]);
+            let (x1, x2) = xr.split_at(half);
+            let (d1, d2) = dr.split_at_mut(half);
+            for j in 0..half {
+                let sj = sign * s[j];
+                d1[j] = x1[j] * c[j] - x2[j] * sj;
+                d2[j] = x2[j] * c[j] + x1[j] * sj;
+            }
+        }
+    };
+    if x.len() >= PAR_MIN {
+        dst.par_chunks_mut(l * hd)
+            .zip(x.par_chunks(l * hd))
+            .enumerate()
+            .for_each(head);
+    } else {
+        dst.chunks_mut(l * hd)
+            .zip(x.chunks(l * hd))
+            .enumerate()
+            .for_each(head);
+    }
+    Ok(dst)
+}
+
+impl CustomOp3 for RopeTrain {
+    fn name(&self) -> &'static str {
+        "pi0-rope-train"
+    }
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        cs: &CpuStorage,
+        cl: &Layout,
+        ss: &CpuStorage,
+        sl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous(xs, xl, "rope x")?;
+        let cos = contiguous(cs, cl, "rope cos")?;
+        let sin = contiguous(ss, sl, "rope sin")?;
+        let dst = rope_cpu(x, xl.dims(), cos, sin, 1.0)?;
+        Ok((CpuStorage::F32(dst), xl.shape().clone()))
+    }
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dx =
+            g.contiguous()?
+                .apply_op3_no_bwd(&cos.contiguous()?, &sin.contiguous()?, &RopeBack)?;
+        Ok((Some(dx), None, None))
+    }
+}
+
+struct RopeBack;
+
+impl CustomOp3 for RopeBack {
+    fn name(&self) -> &'static str {
+        "pi0-rope-back"
+    }
+    fn cpu_fwd(
+        &self,
+        gs: &CpuStorage,
+        gl: &Layout,
+        cs: &CpuStorage,
+        cl: &Layout,
+        ss: &CpuStorage,
+        sl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let g = contiguous(gs, gl, "rope grad")?;
+        let cos = contiguous(cs, cl, "rope cos")?;
+        let sin = contiguous(ss, sl, "rope sin")?;
+        let dst = rope_cpu(g, gl.dims(), cos, sin, -1.0)?;
+        Ok((CpuStorage::F32(dst), gl.shape().clone()))
+    }
+}
+
+/// `x` (B, H, L, hd); `cos`/`sin` (B, L, hd/2), the halves of the split-half tables.
+pub fn rope_train(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    Ok(x.contiguous()?
+        .apply_op3(&cos.contiguous()?, &sin.contiguous()?, RopeTrain)?)
+}
+
+pub fn gemma_rms_norm_train(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
+    Ok(x.contiguous()?
+        .apply_op2(&w.contiguous()?, RmsNormTrain(eps as f32))?)
+}
+
+pub fn layer_norm_train(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    Ok(x.contiguous()?.apply_op3(
+        &w.contiguous()?,
+        &b.contiguous()?,
+        LayerNormTrain(eps as f32),
+    )?)
+}
+
+pub fn masked_softmax_train(scores: &Tensor, mask: &Tensor, scale: f64) -> Result<Tensor> {
+    Ok(scores.contiguous()?.apply_op2(
+        &mask.contiguous()?,
+        MaskedSoftmaxTrain {
+            scale: scale as f32,
+        },
+    )?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -402,11 +901,11 @@ mod tests {
                 ),
                 (
                     nn::gemma_rms_norm(&x, &w, 1e-6, Mode::Infer).unwrap(),
-                    nn::gemma_rms_norm(&x, &w, 1e-6, Mode::Train).unwrap(),
+                    nn::gemma_rms_norm_composed(&x, &w, 1e-6).unwrap(),
                 ),
                 (
                     nn::layer_norm(&x, &w, &b, 1e-6, Mode::Infer).unwrap(),
-                    nn::layer_norm(&x, &w, &b, 1e-6, Mode::Train).unwrap(),
+                    nn::layer_norm_composed(&x, &w, &b, 1e-6).unwrap(),
                 ),
                 (
                     nn::gelu_tanh(&x, Mode::Infer).unwrap(),
@@ -461,10 +960,144 @@ mod tests {
             assert!(
                 close(
                     &rope.apply(&q, Mode::Infer).unwrap(),
-                    &rope.apply(&q, Mode::Train).unwrap()
+                    &rope.apply_composed(&q).unwrap()
                 ) < 1e-6
             );
         }
+    }
+}
+
+#[cfg(test)]
+mod train_kernel_tests {
+    use super::*;
+    use crate::nn;
+    use candle_core::{Device, Var};
+
+    fn diff(a: &Tensor, b: &Tensor) -> f32 {
+        crate::reference::max_abs_diff("kernel", a, b).unwrap()
+    }
+
+    /// The value and the gradient of `sum(f(vars) * probe)` for each var.
+    fn value_and_grads(
+        vars: &[Var],
+        probe: &Tensor,
+        f: impl Fn(&[&Tensor]) -> Tensor,
+    ) -> (Tensor, Vec<Tensor>) {
+        let ts: Vec<&Tensor> = vars.iter().map(|v| v.as_tensor()).collect();
+        let y = f(&ts);
+        let grads = (&y * probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let gs = ts.iter().map(|t| grads.get(t).unwrap().clone()).collect();
+        (y, gs)
+    }
+
+    fn assert_same(what: &str, fused: (Tensor, Vec<Tensor>), composed: (Tensor, Vec<Tensor>)) {
+        let d = diff(&fused.0, &composed.0);
+        assert!(d < 2e-6, "{what} value: {d}");
+        for (i, (a, b)) in fused.1.iter().zip(&composed.1).enumerate() {
+            assert_eq!(a.dims(), b.dims(), "{what} grad {i} shape");
+            // Relative to the gradient's size: the weight grads sum over up to 1200 rows.
+            let scale = b
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                .max(1.0);
+            let d = diff(a, b) / scale;
+            assert!(d < 2e-5, "{what} grad {i}: {d}");
+        }
+    }
+
+    #[test]
+    fn training_kernels_have_the_gradients_of_the_compositions() {
+        let dev = Device::Cpu;
+        // Large enough that the parallel paths run too.
+        for rows in [3usize, 1200] {
+            let x = Var::from_tensor(
+                &(Tensor::randn(0f32, 2.0, (2, rows, 64), &dev).unwrap() + 0.5).unwrap(),
+            )
+            .unwrap();
+            let w = Var::from_tensor(&Tensor::randn(0f32, 0.3, 64, &dev).unwrap()).unwrap();
+            let b = Var::from_tensor(&Tensor::randn(0f32, 0.3, 64, &dev).unwrap()).unwrap();
+            let probe = Tensor::randn(0f32, 1.0, (2, rows, 64), &dev).unwrap();
+            let xw = [x.clone(), w.clone()];
+            assert_same(
+                &format!("rms_norm rows {rows}"),
+                value_and_grads(&xw, &probe, |t| {
+                    gemma_rms_norm_train(t[0], t[1], 1e-6).unwrap()
+                }),
+                value_and_grads(&xw, &probe, |t| {
+                    nn::gemma_rms_norm_composed(t[0], t[1], 1e-6).unwrap()
+                }),
+            );
+            let xwb = [x.clone(), w.clone(), b.clone()];
+            assert_same(
+                &format!("layer_norm rows {rows}"),
+                value_and_grads(&xwb, &probe, |t| {
+                    layer_norm_train(t[0], t[1], t[2], 1e-6).unwrap()
+                }),
+                value_and_grads(&xwb, &probe, |t| {
+                    nn::layer_norm_composed(t[0], t[1], t[2], 1e-6).unwrap()
+                }),
+            );
+        }
+        // RoPE: the fused rotation and its backward against the composition.
+        let pos: Vec<Vec<i64>> = vec![(0..7).collect(), (2..9).collect()];
+        let rope = nn::Rope::new(&pos, 16, 10000.0, candle_core::DType::F32, &dev).unwrap();
+        let q = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 3, 7, 16), &dev).unwrap()).unwrap();
+        let probe_q = Tensor::randn(0f32, 1.0, (2, 3, 7, 16), &dev).unwrap();
+        assert_same(
+            "rope",
+            value_and_grads(&[q.clone()], &probe_q, |t| {
+                rope.apply(t[0], nn::Mode::Train).unwrap()
+            }),
+            value_and_grads(&[q.clone()], &probe_q, |t| {
+                rope.apply_composed(t[0]).unwrap()
+            }),
+        );
+        // Attention scores (B, H, Lq, Lk) with a mask that blocks some keys of some rows.
+        let (bsz, h, lq, lk) = (2, 3, 40, 56);
+        let scores =
+            Var::from_tensor(&Tensor::randn(0f32, 3.0, (bsz, h, lq, lk), &dev).unwrap()).unwrap();
+        let allowed: Vec<f32> = (0..bsz * lq * lk)
+            .map(|i| {
+                if (i * 7) % 5 == 0 && i % lk != 0 {
+                    nn::MASK_VALUE
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let mask = Tensor::from_vec(allowed, (bsz, 1, lq, lk), &dev).unwrap();
+        let probe = Tensor::randn(0f32, 1.0, (bsz, h, lq, lk), &dev).unwrap();
+        let scale = 0.125;
+        assert_same(
+            "masked softmax",
+            value_and_grads(&[scores.clone()], &probe, |t| {
+                masked_softmax_train(t[0], &mask, scale).unwrap()
+            }),
+            value_and_grads(&[scores.clone()], &probe, |t| {
+                let s = (t[0] * scale).unwrap().broadcast_add(&mask).unwrap();
+                nn::softmax_last(&s, nn::Mode::Train).unwrap()
+            }),
+        );
+    }
+
+    #[test]
+    fn column_sums_do_not_depend_on_the_thread_count() {
+        let x = Tensor::randn(0f32, 1.0, (3000, 64), &Device::Cpu).unwrap();
+        let g = Tensor::randn(0f32, 1.0, (3000, 64), &Device::Cpu).unwrap();
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| x.apply_op2_no_bwd(&g, &RmsNormGradW(1e-6)).unwrap())
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        assert_eq!(run(1), run(3));
     }
 }
 

@@ -1,6 +1,8 @@
-//! The layers π0 is built from, each in two forms: fused candle kernels for inference, and
-//! compositions of differentiable ops for training (candle's fused softmax, RMSNorm and
-//! LayerNorm kernels have no backward, so gradients through them silently vanish).
+//! The layers π0 is built from, each in up to three forms: fused kernels without a graph for
+//! inference, fused kernels with their own backward for f32 training on the CPU, and
+//! compositions of differentiable ops for every other device and dtype (candle's fused softmax,
+//! RMSNorm, LayerNorm and RoPE kernels have no backward, so gradients through them silently
+//! vanish).
 
 use candle_core::{DType, Tensor, D};
 
@@ -67,11 +69,25 @@ fn fused(mode: Mode, x: &Tensor) -> bool {
     mode == Mode::Infer && x.dtype() == DType::F32 && x.device().is_cpu()
 }
 
+/// Whether training may use the fused kernels with their own backward (f32 on CPU; elsewhere
+/// the compositions, whose ops candle differentiates on every device).
+fn fused_train(mode: Mode, x: &Tensor) -> bool {
+    mode == Mode::Train && x.dtype() == DType::F32 && x.device().is_cpu()
+}
+
 /// Gemma RMSNorm: `x * rsqrt(mean(x²) + eps) * (1 + w)`; the stored weight is zero-centred.
 pub fn gemma_rms_norm(x: &Tensor, weight: &Tensor, eps: f64, mode: Mode) -> Result<Tensor> {
     if fused(mode, x) {
         return kernels::gemma_rms_norm(x, &cast(weight, x.dtype())?, eps);
     }
+    if fused_train(mode, x) && weight.dtype() == DType::F32 {
+        return kernels::gemma_rms_norm_train(x, weight, eps);
+    }
+    gemma_rms_norm_composed(x, weight, eps)
+}
+
+/// The composition of differentiable ops that the fused kernels are tested against.
+pub fn gemma_rms_norm_composed(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
     let alpha = (cast(weight, x.dtype())? + 1.0)?;
     let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
     Ok(x.broadcast_mul(&(ms + eps)?.sqrt()?.recip()?)?
@@ -90,14 +106,21 @@ pub fn layer_norm(
     if fused(mode, x) {
         return kernels::layer_norm(x, &w, &b, eps);
     }
+    if fused_train(mode, x) && weight.dtype() == DType::F32 && bias.dtype() == DType::F32 {
+        return kernels::layer_norm_train(x, weight, bias, eps);
+    }
+    layer_norm_composed(x, &w, &b, eps)
+}
+
+pub fn layer_norm_composed(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
     let mean = x.mean_keepdim(D::Minus1)?;
     let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(D::Minus1)?;
     let rstd = (var + eps)?.sqrt()?.recip()?;
     let shift = (mean * &rstd)?.neg()?;
     Ok(x.broadcast_mul(&rstd)?
         .broadcast_add(&shift)?
-        .broadcast_mul(&w)?
-        .broadcast_add(&b)?)
+        .broadcast_mul(w)?
+        .broadcast_add(b)?)
 }
 
 /// Softmax over the last dim: `exp(x - max) * (1 / sum)`.
@@ -138,6 +161,8 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, mode: Mode) 
     let scale = (hd as f64).powf(-0.5);
     let probs = if fused(mode, &raw) {
         kernels::masked_softmax(&raw.reshape((b, h, lq, lk))?, mask, scale)?
+    } else if fused_train(mode, &raw) && mask.dtype() == DType::F32 {
+        kernels::masked_softmax_train(&raw.reshape((b, h, lq, lk))?, mask, scale)?
     } else {
         let scores = (raw * scale)?
             .reshape((b, h, lq, lk))?
@@ -212,6 +237,14 @@ impl Rope {
                 &self.sin_half,
             )?);
         }
+        if fused_train(mode, x) && self.cos_half.dtype() == DType::F32 {
+            return kernels::rope_train(x, &self.cos_half, &self.sin_half);
+        }
+        self.apply_composed(x)
+    }
+
+    /// The composition of differentiable ops (any device and dtype).
+    pub fn apply_composed(&self, x: &Tensor) -> Result<Tensor> {
         let hd = x.dim(D::Minus1)?;
         let x1 = x.narrow(D::Minus1, 0, hd / 2)?;
         let x2 = x.narrow(D::Minus1, hd / 2, hd / 2)?;
