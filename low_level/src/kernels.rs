@@ -379,11 +379,13 @@ pub fn gelu_tanh_train(x: &Tensor) -> Result<Tensor> {
     Ok(x.contiguous()?.apply_op1(GeluTanhTrain)?)
 }
 
-/// Per-row work in parallel over fixed blocks of rows, with per-block column partial sums added
-/// in block order afterwards: the result does not depend on the thread count or on scheduling,
-/// which the bit-exact resume of training relies on.
+/// Rows per block of `column_sums`.
 const COL_BLOCK_ROWS: usize = 64;
 
+/// Column sums of a per-row contribution (`f(row, acc)` adds row `row` into `acc`, `width` x
+/// `dim` values): blocks of rows in parallel, their partial sums then added in block order, so
+/// the result does not depend on the thread count or on scheduling, which the bit-exact resume
+/// of training relies on.
 fn column_sums(
     rows: usize,
     dim: usize,
