@@ -62,6 +62,27 @@ fn rows_map(src: &[f32], dim: usize, f: impl Fn(&[f32], &mut [f32]) + Sync) -> V
     dst
 }
 
+/// `rows_map` over two inputs of the same shape, row by row.
+fn rows_map2(
+    a: &[f32],
+    b: &[f32],
+    dim: usize,
+    f: impl Fn(&[f32], &[f32], &mut [f32]) + Sync,
+) -> Vec<f32> {
+    let mut dst = vec![0f32; a.len()];
+    if a.len() >= PAR_MIN {
+        dst.par_chunks_mut(dim)
+            .zip(a.par_chunks(dim).zip(b.par_chunks(dim)))
+            .with_min_len((PAR_PIECE / dim.max(1)).max(1))
+            .for_each(|(d, (a, b))| f(a, b, d));
+    } else {
+        dst.chunks_mut(dim)
+            .zip(a.chunks(dim).zip(b.chunks(dim)))
+            .for_each(|(d, (a, b))| f(a, b, d));
+    }
+    dst
+}
+
 fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
     let data = match s {
         CpuStorage::F32(v) => v,
@@ -490,17 +511,7 @@ impl CustomOp3 for RmsNormGradX {
                 *d = r * (g * (1.0 + w) - x * c);
             }
         };
-        let mut dst = vec![0f32; x.len()];
-        if x.len() >= PAR_MIN {
-            dst.par_chunks_mut(dim)
-                .zip(x.par_chunks(dim).zip(g.par_chunks(dim)))
-                .with_min_len((PAR_PIECE / dim).max(1))
-                .for_each(|(d, (x, g))| row(x, g, d));
-        } else {
-            dst.chunks_mut(dim)
-                .zip(x.chunks(dim).zip(g.chunks(dim)))
-                .for_each(|(d, (x, g))| row(x, g, d));
-        }
+        let dst = rows_map2(x, g, dim, row);
         Ok((CpuStorage::F32(dst), xl.shape().clone()))
     }
 }
@@ -620,17 +631,7 @@ impl CustomOp3 for LayerNormGradX {
                 *d = rstd * (g * w - m1 - xh * m2);
             }
         };
-        let mut dst = vec![0f32; x.len()];
-        if x.len() >= PAR_MIN {
-            dst.par_chunks_mut(dim)
-                .zip(x.par_chunks(dim).zip(g.par_chunks(dim)))
-                .with_min_len((PAR_PIECE / dim).max(1))
-                .for_each(|(d, (x, g))| row(x, g, d));
-        } else {
-            dst.chunks_mut(dim)
-                .zip(x.chunks(dim).zip(g.chunks(dim)))
-                .for_each(|(d, (x, g))| row(x, g, d));
-        }
+        let dst = rows_map2(x, g, dim, row);
         Ok((CpuStorage::F32(dst), xl.shape().clone()))
     }
 }
@@ -727,25 +728,17 @@ impl CustomOp2 for SoftmaxGrad {
                 *d = scale * p * (g - dot);
             }
         };
-        let mut dst = vec![0f32; p.len()];
-        if p.len() >= PAR_MIN {
-            dst.par_chunks_mut(dim)
-                .zip(p.par_chunks(dim).zip(g.par_chunks(dim)))
-                .with_min_len((PAR_PIECE / dim).max(1))
-                .for_each(|(d, (p, g))| row(p, g, d));
-        } else {
-            dst.chunks_mut(dim)
-                .zip(p.chunks(dim).zip(g.chunks(dim)))
-                .for_each(|(d, (p, g))| row(p, g, d));
-        }
+        let dst = rows_map2(p, g, dim, row);
         Ok((CpuStorage::F32(dst), pl.shape().clone()))
     }
 }
 
 /// Rotary embedding for training, in the split-half layout: `y1 = x1 c - x2 s`,
 /// `y2 = x2 c + x1 s` (candle's fused rope has no backward). The backward is the rotation by
-/// the opposite angle: the same kernel with `-sin`.
-struct RopeTrain;
+/// the opposite angle: the same kernel with `sign = -1`.
+struct RopeTrain {
+    sign: f32,
+}
 
 fn rope_cpu(
     x: &[f32],
@@ -809,7 +802,7 @@ impl CustomOp3 for RopeTrain {
         let x = contiguous(xs, xl, "rope x")?;
         let cos = contiguous(cs, cl, "rope cos")?;
         let sin = contiguous(ss, sl, "rope sin")?;
-        let dst = rope_cpu(x, xl.dims(), cos, sin, 1.0)?;
+        let dst = rope_cpu(x, xl.dims(), cos, sin, self.sign)?;
         Ok((CpuStorage::F32(dst), xl.shape().clone()))
     }
     fn bwd(
@@ -820,40 +813,22 @@ impl CustomOp3 for RopeTrain {
         _res: &Tensor,
         g: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let dx =
-            g.contiguous()?
-                .apply_op3_no_bwd(&cos.contiguous()?, &sin.contiguous()?, &RopeBack)?;
+        let dx = g.contiguous()?.apply_op3_no_bwd(
+            &cos.contiguous()?,
+            &sin.contiguous()?,
+            &RopeTrain { sign: -self.sign },
+        )?;
         Ok((Some(dx), None, None))
-    }
-}
-
-struct RopeBack;
-
-impl CustomOp3 for RopeBack {
-    fn name(&self) -> &'static str {
-        "pi0-rope-back"
-    }
-    fn cpu_fwd(
-        &self,
-        gs: &CpuStorage,
-        gl: &Layout,
-        cs: &CpuStorage,
-        cl: &Layout,
-        ss: &CpuStorage,
-        sl: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let g = contiguous(gs, gl, "rope grad")?;
-        let cos = contiguous(cs, cl, "rope cos")?;
-        let sin = contiguous(ss, sl, "rope sin")?;
-        let dst = rope_cpu(g, gl.dims(), cos, sin, -1.0)?;
-        Ok((CpuStorage::F32(dst), gl.shape().clone()))
     }
 }
 
 /// `x` (B, H, L, hd); `cos`/`sin` (B, L, hd/2), the halves of the split-half tables.
 pub fn rope_train(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
-    Ok(x.contiguous()?
-        .apply_op3(&cos.contiguous()?, &sin.contiguous()?, RopeTrain)?)
+    Ok(x.contiguous()?.apply_op3(
+        &cos.contiguous()?,
+        &sin.contiguous()?,
+        RopeTrain { sign: 1.0 },
+    )?)
 }
 
 pub fn gemma_rms_norm_train(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
