@@ -76,6 +76,12 @@ pub struct Pi0Config {
     pub time_offset: f64,
     #[serde(default)]
     pub dtype: WeightDtype,
+    /// openpi's `DeltaActions`: the action dims (from the first) the model predicts relative to
+    /// the state at the chunk's first frame, with the state added back on output. Joint positions
+    /// are learned as offsets this way; the gripper stays absolute. Empty: absolute actions (as
+    /// lerobot's PI0).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub delta_action_mask: Vec<bool>,
 }
 
 fn gemma_2b() -> GemmaConfig {
@@ -136,6 +142,7 @@ impl Pi0Config {
             time_scale: 0.999,
             time_offset: 0.001,
             dtype: WeightDtype::F32,
+            delta_action_mask: Vec::new(),
         }
     }
 
@@ -239,6 +246,13 @@ impl Pi0Config {
         }
     }
 
+    /// openpi's `make_bool_mask(n, -k)`: the first `n` action dims as deltas, the rest absolute.
+    pub fn delta_mask_first(&self, n: usize) -> Vec<bool> {
+        (0..self.action_dim.min(self.state_dim))
+            .map(|d| d < n)
+            .collect()
+    }
+
     pub fn image_tokens_per_camera(&self) -> usize {
         let side = self.image_size / self.vision.patch_size;
         side * side
@@ -300,6 +314,13 @@ impl Pi0Config {
             return err(format!(
                 "state_dim/action_dim ({}/{}) exceed max_state_dim/max_action_dim ({}/{})",
                 self.state_dim, self.action_dim, self.max_state_dim, self.max_action_dim
+            ));
+        }
+        if self.delta_action_mask.len() > self.action_dim.min(self.state_dim) {
+            return err(format!(
+                "delta_action_mask has {} entries; it covers action dims that have a state dim (at most {})",
+                self.delta_action_mask.len(),
+                self.action_dim.min(self.state_dim)
             ));
         }
         for (name, n) in [

@@ -14,6 +14,7 @@ pub mod mask;
 pub mod model;
 pub mod nn;
 pub mod normalize;
+pub mod open_loop;
 pub mod policy;
 pub mod preprocess;
 pub mod reference;

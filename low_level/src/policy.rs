@@ -203,6 +203,7 @@ impl Policy {
                 ns.actions
                     .unnormalize("actions", &mut a, self.action_norm)?;
             }
+            preprocess::absolute_actions(&cfg.delta_action_mask, &obs.state, &mut a);
             actions.push(a);
         }
         Ok(ActionChunk { actions })

@@ -144,9 +144,35 @@ pub fn pad_vector(v: &[f32], n: usize, what: &str) -> Result<Vec<f32>> {
     Ok(out)
 }
 
+/// openpi's `DeltaActions` on one action: `action[d] -= state[d]` where `mask[d]`.
+pub fn delta_actions(mask: &[bool], state: &[f32], action: &mut [f32]) {
+    for ((a, s), _) in action.iter_mut().zip(state).zip(mask).filter(|(_, &m)| m) {
+        *a -= s;
+    }
+}
+
+/// openpi's `AbsoluteActions`, the inverse of [`delta_actions`].
+pub fn absolute_actions(mask: &[bool], state: &[f32], action: &mut [f32]) {
+    for ((a, s), _) in action.iter_mut().zip(state).zip(mask).filter(|(_, &m)| m) {
+        *a += s;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn delta_actions_touch_only_masked_dims_and_invert() {
+        let (mask, state) = ([true, true, false], [1.0, -2.0, 5.0]);
+        let mut a = [1.5, 0.0, 0.25];
+        delta_actions(&mask, &state, &mut a);
+        assert_eq!(a, [0.5, 2.0, 0.25]);
+        absolute_actions(&mask, &state, &mut a);
+        assert_eq!(a, [1.5, 0.0, 0.25]);
+        absolute_actions(&[], &state, &mut a);
+        assert_eq!(a, [1.5, 0.0, 0.25], "an empty mask is absolute actions");
+    }
 
     #[test]
     fn resize_keeps_aspect_and_pads_centred() {

@@ -305,3 +305,140 @@ fn datasets_mix_by_frames_to_the_power_0_43() {
         mix.weights[0]
     );
 }
+
+/// With delta actions the norm stats and the batch targets are of (action - state at the chunk's
+/// first frame) on the masked dims, over whole chunks; the other dims stay absolute.
+#[test]
+fn delta_actions_enter_norm_stats_and_targets() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    let mut w = DatasetWriter::create(&root, spec()).unwrap();
+    for k in 0..9 {
+        w.add_frame(frame(0, k)).unwrap();
+    }
+    w.save_episode("bus the table").unwrap();
+    w.finish().unwrap();
+    let cfg = low_level::train::TrainConfig {
+        val_fraction: 0.0,
+        ..Default::default()
+    };
+    let mut model = low_level::Pi0Config::tiny();
+    model.cameras = vec!["base_0_rgb".into(), "wrist_0_rgb".into()];
+    model.state_dim = 7;
+    model.action_dim = 7;
+    model.chunk_size = 9;
+    model.delta_action_mask = model.delta_mask_first(6);
+    model.validate().unwrap();
+    let mix = low_level::train::data::Mixture::open(&[root], &cfg, &model).unwrap();
+    let ns = mix.norm_stats(&model.delta_action_mask);
+    // frame(0, k): state[d] = k + 0.1 d, action[d] = state[d] + 0.5, 9 frames. The stats take
+    // chunk offsets 0 and 7 (stride 7), clamped at the episode's end: delta on dims 0..6 is
+    // min(i + k, 8) - i + 0.5; dim 6 stays absolute, min(i + k, 8) + 0.6 + 0.5.
+    let rows: Vec<(f32, f32)> = (0..9)
+        .flat_map(|i: usize| {
+            [0, 7].map(|k| {
+                let j = (i + k).min(8);
+                ((j - i) as f32 + 0.5, j as f32 + 1.1)
+            })
+        })
+        .collect();
+    let n = rows.len() as f32;
+    let mean: f32 = rows.iter().map(|r| r.0).sum::<f32>() / n;
+    let std = (rows.iter().map(|r| (r.0 - mean).powi(2)).sum::<f32>() / n).sqrt();
+    let mean6: f32 = rows.iter().map(|r| r.1).sum::<f32>() / n;
+    for d in 0..6 {
+        assert!(
+            (ns.actions.mean[d] - mean).abs() < 1e-4,
+            "{:?} vs {mean}",
+            ns.actions.mean
+        );
+        assert!(
+            (ns.actions.std[d] - std).abs() < 1e-4,
+            "{:?} vs {std}",
+            ns.actions.std
+        );
+    }
+    assert!(
+        (ns.actions.mean[6] - mean6).abs() < 1e-4,
+        "{:?}",
+        ns.actions.mean
+    );
+    assert!((ns.state.mean[0] - 4.0).abs() < 1e-5);
+
+    let tok_dir = tempfile::tempdir().unwrap();
+    let tok_path = tok_dir.path().join("tokenizer.json");
+    low_level::tokenize::train_word_level(&mix.prompts(), &tok_path).unwrap();
+    let tok =
+        low_level::tokenize::PromptTokenizer::from_file(&tok_path, model.max_token_len).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let batch = mix
+        .batch(&[(0, 2)], &model, &tok, &ns, false, &mut rng)
+        .unwrap();
+    let targets: Vec<Vec<Vec<f32>>> = batch.actions.to_vec3().unwrap();
+    // Frame 2 + k's action minus frame 2's state is k + 0.5 (inside the episode: k <= 6).
+    for (k, row) in targets[0].iter().enumerate().take(7) {
+        let want = (k as f32 + 0.5 - mean) / std;
+        assert!(
+            (row[0] - want).abs() < 1e-3,
+            "step {k}: {} vs {want}",
+            row[0]
+        );
+        let want6 = (2.0 + k as f32 + 1.1 - ns.actions.mean[6]) / ns.actions.std[6];
+        assert!(
+            (row[6] - want6).abs() < 1e-3,
+            "step {k} gripper: {} vs {want6}",
+            row[6]
+        );
+    }
+}
+
+/// The open-loop score: the frames that have a full window of recorded actions, the hold-still
+/// baseline exactly (frame i + k's action is frame i's state + k + 0.5: 1.5 on average over
+/// k = 0, 1, 2), finite model errors, and bad arguments
+/// refused by name.
+#[test]
+fn open_loop_scores_windows_and_the_hold_baseline() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write(&root);
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let mut cfg = low_level::Pi0Config::tiny();
+    cfg.cameras = vec!["base_0_rgb".into(), "wrist_0_rgb".into()];
+    cfg.state_dim = 7;
+    cfg.action_dim = 7;
+    let model = low_level::Pi0Model::new(
+        &cfg,
+        &mut low_level::checkpoint::RandomSource::new(
+            5,
+            low_level::WeightDtype::F32,
+            &candle_core::Device::Cpu,
+        ),
+    )
+    .unwrap();
+    let tok = dir.path().join("tokenizer.json");
+    let prompts: Vec<String> = ["bus the table", "set the table", "segment 0", "segment 1"]
+        .map(String::from)
+        .into();
+    low_level::tokenize::train_word_level(&prompts, &tok).unwrap();
+    let policy = low_level::Policy::new(model, None, Some(&tok)).unwrap();
+    // Episodes of 5 and 4 frames; a window of 3 fits frames 0-2 and 5-6; every 2nd: 0, 2, 6.
+    let r = low_level::open_loop::open_loop(&policy, &ds, 2, 3, 0).unwrap();
+    assert_eq!((r.frames, r.executes), (3, 3));
+    assert!(
+        r.hold_err.iter().all(|e| (e - 1.5).abs() < 1e-5),
+        "{:?}",
+        r.hold_err
+    );
+    for v in [&r.annotation_err, &r.task_err, &r.prompt_effect] {
+        assert_eq!(v.len(), 7);
+        assert!(v.iter().all(|e| e.is_finite() && *e >= 0.0), "{v:?}");
+    }
+    assert!(
+        r.prompt_effect.iter().any(|e| *e > 0.0),
+        "different prompts give different chunks"
+    );
+    let err = low_level::open_loop::open_loop(&policy, &ds, 0, 3, 0).unwrap_err();
+    assert!(err.to_string().contains("every"), "{err}");
+    let err = low_level::open_loop::open_loop(&policy, &ds, 1, 6, 0).unwrap_err();
+    assert!(err.to_string().contains("no frame"), "{err}");
+}

@@ -347,6 +347,29 @@ fn policy_infers_a_chunk_with_norm_stats_tokenizer_and_a_missing_camera() {
         a
     );
 
+    // With delta actions the same network's output is an offset from the state on the masked
+    // dims, and the mask survives a save.
+    let mut delta = Policy::load(&ck, &Device::Cpu).unwrap();
+    delta.model.cfg.delta_action_mask = delta.model.cfg.delta_mask_first(3);
+    let d = delta.infer(&obs, Some(&noise)).unwrap();
+    for (rd, ra) in d.actions.iter().zip(&a.actions) {
+        for j in 0..cfg.action_dim {
+            let expected = ra[j] + if j < 3 { obs.state[j] } else { 0.0 };
+            assert!(
+                (rd[j] - expected).abs() < 1e-6,
+                "dim {j}: {} vs {expected}",
+                rd[j]
+            );
+        }
+    }
+    let ck_delta = dir.join("delta");
+    delta.save(&ck_delta).unwrap();
+    let reloaded = Policy::load(&ck_delta, &Device::Cpu).unwrap();
+    assert_eq!(
+        reloaded.model.cfg.delta_action_mask,
+        vec![true, true, true, false, false, false, false][..cfg.action_dim.min(cfg.state_dim)]
+    );
+
     // Bad input is an error naming what was wrong.
     let mut bad = obs.clone();
     bad.state.push(0.0);

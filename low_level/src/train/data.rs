@@ -18,6 +18,9 @@ use crate::preprocess::{self, Image};
 use crate::tokenize::PromptTokenizer;
 use crate::Pi0Config;
 
+/// Chunk offsets between the delta actions that enter the norm stats.
+const DELTA_STATS_STRIDE: usize = 7;
+
 pub struct Mixture {
     pub roots: Vec<PathBuf>,
     pub datasets: Vec<LeRobotDataset>,
@@ -139,8 +142,9 @@ impl Mixture {
         out
     }
 
-    /// Mean and std (and 1%/99% quantiles) of state and actions over the training frames.
-    pub fn norm_stats(&self) -> NormStats {
+    /// Mean and std (and 1%/99% quantiles) of state and actions over the training frames, the
+    /// actions as the model sees them: deltas from the chunk's first state on `delta_mask`'s dims.
+    pub fn norm_stats(&self, delta_mask: &[bool]) -> NormStats {
         let collect = |get: &dyn Fn(&LeRobotDataset, usize) -> Vec<f32>| {
             let mut rows = Vec::new();
             for (ds, frames) in self.datasets.iter().zip(&self.train) {
@@ -150,9 +154,28 @@ impl Mixture {
             }
             stats(&rows)
         };
+        if delta_mask.is_empty() {
+            return NormStats {
+                state: collect(&|ds, i| ds.state(i).to_vec()),
+                actions: collect(&|ds, i| ds.action(i).to_vec()),
+            };
+        }
+        // Delta actions depend on how far into the chunk they are, so their stats are taken over
+        // chunks, as openpi's (every DELTA_STATS_STRIDE-th offset, to bound the memory).
+        let mut rows = Vec::new();
+        for (ds, frames) in self.datasets.iter().zip(&self.train) {
+            for &i in frames {
+                let last = ds.episode_of(i).to - 1;
+                for k in (0..self.horizon).step_by(DELTA_STATS_STRIDE) {
+                    let mut a = ds.action((i + k).min(last)).to_vec();
+                    preprocess::delta_actions(delta_mask, ds.state(i), &mut a);
+                    rows.push(a);
+                }
+            }
+        }
         NormStats {
             state: collect(&|ds, i| ds.state(i).to_vec()),
-            actions: collect(&|ds, i| ds.action(i).to_vec()),
+            actions: stats(&rows),
         }
     }
 
@@ -240,6 +263,7 @@ impl Mixture {
             state.extend(preprocess::pad_vector(&st, cfg.max_state_dim, "state")?);
             for (a, valid) in sample.actions.iter().zip(&sample.action_mask) {
                 let mut a = a.clone();
+                preprocess::delta_actions(&cfg.delta_action_mask, &sample.state, &mut a);
                 norm.actions
                     .normalize("actions", &mut a, NormMode::MeanStd)?;
                 actions.extend(preprocess::pad_vector(&a, cfg.max_action_dim, "actions")?);

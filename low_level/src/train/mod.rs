@@ -153,8 +153,8 @@ fn io(path: &Path, e: std::io::Error) -> Error {
 }
 
 impl Run {
-    /// A new run over `datasets`: from `init` (a checkpoint to fine-tune) or random weights of
-    /// `model_cfg`; norm stats from the training episodes; the tokenizer given, or one trained on
+    /// A new run over `datasets`: from `init` (a checkpoint to fine-tune; `model_cfg`'s
+    /// `delta_action_mask`, when set, replaces its own) or random weights of `model_cfg`; norm stats from the training episodes; the tokenizer given, or one trained on
     /// the datasets' tasks and annotations.
     pub fn new(
         cfg: TrainConfig,
@@ -177,7 +177,15 @@ impl Run {
         }
         let dev = Device::Cpu;
         let base = match init {
-            Some(dir) => checkpoint::load_model(dir, &dev)?,
+            Some(dir) => {
+                let mut base = checkpoint::load_model(dir, &dev)?;
+                // Fine-tuning may switch to delta actions; it never silently drops them.
+                if !model_cfg.delta_action_mask.is_empty() {
+                    base.cfg.delta_action_mask = model_cfg.delta_action_mask.clone();
+                    base.cfg.validate()?;
+                }
+                base
+            }
             None => {
                 // A fresh model's token budget fits the longest prompt of the data (the text
                 // positions carry no weights, so this changes no shapes).
@@ -205,7 +213,7 @@ impl Run {
         };
         let model_cfg = base.cfg.clone();
         data.check_model(&model_cfg)?;
-        let norm = data.norm_stats();
+        let norm = data.norm_stats(&model_cfg.delta_action_mask);
         let (model, vars) = base.to_trainable()?;
         let train_idx = (0..vars.len())
             .filter(|&i| cfg.trainable.includes(&vars[i].0))

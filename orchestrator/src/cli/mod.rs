@@ -9,6 +9,7 @@ mod console;
 mod dataset;
 mod demo;
 mod eval;
+mod eval_actions;
 mod eval_planner;
 mod reference_check;
 mod run;
@@ -46,6 +47,8 @@ enum Command {
     Train(train::TrainArgs),
     /// Train the in-house VLM planner on the datasets' segment commands.
     TrainPlanner(train_planner::TrainPlannerArgs),
+    /// A π0 checkpoint's open-loop action error on recorded episodes, beside holding still.
+    EvalActions(eval_actions::EvalActionsArgs),
     /// The planner's offline accuracy: its command against the oracle's on dataset frames.
     EvalPlanner(eval_planner::EvalPlannerArgs),
     /// A planner checkpoint served as an OpenAI-compatible chat-completions endpoint.
@@ -83,6 +86,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Checkpoint(c) => checkpoint::run(c),
         Command::Train(a) => train::run(a),
         Command::TrainPlanner(a) => train_planner::run(a),
+        Command::EvalActions(a) => eval_actions::run(a),
         Command::EvalPlanner(a) => eval_planner::run(a),
         Command::ServePlanner(a) => serve_planner::run(a),
         Command::Console(a) => console::run(a),

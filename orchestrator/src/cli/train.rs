@@ -52,6 +52,10 @@ pub struct TrainArgs {
     /// Train the action expert and the state/action/time projections only.
     #[arg(long)]
     expert_only: bool,
+    /// Predict the first N action dims as offsets from the current state (openpi's
+    /// DeltaActions; 6 = this arm's joints, the gripper staying absolute). 0: absolute actions.
+    #[arg(long, default_value_t = 0)]
+    delta_actions: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Stop (saved) at this step, to continue later with --resume on the same schedule.
@@ -99,6 +103,18 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             .collect();
         model_cfg.state_dim = ds.state_dim();
         model_cfg.action_dim = ds.action_dim();
+        if a.delta_actions > model_cfg.action_dim.min(model_cfg.state_dim) {
+            anyhow::bail!(
+                "--delta-actions {}: {} has {} action and {} state dims",
+                a.delta_actions,
+                first.display(),
+                model_cfg.action_dim,
+                model_cfg.state_dim
+            );
+        }
+        if a.delta_actions > 0 {
+            model_cfg.delta_action_mask = model_cfg.delta_mask_first(a.delta_actions);
+        }
         Run::new(
             cfg,
             model_cfg,
