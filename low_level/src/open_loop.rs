@@ -1,7 +1,8 @@
 //! Open-loop action error: a policy's chunks on a dataset's recorded frames against the actions
 //! that were recorded there, beside the trivial baseline of holding the current state. A policy
 //! that does no better than holding still has not learned where to move, whatever its loss says;
-//! one whose chunk does not change with the prompt does not read the command.
+//! one whose chunk does not change with the prompt does not read the command, and one whose chunk
+//! does not change when its cameras are masked does not look.
 
 use std::collections::BTreeMap;
 
@@ -24,10 +25,15 @@ pub struct OpenLoopReport {
     pub hold_err: Vec<f64>,
     /// Between the two prompts' chunks (same noise): how much the command moves the actions.
     pub prompt_effect: Vec<f64>,
+    /// Prompted with the annotation, every camera masked as missing.
+    pub no_images_err: Vec<f64>,
+    /// Between the annotation-prompted chunks with and without the cameras.
+    pub image_effect: Vec<f64>,
 }
 
-/// Scores every `every`-th frame whose next `executes` actions lie inside its episode. Both
-/// prompts of a frame start from the same noise, drawn from `seed`.
+/// Scores every `every`-th frame whose next `executes` actions lie inside its episode. The three
+/// chunks of a frame (annotation, task, annotation without cameras) start from the same noise,
+/// drawn from `seed`.
 pub fn open_loop(
     policy: &Policy,
     ds: &LeRobotDataset,
@@ -53,7 +59,7 @@ pub fn open_loop(
     }
     let d = cfg.action_dim;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut sums = [vec![0f64; d], vec![0f64; d], vec![0f64; d], vec![0f64; d]];
+    let mut sums: [Vec<f64>; 6] = std::array::from_fn(|_| vec![0f64; d]);
     let mut frames = 0;
     for i in (0..ds.len()).step_by(every) {
         if i + executes > ds.episode_of(i).to {
@@ -80,6 +86,7 @@ pub fn open_loop(
         let noise = flow::sample_noise(cfg, 1, &mut rng, policy.model.device())?
             .flatten_all()?
             .to_vec1::<f32>()?;
+        let annotation_prompt = annotation.clone();
         let mut obs = Observation {
             images,
             state: state.clone(),
@@ -88,6 +95,12 @@ pub fn open_loop(
         let by_annotation = policy.infer(&obs, Some(&noise))?;
         obs.prompt = task;
         let by_task = policy.infer(&obs, Some(&noise))?;
+        let blind = Observation {
+            images: BTreeMap::new(),
+            state: state.clone(),
+            prompt: annotation_prompt,
+        };
+        let by_blind = policy.infer(&blind, Some(&noise))?;
         for k in 0..executes {
             let recorded = ds.action(i + k);
             for j in 0..d {
@@ -97,6 +110,9 @@ pub fn open_loop(
                 sums[1][j] += (t - recorded[j]).abs() as f64;
                 sums[2][j] += (hold - recorded[j]).abs() as f64;
                 sums[3][j] += (a - t).abs() as f64;
+                let b = by_blind.actions[k][j];
+                sums[4][j] += (b - recorded[j]).abs() as f64;
+                sums[5][j] += (a - b).abs() as f64;
             }
         }
         frames += 1;
@@ -107,7 +123,7 @@ pub fn open_loop(
         )));
     }
     let n = (frames * executes) as f64;
-    let [annotation_err, task_err, hold_err, prompt_effect] =
+    let [annotation_err, task_err, hold_err, prompt_effect, no_images_err, image_effect] =
         sums.map(|v| v.into_iter().map(|s| s / n).collect());
     Ok(OpenLoopReport {
         frames,
@@ -116,5 +132,7 @@ pub fn open_loop(
         task_err,
         hold_err,
         prompt_effect,
+        no_images_err,
+        image_effect,
     })
 }

@@ -429,13 +429,23 @@ fn open_loop_scores_windows_and_the_hold_baseline() {
         "{:?}",
         r.hold_err
     );
-    for v in [&r.annotation_err, &r.task_err, &r.prompt_effect] {
+    for v in [
+        &r.annotation_err,
+        &r.task_err,
+        &r.prompt_effect,
+        &r.no_images_err,
+        &r.image_effect,
+    ] {
         assert_eq!(v.len(), 7);
         assert!(v.iter().all(|e| e.is_finite() && *e >= 0.0), "{v:?}");
     }
     assert!(
         r.prompt_effect.iter().any(|e| *e > 0.0),
         "different prompts give different chunks"
+    );
+    assert!(
+        r.image_effect.iter().any(|e| *e > 0.0),
+        "masking the cameras changes the chunk"
     );
     let err = low_level::open_loop::open_loop(&policy, &ds, 0, 3, 0).unwrap_err();
     assert!(err.to_string().contains("every"), "{err}");

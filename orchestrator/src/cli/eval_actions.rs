@@ -1,6 +1,6 @@
 //! `pi0 eval-actions`: a π0 checkpoint's open-loop action error on recorded (ideally held-out)
-//! episodes, per action dim, beside holding the current state, and how much the prompt moves
-//! the chunk; writes `results.md`.
+//! episodes, per action dim, beside holding the current state, and how much the prompt and the
+//! cameras move the chunk; writes `results.md`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -33,24 +33,31 @@ pub struct EvalActionsArgs {
 fn table(name: &str, r: &OpenLoopReport) -> String {
     let mut md = format!(
         "{name}: {} frames, mean |action - recorded| over the first {} actions of each chunk\n\n\
-         | dim | annotation prompt | task prompt | hold the state | prompt effect |\n\
-         | --- | --- | --- | --- | --- |\n",
+         | dim | annotation prompt | task prompt | no cameras | hold the state | prompt effect | camera effect |\n\
+         | --- | --- | --- | --- | --- | --- | --- |\n",
         r.frames, r.executes
     );
     let d = r.annotation_err.len();
     for j in 0..d {
         md += &format!(
-            "| {j} | {:.4} | {:.4} | {:.4} | {:.4} |\n",
-            r.annotation_err[j], r.task_err[j], r.hold_err[j], r.prompt_effect[j]
+            "| {j} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} |\n",
+            r.annotation_err[j],
+            r.task_err[j],
+            r.no_images_err[j],
+            r.hold_err[j],
+            r.prompt_effect[j],
+            r.image_effect[j]
         );
     }
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     md += &format!(
-        "| mean | {:.4} | {:.4} | {:.4} | {:.4} |\n\n",
+        "| mean | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} |\n\n",
         mean(&r.annotation_err),
         mean(&r.task_err),
+        mean(&r.no_images_err),
         mean(&r.hold_err),
-        mean(&r.prompt_effect)
+        mean(&r.prompt_effect),
+        mean(&r.image_effect)
     );
     md
 }
