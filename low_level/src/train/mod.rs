@@ -154,8 +154,9 @@ fn io(path: &Path, e: std::io::Error) -> Error {
 
 impl Run {
     /// A new run over `datasets`: from `init` (a checkpoint to fine-tune; `model_cfg`'s
-    /// `delta_action_mask`, when set, replaces its own) or random weights of `model_cfg`; norm stats from the training episodes; the tokenizer given, or one trained on
-    /// the datasets' tasks and annotations.
+    /// `delta_action_mask`, when set, replaces its own) or random weights of `model_cfg`; norm
+    /// stats from the training episodes; the tokenizer given, or one trained on the datasets'
+    /// tasks and annotations.
     pub fn new(
         cfg: TrainConfig,
         model_cfg: Pi0Config,
