@@ -94,6 +94,23 @@ fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Res
     }
 }
 
+/// The two same-shape f32 inputs of a row-wise gradient op (`first` and the incoming gradient),
+/// with their row length.
+fn grad_pair<'a>(
+    first: (&'a CpuStorage, &Layout),
+    grad: (&'a CpuStorage, &Layout),
+    what: &str,
+) -> candle_core::Result<(&'a [f32], &'a [f32], usize)> {
+    let a = contiguous(first.0, first.1, what)?;
+    let g = contiguous(grad.0, grad.1, what)?;
+    let dims = first.1.dims();
+    let dim = dims.last().copied().unwrap_or(0);
+    if a.len() != g.len() || dim == 0 {
+        candle_core::bail!("{what}: shapes {:?} {:?}", dims, grad.1.dims());
+    }
+    Ok((a, g, dim))
+}
+
 struct Softmax;
 
 impl CustomOp1 for Softmax {
@@ -530,12 +547,7 @@ impl CustomOp2 for RmsNormGradW {
         gs: &CpuStorage,
         gl: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let x = contiguous(xs, xl, "rms_norm grad x")?;
-        let g = contiguous(gs, gl, "rms_norm grad")?;
-        let dim = xl.dims()[xl.dims().len() - 1];
-        if x.len() != g.len() || dim == 0 {
-            candle_core::bail!("rms_norm grad: shapes {:?} {:?}", xl.dims(), gl.dims());
-        }
+        let (x, g, dim) = grad_pair((xs, xl), (gs, gl), "rms_norm grad")?;
         let eps = self.0;
         let dw = column_sums(x.len() / dim, dim, 1, |r, acc| {
             let (x, g) = (&x[r * dim..(r + 1) * dim], &g[r * dim..(r + 1) * dim]);
@@ -650,12 +662,7 @@ impl CustomOp2 for LayerNormGradWb {
         gs: &CpuStorage,
         gl: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let x = contiguous(xs, xl, "layer_norm grad x")?;
-        let g = contiguous(gs, gl, "layer_norm grad")?;
-        let dim = xl.dims()[xl.dims().len() - 1];
-        if x.len() != g.len() || dim == 0 {
-            candle_core::bail!("layer_norm grad: shapes {:?} {:?}", xl.dims(), gl.dims());
-        }
+        let (x, g, dim) = grad_pair((xs, xl), (gs, gl), "layer_norm grad")?;
         let eps = self.0;
         let out = column_sums(x.len() / dim, dim, 2, |r, acc| {
             let (x, g) = (&x[r * dim..(r + 1) * dim], &g[r * dim..(r + 1) * dim]);
@@ -715,12 +722,7 @@ impl CustomOp2 for SoftmaxGrad {
         gs: &CpuStorage,
         gl: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let p = contiguous(ps, pl, "softmax grad probs")?;
-        let g = contiguous(gs, gl, "softmax grad")?;
-        let dim = pl.dims()[pl.dims().len() - 1];
-        if p.len() != g.len() || dim == 0 {
-            candle_core::bail!("softmax grad: shapes {:?} {:?}", pl.dims(), gl.dims());
-        }
+        let (p, g, dim) = grad_pair((ps, pl), (gs, gl), "softmax grad")?;
         let scale = self.0;
         let row = |p: &[f32], g: &[f32], d: &mut [f32]| {
             let dot = p.iter().zip(g).map(|(p, g)| p * g).sum::<f32>();

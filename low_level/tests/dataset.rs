@@ -268,27 +268,39 @@ fn bad_files_give_errors_naming_the_file_and_field() {
     assert!(w.save_episode("x").is_err(), "no frames");
 }
 
+/// `episodes` episodes of 9 frames each, all "bus the table".
+fn write_episodes(root: &std::path::Path, episodes: usize) {
+    let mut w = DatasetWriter::create(root, spec()).unwrap();
+    for ep in 0..episodes {
+        for k in 0..9 {
+            w.add_frame(frame(ep, k)).unwrap();
+        }
+        w.save_episode("bus the table").unwrap();
+    }
+    w.finish().unwrap();
+}
+
+/// The tiny model with the fixture's cameras and 7-dim state and action.
+fn fixture_model() -> low_level::Pi0Config {
+    let mut model = low_level::Pi0Config::tiny();
+    model.cameras = vec!["base_0_rgb".into(), "wrist_0_rgb".into()];
+    model.state_dim = 7;
+    model.action_dim = 7;
+    model
+}
+
 /// Datasets are mixed with weights proportional to (training frames)^0.43, and draws follow them.
 #[test]
 fn datasets_mix_by_frames_to_the_power_0_43() {
     let dir = tempfile::tempdir().unwrap();
     let (big, small) = (dir.path().join("big"), dir.path().join("small"));
-    for (root, episodes) in [(&big, 8), (&small, 1)] {
-        let mut w = DatasetWriter::create(root, spec()).unwrap();
-        for ep in 0..episodes {
-            for k in 0..9 {
-                w.add_frame(frame(ep, k)).unwrap();
-            }
-            w.save_episode("bus the table").unwrap();
-        }
-        w.finish().unwrap();
-    }
+    write_episodes(&big, 8);
+    write_episodes(&small, 1);
     let cfg = low_level::train::TrainConfig {
         val_fraction: 0.0,
         ..Default::default()
     };
-    let mut model = low_level::Pi0Config::tiny();
-    model.cameras = vec!["base_0_rgb".into(), "wrist_0_rgb".into()];
+    let model = fixture_model();
     let mix = low_level::train::data::Mixture::open(&[big, small], &cfg, &model).unwrap();
     let (a, b) = (72f64.powf(0.43), 9f64.powf(0.43));
     assert!(
@@ -312,20 +324,12 @@ fn datasets_mix_by_frames_to_the_power_0_43() {
 fn delta_actions_enter_norm_stats_and_targets() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("ds");
-    let mut w = DatasetWriter::create(&root, spec()).unwrap();
-    for k in 0..9 {
-        w.add_frame(frame(0, k)).unwrap();
-    }
-    w.save_episode("bus the table").unwrap();
-    w.finish().unwrap();
+    write_episodes(&root, 1);
     let cfg = low_level::train::TrainConfig {
         val_fraction: 0.0,
         ..Default::default()
     };
-    let mut model = low_level::Pi0Config::tiny();
-    model.cameras = vec!["base_0_rgb".into(), "wrist_0_rgb".into()];
-    model.state_dim = 7;
-    model.action_dim = 7;
+    let mut model = fixture_model();
     model.chunk_size = 9;
     model.delta_action_mask = model.delta_mask_first(6);
     model.validate().unwrap();
@@ -402,10 +406,7 @@ fn open_loop_scores_windows_and_the_hold_baseline() {
     let root = dir.path().join("ds");
     write(&root);
     let ds = LeRobotDataset::open(&root).unwrap();
-    let mut cfg = low_level::Pi0Config::tiny();
-    cfg.cameras = vec!["base_0_rgb".into(), "wrist_0_rgb".into()];
-    cfg.state_dim = 7;
-    cfg.action_dim = 7;
+    let cfg = fixture_model();
     let model = low_level::Pi0Model::new(
         &cfg,
         &mut low_level::checkpoint::RandomSource::new(
