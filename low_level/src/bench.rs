@@ -132,7 +132,8 @@ pub fn policy(
     let dev = Device::Cpu;
     reset_peak_rss();
     let t = Instant::now();
-    let model = Pi0Model::new(cfg, &mut RandomSource::new(0, dtype, &dev))?;
+    let mut model = Pi0Model::new(cfg, &mut RandomSource::new(0, dtype, &dev))?;
+    model.pack_for_inference()?;
     let build_s = t.elapsed().as_secs_f64();
     let params = model.params()?;
     let weight_bytes = params

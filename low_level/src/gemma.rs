@@ -81,6 +81,25 @@ impl GemmaStack {
         })
     }
 
+    /// Packs every projection for the CPU inference kernel; returns the bytes added.
+    pub fn pack(&mut self) -> Result<usize> {
+        let mut added = 0;
+        for l in &mut self.layers {
+            for lin in [
+                &mut l.q_proj,
+                &mut l.k_proj,
+                &mut l.v_proj,
+                &mut l.o_proj,
+                &mut l.gate_proj,
+                &mut l.up_proj,
+                &mut l.down_proj,
+            ] {
+                added += lin.pack()?;
+            }
+        }
+        Ok(added)
+    }
+
     pub fn params(&self, prefix: &str, out: &mut Vec<(String, Tensor)>) {
         for (i, l) in self.layers.iter().enumerate() {
             let p = format!("{prefix}layers.{i}.");

@@ -16,6 +16,209 @@ use crate::error::Result;
 const PAR_MIN: usize = 1 << 16;
 const PAR_PIECE: usize = 1 << 14;
 
+/// Defines a function whose body is compiled three times (AVX-512, AVX2 + FMA, baseline
+/// x86-64) and runs the widest version this CPU supports. The crate targets baseline x86-64,
+/// where the row loops below vectorise four lanes wide at best; the body and the small
+/// `#[inline(always)]` helpers it calls are inlined into functions with the wider instruction
+/// sets enabled. (A closure handed to such a function is not reliably inlined, hence named
+/// functions.)
+macro_rules! multiversion {
+    ($(#[$attr:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$attr])*
+        $vis fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn imp($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512bw,avx512dq,avx2,fma")]
+                fn v4($($arg: $ty),*) {
+                    imp($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn v3($($arg: $ty),*) {
+                    imp($($arg),*)
+                }
+                match simd_level() {
+                    // SAFETY: `simd_level` detected these features on this CPU.
+                    SimdLevel::V4 => return unsafe { v4($($arg),*) },
+                    // SAFETY: as above.
+                    SimdLevel::V3 => return unsafe { v3($($arg),*) },
+                    SimdLevel::Baseline => {}
+                }
+            }
+            imp($($arg),*)
+        }
+    };
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+enum SimdLevel {
+    V4,
+    V3,
+    Baseline,
+}
+
+#[cfg(target_arch = "x86_64")]
+fn simd_level() -> SimdLevel {
+    static LEVEL: std::sync::OnceLock<SimdLevel> = std::sync::OnceLock::new();
+    *LEVEL.get_or_init(|| {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx512f") && has!("avx512vl") && has!("avx512bw") && has!("avx512dq") {
+            SimdLevel::V4
+        } else if has!("avx2") && has!("fma") {
+            SimdLevel::V3
+        } else {
+            SimdLevel::Baseline
+        }
+    })
+}
+
+/// Partial sums in this many lanes: a sequential float sum cannot be vectorised (its rounding
+/// depends on the order), a fixed lane split can and is as deterministic. PyTorch's CPU
+/// reductions split the same way.
+const LANES: usize = 16;
+
+/// The lanes' total by halving (16 -> 8 -> 4 -> 2 -> 1), which stays in vector registers; a
+/// left-to-right sum of the lanes stores the vector and reloads it a lane at a time.
+#[inline(always)]
+fn lanes_total(mut a: [f32; LANES], op: impl Fn(f32, f32) -> f32) -> f32 {
+    let mut w = LANES / 2;
+    while w > 0 {
+        for i in 0..w {
+            a[i] = op(a[i], a[i + w]);
+        }
+        w /= 2;
+    }
+    a[0]
+}
+
+#[inline(always)]
+fn sum_map(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0f32; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += f(v);
+        }
+    }
+    for (a, &v) in acc.iter_mut().zip(chunks.remainder()) {
+        *a += f(v);
+    }
+    lanes_total(acc, |a, b| a + b)
+}
+
+#[inline(always)]
+fn sum_map2(x: &[f32], y: &[f32], f: impl Fn(f32, f32) -> f32) -> f32 {
+    let mut acc = [0f32; LANES];
+    let (mut cx, mut cy) = (x.chunks_exact(LANES), y.chunks_exact(LANES));
+    for (a, b) in (&mut cx).zip(&mut cy) {
+        for ((s, &u), &v) in acc.iter_mut().zip(a).zip(b) {
+            *s += f(u, v);
+        }
+    }
+    for ((s, &u), &v) in acc.iter_mut().zip(cx.remainder()).zip(cy.remainder()) {
+        *s += f(u, v);
+    }
+    lanes_total(acc, |a, b| a + b)
+}
+
+#[inline(always)]
+fn sum_map3(x: &[f32], y: &[f32], z: &[f32], f: impl Fn(f32, f32, f32) -> f32) -> f32 {
+    let mut acc = [0f32; LANES];
+    let (mut cx, mut cy, mut cz) = (
+        x.chunks_exact(LANES),
+        y.chunks_exact(LANES),
+        z.chunks_exact(LANES),
+    );
+    for ((a, b), c) in (&mut cx).zip(&mut cy).zip(&mut cz) {
+        for (((s, &u), &v), &w) in acc.iter_mut().zip(a).zip(b).zip(c) {
+            *s += f(u, v, w);
+        }
+    }
+    let rest = cx
+        .remainder()
+        .iter()
+        .zip(cy.remainder())
+        .zip(cz.remainder());
+    for (s, ((&u, &v), &w)) in acc.iter_mut().zip(rest) {
+        *s += f(u, v, w);
+    }
+    lanes_total(acc, |a, b| a + b)
+}
+
+#[inline(always)]
+fn max_of(x: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    // An unconditional write per lane keeps the accumulators in registers (a conditional one
+    // becomes a masked store to memory and a store-forwarding stall per chunk).
+    for c in &mut chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a = a.max(v);
+        }
+    }
+    for (a, &v) in acc.iter_mut().zip(chunks.remainder()) {
+        *a = a.max(v);
+    }
+    lanes_total(acc, f32::max)
+}
+
+/// The constants of one AdamW step (see `train::optim::AdamW::update`).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct AdamWStep {
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+    /// `1 - lr * weight_decay`
+    pub decay: f32,
+    pub lr: f32,
+    /// The gradient-clipping factor.
+    pub grad_scale: f32,
+    /// `1 / (1 - beta1^t)`, `1 / (1 - beta2^t)`
+    pub c1: f32,
+    pub c2: f32,
+}
+
+multiversion! {
+    /// One AdamW step of a tensor in place: its weights `w`, moments `m` and `v`, gradient `g`.
+    pub(crate) fn adamw_slice(s: &AdamWStep, g: &[f32], m: &mut [f32], v: &mut [f32], w: &mut [f32]) {
+        let rows = w.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g);
+        for (((w, m), v), &g) in rows {
+            let gj = g * s.grad_scale;
+            *m = s.beta1 * *m + (1.0 - s.beta1) * gj;
+            *v = s.beta2 * *v + (1.0 - s.beta2) * gj * gj;
+            *w = *w * s.decay - s.lr * (*m * s.c1) / ((*v * s.c2).sqrt() + s.eps);
+        }
+    }
+}
+
+/// `f(src, dst)` over pieces of `src`, on the thread pool when it is large.
+fn map_pieces(src: &[f32], f: fn(&[f32], &mut [f32])) -> Vec<f32> {
+    let mut dst = vec![0f32; src.len()];
+    if src.len() >= PAR_MIN {
+        dst.par_chunks_mut(PAR_PIECE)
+            .zip(src.par_chunks(PAR_PIECE))
+            .for_each(|(d, s)| f(s, d));
+    } else {
+        f(src, &mut dst);
+    }
+    dst
+}
+
+/// `map_pieces` over two inputs of the same length.
+fn map_pieces2(a: &[f32], b: &[f32], f: fn(&[f32], &[f32], &mut [f32])) -> Vec<f32> {
+    let mut dst = vec![0f32; a.len()];
+    if a.len() >= PAR_MIN {
+        dst.par_chunks_mut(PAR_PIECE)
+            .zip(a.par_chunks(PAR_PIECE).zip(b.par_chunks(PAR_PIECE)))
+            .for_each(|(d, (a, b))| f(a, b, d));
+    } else {
+        f(a, b, &mut dst);
+    }
+    dst
+}
+
 /// `exp` by range reduction to [-ln2/2, ln2/2] and Cephes' polynomial (~1 ulp), written
 /// branch-free so the row loops vectorise; libm's scalar `expf` was the largest cost of the
 /// small model's softmax and GELU. Inputs below -87 (masked scores) give exactly 0, as expf does
@@ -27,7 +230,8 @@ fn fast_exp(x: f32) -> f32 {
     const LN2_LO: f32 = 1.428_606_8e-6;
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
     let xc = x.clamp(-87.0, 88.0);
-    let k = (xc * LOG2E + ROUND) - ROUND;
+    let kr = xc * LOG2E + ROUND;
+    let k = kr - ROUND;
     let r = (xc - k * LN2_HI) - k * LN2_LO;
     // Cephes' expf minimax polynomial.
     let p = ((((((1.987_569_2e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2)
@@ -39,7 +243,10 @@ fn fast_exp(x: f32) -> f32 {
         * r
         + r
         + 1.0;
-    let scale = f32::from_bits(((k as i32 + 127) << 23) as u32);
+    // k as an integer from the bits of `kr` (ROUND's bits plus k): `k as i32` is a saturating
+    // conversion that does not vectorise.
+    let ki = (kr.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
+    let scale = f32::from_bits((ki.wrapping_add(127) << 23) as u32);
     if x < -87.0 {
         0.0
     } else {
@@ -111,6 +318,30 @@ fn grad_pair<'a>(
     Ok((a, g, dim))
 }
 
+multiversion! {
+    fn softmax_row(x: &[f32], y: &mut [f32]) {
+        let max = max_of(x);
+        y.iter_mut()
+            .zip(x)
+            .for_each(|(o, &v)| *o = fast_exp(v - max));
+        let inv = 1.0 / sum_map(y, |v| v);
+        y.iter_mut().for_each(|o| *o *= inv);
+    }
+}
+
+multiversion! {
+    /// `y = softmax(x * scale + mask_row)`.
+    fn masked_softmax_row(x: &[f32], mask_row: &[f32], scale: f32, y: &mut [f32]) {
+        for ((o, &v), &mv) in y.iter_mut().zip(x).zip(mask_row) {
+            *o = v * scale + mv;
+        }
+        let max = max_of(y);
+        y.iter_mut().for_each(|o| *o = fast_exp(*o - max));
+        let inv = 1.0 / sum_map(y, |v| v);
+        y.iter_mut().for_each(|o| *o *= inv);
+    }
+}
+
 struct Softmax;
 
 impl CustomOp1 for Softmax {
@@ -120,14 +351,7 @@ impl CustomOp1 for Softmax {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let src = contiguous(s, l, "softmax")?;
         let dim = l.dims()[l.dims().len() - 1];
-        let dst = rows_map(src, dim, |x, y| {
-            let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            y.iter_mut()
-                .zip(x)
-                .for_each(|(o, &v)| *o = fast_exp(v - max));
-            let inv = 1.0 / y.iter().sum::<f32>();
-            y.iter_mut().for_each(|o| *o *= inv);
-        });
+        let dst = rows_map(src, dim, softmax_row);
         Ok((CpuStorage::F32(dst), l.shape().clone()))
     }
 }
@@ -167,14 +391,7 @@ impl CustomOp2 for MaskedSoftmax {
             // row r of (B, H, Lq) -> mask row (b, q)
             let (bi, qi) = (r / (h * lq), r % lq);
             let mrow = &mask[(bi * lq + qi) * lk..(bi * lq + qi + 1) * lk];
-            let mut max = f32::NEG_INFINITY;
-            for ((o, &v), &mv) in y.iter_mut().zip(x).zip(mrow) {
-                *o = v * scale + mv;
-                max = max.max(*o);
-            }
-            y.iter_mut().for_each(|o| *o = fast_exp(*o - max));
-            let inv = 1.0 / y.iter().sum::<f32>();
-            y.iter_mut().for_each(|o| *o *= inv);
+            masked_softmax_row(x, mrow, scale, y);
         };
         let mut dst = vec![0f32; src.len()];
         if src.len() >= PAR_MIN {
@@ -190,6 +407,30 @@ impl CustomOp2 for MaskedSoftmax {
                 .for_each(|(r, (y, x))| row(r, x, y));
         }
         Ok((CpuStorage::F32(dst), l.shape().clone()))
+    }
+}
+
+multiversion! {
+    /// `y = x rsqrt(mean(x²) + eps) (shift + w)`.
+    fn rms_norm_row(x: &[f32], w: &[f32], eps: f32, shift: f32, y: &mut [f32]) {
+        let ms = sum_map(x, |v| v * v) / x.len() as f32;
+        let r = 1.0 / (ms + eps).sqrt();
+        for ((o, &v), &w) in y.iter_mut().zip(x).zip(w) {
+            *o = v * r * (shift + w);
+        }
+    }
+}
+
+multiversion! {
+    fn layer_norm_row(x: &[f32], w: &[f32], b: &[f32], eps: f32, y: &mut [f32]) {
+        let dim = x.len() as f32;
+        let mean = sum_map(x, |v| v) / dim;
+        let var = sum_map(x, |v| (v - mean) * (v - mean)) / dim;
+        let rstd = 1.0 / (var.max(0.0) + eps).sqrt();
+        let shift = -rstd * mean;
+        for (((o, &v), &w), &b) in y.iter_mut().zip(x).zip(w).zip(b) {
+            *o = (v * rstd + shift) * w + b;
+        }
     }
 }
 
@@ -212,13 +453,7 @@ impl CustomOp2 for RmsNorm {
         let alpha = contiguous(a, al, "rms_norm alpha")?;
         let dim = alpha.len();
         let (eps, shift) = (self.0, if self.1 { 1.0 } else { 0.0 });
-        let dst = rows_map(src, dim, |x, y| {
-            let ms = x.iter().map(|v| v * v).sum::<f32>() / dim as f32;
-            let r = 1.0 / (ms + eps).sqrt();
-            for ((o, &v), &w) in y.iter_mut().zip(x).zip(alpha) {
-                *o = v * r * (shift + w);
-            }
-        });
+        let dst = rows_map(src, dim, |x, y| rms_norm_row(x, alpha, eps, shift, y));
         Ok((CpuStorage::F32(dst), l.shape().clone()))
     }
 }
@@ -245,15 +480,7 @@ impl CustomOp3 for LayerNorm {
         );
         let dim = w.len();
         let eps = self.0;
-        let dst = rows_map(src, dim, |x, y| {
-            let mean = x.iter().sum::<f32>() / dim as f32;
-            let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / dim as f32;
-            let rstd = 1.0 / (var.max(0.0) + eps).sqrt();
-            let shift = -rstd * mean;
-            for (i, (o, &v)) in y.iter_mut().zip(x).enumerate() {
-                *o = (v * rstd + shift) * w[i] + b[i];
-            }
-        });
+        let dst = rows_map(src, dim, |x, y| layer_norm_row(x, w, b, eps, y));
         Ok((CpuStorage::F32(dst), l.shape().clone()))
     }
 }
@@ -266,15 +493,38 @@ impl CustomOp1 for GeluTanh {
     }
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let src = contiguous(s, l, "gelu")?;
-        let dst: Vec<f32> = if src.len() >= PAR_MIN {
-            src.par_iter().map(|&x| gelu_scalar(x)).collect()
-        } else {
-            src.iter().map(|&x| gelu_scalar(x)).collect()
-        };
+        let dst = map_pieces(src, gelu_slice);
         Ok((CpuStorage::F32(dst), l.shape().clone()))
     }
 }
 
+multiversion! {
+    fn gelu_slice(x: &[f32], y: &mut [f32]) {
+        y.iter_mut().zip(x).for_each(|(y, &x)| *y = gelu_scalar(x));
+    }
+}
+
+multiversion! {
+    fn geglu_slice(gate: &[f32], up: &[f32], y: &mut [f32]) {
+        for ((y, &g), &u) in y.iter_mut().zip(gate).zip(up) {
+            *y = gelu_scalar(g) * u;
+        }
+    }
+}
+
+multiversion! {
+    /// `d = g gelu'(x)`.
+    fn gelu_grad_slice(x: &[f32], g: &[f32], d: &mut [f32]) {
+        const BETA: f32 = 0.797_884_6;
+        const KAPPA: f32 = 0.044715;
+        for ((d, &x), &g) in d.iter_mut().zip(x).zip(g) {
+            let t = tanh(BETA * (x + KAPPA * x * x * x));
+            *d = g * (0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * BETA * (1.0 + 3.0 * KAPPA * x * x));
+        }
+    }
+}
+
+#[inline(always)]
 fn gelu_scalar(x: f32) -> f32 {
     const BETA: f32 = 0.797_884_6; // sqrt(2/pi)
     const KAPPA: f32 = 0.044715;
@@ -284,6 +534,7 @@ fn gelu_scalar(x: f32) -> f32 {
 
 /// tanh through one `exp` (libm's `tanhf` is several times slower and dominated the GELU);
 /// absolute error ~1e-7, which is what `1 + tanh` in the GELU sees.
+#[inline(always)]
 fn tanh(x: f32) -> f32 {
     let e = fast_exp(2.0 * x.abs().min(15.0));
     (1.0 - 2.0 / (e + 1.0)).copysign(x)
@@ -333,12 +584,7 @@ impl CustomOp2 for GeGlu {
         if gl.dims() != ul.dims() {
             candle_core::bail!("geglu: gate {:?} and up {:?} differ", gl.dims(), ul.dims());
         }
-        let f = |(&x, &u): (&f32, &f32)| gelu_scalar(x) * u;
-        let dst: Vec<f32> = if gate.len() >= PAR_MIN {
-            gate.par_iter().zip(up.par_iter()).map(f).collect()
-        } else {
-            gate.iter().zip(up).map(f).collect()
-        };
+        let dst = map_pieces2(gate, up, geglu_slice);
         Ok((CpuStorage::F32(dst), gl.shape().clone()))
     }
 }
@@ -398,17 +644,7 @@ impl CustomOp2 for GeluTanhGrad {
         if x.len() != g.len() {
             candle_core::bail!("gelu grad: {} values and {} gradients", x.len(), g.len());
         }
-        let f = |(&x, &g): (&f32, &f32)| {
-            const BETA: f32 = 0.797_884_6;
-            const KAPPA: f32 = 0.044715;
-            let t = tanh(BETA * (x + KAPPA * x * x * x));
-            g * (0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * BETA * (1.0 + 3.0 * KAPPA * x * x))
-        };
-        let dst: Vec<f32> = if x.len() >= PAR_MIN {
-            x.par_iter().zip(g.par_iter()).map(f).collect()
-        } else {
-            x.iter().zip(g.iter()).map(f).collect()
-        };
+        let dst = map_pieces2(x, g, gelu_grad_slice);
         Ok((CpuStorage::F32(dst), l1.shape().clone()))
     }
 }
@@ -451,7 +687,7 @@ fn column_sums(
 }
 
 fn rms_rstd(x: &[f32], eps: f32) -> f32 {
-    let ms = x.iter().map(|v| v * v).sum::<f32>() / x.len() as f32;
+    let ms = sum_map(x, |v| v * v) / x.len() as f32;
     1.0 / (ms + eps).sqrt()
 }
 
@@ -514,22 +750,29 @@ impl CustomOp3 for RmsNormGradX {
             );
         }
         let eps = self.0;
-        let row = |x: &[f32], g: &[f32], d: &mut [f32]| {
-            let r = rms_rstd(x, eps);
-            let dot = x
-                .iter()
-                .zip(g)
-                .zip(w)
-                .map(|((&x, &g), &w)| g * (1.0 + w) * x)
-                .sum::<f32>()
-                / dim as f32;
-            let c = r * r * dot;
-            for (((d, &x), &g), &w) in d.iter_mut().zip(x).zip(g).zip(w) {
-                *d = r * (g * (1.0 + w) - x * c);
-            }
-        };
-        let dst = rows_map2(x, g, dim, row);
+        let dst = rows_map2(x, g, dim, |x, g, d| rms_norm_grad_x_row(x, w, g, eps, d));
         Ok((CpuStorage::F32(dst), xl.shape().clone()))
+    }
+}
+
+multiversion! {
+    fn rms_norm_grad_x_row(x: &[f32], w: &[f32], g: &[f32], eps: f32, d: &mut [f32]) {
+        let r = rms_rstd(x, eps);
+        let dot = sum_map3(x, g, w, |x, g, w| g * (1.0 + w) * x) / x.len() as f32;
+        let c = r * r * dot;
+        for (((d, &x), &g), &w) in d.iter_mut().zip(x).zip(g).zip(w) {
+            *d = r * (g * (1.0 + w) - x * c);
+        }
+    }
+}
+
+multiversion! {
+    /// `acc += g x rstd(x)` for one row.
+    fn rms_norm_grad_w_row(x: &[f32], g: &[f32], eps: f32, acc: &mut [f32]) {
+        let rs = rms_rstd(x, eps);
+        for ((a, &x), &g) in acc.iter_mut().zip(x).zip(g) {
+            *a += g * x * rs;
+        }
     }
 }
 
@@ -550,11 +793,8 @@ impl CustomOp2 for RmsNormGradW {
         let (x, g, dim) = grad_pair((xs, xl), (gs, gl), "rms_norm grad")?;
         let eps = self.0;
         let dw = column_sums(x.len() / dim, dim, 1, |r, acc| {
-            let (x, g) = (&x[r * dim..(r + 1) * dim], &g[r * dim..(r + 1) * dim]);
-            let rs = rms_rstd(x, eps);
-            for ((a, &x), &g) in acc.iter_mut().zip(x).zip(g) {
-                *a += g * x * rs;
-            }
+            let rows = r * dim..(r + 1) * dim;
+            rms_norm_grad_w_row(&x[rows.clone()], &g[rows], eps, acc);
         });
         Ok((CpuStorage::F32(dw), Shape::from(dim)))
     }
@@ -595,8 +835,8 @@ impl CustomOp3 for LayerNormTrain {
 
 fn layer_norm_stats(x: &[f32], eps: f32) -> (f32, f32) {
     let n = x.len() as f32;
-    let mean = x.iter().sum::<f32>() / n;
-    let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    let mean = sum_map(x, |v| v) / n;
+    let var = sum_map(x, |v| (v - mean) * (v - mean)) / n;
     (mean, 1.0 / (var.max(0.0) + eps).sqrt())
 }
 
@@ -629,22 +869,33 @@ impl CustomOp3 for LayerNormGradX {
             );
         }
         let eps = self.0;
-        let row = |x: &[f32], g: &[f32], d: &mut [f32]| {
-            let (mean, rstd) = layer_norm_stats(x, eps);
-            let (mut s1, mut s2) = (0f32, 0f32);
-            for ((&x, &g), &w) in x.iter().zip(g).zip(w) {
-                let gw = g * w;
-                s1 += gw;
-                s2 += gw * (x - mean) * rstd;
-            }
-            let (m1, m2) = (s1 / dim as f32, s2 / dim as f32);
-            for (((d, &x), &g), &w) in d.iter_mut().zip(x).zip(g).zip(w) {
-                let xh = (x - mean) * rstd;
-                *d = rstd * (g * w - m1 - xh * m2);
-            }
-        };
-        let dst = rows_map2(x, g, dim, row);
+        let dst = rows_map2(x, g, dim, |x, g, d| layer_norm_grad_x_row(x, w, g, eps, d));
         Ok((CpuStorage::F32(dst), xl.shape().clone()))
+    }
+}
+
+multiversion! {
+    fn layer_norm_grad_x_row(x: &[f32], w: &[f32], g: &[f32], eps: f32, d: &mut [f32]) {
+        let dim = x.len() as f32;
+        let (mean, rstd) = layer_norm_stats(x, eps);
+        let m1 = sum_map2(g, w, |g, w| g * w) / dim;
+        let m2 = sum_map3(x, g, w, |x, g, w| g * w * (x - mean) * rstd) / dim;
+        for (((d, &x), &g), &w) in d.iter_mut().zip(x).zip(g).zip(w) {
+            let xh = (x - mean) * rstd;
+            *d = rstd * (g * w - m1 - xh * m2);
+        }
+    }
+}
+
+multiversion! {
+    /// `acc = [dw; db] += [g x̂; g]` for one row.
+    fn layer_norm_grad_wb_row(x: &[f32], g: &[f32], eps: f32, acc: &mut [f32]) {
+        let (mean, rstd) = layer_norm_stats(x, eps);
+        let (dw, db) = acc.split_at_mut(x.len());
+        for (((a, b), &x), &g) in dw.iter_mut().zip(db.iter_mut()).zip(x).zip(g) {
+            *a += g * (x - mean) * rstd;
+            *b += g;
+        }
     }
 }
 
@@ -665,13 +916,8 @@ impl CustomOp2 for LayerNormGradWb {
         let (x, g, dim) = grad_pair((xs, xl), (gs, gl), "layer_norm grad")?;
         let eps = self.0;
         let out = column_sums(x.len() / dim, dim, 2, |r, acc| {
-            let (x, g) = (&x[r * dim..(r + 1) * dim], &g[r * dim..(r + 1) * dim]);
-            let (mean, rstd) = layer_norm_stats(x, eps);
-            let (dw, db) = acc.split_at_mut(dim);
-            for (((a, b), &x), &g) in dw.iter_mut().zip(db.iter_mut()).zip(x).zip(g) {
-                *a += g * (x - mean) * rstd;
-                *b += g;
-            }
+            let rows = r * dim..(r + 1) * dim;
+            layer_norm_grad_wb_row(&x[rows.clone()], &g[rows], eps, acc);
         });
         Ok((CpuStorage::F32(out), Shape::from((2, dim))))
     }
@@ -709,6 +955,16 @@ impl CustomOp2 for MaskedSoftmaxTrain {
     }
 }
 
+multiversion! {
+    /// `d = scale p (g - Σ g p)`.
+    fn softmax_grad_row(p: &[f32], g: &[f32], scale: f32, d: &mut [f32]) {
+        let dot = sum_map2(p, g, |p, g| p * g);
+        for ((d, &p), &g) in d.iter_mut().zip(p).zip(g) {
+            *d = scale * p * (g - dot);
+        }
+    }
+}
+
 struct SoftmaxGrad(f32);
 
 impl CustomOp2 for SoftmaxGrad {
@@ -724,13 +980,7 @@ impl CustomOp2 for SoftmaxGrad {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (p, g, dim) = grad_pair((ps, pl), (gs, gl), "softmax grad")?;
         let scale = self.0;
-        let row = |p: &[f32], g: &[f32], d: &mut [f32]| {
-            let dot = p.iter().zip(g).map(|(p, g)| p * g).sum::<f32>();
-            for ((d, &p), &g) in d.iter_mut().zip(p).zip(g) {
-                *d = scale * p * (g - dot);
-            }
-        };
-        let dst = rows_map2(p, g, dim, row);
+        let dst = rows_map2(p, g, dim, |p, g, d| softmax_grad_row(p, g, scale, d));
         Ok((CpuStorage::F32(dst), pl.shape().clone()))
     }
 }
@@ -740,6 +990,23 @@ impl CustomOp2 for SoftmaxGrad {
 /// the opposite angle: the same kernel with `sign = -1`.
 struct RopeTrain {
     sign: f32,
+}
+
+multiversion! {
+    /// One head's rows of `hd` values, each rotated by its row of the (L, hd/2) angle tables.
+    fn rope_head(x: &[f32], cos: &[f32], sin: &[f32], hd: usize, sign: f32, d: &mut [f32]) {
+        let half = hd / 2;
+        let rows = x.chunks_exact(hd).zip(d.chunks_exact_mut(hd));
+        for ((xr, dr), (c, s)) in rows.zip(cos.chunks_exact(half).zip(sin.chunks_exact(half))) {
+            let (x1, x2) = xr.split_at(half);
+            let (d1, d2) = dr.split_at_mut(half);
+            for j in 0..half {
+                let sj = sign * s[j];
+                d1[j] = x1[j] * c[j] - x2[j] * sj;
+                d2[j] = x2[j] * c[j] + x1[j] * sj;
+            }
+        }
+    }
 }
 
 fn rope_cpu(
@@ -758,21 +1025,10 @@ fn rope_cpu(
         candle_core::bail!("rope: tables of {} values do not fit x {dims:?}", cos.len());
     }
     let mut dst = vec![0f32; x.len()];
+    // i indexes (b, h) pairs; each holds L rows of hd and uses its sample's tables.
     let head = |(i, (d, x)): (usize, (&mut [f32], &[f32]))| {
-        // i indexes (b, h) pairs; each holds L rows of hd.
-        let bi = i / h;
-        for t in 0..l {
-            let tab = (bi * l + t) * half;
-            let (c, s) = (&cos[tab..tab + half], &sin[tab..tab + half]);
-            let (xr, dr) = (&x[t * hd..(t + 1) * hd], &mut d[t * hd..(t + 1) * hd]);
-            let (x1, x2) = xr.split_at(half);
-            let (d1, d2) = dr.split_at_mut(half);
-            for j in 0..half {
-                let sj = sign * s[j];
-                d1[j] = x1[j] * c[j] - x2[j] * sj;
-                d2[j] = x2[j] * c[j] + x1[j] * sj;
-            }
-        }
+        let tab = (i / h) * l * half..(i / h + 1) * l * half;
+        rope_head(x, &cos[tab.clone()], &sin[tab], hd, sign, d);
     };
     if x.len() >= PAR_MIN {
         dst.par_chunks_mut(l * hd)

@@ -15,6 +15,7 @@ pub mod model;
 pub mod nn;
 pub mod normalize;
 pub mod open_loop;
+pub mod packed;
 pub mod policy;
 pub mod preprocess;
 pub mod reference;

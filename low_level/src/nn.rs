@@ -4,10 +4,13 @@
 //! RMSNorm, LayerNorm and RoPE kernels have no backward, so gradients through them silently
 //! vanish).
 
+use std::sync::Arc;
+
 use candle_core::{DType, Tensor, D};
 
 use crate::error::Result;
 use crate::kernels;
+use crate::packed::PackedWeight;
 
 /// Which kernels a forward pass uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -29,14 +32,36 @@ pub const MASK_VALUE: f32 = -2.381_976_3e38;
 pub struct Linear {
     pub weight: Tensor,
     pub bias: Option<Tensor>,
+    /// The weight laid out for the CPU inference kernel (`Linear::pack`), used for f32 inputs
+    /// that record no gradient.
+    packed: Option<Arc<PackedWeight>>,
 }
 
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Linear { weight, bias }
+        Linear {
+            weight,
+            bias,
+            packed: None,
+        }
+    }
+
+    /// Lays the weight out for `packed`'s CPU kernel (a copy in f32 beside the weight), where
+    /// this CPU runs it; returns the bytes added.
+    pub fn pack(&mut self) -> Result<usize> {
+        if self.packed.is_some() || !self.weight.device().is_cpu() {
+            return Ok(0);
+        }
+        self.packed = PackedWeight::new(&self.weight, self.bias.as_ref())?.map(Arc::new);
+        Ok(self.packed.as_ref().map_or(0, |p| p.size_bytes()))
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(p) = &self.packed {
+            if let Some(y) = p.forward(x)? {
+                return Ok(y);
+            }
+        }
         let w = cast(&self.weight, x.dtype())?;
         let dims = x.dims().to_vec();
         let (lead, inner) = dims.split_at(dims.len() - 1);

@@ -61,10 +61,14 @@ impl Policy {
     /// `tokenizer_json` is needed to run text prompts; without norm stats state and actions
     /// pass through unnormalized.
     pub fn new(
-        model: Pi0Model,
+        mut model: Pi0Model,
         norm_stats: Option<NormStats>,
         tokenizer_json: Option<&Path>,
     ) -> Result<Self> {
+        let packed = model.pack_for_inference()?;
+        if packed > 0 {
+            tracing::debug!("packed {} MiB of weights for CPU inference", packed >> 20);
+        }
         let tokenizer = tokenizer_json
             .map(|p| PromptTokenizer::from_file(p, model.cfg.max_token_len))
             .transpose()?;

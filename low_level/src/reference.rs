@@ -40,10 +40,12 @@ fn load_st(path: &Path) -> Result<HashMap<String, Tensor>> {
 impl Golden {
     pub fn load(dir: &Path) -> Result<Self> {
         let model = checkpoint::load_model(&dir.join("policy"), &Device::Cpu)?;
-        let model = match std::env::var("PI0_REFERENCE_F64") {
+        let mut model = match std::env::var("PI0_REFERENCE_F64") {
             Ok(_) => model.with_compute_dtype(DType::F64)?,
             Err(_) => model,
         };
+        // Checked as `Policy` runs it: with the packed CPU matmul where this CPU has it.
+        model.pack_for_inference()?;
         Ok(Golden {
             model,
             inputs: load_st(&dir.join("inputs.safetensors"))?,

@@ -33,10 +33,9 @@ struct EncoderLayer {
 pub struct VisionTower {
     cfg: VisionConfig,
     image_size: usize,
-    /// The conv kernel flattened to [width, 3*p*p]: a stride-p "valid" conv is a matmul over
-    /// non-overlapping patches.
-    patch_weight: Tensor,
-    patch_bias: Tensor,
+    /// The conv kernel flattened to [width, 3*p*p], with its bias: a stride-p "valid" conv is
+    /// a matmul over non-overlapping patches.
+    patch: Linear,
     position_embedding: Tensor,
     layers: Vec<EncoderLayer>,
     post_layernorm: Norm,
@@ -88,8 +87,10 @@ impl VisionTower {
         Ok(VisionTower {
             cfg: cfg.clone(),
             image_size,
-            patch_weight: patch.reshape((w, 3 * p * p))?,
-            patch_bias: src.get(&format!("{v}embeddings.patch_embedding.bias"), &[w])?,
+            patch: Linear::new(
+                patch.reshape((w, 3 * p * p))?,
+                Some(src.get(&format!("{v}embeddings.patch_embedding.bias"), &[w])?),
+            ),
             position_embedding: src.get(
                 &format!("{v}embeddings.position_embedding.weight"),
                 &[side * side, w],
@@ -106,12 +107,11 @@ impl VisionTower {
         let mut push = |k: String, t: &Tensor| out.push((k, t.clone()));
         push(
             format!("{v}embeddings.patch_embedding.weight"),
-            &self.patch_weight.reshape((w, 3, p, p))?,
+            &self.patch.weight.reshape((w, 3, p, p))?,
         );
-        push(
-            format!("{v}embeddings.patch_embedding.bias"),
-            &self.patch_bias,
-        );
+        if let Some(b) = &self.patch.bias {
+            push(format!("{v}embeddings.patch_embedding.bias"), b);
+        }
         push(
             format!("{v}embeddings.position_embedding.weight"),
             &self.position_embedding,
@@ -154,6 +154,24 @@ impl VisionTower {
         Ok(())
     }
 
+    /// Packs every linear layer for the CPU inference kernel; returns the bytes added.
+    pub fn pack(&mut self) -> Result<usize> {
+        let mut added = self.patch.pack()? + self.projector.pack()?;
+        for l in &mut self.layers {
+            for lin in [
+                &mut l.q_proj,
+                &mut l.k_proj,
+                &mut l.v_proj,
+                &mut l.out_proj,
+                &mut l.fc1,
+                &mut l.fc2,
+            ] {
+                added += lin.pack()?;
+            }
+        }
+        Ok(added)
+    }
+
     /// Patch embedding + position embedding: (B, 3, S, S) in [-1, 1] -> (B, N, width).
     fn embed(&self, images: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = images.dims4()?;
@@ -173,8 +191,7 @@ impl VisionTower {
             .permute((0, 2, 4, 1, 3, 5))?
             .contiguous()?
             .reshape((b, n * n, 3 * p * p))?;
-        let x = Linear::new(self.patch_weight.clone(), Some(self.patch_bias.clone()))
-            .forward(&patches)?;
+        let x = self.patch.forward(&patches)?;
         Ok(x.broadcast_add(&crate::nn::cast(&self.position_embedding, x.dtype())?)?)
     }
 

@@ -315,6 +315,24 @@ fn training_intermediates_match() {
     );
 }
 
+/// `Golden::load` packs the weights for the CPU inference matmul where the CPU has AVX-512;
+/// candle's matmul (other CPUs, GPUs, training) must match lerobot as well.
+#[test]
+fn unpacked_weights_match_too() {
+    let g = golden();
+    let plain = low_level::checkpoint::load_model(&dir().join("policy"), &Device::Cpu).unwrap();
+    let inputs = g.model_inputs().unwrap();
+    let noise = g.input("sample_noise").unwrap();
+    let a = flow::sample_actions(&plain, &inputs, noise).unwrap();
+    assert_close(
+        "sample_actions (unpacked)",
+        &a,
+        &g.outputs["sample_actions"],
+    );
+    let packed = flow::sample_actions(&g.model, &inputs, noise).unwrap();
+    assert_close("sample_actions (packed vs unpacked)", &packed, &a);
+}
+
 #[test]
 fn policy_level_outputs_match() {
     let g = golden();

@@ -209,7 +209,9 @@ fn checkpoint_round_trips_and_hub_layout_loads() {
     for f in ["model.safetensors", "config.json"] {
         assert!(dir.join(f).is_file(), "{f}");
     }
-    let back = checkpoint::load_model(&dir, &Device::Cpu).unwrap();
+    let mut back = checkpoint::load_model(&dir, &Device::Cpu).unwrap();
+    // The same matmul kernels as the golden model (packed where the CPU has AVX-512).
+    back.pack_for_inference().unwrap();
     assert_eq!(back.cfg, g.model.cfg);
     assert_eq!(
         max_diff(&flow::sample_actions(&back, &inputs, noise).unwrap(), &want),
@@ -229,7 +231,8 @@ fn checkpoint_round_trips_and_hub_layout_loads() {
     }
     candle_core::safetensors::save(&tensors, hub.join("model.safetensors")).unwrap();
     let mut src = SafetensorsSource::open(&hub.join("model.safetensors"), &Device::Cpu).unwrap();
-    let m = Pi0Model::new(&g.model.cfg, &mut src).unwrap();
+    let mut m = Pi0Model::new(&g.model.cfg, &mut src).unwrap();
+    m.pack_for_inference().unwrap();
     assert_eq!(
         max_diff(&flow::sample_actions(&m, &inputs, noise).unwrap(), &want),
         0.0

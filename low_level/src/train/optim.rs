@@ -75,9 +75,16 @@ impl AdamW {
         let c = self.cfg;
         let bc1 = 1.0 - c.beta1.powi(self.step as i32);
         let bc2 = 1.0 - c.beta2.powi(self.step as i32);
-        let (b1, b2, eps) = (c.beta1 as f32, c.beta2 as f32, c.eps as f32);
-        let (decay, lr, scale) = ((1.0 - lr * c.weight_decay) as f32, lr as f32, scale as f32);
-        let (c1, c2) = (1.0 / bc1 as f32, 1.0 / bc2 as f32);
+        let k = crate::kernels::AdamWStep {
+            beta1: c.beta1 as f32,
+            beta2: c.beta2 as f32,
+            eps: c.eps as f32,
+            decay: (1.0 - lr * c.weight_decay) as f32,
+            lr: lr as f32,
+            grad_scale: scale as f32,
+            c1: 1.0 / bc1 as f32,
+            c2: 1.0 / bc2 as f32,
+        };
         for (i, (_, var)) in vars.iter().enumerate() {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
@@ -88,13 +95,15 @@ impl AdamW {
                 .to_vec1::<f32>()?;
             let w = var.as_tensor();
             let mut wv = w.flatten_all()?.to_vec1::<f32>()?;
-            let (m, v) = (&mut self.m[i], &mut self.v[i]);
-            for j in 0..wv.len() {
-                let gj = g[j] * scale;
-                m[j] = b1 * m[j] + (1.0 - b1) * gj;
-                v[j] = b2 * v[j] + (1.0 - b2) * gj * gj;
-                wv[j] = wv[j] * decay - lr * (m[j] * c1) / ((v[j] * c2).sqrt() + eps);
+            if g.len() != wv.len() || self.m[i].len() != wv.len() {
+                return Err(crate::Error::Input(format!(
+                    "AdamW: variable {i} has {} values, its gradient {} and its moments {}",
+                    wv.len(),
+                    g.len(),
+                    self.m[i].len()
+                )));
             }
+            crate::kernels::adamw_slice(&k, &g, &mut self.m[i], &mut self.v[i], &mut wv);
             var.set(&Tensor::from_vec(wv, w.dims(), w.device())?)?;
         }
         Ok(())
