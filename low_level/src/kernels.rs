@@ -1102,6 +1102,88 @@ pub fn layer_norm_train(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<
     )?)
 }
 
+multiversion! {
+    fn add_row(x: &[f32], b: &[f32], y: &mut [f32]) {
+        for ((y, &x), &b) in y.iter_mut().zip(x).zip(b) {
+            *y = x + b;
+        }
+    }
+}
+
+multiversion! {
+    fn accumulate_row(g: &[f32], acc: &mut [f32]) {
+        for (a, &g) in acc.iter_mut().zip(g) {
+            *a += g;
+        }
+    }
+}
+
+/// `x + b` with `b` broadcast over the rows of `x` (a linear layer's bias), in one pass each
+/// way: candle's broadcast add goes through its generic strided path and its backward through
+/// a reduction per broadcast dim.
+struct AddBias;
+
+impl CustomOp2 for AddBias {
+    fn name(&self) -> &'static str {
+        "pi0-add-bias"
+    }
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous(xs, xl, "bias add x")?;
+        let b = contiguous(bs, bl, "bias add bias")?;
+        let dim = b.len();
+        if xl.dims().last() != Some(&dim) || dim == 0 {
+            candle_core::bail!(
+                "bias add: bias {:?} does not fit {:?}",
+                bl.dims(),
+                xl.dims()
+            );
+        }
+        let dst = rows_map(x, dim, |x, y| add_row(x, b, y));
+        Ok((CpuStorage::F32(dst), xl.shape().clone()))
+    }
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let db = g.contiguous()?.apply_op1_no_bwd(&ColumnSum)?;
+        Ok((Some(g.clone()), Some(db.reshape(b.shape())?)))
+    }
+}
+
+/// Σ over the rows of a (..., dim) gradient: (dim,).
+struct ColumnSum;
+
+impl CustomOp1 for ColumnSum {
+    fn name(&self) -> &'static str {
+        "pi0-column-sum"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let g = contiguous(s, l, "column sum")?;
+        let dim = l.dims().last().copied().unwrap_or(0);
+        if dim == 0 {
+            candle_core::bail!("column sum of {:?}", l.dims());
+        }
+        let out = column_sums(g.len() / dim, dim, 1, |r, acc| {
+            accumulate_row(&g[r * dim..(r + 1) * dim], acc)
+        });
+        Ok((CpuStorage::F32(out), Shape::from(dim)))
+    }
+}
+
+/// `x + b` over the last dim, differentiable in both (f32 on the CPU).
+pub fn add_bias_train(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    Ok(x.contiguous()?.apply_op2(&b.contiguous()?, AddBias)?)
+}
+
 pub fn masked_softmax_train(scores: &Tensor, mask: &Tensor, scale: f64) -> Result<Tensor> {
     Ok(scores.contiguous()?.apply_op2(
         &mask.contiguous()?,
@@ -1275,6 +1357,12 @@ mod train_kernel_tests {
                 value_and_grads(&xwb, &probe, |t| {
                     nn::layer_norm_composed(t[0], t[1], t[2], 1e-6).unwrap()
                 }),
+            );
+            let xb = [x.clone(), b.clone()];
+            assert_same(
+                &format!("bias add rows {rows}"),
+                value_and_grads(&xb, &probe, |t| add_bias_train(t[0], t[1]).unwrap()),
+                value_and_grads(&xb, &probe, |t| t[0].broadcast_add(t[1]).unwrap()),
             );
         }
         // RoPE: the fused rotation and its backward against the composition.

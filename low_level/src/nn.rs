@@ -69,7 +69,12 @@ impl Linear {
         let x2 = x.reshape((rows, inner[0]))?;
         let mut y = x2.matmul(&w.t()?)?;
         if let Some(b) = &self.bias {
-            y = y.broadcast_add(&cast(b, x.dtype())?)?;
+            let b = cast(b, x.dtype())?;
+            y = if y.dtype() == DType::F32 && y.device().is_cpu() {
+                kernels::add_bias_train(&y, &b)?
+            } else {
+                y.broadcast_add(&b)?
+            };
         }
         let mut out_shape = lead.to_vec();
         out_shape.push(w.dim(0)?);
