@@ -143,8 +143,8 @@ impl Pi0Model {
         if !self.device.is_cpu() || !crate::packed::available() {
             return Ok(0);
         }
-        let weight_bytes: usize = self
-            .params()?
+        let params = self.params()?;
+        let weight_bytes: usize = params
             .iter()
             .map(|(_, t)| t.elem_count() * t.dtype().size_in_bytes())
             .sum();
@@ -152,8 +152,7 @@ impl Pi0Model {
         let mut added = self.expert.pack()? + self.suffix.pack()?;
         // The other matrices (the vision tower's, the projector's, the backbone's layers'),
         // not the token embedding, which is a lookup.
-        let rest: usize = self
-            .params()?
+        let rest: usize = params
             .iter()
             .filter(|(k, t)| {
                 t.rank() >= 2

@@ -143,9 +143,13 @@ fn matmul(w: &PackedWeight, x: &[f32], m: usize, y: &mut [f32]) {
     let np = w.n.div_ceil(NR);
     let out = OutPtr(y.as_mut_ptr(), y.len());
     let panel = |p: usize| {
-        let packed = &w.panels[p * w.k * NR..(p + 1) * w.k * NR];
         let cols = (w.n - p * NR).min(NR);
-        let bias = w.bias.as_ref().map(|b| &b[p * NR..p * NR + cols]);
+        let panel = Panel {
+            values: &w.panels[p * w.k * NR..(p + 1) * w.k * NR],
+            k: w.k,
+            cols,
+            bias: w.bias.as_ref().map(|b| &b[p * NR..p * NR + cols]),
+        };
         for k0 in (0..w.k).step_by(KC) {
             let kc = (w.k - k0).min(KC);
             let ks = Ks {
@@ -158,7 +162,7 @@ fn matmul(w: &PackedWeight, x: &[f32], m: usize, y: &mut [f32]) {
                 let rows = (m - r0).min(MR);
                 let xb = &x[r0 * w.k..(r0 + rows) * w.k];
                 let yb = out.at(r0 * w.n + p * NR);
-                block(xb, rows, w.k, &ks, packed, cols, bias, yb, w.n);
+                block(xb, rows, &panel, &ks, yb, w.n);
             }
         }
     };
@@ -191,6 +195,15 @@ impl OutPtr {
     }
 }
 
+/// One panel of a packed weight: `k x NR` values of which the first `cols` columns are real,
+/// and their bias.
+struct Panel<'a> {
+    values: &'a [f32],
+    k: usize,
+    cols: usize,
+    bias: Option<&'a [f32]>,
+}
+
 /// The k range one micro-kernel call covers: the first one starts the outputs from zero, the
 /// others add to them, the last adds the bias.
 struct Ks {
@@ -203,38 +216,27 @@ struct Ks {
 /// One `rows x cols` block (rows <= MR, cols <= NR) of the output over one k range, written at
 /// `y` with row stride `ldy`; `x` holds the block's rows with stride `k`. Only the block's own
 /// elements of `y` are read or written.
-#[allow(clippy::too_many_arguments)]
-fn block(
-    x: &[f32],
-    rows: usize,
-    k: usize,
-    ks: &Ks,
-    panel: &[f32],
-    cols: usize,
-    bias: Option<&[f32]>,
-    y: OutAt,
-    ldy: usize,
-) {
+fn block(x: &[f32], rows: usize, panel: &Panel, ks: &Ks, y: OutAt, ldy: usize) {
     #[cfg(target_arch = "x86_64")]
     {
         // SAFETY: `PackedWeight::new` only packs where `available()` saw AVX-512F, and the
         // slices' bounds are checked inside.
         unsafe {
             match rows {
-                8 => avx512::block::<8>(x, k, ks, panel, cols, bias, y, ldy),
-                7 => avx512::block::<7>(x, k, ks, panel, cols, bias, y, ldy),
-                6 => avx512::block::<6>(x, k, ks, panel, cols, bias, y, ldy),
-                5 => avx512::block::<5>(x, k, ks, panel, cols, bias, y, ldy),
-                4 => avx512::block::<4>(x, k, ks, panel, cols, bias, y, ldy),
-                3 => avx512::block::<3>(x, k, ks, panel, cols, bias, y, ldy),
-                2 => avx512::block::<2>(x, k, ks, panel, cols, bias, y, ldy),
-                _ => avx512::block::<1>(x, k, ks, panel, cols, bias, y, ldy),
+                8 => avx512::block::<8>(x, panel, ks, y, ldy),
+                7 => avx512::block::<7>(x, panel, ks, y, ldy),
+                6 => avx512::block::<6>(x, panel, ks, y, ldy),
+                5 => avx512::block::<5>(x, panel, ks, y, ldy),
+                4 => avx512::block::<4>(x, panel, ks, y, ldy),
+                3 => avx512::block::<3>(x, panel, ks, y, ldy),
+                2 => avx512::block::<2>(x, panel, ks, y, ldy),
+                _ => avx512::block::<1>(x, panel, ks, y, ldy),
             }
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (x, rows, k, ks, panel, cols, bias, y, ldy);
+        let _ = (x, rows, panel, ks, y, ldy);
         unreachable!("packed weights are only built on x86-64 with AVX-512");
     }
 }
@@ -243,24 +245,20 @@ fn block(
 mod avx512 {
     use std::arch::x86_64::*;
 
-    use super::{Ks, OutAt, NR};
+    use super::{Ks, OutAt, Panel, NR};
 
-    /// `R` rows of `x` (row stride k) times one panel over the k range `ks`; `cols` of the
-    /// panel's NR columns are real. Asserts the slice bounds once, then reads and writes
-    /// without further checks.
+    /// `R` rows of `x` (row stride k) times one panel over the k range `ks`. Asserts the slice
+    /// bounds once, then reads and writes without further checks.
     #[target_feature(enable = "avx512f")]
-    #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn block<const R: usize>(
         x: &[f32],
-        k: usize,
+        panel: &Panel,
         ks: &Ks,
-        panel: &[f32],
-        cols: usize,
-        bias: Option<&[f32]>,
         y: OutAt,
         ldy: usize,
     ) {
-        assert!(x.len() >= R * k && panel.len() >= k * NR && cols <= NR && cols > 0);
+        let (k, cols) = (panel.k, panel.cols);
+        assert!(x.len() >= R * k && panel.values.len() >= k * NR && cols <= NR && cols > 0);
         assert!(ks.k0 + ks.kc <= k && y.1 >= (R - 1) * ldy + cols);
         let (m0, m1) = lane_masks(cols);
         let yp = y.0;
@@ -275,7 +273,7 @@ mod avx512 {
                 }
             }
         }
-        let (xp, pp) = (x.as_ptr(), panel.as_ptr());
+        let (xp, pp) = (x.as_ptr(), panel.values.as_ptr());
         for kk in ks.k0..ks.k0 + ks.kc {
             // SAFETY: kk < k, so the panel row kk*NR..kk*NR+NR and x[r*k + kk] are in bounds.
             unsafe {
@@ -288,7 +286,7 @@ mod avx512 {
                 }
             }
         }
-        let (b0, b1) = match bias.filter(|_| ks.last) {
+        let (b0, b1) = match panel.bias.filter(|_| ks.last) {
             // SAFETY: the bias slice holds `cols` values; the masked loads read no more.
             Some(b) => unsafe {
                 (
