@@ -1,5 +1,5 @@
-//! `cargo run --release -p low_level --example bench_policy -- [small|pi0|all] [iters]`:
-//! prints the π0 policy latency table (random weights, f32 and bf16).
+//! `cargo run --release -p low_level --example bench_policy -- [small|pi0|all] [iters] [f32|bf16]`:
+//! prints the π0 policy latency table (random weights, f32 and bf16, or the one named).
 
 use low_level::bench;
 use low_level::{Pi0Config, WeightDtype};
@@ -8,6 +8,16 @@ fn main() -> Result<(), low_level::Error> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let which = args.first().map(String::as_str).unwrap_or("all");
     let iters: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(3);
+    let dtypes = match args.get(2).map(String::as_str) {
+        None => vec![WeightDtype::F32, WeightDtype::Bf16],
+        Some("f32") => vec![WeightDtype::F32],
+        Some("bf16") => vec![WeightDtype::Bf16],
+        Some(other) => {
+            return Err(low_level::Error::Input(format!(
+                "unknown dtype {other:?}: expected f32 or bf16"
+            )))
+        }
+    };
     let mut rows = Vec::new();
     let presets: Vec<&str> = match which {
         "all" => vec!["small", "pi0"],
@@ -15,7 +25,7 @@ fn main() -> Result<(), low_level::Error> {
     };
     for name in presets {
         let cfg = Pi0Config::preset(name)?;
-        for dtype in [WeightDtype::F32, WeightDtype::Bf16] {
+        for &dtype in &dtypes {
             let n = if name == "pi0" { iters.min(2) } else { iters };
             let r = bench::policy(name, &cfg, dtype, n)?;
             eprintln!(

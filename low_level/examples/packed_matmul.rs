@@ -1,9 +1,11 @@
 //! `cargo run --release -p low_level --example packed_matmul`: candle's matmul against the
-//! packed-weight inference kernel (`low_level::packed`) on the small preset's shapes
-//! (suffix: 51 rows, prefix: 144, vision: 128), as microseconds and GFLOP/s per call. Set
-//! `RAYON_NUM_THREADS=1` for one core.
+//! packed-weight inference kernel (`low_level::packed`, f32 weights) and the AMX tile kernel
+//! (`low_level::amx`, the same weights in bf16), as microseconds and GFLOP/s per call, on the
+//! small preset's shapes (suffix: 51 rows, prefix: 144, vision: 128) and the 3.3B preset's
+//! (expert: 51 rows at width 1024, backbone: 560 rows at 2048, vision: 512 rows at 1152).
+//! Set `RAYON_NUM_THREADS=1` for one core.
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use low_level::packed::PackedWeight;
 
 fn main() -> Result<(), low_level::Error> {
@@ -12,6 +14,7 @@ fn main() -> Result<(), low_level::Error> {
         println!("this CPU has no AVX-512: the packed kernel is not used here");
         return Ok(());
     }
+    let amx = low_level::amx::available();
     let shapes = [
         (51, 128, 512),
         (51, 512, 128),
@@ -20,17 +23,25 @@ fn main() -> Result<(), low_level::Error> {
         (144, 256, 1024),
         (144, 1024, 256),
         (128, 128, 512),
+        (51, 1024, 4096),
+        (51, 4096, 1024),
+        (560, 2048, 2048),
+        (560, 2048, 16384),
+        (560, 16384, 2048),
+        (512, 1152, 4304),
     ];
-    println!("m x k x n: candle us (GFLOP/s) | packed us (GFLOP/s)");
+    println!("m x k x n: candle us (GFLOP/s) | packed us (GFLOP/s) | amx bf16 us (GFLOP/s)");
     for (m, k, n) in shapes {
         let x = Tensor::randn(0f32, 1., (m, k), &dev)?;
         let w = Tensor::randn(0f32, 1., (n, k), &dev)?;
+        let wb = w.to_dtype(DType::BF16)?;
         let packed = PackedWeight::new(&w, None)?
             .ok_or_else(|| low_level::Error::Input("packing failed".into()))?;
         let wt = w.t()?;
-        let reps = 2000;
+        // About a quarter of a second per measurement at 100 GFLOP/s.
+        let reps = (2.5e10 / (2.0 * (m * k * n) as f64)).clamp(3.0, 2000.0) as usize;
         let time = |f: &dyn Fn() -> Result<(), low_level::Error>| {
-            for _ in 0..50 {
+            for _ in 0..reps.div_ceil(10) {
                 f()?;
             }
             let t = std::time::Instant::now();
@@ -47,9 +58,20 @@ fn main() -> Result<(), low_level::Error> {
             packed.forward(&x)?;
             Ok(())
         })?;
+        let tiles = if amx {
+            Some(time(&|| {
+                low_level::amx::linear(&x, &wb, None)?;
+                Ok(())
+            })?)
+        } else {
+            None
+        };
         let gf = |dt: f64| 2.0 * (m * k * n) as f64 / dt / 1e9;
+        let tiles = tiles.map_or("no AMX here".to_string(), |t| {
+            format!("{:.1} ({:.0})", t * 1e6, gf(t))
+        });
         println!(
-            "{m} x {k} x {n}: {:.1} ({:.0}) | {:.1} ({:.0})",
+            "{m} x {k} x {n}: {:.1} ({:.0}) | {:.1} ({:.0}) | {tiles}",
             candle * 1e6,
             gf(candle),
             ours * 1e6,

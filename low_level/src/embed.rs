@@ -109,19 +109,15 @@ impl SuffixEmbedding {
         }
     }
 
-    /// Packs every projection for the CPU inference kernel; returns the bytes added.
-    pub fn pack(&mut self) -> Result<usize> {
-        let mut added = 0;
-        for l in [
+    /// Every projection, for `Pi0Model::pack_for_inference`.
+    pub fn linears_mut(&mut self) -> Vec<&mut Linear> {
+        vec![
             &mut self.state_proj,
             &mut self.action_in_proj,
             &mut self.action_time_mlp_in,
             &mut self.action_time_mlp_out,
             &mut self.action_out_proj,
-        ] {
-            added += l.pack()?;
-        }
-        Ok(added)
+        ]
     }
 
     /// state: (B, max_state_dim), x_t: (B, H, max_action_dim), t: B flow times.

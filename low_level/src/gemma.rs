@@ -81,11 +81,11 @@ impl GemmaStack {
         })
     }
 
-    /// Packs every projection for the CPU inference kernel; returns the bytes added.
-    pub fn pack(&mut self) -> Result<usize> {
-        let mut added = 0;
+    /// Every projection, for `Pi0Model::pack_for_inference`.
+    pub fn linears_mut(&mut self) -> Vec<&mut Linear> {
+        let mut out = Vec::new();
         for l in &mut self.layers {
-            for lin in [
+            out.extend([
                 &mut l.q_proj,
                 &mut l.k_proj,
                 &mut l.v_proj,
@@ -93,11 +93,9 @@ impl GemmaStack {
                 &mut l.gate_proj,
                 &mut l.up_proj,
                 &mut l.down_proj,
-            ] {
-                added += lin.pack()?;
-            }
+            ]);
         }
-        Ok(added)
+        out
     }
 
     pub fn params(&self, prefix: &str, out: &mut Vec<(String, Tensor)>) {

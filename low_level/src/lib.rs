@@ -1,6 +1,7 @@
 //! The π0 low-level policy (knows no MuJoCo): the model in candle, flow matching, checkpoints,
 //! pre/post-processing and the `Policy` API.
 
+pub mod amx;
 pub mod bench;
 pub mod checkpoint;
 pub mod config;

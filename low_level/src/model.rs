@@ -133,12 +133,14 @@ impl Pi0Model {
         Ok(m)
     }
 
-    /// Lays the weights out for the CPU inference matmul (`packed`), where this CPU runs it:
-    /// the action expert and suffix projections always (they run at every denoising step), the
-    /// vision tower and backbone too when all packed copies together stay under the larger of
-    /// 256 MiB and 15% of the weights' bytes (so the 3.3B preset keeps within ~1.2x its weights
-    /// in RAM). The copies are f32 beside the weights; the packed kernel records no gradient and
-    /// is skipped for inputs that do. Returns the bytes added.
+    /// Lays the weights out for the CPU inference matmuls, where this CPU runs them: the action
+    /// expert and suffix projections always (they run at every denoising step), the vision
+    /// tower and backbone too when all packed copies together stay under the larger of 256 MiB
+    /// and 15% of the weights' bytes (so the 3.3B preset keeps within ~1.2x its weights in
+    /// RAM). The copies are f32 (`packed`) beside the weights, except that on CPUs with AMX
+    /// large bf16 weights are not copied, the tile kernel (`amx`) multiplies them where they
+    /// lie, and a bf16 model's f32 vision tower gets bf16 copies for it. Neither kernel records
+    /// a gradient; inputs that do take candle's matmul. Returns the bytes added.
     pub fn pack_for_inference(&mut self) -> Result<usize> {
         if !self.device.is_cpu() || !crate::packed::available() {
             return Ok(0);
@@ -149,23 +151,26 @@ impl Pi0Model {
             .map(|(_, t)| t.elem_count() * t.dtype().size_in_bytes())
             .sum();
         let budget_bytes = (256usize << 20).max(weight_bytes / 100 * 15);
-        let mut added = self.expert.pack()? + self.suffix.pack()?;
-        // The other matrices (the vision tower's, the projector's, the backbone's layers'),
-        // not the token embedding, which is a lookup.
-        let rest: usize = params
-            .iter()
-            .filter(|(k, t)| {
-                t.rank() >= 2
-                    && !k.starts_with(keys::EXPERT)
-                    && !k.ends_with("embed_tokens.weight")
-                    && [keys::VISION, keys::PROJECTOR, keys::LM]
-                        .iter()
-                        .any(|p| k.starts_with(p))
-            })
-            .map(|(_, t)| t.elem_count() * 4)
-            .sum();
-        if added + rest <= budget_bytes {
-            added += self.vision.pack()? + self.lm.pack()?;
+        let mut added = 0;
+        if params.iter().any(|(_, t)| t.dtype() == DType::BF16) {
+            for l in self.vision.linears_mut() {
+                added += l.pack_tiles()?;
+            }
+        }
+        for l in self
+            .expert
+            .linears_mut()
+            .into_iter()
+            .chain(self.suffix.linears_mut())
+        {
+            added += l.pack()?;
+        }
+        let mut rest: Vec<&mut crate::nn::Linear> = self.vision.linears_mut();
+        rest.extend(self.lm.linears_mut());
+        if added + rest.iter().map(|l| l.pack_bytes()).sum::<usize>() <= budget_bytes {
+            for l in rest {
+                added += l.pack()?;
+            }
         }
         Ok(added)
     }

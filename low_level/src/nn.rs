@@ -25,9 +25,24 @@ pub enum Mode {
 /// a uniform average instead of NaN (which would poison padding K/V and then valid outputs).
 pub const MASK_VALUE: f32 = -2.381_976_3e38;
 
-/// `y = x W^T + b` with W stored [out, in] as in PyTorch. Weights stored in another dtype than
-/// the activations (bf16 checkpoints) are widened per call: candle has no bf16 CPU gemm, and
-/// activations stay f32.
+/// bf16 weights of fewer values are still packed in f32 where AMX is there: at the small
+/// preset's sizes (at most 128 x 512 weights) the tile kernel's per-call work (rounding the
+/// input, transposing the output) made a chunk 20% slower than the f32 panels.
+const AMX_MIN_WEIGHT: usize = 1 << 20;
+
+/// Whether `Linear::pack` lays this weight out in f32 panels: on the CPU, unless it is a bf16
+/// weight the AMX kernel multiplies in place (no copy, and faster at these sizes). bf16
+/// weights left unpacked (by `Pi0Model::pack_for_inference`'s budget) go to AMX too.
+pub fn packs_in_f32(weight: &Tensor) -> bool {
+    weight.device().is_cpu()
+        && !(weight.dtype() == DType::BF16
+            && weight.elem_count() >= AMX_MIN_WEIGHT
+            && crate::amx::available())
+}
+
+/// `y = x W^T + b` with W stored [out, in] as in PyTorch. Activations stay f32 when the weights
+/// are bf16 (bf16 checkpoints): on CPUs with AMX the tile kernel (`amx`) multiplies them as they
+/// are; elsewhere they are widened (once, by `pack`, or per call: candle has no bf16 CPU gemm).
 #[derive(Debug, Clone)]
 pub struct Linear {
     pub weight: Tensor,
@@ -35,6 +50,8 @@ pub struct Linear {
     /// The weight laid out for the CPU inference kernel (`Linear::pack`), used for f32 inputs
     /// that record no gradient.
     packed: Option<Arc<PackedWeight>>,
+    /// A bf16 copy of an f32 weight for the AMX kernel (`Linear::pack_tiles`).
+    tiles: Option<Tensor>,
 }
 
 impl Linear {
@@ -43,17 +60,51 @@ impl Linear {
             weight,
             bias,
             packed: None,
+            tiles: None,
         }
     }
 
     /// Lays the weight out for `packed`'s CPU kernel (a copy in f32 beside the weight), where
     /// this CPU runs it; returns the bytes added.
     pub fn pack(&mut self) -> Result<usize> {
-        if self.packed.is_some() || !self.weight.device().is_cpu() {
+        if self.pack_bytes() == 0 {
             return Ok(0);
         }
         self.packed = PackedWeight::new(&self.weight, self.bias.as_ref())?.map(Arc::new);
         Ok(self.packed.as_ref().map_or(0, |p| p.size_bytes()))
+    }
+
+    /// What `pack` would add, in bytes (0 where it would do nothing).
+    pub fn pack_bytes(&self) -> usize {
+        if self.packed.is_some()
+            || self.tiles.is_some()
+            || !packs_in_f32(&self.weight)
+            || !crate::packed::available()
+        {
+            return 0;
+        }
+        let (n, k) = self.weight.dims2().unwrap_or((0, 0));
+        (n.div_ceil(32) * 32 * k + n) * 4
+    }
+
+    /// Gives a large f32 weight a bf16 copy for the AMX kernel, where this CPU has one; returns
+    /// the bytes added. For bf16 models, whose vision tower lerobot keeps in f32: its matmuls
+    /// then round their inputs to bf16 as the backbone's do, at tile speed.
+    pub fn pack_tiles(&mut self) -> Result<usize> {
+        let w = &self.weight;
+        if self.tiles.is_some()
+            || self.packed.is_some()
+            || w.dtype() != DType::F32
+            || !w.device().is_cpu()
+            || w.elem_count() < AMX_MIN_WEIGHT
+            || !crate::amx::available()
+        {
+            return Ok(0);
+        }
+        let tiles = w.to_dtype(DType::BF16)?;
+        let bytes = tiles.elem_count() * 2;
+        self.tiles = Some(tiles);
+        Ok(bytes)
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -61,6 +112,10 @@ impl Linear {
             if let Some(y) = p.forward(x)? {
                 return Ok(y);
             }
+        }
+        let w = self.tiles.as_ref().unwrap_or(&self.weight);
+        if let Some(y) = crate::amx::linear(x, w, self.bias.as_ref())? {
+            return Ok(y);
         }
         let w = cast(&self.weight, x.dtype())?;
         let dims = x.dims().to_vec();

@@ -154,22 +154,20 @@ impl VisionTower {
         Ok(())
     }
 
-    /// Packs every linear layer for the CPU inference kernel; returns the bytes added.
-    pub fn pack(&mut self) -> Result<usize> {
-        let mut added = self.patch.pack()? + self.projector.pack()?;
+    /// Every linear layer, for `Pi0Model::pack_for_inference`.
+    pub fn linears_mut(&mut self) -> Vec<&mut Linear> {
+        let mut out = vec![&mut self.patch, &mut self.projector];
         for l in &mut self.layers {
-            for lin in [
+            out.extend([
                 &mut l.q_proj,
                 &mut l.k_proj,
                 &mut l.v_proj,
                 &mut l.out_proj,
                 &mut l.fc1,
                 &mut l.fc2,
-            ] {
-                added += lin.pack()?;
-            }
+            ]);
         }
-        Ok(added)
+        out
     }
 
     /// Patch embedding + position embedding: (B, 3, S, S) in [-1, 1] -> (B, N, width).

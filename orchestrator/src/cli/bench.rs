@@ -27,6 +27,9 @@ pub struct PolicyBenchArgs {
     /// Presets to time (`small`, `pi0`).
     #[arg(long, value_delimiter = ',', default_values_t = ["small".to_string()])]
     presets: Vec<String>,
+    /// Weight dtypes to time (`f32`, `bf16`).
+    #[arg(long, value_delimiter = ',', default_values_t = ["f32".to_string(), "bf16".to_string()])]
+    dtypes: Vec<String>,
     /// Timed chunks per configuration, after one warm-up.
     #[arg(long, default_value_t = 3)]
     iters: usize,
@@ -119,10 +122,19 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<ExitCode> {
 
 fn policy(a: PolicyBenchArgs) -> anyhow::Result<ExitCode> {
     use low_level::{bench, Pi0Config, WeightDtype};
+    let dtypes = a
+        .dtypes
+        .iter()
+        .map(|d| match d.as_str() {
+            "f32" => Ok(WeightDtype::F32),
+            "bf16" => Ok(WeightDtype::Bf16),
+            other => anyhow::bail!("unknown --dtypes entry {other:?}: expected f32 or bf16"),
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let mut rows = Vec::new();
     for name in &a.presets {
         let cfg = Pi0Config::preset(name)?;
-        for dtype in [WeightDtype::F32, WeightDtype::Bf16] {
+        for &dtype in &dtypes {
             rows.push(bench::policy(name, &cfg, dtype, a.iters)?);
         }
     }

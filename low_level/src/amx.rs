@@ -1,0 +1,790 @@
+//! Inference matmul `y = x Wᵀ + b` for bf16 weights on the CPU's AMX tile units.
+//!
+//! candle has no bf16 CPU gemm, so a bf16 checkpoint's weights were widened to f32 on every
+//! call and multiplied at f32 speed; the 3.3B preset's prefix, too large to keep a widened
+//! copy of, ran that way at ~0.1 TFLOP/s. Sapphire Rapids and later cores multiply bf16 tiles
+//! (`TDPBF16PS`: a 16x16 f32 block += a 16x32 by 32x16 bf16 product) at up to 1024 FLOP per
+//! cycle, which is what torch uses for lerobot's bf16 PI0.
+//!
+//! The weight is read where it lies, `[n, k]` row-major bf16 (PyTorch's `[out, in]`): sixteen
+//! of its rows at one k block are exactly an A tile, so no packed copy is kept. The activations
+//! (f32, small next to the weight) are rounded to bf16 per call and laid out as B tiles (pairs
+//! of consecutive k for each of 16 rows), so each tile product is a block of `yᵀ`, which is
+//! transposed into `y` once, when its k sum is complete. Products of bf16 values are exact in
+//! f32 and the sums run in f32, so the result is the f32 product of the bf16-rounded inputs up
+//! to summation order, which is fixed: each output block is one task's chain over k, whatever
+//! the thread count.
+
+use std::mem::MaybeUninit;
+
+use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
+use half::bf16;
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+
+/// Rows (and f32 columns) of a tile.
+const T: usize = 16;
+/// k values in one tile's row: 64 bytes of bf16.
+const KB: usize = 32;
+/// The B tiles of one k pass over every row block stay under this many bytes, so they are
+/// read from L2 by every weight block of the pass.
+const PASS_BYTES: usize = 768 << 10;
+/// At most this many k blocks per pass, so a task's two weight tiles for a pass (32 KB) stay
+/// in L1 while it walks the input blocks.
+const PASS_KBS: usize = 16;
+/// Multiply-adds under which a matmul stays on the calling thread.
+const PAR_MIN_FMAS: usize = 1 << 22;
+
+/// Whether this CPU and OS run the AMX kernel: AMX-TILE and AMX-BF16 with AVX-512F and
+/// AVX512-BF16 (for the input's conversion), and the
+/// kernel's permission to use tile data for this process (Linux asks for it explicitly).
+/// `PI0_AMX=0` turns it off, to compare against the widening path in one binary.
+pub fn available() -> bool {
+    static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *AVAILABLE.get_or_init(|| {
+        if std::env::var("PI0_AMX").is_ok_and(|v| v == "0") {
+            return false;
+        }
+        imp::detect()
+    })
+}
+
+/// `x Wᵀ + b` for f32 `x` of shape `(..., k)` and a bf16 `[n, k]` weight, on AMX; `None` where
+/// this path does not apply (no AMX, other dtypes or devices, inputs with a graph).
+pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Option<Tensor>> {
+    use candle_core::DType;
+    if !available()
+        || x.dtype() != DType::F32
+        || weight.dtype() != DType::BF16
+        || !x.device().is_cpu()
+        || !weight.device().is_cpu()
+        || x.track_op()
+        || !weight.is_contiguous()
+    {
+        return Ok(None);
+    }
+    let (n, k) = weight.dims2()?;
+    let dims = x.dims();
+    if dims.last() != Some(&k) {
+        return Err(Error::Input(format!(
+            "linear layer expects inputs of width {k}, got shape {dims:?}"
+        )));
+    }
+    let bias = match bias {
+        Some(b) => {
+            let b: Vec<f32> = b.to_dtype(DType::F32)?.to_vec1()?;
+            if b.len() != n {
+                return Err(Error::Input(format!(
+                    "bias of {} values for a weight of {n} outputs",
+                    b.len()
+                )));
+            }
+            Some(b)
+        }
+        None => None,
+    };
+    let op = Apply { n, k, bias };
+    Ok(Some(x.contiguous()?.apply_op2_no_bwd(weight, &op)?))
+}
+
+struct Apply {
+    n: usize,
+    k: usize,
+    bias: Option<Vec<f32>>,
+}
+
+impl CustomOp2 for Apply {
+    fn name(&self) -> &'static str {
+        "pi0-amx-linear"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(xs), CpuStorage::BF16(ws)) = (s1, s2) else {
+            candle_core::bail!("amx linear: f32 input and bf16 weight only")
+        };
+        let (Some((xa, xb)), Some((wa, wb))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            candle_core::bail!("amx linear: operands must be contiguous")
+        };
+        let (x, w) = (&xs[xa..xb], &ws[wa..wb]);
+        if w.len() != self.n * self.k {
+            candle_core::bail!(
+                "amx linear: weight of {} values, not {}x{}",
+                w.len(),
+                self.n,
+                self.k
+            )
+        }
+        let m = x.len() / self.k;
+        // Every element is written once by `matmul`; zeroing a buffer this size first cost more
+        // than the transposes.
+        let mut y: Vec<MaybeUninit<f32>> = Vec::with_capacity(m * self.n);
+        // SAFETY: `MaybeUninit` elements need no initialisation.
+        unsafe { y.set_len(m * self.n) };
+        matmul(x, m, self.k, w, self.n, self.bias.as_deref(), &mut y);
+        // SAFETY: `matmul` has written all m * n outputs (its last pass stores every output
+        // tile, whose rows and columns cover y); `MaybeUninit<f32>` has f32's layout.
+        let y = unsafe { assume_init(y) };
+        let mut dims = l1.dims().to_vec();
+        if let Some(last) = dims.last_mut() {
+            *last = self.n;
+        }
+        Ok((CpuStorage::F32(y), Shape::from(dims)))
+    }
+}
+
+/// `y[m, n] = x[m, k] w[n, k]ᵀ + b`. The k range is walked in passes whose B tiles fit
+/// `PASS_BYTES`; within a pass, blocks of 32 weight rows are spread over the threads, and each
+/// walks every block of 32 input rows with four accumulator tiles. Between passes the partial
+/// sums wait in `yᵀ`-ordered tiles.
+pub(crate) fn matmul(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    w: &[bf16],
+    n: usize,
+    bias: Option<&[f32]>,
+    y: &mut [MaybeUninit<f32>],
+) {
+    assert!(
+        available(),
+        "the AMX matmul was called where AMX is not available"
+    );
+    assert!(x.len() == m * k && w.len() == n * k && y.len() == m * n);
+    assert!(bias.is_none_or(|b| b.len() == n));
+    if m == 0 || n == 0 {
+        return;
+    }
+    let (mt, nt, kbs) = (m.div_ceil(T), n.div_ceil(T), k.div_ceil(KB));
+    let xt = b_tiles(x, m, k, mt, kbs);
+    let ctx = Ctx {
+        w,
+        k,
+        xt: &xt,
+        mt,
+        nt,
+        kbs,
+        m,
+        n,
+        bias,
+    };
+    let per_pass = (PASS_BYTES / (mt * TILE_BYTES)).min(PASS_KBS).clamp(1, kbs);
+    let passes: Vec<(usize, usize)> = (0..kbs)
+        .step_by(per_pass)
+        .map(|k0| (k0, (k0 + per_pass).min(kbs)))
+        .collect();
+    let mut partial = if passes.len() > 1 {
+        vec![0f32; nt * mt * T * T]
+    } else {
+        Vec::new()
+    };
+    let out = SharedOut(y.as_mut_ptr().cast(), y.len());
+    let part = SharedOut(partial.as_mut_ptr(), partial.len());
+    let blocks = nt.div_ceil(2);
+    let parallel = m * n * k >= PAR_MIN_FMAS && blocks > 1 && rayon::current_num_threads() > 1;
+    for (i, &(k0, k1)) in passes.iter().enumerate() {
+        let pass = Pass {
+            k0,
+            k1,
+            first: i == 0,
+            last: i + 1 == passes.len(),
+        };
+        let run = |b: usize| {
+            // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the OS's
+            // permission; the tasks write disjoint tiles of `y` and `partial` (their own
+            // weight block's columns).
+            unsafe { imp::weight_block(&ctx, &pass, b, out, part) }
+        };
+        if parallel {
+            (0..blocks).into_par_iter().for_each(run);
+        } else {
+            (0..blocks).for_each(run);
+        }
+    }
+}
+
+/// Bytes of one tile.
+const TILE_BYTES: usize = T * 64;
+
+/// What every weight block of one call shares.
+struct Ctx<'a> {
+    /// The weight, `n` rows of `k` values.
+    w: &'a [bf16],
+    k: usize,
+    /// The input's B tiles: for row block `j` and k block `kb`, tile `j * kbs + kb`, whose row
+    /// `r` holds, for each of the block's 16 input rows, the pair of k values `2r, 2r + 1`.
+    xt: &'a [u32],
+    mt: usize,
+    nt: usize,
+    kbs: usize,
+    m: usize,
+    n: usize,
+    bias: Option<&'a [f32]>,
+}
+
+/// The k blocks one pass covers; the first starts the sums from zero, the last writes `y`.
+struct Pass {
+    k0: usize,
+    k1: usize,
+    first: bool,
+    last: bool,
+}
+
+/// An output buffer shared by the weight-block tasks, each writing only its own columns.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32, usize);
+
+// SAFETY: the tasks sharing it write disjoint elements (each its weight block's columns).
+unsafe impl Send for SharedOut {}
+// SAFETY: as above.
+unsafe impl Sync for SharedOut {}
+
+/// Weight rows `i0 * T ..` (two tiles' worth where there are) over k blocks `k0..k1`, as A
+/// tiles `[kb - k0][tile]` of 16 rows by 32 values, zero past the weight's rows and k. Read in
+/// place, sixteen rows at a large power-of-two stride fall in one L1 set; the copy, made once
+/// per task and pass, is worth it where many input blocks reuse it.
+fn a_tiles(ctx: &Ctx, i0: usize, tiles: usize, k0: usize, k1: usize, out: &mut Vec<bf16>) {
+    let tile = T * KB;
+    let len = (k1 - k0) * tiles * tile;
+    let (a, b) = ((k0 * KB).min(ctx.k), (k1 * KB).min(ctx.k));
+    out.resize(len, bf16::ZERO);
+    // Whole rows and whole k blocks overwrite every value; otherwise the rest must be zero.
+    if (i0 + tiles) * T > ctx.n || b - a < (k1 - k0) * KB {
+        out[..len].fill(bf16::ZERO);
+    }
+    for di in 0..tiles {
+        for r in 0..T {
+            let row = (i0 + di) * T + r;
+            if row >= ctx.n {
+                break;
+            }
+            let src = &ctx.w[row * ctx.k + a..row * ctx.k + b];
+            for (kb, piece) in src.chunks(KB).enumerate() {
+                let at = (kb * tiles + di) * tile + r * KB;
+                out[at..at + piece.len()].copy_from_slice(piece);
+            }
+        }
+    }
+}
+
+/// The input as B tiles (see `Ctx::xt`), rounded to bf16 (to nearest even, as torch does;
+/// subnormals become zero, as in the tile unit itself), zero past `m` rows and `k` columns.
+/// Row blocks are independent, so large inputs are converted on every thread.
+fn b_tiles(x: &[f32], m: usize, k: usize, mt: usize, kbs: usize) -> Vec<u32> {
+    let tile_words = T * T;
+    let mut out: Vec<MaybeUninit<u32>> = Vec::with_capacity(mt * kbs * tile_words);
+    // SAFETY: `MaybeUninit` elements need no initialisation.
+    unsafe { out.set_len(mt * kbs * tile_words) };
+    let fill = |(j, tiles): (usize, &mut [MaybeUninit<u32>])| {
+        let rows = T.min(m - j * T);
+        for (kb, dst) in tiles.chunks_exact_mut(tile_words).enumerate() {
+            imp::input_tile(x, k, j * T, rows, kb, dst);
+        }
+    };
+    if m * k >= 1 << 16 && rayon::current_num_threads() > 1 {
+        out.par_chunks_mut(kbs * tile_words)
+            .enumerate()
+            .for_each(fill);
+    } else {
+        out.chunks_mut(kbs * tile_words).enumerate().for_each(fill);
+    }
+    // SAFETY: `input_tile` stored all 256 words of every tile.
+    unsafe { assume_init(out) }
+}
+
+/// # Safety
+/// Every element of `v` must have been written.
+unsafe fn assume_init<E>(v: Vec<MaybeUninit<E>>) -> Vec<E> {
+    let mut v = std::mem::ManuallyDrop::new(v);
+    let (ptr, len, cap) = (v.as_mut_ptr(), v.len(), v.capacity());
+    // SAFETY: same allocation, length and capacity; `MaybeUninit<E>` has `E`'s layout, and the
+    // caller vouches that every element is initialised.
+    unsafe { Vec::from_raw_parts(ptr.cast::<E>(), len, cap) }
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+mod imp {
+    use std::arch::asm;
+    use std::arch::x86_64::*;
+
+    use std::mem::MaybeUninit;
+
+    use super::{Ctx, Pass, SharedOut, KB, T};
+
+    /// CPUID leaf 7: AMX-TILE (EDX bit 24), AMX-BF16 (EDX bit 22); then Linux's
+    /// `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`, without which the first tile
+    /// instruction faults.
+    pub(super) fn detect() -> bool {
+        if !std::arch::is_x86_feature_detected!("avx512f")
+            || !std::arch::is_x86_feature_detected!("avx512bf16")
+        {
+            return false;
+        }
+        let leaf7 = __cpuid_count(7, 0);
+        if (leaf7.edx >> 24) & 1 == 0 || (leaf7.edx >> 22) & 1 == 0 {
+            return false;
+        }
+        const SYS_ARCH_PRCTL: i64 = 158;
+        const ARCH_REQ_XCOMP_PERM: i64 = 0x1023;
+        const XFEATURE_XTILEDATA: i64 = 18;
+        let ret: i64;
+        // SAFETY: a plain system call; it only changes this process's XSAVE permissions.
+        unsafe {
+            asm!(
+                "syscall",
+                inlateout("rax") SYS_ARCH_PRCTL => ret,
+                in("rdi") ARCH_REQ_XCOMP_PERM,
+                in("rsi") XFEATURE_XTILEDATA,
+                lateout("rcx") _,
+                lateout("r11") _,
+                options(nostack),
+            );
+        }
+        ret == 0
+    }
+
+    /// Palette 1 with eight 16-row, 64-byte tiles: 0-3 accumulate, 4-5 hold weight rows,
+    /// 6-7 input rows.
+    #[repr(C, align(64))]
+    struct TileConfig {
+        palette: u8,
+        start_row: u8,
+        reserved: [u8; 14],
+        colsb: [u16; 16],
+        rows: [u8; 16],
+    }
+
+    const CONFIG: TileConfig = TileConfig {
+        palette: 1,
+        start_row: 0,
+        reserved: [0; 14],
+        colsb: [64, 64, 64, 64, 64, 64, 64, 64, 0, 0, 0, 0, 0, 0, 0, 0],
+        rows: [16, 16, 16, 16, 16, 16, 16, 16, 0, 0, 0, 0, 0, 0, 0, 0],
+    };
+
+    /// Loads tile `$t` from `$p` with a row stride of `$s` bytes.
+    macro_rules! load {
+        ($t:literal, $p:expr, $s:expr) => {
+            asm!(concat!("tileloadd tmm", $t, ", [{0} + {1}*1]"), in(reg) $p, in(reg) $s,
+                 options(nostack, readonly))
+        };
+    }
+    macro_rules! store {
+        ($t:literal, $p:expr) => {
+            asm!(concat!("tilestored [{0} + {1}*1], tmm", $t), in(reg) $p, in(reg) 64usize,
+                 options(nostack))
+        };
+    }
+    /// `tmm$c += tmm$a · tmm$b` over bf16 pairs.
+    macro_rules! dot {
+        ($c:literal, $a:literal, $b:literal) => {
+            asm!(
+                concat!("tdpbf16ps tmm", $c, ", tmm", $a, ", tmm", $b),
+                options(nostack, nomem)
+            )
+        };
+    }
+
+    /// Weight rows `32 b .. 32 b + 32` against every input row over one pass's k blocks.
+    ///
+    /// # Safety
+    /// AMX-TILE, AMX-BF16 and AVX-512F must be present and tile data permitted (`detect`);
+    /// no other task may write this block's columns of `out` or tiles of `part`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn weight_block(
+        ctx: &Ctx,
+        pass: &Pass,
+        b: usize,
+        out: SharedOut,
+        part: SharedOut,
+    ) {
+        let (i0, two_i) = (2 * b, 2 * b + 1 < ctx.nt);
+        let ntiles = if two_i { 2 } else { 1 };
+        // Where two input blocks or fewer use the weight tiles, they are read in place (at the
+        // weight's row stride) rather than copied, if whole tiles lie there.
+        let in_place = ctx.mt <= 4 && ctx.k.is_multiple_of(32) && ctx.n.is_multiple_of(T);
+        let (wtiles, wstride) = if in_place {
+            (ctx.w.as_ptr().wrapping_add(i0 * T * ctx.k), ctx.k)
+        } else {
+            A_TILES.with_borrow_mut(|a| super::a_tiles(ctx, i0, ntiles, pass.k0, pass.k1, a));
+            (A_TILES.with_borrow(|a| a.as_ptr()), 32)
+        };
+        let wtile = |di: usize, kb: usize| {
+            if in_place {
+                wtiles.wrapping_add(di * T * ctx.k + kb * 32)
+            } else {
+                wtiles.wrapping_add(((kb - pass.k0) * ntiles + di) * T * 32)
+            }
+        };
+        let wbytes = wstride * 2;
+        assert!(!in_place || ctx.w.len() >= (i0 + ntiles) * T * ctx.k);
+        assert!(ctx.xt.len() == ctx.mt * ctx.kbs * T * T && pass.k1 <= ctx.kbs);
+        let xtile = |j: usize, kb: usize| ctx.xt.as_ptr().wrapping_add((j * ctx.kbs + kb) * T * T);
+        let ptile = |i: usize, j: usize| part.0.wrapping_add((i * ctx.mt + j) * T * T);
+        let mut acc = Acc([0f32; 4 * T * T]);
+        // SAFETY (all tile instructions below): the config describes 16 x 64-byte tiles; every
+        // weight tile is 16 rows of 64 bytes inside the weight's block rows (asserted) or one
+        // tile of this thread's `A_TILES` (filled above for this block and pass, and not
+        // touched again until this call returns), every input tile one tile of
+        // `ctx.xt`, every partial tile one tile of `part`, which has `nt * mt` of them where
+        // it is used.
+        unsafe {
+            asm!("ldtilecfg [{0}]", in(reg) &CONFIG as *const TileConfig, options(nostack, readonly));
+            for j0 in (0..ctx.mt).step_by(2) {
+                let two_j = j0 + 1 < ctx.mt;
+                if pass.first {
+                    asm!(
+                        "tilezero tmm0",
+                        "tilezero tmm1",
+                        "tilezero tmm2",
+                        "tilezero tmm3",
+                        options(nostack, nomem)
+                    );
+                } else {
+                    load!("0", ptile(i0, j0), 64usize);
+                    if two_j {
+                        load!("1", ptile(i0, j0 + 1), 64usize);
+                    }
+                    if two_i {
+                        load!("2", ptile(i0 + 1, j0), 64usize);
+                    }
+                    if two_i && two_j {
+                        load!("3", ptile(i0 + 1, j0 + 1), 64usize);
+                    }
+                }
+                for kb in pass.k0..pass.k1 {
+                    load!("4", wtile(0, kb), wbytes);
+                    load!("6", xtile(j0, kb), 64usize);
+                    dot!("0", "4", "6");
+                    if two_j {
+                        load!("7", xtile(j0 + 1, kb), 64usize);
+                        dot!("1", "4", "7");
+                    }
+                    if two_i {
+                        load!("5", wtile(1, kb), wbytes);
+                        dot!("2", "5", "6");
+                        if two_j {
+                            dot!("3", "5", "7");
+                        }
+                    }
+                }
+                if !pass.last {
+                    store!("0", ptile(i0, j0));
+                    if two_j {
+                        store!("1", ptile(i0, j0 + 1));
+                    }
+                    if two_i {
+                        store!("2", ptile(i0 + 1, j0));
+                    }
+                    if two_i && two_j {
+                        store!("3", ptile(i0 + 1, j0 + 1));
+                    }
+                    continue;
+                }
+                let a = acc.0.as_mut_ptr();
+                store!("0", a);
+                store!("1", a.add(T * T));
+                store!("2", a.add(2 * T * T));
+                store!("3", a.add(3 * T * T));
+                for (t, (di, dj)) in [(0, 0), (0, 1), (1, 0), (1, 1)].into_iter().enumerate() {
+                    if (dj == 1 && !two_j) || (di == 1 && !two_i) {
+                        continue;
+                    }
+                    write_block(
+                        ctx,
+                        &acc.0[t * T * T..(t + 1) * T * T],
+                        i0 + di,
+                        j0 + dj,
+                        out,
+                    );
+                }
+            }
+            asm!("tilerelease", options(nostack, nomem));
+        }
+    }
+
+    thread_local! {
+        /// The weight block of the pass a thread is working on (`a_tiles`), kept between
+        /// calls so it is allocated once per thread.
+        static A_TILES: std::cell::RefCell<Vec<half::bf16>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+
+    /// Four accumulator tiles stored for the transpose, aligned as tile stores like.
+    #[repr(C, align(64))]
+    struct Acc([f32; 4 * T * T]);
+
+    /// The `yᵀ` tile of weight block `i` and input block `j`, transposed into `y` with the bias.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn write_block(ctx: &Ctx, tile: &[f32], i: usize, j: usize, out: SharedOut) {
+        let (n0, m0) = (i * T, j * T);
+        let cols = (ctx.n - n0).min(T);
+        let rows = (ctx.m - m0).min(T);
+        assert!(tile.len() == T * T && (m0 + rows - 1) * ctx.n + n0 + cols <= out.1);
+        let mask: __mmask16 = if cols == T {
+            0xffff
+        } else {
+            ((1u32 << cols) - 1) as __mmask16
+        };
+        // SAFETY: the tile is 256 values; the bias has n values and the mask stops at `cols`;
+        // row m0 + c < m of y has its columns n0..n0 + cols inside `out` (asserted) and they
+        // belong to this task.
+        unsafe {
+            let r: [__m512; T] = std::array::from_fn(|q| _mm512_loadu_ps(tile.as_ptr().add(q * T)));
+            let r = transpose(r);
+            let bias = match ctx.bias {
+                Some(b) => _mm512_maskz_loadu_ps(mask, b.as_ptr().add(n0)),
+                None => _mm512_setzero_ps(),
+            };
+            for (c, v) in r.iter().enumerate().take(rows) {
+                _mm512_mask_storeu_ps(
+                    out.0.add((m0 + c) * ctx.n + n0),
+                    mask,
+                    _mm512_add_ps(*v, bias),
+                );
+            }
+        }
+    }
+
+    /// Rows `row0 .. row0 + rows` of `x` (row stride `k`) at k block `kb` as one B tile in
+    /// `dst`: each row's 32 values rounded to bf16 are 16 pairs, and the tile is the transpose
+    /// of those 16 x 16 pairs.
+    pub(super) fn input_tile(
+        x: &[f32],
+        k: usize,
+        row0: usize,
+        rows: usize,
+        kb: usize,
+        dst: &mut [MaybeUninit<u32>],
+    ) {
+        let k0 = kb * KB;
+        assert!(rows <= T && k0 < k && (row0 + rows) * k <= x.len() && dst.len() == T * T);
+        // SAFETY: `available()` (which gates every caller) saw AVX-512F and AVX512-BF16; the
+        // bounds are asserted above.
+        unsafe { input_tile_avx512(x, k, row0, rows, k0, dst) }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn input_tile_avx512(
+        x: &[f32],
+        k: usize,
+        row0: usize,
+        rows: usize,
+        k0: usize,
+        dst: &mut [MaybeUninit<u32>],
+    ) {
+        let kn = (k - k0).min(KB);
+        let bits = |n: usize| -> __mmask16 {
+            if n >= 16 {
+                0xffff
+            } else {
+                ((1u32 << n) - 1) as __mmask16
+            }
+        };
+        let (m0, m1) = (bits(kn), bits(kn.saturating_sub(16)));
+        let mut r = [_mm512_setzero_ps(); T];
+        for (c, v) in r.iter_mut().enumerate().take(rows) {
+            // SAFETY: row row0 + c has k values from (row0 + c) * k inside `x` (asserted by
+            // the caller); the masks stop at its k - k0 values past k0.
+            unsafe {
+                let p = x.as_ptr().add((row0 + c) * k + k0);
+                let a = _mm512_maskz_loadu_ps(m0, p);
+                let b = _mm512_maskz_loadu_ps(m1, p.add(16.min(kn)));
+                *v = std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(b, a));
+            }
+        }
+        let r = transpose(r);
+        for (q, v) in r.iter().enumerate() {
+            // SAFETY: `dst` holds 256 words (asserted by the caller).
+            unsafe { _mm512_storeu_ps(dst.as_mut_ptr().add(q * T) as *mut f32, *v) };
+        }
+    }
+
+    /// The lanes a round of `transpose` takes from each of a row pair: round `b` exchanges the
+    /// elements whose row and column differ in bit `b`.
+    const fn swap_lanes(bit: usize, upper: bool) -> [i32; T] {
+        let mut out = [0i32; T];
+        let mut c = 0;
+        while c < T {
+            out[c] = match (c & bit == 0, upper) {
+                (true, false) => c as i32,
+                (false, false) => (T + c - bit) as i32,
+                (true, true) => (c + bit) as i32,
+                (false, true) => (T + c) as i32,
+            };
+            c += 1;
+        }
+        out
+    }
+
+    const SWAPS: [([i32; T], [i32; T]); 4] = [
+        (swap_lanes(1, false), swap_lanes(1, true)),
+        (swap_lanes(2, false), swap_lanes(2, true)),
+        (swap_lanes(4, false), swap_lanes(4, true)),
+        (swap_lanes(8, false), swap_lanes(8, true)),
+    ];
+
+    /// In-register 16x16 transpose: four rounds of one two-source permute per row.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn transpose(mut r: [__m512; T]) -> [__m512; T] {
+        for (round, (lo, hi)) in SWAPS.iter().enumerate() {
+            let bit = 1 << round;
+            // SAFETY: loads of two 16-lane constant arrays.
+            let (lo, hi) = unsafe {
+                (
+                    _mm512_loadu_si512(lo.as_ptr().cast()),
+                    _mm512_loadu_si512(hi.as_ptr().cast()),
+                )
+            };
+            for row in 0..T {
+                if row & bit == 0 {
+                    let (a, b) = (r[row], r[row | bit]);
+                    r[row] = _mm512_permutex2var_ps(a, lo, b);
+                    r[row | bit] = _mm512_permutex2var_ps(a, hi, b);
+                }
+            }
+        }
+        r
+    }
+}
+
+#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+mod imp {
+    use super::{Ctx, Pass, SharedOut};
+
+    pub(super) fn detect() -> bool {
+        false
+    }
+    pub(super) unsafe fn weight_block(_: &Ctx, _: &Pass, _: usize, _: SharedOut, _: SharedOut) {
+        unreachable!("the AMX kernel is only reached where `detect` found AMX")
+    }
+    pub(super) fn input_tile(
+        _: &[f32],
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: &mut [std::mem::MaybeUninit<u32>],
+    ) {
+        unreachable!("the AMX kernel is only reached where `detect` found AMX")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{DType, Device, Tensor};
+
+    use super::*;
+
+    /// Every edge of the tiling (ragged rows, ragged k and n, one
+    /// and two tiles each way, several k passes, with and without bias) against candle's f32
+    /// matmul of the bf16-rounded operands.
+    #[test]
+    fn amx_linear_matches_the_f32_product_of_the_rounded_operands() {
+        if !available() {
+            eprintln!("no AMX on this CPU: the bf16 tile kernel is not used, nothing to test");
+            return;
+        }
+        let dev = Device::Cpu;
+        for (m, k, n, with_bias) in [
+            (1, 32, 16, false),
+            (7, 17, 33, true),
+            (51, 128, 512, false),
+            (51, 1024, 48, true),
+            (16, 64, 16, true),
+            (33, 588, 40, true),
+            (144, 256, 1024, false),
+            // 400 input rows need 25 tiles of B per k block: this one takes several passes.
+            (400, 2048, 64, true),
+        ] {
+            let x = Tensor::randn(0f32, 1.0, (1, m, k), &dev).unwrap();
+            let w = Tensor::randn(0f32, 1.0, (n, k), &dev)
+                .unwrap()
+                .to_dtype(DType::BF16)
+                .unwrap();
+            let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+            let got = linear(&x, &w, with_bias.then_some(&b)).unwrap().unwrap();
+            let xr = x
+                .to_dtype(DType::BF16)
+                .unwrap()
+                .to_dtype(DType::F32)
+                .unwrap();
+            let wf = w.to_dtype(DType::F32).unwrap();
+            let mut want = xr
+                .reshape((m, k))
+                .unwrap()
+                .matmul(&wf.t().unwrap())
+                .unwrap();
+            if with_bias {
+                want = want.broadcast_add(&b).unwrap();
+            }
+            assert_eq!(got.dims(), &[1, m, n]);
+            let diff = (got.reshape((m, n)).unwrap() - want)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(diff < 1e-4 * (k as f32).sqrt(), "{m}x{k}x{n}: {diff}");
+        }
+        let w = Tensor::zeros((4, 8), DType::BF16, &dev).unwrap();
+        let bad = Tensor::zeros((2, 5), DType::F32, &dev).unwrap();
+        let err = linear(&bad, &w, None).unwrap_err().to_string();
+        assert!(err.contains("width 8"), "{err}");
+    }
+
+    /// `Linear` sends large bf16 weights to the tile kernel rather than packing them in f32,
+    /// and a bf16 copy of an f32 weight (`pack_tiles`) goes there too.
+    #[test]
+    fn linear_layers_use_the_tile_kernel_for_large_bf16_weights() {
+        if !available() {
+            eprintln!("no AMX on this CPU: nothing to test");
+            return;
+        }
+        let dev = Device::Cpu;
+        let (m, k, n) = (20, 1024, 1024);
+        let x = Tensor::randn(0f32, 1.0, (m, k), &dev).unwrap();
+        let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
+        let wb = w.to_dtype(DType::BF16).unwrap();
+        let rounded = x
+            .to_dtype(DType::BF16)
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap();
+        let want = rounded
+            .matmul(&wb.to_dtype(DType::F32).unwrap().t().unwrap())
+            .unwrap();
+        let max_diff = |a: &Tensor| -> f32 {
+            (a - &want)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar()
+                .unwrap()
+        };
+        let mut bf = crate::nn::Linear::new(wb, None);
+        assert_eq!(
+            bf.pack().unwrap(),
+            0,
+            "a large bf16 weight gets no f32 copy"
+        );
+        assert!(max_diff(&bf.forward(&x).unwrap()) < 1e-3);
+        let mut f = crate::nn::Linear::new(w, None);
+        assert_eq!(f.pack_tiles().unwrap(), n * k * 2);
+        assert!(max_diff(&f.forward(&x).unwrap()) < 1e-3);
+    }
+}
