@@ -36,10 +36,10 @@ const PASS_KBS: usize = 16;
 /// Multiply-adds under which a matmul stays on the calling thread.
 const PAR_MIN_FMAS: usize = 1 << 22;
 
-/// Whether this CPU and OS run the AMX kernel: AMX-TILE and AMX-BF16 with AVX-512F and
-/// AVX512-BF16 (for the input's conversion), and the
-/// kernel's permission to use tile data for this process (Linux asks for it explicitly).
-/// `PI0_AMX=0` turns it off, to compare against the widening path in one binary.
+/// Whether this CPU and OS run the AMX kernel: AMX-TILE and AMX-BF16, AVX-512F and AVX512-BF16
+/// (for the input's conversion), and the OS's permission to use tile data in this process
+/// (Linux wants it asked for). `PI0_AMX=0` turns the kernel off, to compare against the
+/// widening path in one binary.
 pub fn available() -> bool {
     static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *AVAILABLE.get_or_init(|| {
@@ -197,7 +197,7 @@ pub(crate) fn matmul(
         };
         let run = |b: usize| {
             // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the OS's
-            // permission; the tasks write disjoint tiles of `y` and `partial` (their own
+            // permission (asserted above); the tasks write disjoint tiles of `y` and `partial` (their own
             // weight block's columns).
             unsafe { imp::weight_block(&ctx, &pass, b, out, part) }
         };

@@ -26,7 +26,7 @@ pub enum Mode {
 pub const MASK_VALUE: f32 = -2.381_976_3e38;
 
 /// bf16 weights of fewer values are still packed in f32 where AMX is there: at the small
-/// preset's sizes (at most 128 x 512 weights) the tile kernel's per-call work (rounding the
+/// preset's sizes (at most 1024 x 256 weights) the tile kernel's per-call work (rounding the
 /// input, transposing the output) made a chunk 20% slower than the f32 panels.
 const AMX_MIN_WEIGHT: usize = 1 << 20;
 

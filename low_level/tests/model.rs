@@ -402,6 +402,51 @@ fn policy_infers_a_chunk_with_norm_stats_tokenizer_and_a_missing_camera() {
         .contains("noise"));
 }
 
+/// A bf16 model whose MLP weights are large enough for the AMX tile kernel (where this CPU has
+/// one) samples what the widening path does, up to the rounding of the activations to bf16.
+#[test]
+fn bf16_weights_on_the_tile_kernel_match_the_widened_path() {
+    if !low_level::amx::available() {
+        eprintln!("no AMX on this CPU: the tile kernel is not used, nothing to compare");
+        return;
+    }
+    let mut cfg = Pi0Config::tiny();
+    cfg.backbone.mlp_dim = 1 << 14;
+    cfg.expert.mlp_dim = 1 << 15;
+    let build = || {
+        Pi0Model::new(
+            &cfg,
+            &mut RandomSource::new(5, WeightDtype::Bf16, &Device::Cpu),
+        )
+        .unwrap()
+    };
+    let widened = build();
+    let mut tiles = build();
+    tiles.pack_for_inference().unwrap();
+    let large: Vec<_> = tiles
+        .params()
+        .unwrap()
+        .into_iter()
+        .filter(|(_, t)| t.dtype() == DType::BF16 && !low_level::nn::packs_in_f32(t))
+        .collect();
+    assert!(large.len() >= 6, "the MLP weights go to the tile kernel");
+    let inputs = tiny_batch(&cfg, 2);
+    let noise = Tensor::randn(
+        0f32,
+        1.0,
+        (2, cfg.chunk_size, cfg.max_action_dim),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let a = flow::sample_actions(&widened, &inputs, &noise).unwrap();
+    let b = flow::sample_actions(&tiles, &inputs, &noise).unwrap();
+    let d = max_diff(&a, &b);
+    assert!(
+        d.is_finite() && d < 0.05,
+        "tile kernel vs widened bf16: {d}"
+    );
+}
+
 #[test]
 fn bf16_weights_run_and_stay_close_to_f32() {
     let cfg = Pi0Config::tiny();
