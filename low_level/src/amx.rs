@@ -65,6 +65,9 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Opti
         return Ok(None);
     }
     let (n, k) = weight.dims2()?;
+    if n == 0 || k == 0 {
+        return Ok(None);
+    }
     let dims = x.dims();
     if dims.last() != Some(&k) {
         return Err(Error::Input(format!(
