@@ -8,15 +8,9 @@ fn main() -> Result<(), low_level::Error> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let which = args.first().map(String::as_str).unwrap_or("all");
     let iters: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(3);
-    let dtypes = match args.get(2).map(String::as_str) {
+    let dtypes = match args.get(2) {
         None => vec![WeightDtype::F32, WeightDtype::Bf16],
-        Some("f32") => vec![WeightDtype::F32],
-        Some("bf16") => vec![WeightDtype::Bf16],
-        Some(other) => {
-            return Err(low_level::Error::Input(format!(
-                "unknown dtype {other:?}: expected f32 or bf16"
-            )))
-        }
+        Some(d) => vec![d.parse::<WeightDtype>()?],
     };
     let mut rows = Vec::new();
     let presets: Vec<&str> = match which {

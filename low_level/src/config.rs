@@ -40,6 +40,20 @@ pub enum WeightDtype {
     Bf16,
 }
 
+/// `f32`/`float32` or `bf16`/`bfloat16`, as command lines and lerobot's configs name them.
+impl std::str::FromStr for WeightDtype {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "f32" | "float32" => Ok(WeightDtype::F32),
+            "bf16" | "bfloat16" => Ok(WeightDtype::Bf16),
+            other => Err(Error::Input(format!(
+                "unknown weight dtype {other:?}: expected f32 or bf16"
+            ))),
+        }
+    }
+}
+
 impl WeightDtype {
     pub fn candle(self) -> candle_core::DType {
         match self {

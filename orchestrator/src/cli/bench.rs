@@ -125,12 +125,8 @@ fn policy(a: PolicyBenchArgs) -> anyhow::Result<ExitCode> {
     let dtypes = a
         .dtypes
         .iter()
-        .map(|d| match d.as_str() {
-            "f32" => Ok(WeightDtype::F32),
-            "bf16" => Ok(WeightDtype::Bf16),
-            other => anyhow::bail!("unknown --dtypes entry {other:?}: expected f32 or bf16"),
-        })
-        .collect::<anyhow::Result<Vec<_>>>()?;
+        .map(|d| d.parse::<WeightDtype>())
+        .collect::<Result<Vec<_>, _>>()?;
     let mut rows = Vec::new();
     for name in &a.presets {
         let cfg = Pi0Config::preset(name)?;
