@@ -518,7 +518,7 @@ mod imp {
         static A_TILES: std::cell::RefCell<Vec<half::bf16>> = const { std::cell::RefCell::new(Vec::new()) };
     }
 
-    /// Four accumulator tiles stored for the transpose, aligned as tile stores like.
+    /// Four accumulator tiles stored for the transpose, cache-line aligned for the tile stores.
     #[repr(C, align(64))]
     struct Acc([f32; 4 * T * T]);
 
