@@ -30,9 +30,10 @@ const KB: usize = 32;
 /// The B tiles of one k pass over every row block stay under this many bytes, so they are
 /// read from L2 by every weight block of the pass.
 const PASS_BYTES: usize = 768 << 10;
-/// At most this many k blocks per pass, so a task's two weight tiles for a pass (32 KB) stay
-/// in L1 while it walks the input blocks.
-const PASS_KBS: usize = 16;
+/// At most this many k blocks per pass: a task's weight tiles for a pass (64 KB) stay in L2
+/// while it walks the input blocks, and the partial sums go out and back in less often. 32
+/// made a 3.3B bf16 chunk 4-5% faster than 16 (two alternated pairs), 8 was slower.
+const PASS_KBS: usize = 32;
 /// Multiply-adds under which a matmul stays on the calling thread.
 const PAR_MIN_FMAS: usize = 1 << 22;
 
