@@ -21,7 +21,7 @@ use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
 use half::bf16;
 use rayon::prelude::*;
 
-use crate::error::{Error, Result};
+use crate::error::Result;
 
 /// Rows (and f32 columns) of a tile.
 const T: usize = 16;
@@ -69,26 +69,12 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Opti
     if n == 0 || k == 0 {
         return Ok(None);
     }
-    let dims = x.dims();
-    if dims.last() != Some(&k) {
-        return Err(Error::Input(format!(
-            "linear layer expects inputs of width {k}, got shape {dims:?}"
-        )));
-    }
-    let bias = match bias {
-        Some(b) => {
-            let b: Vec<f32> = b.to_dtype(DType::F32)?.to_vec1()?;
-            if b.len() != n {
-                return Err(Error::Input(format!(
-                    "bias of {} values for a weight of {n} outputs",
-                    b.len()
-                )));
-            }
-            Some(b)
-        }
-        None => None,
+    crate::packed::check_width(x, k)?;
+    let op = Apply {
+        n,
+        k,
+        bias: crate::packed::bias_values(bias, n)?,
     };
-    let op = Apply { n, k, bias };
     Ok(Some(x.contiguous()?.apply_op2_no_bwd(weight, &op)?))
 }
 
@@ -729,16 +715,8 @@ mod tests {
                 want = want.broadcast_add(&b).unwrap();
             }
             assert_eq!(got.dims(), &[1, m, n]);
-            let diff = (got.reshape((m, n)).unwrap() - want)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let got = got.reshape((m, n)).unwrap();
+            let diff = crate::reference::max_abs_diff("amx", &got, &want).unwrap();
             assert!(diff < 1e-4 * (k as f32).sqrt(), "{m}x{k}x{n}: {diff}");
         }
         let w = Tensor::zeros((4, 8), DType::BF16, &dev).unwrap();
@@ -768,18 +746,7 @@ mod tests {
         let want = rounded
             .matmul(&wb.to_dtype(DType::F32).unwrap().t().unwrap())
             .unwrap();
-        let max_diff = |a: &Tensor| -> f32 {
-            (a - &want)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar()
-                .unwrap()
-        };
+        let max_diff = |a: &Tensor| crate::reference::max_abs_diff("linear", a, &want).unwrap();
         let mut bf = crate::nn::Linear::new(wb, None);
         assert_eq!(
             bf.pack().unwrap(),

@@ -49,19 +49,7 @@ impl PackedWeight {
             .flatten_all()?
             .to_vec1()?;
         let panels = pack_nk(&w, n, k);
-        let bias = match bias {
-            Some(b) => {
-                let b: Vec<f32> = b.to_dtype(candle_core::DType::F32)?.to_vec1()?;
-                if b.len() != n {
-                    return Err(Error::Input(format!(
-                        "bias of {} values for a weight of {n} outputs",
-                        b.len()
-                    )));
-                }
-                Some(b)
-            }
-            None => None,
-        };
+        let bias = bias_values(bias, n)?;
         Ok(Some(PackedWeight { n, k, panels, bias }))
     }
 
@@ -70,19 +58,38 @@ impl PackedWeight {
         if x.dtype() != candle_core::DType::F32 || !x.device().is_cpu() || x.track_op() {
             return Ok(None);
         }
-        let dims = x.dims();
-        if dims.last() != Some(&self.k) {
-            return Err(Error::Input(format!(
-                "linear layer expects inputs of width {}, got shape {dims:?}",
-                self.k
-            )));
-        }
+        check_width(x, self.k)?;
         Ok(Some(x.contiguous()?.apply_op1_no_bwd(&Apply(self))?))
     }
 
     pub fn size_bytes(&self) -> usize {
         (self.panels.len() + self.bias.as_ref().map_or(0, Vec::len)) * 4
     }
+}
+
+/// A linear layer's bias as f32 values, checked against its `n` outputs (for the CPU kernels
+/// here and in `amx`).
+pub(crate) fn bias_values(bias: Option<&Tensor>, n: usize) -> Result<Option<Vec<f32>>> {
+    let Some(b) = bias else { return Ok(None) };
+    let b: Vec<f32> = b.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+    if b.len() != n {
+        return Err(Error::Input(format!(
+            "bias of {} values for a weight of {n} outputs",
+            b.len()
+        )));
+    }
+    Ok(Some(b))
+}
+
+/// That `x`'s last dimension is a linear layer's `k` inputs.
+pub(crate) fn check_width(x: &Tensor, k: usize) -> Result<()> {
+    let dims = x.dims();
+    if dims.last() != Some(&k) {
+        return Err(Error::Input(format!(
+            "linear layer expects inputs of width {k}, got shape {dims:?}"
+        )));
+    }
+    Ok(())
 }
 
 /// Panels of an `[n, k]` row-major weight.
@@ -359,16 +366,8 @@ mod tests {
                 want = want.broadcast_add(&b).unwrap();
             }
             assert_eq!(got.dims(), &[1, m, n]);
-            let diff = (got.reshape((m, n)).unwrap() - want)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let got = got.reshape((m, n)).unwrap();
+            let diff = crate::reference::max_abs_diff("packed", &got, &want).unwrap();
             assert!(diff < 1e-4 * (k as f32).sqrt(), "{m}x{k}x{n}: {diff}");
         }
         let w = Tensor::zeros((4, 8), candle_core::DType::F32, &dev).unwrap();

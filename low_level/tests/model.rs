@@ -85,6 +85,17 @@ fn tiny_batch(cfg: &Pi0Config, b: usize) -> low_level::ModelInputs {
     }
 }
 
+/// Standard-normal flow noise for `b` action chunks.
+fn chunk_noise(cfg: &Pi0Config, b: usize) -> Tensor {
+    Tensor::randn(
+        0f32,
+        1.0,
+        (b, cfg.chunk_size, cfg.max_action_dim),
+        &Device::Cpu,
+    )
+    .unwrap()
+}
+
 #[test]
 fn gradients_reach_every_weight_and_adamw_reduces_the_loss() {
     let cfg = Pi0Config::tiny();
@@ -431,13 +442,7 @@ fn bf16_weights_on_the_tile_kernel_match_the_widened_path() {
         .collect();
     assert!(large.len() >= 6, "the MLP weights go to the tile kernel");
     let inputs = tiny_batch(&cfg, 2);
-    let noise = Tensor::randn(
-        0f32,
-        1.0,
-        (2, cfg.chunk_size, cfg.max_action_dim),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let noise = chunk_noise(&cfg, 2);
     let a = flow::sample_actions(&widened, &inputs, &noise).unwrap();
     let b = flow::sample_actions(&tiles, &inputs, &noise).unwrap();
     let d = max_diff(&a, &b);
@@ -468,13 +473,7 @@ fn bf16_weights_run_and_stay_close_to_f32() {
         .count();
     assert!(n_bf16 > 0);
     let inputs = tiny_batch(&cfg, 2);
-    let noise = Tensor::randn(
-        0f32,
-        1.0,
-        (2, cfg.chunk_size, cfg.max_action_dim),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let noise = chunk_noise(&cfg, 2);
     let a = flow::sample_actions(&f32m, &inputs, &noise).unwrap();
     let b = flow::sample_actions(&bf, &inputs, &noise).unwrap();
     let d = max_diff(&a, &b);
