@@ -207,6 +207,40 @@ fn fused_inference_kernels_would_drop_gradients() {
 }
 
 #[test]
+fn backward_sums_the_gradients_an_input_gets_from_several_ops() {
+    // The patched candle-core (scripts/patch_candle.py) stores an input's first gradient as it
+    // comes instead of adding it to zeros; later ones must still add, whatever their layout
+    // (a transposed matmul operand, a broadcast sum, a subtraction's negation).
+    let dev = Device::Cpu;
+    let xv: Vec<f32> = (0..6).map(|i| i as f32 * 0.5 - 1.0).collect();
+    let x = candle_core::Var::from_vec(xv.clone(), (2, 3), &dev).unwrap();
+    let w = Tensor::new(&[[1f32, -2.0], [0.5, 3.0], [-1.0, 0.25]], &dev).unwrap();
+    let xt = x.as_tensor();
+    // f = sum(x W) + sum(x * x) - sum(x) + sum(xᵀ) * 2 + sum(x broadcast to (4, 2, 3))
+    let f = (xt.matmul(&w).unwrap().sum_all().unwrap() + xt.sqr().unwrap().sum_all().unwrap()
+        - xt.sum_all().unwrap()
+        + (xt.t().unwrap().sum_all().unwrap() * 2.0).unwrap()
+        + xt.broadcast_as((4, 2, 3)).unwrap().sum_all().unwrap())
+    .unwrap();
+    let g = f.backward().unwrap();
+    let got = g.get(xt).unwrap().to_vec2::<f32>().unwrap();
+    let row_sums: Vec<f32> = (0..3)
+        .map(|k| w.get(k).unwrap().sum_all().unwrap().to_scalar().unwrap())
+        .collect();
+    for i in 0..2 {
+        for k in 0..3 {
+            // d/dx: W's row sum + 2x - 1 + 2 + 4
+            let want = row_sums[k] + 2.0 * xv[i * 3 + k] - 1.0 + 2.0 + 4.0;
+            assert!(
+                (got[i][k] - want).abs() < 1e-5,
+                "x[{i},{k}]: {} against {want}",
+                got[i][k]
+            );
+        }
+    }
+}
+
+#[test]
 fn checkpoint_round_trips_and_hub_layout_loads() {
     let g = Golden::load(&golden_dir()).unwrap();
     let inputs = g.model_inputs().unwrap();
