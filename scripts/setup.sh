@@ -75,7 +75,7 @@ if [ "$(cat "$candle_dest/.pi0-patch" 2>/dev/null)" != "$candle_stamp" ]; then
   echo "$CANDLE_CRATE_SHA256  $crate" | sha256sum --check --quiet - || {
     log "sha256 mismatch for $crate: refusing to use it"; rm -rf "$ctmp"; exit 1; }
   tar -xzf "$crate" -C "$ctmp"
-  python3 "$root/scripts/patch_candle.py" "$ctmp/candle-core-$CANDLE_VERSION"
+  python3 "$root/scripts/patch_candle.py" "$ctmp/candle-core-$CANDLE_VERSION" || { rm -rf "$ctmp"; exit 1; }
   rm -rf "$candle_dest"
   mkdir -p "$root/third_party"
   mv "$ctmp/candle-core-$CANDLE_VERSION" "$candle_dest"
