@@ -187,8 +187,8 @@ pub(crate) fn matmul(
         };
         let run = |b: usize| {
             // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the OS's
-            // permission (asserted above); the tasks write disjoint tiles of `y` and `partial` (their own
-            // weight block's columns).
+            // permission (asserted above); the tasks write disjoint tiles of `y` and `partial`
+            // (their own weight block's columns).
             unsafe { imp::weight_block(&ctx, &pass, b, out, part) }
         };
         if parallel {

@@ -427,10 +427,8 @@ impl Pi0Config {
             }
         }
         if let Some(d) = f("dtype").and_then(|d| d.as_str()) {
-            cfg.dtype = match d {
-                "bfloat16" => WeightDtype::Bf16,
-                _ => WeightDtype::F32,
-            };
+            // lerobot writes `float32` or `bfloat16`; anything else loads as f32, as before.
+            cfg.dtype = d.parse().unwrap_or(WeightDtype::F32);
         }
 
         // Cameras, in the order lerobot stacks them: the VISUAL input features, then the empty ones.
