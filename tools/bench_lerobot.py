@@ -5,7 +5,7 @@ present, a full prompt, random weights.
 
 Setup (Python 3.12):  python -m venv .venv-lerobot && .venv-lerobot/bin/pip install "lerobot[pi]==0.6.1" torch==2.11.0
 Usage:  .venv-lerobot/bin/python tools/bench_lerobot.py --preset small|pi0 --dtype float32|bfloat16 [--iters N] [--threads T]
-        .venv-lerobot/bin/python tools/bench_lerobot.py --mode train --preset small --batch 8 [--iters N]
+        .venv-lerobot/bin/python tools/bench_lerobot.py --mode train --preset small --batch 8 [--iters N] [--autocast]
             (one training step: PI0's flow-matching forward, backward, torch AdamW, as `pi0 bench train`)
 
 Nothing is downloaded. For `small`, the sizes lerobot hard-codes (Gemma variants, vocab, SigLIP) are replaced
@@ -77,6 +77,9 @@ def main():
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--mode", choices=["infer", "train"], default="infer")
     ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--autocast", action="store_true",
+                    help="train mode: the forward under torch.autocast('cpu', dtype=torch.bfloat16), "
+                         "the counterpart of `pi0 bench train --bf16-products`")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     p = SMALL if args.preset == "small" else PI0
@@ -153,8 +156,9 @@ def train(args, model, p, n_params):
     fwd, bwd, upd = [], [], []
     for i in range(args.iters + 1):
         t0 = time.perf_counter()
-        losses = model.forward(images, masks, tokens, tok_masks, state, actions, noise=noise, time=t)
-        loss = losses[:, :, :7].mean()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.autocast):
+            losses = model.forward(images, masks, tokens, tok_masks, state, actions, noise=noise, time=t)
+            loss = losses[:, :, :7].float().mean()
         t1 = time.perf_counter()
         opt.zero_grad()
         loss.backward()
@@ -170,6 +174,7 @@ def train(args, model, p, n_params):
         "mode": "train",
         "preset": args.preset,
         "batch": b,
+        "autocast_bf16": args.autocast,
         "threads": args.threads,
         "params_m": round(n_params / 1e6, 1),
         "forward_ms": round(f * 1e3, 1),

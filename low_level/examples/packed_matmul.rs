@@ -15,7 +15,21 @@ fn main() -> Result<(), low_level::Error> {
         return Ok(());
     }
     let amx = low_level::amx::available();
-    let shapes = [
+    // `-- train`: the small preset's training shapes at batch 8 (prefix 8 x 144 rows, vision
+    // 8 x 2 x 64, suffix 8 x 51), each layer's forward and its two backward products.
+    let train = std::env::args().any(|a| a == "train");
+    let train_shapes = [
+        (1152, 256, 1024),
+        (1152, 1024, 256),
+        (1024, 1152, 256),
+        (256, 1152, 1024),
+        (1152, 256, 256),
+        (1024, 128, 512),
+        (1024, 512, 128),
+        (512, 1024, 128),
+        (408, 128, 512),
+    ];
+    let infer_shapes = [
         (51, 128, 512),
         (51, 512, 128),
         (51, 128, 256),
@@ -30,8 +44,9 @@ fn main() -> Result<(), low_level::Error> {
         (560, 16384, 2048),
         (512, 1152, 4304),
     ];
-    println!("m x k x n: candle us (GFLOP/s) | packed us (GFLOP/s) | amx bf16 us (GFLOP/s)");
-    for (m, k, n) in shapes {
+    let shapes: &[(usize, usize, usize)] = if train { &train_shapes } else { &infer_shapes };
+    println!("m x k x n: candle us (GFLOP/s) | packed us (GFLOP/s) | amx bf16 us (GFLOP/s) | amx training product us (GFLOP/s)");
+    for &(m, k, n) in shapes {
         let x = Tensor::randn(0f32, 1., (m, k), &dev)?;
         let w = Tensor::randn(0f32, 1., (n, k), &dev)?;
         let wb = w.to_dtype(DType::BF16)?;
@@ -66,12 +81,24 @@ fn main() -> Result<(), low_level::Error> {
         } else {
             None
         };
+        // The training product (`amx_train`, f32 weight rounded per call), forward only.
+        let train_fwd = if amx {
+            Some(time(&|| {
+                low_level::amx_train::linear(&x, &w)?;
+                Ok(())
+            })?)
+        } else {
+            None
+        };
         let gf = |dt: f64| 2.0 * (m * k * n) as f64 / dt / 1e9;
         let tiles = tiles.map_or("no AMX here".to_string(), |t| {
             format!("{:.1} ({:.0})", t * 1e6, gf(t))
         });
+        let train_fwd = train_fwd.map_or("no AMX here".to_string(), |t| {
+            format!("{:.1} ({:.0})", t * 1e6, gf(t))
+        });
         println!(
-            "{m} x {k} x {n}: {:.1} ({:.0}) | {:.1} ({:.0}) | {tiles}",
+            "{m} x {k} x {n}: {:.1} ({:.0}) | {:.1} ({:.0}) | {tiles} | {train_fwd}",
             candle * 1e6,
             gf(candle),
             ours * 1e6,

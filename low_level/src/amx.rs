@@ -152,7 +152,7 @@ pub(crate) fn matmul(
         return;
     }
     let (mt, nt, kbs) = (m.div_ceil(T), n.div_ceil(T), k.div_ceil(KB));
-    let xt = b_tiles(x, m, k, mt, kbs);
+    let xt = b_tiles(Input::Rows(x), m, k, mt, kbs);
     let ctx = Ctx {
         w,
         k,
@@ -197,6 +197,153 @@ pub(crate) fn matmul(
             (0..blocks).for_each(run);
         }
     }
+}
+
+/// How the input operand `x` of `y = x wᵀ` lies in memory.
+#[derive(Clone, Copy)]
+pub(crate) enum Input<'a> {
+    /// `[m, k]` row-major, as a layer's activations.
+    Rows(&'a [f32]),
+    /// `[k, m]` row-major: `xᵀ` stored, as a gradient whose rows are the sum's index.
+    Cols(&'a [f32]),
+}
+
+/// An uninitialised vector of `len` values, for outputs that are written in full.
+pub(crate) fn uninit_vec<E>(len: usize) -> Vec<MaybeUninit<E>> {
+    let mut v = Vec::with_capacity(len);
+    // SAFETY: `MaybeUninit` elements need no initialisation.
+    unsafe { v.set_len(len) };
+    v
+}
+
+/// # Safety
+/// Every element of `v` must have been written (as `matmul` writes all of its outputs).
+pub(crate) unsafe fn init_vec<E>(v: Vec<MaybeUninit<E>>) -> Vec<E> {
+    // SAFETY: the caller's contract.
+    unsafe { assume_init(v) }
+}
+
+/// `y[m, n] = a[m, k] b[n, k]ᵀ` for training, with the roles of [`matmul`]'s operands
+/// swapped: the rows of `a` (activations or gradients, rounded to bf16) are the A tiles, and
+/// `b` is laid out as B tiles, so each tile product is a block of `y` itself, copied out as it
+/// is instead of transposed. Both operands are converted per call, from either layout, which
+/// spares the backward pass the transposes of `y = x wᵀ`'s fixed roles.
+pub(crate) fn matmul_nt(
+    a: Input,
+    m: usize,
+    k: usize,
+    b: Input,
+    n: usize,
+    y: &mut [MaybeUninit<f32>],
+) {
+    assert!(
+        available(),
+        "the AMX matmul was called where AMX is not available"
+    );
+    let (Input::Rows(asl) | Input::Cols(asl), Input::Rows(bsl) | Input::Cols(bsl)) = (a, b);
+    assert!(asl.len() == m * k && bsl.len() == n * k && y.len() == m * n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        y.fill(MaybeUninit::new(0.0));
+        return;
+    }
+    let (mt, nt, kbs) = (m.div_ceil(T), n.div_ceil(T), k.div_ceil(KB));
+    let at = a_rows(a, m, k, mt, kbs);
+    let bt = b_tiles(b, n, k, nt, kbs);
+    let ctx = RowsCtx {
+        a: &at,
+        bt: &bt,
+        mt,
+        nt,
+        kbs,
+        m,
+        n,
+    };
+    let out = SharedOut(y.as_mut_ptr().cast(), y.len());
+    let blocks = mt.div_ceil(2);
+    let run = |i: usize| {
+        // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the OS's
+        // permission (asserted above); the tasks write disjoint rows of `y`.
+        unsafe { imp::rows_block(&ctx, i, out) }
+    };
+    if m * n * k >= PAR_MIN_FMAS && blocks > 1 && rayon::current_num_threads() > 1 {
+        (0..blocks).into_par_iter().for_each(run);
+    } else {
+        (0..blocks).for_each(run);
+    }
+}
+
+/// What every row block of one [`matmul_nt`] call shares.
+struct RowsCtx<'a> {
+    /// `a` in bf16, `mt * 16` rows of `kbs * 32` values, zero past `m` and `k`.
+    a: &'a [bf16],
+    /// `b`'s B tiles, as [`Ctx::xt`].
+    bt: &'a [u32],
+    mt: usize,
+    nt: usize,
+    kbs: usize,
+    m: usize,
+    n: usize,
+}
+
+/// An operand as bf16 rows padded to whole tiles (`mt * 16` rows of `kbs * 32`, zeros past
+/// `m` and `k`), from either layout.
+fn a_rows(a: Input, m: usize, k: usize, mt: usize, kbs: usize) -> Vec<bf16> {
+    let ld = kbs * KB;
+    let mut out: Vec<MaybeUninit<bf16>> = uninit_vec(mt * T * ld);
+    let zero = MaybeUninit::new(bf16::ZERO);
+    // Only the padding is zeroed: a memset of the whole buffer cost as much as the conversion.
+    for row in out.chunks_exact_mut(ld).take(m) {
+        row[k..].fill(zero);
+    }
+    out[m * ld..].fill(zero);
+    let par = m * k >= 1 << 16 && rayon::current_num_threads() > 1;
+    match a {
+        Input::Rows(x) => {
+            let run = |(src, dst): (&[f32], &mut [MaybeUninit<bf16>])| {
+                // SAFETY: `available()` saw AVX-512F and AVX512-BF16; both are k long.
+                unsafe { imp::round_bf16(src, &mut dst[..k]) }
+            };
+            if par {
+                x.par_chunks_exact(k)
+                    .zip(out.par_chunks_exact_mut(ld))
+                    .with_min_len(64)
+                    .for_each(run);
+            } else {
+                x.chunks_exact(k)
+                    .zip(out.chunks_exact_mut(ld))
+                    .for_each(run);
+            }
+        }
+        Input::Cols(xt) => {
+            // `xt` is `[k, m]`: output row r is its column r.
+            let run = |(j, dst): (usize, &mut [MaybeUninit<bf16>])| {
+                let c0 = j * T;
+                if c0 >= m {
+                    return;
+                }
+                let cs = (m - c0).min(T);
+                for r0 in (0..k).step_by(T) {
+                    let rs = (k - r0).min(T);
+                    // SAFETY: `available()` saw AVX-512F/BW/VL and AVX512-BF16; the block lies
+                    // in `xt` and output rows c0 .. c0 + cs (of `ld` values) in `dst`.
+                    unsafe {
+                        imp::transpose_block(xt, m, r0, rs, c0, cs, dst.as_mut_ptr().cast(), ld)
+                    }
+                }
+            };
+            if par {
+                out.par_chunks_mut(T * ld).enumerate().for_each(run);
+            } else {
+                out.chunks_mut(T * ld).enumerate().for_each(run);
+            }
+        }
+    }
+    // SAFETY: rows below m have their k values converted and the rest zeroed; the rows past
+    // m are zeroed.
+    unsafe { assume_init(out) }
 }
 
 /// Bytes of one tile.
@@ -266,7 +413,7 @@ fn a_tiles(ctx: &Ctx, i0: usize, tiles: usize, k0: usize, k1: usize, out: &mut V
 /// The input as B tiles (see `Ctx::xt`), rounded to bf16 (to nearest even, as torch does;
 /// subnormals become zero, as in the tile unit itself), zero past `m` rows and `k` columns.
 /// Row blocks are independent, so large inputs are converted on every thread.
-fn b_tiles(x: &[f32], m: usize, k: usize, mt: usize, kbs: usize) -> Vec<u32> {
+fn b_tiles(x: Input, m: usize, k: usize, mt: usize, kbs: usize) -> Vec<u32> {
     let tile_words = T * T;
     let mut out: Vec<MaybeUninit<u32>> = Vec::with_capacity(mt * kbs * tile_words);
     // SAFETY: `MaybeUninit` elements need no initialisation.
@@ -274,7 +421,10 @@ fn b_tiles(x: &[f32], m: usize, k: usize, mt: usize, kbs: usize) -> Vec<u32> {
     let fill = |(j, tiles): (usize, &mut [MaybeUninit<u32>])| {
         let rows = T.min(m - j * T);
         for (kb, dst) in tiles.chunks_exact_mut(tile_words).enumerate() {
-            imp::input_tile(x, k, j * T, rows, kb, dst);
+            match x {
+                Input::Rows(x) => imp::input_tile(x, k, j * T, rows, kb, dst),
+                Input::Cols(xt) => imp::input_tile_cols(xt, m, k, j * T, rows, kb, dst),
+            }
         }
     };
     if m * k >= 1 << 16 && rayon::current_num_threads() > 1 {
@@ -499,6 +649,81 @@ mod imp {
         }
     }
 
+    /// Rows `32 i .. 32 i + 32` of `y = a bᵀ` ([`super::matmul_nt`]): for each pair of
+    /// column tiles, four accumulators over every k block, copied into `y` row by row.
+    ///
+    /// # Safety
+    /// AMX-TILE, AMX-BF16 and AVX-512F must be present and tile data permitted (`detect`);
+    /// no other task may write these rows of `out`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn rows_block(ctx: &super::RowsCtx, i: usize, out: SharedOut) {
+        let (i0, two_i) = (2 * i, 2 * i + 1 < ctx.mt);
+        let lda = ctx.kbs * KB;
+        assert!(ctx.a.len() == ctx.mt * T * lda && ctx.bt.len() == ctx.nt * ctx.kbs * T * T);
+        assert!(out.1 == ctx.m * ctx.n);
+        let atile =
+            |di: usize, kb: usize| ctx.a.as_ptr().wrapping_add((i0 + di) * T * lda + kb * KB);
+        let btile = |j: usize, kb: usize| ctx.bt.as_ptr().wrapping_add((j * ctx.kbs + kb) * T * T);
+        let abytes = lda * 2;
+        let mut acc = Acc([0f32; 4 * T * T]);
+        // SAFETY (all tile instructions below): the config describes 16 x 64-byte tiles; every
+        // A tile is 16 rows of 64 bytes inside the padded `a` (asserted), every B tile one tile
+        // of `bt`; the tile stores go to `acc`, and its rows to this task's rows of `y`, masked
+        // at `n` columns and stopped at `m` rows.
+        unsafe {
+            asm!("ldtilecfg [{0}]", in(reg) &CONFIG as *const TileConfig, options(nostack, readonly));
+            for j0 in (0..ctx.nt).step_by(2) {
+                let two_j = j0 + 1 < ctx.nt;
+                asm!(
+                    "tilezero tmm0",
+                    "tilezero tmm1",
+                    "tilezero tmm2",
+                    "tilezero tmm3",
+                    options(nostack, nomem)
+                );
+                for kb in 0..ctx.kbs {
+                    load!("4", atile(0, kb), abytes);
+                    load!("6", btile(j0, kb), 64usize);
+                    dot!("0", "4", "6");
+                    if two_j {
+                        load!("7", btile(j0 + 1, kb), 64usize);
+                        dot!("1", "4", "7");
+                    }
+                    if two_i {
+                        load!("5", atile(1, kb), abytes);
+                        dot!("2", "5", "6");
+                        if two_j {
+                            dot!("3", "5", "7");
+                        }
+                    }
+                }
+                let a = acc.0.as_mut_ptr();
+                store!("0", a);
+                store!("1", a.add(T * T));
+                store!("2", a.add(2 * T * T));
+                store!("3", a.add(3 * T * T));
+                for (t, (di, dj)) in [(0, 0), (0, 1), (1, 0), (1, 1)].into_iter().enumerate() {
+                    if (dj == 1 && !two_j) || (di == 1 && !two_i) {
+                        continue;
+                    }
+                    let (r0, c0) = ((i0 + di) * T, (j0 + dj) * T);
+                    let (rows, cols) = ((ctx.m - r0).min(T), (ctx.n - c0).min(T));
+                    let mask: __mmask16 = if cols == T {
+                        0xffff
+                    } else {
+                        ((1u32 << cols) - 1) as __mmask16
+                    };
+                    let tile = a.add(t * T * T);
+                    for r in 0..rows {
+                        let v = _mm512_loadu_ps(tile.add(r * T));
+                        _mm512_mask_storeu_ps(out.0.add((r0 + r) * ctx.n + c0), mask, v);
+                    }
+                }
+            }
+            asm!("tilerelease", options(nostack, nomem));
+        }
+    }
+
     thread_local! {
         /// The weight block of the pass a thread is working on (`a_tiles`), kept between
         /// calls so it is allocated once per thread.
@@ -595,6 +820,140 @@ mod imp {
         }
     }
 
+    /// Rows `row0 .. row0 + rows` of `x` at k block `kb` as one B tile, where `x` is stored
+    /// transposed (`xt`, `[k, m]` row-major): the tile's row `r` holds, for each of the 16
+    /// rows, the k values `2r, 2r + 1`, which are two rows of `xt` interleaved.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn input_tile_cols(
+        xt: &[f32],
+        m: usize,
+        k: usize,
+        row0: usize,
+        rows: usize,
+        kb: usize,
+        dst: &mut [MaybeUninit<u32>],
+    ) {
+        let k0 = kb * KB;
+        assert!(rows <= T && row0 + rows <= m && k0 < k && xt.len() == k * m && dst.len() == T * T);
+        // SAFETY: `available()` (which gates every caller) saw AVX-512F/BW and AVX512-BF16;
+        // the bounds are asserted above.
+        unsafe { input_tile_cols_avx512(xt, m, k, row0, rows, k0, dst) }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    unsafe fn input_tile_cols_avx512(
+        xt: &[f32],
+        m: usize,
+        k: usize,
+        row0: usize,
+        rows: usize,
+        k0: usize,
+        dst: &mut [MaybeUninit<u32>],
+    ) {
+        let mask: __mmask16 = if rows == T {
+            0xffff
+        } else {
+            ((1u32 << rows) - 1) as __mmask16
+        };
+        // bf16 lane 2c takes element c of the first row, lane 2c + 1 element c of the second
+        // (which `cvtne2ps_pbh` put at 16 + c).
+        let idx: [i16; 32] = std::array::from_fn(|l| ((l % 2) * 16 + l / 2) as i16);
+        // SAFETY: a 64-byte load of a 32-element i16 array.
+        let idx = unsafe { _mm512_loadu_si512(idx.as_ptr().cast()) };
+        let zero = _mm512_setzero_ps();
+        for r in 0..T {
+            let (ka, kb) = (k0 + 2 * r, k0 + 2 * r + 1);
+            // SAFETY: rows ka, kb < k of xt hold m values, of which row0 .. row0 + rows are
+            // asserted in bounds; the mask stops there.
+            let (a, b) = unsafe {
+                (
+                    if ka < k {
+                        _mm512_maskz_loadu_ps(mask, xt.as_ptr().add(ka * m + row0))
+                    } else {
+                        zero
+                    },
+                    if kb < k {
+                        _mm512_maskz_loadu_ps(mask, xt.as_ptr().add(kb * m + row0))
+                    } else {
+                        zero
+                    },
+                )
+            };
+            let pairs = std::mem::transmute::<__m512bh, __m512i>(_mm512_cvtne2ps_pbh(b, a));
+            let v = _mm512_permutexvar_epi16(idx, pairs);
+            // SAFETY: `dst` holds 256 words (asserted by the caller); row r is words 16r..16r+16.
+            unsafe { _mm512_storeu_si512(dst.as_mut_ptr().add(r * T).cast(), v) };
+        }
+    }
+
+    /// `src` rounded to bf16, 16 values at a time.
+    ///
+    /// # Safety
+    /// AVX-512F and AVX512-BF16 must be present; `dst` must be as long as `src`.
+    #[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx512vl")]
+    pub(super) unsafe fn round_bf16(src: &[f32], dst: &mut [MaybeUninit<half::bf16>]) {
+        assert!(src.len() == dst.len());
+        let (sp, dp) = (src.as_ptr(), dst.as_mut_ptr() as *mut i16);
+        for i in (0..src.len()).step_by(T) {
+            let n = (src.len() - i).min(T);
+            let mask: __mmask16 = if n == T {
+                0xffff
+            } else {
+                ((1u32 << n) - 1) as __mmask16
+            };
+            // SAFETY: the mask stops the load and the store at the slices' ends.
+            unsafe {
+                let v = _mm512_maskz_loadu_ps(mask, sp.add(i));
+                let b: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(v));
+                _mm256_mask_storeu_epi16(dp.add(i), mask, b);
+            }
+        }
+    }
+
+    /// Rows `r0 .. r0 + rs`, columns `c0 .. c0 + cs` (each at most 16) of the `[_, cols]`
+    /// row-major `src`, transposed and rounded to bf16 into `dst`, which points at output row
+    /// `c0` of a result whose rows are `ld` values apart.
+    ///
+    /// # Safety
+    /// AVX-512F/BW/VL and AVX512-BF16 must be present; the block must lie in `src` and output
+    /// rows `c0 .. c0 + cs` in `dst`.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx512vl")]
+    pub(super) unsafe fn transpose_block(
+        src: &[f32],
+        cols: usize,
+        r0: usize,
+        rs: usize,
+        c0: usize,
+        cs: usize,
+        dst: *mut i16,
+        ld: usize,
+    ) {
+        assert!(rs <= T && cs <= T && (r0 + rs - 1) * cols + c0 + cs <= src.len());
+        let bits = |n: usize| -> __mmask16 {
+            if n >= T {
+                0xffff
+            } else {
+                ((1u32 << n) - 1) as __mmask16
+            }
+        };
+        let (cmask, rmask) = (bits(cs), bits(rs));
+        let mut v = [_mm512_setzero_ps(); T];
+        for (r, row) in v.iter_mut().enumerate().take(rs) {
+            // SAFETY: row r0 + r has columns c0 .. c0 + cs inside `src` (asserted).
+            *row = unsafe { _mm512_maskz_loadu_ps(cmask, src.as_ptr().add((r0 + r) * cols + c0)) };
+        }
+        let t = transpose(v);
+        for (c, col) in t.iter().enumerate().take(cs) {
+            // SAFETY: output row c (of this block's cs) has values r0 .. r0 + rs in `dst` (the
+            // caller's contract); the mask stops at rs of them.
+            unsafe {
+                let b: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(*col));
+                _mm256_mask_storeu_epi16(dst.add(c * ld + r0), rmask, b);
+            }
+        }
+    }
+
     /// The lanes a round of `transpose` takes from each of a row pair: round `b` exchanges the
     /// elements whose row and column differ in bit `b`.
     const fn swap_lanes(bit: usize, upper: bool) -> [i32; T] {
@@ -661,6 +1020,37 @@ mod imp {
         _: usize,
         _: usize,
         _: &mut [std::mem::MaybeUninit<u32>],
+    ) {
+        unreachable!("the AMX kernel is only reached where `detect` found AMX")
+    }
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn input_tile_cols(
+        _: &[f32],
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: &mut [std::mem::MaybeUninit<u32>],
+    ) {
+        unreachable!("the AMX kernel is only reached where `detect` found AMX")
+    }
+    pub(super) unsafe fn rows_block(_: &super::RowsCtx, _: usize, _: SharedOut) {
+        unreachable!("the AMX kernel is only reached where `detect` found AMX")
+    }
+    pub(super) unsafe fn round_bf16(_: &[f32], _: &mut [std::mem::MaybeUninit<half::bf16>]) {
+        unreachable!("the AMX kernel is only reached where `detect` found AMX")
+    }
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn transpose_block(
+        _: &[f32],
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: *mut i16,
+        _: usize,
     ) {
         unreachable!("the AMX kernel is only reached where `detect` found AMX")
     }

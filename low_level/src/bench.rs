@@ -237,15 +237,27 @@ pub struct TrainBench {
     pub samples_per_s: f64,
     /// Matmul FLOPs of the step (forward + 2x for the backward) over its time.
     pub gflops: f64,
+    /// Whether the linear layers' products ran in bf16 (`amx_train`).
+    pub bf16_products: bool,
 }
 
 /// Times `iters` training steps (after one warm-up) of `cfg` with random weights on a random
-/// batch of `batch`: the same work as `pi0 train`'s step without the data loading.
-pub fn train_step(name: &str, cfg: &Pi0Config, batch: usize, iters: usize) -> Result<TrainBench> {
+/// batch of `batch`: the same work as `pi0 train`'s step without the data loading. With
+/// `bf16_products`, the linear layers multiply in bf16 on AMX where the CPU has it, as
+/// `pi0 train --bf16-products` does.
+pub fn train_step(
+    name: &str,
+    cfg: &Pi0Config,
+    batch: usize,
+    iters: usize,
+    bf16_products: bool,
+) -> Result<TrainBench> {
     use crate::train::optim::{AdamW, AdamWConfig};
     let dev = Device::Cpu;
     let base = Pi0Model::new(cfg, &mut RandomSource::new(0, WeightDtype::F32, &dev))?;
-    let (model, vars) = base.to_trainable()?;
+    let (mut model, vars) = base.to_trainable()?;
+    let bf16_products = bf16_products && crate::amx::available();
+    model.set_bf16_products(bf16_products);
     let mut opt = AdamW::new(AdamWConfig::default(), &vars)?;
     let one = example_inputs(cfg, &dev)?;
     let cat = |t: &Tensor| Tensor::cat(&vec![t.clone(); batch], 0);
@@ -304,5 +316,6 @@ pub fn train_step(name: &str, cfg: &Pi0Config, batch: usize, iters: usize) -> Re
         step_ms: step * 1e3,
         samples_per_s: batch as f64 / step,
         gflops: flops / step / 1e9,
+        bf16_products,
     })
 }

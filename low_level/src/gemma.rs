@@ -28,6 +28,8 @@ pub struct GemmaStack {
     pub cfg: GemmaConfig,
     pub layers: Vec<GemmaLayer>,
     pub norm: Tensor,
+    /// Mixed-precision training (`set_bf16_products`).
+    bf16_products: bool,
 }
 
 /// The prefix keys (after RoPE) and values of every backbone layer, each (B, Hkv, Lp, hd).
@@ -78,7 +80,17 @@ impl GemmaStack {
             cfg: cfg.clone(),
             layers,
             norm: src.get(&format!("{prefix}norm.weight"), &[w])?,
+            bf16_products: false,
         })
+    }
+
+    /// Products in bf16 on AMX for training (`Pi0Model::set_bf16_products`): the projections',
+    /// and the shared attention's where this stack comes first in `forward_shared`.
+    pub fn set_bf16_products(&mut self, on: bool) {
+        self.bf16_products = on;
+        for l in self.linears_mut() {
+            l.set_bf16_products(on);
+        }
     }
 
     /// Every projection, for `Pi0Model::pack_for_inference`.
@@ -211,7 +223,7 @@ pub fn forward_shared(
             ),
             None => (k.clone(), v.clone()),
         };
-        let att = attention(&q, &k_all, &v_all, mask, mode)?;
+        let att = attention(&q, &k_all, &v_all, mask, mode, first.bf16_products)?;
         if keep_kv {
             cache.k.push(k);
             cache.v.push(v);

@@ -2,6 +2,7 @@
 //! pre/post-processing and the `Policy` API.
 
 pub mod amx;
+pub mod amx_train;
 pub mod bench;
 pub mod checkpoint;
 pub mod config;

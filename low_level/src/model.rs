@@ -175,6 +175,18 @@ impl Pi0Model {
         Ok(added)
     }
 
+    /// Mixed-precision training: every linear layer's products (forward and backward) in bf16
+    /// on AMX where this CPU has it (`amx_train`), and the attention's two products; `false`
+    /// returns them to f32. Norms, softmax, activations and the optimizer stay f32 either way.
+    pub fn set_bf16_products(&mut self, on: bool) {
+        self.vision.set_bf16_products(on);
+        self.lm.set_bf16_products(on);
+        self.expert.set_bf16_products(on);
+        for l in self.suffix.linears_mut() {
+            l.set_bf16_products(on);
+        }
+    }
+
     pub fn device(&self) -> &Device {
         &self.device
     }

@@ -52,6 +52,8 @@ pub struct Linear {
     packed: Option<Arc<PackedWeight>>,
     /// A bf16 copy of an f32 weight for the AMX kernel (`Linear::pack_tiles`).
     tiles: Option<Tensor>,
+    /// Products in bf16 on AMX where it is there, gradients included (`amx_train`).
+    bf16_products: bool,
 }
 
 impl Linear {
@@ -61,7 +63,14 @@ impl Linear {
             bias,
             packed: None,
             tiles: None,
+            bf16_products: false,
         }
+    }
+
+    /// Mixed-precision training: this layer's products round their operands to bf16 on AMX
+    /// (`amx_train`), where the CPU has it; elsewhere, and with `false`, they stay f32.
+    pub fn set_bf16_products(&mut self, on: bool) {
+        self.bf16_products = on;
     }
 
     /// Lays the weight out for `packed`'s CPU kernel (a copy in f32 beside the weight), where
@@ -122,7 +131,14 @@ impl Linear {
         let (lead, inner) = dims.split_at(dims.len() - 1);
         let rows: usize = lead.iter().product();
         let x2 = x.reshape((rows, inner[0]))?;
-        let mut y = x2.matmul(&w.t()?)?;
+        let product = match self.bf16_products {
+            true => crate::amx_train::linear(&x2, &w)?,
+            false => None,
+        };
+        let mut y = match product {
+            Some(y) => y,
+            None => x2.matmul(&w.t()?)?,
+        };
         if let Some(b) = &self.bias {
             let b = cast(b, x.dtype())?;
             y = if y.dtype() == DType::F32 && y.device().is_cpu() {
@@ -236,13 +252,28 @@ pub fn gelu_tanh(x: &Tensor, mode: Mode) -> Result<Tensor> {
 /// Multi-head attention with grouped K/V (`num_kv_heads` may be smaller than `num_heads`).
 /// q: (B, H, Lq, hd), k/v: (B, Hkv, Lk, hd), mask: additive (B, 1, Lq, Lk). Returns (B, Lq, H*hd).
 /// Query heads sharing a K/V head are folded into rows so each group is one matmul, which also
-/// avoids materialising repeated K/V.
-pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, mode: Mode) -> Result<Tensor> {
+/// avoids materialising repeated K/V. With `bf16_products` (mixed-precision training) the two
+/// products round their operands to bf16 on AMX where the CPU has it (`amx_train`).
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: &Tensor,
+    mode: Mode,
+    bf16_products: bool,
+) -> Result<Tensor> {
     let (b, h, lq, hd) = q.dims4()?;
     let (_, hkv, lk, _) = k.dims4()?;
     let groups = h / hkv;
+    let bf16 = bf16_products && crate::amx_train::applies(q, k);
     let q = q.contiguous()?.reshape((b, hkv, groups * lq, hd))?;
-    let raw = q.matmul(&k.contiguous()?.t()?)?;
+    let raw = if bf16 {
+        let q = q.reshape((b * hkv, groups * lq, hd))?;
+        let k = k.contiguous()?.reshape((b * hkv, lk, hd))?;
+        crate::amx_train::matmul_nt(&q, &k)?.reshape((b, hkv, groups * lq, lk))?
+    } else {
+        q.matmul(&k.contiguous()?.t()?)?
+    };
     let scale = (hd as f64).powf(-0.5);
     let probs = if fused(mode, &raw) {
         kernels::masked_softmax(&raw.reshape((b, h, lq, lk))?, mask, scale)?
@@ -254,8 +285,18 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, mode: Mode) 
             .broadcast_add(mask)?;
         softmax_last(&scores, mode)?
     };
-    let probs = probs.reshape((b, hkv, groups * lq, lk))?;
-    let out = probs.matmul(&v.contiguous()?)?.reshape((b, h, lq, hd))?;
+    let out = if bf16 {
+        let p = probs.reshape((b * hkv, groups * lq, lk))?;
+        let vt = v
+            .transpose(2, 3)?
+            .contiguous()?
+            .reshape((b * hkv, hd, lk))?;
+        crate::amx_train::matmul_nt(&p, &vt)?
+    } else {
+        let probs = probs.reshape((b, hkv, groups * lq, lk))?;
+        probs.matmul(&v.contiguous()?)?
+    };
+    let out = out.reshape((b, h, lq, hd))?;
     Ok(out.transpose(1, 2)?.reshape((b, lq, h * hd))?)
 }
 

@@ -40,6 +40,8 @@ pub struct VisionTower {
     layers: Vec<EncoderLayer>,
     post_layernorm: Norm,
     projector: Linear,
+    /// Mixed-precision training (`set_bf16_products`).
+    bf16_products: bool,
 }
 
 fn norm(src: &mut dyn WeightSource, p: &str, w: usize) -> Result<Norm> {
@@ -98,7 +100,17 @@ impl VisionTower {
             layers,
             post_layernorm: norm(src, &format!("{v}post_layernorm"), w)?,
             projector: linear(src, keys::PROJECTOR, text_width, w)?,
+            bf16_products: false,
         })
+    }
+
+    /// Products in bf16 on AMX for training (`Pi0Model::set_bf16_products`): every linear
+    /// layer's and the attention's.
+    pub fn set_bf16_products(&mut self, on: bool) {
+        self.bf16_products = on;
+        for l in self.linears_mut() {
+            l.set_bf16_products(on);
+        }
     }
 
     pub fn params(&self, out: &mut Vec<(String, Tensor)>) -> Result<()> {
@@ -209,7 +221,7 @@ impl VisionTower {
             let q = split(l.q_proj.forward(&h)?)?;
             let k = split(l.k_proj.forward(&h)?)?;
             let v = split(l.v_proj.forward(&h)?)?;
-            let a = attention(&q, &k, &v, &no_mask, mode)?;
+            let a = attention(&q, &k, &v, &no_mask, mode, self.bf16_products)?;
             x = (x + l.out_proj.forward(&a)?)?;
             let h = layer_norm(&x, &l.layer_norm2.weight, &l.layer_norm2.bias, eps, mode)?;
             x = (&x + l.fc2.forward(&gelu_tanh(&l.fc1.forward(&h)?, mode)?)?)?;

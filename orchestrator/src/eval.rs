@@ -28,6 +28,8 @@ pub struct EvalSpec {
     /// The `hl` condition's planner spec (`crate::planners`).
     pub planner: String,
     pub max_steps: u64,
+    /// Actions executed from each chunk before the policy is asked again.
+    pub n_exec: usize,
     /// Episodes simulated at once.
     pub jobs: usize,
 }
@@ -201,6 +203,7 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
 fn one(spec: &EvalSpec, task: TaskKind, condition: Condition, seed: u64) -> EpisodeResult {
     let mut cfg = EpisodeConfig::new(task.name(), condition, seed);
     cfg.max_steps = spec.max_steps;
+    cfg.n_exec = spec.n_exec;
     let stop = episode::stop_flag();
     let report: anyhow::Result<EpisodeReport> = (|| {
         let mut policy = policies::from_spec(&spec.policy)?;
@@ -251,12 +254,13 @@ fn pct(s: &Option<Stat>) -> String {
 pub fn markdown(r: &EvalResults) -> String {
     let mut out = String::new();
     out.push_str(&format!(
-        "# Language-following evaluation\n\npolicy `{}`, {} episodes per cell (layout seeds {}..{}), max {} ticks, {:.0} s wall\n\n",
+        "# Language-following evaluation\n\npolicy `{}`, {} episodes per cell (layout seeds {}..{}), max {} ticks, {} actions executed per chunk, {:.0} s wall\n\n",
         r.spec.policy,
         r.spec.episodes,
         r.spec.seed,
         r.spec.seed + r.spec.episodes as u64,
         r.spec.max_steps,
+        r.spec.n_exec,
         r.wall_s
     ));
     out.push_str(

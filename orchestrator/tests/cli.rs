@@ -287,6 +287,17 @@ fn eval_writes_results_a_table_and_a_chart() {
 
 #[test]
 fn train_checkpoints_and_resumes_exactly() {
+    train_resumes_exactly_with(&[]);
+}
+
+/// Mixed precision (bf16 products on AMX; plain f32 where the CPU has none) keeps the resume
+/// exact: the tile kernels sum in a fixed order whatever the thread count.
+#[test]
+fn train_with_bf16_products_resumes_exactly() {
+    train_resumes_exactly_with(&["--bf16-products"]);
+}
+
+fn train_resumes_exactly_with(flags: &[&str]) {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("bus");
     collect_bussing(3, &data);
@@ -311,6 +322,7 @@ fn train_checkpoints_and_resumes_exactly() {
             out.to_str().unwrap(),
         ];
         args.extend_from_slice(extra);
+        args.extend_from_slice(flags);
         let o = pi0(&args);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         String::from_utf8_lossy(&o.stdout).to_string()
@@ -322,6 +334,11 @@ fn train_checkpoints_and_resumes_exactly() {
     train(&split, "6", &["--stop-at", "3"]);
     let state = std::fs::read_to_string(split.join("latest/train_state.json")).unwrap();
     assert!(state.contains("\"step\": 3"), "{state}");
+    let bf16 = flags.contains(&"--bf16-products");
+    assert!(
+        state.contains(&format!("\"bf16_products\": {bf16}")),
+        "{state}"
+    );
     train(&split, "6", &["--resume"]);
 
     let lines = |p: &std::path::Path| -> Vec<serde_json::Value> {

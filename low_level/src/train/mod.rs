@@ -75,6 +75,11 @@ pub struct TrainConfig {
     /// openpi's image augmentation on training batches (never on validation ones).
     #[serde(default = "yes")]
     pub augment: bool,
+    /// Mixed precision: the linear layers' and attention's products round their operands to
+    /// bf16 on AMX (`amx_train`), as torch's autocast does; weights, gradients and the
+    /// optimizer stay f32. Without AMX on the CPU it has no effect.
+    #[serde(default)]
+    pub bf16_products: bool,
     pub trainable: Trainable,
     pub seed: u64,
 }
@@ -98,6 +103,7 @@ impl Default for TrainConfig {
             annotation_prob: 0.5,
             mixture_exponent: 0.43,
             augment: true,
+            bf16_products: false,
             trainable: Trainable::All,
             seed: 0,
         }
@@ -215,7 +221,11 @@ impl Run {
         let model_cfg = base.cfg.clone();
         data.check_model(&model_cfg)?;
         let norm = data.norm_stats(&model_cfg.delta_action_mask);
-        let (model, vars) = base.to_trainable()?;
+        let (mut model, vars) = base.to_trainable()?;
+        if cfg.bf16_products && !crate::amx::available() {
+            tracing::warn!("bf16 products asked for, but this CPU has no AMX: training in f32");
+        }
+        model.set_bf16_products(cfg.bf16_products);
         let train_idx = (0..vars.len())
             .filter(|&i| cfg.trainable.includes(&vars[i].0))
             .collect::<Vec<_>>();

@@ -44,6 +44,9 @@ pub struct TrainBenchArgs {
     /// Timed steps, after one warm-up.
     #[arg(long, default_value_t = 3)]
     iters: usize,
+    /// The linear layers' products in bf16 on AMX (`pi0 train --bf16-products`).
+    #[arg(long)]
+    bf16_products: bool,
 }
 
 #[derive(Debug, Args)]
@@ -106,11 +109,12 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<ExitCode> {
         BenchCommand::Api(a) => super::bench_api::run(a),
         BenchCommand::Train(a) => {
             let cfg = low_level::Pi0Config::preset(&a.preset)?;
-            let b = low_level::bench::train_step(&a.preset, &cfg, a.batch, a.iters)?;
+            let b =
+                low_level::bench::train_step(&a.preset, &cfg, a.batch, a.iters, a.bf16_products)?;
             let peak = low_level::bench::matmul_gflops(2048)?;
             println!(
-                "{} batch {}: forward {:.0} ms, backward {:.0} ms, AdamW {:.0} ms; step {:.0} ms = {:.1} samples/s, {:.1} GFLOP/s ({:.0}% of a 2048^3 matmul's {:.0})",
-                b.preset, b.batch, b.forward_ms, b.backward_ms, b.optimizer_ms, b.step_ms, b.samples_per_s, b.gflops,
+                "{}{} batch {}: forward {:.0} ms, backward {:.0} ms, AdamW {:.0} ms; step {:.0} ms = {:.1} samples/s, {:.1} GFLOP/s ({:.0}% of a 2048^3 matmul's {:.0})",
+                b.preset, if b.bf16_products { " (bf16 products)" } else { "" }, b.batch, b.forward_ms, b.backward_ms, b.optimizer_ms, b.step_ms, b.samples_per_s, b.gflops,
                 100.0 * b.gflops / peak, peak
             );
             println!("{}", serde_json::to_string(&b)?);

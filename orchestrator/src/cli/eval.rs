@@ -53,6 +53,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<ExitCode> {
         policy: a.low_level.policy.clone(),
         planner: a.low_level.planner.clone(),
         max_steps: a.low_level.max_steps,
+        n_exec: a.low_level.execute,
         jobs: a
             .jobs
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get())),

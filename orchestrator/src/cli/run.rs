@@ -21,6 +21,26 @@ pub struct PolicyArgs {
     /// Control ticks (20 Hz) before an episode ends unfinished.
     #[arg(long, default_value_t = 3000)]
     pub max_steps: u64,
+    /// Actions executed from each 50-action chunk before the policy is asked again (the
+    /// paper's 16; openpi's examples replan after 5 to 10).
+    #[arg(long, default_value_t = 16)]
+    pub execute: usize,
+}
+
+impl PolicyArgs {
+    /// The episode settings these flags give, checked.
+    pub fn configure(&self, cfg: &mut EpisodeConfig) -> anyhow::Result<()> {
+        if self.execute == 0 || self.execute > cfg.horizon {
+            anyhow::bail!(
+                "--execute must be 1 to {} (the chunk length), not {}",
+                cfg.horizon,
+                self.execute
+            );
+        }
+        cfg.max_steps = self.max_steps;
+        cfg.n_exec = self.execute;
+        Ok(())
+    }
 }
 
 #[derive(Debug, Args)]
@@ -42,7 +62,7 @@ pub struct RunArgs {
 pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
     let task: sim::TaskKind = a.task.parse()?;
     let mut cfg = EpisodeConfig::new(task.name(), a.condition, a.seed);
-    cfg.max_steps = a.low_level.max_steps;
+    a.low_level.configure(&mut cfg)?;
     let mut policy = policies::from_spec(&a.low_level.policy)?;
     // Automated runs: the oracle plays the expert human.
     let mut source = a.condition.source(None, &a.low_level.planner)?;

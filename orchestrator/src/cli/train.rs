@@ -58,6 +58,10 @@ pub struct TrainArgs {
     delta_actions: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Mixed precision: the linear layers' and attention's products in bf16 on the CPU's AMX
+    /// units (as torch.autocast), weights, gradients and AdamW in f32. ~1.4x faster steps.
+    #[arg(long)]
+    bf16_products: bool,
     /// Stop (saved) at this step, to continue later with --resume on the same schedule.
     #[arg(long)]
     stop_at: Option<u64>,
@@ -78,6 +82,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             save_every: a.save_every,
             val_every: a.val_every,
             annotation_prob: a.annotation_prob,
+            bf16_products: a.bf16_products,
             trainable: if a.expert_only {
                 Trainable::ExpertOnly
             } else if a.freeze_vision {
