@@ -199,12 +199,13 @@ pub(crate) fn matmul(
     }
 }
 
-/// How the input operand `x` of `y = x wᵀ` lies in memory.
+/// How an f32 operand of `m` rows over the `k` a product sums over lies in memory.
 #[derive(Clone, Copy)]
 pub(crate) enum Input<'a> {
     /// `[m, k]` row-major, as a layer's activations.
     Rows(&'a [f32]),
-    /// `[k, m]` row-major: `xᵀ` stored, as a gradient whose rows are the sum's index.
+    /// `[k, m]` row-major, the operand's transpose as stored: for a weight gradient the sum runs
+    /// over the batch's rows, which are the stored rows of both `dy` and `x`.
     Cols(&'a [f32]),
 }
 

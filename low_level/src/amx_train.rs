@@ -1,18 +1,19 @@
-//! A linear layer's training products with bf16 operands on the AMX tile units: mixed
-//! precision, as `torch.autocast("cpu", dtype=torch.bfloat16)` runs a matmul on these CPUs.
+//! Training products with bf16 operands on the AMX tile units: mixed precision, as
+//! `torch.autocast("cpu", dtype=torch.bfloat16)` runs a matmul on these CPUs.
 //!
-//! The weights, their gradients, the optimizer and every other op stay f32; only the three
-//! products of a linear layer round their operands to bf16 and sum in f32: the forward
-//! `y = x Wᵀ`, and in the backward `dx = dy W` and `dW = dyᵀ x`. On the small preset's training
-//! shapes the tile kernel runs these 2.5-4x faster than candle's f32 gemm
-//! (`cargo run --release -p low_level --example packed_matmul -- train`). Opt-in
-//! (`TrainConfig::bf16_products`): it changes the numbers, the f32 path is the one checked
-//! against lerobot's golden tensors.
+//! The weights, their gradients, the optimizer and every other op stay f32; only the products
+//! round their operands to bf16 and sum in f32: a linear layer's forward `y = x Wᵀ` and, in the
+//! backward, `dx = dy W` and `dW = dyᵀ x`; attention's `q kᵀ` and `p v` the same way, as batched
+//! `a bᵀ`. On the small preset's training shapes the tile kernel runs these 2.5-5x faster than
+//! candle's f32 gemm (`cargo run --release -p low_level --example packed_matmul -- train`).
+//! Opt-in (`TrainConfig::bf16_products`): it changes the numbers, and the f32 path is the one
+//! checked against lerobot's golden tensors.
 //!
-//! All three go through `amx`'s `y = x Wᵀ` kernel, whose weight operand is bf16 `[n, k]` and
-//! whose input is f32, `[m, k]` or stored transposed, rearranged to fit: `dx = dy (Wᵀ)ᵀ` takes
-//! the weight transposed, `dW = dyᵀ (xᵀ)ᵀ` reads `dy` as its transposed input and takes `x`
-//! transposed (a bf16 copy of `m x k` values, small next to the `m n k` multiply-adds).
+//! All of them go through `amx::matmul_nt`, `y = a bᵀ` with either operand read as `[rows, k]`
+//! or as its stored transpose: `dx = dy (Wᵀ)ᵀ` reads `W` as the transpose of its `[k, n]`
+//! operand, and `dW = (dyᵀ)(xᵀ)ᵀ` reads both `dy` and `x` as stored, the sum running over
+//! their rows. No operand is copied but for its rounding to bf16 (and `dy`'s transpose for
+//! `dW`).
 
 use std::mem::MaybeUninit;
 
@@ -68,10 +69,10 @@ pub fn matmul_nt(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 /// The contiguous f32 values of an operand.
 fn values<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
-        candle_core::bail!("bf16-product linear: {what} must be f32")
+        candle_core::bail!("bf16 product: {what} must be f32")
     };
     let Some((a, b)) = l.contiguous_offsets() else {
-        candle_core::bail!("bf16-product linear: {what} must be contiguous")
+        candle_core::bail!("bf16 product: {what} must be contiguous")
     };
     Ok(&v[a..b])
 }
@@ -79,7 +80,7 @@ fn values<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<
 fn dims3(l: &Layout, what: &str) -> candle_core::Result<(usize, usize, usize)> {
     match l.dims() {
         &[b, r, c] => Ok((b, r, c)),
-        d => candle_core::bail!("bf16-product linear: {what} must be 3-D, got {d:?}"),
+        d => candle_core::bail!("bf16 product: {what} must be 3-D, got {d:?}"),
     }
 }
 
@@ -138,7 +139,8 @@ impl CustomOp2 for Forward {
         dy: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let dy = dy.contiguous()?;
-        // A frozen weight or a raw input (the patch embedding's pixels) needs no gradient.
+        // An operand that records no graph (the patch embedding's pixels, a constant) needs no
+        // gradient.
         let dx = match x.track_op() {
             true => Some(dy.apply_op2_no_bwd(w, &InputGrad)?),
             false => None,
@@ -151,8 +153,8 @@ impl CustomOp2 for Forward {
     }
 }
 
-/// `dx[m, k] = dy[m, n] W[n, k]` per batch entry: the kernel's `x Wᵀ` with the weight operand
-/// `Wᵀ`.
+/// `dx[m, k] = dy[m, n] W[n, k]` per batch entry: `a bᵀ` with `b = Wᵀ`, read from `W` as it
+/// lies.
 struct InputGrad;
 
 impl CustomOp2 for InputGrad {
@@ -170,7 +172,7 @@ impl CustomOp2 for InputGrad {
         let (dy, w) = (values(s1, l1, "gradient")?, values(s2, l2, "weight")?);
         let ((b, m, n), (_, wn, k)) = (dims3(l1, "gradient")?, dims3(l2, "weight")?);
         if wn != n {
-            candle_core::bail!("bf16-product linear: gradient of width {n} for {wn} outputs")
+            candle_core::bail!("bf16 product: gradient of width {n} for {wn} outputs")
         }
         let dx = per_batch(b, m * k, |i, dx| {
             let (dy, w) = (
@@ -183,8 +185,8 @@ impl CustomOp2 for InputGrad {
     }
 }
 
-/// `dW[n, k] = dy[m, n]ᵀ x[m, k]` per batch entry: the kernel's `x Wᵀ` with input `dyᵀ` (read
-/// from `dy` as it lies) and weight `xᵀ`, the sum running over the m rows.
+/// `dW[n, k] = dy[m, n]ᵀ x[m, k]` per batch entry: `a bᵀ` with `a = dyᵀ` and `b = xᵀ`, both read
+/// from `dy` and `x` as they lie, the sum running over their m rows.
 struct WeightGrad;
 
 impl CustomOp2 for WeightGrad {
@@ -202,7 +204,7 @@ impl CustomOp2 for WeightGrad {
         let (dy, x) = (values(s1, l1, "gradient")?, values(s2, l2, "input")?);
         let ((b, m, n), (_, xm, k)) = (dims3(l1, "gradient")?, dims3(l2, "input")?);
         if xm != m {
-            candle_core::bail!("bf16-product linear: gradient of {m} rows for {xm} inputs")
+            candle_core::bail!("bf16 product: gradient of {m} rows for {xm} inputs")
         }
         let dw = per_batch(b, n * k, |i, dw| {
             let (dy, x) = (
@@ -242,7 +244,7 @@ mod tests {
     #[test]
     fn products_and_gradients_match_the_f32_products_of_the_rounded_operands() {
         if !amx::available() {
-            eprintln!("no AMX on this CPU: the bf16-product linear is not used here");
+            eprintln!("no AMX on this CPU: the bf16 products are not used here");
             return;
         }
         let dev = Device::Cpu;
