@@ -318,6 +318,35 @@ fn datasets_mix_by_frames_to_the_power_0_43() {
     );
 }
 
+/// The held-out episodes follow `val_seed` when it is set, whatever the training seed, so a
+/// fine-tune can keep its parent run's validation episodes unseen.
+#[test]
+fn the_validation_split_follows_val_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write_episodes(&root, 8);
+    let model = fixture_model();
+    let split = |seed: u64, val_seed: Option<u64>| {
+        let cfg = low_level::train::TrainConfig {
+            val_fraction: 0.25,
+            seed,
+            val_seed,
+            ..Default::default()
+        };
+        let mix = low_level::train::data::Mixture::open(std::slice::from_ref(&root), &cfg, &model)
+            .unwrap();
+        mix.val_frames().to_vec()
+    };
+    let parent = split(1, None);
+    assert!(!parent[0].is_empty());
+    assert_eq!(split(2, Some(1)), parent);
+    assert_ne!(
+        split(2, None),
+        parent,
+        "another seed should hold out other episodes"
+    );
+}
+
 /// With delta actions the norm stats and the batch targets are of (action - state at the chunk's
 /// first frame) on the masked dims, over whole chunks; the other dims stay absolute.
 #[test]

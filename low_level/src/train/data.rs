@@ -61,7 +61,7 @@ impl Mixture {
             } else {
                 0
             };
-            let order = super::shuffled(n_ep, cfg.seed ^ d as u64);
+            let order = super::shuffled(n_ep, cfg.val_seed.unwrap_or(cfg.seed) ^ d as u64);
             let held: std::collections::BTreeSet<usize> = order[..n_val].iter().copied().collect();
             let (mut tr, mut va) = (Vec::new(), Vec::new());
             for (e, ep) in ds.episodes.iter().enumerate() {
@@ -195,6 +195,11 @@ impl Mixture {
     }
 
     /// `None` when nothing is held out.
+    /// The held-out frames of each dataset (indices into its frames).
+    pub fn val_frames(&self) -> &[Vec<usize>] {
+        &self.val
+    }
+
     pub fn draw_val<R: Rng>(&self, n: usize, rng: &mut R) -> Option<Vec<(usize, usize)>> {
         if self.val.iter().all(Vec::is_empty) {
             return None;

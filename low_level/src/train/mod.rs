@@ -82,6 +82,10 @@ pub struct TrainConfig {
     pub bf16_products: bool,
     pub trainable: Trainable,
     pub seed: u64,
+    /// The seed of the held-out split (`seed` when unset). A fine-tune of a checkpoint trained
+    /// on the same data passes that run's seed here, so its validation episodes stay unseen.
+    #[serde(default)]
+    pub val_seed: Option<u64>,
 }
 
 impl Default for TrainConfig {
@@ -106,6 +110,7 @@ impl Default for TrainConfig {
             bf16_products: false,
             trainable: Trainable::All,
             seed: 0,
+            val_seed: None,
         }
     }
 }

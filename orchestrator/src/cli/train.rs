@@ -58,6 +58,11 @@ pub struct TrainArgs {
     delta_actions: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Seed of the held-out validation episodes (default: --seed). When fine-tuning a run of
+    /// this project on the same data, give that run's seed so validation stays on unseen
+    /// episodes.
+    #[arg(long)]
+    val_seed: Option<u64>,
     /// Mixed precision: the linear layers' and attention's products in bf16 on the CPU's AMX
     /// units (as torch.autocast), weights, gradients and AdamW in f32. ~1.4x faster steps.
     #[arg(long)]
@@ -91,6 +96,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
                 Trainable::All
             },
             seed: a.seed,
+            val_seed: a.val_seed,
             ..TrainConfig::default()
         };
         let mut model_cfg = Pi0Config::preset(&a.preset)?;
