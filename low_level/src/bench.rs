@@ -237,14 +237,14 @@ pub struct TrainBench {
     pub samples_per_s: f64,
     /// Matmul FLOPs of the step (forward + 2x for the backward) over its time.
     pub gflops: f64,
-    /// Whether the linear layers' products ran in bf16 (`amx_train`).
+    /// Whether the linear layers' and attention's products ran in bf16 (`amx_train`).
     pub bf16_products: bool,
 }
 
 /// Times `iters` training steps (after one warm-up) of `cfg` with random weights on a random
 /// batch of `batch`: the same work as `pi0 train`'s step without the data loading. With
-/// `bf16_products`, the linear layers multiply in bf16 on AMX where the CPU has it, as
-/// `pi0 train --bf16-products` does.
+/// `bf16_products`, the linear layers and attention multiply in bf16 on AMX where the CPU has
+/// it, as `pi0 train --bf16-products` does.
 pub fn train_step(
     name: &str,
     cfg: &Pi0Config,

@@ -111,6 +111,15 @@ fn bad_input_exits_nonzero_with_a_clear_message() {
     ]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("larger than the offscreen buffer"));
+    for args in [
+        &["run", "--execute", "0"][..],
+        &["eval", "--execute", "51", "--episodes", "1"],
+    ] {
+        let o = pi0(args);
+        assert!(!o.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("--execute must be 1 to 50"), "{args:?}: {err}");
+    }
 }
 
 #[test]

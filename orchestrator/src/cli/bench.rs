@@ -44,7 +44,7 @@ pub struct TrainBenchArgs {
     /// Timed steps, after one warm-up.
     #[arg(long, default_value_t = 3)]
     iters: usize,
-    /// The linear layers' products in bf16 on AMX (`pi0 train --bf16-products`).
+    /// The linear layers' and attention's products in bf16 on AMX (`pi0 train --bf16-products`).
     #[arg(long)]
     bf16_products: bool,
 }

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use orchestrator::episode::Condition;
+use orchestrator::episode::{Condition, EpisodeConfig};
 use orchestrator::eval::{self, EvalSpec};
 
 #[derive(Debug, Args)]
@@ -44,6 +44,11 @@ pub fn run(a: EvalArgs) -> anyhow::Result<ExitCode> {
         .collect::<Result<Vec<_>, _>>()?;
     if a.episodes == 0 {
         anyhow::bail!("--episodes must be at least 1");
+    }
+    // The same checks as `pi0 run`'s, on an episode of the first task.
+    if let Some(t) = tasks.first() {
+        let mut probe = EpisodeConfig::new(t.name(), Condition::Flat, a.seed);
+        a.low_level.configure(&mut probe)?;
     }
     let spec = EvalSpec {
         tasks,

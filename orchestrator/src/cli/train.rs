@@ -64,7 +64,8 @@ pub struct TrainArgs {
     #[arg(long)]
     val_seed: Option<u64>,
     /// Mixed precision: the linear layers' and attention's products in bf16 on the CPU's AMX
-    /// units (as torch.autocast), weights, gradients and AdamW in f32. ~1.4x faster steps.
+    /// units (as torch.autocast), weights, gradients and AdamW in f32: 1.5-1.7x faster steps on
+    /// this 2-core machine (docs/perf.md).
     #[arg(long)]
     bf16_products: bool,
     /// Stop (saved) at this step, to continue later with --resume on the same schedule.
