@@ -20,7 +20,10 @@ use std::mem::MaybeUninit;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
 
 use crate::amx::{self, Input};
+use rayon::prelude::*;
+
 use crate::error::Result;
+use crate::kernels::contiguous;
 
 /// Whether [`linear`] runs here: AMX, f32 operands on the CPU.
 pub fn applies(x: &Tensor, w: &Tensor) -> bool {
@@ -63,53 +66,47 @@ pub fn matmul_nt(a: &Tensor, b: &Tensor) -> Result<Tensor> {
             b.dims()
         )));
     }
-    Ok(a.contiguous()?.apply_op2(&b.contiguous()?, Forward)?)
+    Ok(a.contiguous()?.apply_op2(&b.contiguous()?, Nt::FORWARD)?)
 }
 
-/// The contiguous f32 values of an operand.
-fn values<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        candle_core::bail!("bf16 product: {what} must be f32")
-    };
-    let Some((a, b)) = l.contiguous_offsets() else {
-        candle_core::bail!("bf16 product: {what} must be contiguous")
-    };
-    Ok(&v[a..b])
+/// The batched `a bᵀ` with each operand stored as `[B, rows, k]` or, where its flag is set, as
+/// its transpose `[B, k, rows]`; output `[B, m, n]`. The forward is `Nt::FORWARD`; the
+/// gradients are the same op with other layouts.
+#[derive(Clone, Copy)]
+struct Nt {
+    a_cols: bool,
+    b_cols: bool,
 }
 
-fn dims3(l: &Layout, what: &str) -> candle_core::Result<(usize, usize, usize)> {
-    match l.dims() {
-        &[b, r, c] => Ok((b, r, c)),
-        d => candle_core::bail!("bf16 product: {what} must be 3-D, got {d:?}"),
+impl Nt {
+    /// `y = x Wᵀ` (or attention's `q kᵀ`, `p (vᵀ)ᵀ`), with a backward pass.
+    const FORWARD: Nt = Nt {
+        a_cols: false,
+        b_cols: false,
+    };
+    /// `dx = dy W`: `b = Wᵀ`, read from `W` as it lies.
+    const INPUT_GRAD: Nt = Nt {
+        a_cols: false,
+        b_cols: true,
+    };
+    /// `dW = dyᵀ x`: `a = dyᵀ`, `b = xᵀ`, both read as they lie, the sum over their rows.
+    const WEIGHT_GRAD: Nt = Nt {
+        a_cols: true,
+        b_cols: true,
+    };
+}
+
+/// `(batch, rows, k)` of an operand stored `[B, d1, d2]`, transposed or not.
+fn operand(l: &Layout, cols: bool, what: &str) -> candle_core::Result<(usize, usize, usize)> {
+    match (l.dims(), cols) {
+        (&[b, r, k], false) | (&[b, k, r], true) => Ok((b, r, k)),
+        (d, _) => candle_core::bail!("bf16 product: {what} must be 3-D, got {d:?}"),
     }
 }
 
-/// A `[batch, per]` output, entry `i` written in full by `f(i, entry)`. Entries run on the
-/// thread pool: attention's are too small to split inside.
-fn per_batch(
-    batch: usize,
-    per: usize,
-    f: impl Fn(usize, &mut [MaybeUninit<f32>]) + Sync,
-) -> Vec<f32> {
-    use rayon::prelude::*;
-    let mut out = amx::uninit_vec(batch * per);
-    if batch == 1 {
-        f(0, &mut out);
-    } else if per > 0 {
-        out.par_chunks_mut(per)
-            .enumerate()
-            .for_each(|(i, o)| f(i, o));
-    }
-    // SAFETY: each entry's `f` ran `amx::matmul_nt`, which writes all of its outputs.
-    unsafe { amx::init_vec(out) }
-}
-
-/// `y[B, m, n] = x[B, m, k] W[B, n, k]ᵀ` (for a linear layer, B = 1).
-struct Forward;
-
-impl CustomOp2 for Forward {
+impl CustomOp2 for Nt {
     fn name(&self) -> &'static str {
-        "pi0-bf16-linear"
+        "pi0-bf16-product"
     }
 
     fn cpu_fwd(
@@ -119,16 +116,35 @@ impl CustomOp2 for Forward {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (x, w) = (values(s1, l1, "input")?, values(s2, l2, "weight")?);
-        let ((b, m, k), (_, n, _)) = (dims3(l1, "input")?, dims3(l2, "weight")?);
-        let y = per_batch(b, m * n, |i, y| {
-            let (x, w) = (
-                &x[i * m * k..(i + 1) * m * k],
-                &w[i * n * k..(i + 1) * n * k],
-            );
-            amx::matmul_nt(Input::Rows(x), m, k, Input::Rows(w), n, y)
-        });
-        Ok((CpuStorage::F32(y), Shape::from((b, m, n))))
+        let (a, b) = (
+            contiguous(s1, l1, "bf16 product a")?,
+            contiguous(s2, l2, "bf16 product b")?,
+        );
+        let (batch, m, k) = operand(l1, self.a_cols, "a")?;
+        let (bb, n, kb) = operand(l2, self.b_cols, "b")?;
+        if (bb, kb) != (batch, k) {
+            candle_core::bail!(
+                "bf16 product: a {:?} and b {:?} do not share batch and k",
+                l1.dims(),
+                l2.dims()
+            )
+        }
+        let layout = |cols: bool, x| if cols { Input::Cols(x) } else { Input::Rows(x) };
+        let mut y = amx::uninit_vec(batch * m * n);
+        let run = |(i, y): (usize, &mut [MaybeUninit<f32>])| {
+            let a = layout(self.a_cols, &a[i * m * k..(i + 1) * m * k]);
+            let b = layout(self.b_cols, &b[i * n * k..(i + 1) * n * k]);
+            amx::matmul_nt(a, m, k, b, n, y)
+        };
+        // Batch entries run on the thread pool: attention's are too small to split inside.
+        if batch == 1 {
+            run((0, &mut y));
+        } else if m * n > 0 {
+            y.par_chunks_mut(m * n).enumerate().for_each(run);
+        }
+        // SAFETY: `amx::matmul_nt` wrote every output of every entry.
+        let y = unsafe { amx::init_vec(y) };
+        Ok((CpuStorage::F32(y), Shape::from((batch, m, n))))
     }
 
     fn bwd(
@@ -138,82 +154,23 @@ impl CustomOp2 for Forward {
         _y: &Tensor,
         dy: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        if self.a_cols || self.b_cols {
+            return Err(candle_core::Error::BackwardNotSupported {
+                op: "pi0-bf16-product-grad",
+            });
+        }
         let dy = dy.contiguous()?;
         // An operand that records no graph (the patch embedding's pixels, a constant) needs no
         // gradient.
         let dx = match x.track_op() {
-            true => Some(dy.apply_op2_no_bwd(w, &InputGrad)?),
+            true => Some(dy.apply_op2_no_bwd(w, &Nt::INPUT_GRAD)?),
             false => None,
         };
         let dw = match w.track_op() {
-            true => Some(dy.apply_op2_no_bwd(x, &WeightGrad)?),
+            true => Some(dy.apply_op2_no_bwd(x, &Nt::WEIGHT_GRAD)?),
             false => None,
         };
         Ok((dx, dw))
-    }
-}
-
-/// `dx[m, k] = dy[m, n] W[n, k]` per batch entry: `a bᵀ` with `b = Wᵀ`, read from `W` as it
-/// lies.
-struct InputGrad;
-
-impl CustomOp2 for InputGrad {
-    fn name(&self) -> &'static str {
-        "pi0-bf16-linear-dx"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (dy, w) = (values(s1, l1, "gradient")?, values(s2, l2, "weight")?);
-        let ((b, m, n), (_, wn, k)) = (dims3(l1, "gradient")?, dims3(l2, "weight")?);
-        if wn != n {
-            candle_core::bail!("bf16 product: gradient of width {n} for {wn} outputs")
-        }
-        let dx = per_batch(b, m * k, |i, dx| {
-            let (dy, w) = (
-                &dy[i * m * n..(i + 1) * m * n],
-                &w[i * n * k..(i + 1) * n * k],
-            );
-            amx::matmul_nt(Input::Rows(dy), m, n, Input::Cols(w), k, dx)
-        });
-        Ok((CpuStorage::F32(dx), Shape::from((b, m, k))))
-    }
-}
-
-/// `dW[n, k] = dy[m, n]ᵀ x[m, k]` per batch entry: `a bᵀ` with `a = dyᵀ` and `b = xᵀ`, both read
-/// from `dy` and `x` as they lie, the sum running over their m rows.
-struct WeightGrad;
-
-impl CustomOp2 for WeightGrad {
-    fn name(&self) -> &'static str {
-        "pi0-bf16-linear-dw"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (dy, x) = (values(s1, l1, "gradient")?, values(s2, l2, "input")?);
-        let ((b, m, n), (_, xm, k)) = (dims3(l1, "gradient")?, dims3(l2, "input")?);
-        if xm != m {
-            candle_core::bail!("bf16 product: gradient of {m} rows for {xm} inputs")
-        }
-        let dw = per_batch(b, n * k, |i, dw| {
-            let (dy, x) = (
-                &dy[i * m * n..(i + 1) * m * n],
-                &x[i * m * k..(i + 1) * m * k],
-            );
-            amx::matmul_nt(Input::Cols(dy), n, m, Input::Cols(x), k, dw)
-        });
-        Ok((CpuStorage::F32(dw), Shape::from((b, n, k))))
     }
 }
 
