@@ -522,6 +522,36 @@ mod imp {
                  options(nostack))
         };
     }
+    /// One k block of a 2 x 2 block of accumulators: `tmm0..3 += A_i · B_j` for the A tiles at
+    /// `$a0`, `$a1` (row stride `$astride` bytes) and the B tiles at `$b0`, `$b1` (64-byte
+    /// rows), skipping the second row or column of tiles where there is none.
+    macro_rules! dot_2x2 {
+        ($a0:expr, $a1:expr, $astride:expr, $b0:expr, $b1:expr, $two_i:expr, $two_j:expr) => {
+            load!("4", $a0, $astride);
+            load!("6", $b0, 64usize);
+            dot!("0", "4", "6");
+            if $two_j {
+                load!("7", $b1, 64usize);
+                dot!("1", "4", "7");
+            }
+            if $two_i {
+                load!("5", $a1, $astride);
+                dot!("2", "5", "6");
+                if $two_j {
+                    dot!("3", "5", "7");
+                }
+            }
+        };
+    }
+    /// The four accumulators, stored one after another at `$p` (tiles of 256 f32).
+    macro_rules! store_acc {
+        ($p:expr) => {
+            store!("0", $p);
+            store!("1", $p.add(T * T));
+            store!("2", $p.add(2 * T * T));
+            store!("3", $p.add(3 * T * T));
+        };
+    }
     /// `tmm$c += tmm$a · tmm$b` over bf16 pairs.
     macro_rules! dot {
         ($c:literal, $a:literal, $b:literal) => {
@@ -600,20 +630,15 @@ mod imp {
                     }
                 }
                 for kb in pass.k0..pass.k1 {
-                    load!("4", wtile(0, kb), wbytes);
-                    load!("6", xtile(j0, kb), 64usize);
-                    dot!("0", "4", "6");
-                    if two_j {
-                        load!("7", xtile(j0 + 1, kb), 64usize);
-                        dot!("1", "4", "7");
-                    }
-                    if two_i {
-                        load!("5", wtile(1, kb), wbytes);
-                        dot!("2", "5", "6");
-                        if two_j {
-                            dot!("3", "5", "7");
-                        }
-                    }
+                    dot_2x2!(
+                        wtile(0, kb),
+                        wtile(1, kb),
+                        wbytes,
+                        xtile(j0, kb),
+                        xtile(j0 + 1, kb),
+                        two_i,
+                        two_j
+                    );
                 }
                 if !pass.last {
                     store!("0", ptile(i0, j0));
@@ -629,10 +654,7 @@ mod imp {
                     continue;
                 }
                 let a = acc.0.as_mut_ptr();
-                store!("0", a);
-                store!("1", a.add(T * T));
-                store!("2", a.add(2 * T * T));
-                store!("3", a.add(3 * T * T));
+                store_acc!(a);
                 for (t, (di, dj)) in [(0, 0), (0, 1), (1, 0), (1, 1)].into_iter().enumerate() {
                     if (dj == 1 && !two_j) || (di == 1 && !two_i) {
                         continue;
@@ -683,26 +705,18 @@ mod imp {
                     options(nostack, nomem)
                 );
                 for kb in 0..ctx.kbs {
-                    load!("4", atile(0, kb), abytes);
-                    load!("6", btile(j0, kb), 64usize);
-                    dot!("0", "4", "6");
-                    if two_j {
-                        load!("7", btile(j0 + 1, kb), 64usize);
-                        dot!("1", "4", "7");
-                    }
-                    if two_i {
-                        load!("5", atile(1, kb), abytes);
-                        dot!("2", "5", "6");
-                        if two_j {
-                            dot!("3", "5", "7");
-                        }
-                    }
+                    dot_2x2!(
+                        atile(0, kb),
+                        atile(1, kb),
+                        abytes,
+                        btile(j0, kb),
+                        btile(j0 + 1, kb),
+                        two_i,
+                        two_j
+                    );
                 }
                 let a = acc.0.as_mut_ptr();
-                store!("0", a);
-                store!("1", a.add(T * T));
-                store!("2", a.add(2 * T * T));
-                store!("3", a.add(3 * T * T));
+                store_acc!(a);
                 for (t, (di, dj)) in [(0, 0), (0, 1), (1, 0), (1, 1)].into_iter().enumerate() {
                     if (dj == 1 && !two_j) || (di == 1 && !two_i) {
                         continue;
