@@ -73,36 +73,28 @@ fn main() -> Result<(), low_level::Error> {
             packed.forward(&x)?;
             Ok(())
         })?;
-        let tiles = if amx {
-            Some(time(&|| {
-                low_level::amx::linear(&x, &wb, None)?;
-                Ok(())
-            })?)
-        } else {
-            None
-        };
-        // The training product (`amx_train`, f32 weight rounded per call), forward only.
-        let train_fwd = if amx {
-            Some(time(&|| {
-                low_level::amx_train::linear(&x, &w)?;
-                Ok(())
-            })?)
-        } else {
-            None
-        };
         let gf = |dt: f64| 2.0 * (m * k * n) as f64 / dt / 1e9;
-        let tiles = tiles.map_or("no AMX here".to_string(), |t| {
-            format!("{:.1} ({:.0})", t * 1e6, gf(t))
-        });
-        let train_fwd = train_fwd.map_or("no AMX here".to_string(), |t| {
-            format!("{:.1} ({:.0})", t * 1e6, gf(t))
-        });
+        let cell = |dt: f64| format!("{:.1} ({:.0})", dt * 1e6, gf(dt));
+        // An AMX column: the time of `f`, or a note where the CPU has no AMX.
+        let amx_cell = |f: &dyn Fn() -> Result<(), low_level::Error>| {
+            Ok::<String, low_level::Error>(match amx {
+                true => cell(time(f)?),
+                false => "no AMX here".to_string(),
+            })
+        };
+        let tiles = amx_cell(&|| {
+            low_level::amx::linear(&x, &wb, None)?;
+            Ok(())
+        })?;
+        // The training product (`amx_train`, f32 weight rounded per call), forward only.
+        let train_fwd = amx_cell(&|| {
+            low_level::amx_train::linear(&x, &w)?;
+            Ok(())
+        })?;
         println!(
-            "{m} x {k} x {n}: {:.1} ({:.0}) | {:.1} ({:.0}) | {tiles} | {train_fwd}",
-            candle * 1e6,
-            gf(candle),
-            ours * 1e6,
-            gf(ours)
+            "{m} x {k} x {n}: {} | {} | {tiles} | {train_fwd}",
+            cell(candle),
+            cell(ours)
         );
     }
     Ok(())
