@@ -169,13 +169,14 @@ pub(crate) fn matmul(
         .step_by(per_pass)
         .map(|k0| (k0, (k0 + per_pass).min(kbs)))
         .collect();
-    let mut partial = if passes.len() > 1 {
-        vec![0f32; nt * mt * T * T]
+    // Every partial tile a later pass reads was stored by the first pass.
+    let mut partial: Vec<MaybeUninit<f32>> = if passes.len() > 1 {
+        uninit_vec(nt * mt * T * T)
     } else {
         Vec::new()
     };
     let out = SharedOut(y.as_mut_ptr().cast(), y.len());
-    let part = SharedOut(partial.as_mut_ptr(), partial.len());
+    let part = SharedOut(partial.as_mut_ptr().cast(), partial.len());
     let blocks = nt.div_ceil(2);
     let parallel = m * n * k >= PAR_MIN_FMAS && blocks > 1 && rayon::current_num_threads() > 1;
     for (i, &(k0, k1)) in passes.iter().enumerate() {
@@ -403,9 +404,16 @@ fn a_tiles(ctx: &Ctx, i0: usize, tiles: usize, k0: usize, k1: usize, out: &mut V
                 break;
             }
             let src = &ctx.w[row * ctx.k + a..row * ctx.k + b];
-            for (kb, piece) in src.chunks(KB).enumerate() {
+            let (whole, rest) = src.as_chunks::<KB>();
+            // Fixed-size copies: a memmove call per 64 bytes cost more than the bytes.
+            for (kb, piece) in whole.iter().enumerate() {
                 let at = (kb * tiles + di) * tile + r * KB;
-                out[at..at + piece.len()].copy_from_slice(piece);
+                let dst: &mut [bf16; KB] = (&mut out[at..at + KB]).try_into().expect("KB values");
+                *dst = *piece;
+            }
+            if !rest.is_empty() {
+                let at = (whole.len() * tiles + di) * tile + r * KB;
+                out[at..at + rest.len()].copy_from_slice(rest);
             }
         }
     }

@@ -68,7 +68,8 @@ pub fn matmul_gflops(n: usize) -> Result<f64> {
     Ok(2.0 * (n as f64).powi(3) / median(times) / 1e9)
 }
 
-/// Matmul FLOPs of one chunk for one observation with every camera present and a full prompt.
+/// Matmul FLOPs of one chunk for one observation with every camera present and a full prompt,
+/// as this sampler computes them.
 pub fn flops_per_chunk(cfg: &Pi0Config) -> f64 {
     let f = |x: usize| x as f64;
     let v = &cfg.vision;
@@ -92,7 +93,10 @@ pub fn flops_per_chunk(cfg: &Pi0Config) -> f64 {
     };
     let lp = f(cfg.prefix_len());
     let ls = f(cfg.suffix_len());
-    let prefix = gemma(&cfg.backbone, lp, lp);
+    // The backbone's last layer computes its keys and values only (`gemma::Want`).
+    let c = &cfg.backbone;
+    let last_kv = 2.0 * lp * 2.0 * f(c.width) * f(c.num_kv_heads * c.head_dim);
+    let prefix = gemma(c, lp, lp) * (f(c.depth) - 1.0) / f(c.depth) + last_kv;
     let we = f(cfg.expert.width);
     let suffix_embed = 2.0
         * (f(cfg.max_state_dim) * we
@@ -149,7 +153,7 @@ pub fn policy(
         let t0 = Instant::now();
         let prefix = model.embed_prefix(&inputs, Mode::Infer)?;
         let t1 = Instant::now();
-        let (_, cache) = model.prefill(&prefix, Mode::Infer)?;
+        let cache = model.prefill(&prefix, Mode::Infer)?;
         let t2 = Instant::now();
         let ctx = model.step_context(&prefix.flags.pad)?;
         let dt = -1.0 / cfg.num_steps as f64;

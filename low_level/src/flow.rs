@@ -41,7 +41,13 @@ pub fn sample_actions_traced(
     let cfg = &model.cfg;
     check_noise(cfg, inputs.batch(), noise)?;
     let prefix = model.embed_prefix(inputs, Mode::Infer)?;
-    let (final_norm, cache) = model.prefill(&prefix, Mode::Infer)?;
+    // Only a trace keeps the prefix's final-norm output, which sampling never reads.
+    let (final_norm, cache) = if trace.is_some() {
+        let (out, cache) = model.prefill_with_output(&prefix, Mode::Infer)?;
+        (Some(out), cache)
+    } else {
+        (None, model.prefill(&prefix, Mode::Infer)?)
+    };
     let n = cfg.num_steps;
     let dt = -1.0 / n as f64;
     let b = inputs.batch();
@@ -68,7 +74,7 @@ pub fn sample_actions_traced(
     }
     if let Some(tr) = trace {
         tr.prefix = Some(prefix);
-        tr.prefix_final_norm = Some(final_norm);
+        tr.prefix_final_norm = final_norm;
         tr.cache = Some(cache);
     }
     Ok(x)

@@ -28,7 +28,8 @@ pub struct GemmaStack {
     pub cfg: GemmaConfig,
     pub layers: Vec<GemmaLayer>,
     pub norm: Tensor,
-    /// Mixed-precision training (`set_bf16_products`).
+    /// Products in bf16: the linear layers' and the attention's for training
+    /// (`set_bf16_products`), the attention's alone for a bf16 model's inference.
     bf16_products: bool,
 }
 
@@ -91,6 +92,11 @@ impl GemmaStack {
         for l in self.linears_mut() {
             l.set_bf16_products(on);
         }
+    }
+
+    /// The attention's two products alone in bf16 on AMX (a bf16 model's inference).
+    pub fn set_bf16_attention(&mut self, on: bool) {
+        self.bf16_products = on;
     }
 
     /// Every projection, for `Pi0Model::pack_for_inference`.
@@ -156,12 +162,44 @@ fn heads(x: &Tensor, n: usize, hd: usize) -> Result<Tensor> {
     Ok(x.reshape((b, l, n, hd))?.transpose(1, 2)?.contiguous()?)
 }
 
+/// What a caller of [`forward_shared`] reads back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Want {
+    /// The streams before this index only feed the later ones and the cache: their last layer
+    /// computes its keys and values and stops there. Nothing downstream of a stream's last-layer
+    /// queries, attention output, MLP and final norm reaches another stream, so skipping them
+    /// changes no other result (π0's prefix: the expert reads the backbone's K/V, never its
+    /// hidden states).
+    pub outputs_from: usize,
+    /// Return the K/V every layer produced.
+    pub kv: bool,
+}
+
+impl Want {
+    /// Every stream's output, no cache.
+    pub const OUTPUTS: Want = Want {
+        outputs_from: 0,
+        kv: false,
+    };
+    /// Every stream's output and the cache.
+    pub const OUTPUTS_AND_KV: Want = Want {
+        outputs_from: 0,
+        kv: true,
+    };
+    /// The cache alone.
+    pub const KV: Want = Want {
+        outputs_from: usize::MAX,
+        kv: true,
+    };
+}
+
 /// Runs the paired layers of several streams over one shared attention.
 ///
 /// `xs[s]` (B, L_s, width_s) are the stream inputs, in sequence order; `rope` and `mask` cover
 /// the concatenation of all streams' tokens as queries, and as keys `[cached prefix ; streams]`
-/// when `prefix_kv` is given. Returns each stream's output after its final norm, and the K/V the
-/// streams produced (K after RoPE) per layer.
+/// when `prefix_kv` is given. Returns the output after its final norm of each stream from
+/// `want.outputs_from` on, and with `want.kv` the K/V the streams produced (K after RoPE) per
+/// layer.
 pub fn forward_shared(
     stacks: &[&GemmaStack],
     xs: &[Tensor],
@@ -169,7 +207,7 @@ pub fn forward_shared(
     mask: &Tensor,
     rope: &Rope,
     mode: Mode,
-    keep_kv: bool,
+    want: Want,
 ) -> Result<(Vec<Tensor>, Option<KvCache>)> {
     let first = stacks
         .first()
@@ -196,12 +234,17 @@ pub fn forward_shared(
         k: Vec::new(),
         v: Vec::new(),
     };
+    let from = want.outputs_from.min(stacks.len());
     for i in 0..depth {
+        // In the last layer the streams before `from` give keys and values only.
+        let queried = if i + 1 == depth { from } else { 0 };
         let (mut qs, mut ks, mut vs) = (Vec::new(), Vec::new(), Vec::new());
-        for (stack, x) in stacks.iter().zip(&xs) {
+        for (s, (stack, x)) in stacks.iter().zip(&xs).enumerate() {
             let layer = &stack.layers[i];
             let h = gemma_rms_norm(x, &layer.input_layernorm, stack.cfg.rms_norm_eps, mode)?;
-            qs.push(heads(&layer.q_proj.forward(&h)?, nh, hd)?);
+            if s >= queried {
+                qs.push(heads(&layer.q_proj.forward(&h)?, nh, hd)?);
+            }
             ks.push(heads(&layer.k_proj.forward(&h)?, nkv, hd)?);
             vs.push(heads(&layer.v_proj.forward(&h)?, nkv, hd)?);
         }
@@ -213,23 +256,44 @@ pub fn forward_shared(
                 Tensor::cat(&t, 2)?
             })
         };
-        let q = rope.apply(&join(qs)?, mode)?;
         let k = rope.apply(&join(ks)?, mode)?;
         let v = join(vs)?;
-        let (k_all, v_all) = match prefix_kv {
-            Some(c) => (
-                Tensor::cat(&[&c.k[i], &k], 2)?,
-                Tensor::cat(&[&c.v[i], &v], 2)?,
-            ),
-            None => (k.clone(), v.clone()),
+        let att = if qs.is_empty() {
+            None
+        } else {
+            let (q_start, q_len) = (lens[..queried].iter().sum(), lens[queried..].iter().sum());
+            let (q_rope, q_mask);
+            let (rope_q, mask_q) = if queried == 0 {
+                (rope, mask)
+            } else {
+                q_rope = rope.narrow(q_start, q_len)?;
+                q_mask = mask.narrow(2, q_start, q_len)?.contiguous()?;
+                (&q_rope, &q_mask)
+            };
+            let q = rope_q.apply(&join(qs)?, mode)?;
+            let (k_all, v_all) = match prefix_kv {
+                Some(c) => (
+                    Tensor::cat(&[&c.k[i], &k], 2)?,
+                    Tensor::cat(&[&c.v[i], &v], 2)?,
+                ),
+                None => (k.clone(), v.clone()),
+            };
+            Some(attention(
+                &q,
+                &k_all,
+                &v_all,
+                mask_q,
+                mode,
+                first.bf16_products,
+            )?)
         };
-        let att = attention(&q, &k_all, &v_all, mask, mode, first.bf16_products)?;
-        if keep_kv {
+        if want.kv {
             cache.k.push(k);
             cache.v.push(v);
         }
+        let Some(att) = att else { continue };
         let mut start = 0;
-        for (s, stack) in stacks.iter().enumerate() {
+        for (s, stack) in stacks.iter().enumerate().skip(queried) {
             let layer = &stack.layers[i];
             let a = att.narrow(1, start, lens[s])?;
             start += lens[s];
@@ -246,7 +310,8 @@ pub fn forward_shared(
     let outs = stacks
         .iter()
         .zip(&xs)
+        .skip(from)
         .map(|(stack, x)| gemma_rms_norm(x, &stack.norm, stack.cfg.rms_norm_eps, mode))
         .collect::<Result<Vec<_>>>()?;
-    Ok((outs, keep_kv.then_some(cache)))
+    Ok((outs, want.kv.then_some(cache)))
 }

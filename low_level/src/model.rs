@@ -8,7 +8,7 @@ use crate::checkpoint::{keys, WeightSource};
 use crate::config::Pi0Config;
 use crate::embed::{Suffix, SuffixEmbedding};
 use crate::error::{Error, Result};
-use crate::gemma::{forward_shared, GemmaStack, KvCache};
+use crate::gemma::{forward_shared, GemmaStack, KvCache, Want};
 use crate::mask::{self, TokenFlags};
 use crate::nn::{cast, Mode, Rope};
 use crate::siglip::VisionTower;
@@ -153,8 +153,27 @@ impl Pi0Model {
         let budget_bytes = (256usize << 20).max(weight_bytes / 100 * 15);
         let mut added = 0;
         if params.iter().any(|(_, t)| t.dtype() == DType::BF16) {
+            let mut vision_tiles = 0;
             for l in self.vision.linears_mut() {
-                added += l.pack_tiles()?;
+                vision_tiles += l.pack_tiles()?;
+            }
+            added += vision_tiles;
+            // Where the weights go to the tile units, so do the vision tower's and the
+            // expert's attention products, rounded to bf16 like the weights' inputs (lerobot's
+            // bf16 model multiplies q kᵀ and p v in bf16 too). The backbone's stay f32: over
+            // the 816-token prefix candle's f32 products were faster than the tile kernel's
+            // per-call conversions (prefix 4.4 s against 5.2-5.6 s, `docs/perf.md`). Smaller
+            // models stay on the f32 kernels, faster at their sizes.
+            if vision_tiles > 0 {
+                self.vision.set_bf16_attention(true);
+            }
+            if self
+                .expert
+                .layers
+                .first()
+                .is_some_and(|l| !crate::nn::packs_in_f32(&l.q_proj.weight))
+            {
+                self.expert.set_bf16_attention(true);
             }
         }
         for l in self
@@ -289,8 +308,26 @@ impl Pi0Model {
         })
     }
 
-    /// The backbone alone over the prefix: its final-norm output and the KV cache.
-    pub fn prefill(&self, prefix: &Prefix, mode: Mode) -> Result<(Tensor, KvCache)> {
+    /// The backbone alone over the prefix: the KV cache the denoising steps attend. Its last
+    /// layer stops at its keys and values, since sampling reads nothing after them.
+    pub fn prefill(&self, prefix: &Prefix, mode: Mode) -> Result<KvCache> {
+        let (_, cache) = self.run_prefix(prefix, mode, Want::KV)?;
+        Ok(cache)
+    }
+
+    /// [`Pi0Model::prefill`] run to the end: also the backbone's final-norm output over the
+    /// prefix (lerobot computes it, so the golden intermediates hold it).
+    pub fn prefill_with_output(&self, prefix: &Prefix, mode: Mode) -> Result<(Tensor, KvCache)> {
+        let (mut outs, cache) = self.run_prefix(prefix, mode, Want::OUTPUTS_AND_KV)?;
+        Ok((outs.remove(0), cache))
+    }
+
+    fn run_prefix(
+        &self,
+        prefix: &Prefix,
+        mode: Mode,
+        want: Want,
+    ) -> Result<(Vec<Tensor>, KvCache)> {
         let (b, l, _) = prefix.embs.dims3()?;
         let allowed = mask::block_mask(&prefix.flags);
         let m = mask::additive(&allowed, b, l, l, &self.device)?.to_dtype(self.compute)?;
@@ -302,17 +339,17 @@ impl Pi0Model {
             self.compute,
             &self.device,
         )?;
-        let (mut outs, cache) = forward_shared(
+        let (outs, cache) = forward_shared(
             &[&self.lm],
             std::slice::from_ref(&prefix.embs),
             None,
             &m,
             &rope,
             mode,
-            true,
+            want,
         )?;
         let cache = cache.ok_or_else(|| Error::Input("prefill produced no cache".into()))?;
-        Ok((outs.remove(0), cache))
+        Ok((outs, cache))
     }
 
     /// The suffix mask over [prefix ; suffix] keys and the suffix positions: the same at every
@@ -350,7 +387,7 @@ impl Pi0Model {
             &ctx.mask,
             &ctx.rope,
             mode,
-            false,
+            Want::OUTPUTS,
         )?;
         let out = outs.remove(0);
         let v = self.suffix.velocity(&out, self.cfg.chunk_size)?;
@@ -383,16 +420,20 @@ impl Pi0Model {
             self.compute,
             &self.device,
         )?;
-        let (outs, _) = forward_shared(
+        let (mut outs, _) = forward_shared(
             &[&self.lm, &self.expert],
             &[prefix.embs.clone(), suffix.embs.clone()],
             None,
             &m,
             &rope,
             mode,
-            false,
+            // The backbone's own outputs are never read: the expert reads its K/V.
+            Want {
+                outputs_from: 1,
+                kv: false,
+            },
         )?;
-        let out = outs[1].clone();
+        let out = outs.remove(0);
         Ok((self.suffix.velocity(&out, self.cfg.chunk_size)?, out))
     }
 }

@@ -354,6 +354,19 @@ impl Rope {
         })
     }
 
+    /// The tables of positions `start .. start + len` alone.
+    pub fn narrow(&self, start: usize, len: usize) -> Result<Rope> {
+        let part = |t: &Tensor, dim: usize| -> Result<Tensor> {
+            Ok(t.narrow(dim, start, len)?.contiguous()?)
+        };
+        Ok(Rope {
+            cos: part(&self.cos, 2)?,
+            sin: part(&self.sin, 2)?,
+            cos_half: part(&self.cos_half, 1)?,
+            sin_half: part(&self.sin_half, 1)?,
+        })
+    }
+
     /// `x*cos + rotate_half(x)*sin` with `rotate_half(x) = [-x2, x1]`; x: (B, H, L, hd).
     pub fn apply(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
         if fused(mode, x) {

@@ -104,6 +104,11 @@ impl VisionTower {
         })
     }
 
+    /// The attention's two products alone in bf16 on AMX (a bf16 model's inference).
+    pub fn set_bf16_attention(&mut self, on: bool) {
+        self.bf16_products = on;
+    }
+
     /// Products in bf16 on AMX for training (`Pi0Model::set_bf16_products`): every linear
     /// layer's and the attention's.
     pub fn set_bf16_products(&mut self, on: bool) {

@@ -61,6 +61,27 @@ fn cached_sampler_equals_uncached_recomputation() {
     assert!(d < 1e-5, "cached vs uncached: {d:e}");
 }
 
+#[test]
+fn the_cache_alone_equals_the_prefill_run_to_the_end() {
+    // `prefill` stops the backbone's last layer at its keys and values; what it skips must not
+    // touch the cache.
+    let g = Golden::load(&golden_dir()).unwrap();
+    let inputs = g.model_inputs().unwrap();
+    let prefix = g.model.embed_prefix(&inputs, Mode::Infer).unwrap();
+    let kv = g.model.prefill(&prefix, Mode::Infer).unwrap();
+    let (out, full) = g.model.prefill_with_output(&prefix, Mode::Infer).unwrap();
+    assert_eq!(out.dims(), prefix.embs.dims());
+    assert_eq!(kv.k.len(), g.model.cfg.backbone.depth);
+    for (i, (a, b)) in
+        kv.k.iter()
+            .chain(&kv.v)
+            .zip(full.k.iter().chain(&full.v))
+            .enumerate()
+    {
+        assert_eq!(max_diff(a, b), 0.0, "cache tensor {i}");
+    }
+}
+
 fn tiny_batch(cfg: &Pi0Config, b: usize) -> low_level::ModelInputs {
     let dev = Device::Cpu;
     let s = cfg.image_size;

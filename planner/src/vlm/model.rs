@@ -12,7 +12,7 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor, D};
 use low_level::checkpoint::{keys, WeightSource};
-use low_level::gemma::{forward_shared, GemmaStack, KvCache};
+use low_level::gemma::{forward_shared, GemmaStack, KvCache, Want};
 use low_level::mask::{self, TokenFlags};
 use low_level::nn::{Mode, Rope};
 use low_level::siglip::VisionTower;
@@ -206,7 +206,8 @@ impl Vlm {
             &self.device,
         )?;
         let x = Tensor::cat(&[&img, &text], 1)?;
-        let (mut outs, _) = forward_shared(&[&self.decoder], &[x], None, &m, &rope, mode, false)?;
+        let (mut outs, _) =
+            forward_shared(&[&self.decoder], &[x], None, &m, &rope, mode, Want::OUTPUTS)?;
         Ok(outs.remove(0).narrow(1, n_img, l)?)
     }
 
@@ -268,7 +269,7 @@ impl Vlm {
             &zeros,
             &rope,
             Mode::Infer,
-            true,
+            Want::OUTPUTS_AND_KV,
         )?;
         let mut cache: KvCache = cache.ok_or_else(no_cache)?;
         let mut last = outs.remove(0).narrow(1, lp - 1, 1)?;
@@ -322,7 +323,7 @@ impl Vlm {
                 &m,
                 &rope,
                 Mode::Infer,
-                true,
+                Want::OUTPUTS_AND_KV,
             )?;
             let new = new.ok_or_else(no_cache)?;
             for (i, (k, v)) in new.k.iter().zip(&new.v).enumerate() {
