@@ -2,7 +2,8 @@
 //! packed-weight inference kernel (`low_level::packed`, f32 weights) and the AMX tile kernel
 //! (`low_level::amx`, the same weights in bf16), as microseconds and GFLOP/s per call, on the
 //! small preset's shapes (suffix: 51 rows, prefix: 144, vision: 128) and the 3.3B preset's
-//! (expert: 51 rows at width 1024, backbone: 560 rows at 2048, vision: 512 rows at 1152).
+//! (expert: 51 rows at width 1024, backbone: 560 rows at 2048 and 816 with three cameras,
+//! vision: 512 and 768 rows at 1152).
 //! Set `RAYON_NUM_THREADS=1` for one core.
 
 use candle_core::{DType, Device, Tensor};
@@ -43,6 +44,10 @@ fn main() -> Result<(), low_level::Error> {
         (560, 2048, 16384),
         (560, 16384, 2048),
         (512, 1152, 4304),
+        (816, 2048, 2048),
+        (816, 2048, 16384),
+        (816, 16384, 2048),
+        (768, 1152, 4304),
     ];
     let shapes: &[(usize, usize, usize)] = if train { &train_shapes } else { &infer_shapes };
     println!("m x k x n: candle us (GFLOP/s) | packed us (GFLOP/s) | amx bf16 us (GFLOP/s) | amx training product us (GFLOP/s)");

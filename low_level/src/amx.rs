@@ -30,6 +30,8 @@ const KB: usize = 32;
 /// The B tiles of one k pass over every row block stay under this many bytes, so they are
 /// read from L2 by every weight block of the pass.
 const PASS_BYTES: usize = 768 << 10;
+/// Outputs larger than this many bytes are made in column slices (see `matmul`).
+const SLICE_BYTES: usize = 8 << 20;
 /// At most this many k blocks per pass: a task's weight tiles for a pass (64 KB) stay in L2
 /// while it walks the input blocks, and the partial sums go out and back in less often. 32
 /// made a 3.3B bf16 chunk 4-5% faster than 16 (two alternated pairs), 8 was slower.
@@ -151,12 +153,49 @@ pub(crate) fn matmul(
     if m == 0 || n == 0 {
         return;
     }
-    let (mt, nt, kbs) = (m.div_ceil(T), n.div_ceil(T), k.div_ceil(KB));
+    let (mt, kbs) = (m.div_ceil(T), k.div_ceil(KB));
     let xt = b_tiles(Input::Rows(x), m, k, mt, kbs);
+    // A wide output is made in column slices, each into a buffer of its own and then copied
+    // into `y` row by row: written in place, 16 rows at a time at a row stride of 64 KB (the
+    // 3.3B backbone's 816 x 16384 MLP input), the product ran at half the speed of its
+    // 2048-wide slices (577 against 1013 GFLOP/s).
+    let cols = (SLICE_BYTES / (m * 4)).max(2 * T) / (2 * T) * (2 * T);
+    if cols >= n {
+        weight_columns(&xt, m, k, w, n, bias, y);
+        return;
+    }
+    let mut part: Vec<MaybeUninit<f32>> = uninit_vec(m * cols);
+    for n0 in (0..n).step_by(cols) {
+        let nc = cols.min(n - n0);
+        let part = &mut part[..m * nc];
+        let bias = bias.map(|b| &b[n0..n0 + nc]);
+        weight_columns(&xt, m, k, &w[n0 * k..(n0 + nc) * k], nc, bias, part);
+        let copy = |(r, row): (usize, &mut [MaybeUninit<f32>])| {
+            row[n0..n0 + nc].copy_from_slice(&part[r * nc..(r + 1) * nc]);
+        };
+        if rayon::current_num_threads() > 1 {
+            y.par_chunks_mut(n).enumerate().for_each(copy);
+        } else {
+            y.chunks_mut(n).enumerate().for_each(copy);
+        }
+    }
+}
+
+/// [`matmul`] for the input's B tiles `xt` and output columns that need no slicing.
+fn weight_columns(
+    xt: &[u32],
+    m: usize,
+    k: usize,
+    w: &[bf16],
+    n: usize,
+    bias: Option<&[f32]>,
+    y: &mut [MaybeUninit<f32>],
+) {
+    let (mt, nt, kbs) = (m.div_ceil(T), n.div_ceil(T), k.div_ceil(KB));
     let ctx = Ctx {
         w,
         k,
-        xt: &xt,
+        xt,
         mt,
         nt,
         kbs,
@@ -1105,6 +1144,9 @@ mod tests {
             (144, 256, 1024, false),
             // 400 input rows need 25 tiles of B per k block: this one takes several passes.
             (400, 2048, 64, true),
+            // An output over `SLICE_BYTES`, made in column slices, the last one ragged, and
+            // each in several passes.
+            (40, 1100, 52_500, true),
         ] {
             let x = Tensor::randn(0f32, 1.0, (1, m, k), &dev).unwrap();
             let w = Tensor::randn(0f32, 1.0, (n, k), &dev)
