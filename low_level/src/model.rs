@@ -139,7 +139,8 @@ impl Pi0Model {
     /// and 15% of the weights' bytes (so the 3.3B preset keeps within ~1.2x its weights in
     /// RAM). The copies are f32 (`packed`) beside the weights, except that on CPUs with AMX
     /// large bf16 weights are not copied, the tile kernel (`amx`) multiplies them where they
-    /// lie, and a bf16 model's f32 vision tower gets bf16 copies for it. Neither kernel records
+    /// lie (and a stack's small bf16 weights with them), and a bf16 model's f32 vision tower
+    /// gets bf16 copies for it. Neither kernel records
     /// a gradient; inputs that do take candle's matmul. Returns the bytes added.
     pub fn pack_for_inference(&mut self) -> Result<usize> {
         if !self.device.is_cpu() || !crate::packed::available() {
@@ -152,6 +153,17 @@ impl Pi0Model {
             .sum();
         let budget_bytes = (256usize << 20).max(weight_bytes / 100 * 15);
         let mut added = 0;
+        // A stack whose large weights go to the tile units sends its small bf16 ones (the
+        // single-head K/V projections) there too: at the 3.3B preset's row counts the tiles beat
+        // f32 panels at every size, while the small preset, all of whose weights are small,
+        // stays on the panels.
+        let on_tiles = |stack: &GemmaStack| {
+            stack
+                .layers
+                .first()
+                .is_some_and(|l| !crate::nn::packs_in_f32(&l.q_proj.weight))
+        };
+        let (lm_tiles, expert_tiles) = (on_tiles(&self.lm), on_tiles(&self.expert));
         if params.iter().any(|(_, t)| t.dtype() == DType::BF16) {
             let mut vision_tiles = 0;
             for l in self.vision.linears_mut() {
@@ -167,25 +179,26 @@ impl Pi0Model {
             if vision_tiles > 0 {
                 self.vision.set_bf16_attention(true);
             }
-            if self
-                .expert
-                .layers
-                .first()
-                .is_some_and(|l| !crate::nn::packs_in_f32(&l.q_proj.weight))
-            {
+            if expert_tiles {
                 self.expert.set_bf16_attention(true);
             }
         }
-        for l in self
+        let bf16 = |l: &crate::nn::Linear| l.weight.dtype() == DType::BF16;
+        let expert = self
             .expert
             .linears_mut()
             .into_iter()
-            .chain(self.suffix.linears_mut())
-        {
+            .filter(|l| !(expert_tiles && bf16(l)));
+        for l in expert.chain(self.suffix.linears_mut()) {
             added += l.pack()?;
         }
         let mut rest: Vec<&mut crate::nn::Linear> = self.vision.linears_mut();
-        rest.extend(self.lm.linears_mut());
+        rest.extend(
+            self.lm
+                .linears_mut()
+                .into_iter()
+                .filter(|l| !(lm_tiles && bf16(l))),
+        );
         if added + rest.iter().map(|l| l.pack_bytes()).sum::<usize>() <= budget_bytes {
             for l in rest {
                 added += l.pack()?;

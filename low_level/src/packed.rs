@@ -133,8 +133,11 @@ impl CustomOp1 for Apply<'_> {
         };
         let x = &data[a..b];
         let m = x.len() / w.k;
-        let mut y = vec![0f32; m * w.n];
+        let mut y = crate::amx::uninit_vec(m * w.n);
         matmul(w, x, m, &mut y);
+        // SAFETY: `matmul` writes every output: each panel's first k range stores its columns
+        // of every row block, and the panels and row blocks cover all m x n.
+        let y: Vec<f32> = unsafe { crate::amx::init_vec(y) };
         let mut dims = l.dims().to_vec();
         if let Some(last) = dims.last_mut() {
             *last = w.n;
@@ -146,9 +149,9 @@ impl CustomOp1 for Apply<'_> {
 /// `y[m, n] = x[m, k] Wᵀ + b`, panel by panel: each panel (k x NR values) is loaded into L1
 /// once and used for every block of `MR` rows before the next. Panels are split over the
 /// thread pool when the product is large.
-fn matmul(w: &PackedWeight, x: &[f32], m: usize, y: &mut [f32]) {
+fn matmul(w: &PackedWeight, x: &[f32], m: usize, y: &mut [std::mem::MaybeUninit<f32>]) {
     let np = w.n.div_ceil(NR);
-    let out = OutPtr(y.as_mut_ptr(), y.len());
+    let out = OutPtr(y.as_mut_ptr().cast(), y.len());
     let panel = |p: usize| {
         let cols = (w.n - p * NR).min(NR);
         let panel = Panel {

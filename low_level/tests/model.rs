@@ -508,6 +508,51 @@ fn bf16_weights_on_the_tile_kernel_match_the_widened_path() {
 }
 
 #[test]
+fn a_stack_on_the_tiles_keeps_its_small_bf16_weights_there() {
+    if !low_level::amx::available() {
+        eprintln!("no AMX on this CPU: the tile kernel is not used, nothing to compare");
+        return;
+    }
+    // An expert whose query projection (1024 x 1024) goes to the tiles, with single-head K/V
+    // projections (256 x 1024) below the tiles' size; the backbone's are all small.
+    let mut cfg = Pi0Config::tiny();
+    cfg.backbone.head_dim = 256;
+    cfg.expert.head_dim = 256;
+    cfg.expert.width = 1024;
+    cfg.expert.mlp_dim = 1024;
+    let build = || {
+        Pi0Model::new(
+            &cfg,
+            &mut RandomSource::new(6, WeightDtype::Bf16, &Device::Cpu),
+        )
+        .unwrap()
+    };
+    let widened = build();
+    let mut tiles = build();
+    tiles.pack_for_inference().unwrap();
+    let (expert, lm) = (&tiles.expert.layers[0], &tiles.lm.layers[0]);
+    assert!(!low_level::nn::packs_in_f32(&expert.q_proj.weight));
+    assert!(
+        expert.k_proj.pack_bytes() > 0 && expert.v_proj.pack_bytes() > 0,
+        "the expert's K/V projections were given f32 panels"
+    );
+    assert_eq!(
+        lm.k_proj.pack_bytes(),
+        0,
+        "the backbone's K projection was not packed"
+    );
+    let inputs = tiny_batch(&cfg, 2);
+    let noise = chunk_noise(&cfg, 2);
+    let a = flow::sample_actions(&widened, &inputs, &noise).unwrap();
+    let b = flow::sample_actions(&tiles, &inputs, &noise).unwrap();
+    let d = max_diff(&a, &b);
+    assert!(
+        d.is_finite() && d < 0.05,
+        "tile kernel vs widened bf16: {d}"
+    );
+}
+
+#[test]
 fn bf16_weights_run_and_stay_close_to_f32() {
     let cfg = Pi0Config::tiny();
     let f32m = Pi0Model::new(
