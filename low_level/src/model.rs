@@ -140,8 +140,8 @@ impl Pi0Model {
     /// RAM). The copies are f32 (`packed`) beside the weights, except that on CPUs with AMX
     /// large bf16 weights are not copied, the tile kernel (`amx`) multiplies them where they
     /// lie (and a stack's small bf16 weights with them), and a bf16 model's f32 vision tower
-    /// gets bf16 copies for it. Neither kernel records
-    /// a gradient; inputs that do take candle's matmul. Returns the bytes added.
+    /// gets bf16 copies for it. Neither kernel records a gradient; inputs that do take candle's
+    /// matmul. Returns the bytes added.
     pub fn pack_for_inference(&mut self) -> Result<usize> {
         if !self.device.is_cpu() || !crate::packed::available() {
             return Ok(0);

@@ -44,6 +44,10 @@ impl PackedWeight {
             return Ok(None);
         }
         let (n, k) = weight.dims2()?;
+        if n == 0 || k == 0 {
+            // Nothing to lay out; candle's matmul handles the empty product.
+            return Ok(None);
+        }
         let w: Vec<f32> = weight
             .to_dtype(candle_core::DType::F32)?
             .flatten_all()?
