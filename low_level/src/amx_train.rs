@@ -18,10 +18,9 @@
 use std::mem::MaybeUninit;
 
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
-
-use crate::amx::{self, Input};
 use rayon::prelude::*;
 
+use crate::amx::{self, Input};
 use crate::error::Result;
 use crate::kernels::contiguous;
 

@@ -468,6 +468,35 @@ fn policy_infers_a_chunk_with_norm_stats_tokenizer_and_a_missing_camera() {
         .contains("noise"));
 }
 
+/// The same random bf16 model twice: as built (its matmuls widen the weights to f32) and
+/// packed for inference (large bf16 weights on the AMX tile kernel).
+fn widened_and_tiles(cfg: &Pi0Config, seed: u64) -> (Pi0Model, Pi0Model) {
+    let build = || {
+        Pi0Model::new(
+            cfg,
+            &mut RandomSource::new(seed, WeightDtype::Bf16, &Device::Cpu),
+        )
+        .unwrap()
+    };
+    let widened = build();
+    let mut tiles = build();
+    tiles.pack_for_inference().unwrap();
+    (widened, tiles)
+}
+
+/// Both sample the same chunk up to the rounding of the activations to bf16.
+fn assert_tiles_sample_like_widened(cfg: &Pi0Config, widened: &Pi0Model, tiles: &Pi0Model) {
+    let inputs = tiny_batch(cfg, 2);
+    let noise = chunk_noise(cfg, 2);
+    let a = flow::sample_actions(widened, &inputs, &noise).unwrap();
+    let b = flow::sample_actions(tiles, &inputs, &noise).unwrap();
+    let d = max_diff(&a, &b);
+    assert!(
+        d.is_finite() && d < 0.05,
+        "tile kernel vs widened bf16: {d}"
+    );
+}
+
 /// A bf16 model whose MLP weights are large enough for the AMX tile kernel (where this CPU has
 /// one) samples what the widening path does, up to the rounding of the activations to bf16.
 #[test]
@@ -479,16 +508,7 @@ fn bf16_weights_on_the_tile_kernel_match_the_widened_path() {
     let mut cfg = Pi0Config::tiny();
     cfg.backbone.mlp_dim = 1 << 14;
     cfg.expert.mlp_dim = 1 << 15;
-    let build = || {
-        Pi0Model::new(
-            &cfg,
-            &mut RandomSource::new(5, WeightDtype::Bf16, &Device::Cpu),
-        )
-        .unwrap()
-    };
-    let widened = build();
-    let mut tiles = build();
-    tiles.pack_for_inference().unwrap();
+    let (widened, tiles) = widened_and_tiles(&cfg, 5);
     let large: Vec<_> = tiles
         .params()
         .unwrap()
@@ -496,15 +516,7 @@ fn bf16_weights_on_the_tile_kernel_match_the_widened_path() {
         .filter(|(_, t)| t.dtype() == DType::BF16 && !low_level::nn::packs_in_f32(t))
         .collect();
     assert!(large.len() >= 6, "the MLP weights go to the tile kernel");
-    let inputs = tiny_batch(&cfg, 2);
-    let noise = chunk_noise(&cfg, 2);
-    let a = flow::sample_actions(&widened, &inputs, &noise).unwrap();
-    let b = flow::sample_actions(&tiles, &inputs, &noise).unwrap();
-    let d = max_diff(&a, &b);
-    assert!(
-        d.is_finite() && d < 0.05,
-        "tile kernel vs widened bf16: {d}"
-    );
+    assert_tiles_sample_like_widened(&cfg, &widened, &tiles);
 }
 
 #[test]
@@ -520,16 +532,7 @@ fn a_stack_on_the_tiles_keeps_its_small_bf16_weights_there() {
     cfg.expert.head_dim = 256;
     cfg.expert.width = 1024;
     cfg.expert.mlp_dim = 1024;
-    let build = || {
-        Pi0Model::new(
-            &cfg,
-            &mut RandomSource::new(6, WeightDtype::Bf16, &Device::Cpu),
-        )
-        .unwrap()
-    };
-    let widened = build();
-    let mut tiles = build();
-    tiles.pack_for_inference().unwrap();
+    let (widened, tiles) = widened_and_tiles(&cfg, 6);
     let (expert, lm) = (&tiles.expert.layers[0], &tiles.lm.layers[0]);
     assert!(!low_level::nn::packs_in_f32(&expert.q_proj.weight));
     assert!(
@@ -541,15 +544,7 @@ fn a_stack_on_the_tiles_keeps_its_small_bf16_weights_there() {
         0,
         "the backbone's K projection was not packed"
     );
-    let inputs = tiny_batch(&cfg, 2);
-    let noise = chunk_noise(&cfg, 2);
-    let a = flow::sample_actions(&widened, &inputs, &noise).unwrap();
-    let b = flow::sample_actions(&tiles, &inputs, &noise).unwrap();
-    let d = max_diff(&a, &b);
-    assert!(
-        d.is_finite() && d < 0.05,
-        "tile kernel vs widened bf16: {d}"
-    );
+    assert_tiles_sample_like_widened(&cfg, &widened, &tiles);
 }
 
 #[test]
