@@ -28,8 +28,7 @@ pub struct GemmaStack {
     pub cfg: GemmaConfig,
     pub layers: Vec<GemmaLayer>,
     pub norm: Tensor,
-    /// Products in bf16: the linear layers' and the attention's for training
-    /// (`set_bf16_products`), the attention's alone for a bf16 model's inference.
+    /// Mixed-precision training (`set_bf16_products`).
     bf16_products: bool,
 }
 
@@ -92,11 +91,6 @@ impl GemmaStack {
         for l in self.linears_mut() {
             l.set_bf16_products(on);
         }
-    }
-
-    /// The attention's two products alone in bf16 on AMX (a bf16 model's inference).
-    pub fn set_bf16_attention(&mut self, on: bool) {
-        self.bf16_products = on;
     }
 
     /// Every projection, for `Pi0Model::pack_for_inference`.

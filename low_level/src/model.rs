@@ -170,17 +170,15 @@ impl Pi0Model {
                 vision_tiles += l.pack_tiles()?;
             }
             added += vision_tiles;
-            // Where the weights go to the tile units, so do the vision tower's and the
-            // expert's attention products, rounded to bf16 like the weights' inputs (lerobot's
-            // bf16 model multiplies q kᵀ and p v in bf16 too). The backbone's stay f32: over
-            // the 816-token prefix candle's f32 products were faster than the tile kernel's
-            // per-call conversions (prefix 4.4 s against 5.2-5.6 s, `docs/perf.md`). Smaller
-            // models stay on the f32 kernels, faster at their sizes.
+            // Where the vision tower's weights go to the tile units, so do its attention
+            // products, rounded to bf16 like the weights' inputs (lerobot's bf16 model
+            // multiplies q kᵀ and p v in bf16 too). The backbone's and the expert's stay f32:
+            // the tile kernel converts both operands per call, which over the 816-token prefix
+            // cost more than candle's f32 products (prefix 4.4 s against 5.2-5.6 s), and in the
+            // expert would redo the cached prefix K/V at every denoising step for no measured
+            // gain (`docs/perf.md`).
             if vision_tiles > 0 {
                 self.vision.set_bf16_attention(true);
-            }
-            if expert_tiles {
-                self.expert.set_bf16_attention(true);
             }
         }
         let bf16 = |l: &crate::nn::Linear| l.weight.dtype() == DType::BF16;
