@@ -51,6 +51,9 @@ fn main() -> Result<(), low_level::Error> {
         (816, 16384, 2048),
         (768, 1152, 4304),
     ];
+    if std::env::args().any(|a| a == "stream") {
+        return stream(&dev);
+    }
     let shapes: &[(usize, usize, usize)] = if train { &train_shapes } else { &infer_shapes };
     println!("m x k x n: candle us (GFLOP/s) | packed us (GFLOP/s) | amx bf16 us (GFLOP/s) | amx training product us (GFLOP/s)");
     for &(m, k, n) in shapes {
@@ -104,5 +107,69 @@ fn main() -> Result<(), low_level::Error> {
             cell(ours)
         );
     }
+    Ok(())
+}
+
+/// `-- stream`: the 3.3B expert's suffix shapes (51 rows) over 18 layers' worth of distinct
+/// bf16 weights (~600 MB, more than the caches hold), as a denoising step streams them, against
+/// the same products on one weight per shape that stays cached.
+fn stream(dev: &Device) -> Result<(), low_level::Error> {
+    if !low_level::amx::available() {
+        println!("no AMX here");
+        return Ok(());
+    }
+    let m = 51;
+    let layer = [
+        (1024, 2048),
+        (1024, 256),
+        (1024, 256),
+        (2048, 1024),
+        (1024, 4096),
+        (1024, 4096),
+        (4096, 1024),
+    ];
+    let mut weights = Vec::new();
+    for _ in 0..18 {
+        for &(k, n) in &layer {
+            weights.push(Tensor::randn(0f32, 1., (n, k), dev)?.to_dtype(DType::BF16)?);
+        }
+    }
+    let xs: Vec<Tensor> = [1024, 2048, 4096]
+        .iter()
+        .map(|&k| Tensor::randn(0f32, 1., (m, k), dev))
+        .collect::<Result<_, _>>()?;
+    let x_for = |k: usize| {
+        &xs[match k {
+            1024 => 0,
+            2048 => 1,
+            _ => 2,
+        }]
+    };
+    let (bytes, flops): (usize, usize) = weights
+        .iter()
+        .map(|w| (w.elem_count() * 2, 2 * m * w.elem_count()))
+        .fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+    let run = |ws: &[Tensor], reps: usize| -> Result<f64, low_level::Error> {
+        let t = std::time::Instant::now();
+        for _ in 0..reps {
+            for w in ws {
+                let k = w.dims2()?.1;
+                low_level::amx::linear(x_for(k), w, None)?;
+            }
+        }
+        Ok(t.elapsed().as_secs_f64() / reps as f64)
+    };
+    run(&weights, 1)?;
+    let streamed = run(&weights, 5)?;
+    let cached = run(&weights[..7], 18 * 5)? * 18.0;
+    println!(
+        "one step's expert products, {m} rows, {:.0} MB of bf16 weights: streamed {:.1} ms ({:.0} GFLOP/s, {:.1} GB/s), one layer's weights cached {:.1} ms ({:.0} GFLOP/s)",
+        bytes as f64 / 1e6,
+        streamed * 1e3,
+        flops as f64 / streamed / 1e9,
+        bytes as f64 / streamed / 1e9,
+        cached * 1e3,
+        flops as f64 / cached / 1e9
+    );
     Ok(())
 }

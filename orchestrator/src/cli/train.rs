@@ -68,6 +68,9 @@ pub struct TrainArgs {
     /// this 2-core machine (docs/perf.md).
     #[arg(long)]
     bf16_products: bool,
+    /// Train on the frames as recorded, without openpi's crop, rotation and colour jitter.
+    #[arg(long)]
+    no_augment: bool,
     /// Stop (saved) at this step, to continue later with --resume on the same schedule.
     #[arg(long)]
     stop_at: Option<u64>,
@@ -89,6 +92,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             val_every: a.val_every,
             annotation_prob: a.annotation_prob,
             bf16_products: a.bf16_products,
+            augment: !a.no_augment,
             trainable: if a.expert_only {
                 Trainable::ExpertOnly
             } else if a.freeze_vision {
