@@ -54,6 +54,9 @@ fn main() -> Result<(), low_level::Error> {
     if std::env::args().any(|a| a == "stream") {
         return stream(&dev);
     }
+    if std::env::args().any(|a| a == "attention") {
+        return attention(&dev);
+    }
     let shapes: &[(usize, usize, usize)] = if train { &train_shapes } else { &infer_shapes };
     println!("m x k x n: candle us (GFLOP/s) | packed us (GFLOP/s) | amx bf16 us (GFLOP/s) | amx training product us (GFLOP/s)");
     for &(m, k, n) in shapes {
@@ -171,5 +174,58 @@ fn stream(dev: &Device) -> Result<(), low_level::Error> {
         cached * 1e3,
         flops as f64 / cached / 1e9
     );
+    Ok(())
+}
+
+/// `-- attention`: the 3.3B preset's attention products (8 query heads on one K/V head of 256),
+/// candle's f32 matmul against the bf16 tile product of both operands (`amx_train::matmul_nt`).
+fn attention(dev: &Device) -> Result<(), low_level::Error> {
+    if !low_level::amx::available() {
+        println!("no AMX here");
+        return Ok(());
+    }
+    // (queries, keys): the suffix's 51 against 816 + 51 keys, the prefix's 816 against 816.
+    for (lq, lk) in [(51, 867), (816, 816)] {
+        let (rows, hd) = (8 * lq, 256);
+        let q = Tensor::randn(0f32, 1., (1, rows, hd), dev)?;
+        let k = Tensor::randn(0f32, 1., (1, lk, hd), dev)?;
+        let p = Tensor::randn(0f32, 1., (1, rows, lk), dev)?;
+        let v = Tensor::randn(0f32, 1., (1, lk, hd), dev)?;
+        let reps = if lq < 100 { 200 } else { 10 };
+        let time = |f: &dyn Fn() -> Result<(), low_level::Error>| {
+            f()?;
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                f()?;
+            }
+            Ok::<f64, low_level::Error>(t.elapsed().as_secs_f64() / reps as f64 * 1e6)
+        };
+        let qk_f32 = time(&|| {
+            q.matmul(&k.t()?)?;
+            Ok(())
+        })?;
+        let pv_f32 = time(&|| {
+            p.matmul(&v)?;
+            Ok(())
+        })?;
+        let qk_amx = time(&|| {
+            low_level::amx_train::matmul_nt(&q, &k)?;
+            Ok(())
+        })?;
+        let pv_amx = time(&|| {
+            let vt = v.transpose(1, 2)?.contiguous()?;
+            low_level::amx_train::matmul_nt(&p, &vt)?;
+            Ok(())
+        })?;
+        let pv_nn = time(&|| {
+            low_level::amx_train::matmul_nn(&p, &v)?;
+            Ok(())
+        })?;
+        let gf = |us: f64, n: usize| 2.0 * (rows * lk * hd) as f64 / us / 1e3 / n as f64;
+        println!(
+            "{rows} x {lk} keys x {hd}: q kᵀ f32 {qk_f32:.0} us ({:.0} GFLOP/s), tiles {qk_amx:.0} us ({:.0}); p v f32 {pv_f32:.0} us ({:.0}), tiles with vᵀ {pv_amx:.0} us ({:.0}), tiles reading v as it lies {pv_nn:.0} us ({:.0})",
+            gf(qk_f32, 1), gf(qk_amx, 1), gf(pv_f32, 1), gf(pv_amx, 1), gf(pv_nn, 1)
+        );
+    }
     Ok(())
 }

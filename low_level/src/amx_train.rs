@@ -68,6 +68,22 @@ pub fn matmul_nt(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     Ok(a.contiguous()?.apply_op2(&b.contiguous()?, Nt::FORWARD)?)
 }
 
+/// The batched `a b` for `a` `[B, m, k]` and `b` `[B, k, n]` as they lie (attention's `p v`),
+/// with products in bf16, for inference: it records no backward.
+pub fn matmul_nn(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let (ba, _, k) = a.dims3()?;
+    let (bb, kb, _) = b.dims3()?;
+    if ba != bb || k != kb {
+        return Err(crate::Error::Input(format!(
+            "bf16 product of {:?} and {:?}",
+            a.dims(),
+            b.dims()
+        )));
+    }
+    Ok(a.contiguous()?
+        .apply_op2_no_bwd(&b.contiguous()?, &Nt::INPUT_GRAD)?)
+}
+
 /// The batched `a bᵀ` with each operand stored as `[B, rows, k]` or, where its flag is set, as
 /// its transpose `[B, k, rows]`; output `[B, m, n]`. The forward is `Nt::FORWARD`; the
 /// gradients are the same op with other layouts.
@@ -245,6 +261,27 @@ mod tests {
             .unwrap();
         assert!(max_rel(grads.get(a.as_tensor()).unwrap(), &want_da) < 1e-5);
         assert!(max_rel(grads.get(b.as_tensor()).unwrap(), &want_db) < 1e-5);
+    }
+
+    /// `a b` with `b` read as it lies (inference's `p v`), on ragged shapes and the suffix's
+    /// 8 x 51 queries over 816 + 51 keys.
+    #[test]
+    fn the_product_with_b_as_it_lies_matches() {
+        if !amx::available() {
+            return;
+        }
+        let dev = Device::Cpu;
+        for (bsz, m, k, n) in [(2, 40, 37, 27), (1, 408, 867, 256), (3, 1, 5, 3)] {
+            let a = Tensor::randn(0f32, 1., (bsz, m, k), &dev).unwrap();
+            let b = Tensor::randn(0f32, 1., (bsz, k, n), &dev).unwrap();
+            let y = matmul_nn(&a, &b).unwrap();
+            assert_eq!(y.dims(), &[bsz, m, n]);
+            let want = rounded(&a).matmul(&rounded(&b)).unwrap();
+            assert!(max_rel(&y, &want) < 1e-5, "{bsz}x{m}x{k}x{n}");
+        }
+        let bad = Tensor::zeros((1, 4, 6), DType::F32, &dev).unwrap();
+        let err = matmul_nn(&bad, &bad).unwrap_err().to_string();
+        assert!(err.contains("[1, 4, 6]"), "{err}");
     }
 
     /// A frozen weight gets no gradient and costs no weight product.

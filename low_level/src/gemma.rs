@@ -28,7 +28,8 @@ pub struct GemmaStack {
     pub cfg: GemmaConfig,
     pub layers: Vec<GemmaLayer>,
     pub norm: Tensor,
-    /// Mixed-precision training (`set_bf16_products`).
+    /// bf16 attention products: mixed-precision training (`set_bf16_products`) or a bf16
+    /// model's inference (`set_bf16_attention`).
     bf16_products: bool,
 }
 
@@ -82,6 +83,12 @@ impl GemmaStack {
             norm: src.get(&format!("{prefix}norm.weight"), &[w])?,
             bf16_products: false,
         })
+    }
+
+    /// The shared attention's two products alone in bf16 on AMX, where this stack comes first
+    /// in `forward_shared` (a bf16 model's inference, as lerobot's bf16 PI0 multiplies them).
+    pub fn set_bf16_attention(&mut self, on: bool) {
+        self.bf16_products = on;
     }
 
     /// Products in bf16 on AMX for training (`Pi0Model::set_bf16_products`): the projections',

@@ -170,15 +170,20 @@ impl Pi0Model {
                 vision_tiles += l.pack_tiles()?;
             }
             added += vision_tiles;
-            // Where the vision tower's weights go to the tile units, so do its attention
-            // products, rounded to bf16 like the weights' inputs (lerobot's bf16 model
-            // multiplies q kᵀ and p v in bf16 too). The backbone's and the expert's stay f32:
-            // the tile kernel converts both operands per call, which over the 816-token prefix
-            // cost more than candle's f32 products (prefix 4.4 s against 5.2-5.6 s), and in the
-            // expert would redo the cached prefix K/V at every denoising step for no measured
-            // gain (`docs/perf.md`).
+            // Where a part's weights go to the tile units, so do its attention products,
+            // rounded to bf16 like the weights' inputs: lerobot's bf16 model multiplies q kᵀ and
+            // p v in bf16 too. At the 3.3B preset's sizes the tiles take a layer's two products
+            // from 21.4 to 4.9 ms over the prefix and from 2.0 to 0.7 ms in a denoising step,
+            // the cached prefix keys and values converted again at each step included
+            // (`packed_matmul -- attention`).
             if vision_tiles > 0 {
                 self.vision.set_bf16_attention(true);
+            }
+            if lm_tiles {
+                self.lm.set_bf16_attention(true);
+            }
+            if expert_tiles {
+                self.expert.set_bf16_attention(true);
             }
         }
         let bf16 = |l: &crate::nn::Linear| l.weight.dtype() == DType::BF16;

@@ -285,7 +285,12 @@ pub fn attention(
             .broadcast_add(mask)?;
         softmax_last(&scores, mode)?
     };
-    let out = if bf16 {
+    let out = if bf16 && !probs.track_op() && !v.track_op() {
+        // No gradient wanted: the tile kernel reads v as it lies, without a transposed copy.
+        let p = probs.reshape((b * hkv, groups * lq, lk))?;
+        let v = v.contiguous()?.reshape((b * hkv, lk, hd))?;
+        crate::amx_train::matmul_nn(&p, &v)?
+    } else if bf16 {
         let p = probs.reshape((b * hkv, groups * lq, lk))?;
         let vt = v
             .transpose(2, 3)?
