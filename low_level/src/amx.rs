@@ -80,6 +80,138 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Opti
     Ok(Some(x.contiguous()?.apply_op2_no_bwd(weight, &op)?))
 }
 
+/// Gemma's MLP input `gelu_tanh(x W_gᵀ) * (x W_uᵀ)` for f32 `x` `(..., k)` and bf16 `[n, k]`
+/// gate and up weights, on AMX; `None` where [`linear`] would not apply. Both products share
+/// the input's tiles and are made in column slices whose GeGLU goes straight into the output,
+/// so neither product is written out whole, copied in from slices, and read back by a separate
+/// GeGLU: over the 3.3B backbone's 816 x 2048 x 16384 that was 320 MB of memory traffic per
+/// layer.
+pub fn geglu_linear(x: &Tensor, gate: &Tensor, up: &Tensor) -> Result<Option<Tensor>> {
+    use candle_core::DType;
+    let applies = |w: &Tensor| w.dtype() == DType::BF16 && w.device().is_cpu() && w.is_contiguous();
+    if !available()
+        || x.dtype() != DType::F32
+        || !x.device().is_cpu()
+        || x.track_op()
+        || !applies(gate)
+        || !applies(up)
+        || gate.dims() != up.dims()
+    {
+        return Ok(None);
+    }
+    let (n, k) = gate.dims2()?;
+    if n == 0 || k == 0 {
+        return Ok(None);
+    }
+    crate::packed::check_width(x, k)?;
+    let (gate, up) = (gate.contiguous()?, up.contiguous()?);
+    Ok(Some(x.contiguous()?.apply_op3_no_bwd(
+        &gate,
+        &up,
+        &GegluApply { n, k },
+    )?))
+}
+
+struct GegluApply {
+    n: usize,
+    k: usize,
+}
+
+impl candle_core::CustomOp3 for GegluApply {
+    fn name(&self) -> &'static str {
+        "pi0-amx-geglu-linear"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(xs), CpuStorage::BF16(gs), CpuStorage::BF16(us)) = (s1, s2, s3) else {
+            candle_core::bail!("amx geglu: f32 input and bf16 weights only")
+        };
+        let (Some((xa, xb)), Some((ga, gb)), Some((ua, ub))) = (
+            l1.contiguous_offsets(),
+            l2.contiguous_offsets(),
+            l3.contiguous_offsets(),
+        ) else {
+            candle_core::bail!("amx geglu: operands must be contiguous")
+        };
+        let (x, wg, wu) = (&xs[xa..xb], &gs[ga..gb], &us[ua..ub]);
+        let (n, k) = (self.n, self.k);
+        if wg.len() != n * k || wu.len() != n * k {
+            candle_core::bail!(
+                "amx geglu: weights of {} and {} values, not {n}x{k}",
+                wg.len(),
+                wu.len()
+            )
+        }
+        let m = x.len() / k;
+        let mut y: Vec<MaybeUninit<f32>> = uninit_vec(m * n);
+        if m > 0 {
+            geglu_matmul(x, m, k, wg, wu, n, &mut y);
+        }
+        // SAFETY: `geglu_matmul` copies a finished row piece into every output.
+        let y = unsafe { assume_init(y) };
+        let mut dims = l1.dims().to_vec();
+        if let Some(last) = dims.last_mut() {
+            *last = n;
+        }
+        Ok((CpuStorage::F32(y), Shape::from(dims)))
+    }
+}
+
+/// [`geglu_linear`]'s products: column slices of both (sized as [`matmul`]'s), their GeGLU
+/// formed in the up slice and copied into `y` row by row.
+fn geglu_matmul(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    wg: &[bf16],
+    wu: &[bf16],
+    n: usize,
+    y: &mut [MaybeUninit<f32>],
+) {
+    let (mt, kbs) = (m.div_ceil(T), k.div_ceil(KB));
+    let xt = b_tiles(Input::Rows(x), m, k, mt, kbs);
+    let cols = ((SLICE_BYTES / (m * 4)).max(2 * T) / (2 * T) * (2 * T)).min(n);
+    let (mut pg, mut pu) = (uninit_vec(m * cols), uninit_vec(m * cols));
+    for n0 in (0..n).step_by(cols) {
+        let nc = cols.min(n - n0);
+        let (g, u) = (&mut pg[..m * nc], &mut pu[..m * nc]);
+        weight_columns(&xt, m, k, &wg[n0 * k..(n0 + nc) * k], nc, None, g);
+        weight_columns(&xt, m, k, &wu[n0 * k..(n0 + nc) * k], nc, None, u);
+        // SAFETY: `weight_columns` wrote all m * nc values of both slices.
+        let (g, u): (&[f32], &mut [f32]) = unsafe {
+            (
+                std::slice::from_raw_parts(g.as_ptr().cast(), g.len()),
+                std::slice::from_raw_parts_mut(u.as_mut_ptr().cast(), u.len()),
+            )
+        };
+        let row = |((out, g), u): ((&mut [MaybeUninit<f32>], &[f32]), &mut [f32])| {
+            crate::kernels::geglu_into_up(g, u);
+            // SAFETY: `MaybeUninit<f32>` has f32's layout.
+            let u: &[MaybeUninit<f32>] =
+                unsafe { std::slice::from_raw_parts(u.as_ptr().cast(), u.len()) };
+            out[n0..n0 + nc].copy_from_slice(u);
+        };
+        if m * nc >= 1 << 16 && rayon::current_num_threads() > 1 {
+            y.par_chunks_mut(n)
+                .zip(g.par_chunks(nc))
+                .zip(u.par_chunks_mut(nc))
+                .for_each(row);
+        } else {
+            y.chunks_mut(n)
+                .zip(g.chunks(nc))
+                .zip(u.chunks_mut(nc))
+                .for_each(row);
+        }
+    }
+}
+
 struct Apply {
     n: usize,
     k: usize,
@@ -1138,6 +1270,39 @@ mod tests {
     /// Every edge of the tiling (ragged rows, ragged k and n, one
     /// and two tiles each way, several k passes, with and without bias) against candle's f32
     /// matmul of the bf16-rounded operands.
+    /// The fused MLP input is bit for bit the two products and the GeGLU kernel after them:
+    /// the same k sums per output, whether sliced or not.
+    #[test]
+    fn the_fused_geglu_input_equals_its_two_products_and_the_geglu() {
+        if !available() {
+            return;
+        }
+        let dev = Device::Cpu;
+        // The suffix's unsliced shape (weights in place), and one made in two column slices,
+        // the second ragged, with ragged k and n.
+        for (m, k, n) in [(51, 1024, 4096), (300, 96, 7000)] {
+            let x = Tensor::randn(0f32, 1.0, (1, m, k), &dev).unwrap();
+            let w = || {
+                Tensor::randn(0f32, 0.05, (n, k), &dev)
+                    .unwrap()
+                    .to_dtype(DType::BF16)
+                    .unwrap()
+            };
+            let (wg, wu) = (w(), w());
+            let got = geglu_linear(&x, &wg, &wu).unwrap().unwrap();
+            let g = linear(&x, &wg, None).unwrap().unwrap();
+            let u = linear(&x, &wu, None).unwrap().unwrap();
+            let want = crate::kernels::geglu(&g, &u).unwrap();
+            assert_eq!(got.dims(), &[1, m, n]);
+            let d = crate::reference::max_abs_diff("geglu", &got, &want).unwrap();
+            assert_eq!(d, 0.0, "{m}x{k}x{n}");
+        }
+        let x = Tensor::zeros((2, 5), DType::F32, &dev).unwrap();
+        let w = Tensor::zeros((4, 8), DType::BF16, &dev).unwrap();
+        let err = geglu_linear(&x, &w, &w).unwrap_err().to_string();
+        assert!(err.contains("width 8"), "{err}");
+    }
+
     #[test]
     fn amx_linear_matches_the_f32_product_of_the_rounded_operands() {
         if !available() {

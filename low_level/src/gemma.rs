@@ -143,6 +143,13 @@ impl GemmaStack {
 
 impl GemmaLayer {
     fn mlp(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        if mode == Mode::Infer {
+            if let (Some(g), Some(u)) = (self.gate_proj.tile_weight(), self.up_proj.tile_weight()) {
+                if let Some(h) = crate::amx::geglu_linear(x, g, u)? {
+                    return self.down_proj.forward(&h);
+                }
+            }
+        }
         let gate = self.gate_proj.forward(x)?;
         let up = self.up_proj.forward(x)?;
         let fused = mode == Mode::Infer

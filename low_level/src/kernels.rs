@@ -517,6 +517,16 @@ multiversion! {
 }
 
 multiversion! {
+    /// `up = gelu(gate) * up`, in place: the fused MLP input (`amx::geglu_linear`) keeps
+    /// only its two products' column slices.
+    pub(crate) fn geglu_into_up(gate: &[f32], up: &mut [f32]) {
+        for (u, &g) in up.iter_mut().zip(gate) {
+            *u *= gelu_scalar(g);
+        }
+    }
+}
+
+multiversion! {
     /// `d = g gelu'(x)`.
     fn gelu_grad_slice(x: &[f32], g: &[f32], d: &mut [f32]) {
         const BETA: f32 = 0.797_884_6;

@@ -116,6 +116,16 @@ impl Linear {
         Ok(bytes)
     }
 
+    /// The bf16 weight `forward` hands the AMX kernel (its tile copy, or the weight itself),
+    /// where it has no f32 panels and no bias; for fused kernels over several layers.
+    pub fn tile_weight(&self) -> Option<&Tensor> {
+        if self.packed.is_some() || self.bias.is_some() {
+            return None;
+        }
+        let w = self.tiles.as_ref().unwrap_or(&self.weight);
+        (w.dtype() == DType::BF16).then_some(w)
+    }
+
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if let Some(p) = &self.packed {
             if let Some(y) = p.forward(x)? {
