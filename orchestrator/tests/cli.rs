@@ -306,6 +306,12 @@ fn train_with_bf16_products_resumes_exactly() {
     train_resumes_exactly_with(&["--bf16-products"]);
 }
 
+/// `--no-augment` is recorded in the run's state, so a resume trains on the frames as recorded too.
+#[test]
+fn train_without_augmentation_resumes_exactly() {
+    train_resumes_exactly_with(&["--no-augment"]);
+}
+
 fn train_resumes_exactly_with(flags: &[&str]) {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("bus");
@@ -346,6 +352,11 @@ fn train_resumes_exactly_with(flags: &[&str]) {
     let bf16 = flags.contains(&"--bf16-products");
     assert!(
         state.contains(&format!("\"bf16_products\": {bf16}")),
+        "{state}"
+    );
+    let augment = !flags.contains(&"--no-augment");
+    assert!(
+        state.contains(&format!("\"augment\": {augment}")),
         "{state}"
     );
     train(&split, "6", &["--resume"]);
