@@ -4,7 +4,10 @@
 //! small preset's shapes (suffix: 51 rows, prefix: 144, vision: 128) and the 3.3B preset's
 //! (expert: 51 rows at width 1024, backbone: 560 rows at 2048 and 816 with three cameras,
 //! vision: 512 and 768 rows at 1152).
-//! Set `RAYON_NUM_THREADS=1` for one core.
+//! Set `RAYON_NUM_THREADS=1` for one core. `-- train`: the small preset's training shapes.
+//! `-- stream` (and `-- stream prefix`): the 3.3B expert's (backbone's) products over distinct
+//! weights, as a denoising step (the prefix) reads them from memory. `-- attention`: the 3.3B
+//! attention products, f32 against the tiles.
 
 use candle_core::{DType, Device, Tensor};
 use low_level::packed::PackedWeight;
@@ -52,6 +55,9 @@ fn main() -> Result<(), low_level::Error> {
         (768, 1152, 4304),
     ];
     if std::env::args().any(|a| a == "stream") {
+        if std::env::args().any(|a| a == "prefix") {
+            return stream_prefix(&dev);
+        }
         return stream(&dev);
     }
     if std::env::args().any(|a| a == "attention") {
@@ -227,5 +233,54 @@ fn attention(dev: &Device) -> Result<(), low_level::Error> {
             gf(qk_f32, 1), gf(qk_amx, 1), gf(pv_f32, 1), gf(pv_amx, 1), gf(pv_nn, 1)
         );
     }
+    Ok(())
+}
+
+/// `-- stream prefix`: the backbone's products over the 3-camera prefix (816 rows), four layers
+/// of distinct weights (840 MB), best of three.
+fn stream_prefix(dev: &Device) -> Result<(), low_level::Error> {
+    if !low_level::amx::available() {
+        println!("no AMX here");
+        return Ok(());
+    }
+    // The backbone's products over the 816-token prefix, four layers of distinct weights.
+    let m = 816;
+    let layer = [
+        (2048, 2048),
+        (2048, 256),
+        (2048, 256),
+        (2048, 2048),
+        (2048, 16384),
+        (2048, 16384),
+        (16384, 2048),
+    ];
+    let mut ws = Vec::new();
+    for _ in 0..4 {
+        for &(k, n) in &layer {
+            ws.push(Tensor::randn(0f32, 1., (n, k), dev)?.to_dtype(DType::BF16)?);
+        }
+    }
+    let xs: Vec<Tensor> = [2048, 16384]
+        .iter()
+        .map(|&k| Tensor::randn(0f32, 1., (m, k), dev))
+        .collect::<Result<_, _>>()?;
+    let flops: usize = ws.iter().map(|w| 2 * m * w.elem_count()).sum();
+    let go = || -> Result<f64, low_level::Error> {
+        let t = std::time::Instant::now();
+        for w in &ws {
+            let k = w.dims2()?.1;
+            low_level::amx::linear(&xs[usize::from(k != 2048)], w, None)?;
+        }
+        Ok(t.elapsed().as_secs_f64())
+    };
+    go()?;
+    let best = (0..3).map(|_| go()).collect::<Result<Vec<_>, _>>()?;
+    let t = best.iter().cloned().fold(f64::MAX, f64::min);
+    println!(
+        "four backbone layers' products over {m} rows: {:.0} ms ({:.0} GFLOP/s), runs {:?}",
+        t * 1e3,
+        flops as f64 / t / 1e9,
+        best.iter().map(|x| (x * 1e3).round()).collect::<Vec<_>>()
+    );
     Ok(())
 }
