@@ -1267,9 +1267,6 @@ mod tests {
 
     use super::*;
 
-    /// Every edge of the tiling (ragged rows, ragged k and n, one
-    /// and two tiles each way, several k passes, with and without bias) against candle's f32
-    /// matmul of the bf16-rounded operands.
     /// The fused MLP input is bit for bit the two products and the GeGLU kernel after them:
     /// the same k sums per output, whether sliced or not.
     #[test]
@@ -1303,6 +1300,9 @@ mod tests {
         assert!(err.contains("width 8"), "{err}");
     }
 
+    /// Every edge of the tiling (ragged rows, ragged k and n, one
+    /// and two tiles each way, several k passes, with and without bias) against candle's f32
+    /// matmul of the bf16-rounded operands.
     #[test]
     fn amx_linear_matches_the_f32_product_of_the_rounded_operands() {
         if !available() {
