@@ -13,7 +13,8 @@
 //! or as its stored transpose: `dx = dy (Wᵀ)ᵀ` reads `W` as the transpose of its `[k, n]`
 //! operand, and `dW = (dyᵀ)(xᵀ)ᵀ` reads both `dy` and `x` as stored, the sum running over
 //! their rows. No operand is copied but for its rounding to bf16 (and `dy`'s transpose for
-//! `dW`).
+//! `dW`). The same op without a backward, `matmul_nn`, serves a bf16 model's inference: its
+//! attention's `p v` with `v` read as it lies.
 
 use std::mem::MaybeUninit;
 
