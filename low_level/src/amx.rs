@@ -87,16 +87,7 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Opti
 /// GeGLU: over the 3.3B backbone's 816 x 2048 x 16384 that was 320 MB of memory traffic per
 /// layer.
 pub fn geglu_linear(x: &Tensor, gate: &Tensor, up: &Tensor) -> Result<Option<Tensor>> {
-    use candle_core::DType;
-    let applies = |w: &Tensor| w.dtype() == DType::BF16 && w.device().is_cpu() && w.is_contiguous();
-    if !available()
-        || x.dtype() != DType::F32
-        || !x.device().is_cpu()
-        || x.track_op()
-        || !applies(gate)
-        || !applies(up)
-        || gate.dims() != up.dims()
-    {
+    if !fused_applies(x, gate) || !fused_applies(x, up) || gate.dims() != up.dims() {
         return Ok(None);
     }
     let (n, k) = gate.dims2()?;
@@ -104,20 +95,111 @@ pub fn geglu_linear(x: &Tensor, gate: &Tensor, up: &Tensor) -> Result<Option<Ten
         return Ok(None);
     }
     crate::packed::check_width(x, k)?;
+    let op = Fused { n, k, bias: None };
     let (gate, up) = (gate.contiguous()?, up.contiguous()?);
-    Ok(Some(x.contiguous()?.apply_op3_no_bwd(
-        &gate,
-        &up,
-        &GegluApply { n, k },
-    )?))
+    Ok(Some(x.contiguous()?.apply_op3_no_bwd(&gate, &up, &op)?))
 }
 
-struct GegluApply {
+/// SigLIP's MLP input `gelu_tanh(x Wᵀ + b)` in the same way: the GELU of each column slice
+/// goes straight into the output (the 3.3B vision tower's 768 x 1152 x 4304, 13 MB, was made
+/// in slices, copied in, and read back by the GELU).
+pub fn gelu_linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Option<Tensor>> {
+    if !fused_applies(x, weight) {
+        return Ok(None);
+    }
+    let (n, k) = weight.dims2()?;
+    if n == 0 || k == 0 {
+        return Ok(None);
+    }
+    crate::packed::check_width(x, k)?;
+    let op = Fused {
+        n,
+        k,
+        bias: crate::packed::bias_values(bias, n)?,
+    };
+    Ok(Some(
+        x.contiguous()?
+            .apply_op2_no_bwd(&weight.contiguous()?, &op)?,
+    ))
+}
+
+/// Where the fused products run: as [`linear`], for a bf16 weight.
+fn fused_applies(x: &Tensor, w: &Tensor) -> bool {
+    use candle_core::DType;
+    available()
+        && x.dtype() == DType::F32
+        && x.device().is_cpu()
+        && !x.track_op()
+        && w.dtype() == DType::BF16
+        && w.device().is_cpu()
+}
+
+/// [`geglu_linear`] (three operands) and [`gelu_linear`] (two).
+struct Fused {
     n: usize,
     k: usize,
+    bias: Option<Vec<f32>>,
 }
 
-impl candle_core::CustomOp3 for GegluApply {
+impl Fused {
+    /// `x`, one or two weights, each storage with its layout.
+    fn run(
+        &self,
+        xs: (&CpuStorage, &Layout),
+        ws: &[(&CpuStorage, &Layout)],
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(x), l1) = xs else {
+            candle_core::bail!("amx fused linear: f32 input only")
+        };
+        let Some((xa, xb)) = l1.contiguous_offsets() else {
+            candle_core::bail!("amx fused linear: the input must be contiguous")
+        };
+        let (n, k) = (self.n, self.k);
+        let mut weights = Vec::with_capacity(ws.len());
+        for (s, l) in ws {
+            let (CpuStorage::BF16(w), Some((a, b))) = (s, l.contiguous_offsets()) else {
+                candle_core::bail!("amx fused linear: contiguous bf16 weights only")
+            };
+            if b - a != n * k {
+                candle_core::bail!(
+                    "amx fused linear: a weight of {} values, not {n}x{k}",
+                    b - a
+                )
+            }
+            weights.push(&w[a..b]);
+        }
+        let x = &x[xa..xb];
+        let m = x.len() / k;
+        let mut y: Vec<MaybeUninit<f32>> = uninit_vec(m * n);
+        if m > 0 {
+            fused_matmul(x, m, k, &weights, self.bias.as_deref(), n, &mut y);
+        }
+        // SAFETY: `fused_matmul` copies a finished row piece into every output.
+        let y = unsafe { assume_init(y) };
+        let mut dims = l1.dims().to_vec();
+        if let Some(last) = dims.last_mut() {
+            *last = n;
+        }
+        Ok((CpuStorage::F32(y), Shape::from(dims)))
+    }
+}
+
+impl CustomOp2 for Fused {
+    fn name(&self) -> &'static str {
+        "pi0-amx-gelu-linear"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        self.run((s1, l1), &[(s2, l2)])
+    }
+}
+
+impl candle_core::CustomOp3 for Fused {
     fn name(&self) -> &'static str {
         "pi0-amx-geglu-linear"
     }
@@ -130,69 +212,54 @@ impl candle_core::CustomOp3 for GegluApply {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(xs), CpuStorage::BF16(gs), CpuStorage::BF16(us)) = (s1, s2, s3) else {
-            candle_core::bail!("amx geglu: f32 input and bf16 weights only")
-        };
-        let (Some((xa, xb)), Some((ga, gb)), Some((ua, ub))) = (
-            l1.contiguous_offsets(),
-            l2.contiguous_offsets(),
-            l3.contiguous_offsets(),
-        ) else {
-            candle_core::bail!("amx geglu: operands must be contiguous")
-        };
-        let (x, wg, wu) = (&xs[xa..xb], &gs[ga..gb], &us[ua..ub]);
-        let (n, k) = (self.n, self.k);
-        if wg.len() != n * k || wu.len() != n * k {
-            candle_core::bail!(
-                "amx geglu: weights of {} and {} values, not {n}x{k}",
-                wg.len(),
-                wu.len()
-            )
-        }
-        let m = x.len() / k;
-        let mut y: Vec<MaybeUninit<f32>> = uninit_vec(m * n);
-        if m > 0 {
-            geglu_matmul(x, m, k, wg, wu, n, &mut y);
-        }
-        // SAFETY: `geglu_matmul` copies a finished row piece into every output.
-        let y = unsafe { assume_init(y) };
-        let mut dims = l1.dims().to_vec();
-        if let Some(last) = dims.last_mut() {
-            *last = n;
-        }
-        Ok((CpuStorage::F32(y), Shape::from(dims)))
+        self.run((s1, l1), &[(s2, l2), (s3, l3)])
     }
 }
 
-/// [`geglu_linear`]'s products: column slices of both (sized as [`matmul`]'s), their GeGLU
-/// formed in the up slice and copied into `y` row by row.
-fn geglu_matmul(
+/// The fused products: column slices (sized as [`matmul`]'s) of `x wᵀ + b` for one weight,
+/// whose GELU is taken, or of both products for two (gate, up), whose GeGLU is formed in the up
+/// slice; either way the slice is then copied into `y` row by row.
+fn fused_matmul(
     x: &[f32],
     m: usize,
     k: usize,
-    wg: &[bf16],
-    wu: &[bf16],
+    weights: &[&[bf16]],
+    bias: Option<&[f32]>,
     n: usize,
     y: &mut [MaybeUninit<f32>],
 ) {
     let (mt, kbs) = (m.div_ceil(T), k.div_ceil(KB));
     let xt = b_tiles(Input::Rows(x), m, k, mt, kbs);
     let cols = ((SLICE_BYTES / (m * 4)).max(2 * T) / (2 * T) * (2 * T)).min(n);
-    let (mut pg, mut pu) = (uninit_vec(m * cols), uninit_vec(m * cols));
+    let mut parts: Vec<Vec<MaybeUninit<f32>>> =
+        weights.iter().map(|_| uninit_vec(m * cols)).collect();
     for n0 in (0..n).step_by(cols) {
         let nc = cols.min(n - n0);
-        let (g, u) = (&mut pg[..m * nc], &mut pu[..m * nc]);
-        weight_columns(&xt, m, k, &wg[n0 * k..(n0 + nc) * k], nc, None, g);
-        weight_columns(&xt, m, k, &wu[n0 * k..(n0 + nc) * k], nc, None, u);
-        // SAFETY: `weight_columns` wrote all m * nc values of both slices.
-        let (g, u): (&[f32], &mut [f32]) = unsafe {
-            (
-                std::slice::from_raw_parts(g.as_ptr().cast(), g.len()),
-                std::slice::from_raw_parts_mut(u.as_mut_ptr().cast(), u.len()),
-            )
-        };
-        let row = |((out, g), u): ((&mut [MaybeUninit<f32>], &[f32]), &mut [f32])| {
-            crate::kernels::geglu_into_up(g, u);
+        let bias = bias.map(|b| &b[n0..n0 + nc]);
+        for (w, part) in weights.iter().zip(parts.iter_mut()) {
+            weight_columns(
+                &xt,
+                m,
+                k,
+                &w[n0 * k..(n0 + nc) * k],
+                nc,
+                bias,
+                &mut part[..m * nc],
+            );
+        }
+        // SAFETY: `weight_columns` wrote all m * nc values of each slice; `MaybeUninit<f32>`
+        // has f32's layout.
+        let mut done: Vec<&mut [f32]> = parts
+            .iter_mut()
+            .map(|p| unsafe { std::slice::from_raw_parts_mut(p.as_mut_ptr().cast(), m * nc) })
+            .collect();
+        let last = done.pop().expect("one or two weights");
+        let first: Option<&[f32]> = done.pop().map(|g| &*g);
+        let row = |(r, (out, u)): (usize, (&mut [MaybeUninit<f32>], &mut [f32]))| {
+            match first {
+                Some(g) => crate::kernels::geglu_into_up(&g[r * nc..(r + 1) * nc], u),
+                None => crate::kernels::gelu_in_place(u),
+            }
             // SAFETY: `MaybeUninit<f32>` has f32's layout.
             let u: &[MaybeUninit<f32>] =
                 unsafe { std::slice::from_raw_parts(u.as_ptr().cast(), u.len()) };
@@ -200,13 +267,13 @@ fn geglu_matmul(
         };
         if m * nc >= 1 << 16 && rayon::current_num_threads() > 1 {
             y.par_chunks_mut(n)
-                .zip(g.par_chunks(nc))
-                .zip(u.par_chunks_mut(nc))
+                .zip(last.par_chunks_mut(nc))
+                .enumerate()
                 .for_each(row);
         } else {
             y.chunks_mut(n)
-                .zip(g.chunks(nc))
-                .zip(u.chunks_mut(nc))
+                .zip(last.chunks_mut(nc))
+                .enumerate()
                 .for_each(row);
         }
     }
@@ -1298,6 +1365,40 @@ mod tests {
         let w = Tensor::zeros((4, 8), DType::BF16, &dev).unwrap();
         let err = geglu_linear(&x, &w, &w).unwrap_err().to_string();
         assert!(err.contains("width 8"), "{err}");
+    }
+
+    /// The same for SigLIP's MLP input: the product with its bias, then the GELU kernel.
+    #[test]
+    fn the_fused_gelu_input_equals_its_product_and_the_gelu() {
+        if !available() {
+            return;
+        }
+        let dev = Device::Cpu;
+        // Unsliced, and the vision tower's 3-camera shape (two column slices, the second
+        // ragged), with and without bias.
+        for (m, k, n, with_bias) in [
+            (51, 128, 512, true),
+            (768, 1152, 4304, true),
+            (300, 96, 7000, false),
+        ] {
+            let x = Tensor::randn(0f32, 1.0, (1, m, k), &dev).unwrap();
+            let w = Tensor::randn(0f32, 0.05, (n, k), &dev)
+                .unwrap()
+                .to_dtype(DType::BF16)
+                .unwrap();
+            let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+            let bias = with_bias.then_some(&b);
+            let got = gelu_linear(&x, &w, bias).unwrap().unwrap();
+            let want = crate::kernels::gelu_tanh(&linear(&x, &w, bias).unwrap().unwrap()).unwrap();
+            assert_eq!(got.dims(), &[1, m, n]);
+            let d = crate::reference::max_abs_diff("gelu", &got, &want).unwrap();
+            assert_eq!(d, 0.0, "{m}x{k}x{n}");
+        }
+        let x = Tensor::zeros((2, 8), DType::F32, &dev).unwrap();
+        let w = Tensor::zeros((4, 8), DType::BF16, &dev).unwrap();
+        let short = Tensor::zeros(3, DType::F32, &dev).unwrap();
+        let err = gelu_linear(&x, &w, Some(&short)).unwrap_err().to_string();
+        assert!(err.contains("bias of 3 values"), "{err}");
     }
 
     /// Every edge of the tiling (ragged rows, ragged k and n, one

@@ -143,7 +143,8 @@ impl GemmaStack {
 
 impl GemmaLayer {
     fn mlp(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        if mode == Mode::Infer {
+        let no_bias = self.gate_proj.bias.is_none() && self.up_proj.bias.is_none();
+        if mode == Mode::Infer && no_bias {
             if let (Some(g), Some(u)) = (self.gate_proj.tile_weight(), self.up_proj.tile_weight()) {
                 if let Some(h) = crate::amx::geglu_linear(x, g, u)? {
                     return self.down_proj.forward(&h);

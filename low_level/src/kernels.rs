@@ -527,6 +527,13 @@ multiversion! {
 }
 
 multiversion! {
+    /// `x = gelu(x)`, in place (`amx::gelu_linear`'s column slices).
+    pub(crate) fn gelu_in_place(x: &mut [f32]) {
+        x.iter_mut().for_each(|v| *v = gelu_scalar(*v));
+    }
+}
+
+multiversion! {
     /// `d = g gelu'(x)`.
     fn gelu_grad_slice(x: &[f32], g: &[f32], d: &mut [f32]) {
         const BETA: f32 = 0.797_884_6;

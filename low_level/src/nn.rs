@@ -117,9 +117,9 @@ impl Linear {
     }
 
     /// The bf16 weight `forward` hands the AMX kernel (its tile copy, or the weight itself),
-    /// where it has no f32 panels and no bias; for fused kernels over several layers.
+    /// where it has no f32 panels; for the fused kernels (`amx::geglu_linear`, `gelu_linear`).
     pub fn tile_weight(&self) -> Option<&Tensor> {
-        if self.packed.is_some() || self.bias.is_some() {
+        if self.packed.is_some() {
             return None;
         }
         let w = self.tiles.as_ref().unwrap_or(&self.weight);

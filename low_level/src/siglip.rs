@@ -29,6 +29,20 @@ struct EncoderLayer {
     fc2: Linear,
 }
 
+impl EncoderLayer {
+    /// `gelu_tanh(fc1(h))`, fused on the tile units where fc1's weight is there.
+    fn mlp_input(&self, h: &Tensor, mode: Mode) -> Result<Tensor> {
+        if mode == Mode::Infer {
+            if let Some(w) = self.fc1.tile_weight() {
+                if let Some(y) = crate::amx::gelu_linear(h, w, self.fc1.bias.as_ref())? {
+                    return Ok(y);
+                }
+            }
+        }
+        gelu_tanh(&self.fc1.forward(h)?, mode)
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct VisionTower {
     cfg: VisionConfig,
@@ -229,7 +243,7 @@ impl VisionTower {
             let a = attention(&q, &k, &v, &no_mask, mode, self.bf16_products)?;
             x = (x + l.out_proj.forward(&a)?)?;
             let h = layer_norm(&x, &l.layer_norm2.weight, &l.layer_norm2.bias, eps, mode)?;
-            x = (&x + l.fc2.forward(&gelu_tanh(&l.fc1.forward(&h)?, mode)?)?)?;
+            x = (&x + l.fc2.forward(&l.mlp_input(&h, mode)?)?)?;
         }
         layer_norm(
             &x,
