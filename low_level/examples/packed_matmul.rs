@@ -137,39 +137,21 @@ fn stream(dev: &Device) -> Result<(), low_level::Error> {
         (1024, 4096),
         (4096, 1024),
     ];
-    let mut weights = Vec::new();
-    for _ in 0..18 {
-        for &(k, n) in &layer {
-            weights.push(Tensor::randn(0f32, 1., (n, k), dev)?.to_dtype(DType::BF16)?);
-        }
-    }
-    let xs: Vec<Tensor> = [1024, 2048, 4096]
-        .iter()
-        .map(|&k| Tensor::randn(0f32, 1., (m, k), dev))
-        .collect::<Result<_, _>>()?;
-    let x_for = |k: usize| {
-        &xs[match k {
-            1024 => 0,
-            2048 => 1,
-            _ => 2,
-        }]
-    };
+    let products = DistinctLayers::new(dev, m, &layer, 18)?;
+    let weights = &products.weights;
     let (bytes, flops): (usize, usize) = weights
         .iter()
         .map(|w| (w.elem_count() * 2, 2 * m * w.elem_count()))
         .fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
     let run = |ws: &[Tensor], reps: usize| -> Result<f64, low_level::Error> {
-        let t = std::time::Instant::now();
+        let mut t = 0.0;
         for _ in 0..reps {
-            for w in ws {
-                let k = w.dims2()?.1;
-                low_level::amx::linear(x_for(k), w, None)?;
-            }
+            t += products.run(ws)?;
         }
-        Ok(t.elapsed().as_secs_f64() / reps as f64)
+        Ok(t / reps as f64)
     };
-    run(&weights, 1)?;
-    let streamed = run(&weights, 5)?;
+    run(weights, 1)?;
+    let streamed = run(weights, 5)?;
     let cached = run(&weights[..7], 18 * 5)? * 18.0;
     println!(
         "one step's expert products, {m} rows, {:.0} MB of bf16 weights: streamed {:.1} ms ({:.0} GFLOP/s, {:.1} GB/s), one layer's weights cached {:.1} ms ({:.0} GFLOP/s)",
@@ -254,25 +236,13 @@ fn stream_prefix(dev: &Device) -> Result<(), low_level::Error> {
         (2048, 16384),
         (16384, 2048),
     ];
-    let mut ws = Vec::new();
-    for _ in 0..4 {
-        for &(k, n) in &layer {
-            ws.push(Tensor::randn(0f32, 1., (n, k), dev)?.to_dtype(DType::BF16)?);
-        }
-    }
-    let xs: Vec<Tensor> = [2048, 16384]
+    let products = DistinctLayers::new(dev, m, &layer, 4)?;
+    let flops: usize = products
+        .weights
         .iter()
-        .map(|&k| Tensor::randn(0f32, 1., (m, k), dev))
-        .collect::<Result<_, _>>()?;
-    let flops: usize = ws.iter().map(|w| 2 * m * w.elem_count()).sum();
-    let go = || -> Result<f64, low_level::Error> {
-        let t = std::time::Instant::now();
-        for w in &ws {
-            let k = w.dims2()?.1;
-            low_level::amx::linear(&xs[usize::from(k != 2048)], w, None)?;
-        }
-        Ok(t.elapsed().as_secs_f64())
-    };
+        .map(|w| 2 * m * w.elem_count())
+        .sum();
+    let go = || products.run(&products.weights);
     go()?;
     let best = (0..3).map(|_| go()).collect::<Result<Vec<_>, _>>()?;
     let t = best.iter().cloned().fold(f64::MAX, f64::min);
@@ -283,4 +253,42 @@ fn stream_prefix(dev: &Device) -> Result<(), low_level::Error> {
         best.iter().map(|x| (x * 1e3).round()).collect::<Vec<_>>()
     );
     Ok(())
+}
+
+/// `count` layers of distinct bf16 weights of the given `(k, n)` shapes, and an f32 input of `m`
+/// rows for each k.
+struct DistinctLayers {
+    weights: Vec<Tensor>,
+    inputs: std::collections::BTreeMap<usize, Tensor>,
+}
+
+impl DistinctLayers {
+    fn new(
+        dev: &Device,
+        m: usize,
+        layer: &[(usize, usize)],
+        count: usize,
+    ) -> Result<Self, low_level::Error> {
+        let mut weights = Vec::new();
+        let mut inputs = std::collections::BTreeMap::new();
+        for _ in 0..count {
+            for &(k, n) in layer {
+                weights.push(Tensor::randn(0f32, 1., (n, k), dev)?.to_dtype(DType::BF16)?);
+                if let std::collections::btree_map::Entry::Vacant(e) = inputs.entry(k) {
+                    e.insert(Tensor::randn(0f32, 1., (m, k), dev)?);
+                }
+            }
+        }
+        Ok(DistinctLayers { weights, inputs })
+    }
+
+    /// Seconds for one product with each of `ws` (some of `self.weights`), in order.
+    fn run(&self, ws: &[Tensor]) -> Result<f64, low_level::Error> {
+        let t = std::time::Instant::now();
+        for w in ws {
+            let x = &self.inputs[&w.dims2()?.1];
+            low_level::amx::linear(x, w, None)?;
+        }
+        Ok(t.elapsed().as_secs_f64())
+    }
 }

@@ -56,6 +56,60 @@ pub fn available() -> bool {
 /// `x Wᵀ + b` for f32 `x` of shape `(..., k)` and a bf16 `[n, k]` weight, on AMX; `None` where
 /// this path does not apply (no AMX, other dtypes or devices, inputs with a graph).
 pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Option<Tensor>> {
+    let Some((n, k)) = applies(x, weight)? else {
+        return Ok(None);
+    };
+    let op = Products {
+        n,
+        k,
+        bias: crate::packed::bias_values(bias, n)?,
+        epilogue: Epilogue::None,
+    };
+    Ok(Some(x.contiguous()?.apply_op2_no_bwd(weight, &op)?))
+}
+
+/// Gemma's MLP input `gelu_tanh(x W_gᵀ) * (x W_uᵀ)` for f32 `x` `(..., k)` and bf16 `[n, k]`
+/// gate and up weights, on AMX; `None` where [`linear`] would not apply. Both products share
+/// the input's tiles and are made in column slices whose GeGLU goes straight into the output,
+/// so neither product is written out whole, copied in from slices, and read back by a separate
+/// GeGLU: over the 3.3B backbone's 816 x 2048 x 16384 that was 320 MB of memory traffic per
+/// layer.
+pub fn geglu_linear(x: &Tensor, gate: &Tensor, up: &Tensor) -> Result<Option<Tensor>> {
+    if gate.dims() != up.dims() || applies(x, up)?.is_none() {
+        return Ok(None);
+    }
+    let Some((n, k)) = applies(x, gate)? else {
+        return Ok(None);
+    };
+    let op = Products {
+        n,
+        k,
+        bias: None,
+        epilogue: Epilogue::Geglu,
+    };
+    Ok(Some(x.contiguous()?.apply_op3_no_bwd(gate, up, &op)?))
+}
+
+/// SigLIP's MLP input `gelu_tanh(x Wᵀ + b)` in the same way: the GELU of each column slice
+/// goes straight into the output (the 3.3B vision tower's 768 x 1152 x 4304, 13 MB, was made
+/// in slices, copied in, and read back by the GELU).
+pub fn gelu_linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Option<Tensor>> {
+    let Some((n, k)) = applies(x, weight)? else {
+        return Ok(None);
+    };
+    let op = Products {
+        n,
+        k,
+        bias: crate::packed::bias_values(bias, n)?,
+        epilogue: Epilogue::Gelu,
+    };
+    Ok(Some(x.contiguous()?.apply_op2_no_bwd(weight, &op)?))
+}
+
+/// The weight's `(n, k)` where the tile kernel takes `x` and `weight`: AMX here, an f32 input
+/// that records no graph and a contiguous bf16 weight, both on the CPU, neither size zero.
+/// An input of the wrong width is an error.
+fn applies(x: &Tensor, weight: &Tensor) -> Result<Option<(usize, usize)>> {
     use candle_core::DType;
     if !available()
         || x.dtype() != DType::F32
@@ -72,109 +126,78 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Opti
         return Ok(None);
     }
     crate::packed::check_width(x, k)?;
-    let op = Apply {
-        n,
-        k,
-        bias: crate::packed::bias_values(bias, n)?,
-    };
-    Ok(Some(x.contiguous()?.apply_op2_no_bwd(weight, &op)?))
+    Ok(Some((n, k)))
 }
 
-/// Gemma's MLP input `gelu_tanh(x W_gᵀ) * (x W_uᵀ)` for f32 `x` `(..., k)` and bf16 `[n, k]`
-/// gate and up weights, on AMX; `None` where [`linear`] would not apply. Both products share
-/// the input's tiles and are made in column slices whose GeGLU goes straight into the output,
-/// so neither product is written out whole, copied in from slices, and read back by a separate
-/// GeGLU: over the 3.3B backbone's 816 x 2048 x 16384 that was 320 MB of memory traffic per
-/// layer.
-pub fn geglu_linear(x: &Tensor, gate: &Tensor, up: &Tensor) -> Result<Option<Tensor>> {
-    if !fused_applies(x, gate) || !fused_applies(x, up) || gate.dims() != up.dims() {
-        return Ok(None);
-    }
-    let (n, k) = gate.dims2()?;
-    if n == 0 || k == 0 {
-        return Ok(None);
-    }
-    crate::packed::check_width(x, k)?;
-    let op = Fused { n, k, bias: None };
-    let (gate, up) = (gate.contiguous()?, up.contiguous()?);
-    Ok(Some(x.contiguous()?.apply_op3_no_bwd(&gate, &up, &op)?))
+/// What is done to a column slice of the products before it goes into the output.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Epilogue {
+    /// Nothing: `x Wᵀ + b`.
+    None,
+    /// `gelu_tanh(x Wᵀ + b)`.
+    Gelu,
+    /// `gelu_tanh(x W_gᵀ) * (x W_uᵀ)`, two weights.
+    Geglu,
 }
 
-/// SigLIP's MLP input `gelu_tanh(x Wᵀ + b)` in the same way: the GELU of each column slice
-/// goes straight into the output (the 3.3B vision tower's 768 x 1152 x 4304, 13 MB, was made
-/// in slices, copied in, and read back by the GELU).
-pub fn gelu_linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Option<Tensor>> {
-    if !fused_applies(x, weight) {
-        return Ok(None);
-    }
-    let (n, k) = weight.dims2()?;
-    if n == 0 || k == 0 {
-        return Ok(None);
-    }
-    crate::packed::check_width(x, k)?;
-    let op = Fused {
-        n,
-        k,
-        bias: crate::packed::bias_values(bias, n)?,
-    };
-    Ok(Some(
-        x.contiguous()?
-            .apply_op2_no_bwd(&weight.contiguous()?, &op)?,
-    ))
-}
-
-/// Where the fused products run: as [`linear`], for a bf16 weight.
-fn fused_applies(x: &Tensor, w: &Tensor) -> bool {
-    use candle_core::DType;
-    available()
-        && x.dtype() == DType::F32
-        && x.device().is_cpu()
-        && !x.track_op()
-        && w.dtype() == DType::BF16
-        && w.device().is_cpu()
-}
-
-/// [`geglu_linear`] (three operands) and [`gelu_linear`] (two).
-struct Fused {
+/// [`linear`] and [`gelu_linear`] (two operands) and [`geglu_linear`] (three).
+struct Products {
     n: usize,
     k: usize,
     bias: Option<Vec<f32>>,
+    epilogue: Epilogue,
 }
 
-impl Fused {
-    /// `x`, one or two weights, each storage with its layout.
+impl Products {
+    fn name(&self) -> &'static str {
+        match self.epilogue {
+            Epilogue::None => "pi0-amx-linear",
+            Epilogue::Gelu => "pi0-amx-gelu-linear",
+            Epilogue::Geglu => "pi0-amx-geglu-linear",
+        }
+    }
+
+    /// `x` and one or two weights, each storage with its layout.
     fn run(
         &self,
         xs: (&CpuStorage, &Layout),
         ws: &[(&CpuStorage, &Layout)],
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (CpuStorage::F32(x), l1) = xs else {
-            candle_core::bail!("amx fused linear: f32 input only")
+            candle_core::bail!("amx linear: f32 input only")
         };
         let Some((xa, xb)) = l1.contiguous_offsets() else {
-            candle_core::bail!("amx fused linear: the input must be contiguous")
+            candle_core::bail!("amx linear: the input must be contiguous")
         };
         let (n, k) = (self.n, self.k);
         let mut weights = Vec::with_capacity(ws.len());
         for (s, l) in ws {
             let (CpuStorage::BF16(w), Some((a, b))) = (s, l.contiguous_offsets()) else {
-                candle_core::bail!("amx fused linear: contiguous bf16 weights only")
+                candle_core::bail!("amx linear: contiguous bf16 weights only")
             };
             if b - a != n * k {
-                candle_core::bail!(
-                    "amx fused linear: a weight of {} values, not {n}x{k}",
-                    b - a
-                )
+                candle_core::bail!("amx linear: weight of {} values, not {n}x{k}", b - a)
             }
             weights.push(&w[a..b]);
         }
         let x = &x[xa..xb];
         let m = x.len() / k;
+        // Every element is written once by `products`; zeroing a buffer this size first cost
+        // more than the transposes.
         let mut y: Vec<MaybeUninit<f32>> = uninit_vec(m * n);
-        if m > 0 {
-            fused_matmul(x, m, k, &weights, self.bias.as_deref(), n, &mut y);
-        }
-        // SAFETY: `fused_matmul` copies a finished row piece into every output.
+        products(
+            x,
+            m,
+            k,
+            &weights,
+            n,
+            self.bias.as_deref(),
+            self.epilogue,
+            &mut y,
+        );
+        // SAFETY: `products` has written all m * n outputs (the last pass of `weight_columns`
+        // stores every output tile, whose rows and columns cover its output, and every slice is
+        // copied into place); `MaybeUninit<f32>` has f32's layout.
         let y = unsafe { assume_init(y) };
         let mut dims = l1.dims().to_vec();
         if let Some(last) = dims.last_mut() {
@@ -184,9 +207,9 @@ impl Fused {
     }
 }
 
-impl CustomOp2 for Fused {
+impl CustomOp2 for Products {
     fn name(&self) -> &'static str {
-        "pi0-amx-gelu-linear"
+        Products::name(self)
     }
     fn cpu_fwd(
         &self,
@@ -199,9 +222,9 @@ impl CustomOp2 for Fused {
     }
 }
 
-impl candle_core::CustomOp3 for Fused {
+impl candle_core::CustomOp3 for Products {
     fn name(&self) -> &'static str {
-        "pi0-amx-geglu-linear"
+        Products::name(self)
     }
     fn cpu_fwd(
         &self,
@@ -216,36 +239,53 @@ impl candle_core::CustomOp3 for Fused {
     }
 }
 
-/// The fused products: column slices (sized as [`matmul`]'s) of `x wᵀ + b` for one weight,
-/// whose GELU is taken, or of both products for two (gate, up), whose GeGLU is formed in the up
-/// slice; either way the slice is then copied into `y` row by row.
-fn fused_matmul(
+/// `y[m, n] = x[m, k] w[n, k]ᵀ + b` for one weight, or the epilogue's function of it or of two
+/// weights' products. The k range is walked in passes whose B tiles fit `PASS_BYTES`; within a
+/// pass, blocks of 32 weight rows are spread over the threads, and each walks every block of 32
+/// input rows with four accumulator tiles. Between passes the partial sums wait in `yᵀ`-ordered
+/// tiles.
+#[allow(clippy::too_many_arguments)]
+fn products(
     x: &[f32],
     m: usize,
     k: usize,
     weights: &[&[bf16]],
-    bias: Option<&[f32]>,
     n: usize,
+    bias: Option<&[f32]>,
+    epilogue: Epilogue,
     y: &mut [MaybeUninit<f32>],
 ) {
+    assert!(
+        available(),
+        "the AMX matmul was called where AMX is not available"
+    );
+    let two = epilogue == Epilogue::Geglu;
+    assert!(weights.len() == if two { 2 } else { 1 });
+    assert!(x.len() == m * k && y.len() == m * n && weights.iter().all(|w| w.len() == n * k));
+    assert!(bias.is_none_or(|b| b.len() == n));
+    if m == 0 || n == 0 {
+        return;
+    }
     let (mt, kbs) = (m.div_ceil(T), k.div_ceil(KB));
     let xt = b_tiles(Input::Rows(x), m, k, mt, kbs);
+    // A wide output is made in column slices, each into a buffer of its own and then copied
+    // into `y` row by row: written in place, 16 rows at a time at a row stride of 64 KB (the
+    // 3.3B backbone's 816 x 16384 MLP input), the product ran at half the speed of its
+    // 2048-wide slices (577 against 1013 GFLOP/s). The epilogues work on those slices too, so
+    // that no whole product is written and read back.
     let cols = ((SLICE_BYTES / (m * 4)).max(2 * T) / (2 * T) * (2 * T)).min(n);
+    if cols == n && epilogue == Epilogue::None {
+        weight_columns(&xt, m, k, weights[0], n, bias, y);
+        return;
+    }
     let mut parts: Vec<Vec<MaybeUninit<f32>>> =
         weights.iter().map(|_| uninit_vec(m * cols)).collect();
     for n0 in (0..n).step_by(cols) {
         let nc = cols.min(n - n0);
         let bias = bias.map(|b| &b[n0..n0 + nc]);
         for (w, part) in weights.iter().zip(parts.iter_mut()) {
-            weight_columns(
-                &xt,
-                m,
-                k,
-                &w[n0 * k..(n0 + nc) * k],
-                nc,
-                bias,
-                &mut part[..m * nc],
-            );
+            let w = &w[n0 * k..(n0 + nc) * k];
+            weight_columns(&xt, m, k, w, nc, bias, &mut part[..m * nc]);
         }
         // SAFETY: `weight_columns` wrote all m * nc values of each slice; `MaybeUninit<f32>`
         // has f32's layout.
@@ -253,12 +293,15 @@ fn fused_matmul(
             .iter_mut()
             .map(|p| unsafe { std::slice::from_raw_parts_mut(p.as_mut_ptr().cast(), m * nc) })
             .collect();
-        let last = done.pop().expect("one or two weights");
-        let first: Option<&[f32]> = done.pop().map(|g| &*g);
+        let last = done.pop().expect("one weight at least");
+        let gate: Option<&[f32]> = done.pop().map(|g| &*g);
         let row = |(r, (out, u)): (usize, (&mut [MaybeUninit<f32>], &mut [f32]))| {
-            match first {
-                Some(g) => crate::kernels::geglu_into_up(&g[r * nc..(r + 1) * nc], u),
-                None => crate::kernels::gelu_in_place(u),
+            match (epilogue, gate) {
+                (Epilogue::Geglu, Some(g)) => {
+                    crate::kernels::geglu_into_up(&g[r * nc..(r + 1) * nc], u)
+                }
+                (Epilogue::Gelu, _) => crate::kernels::gelu_in_place(u),
+                _ => {}
             }
             // SAFETY: `MaybeUninit<f32>` has f32's layout.
             let u: &[MaybeUninit<f32>] =
@@ -279,108 +322,7 @@ fn fused_matmul(
     }
 }
 
-struct Apply {
-    n: usize,
-    k: usize,
-    bias: Option<Vec<f32>>,
-}
-
-impl CustomOp2 for Apply {
-    fn name(&self) -> &'static str {
-        "pi0-amx-linear"
-    }
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(xs), CpuStorage::BF16(ws)) = (s1, s2) else {
-            candle_core::bail!("amx linear: f32 input and bf16 weight only")
-        };
-        let (Some((xa, xb)), Some((wa, wb))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
-        else {
-            candle_core::bail!("amx linear: operands must be contiguous")
-        };
-        let (x, w) = (&xs[xa..xb], &ws[wa..wb]);
-        if w.len() != self.n * self.k {
-            candle_core::bail!(
-                "amx linear: weight of {} values, not {}x{}",
-                w.len(),
-                self.n,
-                self.k
-            )
-        }
-        let m = x.len() / self.k;
-        // Every element is written once by `matmul`; zeroing a buffer this size first cost more
-        // than the transposes.
-        let mut y: Vec<MaybeUninit<f32>> = Vec::with_capacity(m * self.n);
-        // SAFETY: `MaybeUninit` elements need no initialisation.
-        unsafe { y.set_len(m * self.n) };
-        matmul(x, m, self.k, w, self.n, self.bias.as_deref(), &mut y);
-        // SAFETY: `matmul` has written all m * n outputs (its last pass stores every output
-        // tile, whose rows and columns cover y); `MaybeUninit<f32>` has f32's layout.
-        let y = unsafe { assume_init(y) };
-        let mut dims = l1.dims().to_vec();
-        if let Some(last) = dims.last_mut() {
-            *last = self.n;
-        }
-        Ok((CpuStorage::F32(y), Shape::from(dims)))
-    }
-}
-
-/// `y[m, n] = x[m, k] w[n, k]ᵀ + b`. The k range is walked in passes whose B tiles fit
-/// `PASS_BYTES`; within a pass, blocks of 32 weight rows are spread over the threads, and each
-/// walks every block of 32 input rows with four accumulator tiles. Between passes the partial
-/// sums wait in `yᵀ`-ordered tiles.
-pub(crate) fn matmul(
-    x: &[f32],
-    m: usize,
-    k: usize,
-    w: &[bf16],
-    n: usize,
-    bias: Option<&[f32]>,
-    y: &mut [MaybeUninit<f32>],
-) {
-    assert!(
-        available(),
-        "the AMX matmul was called where AMX is not available"
-    );
-    assert!(x.len() == m * k && w.len() == n * k && y.len() == m * n);
-    assert!(bias.is_none_or(|b| b.len() == n));
-    if m == 0 || n == 0 {
-        return;
-    }
-    let (mt, kbs) = (m.div_ceil(T), k.div_ceil(KB));
-    let xt = b_tiles(Input::Rows(x), m, k, mt, kbs);
-    // A wide output is made in column slices, each into a buffer of its own and then copied
-    // into `y` row by row: written in place, 16 rows at a time at a row stride of 64 KB (the
-    // 3.3B backbone's 816 x 16384 MLP input), the product ran at half the speed of its
-    // 2048-wide slices (577 against 1013 GFLOP/s).
-    let cols = (SLICE_BYTES / (m * 4)).max(2 * T) / (2 * T) * (2 * T);
-    if cols >= n {
-        weight_columns(&xt, m, k, w, n, bias, y);
-        return;
-    }
-    let mut part: Vec<MaybeUninit<f32>> = uninit_vec(m * cols);
-    for n0 in (0..n).step_by(cols) {
-        let nc = cols.min(n - n0);
-        let part = &mut part[..m * nc];
-        let bias = bias.map(|b| &b[n0..n0 + nc]);
-        weight_columns(&xt, m, k, &w[n0 * k..(n0 + nc) * k], nc, bias, part);
-        let copy = |(r, row): (usize, &mut [MaybeUninit<f32>])| {
-            row[n0..n0 + nc].copy_from_slice(&part[r * nc..(r + 1) * nc]);
-        };
-        if rayon::current_num_threads() > 1 {
-            y.par_chunks_mut(n).enumerate().for_each(copy);
-        } else {
-            y.chunks_mut(n).enumerate().for_each(copy);
-        }
-    }
-}
-
-/// [`matmul`] for the input's B tiles `xt` and output columns that need no slicing.
+/// [`products`] for the input's B tiles `xt` and output columns that need no slicing.
 fn weight_columns(
     xt: &[u32],
     m: usize,
@@ -474,7 +416,7 @@ pub(crate) unsafe fn init_vec<E>(v: Vec<MaybeUninit<E>>) -> Vec<E> {
     unsafe { assume_init(v) }
 }
 
-/// `y[m, n] = a[m, k] b[n, k]ᵀ` for training, with the roles of [`matmul`]'s operands
+/// `y[m, n] = a[m, k] b[n, k]ᵀ` for training, with the roles of [`products`]'s operands
 /// swapped: the rows of `a` (activations or gradients, rounded to bf16) are the A tiles, and
 /// `b` is laid out as B tiles, so each tile product is a block of `y` itself, copied out as it
 /// is instead of transposed. Both operands are converted per call, from either layout, which

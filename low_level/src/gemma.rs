@@ -30,7 +30,7 @@ pub struct GemmaStack {
     pub norm: Tensor,
     /// bf16 attention products: mixed-precision training (`set_bf16_products`) or a bf16
     /// model's inference (`set_bf16_attention`).
-    bf16_products: bool,
+    bf16_attention: bool,
 }
 
 /// The prefix keys (after RoPE) and values of every backbone layer, each (B, Hkv, Lp, hd).
@@ -81,20 +81,20 @@ impl GemmaStack {
             cfg: cfg.clone(),
             layers,
             norm: src.get(&format!("{prefix}norm.weight"), &[w])?,
-            bf16_products: false,
+            bf16_attention: false,
         })
     }
 
     /// The shared attention's two products alone in bf16 on AMX, where this stack comes first
     /// in `forward_shared` (a bf16 model's inference, as lerobot's bf16 PI0 multiplies them).
     pub fn set_bf16_attention(&mut self, on: bool) {
-        self.bf16_products = on;
+        self.bf16_attention = on;
     }
 
     /// Products in bf16 on AMX for training (`Pi0Model::set_bf16_products`): the projections',
     /// and the shared attention's where this stack comes first in `forward_shared`.
     pub fn set_bf16_products(&mut self, on: bool) {
-        self.bf16_products = on;
+        self.bf16_attention = on;
         for l in self.linears_mut() {
             l.set_bf16_products(on);
         }
@@ -293,7 +293,7 @@ pub fn forward_shared(
                 &v_all,
                 mask_q,
                 mode,
-                first.bf16_products,
+                first.bf16_attention,
             )?)
         };
         if want.kv {

@@ -54,8 +54,9 @@ pub struct VisionTower {
     layers: Vec<EncoderLayer>,
     post_layernorm: Norm,
     projector: Linear,
-    /// Mixed-precision training (`set_bf16_products`).
-    bf16_products: bool,
+    /// bf16 attention products: mixed-precision training (`set_bf16_products`) or a bf16
+    /// model's inference (`set_bf16_attention`).
+    bf16_attention: bool,
 }
 
 fn norm(src: &mut dyn WeightSource, p: &str, w: usize) -> Result<Norm> {
@@ -114,19 +115,19 @@ impl VisionTower {
             layers,
             post_layernorm: norm(src, &format!("{v}post_layernorm"), w)?,
             projector: linear(src, keys::PROJECTOR, text_width, w)?,
-            bf16_products: false,
+            bf16_attention: false,
         })
     }
 
     /// The attention's two products alone in bf16 on AMX (a bf16 model's inference).
     pub fn set_bf16_attention(&mut self, on: bool) {
-        self.bf16_products = on;
+        self.bf16_attention = on;
     }
 
     /// Products in bf16 on AMX for training (`Pi0Model::set_bf16_products`): every linear
     /// layer's and the attention's.
     pub fn set_bf16_products(&mut self, on: bool) {
-        self.bf16_products = on;
+        self.bf16_attention = on;
         for l in self.linears_mut() {
             l.set_bf16_products(on);
         }
@@ -240,7 +241,7 @@ impl VisionTower {
             let q = split(l.q_proj.forward(&h)?)?;
             let k = split(l.k_proj.forward(&h)?)?;
             let v = split(l.v_proj.forward(&h)?)?;
-            let a = attention(&q, &k, &v, &no_mask, mode, self.bf16_products)?;
+            let a = attention(&q, &k, &v, &no_mask, mode, self.bf16_attention)?;
             x = (x + l.out_proj.forward(&a)?)?;
             let h = layer_norm(&x, &l.layer_norm2.weight, &l.layer_norm2.bias, eps, mode)?;
             x = (&x + l.fc2.forward(&l.mlp_input(&h, mode)?)?)?;
