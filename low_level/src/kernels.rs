@@ -335,7 +335,7 @@ multiversion! {
 
 multiversion! {
     /// `y = softmax(x * scale + mask_row)`.
-    fn masked_softmax_row(x: &[f32], mask_row: &[f32], scale: f32, y: &mut [f32]) {
+    pub(crate) fn masked_softmax_row(x: &[f32], mask_row: &[f32], scale: f32, y: &mut [f32]) {
         for ((o, &v), &mv) in y.iter_mut().zip(x).zip(mask_row) {
             *o = v * scale + mv;
         }

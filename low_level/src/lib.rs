@@ -18,6 +18,7 @@ pub mod nn;
 pub mod normalize;
 pub mod open_loop;
 pub mod packed;
+pub mod packed_attention;
 pub mod policy;
 pub mod preprocess;
 pub mod reference;

@@ -276,6 +276,12 @@ pub fn attention(
     let (_, hkv, lk, _) = k.dims4()?;
     let groups = h / hkv;
     let bf16 = bf16_products && crate::amx_train::applies(q, k);
+    let scale = (hd as f64).powf(-0.5);
+    if fused(mode, q) && !bf16 {
+        if let Some(out) = crate::packed_attention::attention(q, k, v, mask, scale as f32)? {
+            return Ok(out);
+        }
+    }
     let q = q.contiguous()?.reshape((b, hkv, groups * lq, hd))?;
     let raw = if bf16 {
         let q = q.reshape((b * hkv, groups * lq, hd))?;
@@ -284,7 +290,6 @@ pub fn attention(
     } else {
         q.matmul(&k.contiguous()?.t()?)?
     };
-    let scale = (hd as f64).powf(-0.5);
     let probs = if fused(mode, &raw) {
         kernels::masked_softmax(&raw.reshape((b, h, lq, lk))?, mask, scale)?
     } else if fused_train(mode, &raw) && mask.dtype() == DType::F32 {

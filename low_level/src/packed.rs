@@ -16,13 +16,13 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 
 /// Output columns per panel: two 16-lane registers.
-const NR: usize = 32;
+pub(crate) const NR: usize = 32;
 /// Input rows per micro-kernel call: 2 x 8 accumulators, 2 panel loads and a broadcast fit the
 /// 32 vector registers.
-const MR: usize = 8;
+pub(crate) const MR: usize = 8;
 /// The k values of a panel walked at a time: 256 x NR values (32 KB) stay in L1 while every
 /// row block uses them.
-const KC: usize = 256;
+pub(crate) const KC: usize = 256;
 /// Multiply-adds under which a matmul stays on the calling thread.
 const PAR_MIN_FMAS: usize = 1 << 20;
 
@@ -97,7 +97,7 @@ pub(crate) fn check_width(x: &Tensor, k: usize) -> Result<()> {
 }
 
 /// Panels of an `[n, k]` row-major weight.
-fn pack_nk(w: &[f32], n: usize, k: usize) -> Vec<f32> {
+pub(crate) fn pack_nk(w: &[f32], n: usize, k: usize) -> Vec<f32> {
     let mut panels = vec![0f32; n.div_ceil(NR) * k * NR];
     for (j, row) in w.chunks_exact(k).take(n).enumerate() {
         let (p, c) = (j / NR, j % NR);
@@ -200,7 +200,7 @@ unsafe impl Sync for OutPtr {}
 
 /// A place in the output and how many values follow it.
 #[derive(Clone, Copy)]
-struct OutAt(*mut f32, usize);
+pub(crate) struct OutAt(pub(crate) *mut f32, pub(crate) usize);
 
 impl OutPtr {
     fn at(&self, start: usize) -> OutAt {
@@ -211,26 +211,26 @@ impl OutPtr {
 
 /// One panel of a packed weight: `k x NR` values of which the first `cols` columns are real,
 /// and their bias.
-struct Panel<'a> {
-    values: &'a [f32],
-    k: usize,
-    cols: usize,
-    bias: Option<&'a [f32]>,
+pub(crate) struct Panel<'a> {
+    pub(crate) values: &'a [f32],
+    pub(crate) k: usize,
+    pub(crate) cols: usize,
+    pub(crate) bias: Option<&'a [f32]>,
 }
 
 /// The k range one micro-kernel call covers: the first one starts the outputs from zero, the
 /// others add to them, the last adds the bias.
-struct Ks {
-    k0: usize,
-    kc: usize,
-    first: bool,
-    last: bool,
+pub(crate) struct Ks {
+    pub(crate) k0: usize,
+    pub(crate) kc: usize,
+    pub(crate) first: bool,
+    pub(crate) last: bool,
 }
 
 /// One `rows x cols` block (rows <= MR, cols <= NR) of the output over one k range, written at
 /// `y` with row stride `ldy`; `x` holds the block's rows with stride `k`. Only the block's own
 /// elements of `y` are read or written.
-fn block(x: &[f32], rows: usize, panel: &Panel, ks: &Ks, y: OutAt, ldy: usize) {
+pub(crate) fn block(x: &[f32], rows: usize, panel: &Panel, ks: &Ks, y: OutAt, ldy: usize) {
     #[cfg(target_arch = "x86_64")]
     {
         // SAFETY: `PackedWeight::new` only packs where `available()` saw AVX-512F, and the

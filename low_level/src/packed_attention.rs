@@ -1,0 +1,350 @@
+//! Attention for f32 inference on the CPU, a block of query rows at a time: the block's scores
+//! against every key, their masked softmax and their product with the values, on `packed`'s
+//! micro-kernel with K and V laid out in its panels once per call.
+//!
+//! candle's gemm packs both operands of both products on every call. With π0's head size of a
+//! few dozen values the scores' product is short in k and the packing costs about as much as
+//! the multiply: a profile of the small preset's chunk put gemm's kernel at ~21% of the time
+//! for ~15% of the FLOPs. Here the scores of a block never leave L1 between the three steps.
+//! The result is the same sum as the unfused path's, in another order of additions.
+
+use candle_core::{DType, Storage, Tensor};
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::kernels::masked_softmax_row;
+use crate::packed::{block, pack_nk, Ks, OutAt, Panel, KC, MR, NR};
+
+/// Multiply-adds under which the attention stays on the calling thread.
+const PAR_MIN_FMAS: usize = 1 << 20;
+
+/// `softmax(q kᵀ * scale + mask) v` with grouped K/V: q (B, H, Lq, hd), k and v
+/// (B, Hkv, Lk, hd), the additive mask (B, 1, Lq, Lk); returns (B, Lq, H * hd). `None` where
+/// this does not run (another dtype or device, no AVX-512, tensors that record a graph).
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: &Tensor,
+    scale: f32,
+) -> Result<Option<Tensor>> {
+    let all = [q, k, v, mask];
+    if !crate::packed::available()
+        || all
+            .iter()
+            .any(|t| t.dtype() != DType::F32 || !t.device().is_cpu() || t.track_op())
+    {
+        return Ok(None);
+    }
+    let (b, h, lq, hd) = q.dims4()?;
+    let (kb, hkv, lk, khd) = k.dims4()?;
+    if (kb, khd) != (b, hd) || v.dims() != k.dims() || hkv == 0 || h % hkv != 0 {
+        return Err(Error::Input(format!(
+            "attention: queries {:?} do not fit keys {:?} and values {:?}",
+            q.dims(),
+            k.dims(),
+            v.dims()
+        )));
+    }
+    if mask.dims() != [b, 1, lq, lk] {
+        return Err(Error::Input(format!(
+            "attention: mask {:?} does not fit scores ({b}, {h}, {lq}, {lk})",
+            mask.dims()
+        )));
+    }
+    let (q, k, v, mask) = (
+        q.contiguous()?,
+        k.contiguous()?,
+        v.contiguous()?,
+        mask.contiguous()?,
+    );
+    let shape = Shape {
+        b,
+        h,
+        hkv,
+        lq,
+        lk,
+        hd,
+    };
+    let out = with_f32(&q, |q| {
+        with_f32(&k, |k| {
+            with_f32(&v, |v| with_f32(&mask, |m| Ok(run(&shape, q, k, v, m, scale))))
+        })
+    })?;
+    Ok(Some(Tensor::from_vec(out, (b, lq, h * hd), q.device())?))
+}
+
+#[derive(Clone, Copy)]
+struct Shape {
+    b: usize,
+    h: usize,
+    hkv: usize,
+    lq: usize,
+    lk: usize,
+    hd: usize,
+}
+
+/// Calls `f` with a contiguous f32 CPU tensor's values.
+fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(candle_core::CpuStorage::F32(data)) = &*storage else {
+        return Err(Error::Input("attention: f32 CPU tensors only".into()));
+    };
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        return Err(Error::Input("attention: tensors must be contiguous".into()));
+    };
+    f(&data[start..end])
+}
+
+/// The output, shared by the row-block tasks: each writes only its own rows' heads.
+#[derive(Clone, Copy)]
+struct Out(*mut f32);
+
+// SAFETY: the tasks write disjoint parts of the output (each its own (sample, head, row) runs).
+unsafe impl Send for Out {}
+// SAFETY: as above.
+unsafe impl Sync for Out {}
+
+impl Out {
+    fn at(self, offset: usize) -> *mut f32 {
+        self.0.wrapping_add(offset)
+    }
+}
+
+/// One K/V group's operands as panels: the keys as the scores' weight (`[Lk, hd]`), the values
+/// transposed as the output's (`[hd, Lk]`).
+struct Group {
+    keys: Vec<f32>,
+    values: Vec<f32>,
+}
+
+fn run(s: &Shape, q: &[f32], k: &[f32], v: &[f32], mask: &[f32], scale: f32) -> Vec<f32> {
+    let Shape {
+        b,
+        h,
+        hkv,
+        lq,
+        lk,
+        hd,
+    } = *s;
+    let groups = h / hkv;
+    let kv = |bi: usize, g: usize| (bi * hkv + g) * lk * hd;
+    let packed: Vec<Group> = (0..b * hkv)
+        .map(|i| {
+            let at = kv(i / hkv, i % hkv);
+            Group {
+                keys: pack_nk(&k[at..at + lk * hd], lk, hd),
+                values: pack_kn(&v[at..at + lk * hd], lk, hd),
+            }
+        })
+        .collect();
+    // A group's query heads are contiguous rows of q: `groups * lq` rows of hd values.
+    let rows = groups * lq;
+    let blocks = rows.div_ceil(MR);
+    let mut out = crate::amx::uninit_vec::<f32>(b * lq * h * hd);
+    let dst = Out(out.as_mut_ptr().cast());
+    let task = |scratch: &mut Scratch, t: usize| {
+        let (bg, blk) = (t / blocks, t % blocks);
+        let (bi, g) = (bg / hkv, bg % hkv);
+        let r0 = blk * MR;
+        let n = (rows - r0).min(MR);
+        let q0 = ((bi * h + g * groups) * lq + r0) * hd;
+        let m0 = bi * lq * lk;
+        let mask_row = |r: usize| {
+            let qi = (r0 + r) % lq;
+            &mask[m0 + qi * lk..m0 + (qi + 1) * lk]
+        };
+        scratch.block(
+            &q[q0..q0 + n * hd],
+            n,
+            &packed[bg],
+            (lk, hd),
+            mask_row,
+            scale,
+        );
+        for r in 0..n {
+            let (head, qi) = (g * groups + (r0 + r) / lq, (r0 + r) % lq);
+            let at = ((bi * lq + qi) * h + head) * hd;
+            // SAFETY: row (bi, qi)'s head `head` is written by this task alone, and the
+            // offset plus hd lies inside the b * lq * h * hd output.
+            unsafe {
+                std::ptr::copy_nonoverlapping(
+                    scratch.out[r * hd..].as_ptr(),
+                    dst.at(at),
+                    hd,
+                )
+            };
+        }
+    };
+    let tasks = b * hkv * blocks;
+    if b * h * lq * lk * hd * 2 >= PAR_MIN_FMAS && rayon::current_num_threads() > 1 {
+        (0..tasks)
+            .into_par_iter()
+            .with_min_len(4)
+            .for_each_init(|| Scratch::new(lk, hd), task);
+    } else {
+        let mut scratch = Scratch::new(lk, hd);
+        (0..tasks).for_each(|t| task(&mut scratch, t));
+    }
+    // SAFETY: every (sample, row, head) run of hd values was written by the task of its row
+    // block, and the tasks cover every row block of every group.
+    unsafe { crate::amx::init_vec(out) }
+}
+
+/// Panels of the transpose of an `[k, n]` row-major matrix: what `pack_nk` gives for its
+/// `[n, k]` transpose, without making it.
+fn pack_kn(w: &[f32], k: usize, n: usize) -> Vec<f32> {
+    let mut panels = vec![0f32; n.div_ceil(NR) * k * NR];
+    for (kk, row) in w.chunks_exact(n).take(k).enumerate() {
+        for (p, cols) in row.chunks(NR).enumerate() {
+            let at = (p * k + kk) * NR;
+            panels[at..at + cols.len()].copy_from_slice(cols);
+        }
+    }
+    panels
+}
+
+/// One task's buffers: a row block's raw scores, probabilities and outputs.
+struct Scratch {
+    scores: Vec<f32>,
+    probs: Vec<f32>,
+    out: Vec<f32>,
+}
+
+impl Scratch {
+    fn new(lk: usize, hd: usize) -> Self {
+        Scratch {
+            scores: vec![0.0; MR * lk],
+            probs: vec![0.0; MR * lk],
+            out: vec![0.0; MR * hd],
+        }
+    }
+
+    /// `n` (<= MR) query rows through the scores, the masked softmax and the values.
+    fn block<'m>(
+        &mut self,
+        q: &[f32],
+        n: usize,
+        group: &Group,
+        (lk, hd): (usize, usize),
+        mask_row: impl Fn(usize) -> &'m [f32],
+        scale: f32,
+    ) {
+        product(q, n, &group.keys, lk, hd, &mut self.scores);
+        for r in 0..n {
+            masked_softmax_row(
+                &self.scores[r * lk..(r + 1) * lk],
+                mask_row(r),
+                scale,
+                &mut self.probs[r * lk..(r + 1) * lk],
+            );
+        }
+        product(&self.probs, n, &group.values, hd, lk, &mut self.out);
+    }
+}
+
+/// `y[n_rows, cols] = x[n_rows, k] Wᵀ` for a packed `[cols, k]` weight, into `y` of row stride
+/// `cols`.
+fn product(x: &[f32], rows: usize, panels: &[f32], cols: usize, k: usize, y: &mut [f32]) {
+    assert!(y.len() >= rows * cols && x.len() >= rows * k);
+    let y_ptr = y.as_mut_ptr();
+    for p in 0..cols.div_ceil(NR) {
+        let panel = Panel {
+            values: &panels[p * k * NR..(p + 1) * k * NR],
+            k,
+            cols: (cols - p * NR).min(NR),
+            bias: None,
+        };
+        for k0 in (0..k).step_by(KC) {
+            let kc = (k - k0).min(KC);
+            let ks = Ks {
+                k0,
+                kc,
+                first: k0 == 0,
+                last: k0 + kc == k,
+            };
+            let at = OutAt(y_ptr.wrapping_add(p * NR), y.len() - p * NR);
+            block(x, rows, &panel, &ks, at, cols);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Tensor};
+
+    use super::*;
+    use crate::nn::{attention as unfused, Mode, MASK_VALUE};
+
+    /// Against the unfused path (candle's products around the masked softmax) on the shapes π0
+    /// runs (the small preset's suffix and prefix, a 3.3B-like head size of 256), ragged ones
+    /// (row blocks and key panels cut short, several key blocks of KC), with masked keys and a
+    /// fully masked query row.
+    #[test]
+    fn packed_attention_matches_the_unfused_products() {
+        if !crate::packed::available() {
+            eprintln!("no AVX-512 on this CPU: the packed attention is not used");
+            return;
+        }
+        let dev = Device::Cpu;
+        for (b, h, hkv, lq, lk, hd) in [
+            (1, 8, 1, 51, 195, 32),
+            (2, 8, 1, 144, 144, 32),
+            (1, 4, 2, 13, 300, 20),
+            (1, 8, 1, 9, 600, 256),
+            (1, 2, 2, 1, 1, 8),
+        ] {
+            let q = Tensor::randn(0f32, 1.0, (b, h, lq, hd), &dev).unwrap();
+            let k = Tensor::randn(0f32, 1.0, (b, hkv, lk, hd), &dev).unwrap();
+            let v = Tensor::randn(0f32, 1.0, (b, hkv, lk, hd), &dev).unwrap();
+            let mut m = vec![0f32; b * lq * lk];
+            for (i, x) in m.iter_mut().enumerate() {
+                let (qi, ki) = ((i / lk) % lq, i % lk);
+                if (qi + ki) % 3 == 0 || qi == lq / 2 {
+                    *x = MASK_VALUE;
+                }
+            }
+            let mask = Tensor::from_vec(m, (b, 1, lq, lk), &dev).unwrap();
+            let scale = (hd as f64).powf(-0.5) as f32;
+            let got = attention(&q, &k, &v, &mask, scale).unwrap().unwrap();
+            let want = unfused_products(&q, &k, &v, &mask, scale as f64);
+            assert_eq!(got.dims(), &[b, lq, h * hd]);
+            let diff = crate::reference::max_abs_diff("attention", &got, &want).unwrap();
+            assert!(diff < 1e-5, "{b}x{h}/{hkv}x{lq}x{lk}x{hd}: {diff}");
+            // And `nn::attention` takes this path for f32 inference.
+            let via_nn = unfused(&q, &k, &v, &mask, Mode::Infer, false).unwrap();
+            let same = crate::reference::max_abs_diff("nn", &via_nn, &got).unwrap();
+            assert_eq!(same, 0.0);
+        }
+        let q = Tensor::zeros((1, 2, 3, 4), DType::F32, &dev).unwrap();
+        let k = Tensor::zeros((1, 1, 5, 4), DType::F32, &dev).unwrap();
+        let bad_mask = Tensor::zeros((1, 1, 3, 4), DType::F32, &dev).unwrap();
+        let err = attention(&q, &k, &k, &bad_mask, 1.0).unwrap_err().to_string();
+        assert!(err.contains("mask"), "{err}");
+    }
+
+    /// The composition: candle's products around the masked softmax, heads repeated.
+    fn unfused_products(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, scale: f64) -> Tensor {
+        let (b, h, lq, hd) = q.dims4().unwrap();
+        let hkv = k.dim(1).unwrap();
+        let rep = |t: &Tensor| {
+            let (_, _, l, d) = t.dims4().unwrap();
+            t.unsqueeze(2)
+                .unwrap()
+                .expand((b, hkv, h / hkv, l, d))
+                .unwrap()
+                .reshape((b, h, l, d))
+                .unwrap()
+        };
+        let scores = (q.matmul(&rep(k).t().unwrap()).unwrap() * scale)
+            .unwrap()
+            .broadcast_add(mask)
+            .unwrap();
+        let p = candle_nn::ops::softmax_last_dim(&scores).unwrap();
+        p.matmul(&rep(v)).unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .reshape((b, lq, h * hd))
+            .unwrap()
+    }
+}
