@@ -416,7 +416,7 @@ impl CustomOp2 for MaskedSoftmax {
 
 multiversion! {
     /// `y = x rsqrt(mean(x²) + eps) (shift + w)`.
-    fn rms_norm_row(x: &[f32], w: &[f32], eps: f32, shift: f32, y: &mut [f32]) {
+    pub(crate) fn rms_norm_row(x: &[f32], w: &[f32], eps: f32, shift: f32, y: &mut [f32]) {
         let ms = sum_map(x, |v| v * v) / x.len() as f32;
         let r = 1.0 / (ms + eps).sqrt();
         for ((o, &v), &w) in y.iter_mut().zip(x).zip(w) {

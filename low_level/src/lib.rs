@@ -9,6 +9,7 @@ pub mod config;
 pub mod dataset;
 pub mod embed;
 pub mod error;
+pub mod expert_step;
 pub mod flow;
 pub mod gemma;
 pub mod kernels;
@@ -24,6 +25,7 @@ pub mod preprocess;
 pub mod reference;
 pub mod serving;
 pub mod siglip;
+pub mod stages;
 pub mod tokenize;
 pub mod train;
 

@@ -396,16 +396,30 @@ impl Pi0Model {
         mode: Mode,
     ) -> Result<(Tensor, Suffix, Tensor)> {
         let suffix = self.embed_suffix(state, x_t, t)?;
-        let (mut outs, _) = forward_shared(
-            &[&self.expert],
-            std::slice::from_ref(&suffix.embs),
-            Some(cache),
-            &ctx.mask,
-            &ctx.rope,
-            mode,
-            Want::OUTPUTS,
-        )?;
-        let out = outs.remove(0);
+        let fused = match mode {
+            Mode::Infer => crate::expert_step::forward(
+                &self.expert,
+                &suffix.embs,
+                cache,
+                &ctx.mask,
+                &ctx.rope,
+            )?,
+            Mode::Train => None,
+        };
+        let out = match fused {
+            Some(out) => out,
+            None => forward_shared(
+                &[&self.expert],
+                std::slice::from_ref(&suffix.embs),
+                Some(cache),
+                &ctx.mask,
+                &ctx.rope,
+                mode,
+                Want::OUTPUTS,
+            )?
+            .0
+            .remove(0),
+        };
         let v = self.suffix.velocity(&out, self.cfg.chunk_size)?;
         Ok((v, suffix, out))
     }

@@ -126,6 +126,11 @@ impl Linear {
         (w.dtype() == DType::BF16).then_some(w)
     }
 
+    /// The f32 panels `pack` laid out, for the fused kernels (`expert_step`).
+    pub(crate) fn packed(&self) -> Option<&PackedWeight> {
+        self.packed.as_deref()
+    }
+
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if let Some(p) = &self.packed {
             if let Some(y) = p.forward(x)? {
@@ -372,6 +377,11 @@ impl Rope {
             cos,
             sin,
         })
+    }
+
+    /// The (B, L, hd/2) halves, as `apply`'s fused kernel reads them.
+    pub(crate) fn halves(&self) -> (&Tensor, &Tensor) {
+        (&self.cos_half, &self.sin_half)
     }
 
     /// The tables of positions `start .. start + len` alone.

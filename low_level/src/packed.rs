@@ -97,7 +97,7 @@ pub(crate) fn check_width(x: &Tensor, k: usize) -> Result<()> {
 }
 
 /// Panels of an `[n, k]` row-major weight.
-pub(crate) fn pack_nk(w: &[f32], n: usize, k: usize) -> Vec<f32> {
+fn pack_nk(w: &[f32], n: usize, k: usize) -> Vec<f32> {
     let mut panels = vec![0f32; n.div_ceil(NR) * k * NR];
     for (j, row) in w.chunks_exact(k).take(n).enumerate() {
         let (p, c) = (j / NR, j % NR);
@@ -154,32 +154,9 @@ impl CustomOp1 for Apply<'_> {
 /// once and used for every block of `MR` rows before the next. Panels are split over the
 /// thread pool when the product is large.
 fn matmul(w: &PackedWeight, x: &[f32], m: usize, y: &mut [std::mem::MaybeUninit<f32>]) {
-    let np = w.n.div_ceil(NR);
+    let np = w.num_panels();
     let out = OutPtr(y.as_mut_ptr().cast(), y.len());
-    let panel = |p: usize| {
-        let cols = (w.n - p * NR).min(NR);
-        let panel = Panel {
-            values: &w.panels[p * w.k * NR..(p + 1) * w.k * NR],
-            k: w.k,
-            cols,
-            bias: w.bias.as_ref().map(|b| &b[p * NR..p * NR + cols]),
-        };
-        for k0 in (0..w.k).step_by(KC) {
-            let kc = (w.k - k0).min(KC);
-            let ks = Ks {
-                k0,
-                kc,
-                first: k0 == 0,
-                last: k0 + kc == w.k,
-            };
-            for r0 in (0..m).step_by(MR) {
-                let rows = (m - r0).min(MR);
-                let xb = &x[r0 * w.k..(r0 + rows) * w.k];
-                let yb = out.at(r0 * w.n + p * NR);
-                block(xb, rows, &panel, &ks, yb, w.n);
-            }
-        }
-    };
+    let panel = |p: usize| w.panel_product(x, m, p, out);
     // With a one-thread pool the calling thread would only hand the work over and wait.
     if m * w.n * w.k >= PAR_MIN_FMAS && np > 1 && rayon::current_num_threads() > 1 {
         (0..np).into_par_iter().for_each(panel);
@@ -188,10 +165,49 @@ fn matmul(w: &PackedWeight, x: &[f32], m: usize, y: &mut [std::mem::MaybeUninit<
     }
 }
 
+impl PackedWeight {
+    /// `(n, k)`: outputs and inputs.
+    pub(crate) fn dims(&self) -> (usize, usize) {
+        (self.n, self.k)
+    }
+
+    pub(crate) fn num_panels(&self) -> usize {
+        self.n.div_ceil(NR)
+    }
+
+    /// Panel `p`'s columns of `y = x Wᵀ + b` for the `m` rows of `x`, into `y` (`m x n`, row
+    /// stride n); the other columns are not touched.
+    pub(crate) fn panel_product(&self, x: &[f32], m: usize, p: usize, y: OutPtr) {
+        assert!(x.len() >= m * self.k && y.1 >= m * self.n && p < self.num_panels());
+        let cols = (self.n - p * NR).min(NR);
+        let panel = Panel {
+            values: &self.panels[p * self.k * NR..(p + 1) * self.k * NR],
+            k: self.k,
+            cols,
+            bias: self.bias.as_ref().map(|b| &b[p * NR..p * NR + cols]),
+        };
+        for k0 in (0..self.k).step_by(KC) {
+            let kc = (self.k - k0).min(KC);
+            let ks = Ks {
+                k0,
+                kc,
+                first: k0 == 0,
+                last: k0 + kc == self.k,
+            };
+            for r0 in (0..m).step_by(MR) {
+                let rows = (m - r0).min(MR);
+                let xb = &x[r0 * self.k..(r0 + rows) * self.k];
+                let yb = y.at(r0 * self.n + p * NR);
+                block(xb, rows, &panel, &ks, yb, self.n);
+            }
+        }
+    }
+}
+
 /// The output buffer, shared by the panel tasks: each writes only its own panel's columns, so
 /// they reach it through raw pointers (no two `&mut` slices of it exist at once).
 #[derive(Clone, Copy)]
-struct OutPtr(*mut f32, usize);
+pub(crate) struct OutPtr(pub(crate) *mut f32, pub(crate) usize);
 
 // SAFETY: the tasks sharing it write disjoint elements (each its panel's columns).
 unsafe impl Send for OutPtr {}
@@ -203,7 +219,7 @@ unsafe impl Sync for OutPtr {}
 pub(crate) struct OutAt(pub(crate) *mut f32, pub(crate) usize);
 
 impl OutPtr {
-    fn at(&self, start: usize) -> OutAt {
+    pub(crate) fn at(&self, start: usize) -> OutAt {
         assert!(start <= self.1, "output offset {start} past {}", self.1);
         OutAt(self.0.wrapping_add(start), self.1 - start)
     }

@@ -13,7 +13,7 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::kernels::masked_softmax_row;
-use crate::packed::{block, pack_nk, Ks, OutAt, Panel, KC, MR, NR};
+use crate::packed::{block, Ks, OutAt, Panel, KC, MR, NR};
 
 /// Multiply-adds under which the attention stays on the calling thread.
 const PAR_MIN_FMAS: usize = 1 << 20;
@@ -38,7 +38,7 @@ pub fn attention(
     }
     let (b, h, lq, hd) = q.dims4()?;
     let (kb, hkv, lk, khd) = k.dims4()?;
-    if (kb, khd) != (b, hd) || v.dims() != k.dims() || hkv == 0 || h % hkv != 0 {
+    if (kb, khd) != (b, hd) || v.dims() != k.dims() || hkv == 0 || !h.is_multiple_of(hkv) {
         return Err(Error::Input(format!(
             "attention: queries {:?} do not fit keys {:?} and values {:?}",
             q.dims(),
@@ -68,7 +68,9 @@ pub fn attention(
     };
     let out = with_f32(&q, |q| {
         with_f32(&k, |k| {
-            with_f32(&v, |v| with_f32(&mask, |m| Ok(run(&shape, q, k, v, m, scale))))
+            with_f32(&v, |v| {
+                with_f32(&mask, |m| Ok(run(&shape, q, k, v, m, scale)))
+            })
         })
     })?;
     Ok(Some(Tensor::from_vec(out, (b, lq, h * hd), q.device())?))
@@ -113,9 +115,36 @@ impl Out {
 
 /// One K/V group's operands as panels: the keys as the scores' weight (`[Lk, hd]`), the values
 /// transposed as the output's (`[hd, Lk]`).
-struct Group {
+pub(crate) struct Group {
     keys: Vec<f32>,
     values: Vec<f32>,
+}
+
+impl Group {
+    /// From `lk` keys and values of `hd` values each, `key(i)` and `value(i)` giving the i-th.
+    pub(crate) fn pack<'a>(
+        lk: usize,
+        hd: usize,
+        key: impl Fn(usize) -> &'a [f32],
+        value: impl Fn(usize) -> &'a [f32],
+    ) -> Self {
+        let mut keys = vec![0f32; lk.div_ceil(NR) * hd * NR];
+        for j in 0..lk {
+            let (p, c) = (j / NR, j % NR);
+            let panel = &mut keys[p * hd * NR..(p + 1) * hd * NR];
+            for (d, &x) in key(j)[..hd].iter().enumerate() {
+                panel[d * NR + c] = x;
+            }
+        }
+        let mut values = vec![0f32; hd.div_ceil(NR) * lk * NR];
+        for j in 0..lk {
+            for (p, cols) in value(j)[..hd].chunks(NR).enumerate() {
+                let at = (p * lk + j) * NR;
+                values[at..at + cols.len()].copy_from_slice(cols);
+            }
+        }
+        Group { keys, values }
+    }
 }
 
 fn run(s: &Shape, q: &[f32], k: &[f32], v: &[f32], mask: &[f32], scale: f32) -> Vec<f32> {
@@ -132,10 +161,13 @@ fn run(s: &Shape, q: &[f32], k: &[f32], v: &[f32], mask: &[f32], scale: f32) -> 
     let packed: Vec<Group> = (0..b * hkv)
         .map(|i| {
             let at = kv(i / hkv, i % hkv);
-            Group {
-                keys: pack_nk(&k[at..at + lk * hd], lk, hd),
-                values: pack_kn(&v[at..at + lk * hd], lk, hd),
-            }
+            let (k, v) = (&k[at..at + lk * hd], &v[at..at + lk * hd]);
+            Group::pack(
+                lk,
+                hd,
+                |j| &k[j * hd..(j + 1) * hd],
+                |j| &v[j * hd..(j + 1) * hd],
+            )
         })
         .collect();
     // A group's query heads are contiguous rows of q: `groups * lq` rows of hd values.
@@ -168,11 +200,7 @@ fn run(s: &Shape, q: &[f32], k: &[f32], v: &[f32], mask: &[f32], scale: f32) -> 
             // SAFETY: row (bi, qi)'s head `head` is written by this task alone, and the
             // offset plus hd lies inside the b * lq * h * hd output.
             unsafe {
-                std::ptr::copy_nonoverlapping(
-                    scratch.out[r * hd..].as_ptr(),
-                    dst.at(at),
-                    hd,
-                )
+                std::ptr::copy_nonoverlapping(scratch.out[r * hd..].as_ptr(), dst.at(at), hd)
             };
         }
     };
@@ -191,28 +219,15 @@ fn run(s: &Shape, q: &[f32], k: &[f32], v: &[f32], mask: &[f32], scale: f32) -> 
     unsafe { crate::amx::init_vec(out) }
 }
 
-/// Panels of the transpose of an `[k, n]` row-major matrix: what `pack_nk` gives for its
-/// `[n, k]` transpose, without making it.
-fn pack_kn(w: &[f32], k: usize, n: usize) -> Vec<f32> {
-    let mut panels = vec![0f32; n.div_ceil(NR) * k * NR];
-    for (kk, row) in w.chunks_exact(n).take(k).enumerate() {
-        for (p, cols) in row.chunks(NR).enumerate() {
-            let at = (p * k + kk) * NR;
-            panels[at..at + cols.len()].copy_from_slice(cols);
-        }
-    }
-    panels
-}
-
 /// One task's buffers: a row block's raw scores, probabilities and outputs.
-struct Scratch {
+pub(crate) struct Scratch {
     scores: Vec<f32>,
     probs: Vec<f32>,
-    out: Vec<f32>,
+    pub(crate) out: Vec<f32>,
 }
 
 impl Scratch {
-    fn new(lk: usize, hd: usize) -> Self {
+    pub(crate) fn new(lk: usize, hd: usize) -> Self {
         Scratch {
             scores: vec![0.0; MR * lk],
             probs: vec![0.0; MR * lk],
@@ -220,8 +235,9 @@ impl Scratch {
         }
     }
 
-    /// `n` (<= MR) query rows through the scores, the masked softmax and the values.
-    fn block<'m>(
+    /// `n` (<= MR) query rows through the scores, the masked softmax and the values, into
+    /// `out` (n x hd).
+    pub(crate) fn block<'m>(
         &mut self,
         q: &[f32],
         n: usize,
@@ -319,7 +335,9 @@ mod tests {
         let q = Tensor::zeros((1, 2, 3, 4), DType::F32, &dev).unwrap();
         let k = Tensor::zeros((1, 1, 5, 4), DType::F32, &dev).unwrap();
         let bad_mask = Tensor::zeros((1, 1, 3, 4), DType::F32, &dev).unwrap();
-        let err = attention(&q, &k, &k, &bad_mask, 1.0).unwrap_err().to_string();
+        let err = attention(&q, &k, &k, &bad_mask, 1.0)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("mask"), "{err}");
     }
 
@@ -341,7 +359,8 @@ mod tests {
             .broadcast_add(mask)
             .unwrap();
         let p = candle_nn::ops::softmax_last_dim(&scores).unwrap();
-        p.matmul(&rep(v)).unwrap()
+        p.matmul(&rep(v))
+            .unwrap()
             .transpose(1, 2)
             .unwrap()
             .reshape((b, lq, h * hd))
