@@ -2,11 +2,11 @@
 //! against every key, their masked softmax and their product with the values, on `packed`'s
 //! micro-kernel with K and V laid out in its panels once per call.
 //!
-//! candle's gemm packs both operands of both products on every call. With π0's head size of a
-//! few dozen values the scores' product is short in k and the packing costs about as much as
-//! the multiply: a profile of the small preset's chunk put gemm's kernel at ~21% of the time
-//! for ~15% of the FLOPs. Here the scores of a block never leave L1 between the three steps.
-//! The result is the same sum as the unfused path's, in another order of additions.
+//! candle's gemm packs both operands of both products on every call, and at π0's head sizes
+//! the scores' product is short in k. Here a block's scores never leave L1 between the three
+//! steps, and the row blocks are spread over the pool: the small preset's f32 chunk went from
+//! 50-56 to 38-46 ms (`docs/perf.md`). The result is the same sum as the unfused path's, in
+//! another order of additions.
 
 use candle_core::{DType, Storage, Tensor};
 use rayon::prelude::*;
