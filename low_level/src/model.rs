@@ -355,17 +355,39 @@ impl Pi0Model {
             self.compute,
             &self.device,
         )?;
-        let (outs, cache) = forward_shared(
-            &[&self.lm],
-            std::slice::from_ref(&prefix.embs),
-            None,
-            &m,
-            &rope,
-            mode,
-            want,
-        )?;
+        let (outs, cache) = self.run_stack(&self.lm, &prefix.embs, None, &m, &rope, mode, want)?;
         let cache = cache.ok_or_else(|| Error::Input("prefill produced no cache".into()))?;
         Ok((outs, cache))
+    }
+
+    /// One stream through `forward_shared`, or for inference where its projections have f32
+    /// panels through `fused_stack`, which computes the same as one parallel region.
+    #[allow(clippy::too_many_arguments)]
+    fn run_stack(
+        &self,
+        stack: &GemmaStack,
+        x: &Tensor,
+        cache: Option<&KvCache>,
+        mask: &Tensor,
+        rope: &Rope,
+        mode: Mode,
+        want: Want,
+    ) -> Result<(Vec<Tensor>, Option<KvCache>)> {
+        if mode == Mode::Infer {
+            if let Some((out, kv)) = crate::fused_stack::forward(stack, x, cache, mask, rope, want)?
+            {
+                return Ok((out.into_iter().collect(), kv));
+            }
+        }
+        forward_shared(
+            &[stack],
+            std::slice::from_ref(x),
+            cache,
+            mask,
+            rope,
+            mode,
+            want,
+        )
     }
 
     /// The suffix mask over [prefix ; suffix] keys and the suffix positions: the same at every
@@ -396,21 +418,10 @@ impl Pi0Model {
         mode: Mode,
     ) -> Result<(Tensor, Suffix, Tensor)> {
         let suffix = self.embed_suffix(state, x_t, t)?;
-        let fused = match mode {
-            Mode::Infer => crate::expert_step::forward(
+        let out = self
+            .run_stack(
                 &self.expert,
                 &suffix.embs,
-                cache,
-                &ctx.mask,
-                &ctx.rope,
-            )?,
-            Mode::Train => None,
-        };
-        let out = match fused {
-            Some(out) => out,
-            None => forward_shared(
-                &[&self.expert],
-                std::slice::from_ref(&suffix.embs),
                 Some(cache),
                 &ctx.mask,
                 &ctx.rope,
@@ -418,8 +429,7 @@ impl Pi0Model {
                 Want::OUTPUTS,
             )?
             .0
-            .remove(0),
-        };
+            .remove(0);
         let v = self.suffix.velocity(&out, self.cfg.chunk_size)?;
         Ok((v, suffix, out))
     }

@@ -126,7 +126,7 @@ impl Linear {
         (w.dtype() == DType::BF16).then_some(w)
     }
 
-    /// The f32 panels `pack` laid out, for the fused kernels (`expert_step`).
+    /// The f32 panels `pack` laid out, for the fused stack (`fused_stack`).
     pub(crate) fn packed(&self) -> Option<&PackedWeight> {
         self.packed.as_deref()
     }

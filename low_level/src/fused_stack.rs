@@ -1,19 +1,21 @@
-//! One denoising step of the action expert for f32 inference on the CPU: every layer over the
-//! suffix tokens, attending the cached prefix, as one parallel region (`stages`) over plain
-//! buffers instead of ~30 candle ops a layer, each its own hand-off to the thread pool.
+//! A Gemma stack's layers for f32 inference on the CPU as one parallel region (`stages`) over
+//! plain buffers, instead of ~30 candle ops a layer, each its own hand-off to the thread pool:
+//! the expert over the suffix at each denoising step, attending the cached prefix, and the
+//! backbone over the prefix, filling that cache.
 //!
-//! It computes what `gemma::forward_shared` computes for the expert alone with a prefix cache,
-//! with the same kernels and roundings (the packed products, RMSNorm, RoPE, GeGLU, the residual
-//! adds), the attention as `packed_attention` does it; the two paths agree up to the order of
-//! the attention's additions. It runs where every projection of the stack has f32 panels
-//! (`Linear::pack`): f32 models, and bf16 ones whose weights are too small for the tile unit.
+//! It computes what `gemma::forward_shared` computes for one stream, with the same kernels and
+//! roundings (the packed products, RMSNorm, RoPE, GeGLU, the residual adds), the attention as
+//! `packed_attention` does it; the two paths agree up to the order of the attention's
+//! additions. It runs where every projection of the stack has f32 panels (`Linear::pack`): f32
+//! models whose packed copies fit the budget, and bf16 ones whose weights are too small for
+//! the tile unit.
 
 use std::sync::OnceLock;
 
 use candle_core::{DType, Layout, Storage, Tensor};
 
 use crate::error::{Error, Result};
-use crate::gemma::{GemmaStack, KvCache};
+use crate::gemma::{GemmaStack, KvCache, Want};
 use crate::kernels::{geglu_into_up, rms_norm_row};
 use crate::nn::Rope;
 use crate::packed::{PackedWeight, MR, NR};
@@ -23,17 +25,18 @@ use crate::stages::{Shared, Stage};
 /// Rows per chunk of the row-wise stages (norms, residual adds, RoPE).
 const ROWS: usize = 8;
 
-/// The expert's output after its final norm, (B, Ls, width), for the suffix embeddings `x`
-/// (B, Ls, width), the prefix `cache` and the step's `mask` (B, 1, Ls, Lp + Ls) and `rope`
-/// (suffix positions); `None` where this path does not run (a projection without f32 panels,
-/// another dtype or device, inputs that record a graph).
+/// `forward_shared` for the one stream `stack` over `x` (B, L, width), attending `[cache ; x]`
+/// under `mask` (B, 1, L, Lc + L) with `rope` at x's positions, reading back what `want` asks
+/// (`outputs_from` 0 or past the one stream); `None` where this path does not run (a
+/// projection without f32 panels, another dtype or device, inputs that record a graph).
 pub fn forward(
     stack: &GemmaStack,
     x: &Tensor,
-    cache: &KvCache,
+    cache: Option<&KvCache>,
     mask: &Tensor,
     rope: &Rope,
-) -> Result<Option<Tensor>> {
+    want: Want,
+) -> Result<Option<(Option<Tensor>, Option<KvCache>)>> {
     let Some(weights) = stack
         .layers
         .iter()
@@ -54,19 +57,25 @@ pub fn forward(
     };
     let (cos, sin) = rope.halves();
     let f32_cpu = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op();
+    let cached = cache.map_or(&[][..], |c| &c.k[..]).iter();
+    let cached = cached.chain(cache.map_or(&[][..], |c| &c.v[..]));
     if weights.is_empty()
         || !crate::packed::available()
         || ![x, mask, cos, sin].into_iter().all(f32_cpu)
-        || !cache.k.iter().chain(&cache.v).all(f32_cpu)
+        || !cached.clone().all(f32_cpu)
     {
         return Ok(None);
     }
+    let outputs = want.outputs_from == 0;
     let c = &stack.cfg;
-    let (b, ls, w) = x.dims3()?;
+    let (b, l, w) = x.dims3()?;
     let dims = Dims {
         b,
-        ls,
-        lp: cache.k.first().map_or(Ok(0), |k| k.dim(2))?,
+        l,
+        lc: match cache {
+            Some(c) => c.k.first().map_or(Ok(0), |k| k.dim(2))?,
+            None => 0,
+        },
         w,
         nh: c.num_heads,
         nkv: c.num_kv_heads,
@@ -94,33 +103,33 @@ pub fn forward(
         eps: c.rms_norm_eps as f32,
     };
     // The cache is read where it lies: at the 3.3B preset it is tens of MB per step.
-    let (ks, vs): (Vec<Tensor>, Vec<Tensor>) = (
-        cache
-            .k
+    let contiguous = |ts: &[Tensor]| -> Result<Vec<Tensor>> {
+        Ok(ts
             .iter()
             .map(|t| t.contiguous())
-            .collect::<candle_core::Result<_>>()?,
-        cache
-            .v
-            .iter()
-            .map(|t| t.contiguous())
-            .collect::<candle_core::Result<_>>()?,
-    );
+            .collect::<candle_core::Result<_>>()?)
+    };
+    let (ks, vs) = match cache {
+        Some(c) => (contiguous(&c.k)?, contiguous(&c.v)?),
+        None => (Vec::new(), Vec::new()),
+    };
     let (kg, vg): (Vec<_>, Vec<_>) = (
         ks.iter().map(|t| t.storage_and_layout()).collect(),
         vs.iter().map(|t| t.storage_and_layout()).collect(),
     );
-    let prefix_k = kg
+    let cache_k = kg
         .iter()
         .map(|(s, l)| f32_values(s, l))
         .collect::<Result<Vec<_>>>()?;
-    let prefix_v = vg
+    let cache_v = vg
         .iter()
         .map(|(s, l)| f32_values(s, l))
         .collect::<Result<Vec<_>>>()?;
 
-    let m = b * ls;
+    let depth = weights.len();
+    let m = b * l;
     let (qd, kd) = (dims.nh * dims.hd, dims.nkv * dims.hd);
+    let kv_len = if want.kv { b * kd * l } else { 0 };
     let mut bufs = Buffers {
         x: values(x)?,
         hn: vec![0.0; m * w],
@@ -131,10 +140,11 @@ pub fn forward(
         tmp: vec![0.0; m * w],
         gate: vec![0.0; m * dims.f],
         up: vec![0.0; m * dims.f],
-        out: vec![0.0; m * w],
+        out: vec![0.0; if outputs { m * w } else { 0 }],
+        kv: (0..2 * depth).map(|_| vec![0.0; kv_len]).collect(),
     };
-    let sh = bufs.shared();
-    let groups: Vec<Vec<OnceLock<Group>>> = (0..weights.len())
+    let (sh, kv_sh) = (bufs.shared(), bufs.shared_kv());
+    let groups: Vec<Vec<OnceLock<Group>>> = (0..depth)
         .map(|_| (0..b * dims.nkv).map(|_| OnceLock::new()).collect())
         .collect();
     let step = Step {
@@ -144,15 +154,24 @@ pub fn forward(
     };
     let mut stages = vec![step.norm_stage(None, &input_norms[0], sh.hn)];
     for (i, lw) in weights.iter().enumerate() {
-        let prefix = (prefix_k[i], prefix_v[i]);
-        stages.push(step.qkv_stage(lw));
-        stages.push(step.rope_stage(prefix, &groups[i]));
+        let last = i + 1 == depth;
+        // Without outputs the last layer stops at its keys and values.
+        let queried = outputs || !last;
+        let from_cache = match cache {
+            Some(_) => (cache_k[i], cache_v[i]),
+            None => (&[][..], &[][..]),
+        };
+        let kv_out = want.kv.then(|| (kv_sh[2 * i], kv_sh[2 * i + 1]));
+        stages.push(step.qkv_stage(lw, queried));
+        stages.push(step.rope_stage(from_cache, &groups[i], kv_out, queried));
+        if !queried {
+            break;
+        }
         stages.push(step.attention_stage(&groups[i]));
         stages.push(product_stage(lw.o, sh.att, sh.tmp, m));
         stages.push(step.norm_stage(Some(sh.tmp), &post_norms[i], sh.hn));
         stages.push(step.mlp_input_stage(lw));
         stages.push(product_stage(lw.down, sh.up, sh.tmp, m));
-        let last = i + 1 == weights.len();
         let (next, dst) = match last {
             true => (&final_norm, sh.out),
             false => (&input_norms[i + 1], sh.hn),
@@ -161,11 +180,34 @@ pub fn forward(
     }
     crate::stages::run(&stages);
     drop(stages);
-    Ok(Some(Tensor::from_vec(
-        std::mem::take(&mut bufs.out),
-        (b, ls, w),
-        x.device(),
-    )?))
+    let dev = x.device();
+    let out = match outputs {
+        true => Some(Tensor::from_vec(
+            std::mem::take(&mut bufs.out),
+            (b, l, w),
+            dev,
+        )?),
+        false => None,
+    };
+    let kv = match want.kv {
+        true => {
+            let mut cache = KvCache {
+                k: Vec::with_capacity(depth),
+                v: Vec::with_capacity(depth),
+            };
+            let shape = (b, dims.nkv, l, dims.hd);
+            for (i, t) in bufs.kv.drain(..).enumerate() {
+                let t = Tensor::from_vec(t, shape, dev)?;
+                match i % 2 {
+                    0 => cache.k.push(t),
+                    _ => cache.v.push(t),
+                }
+            }
+            Some(cache)
+        }
+        false => None,
+    };
+    Ok(Some((out, kv)))
 }
 
 /// A layer's projections as f32 panels.
@@ -182,9 +224,9 @@ struct Weights<'a> {
 #[derive(Clone, Copy)]
 struct Dims {
     b: usize,
-    /// Suffix and prefix tokens.
-    ls: usize,
-    lp: usize,
+    /// The stream's tokens, and the cached ones it attends before them.
+    l: usize,
+    lc: usize,
     w: usize,
     nh: usize,
     nkv: usize,
@@ -196,12 +238,12 @@ impl Dims {
     fn check(
         &self,
         weights: &[Weights],
-        cache: &KvCache,
+        cache: Option<&KvCache>,
         mask: &Tensor,
         cos: &Tensor,
     ) -> Result<()> {
         let (qd, kd) = (self.nh * self.hd, self.nkv * self.hd);
-        let bad = |what: String| Err(Error::Input(format!("expert step: {what}")));
+        let bad = |what: String| Err(Error::Input(format!("fused stack: {what}")));
         if self.nkv == 0 || !self.nh.is_multiple_of(self.nkv) || !self.hd.is_multiple_of(2) {
             return bad(format!(
                 "{} heads over {} K/V heads of {}",
@@ -225,26 +267,28 @@ impl Dims {
                 ));
             }
         }
-        if cache.k.len() != weights.len() || cache.v.len() != weights.len() {
-            return bad(format!(
-                "a cache of {} layers for {}",
-                cache.k.len(),
-                weights.len()
-            ));
+        if let Some(cache) = cache {
+            if cache.k.len() != weights.len() || cache.v.len() != weights.len() {
+                return bad(format!(
+                    "a cache of {} layers for {}",
+                    cache.k.len(),
+                    weights.len()
+                ));
+            }
+            let kv = [self.b, self.nkv, self.lc, self.hd];
+            if let Some(t) = cache.k.iter().chain(&cache.v).find(|t| t.dims() != kv) {
+                return bad(format!("cached K/V {:?}, expected {kv:?}", t.dims()));
+            }
         }
-        let kv = [self.b, self.nkv, self.lp, self.hd];
-        if let Some(t) = cache.k.iter().chain(&cache.v).find(|t| t.dims() != kv) {
-            return bad(format!("cached K/V {:?}, expected {kv:?}", t.dims()));
-        }
-        if mask.dims() != [self.b, 1, self.ls, self.lp + self.ls] {
+        if mask.dims() != [self.b, 1, self.l, self.lc + self.l] {
             return bad(format!(
                 "mask {:?} for {} + {} keys",
                 mask.dims(),
-                self.lp,
-                self.ls
+                self.lc,
+                self.l
             ));
         }
-        if cos.dims() != [self.b, self.ls, self.hd / 2] {
+        if cos.dims() != [self.b, self.l, self.hd / 2] {
             return bad(format!("rope tables {:?}", cos.dims()));
         }
         Ok(())
@@ -259,7 +303,8 @@ struct Inputs {
     eps: f32,
 }
 
-/// The step's activations, `m = B * Ls` rows each.
+/// The pass's activations, `m = B * L` rows each, and with `Want::kv` each layer's K and V
+/// (B, Hkv, L, hd), K after RoPE.
 struct Buffers {
     /// The residual stream.
     x: Vec<f32>,
@@ -275,6 +320,7 @@ struct Buffers {
     /// The MLP's up product, then its hidden state (GeGLU in place).
     up: Vec<f32>,
     out: Vec<f32>,
+    kv: Vec<Vec<f32>>,
 }
 
 #[derive(Clone, Copy)]
@@ -306,16 +352,28 @@ impl Buffers {
             out: Shared::new(&mut self.out),
         }
     }
+
+    fn shared_kv(&mut self) -> Vec<Shared> {
+        self.kv.iter_mut().map(|t| Shared::new(t)).collect()
+    }
 }
 
 fn f32_values<'a>(s: &'a Storage, l: &Layout) -> Result<&'a [f32]> {
     let Storage::Cpu(candle_core::CpuStorage::F32(data)) = s else {
-        return Err(Error::Input("expert step: f32 CPU cache only".into()));
+        return Err(Error::Input("fused stack: f32 CPU cache only".into()));
     };
     let (start, end) = l
         .contiguous_offsets()
-        .ok_or_else(|| Error::Input("expert step: the cache must be contiguous".into()))?;
+        .ok_or_else(|| Error::Input("fused stack: the cache must be contiguous".into()))?;
     Ok(&data[start..end])
+}
+
+/// `dst`'s rows of `row(j)`'s values.
+fn copy_rows<'x>(row: &impl Fn(usize) -> &'x [f32], dst: &mut [f32]) {
+    let hd = row(0).len();
+    for (j, out) in dst.chunks_exact_mut(hd).enumerate() {
+        out.copy_from_slice(row(j));
+    }
 }
 
 /// `dst = src Wᵀ`, one panel of output columns per chunk.
@@ -337,11 +395,11 @@ struct Step<'a> {
 
 impl<'a> Step<'a> {
     fn row_chunks(&self) -> usize {
-        (self.d.b * self.d.ls).div_ceil(ROWS)
+        (self.d.b * self.d.l).div_ceil(ROWS)
     }
 
     fn rows(&self, chunk: usize) -> std::ops::Range<usize> {
-        let m = self.d.b * self.d.ls;
+        let m = self.d.b * self.d.l;
         chunk * ROWS..((chunk + 1) * ROWS).min(m)
     }
 
@@ -363,11 +421,11 @@ impl<'a> Step<'a> {
         })
     }
 
-    /// q, k and v of the normed input, one panel of one of them per chunk.
-    fn qkv_stage(&self, l: &Weights<'a>) -> Stage<'a> {
-        let (m, sh) = (self.d.b * self.d.ls, self.sh);
+    /// q (where `queried`), k and v of the normed input, one panel of one of them per chunk.
+    fn qkv_stage(&self, l: &Weights<'a>, queried: bool) -> Stage<'a> {
+        let (m, sh) = (self.d.b * self.d.l, self.sh);
         let (q, k, v) = (l.q, l.k, l.v);
-        let (nq, nk) = (q.num_panels(), k.num_panels());
+        let (nq, nk) = (if queried { q.num_panels() } else { 0 }, k.num_panels());
         Stage::new(nq + 2 * nk, move |c| {
             // SAFETY: no chunk of this stage writes hn; chunk c writes one panel of one output.
             let x = unsafe { sh.hn.get(0, sh.hn.len()) };
@@ -379,25 +437,26 @@ impl<'a> Step<'a> {
         })
     }
 
-    /// RoPE on the suffix keys, and each K/V group's keys and values (cached prefix, then
-    /// suffix) laid out as panels; RoPE on the queries, a block of rows per chunk.
+    /// RoPE on the stream's keys, and each K/V group's keys and values (cached, then the
+    /// stream's) laid out as panels where `queried`, copied out to `kv_out` where asked; RoPE
+    /// on the queries where `queried`, a block of rows per chunk.
     fn rope_stage(
         &self,
-        (prefix_k, prefix_v): (&'a [f32], &'a [f32]),
+        (cache_k, cache_v): (&'a [f32], &'a [f32]),
         groups: &'a [OnceLock<Group>],
+        kv_out: Option<(Shared, Shared)>,
+        queried: bool,
     ) -> Stage<'a> {
         let Dims {
-            ls,
-            lp,
-            nh,
-            nkv,
-            hd,
-            ..
+            l, lc, nh, nkv, hd, ..
         } = self.d;
         let (inputs, sh) = (self.inputs, self.sh);
         let (qd, kd, half) = (nh * hd, nkv * hd, hd / 2);
         let n_groups = groups.len();
-        let rows: Vec<_> = (0..self.row_chunks()).map(|c| self.rows(c)).collect();
+        let rows: Vec<_> = match queried {
+            true => (0..self.row_chunks()).map(|c| self.rows(c)).collect(),
+            false => Vec::new(),
+        };
         let rotate = move |x: &mut [f32], row: usize| {
             let (cos, sin) = (
                 &inputs.cos[row * half..(row + 1) * half],
@@ -422,30 +481,37 @@ impl<'a> Step<'a> {
                 return;
             }
             let (bi, g) = (c / nkv, c % nkv);
-            for t in 0..ls {
-                let r = bi * ls + t;
-                // SAFETY: group (bi, g)'s columns of the suffix keys are this chunk's alone.
+            for t in 0..l {
+                let r = bi * l + t;
+                // SAFETY: group (bi, g)'s columns of the stream's keys are this chunk's alone.
                 rotate(unsafe { sh.k.get_mut(r * kd + g * hd, hd) }, r);
             }
-            let cached = |t: &'a [f32]| move |j: usize| &t[((bi * nkv + g) * lp + j) * hd..][..hd];
-            let suffix = |s: Shared| {
+            let own = |s: Shared| {
                 move |j: usize| {
                     // SAFETY: as above; written before this read, by this chunk (keys) or by
                     // the stage before (values).
-                    unsafe { s.get((bi * ls + j) * kd + g * hd, hd) }
+                    unsafe { s.get((bi * l + j) * kd + g * hd, hd) }
                 }
             };
-            let (pk, pv, sk, sv) = (
-                cached(prefix_k),
-                cached(prefix_v),
-                suffix(sh.k),
-                suffix(sh.v),
-            );
+            let (sk, sv) = (own(sh.k), own(sh.v));
+            if let Some((k_out, v_out)) = kv_out {
+                // SAFETY: group (bi, g)'s (L, hd) blocks of this layer's outputs are this
+                // chunk's alone.
+                unsafe {
+                    copy_rows(&sk, k_out.get_mut(c * l * hd, l * hd));
+                    copy_rows(&sv, v_out.get_mut(c * l * hd, l * hd));
+                }
+            }
+            if !queried {
+                return;
+            }
+            let cached = |t: &'a [f32]| move |j: usize| &t[(c * lc + j) * hd..][..hd];
+            let (ck, cv) = (cached(cache_k), cached(cache_v));
             let group = Group::pack(
-                lp + ls,
+                lc + l,
                 hd,
-                |j| if j < lp { pk(j) } else { sk(j - lp) },
-                |j| if j < lp { pv(j) } else { sv(j - lp) },
+                |j| if j < lc { ck(j) } else { sk(j - lc) },
+                |j| if j < lc { cv(j) } else { sv(j - lc) },
             );
             // Each group's cell is set once, by its own chunk.
             let _ = groups[c].set(group);
@@ -456,25 +522,21 @@ impl<'a> Step<'a> {
     /// of `MR` rows per chunk.
     fn attention_stage(&self, groups: &'a [OnceLock<Group>]) -> Stage<'a> {
         let Dims {
-            ls,
-            lp,
-            nh,
-            nkv,
-            hd,
-            ..
+            l, lc, nh, nkv, hd, ..
         } = self.d;
         let (inputs, sh) = (self.inputs, self.sh);
-        let (qd, lk, per_group) = (nh * hd, lp + ls, nh / nkv);
-        let blocks = (per_group * ls).div_ceil(MR);
+        let (qd, lk, per_group) = (nh * hd, lc + l, nh / nkv);
+        let blocks = (per_group * l).div_ceil(MR);
         let scale = (hd as f64).powf(-0.5) as f32;
         Stage::new(groups.len() * blocks, move |c| {
             let (bg, r0) = (c / blocks, (c % blocks) * MR);
             let (bi, g) = (bg / nkv, bg % nkv);
-            let n = (per_group * ls - r0).min(MR);
-            // (row of q, head) of the block's i-th row: heads in order, each over the suffix.
+            let n = (per_group * l - r0).min(MR);
+            // (offset in q, token row) of the block's i-th row: heads in order, each over the
+            // stream's tokens.
             let at = |i: usize| {
-                let (h, t) = (g * per_group + (r0 + i) / ls, (r0 + i) % ls);
-                ((bi * ls + t) * qd + h * hd, bi * ls + t)
+                let (h, t) = (g * per_group + (r0 + i) / l, (r0 + i) % l);
+                ((bi * l + t) * qd + h * hd, bi * l + t)
             };
             let mut rows = vec![0f32; n * hd];
             for (i, dst) in rows.chunks_exact_mut(hd).enumerate() {
@@ -500,7 +562,7 @@ impl<'a> Step<'a> {
 
     /// The MLP's gate and up products and their GeGLU, one panel of columns per chunk.
     fn mlp_input_stage(&self, l: &Weights<'a>) -> Stage<'a> {
-        let (m, f, sh) = (self.d.b * self.d.ls, self.d.f, self.sh);
+        let (m, f, sh) = (self.d.b * self.d.l, self.d.f, self.sh);
         let (gate, up) = (l.gate, l.up);
         Stage::new(gate.num_panels(), move |p| {
             // SAFETY: no chunk of this stage writes hn; chunk p writes panel p's columns of
@@ -530,48 +592,98 @@ mod tests {
     use super::*;
     use crate::checkpoint::RandomSource;
     use crate::config::{Pi0Config, WeightDtype};
-    use crate::gemma::{forward_shared, Want};
+    use crate::gemma::forward_shared;
     use crate::model::Pi0Model;
     use crate::nn::Mode;
 
-    /// The fused step against `forward_shared` over the same packed weights, on the small
-    /// preset's expert and on one with several K/V heads and a batch of two, with padded
-    /// prefixes.
+    fn diff(what: &str, got: &Tensor, want: &Tensor) -> f32 {
+        crate::reference::max_abs_diff(what, got, want).unwrap()
+    }
+
+    /// Against `forward_shared` over the same packed weights, on the small preset and on a
+    /// variant with two K/V heads of 48 values and a batch of two with padded prefixes: the
+    /// expert's denoising step over a cache, and the backbone's prefill with and without its
+    /// output (the last layer then stops at its keys and values).
     #[test]
-    fn the_fused_expert_step_matches_the_shared_forward() {
+    fn the_fused_stack_matches_the_shared_forward() {
         if !crate::packed::available() {
-            eprintln!("no AVX-512 on this CPU: the fused step is not used");
+            eprintln!("no AVX-512 on this CPU: the fused stack is not used");
             return;
         }
         let dev = Device::Cpu;
         let mut wide = Pi0Config::small();
-        wide.expert.num_kv_heads = 2;
-        wide.expert.head_dim = 48;
-        wide.backbone.num_kv_heads = 2;
-        wide.backbone.head_dim = 48;
+        for g in [&mut wide.expert, &mut wide.backbone] {
+            g.num_kv_heads = 2;
+            g.head_dim = 48;
+        }
         for (cfg, b) in [(Pi0Config::small(), 1), (wide, 2)] {
             let mut model =
                 Pi0Model::new(&cfg, &mut RandomSource::new(3, WeightDtype::F32, &dev)).unwrap();
             model.pack_for_inference().unwrap();
             let lp = 40;
-            let c = &cfg.backbone;
-            let kv = || {
-                (0..c.depth)
-                    .map(|_| {
-                        Tensor::randn(0f32, 1.0, (b, c.num_kv_heads, lp, c.head_dim), &dev).unwrap()
-                    })
-                    .collect::<Vec<_>>()
-            };
-            let cache = KvCache { k: kv(), v: kv() };
             let pad: Vec<Vec<bool>> = (0..b)
                 .map(|i| (0..lp).map(|j| j < lp - 7 * i).collect())
                 .collect();
+            // A causal block at the end as well, so the mask is not all one block.
+            let flags = crate::mask::TokenFlags {
+                pad: pad.clone(),
+                ar: (0..b).map(|_| (0..lp).map(|j| j >= 30).collect()).collect(),
+            };
+            let c = &cfg.backbone;
+            let mask =
+                crate::mask::additive(&crate::mask::block_mask(&flags), b, lp, lp, &dev).unwrap();
+            let positions = crate::mask::positions(&pad);
+            let rope = Rope::new(&positions, c.head_dim, c.rope_theta, DType::F32, &dev).unwrap();
+            let x = Tensor::randn(0f32, 1.0, (b, lp, c.width), &dev).unwrap();
+            for want in [Want::KV, Want::OUTPUTS_AND_KV] {
+                let (out, kv) = forward(&model.lm, &x, None, &mask, &rope, want)
+                    .unwrap()
+                    .expect("every backbone projection is packed");
+                let (outs, cache) = forward_shared(
+                    &[&model.lm],
+                    std::slice::from_ref(&x),
+                    None,
+                    &mask,
+                    &rope,
+                    Mode::Infer,
+                    want,
+                )
+                .unwrap();
+                let (kv, cache) = (kv.unwrap(), cache.unwrap());
+                for (i, (k, v)) in kv.k.iter().zip(&kv.v).enumerate() {
+                    assert!(diff("k", k, &cache.k[i]) < 1e-5, "layer {i} keys");
+                    assert!(diff("v", v, &cache.v[i]) < 1e-5, "layer {i} values");
+                }
+                match out {
+                    Some(out) => assert!(diff("prefix", &out, &outs[0]) < 1e-5),
+                    None => assert!(want == Want::KV && outs.is_empty()),
+                }
+            }
+            let cache = model
+                .prefill(
+                    &crate::model::Prefix {
+                        embs: x.clone(),
+                        flags: flags.clone(),
+                        vision_hidden: Vec::new(),
+                        image_embs: Vec::new(),
+                        lang_emb: x.clone(),
+                    },
+                    Mode::Infer,
+                )
+                .unwrap();
             let ctx = model.step_context(&pad).unwrap();
             let ls = cfg.chunk_size + 1;
             let x = Tensor::randn(0f32, 1.0, (b, ls, cfg.expert.width), &dev).unwrap();
-            let got = forward(&model.expert, &x, &cache, &ctx.mask, &ctx.rope)
-                .unwrap()
-                .expect("every expert projection is packed");
+            let (got, _) = forward(
+                &model.expert,
+                &x,
+                Some(&cache),
+                &ctx.mask,
+                &ctx.rope,
+                Want::OUTPUTS,
+            )
+            .unwrap()
+            .expect("every expert projection is packed");
             let (want, _) = forward_shared(
                 &[&model.expert],
                 std::slice::from_ref(&x),
@@ -582,8 +694,8 @@ mod tests {
                 Want::OUTPUTS,
             )
             .unwrap();
-            let diff = crate::reference::max_abs_diff("expert", &got, &want[0]).unwrap();
-            assert!(diff < 1e-5, "batch {b}: {diff}");
+            let d = diff("expert", &got.unwrap(), &want[0]);
+            assert!(d < 1e-5, "batch {b}: {d}");
         }
     }
 }
