@@ -6,7 +6,8 @@
 //! vision: 512 and 768 rows at 1152).
 //! Set `RAYON_NUM_THREADS=1` for one core. `-- train`: the small preset's training shapes.
 //! `-- stream` (and `-- stream prefix`): the 3.3B expert's (backbone's) products over distinct
-//! weights, as a denoising step (the prefix) reads them from memory. `-- attention`: the 3.3B
+//! weights, as a denoising step (the prefix) reads them from memory. `-- product M K N`: one
+//! bf16 product on the tile kernel, its weight cached. `-- attention`: the 3.3B
 //! attention products, f32 against the tiles.
 
 use candle_core::{DType, Device, Tensor};
@@ -54,6 +55,10 @@ fn main() -> Result<(), low_level::Error> {
         (816, 16384, 2048),
         (768, 1152, 4304),
     ];
+    // `-- product M K N`: one bf16 product on the tile kernel, its weight cached.
+    if std::env::args().nth(1).as_deref() == Some("product") {
+        return product(&dev);
+    }
     if std::env::args().any(|a| a == "stream") {
         if std::env::args().any(|a| a == "prefix") {
             return stream_prefix(&dev);
@@ -116,6 +121,37 @@ fn main() -> Result<(), low_level::Error> {
             cell(ours)
         );
     }
+    Ok(())
+}
+
+/// `-- product M K N`: `x[M, K] wᵀ` for a bf16 `[N, K]` weight on the tile kernel, 50 times
+/// over the same weight (cached where it fits), the time and FLOP rate of one.
+fn product(dev: &Device) -> Result<(), low_level::Error> {
+    if !low_level::amx::available() {
+        println!("no AMX here");
+        return Ok(());
+    }
+    let dim = |i: usize| -> Result<usize, low_level::Error> {
+        std::env::args()
+            .nth(i)
+            .and_then(|a| a.parse().ok())
+            .ok_or_else(|| low_level::Error::Input("usage: -- product M K N".into()))
+    };
+    let (m, k, n) = (dim(2)?, dim(3)?, dim(4)?);
+    let w = Tensor::randn(0f32, 1., (n, k), dev)?.to_dtype(DType::BF16)?;
+    let x = Tensor::randn(0f32, 1., (m, k), dev)?;
+    low_level::amx::linear(&x, &w, None)?;
+    let reps = 50;
+    let t = std::time::Instant::now();
+    for _ in 0..reps {
+        low_level::amx::linear(&x, &w, None)?;
+    }
+    let s = t.elapsed().as_secs_f64() / reps as f64;
+    println!(
+        "{m} x {k} x {n}: {:.2} ms ({:.0} GFLOP/s)",
+        s * 1e3,
+        2.0 * (m * n * k) as f64 / s / 1e9
+    );
     Ok(())
 }
 

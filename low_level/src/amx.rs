@@ -6,11 +6,15 @@
 //! (`TDPBF16PS`: a 16x16 f32 block += a 16x32 by 32x16 bf16 product) at up to 1024 FLOP per
 //! cycle, which is what torch uses for lerobot's bf16 PI0.
 //!
-//! The weight is read where it lies, `[n, k]` row-major bf16 (PyTorch's `[out, in]`): sixteen
-//! of its rows at one k block are exactly an A tile, so no packed copy is kept. The activations
-//! (f32, small next to the weight) are rounded to bf16 per call and laid out as B tiles (pairs
-//! of consecutive k for each of 16 rows), so each tile product is a block of `yᵀ`, which is
-//! transposed into `y` once, when its k sum is complete. Products of bf16 values are exact in
+//! The weight is read where it lies, `[n, k]` row-major bf16 (PyTorch's `[out, in]`), no
+//! packed copy kept. For a few input rows (a denoising step's 51) sixteen of its rows at one k
+//! block are read in place as an A tile, the activations (f32) are rounded to bf16 per call and
+//! laid out as B tiles (pairs of consecutive k for each of 16 rows), and each tile product is
+//! a block of `yᵀ`, transposed into `y` when its k sum is complete. For more rows (the prefix,
+//! the vision tower) the roles swap: the activations' rows are the A tiles, each block of
+//! weight rows is laid out as B tiles once per pass, and each tile product is a block of `y`
+//! that the tile unit stores where it belongs. Every tile buffer is 64-byte aligned
+//! (`Aligned`). Products of bf16 values are exact in
 //! f32 and the sums run in f32, so the result is the f32 product of the bf16-rounded inputs up
 //! to summation order, which is fixed: each output block is one task's chain over k, whatever
 //! the thread count.
@@ -36,6 +40,12 @@ const SLICE_BYTES: usize = 8 << 20;
 /// while it walks the input blocks, and the partial sums go out and back in less often. 32
 /// made a 3.3B bf16 chunk 4-5% faster than 16 (two alternated pairs), 8 was slower.
 const PASS_KBS: usize = 32;
+/// Weight blocks (of 32 rows) per task, which takes them through every pass: their partial
+/// sums between passes (408 KB at the 3.3B prefix's 816 rows) stay in the thread's L2 beside
+/// a pass's input tiles, and the threads do not wait for each other between passes. (Tasks of
+/// one block per pass wrote out all of a product's partial sums, 6.5 MB for a 2048-wide one,
+/// and read them back the next pass; the change measured no faster on its own.)
+const GROUP_BLOCKS: usize = 4;
 /// Multiply-adds under which a matmul stays on the calling thread.
 const PAR_MIN_FMAS: usize = 1 << 22;
 
@@ -267,7 +277,12 @@ fn products(
         return;
     }
     let (mt, kbs) = (m.div_ceil(T), k.div_ceil(KB));
-    let xt = b_tiles(Input::Rows(x), m, k, mt, kbs);
+    // Past four input blocks the weights are the B tiles and the input rows the A tiles, so
+    // each tile product is a block of `y` itself, stored by the tile unit where it belongs.
+    let xt = match mt > IN_PLACE_MAX_BLOCKS {
+        true => InputTiles::Rows(row_tiles(x, m, k, mt, kbs)),
+        false => InputTiles::Cols(b_tiles(Input::Rows(x), m, k, mt, kbs)),
+    };
     // A wide output is made in column slices, each into a buffer of its own and then copied
     // into `y` row by row: written in place, 16 rows at a time at a row stride of 64 KB (the
     // 3.3B backbone's 816 x 16384 MLP input), the product ran at half the speed of its
@@ -278,8 +293,9 @@ fn products(
         weight_columns(&xt, m, k, weights[0], n, bias, y);
         return;
     }
-    let mut parts: Vec<Vec<MaybeUninit<f32>>> =
-        weights.iter().map(|_| uninit_vec(m * cols)).collect();
+    // Aligned, so the tile unit stores whole rows of lines into them (`weight_rows`).
+    let mut parts: Vec<Aligned<MaybeUninit<f32>>> =
+        weights.iter().map(|_| Aligned::uninit(m * cols)).collect();
     for n0 in (0..n).step_by(cols) {
         let nc = cols.min(n - n0);
         let bias = bias.map(|b| &b[n0..n0 + nc]);
@@ -322,9 +338,20 @@ fn products(
     }
 }
 
-/// [`products`] for the input's B tiles `xt` and output columns that need no slicing.
+/// The input of [`products`] as tiles: B tiles for the products that read the weight tiles
+/// in place (`Ctx::xt`), A tiles (`row_tiles`) for the others.
+enum InputTiles {
+    Cols(Aligned<u32>),
+    Rows(Aligned<u32>),
+}
+
+/// Input blocks up to which the weight tiles are A tiles, read in place where whole tiles lie
+/// there; past them the weights are laid out as B tiles per block and pass (`weight_rows`).
+const IN_PLACE_MAX_BLOCKS: usize = 4;
+
+/// [`products`] for the input's tiles `xt` and output columns that need no slicing.
 fn weight_columns(
-    xt: &[u32],
+    xt: &InputTiles,
     m: usize,
     k: usize,
     w: &[bf16],
@@ -332,6 +359,10 @@ fn weight_columns(
     bias: Option<&[f32]>,
     y: &mut [MaybeUninit<f32>],
 ) {
+    let xt = match xt {
+        InputTiles::Cols(xt) => xt,
+        InputTiles::Rows(xr) => return weight_rows(xr, m, k, w, n, bias, y),
+    };
     let (mt, nt, kbs) = (m.div_ceil(T), n.div_ceil(T), k.div_ceil(KB));
     let ctx = Ctx {
         w,
@@ -345,7 +376,7 @@ fn weight_columns(
         bias,
         // Where two input blocks or fewer use the weight tiles, they are read in place (at the
         // weight's row stride) rather than copied, if whole tiles lie there.
-        in_place: mt <= 4 && k.is_multiple_of(KB) && n.is_multiple_of(T),
+        in_place: mt <= IN_PLACE_MAX_BLOCKS && k.is_multiple_of(KB) && n.is_multiple_of(T),
     };
     // Weight tiles read in place are not held for a pass, so only the input's tiles bound it:
     // the expert's 51 x 4096 x 1024 product in one pass rather than four made a denoising
@@ -360,34 +391,159 @@ fn weight_columns(
         .step_by(per_pass)
         .map(|k0| (k0, (k0 + per_pass).min(kbs)))
         .collect();
-    // Every partial tile a later pass reads was stored by the first pass.
-    let mut partial: Vec<MaybeUninit<f32>> = if passes.len() > 1 {
-        uninit_vec(nt * mt * T * T)
-    } else {
-        Vec::new()
-    };
     let out = SharedOut(y.as_mut_ptr().cast(), y.len());
-    let part = SharedOut(partial.as_mut_ptr().cast(), partial.len());
     let blocks = nt.div_ceil(2);
-    let parallel = m * n * k >= PAR_MIN_FMAS && blocks > 1 && rayon::current_num_threads() > 1;
-    for (i, &(k0, k1)) in passes.iter().enumerate() {
-        let pass = Pass {
-            k0,
-            k1,
-            first: i == 0,
-            last: i + 1 == passes.len(),
-        };
-        let run = |b: usize| {
-            // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the OS's
-            // permission (asserted above); the tasks write disjoint tiles of `y` and `partial`
-            // (their own weight block's columns).
-            unsafe { imp::weight_block(&ctx, &pass, b, out, part) }
-        };
-        if parallel {
-            (0..blocks).into_par_iter().for_each(run);
-        } else {
-            (0..blocks).for_each(run);
+    let groups = blocks.div_ceil(GROUP_BLOCKS);
+    let parallel = m * n * k >= PAR_MIN_FMAS && groups > 1 && rayon::current_num_threads() > 1;
+    // Each task takes a group of weight blocks through every pass, so the group's partial sums
+    // stay in the thread's L2 between passes.
+    let run = |g: usize| {
+        let (b0, b1) = (g * GROUP_BLOCKS, ((g + 1) * GROUP_BLOCKS).min(blocks));
+        PARTIAL.with_borrow_mut(|partial| {
+            let tiles = if passes.len() > 1 {
+                2 * (b1 - b0) * mt
+            } else {
+                0
+            };
+            // Every partial tile a later pass reads was stored by the first pass.
+            partial.resize_zeroed(tiles * T * T);
+            let part = SharedOut(partial.as_mut_ptr(), tiles * T * T);
+            for (i, &(k0, k1)) in passes.iter().enumerate() {
+                let pass = Pass {
+                    k0,
+                    k1,
+                    first: i == 0,
+                    last: i + 1 == passes.len(),
+                    part_i0: 2 * b0,
+                };
+                for b in b0..b1 {
+                    // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the
+                    // OS's permission (asserted above); the tasks write disjoint tiles of `y`
+                    // (their own weight blocks' columns) and partial tiles of their own thread.
+                    unsafe { imp::weight_block(&ctx, &pass, b, out, part) }
+                }
+            }
+        })
+    };
+    if parallel {
+        (0..groups).into_par_iter().for_each(run);
+    } else {
+        (0..groups).for_each(run);
+    }
+}
+
+thread_local! {
+    /// A task's partial sums between passes (`weight_columns`), kept between calls so they
+    /// are allocated once per thread.
+    static PARTIAL: std::cell::RefCell<Aligned<f32>> = const { std::cell::RefCell::new(Aligned::new()) };
+}
+
+/// What every weight block of a [`weight_rows`] call shares.
+struct RowsWeightCtx<'a> {
+    /// The weight, `n` rows of `k` values.
+    w: &'a [bf16],
+    k: usize,
+    /// The input's A tiles (`row_tiles`).
+    xr: &'a [u32],
+    mt: usize,
+    nt: usize,
+    kbs: usize,
+    m: usize,
+    n: usize,
+    bias: Option<&'a [f32]>,
+}
+
+/// `y = x wᵀ + b` with the roles of the tiles swapped: the input's rows are the A tiles (laid
+/// out once per call) and each block of 32 weight rows is laid out as B tiles for each pass, so
+/// the four accumulators are blocks of `y` that the tile unit stores into `y` itself. Reading
+/// `yᵀ` accumulators back for a transpose between tile products, as `weight_block` does, held
+/// the tile unit to a fifth of its speed: over the 3.3B backbone's 816 x 2048 x 2048 it ran at
+/// ~0.5 TFLOP/s per core, where the tile unit multiplies from L2 at ~2.5.
+fn weight_rows(
+    xr: &[u32],
+    m: usize,
+    k: usize,
+    w: &[bf16],
+    n: usize,
+    bias: Option<&[f32]>,
+    y: &mut [MaybeUninit<f32>],
+) {
+    let (mt, nt, kbs) = (m.div_ceil(T), n.div_ceil(T), k.div_ceil(KB));
+    let ctx = RowsWeightCtx {
+        w,
+        k,
+        xr,
+        mt,
+        nt,
+        kbs,
+        m,
+        n,
+        bias,
+    };
+    let per_pass = (PASS_BYTES / (mt * TILE_BYTES)).clamp(1, PASS_KBS.min(kbs));
+    let passes: Vec<(usize, usize)> = (0..kbs)
+        .step_by(per_pass)
+        .map(|k0| (k0, (k0 + per_pass).min(kbs)))
+        .collect();
+    let out = SharedOut(y.as_mut_ptr().cast(), y.len());
+    let blocks = nt.div_ceil(2);
+    let groups = blocks.div_ceil(GROUP_BLOCKS);
+    let parallel = m * n * k >= PAR_MIN_FMAS && groups > 1 && rayon::current_num_threads() > 1;
+    let run = |g: usize| {
+        let (b0, b1) = (g * GROUP_BLOCKS, ((g + 1) * GROUP_BLOCKS).min(blocks));
+        PARTIAL.with_borrow_mut(|partial| {
+            let tiles = if passes.len() > 1 {
+                2 * (b1 - b0) * mt
+            } else {
+                0
+            };
+            // Every partial tile a later pass reads was stored by the first pass.
+            partial.resize_zeroed(tiles * T * T);
+            let part = SharedOut(partial.as_mut_ptr(), tiles * T * T);
+            for (i, &(k0, k1)) in passes.iter().enumerate() {
+                let pass = Pass {
+                    k0,
+                    k1,
+                    first: i == 0,
+                    last: i + 1 == passes.len(),
+                    part_i0: 2 * b0,
+                };
+                for b in b0..b1 {
+                    // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the
+                    // OS's permission (asserted by `products`); the tasks write disjoint
+                    // blocks of `y` (their own weight blocks' columns) and partial tiles of
+                    // their own thread.
+                    unsafe { imp::rows_weight_block(&ctx, &pass, b, out, part) }
+                }
+            }
+        })
+    };
+    if parallel {
+        (0..groups).into_par_iter().for_each(run);
+    } else {
+        (0..groups).for_each(run);
+    }
+}
+
+/// The input as A tiles for [`weight_rows`]: tile `(j, kb)` at `j * kbs + kb`
+/// holds rows `16 j ..` of `x` at k block `kb`, rounded to bf16 as in `b_tiles`, zero past `m`
+/// rows and `k` columns.
+fn row_tiles(x: &[f32], m: usize, k: usize, mt: usize, kbs: usize) -> Aligned<u32> {
+    let tile_words = T * T;
+    let stride = kbs * tile_words;
+    let fill = |(j, tiles): (usize, &mut [MaybeUninit<u32>])| {
+        let rows = T.min(m - j * T);
+        for (kb, dst) in tiles.chunks_exact_mut(tile_words).enumerate() {
+            imp::row_tile(x, k, j * T, rows, kb, dst);
         }
+    };
+    let par = m * k >= 1 << 16 && rayon::current_num_threads() > 1;
+    // SAFETY: `row_tile` stores all 256 words of every tile.
+    unsafe {
+        Aligned::with_init(mt * stride, |out| match par {
+            true => out.par_chunks_mut(stride).enumerate().for_each(fill),
+            false => out.chunks_mut(stride).enumerate().for_each(fill),
+        })
     }
 }
 
@@ -414,6 +570,92 @@ pub(crate) fn uninit_vec<E>(len: usize) -> Vec<MaybeUninit<E>> {
 pub(crate) unsafe fn init_vec<E>(v: Vec<MaybeUninit<E>>) -> Vec<E> {
     // SAFETY: the caller's contract.
     unsafe { assume_init(v) }
+}
+
+/// The tile rows' alignment: 64 bytes.
+#[repr(C, align(64))]
+#[derive(Clone, Copy)]
+struct Line([u8; 64]);
+
+/// Values for which every bit pattern, zero included, is a valid value.
+pub(crate) trait Plain: Copy {}
+impl Plain for u32 {}
+impl Plain for f32 {}
+impl Plain for bf16 {}
+impl<E: Copy> Plain for MaybeUninit<E> {}
+
+/// `len` values in 64-byte aligned memory: the tile kernels' operands and partial sums. A tile
+/// whose rows straddle cache lines is loaded as 32 lines instead of 16: with the 16-byte
+/// alignment `Vec` gets from malloc, the tile loop of a 816 x 480 x 2048 product ran at 0.71
+/// TFLOP/s per core, and at 1.77 with its operands aligned (`tmp` test of this change).
+pub(crate) struct Aligned<E> {
+    lines: Vec<MaybeUninit<Line>>,
+    len: usize,
+    _values: std::marker::PhantomData<E>,
+}
+
+impl<E: Plain> Aligned<E> {
+    /// An empty buffer (for the thread-local scratch buffers).
+    pub(crate) const fn new() -> Self {
+        Aligned {
+            lines: Vec::new(),
+            len: 0,
+            _values: std::marker::PhantomData,
+        }
+    }
+
+    fn lines_for(len: usize) -> usize {
+        (len * std::mem::size_of::<E>()).div_ceil(64)
+    }
+
+    /// Makes this `len` values long, reallocating (zeroed) only to grow: a scratch buffer's
+    /// values are its users' to overwrite.
+    pub(crate) fn resize_zeroed(&mut self, len: usize) {
+        if Self::lines_for(len) > self.lines.len() {
+            self.lines = vec![MaybeUninit::new(Line([0; 64])); Self::lines_for(len)];
+        }
+        self.len = len;
+    }
+
+    /// # Safety
+    /// `init` must write each of the `len` values.
+    pub(crate) unsafe fn with_init(len: usize, init: impl FnOnce(&mut [MaybeUninit<E>])) -> Self {
+        let mut a = Aligned {
+            lines: uninit_vec(Self::lines_for(len)),
+            len,
+            _values: std::marker::PhantomData,
+        };
+        // SAFETY: the lines hold at least `len` values of E, which needs no more alignment
+        // than 64; `MaybeUninit` values need no initialisation.
+        init(unsafe { std::slice::from_raw_parts_mut(a.lines.as_mut_ptr().cast(), len) });
+        a
+    }
+}
+
+impl<E: Copy> Aligned<MaybeUninit<E>> {
+    /// `len` values to be written: buffers a kernel fills in full.
+    pub(crate) fn uninit(len: usize) -> Self {
+        Aligned {
+            lines: uninit_vec(Self::lines_for(len)),
+            len,
+            _values: std::marker::PhantomData,
+        }
+    }
+}
+
+impl<E: Plain> std::ops::Deref for Aligned<E> {
+    type Target = [E];
+    fn deref(&self) -> &[E] {
+        // SAFETY: every value was written (`with_init`'s contract) or zeroed; E is plain.
+        unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast(), self.len) }
+    }
+}
+
+impl<E: Plain> std::ops::DerefMut for Aligned<E> {
+    fn deref_mut(&mut self) -> &mut [E] {
+        // SAFETY: as for `deref`.
+        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast(), self.len) }
+    }
 }
 
 /// `y[m, n] = a[m, k] b[n, k]ᵀ` for training, with the roles of [`products`]'s operands
@@ -483,9 +725,14 @@ struct RowsCtx<'a> {
 
 /// An operand as bf16 rows padded to whole tiles (`mt * 16` rows of `kbs * 32`, zeros past
 /// `m` and `k`), from either layout.
-fn a_rows(a: Input, m: usize, k: usize, mt: usize, kbs: usize) -> Vec<bf16> {
+fn a_rows(a: Input, m: usize, k: usize, mt: usize, kbs: usize) -> Aligned<bf16> {
     let ld = kbs * KB;
-    let mut out: Vec<MaybeUninit<bf16>> = uninit_vec(mt * T * ld);
+    // SAFETY: the conversion below writes every value of the first m rows' k columns, and
+    // `fill` the rest.
+    unsafe { Aligned::with_init(mt * T * ld, |out| fill_a_rows(a, m, k, ld, out)) }
+}
+
+fn fill_a_rows(a: Input, m: usize, k: usize, ld: usize, out: &mut [MaybeUninit<bf16>]) {
     let zero = MaybeUninit::new(bf16::ZERO);
     // Only the padding is zeroed: a memset of the whole buffer cost as much as the conversion.
     for row in out.chunks_exact_mut(ld).take(m) {
@@ -534,9 +781,8 @@ fn a_rows(a: Input, m: usize, k: usize, mt: usize, kbs: usize) -> Vec<bf16> {
             }
         }
     }
-    // SAFETY: rows below m have their k values converted and the rest zeroed; the rows past
-    // m are zeroed.
-    unsafe { assume_init(out) }
+    // Rows below m have their k values converted and the rest zeroed; the rows past m are
+    // zeroed.
 }
 
 /// Bytes of one tile.
@@ -566,6 +812,8 @@ struct Pass {
     k1: usize,
     first: bool,
     last: bool,
+    /// The first weight tile whose partial sums the task's buffer holds.
+    part_i0: usize,
 }
 
 /// An output buffer shared by the weight-block tasks, each writing only its own columns.
@@ -581,11 +829,11 @@ unsafe impl Sync for SharedOut {}
 /// tiles `[kb - k0][tile]` of 16 rows by 32 values, zero past the weight's rows and k. Read in
 /// place, sixteen rows at a large power-of-two stride fall in one L1 set; the copy, made once
 /// per task and pass, is worth it where many input blocks reuse it.
-fn a_tiles(ctx: &Ctx, i0: usize, tiles: usize, k0: usize, k1: usize, out: &mut Vec<bf16>) {
+fn a_tiles(ctx: &Ctx, i0: usize, tiles: usize, k0: usize, k1: usize, out: &mut Aligned<bf16>) {
     let tile = T * KB;
     let len = (k1 - k0) * tiles * tile;
     let (a, b) = ((k0 * KB).min(ctx.k), (k1 * KB).min(ctx.k));
-    out.resize(len, bf16::ZERO);
+    out.resize_zeroed(len);
     // Whole rows and whole k blocks overwrite every value; otherwise the rest must be zero.
     if (i0 + tiles) * T > ctx.n || b - a < (k1 - k0) * KB {
         out[..len].fill(bf16::ZERO);
@@ -615,11 +863,9 @@ fn a_tiles(ctx: &Ctx, i0: usize, tiles: usize, k0: usize, k1: usize, out: &mut V
 /// The input as B tiles (see `Ctx::xt`), rounded to bf16 (to nearest even, as torch does;
 /// subnormals become zero, as in the tile unit itself), zero past `m` rows and `k` columns.
 /// Row blocks are independent, so large inputs are converted on every thread.
-fn b_tiles(x: Input, m: usize, k: usize, mt: usize, kbs: usize) -> Vec<u32> {
+fn b_tiles(x: Input, m: usize, k: usize, mt: usize, kbs: usize) -> Aligned<u32> {
     let tile_words = T * T;
-    let mut out: Vec<MaybeUninit<u32>> = Vec::with_capacity(mt * kbs * tile_words);
-    // SAFETY: `MaybeUninit` elements need no initialisation.
-    unsafe { out.set_len(mt * kbs * tile_words) };
+    let stride = kbs * tile_words;
     let fill = |(j, tiles): (usize, &mut [MaybeUninit<u32>])| {
         let rows = T.min(m - j * T);
         for (kb, dst) in tiles.chunks_exact_mut(tile_words).enumerate() {
@@ -629,15 +875,14 @@ fn b_tiles(x: Input, m: usize, k: usize, mt: usize, kbs: usize) -> Vec<u32> {
             }
         }
     };
-    if m * k >= 1 << 16 && rayon::current_num_threads() > 1 {
-        out.par_chunks_mut(kbs * tile_words)
-            .enumerate()
-            .for_each(fill);
-    } else {
-        out.chunks_mut(kbs * tile_words).enumerate().for_each(fill);
+    let par = m * k >= 1 << 16 && rayon::current_num_threads() > 1;
+    // SAFETY: `input_tile` stores all 256 words of every tile.
+    unsafe {
+        Aligned::with_init(mt * stride, |out| match par {
+            true => out.par_chunks_mut(stride).enumerate().for_each(fill),
+            false => out.chunks_mut(stride).enumerate().for_each(fill),
+        })
     }
-    // SAFETY: `input_tile` stored all 256 words of every tile.
-    unsafe { assume_init(out) }
 }
 
 /// # Safety
@@ -794,16 +1039,22 @@ mod imp {
         };
         let wbytes = wstride * 2;
         assert!(!in_place || ctx.w.len() >= (i0 + ntiles) * T * ctx.k);
-        assert!(ctx.xt.len() == ctx.mt * ctx.kbs * T * T && pass.k1 <= ctx.kbs);
-        let xtile = |j: usize, kb: usize| ctx.xt.as_ptr().wrapping_add((j * ctx.kbs + kb) * T * T);
-        let ptile = |i: usize, j: usize| part.0.wrapping_add((i * ctx.mt + j) * T * T);
-        let mut acc = Acc([0f32; 4 * T * T]);
+        let js = ctx.kbs;
+        assert!(ctx.xt.len() == ctx.mt * js * T * T && pass.k1 <= ctx.kbs);
+        let xtile = |j: usize, kb: usize| ctx.xt.as_ptr().wrapping_add((j * js + kb) * T * T);
+        assert!(pass.first && pass.last || (i0 + ntiles - pass.part_i0) * ctx.mt * T * T <= part.1);
+        let ptile = |i: usize, j: usize| {
+            part.0
+                .wrapping_add(((i - pass.part_i0) * ctx.mt + j) * T * T)
+        };
+        let mut acc = [Acc([0f32; 4 * T * T]), Acc([0f32; 4 * T * T])];
+        let mut pending: Option<(usize, bool)> = None;
         // SAFETY (all tile instructions below): the config describes 16 x 64-byte tiles; every
         // weight tile is 16 rows of 64 bytes inside the weight's block rows (asserted) or one
         // tile of this thread's `A_TILES` (filled above for this block and pass, and not
         // touched again until this call returns), every input tile one tile of
-        // `ctx.xt`, every partial tile one tile of `part`, which has `nt * mt` of them where
-        // it is used.
+        // `ctx.xt`, every partial tile one tile of `part`, which holds the task's group of
+        // weight tiles' (asserted) where it is used.
         unsafe {
             asm!("ldtilecfg [{0}]", in(reg) &CONFIG as *const TileConfig, options(nostack, readonly));
             for j0 in (0..ctx.mt).step_by(2) {
@@ -852,22 +1103,310 @@ mod imp {
                     }
                     continue;
                 }
-                let a = acc.0.as_mut_ptr();
+                // The accumulators are read back one input block later: vector loads right
+                // after the tile stores of the same lines stalled the tile unit, and the
+                // kernel ran at a fifth of its speed.
+                let a = acc[(j0 / 2) % 2].0.as_mut_ptr();
                 store_acc!(a);
-                for (t, (di, dj)) in [(0, 0), (0, 1), (1, 0), (1, 1)].into_iter().enumerate() {
-                    if (dj == 1 && !two_j) || (di == 1 && !two_i) {
-                        continue;
+                if let Some((j, two)) = pending.replace((j0, two_j)) {
+                    write_acc(ctx, &acc[(j / 2) % 2], i0, two_i, j, two, out);
+                }
+            }
+            if let Some((j, two)) = pending {
+                write_acc(ctx, &acc[(j / 2) % 2], i0, two_i, j, two, out);
+            }
+            asm!("tilerelease", options(nostack, nomem));
+        }
+    }
+
+    /// Weight tiles `2 b, 2 b + 1` against every input block over one pass, with the roles of
+    /// [`weight_block`]'s tiles swapped ([`super::weight_rows`]): the input's row tiles are the
+    /// A tiles, this block's weight rows are laid out as B tiles for the pass, and the four
+    /// accumulators `y[j][i]` start from the bias (or the pass before's partial sums) and are
+    /// stored into `y` by the tile unit, through `acc` only at ragged edges.
+    ///
+    /// # Safety
+    /// AMX-TILE, AMX-BF16 and AVX-512F must be present and tile data permitted (`detect`);
+    /// no other task may write this block's columns of `out` or tiles of `part`.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub(super) unsafe fn rows_weight_block(
+        ctx: &super::RowsWeightCtx,
+        pass: &Pass,
+        b: usize,
+        out: SharedOut,
+        part: SharedOut,
+    ) {
+        let (i0, two_i) = (2 * b, 2 * b + 1 < ctx.nt);
+        let ntiles = if two_i { 2 } else { 1 };
+        let js = ctx.kbs;
+        assert!(ctx.xr.len() == ctx.mt * js * T * T && pass.k1 <= ctx.kbs);
+        assert!(out.1 == ctx.m * ctx.n && ctx.w.len() == ctx.n * ctx.k);
+        assert!(pass.first && pass.last || (i0 + ntiles - pass.part_i0) * ctx.mt * T * T <= part.1);
+        W_TILES.with_borrow_mut(|wt| {
+            wt.resize_zeroed((pass.k1 - pass.k0) * ntiles * T * T);
+            for kb in pass.k0..pass.k1 {
+                for di in 0..ntiles {
+                    let at = ((kb - pass.k0) * ntiles + di) * T * T;
+                    // SAFETY: AVX-512F/BW (this function's features); the tile lies in `wt`.
+                    unsafe {
+                        weight_tile(
+                            ctx.w,
+                            ctx.k,
+                            ctx.n,
+                            (i0 + di) * T,
+                            kb,
+                            &mut wt[at..at + T * T],
+                        )
+                    };
+                }
+            }
+        });
+        let wtiles = W_TILES.with_borrow(|wt| wt.as_ptr());
+        let wtile =
+            |di: usize, kb: usize| wtiles.wrapping_add(((kb - pass.k0) * ntiles + di) * T * T);
+        let xtile = |j: usize, kb: usize| ctx.xr.as_ptr().wrapping_add((j * js + kb) * T * T);
+        let ptile = |i: usize, j: usize| {
+            part.0
+                .wrapping_add(((i - pass.part_i0) * ctx.mt + j) * T * T)
+        };
+        // The bias of each weight tile as a tile of 16 equal rows, for the first pass to load.
+        let mut bias = Acc([0f32; 4 * T * T]);
+        if let (Some(bv), true) = (ctx.bias, pass.first) {
+            for di in 0..ntiles {
+                let n0 = (i0 + di) * T;
+                let cols = (ctx.n - n0).min(T);
+                for r in 0..T {
+                    bias.0[(di * T + r) * T..][..cols].copy_from_slice(&bv[n0..n0 + cols]);
+                }
+            }
+        }
+        let bias_tile = |di: usize| bias.0.as_ptr().wrapping_add(di * T * T);
+        let ybytes = ctx.n * 4;
+        let mut acc = Acc([0f32; 4 * T * T]);
+        // SAFETY (all tile instructions below): the config describes 16 x 64-byte tiles; every
+        // A tile is one tile of `ctx.xr` (asserted), every B tile one tile of this thread's
+        // `W_TILES` (filled above for this block and pass, and not touched again until this call
+        // returns), every partial tile one tile of `part`, which holds the task's group of
+        // weight tiles' (asserted); a tile stored into `out` covers 16 whole rows of 16 columns
+        // of `y` inside it (checked per tile), the others go to `acc`.
+        unsafe {
+            asm!("ldtilecfg [{0}]", in(reg) &CONFIG as *const TileConfig, options(nostack, readonly));
+            for j0 in (0..ctx.mt).step_by(2) {
+                let two_j = j0 + 1 < ctx.mt;
+                // Accumulator t is y block (j0 + t / 2, i0 + t % 2).
+                if !pass.first {
+                    load!("0", ptile(i0, j0), 64usize);
+                    if two_i {
+                        load!("1", ptile(i0 + 1, j0), 64usize);
                     }
-                    write_block(
-                        ctx,
-                        &acc.0[t * T * T..(t + 1) * T * T],
-                        i0 + di,
-                        j0 + dj,
-                        out,
+                    if two_j {
+                        load!("2", ptile(i0, j0 + 1), 64usize);
+                    }
+                    if two_i && two_j {
+                        load!("3", ptile(i0 + 1, j0 + 1), 64usize);
+                    }
+                } else if ctx.bias.is_some() {
+                    load!("0", bias_tile(0), 64usize);
+                    load!("1", bias_tile(1), 64usize);
+                    load!("2", bias_tile(0), 64usize);
+                    load!("3", bias_tile(1), 64usize);
+                } else {
+                    asm!(
+                        "tilezero tmm0",
+                        "tilezero tmm1",
+                        "tilezero tmm2",
+                        "tilezero tmm3",
+                        options(nostack, nomem)
                     );
+                }
+                for kb in pass.k0..pass.k1 {
+                    dot_2x2!(
+                        xtile(j0, kb),
+                        xtile(j0 + 1, kb),
+                        64usize,
+                        wtile(0, kb),
+                        wtile(1, kb),
+                        two_j,
+                        two_i
+                    );
+                }
+                if !pass.last {
+                    store!("0", ptile(i0, j0));
+                    if two_i {
+                        store!("1", ptile(i0 + 1, j0));
+                    }
+                    if two_j {
+                        store!("2", ptile(i0, j0 + 1));
+                    }
+                    if two_i && two_j {
+                        store!("3", ptile(i0 + 1, j0 + 1));
+                    }
+                    continue;
+                }
+                // Where a y block lies whole in y, the tile unit stores it there.
+                let whole = |i: usize, j: usize| (j + 1) * T <= ctx.m && (i + 1) * T <= ctx.n;
+                let at = |i: usize, j: usize| out.0.wrapping_add(j * T * ctx.n + i * T);
+                let mut ragged = false;
+                macro_rules! put {
+                    ($t:literal, $i:expr, $j:expr, $slot:expr) => {
+                        if whole($i, $j) {
+                            asm!(concat!("tilestored [{0} + {1}*1], tmm", $t), in(reg) at($i, $j),
+                                 in(reg) ybytes, options(nostack));
+                        } else {
+                            store!($t, acc.0.as_mut_ptr().add($slot * T * T));
+                            ragged = true;
+                        }
+                    };
+                }
+                put!("0", i0, j0, 0);
+                if two_i {
+                    put!("1", i0 + 1, j0, 1);
+                }
+                if two_j {
+                    put!("2", i0, j0 + 1, 2);
+                }
+                if two_i && two_j {
+                    put!("3", i0 + 1, j0 + 1, 3);
+                }
+                if ragged {
+                    for (t, (di, dj)) in [(0, 0), (1, 0), (0, 1), (1, 1)].into_iter().enumerate() {
+                        let (i, j) = (i0 + di, j0 + dj);
+                        if (di == 1 && !two_i) || (dj == 1 && !two_j) || whole(i, j) {
+                            continue;
+                        }
+                        let (rows, cols) = ((ctx.m - j * T).min(T), (ctx.n - i * T).min(T));
+                        for r in 0..rows {
+                            let src = &acc.0[(t * T + r) * T..][..cols];
+                            let dst = at(i, j).add(r * ctx.n);
+                            std::ptr::copy_nonoverlapping(src.as_ptr(), dst, cols);
+                        }
+                    }
                 }
             }
             asm!("tilerelease", options(nostack, nomem));
+        }
+    }
+
+    /// Weight rows `row0 .. row0 + 16` (those below `n`) of `w` (`[n, k]` bf16) at k block
+    /// `kb` as one B tile in `dst`: its row `r` holds, for each of the 16 weight rows, the
+    /// pair of k values `2r, 2r + 1` (the transpose of the 16 x 16 pairs), zero past `n` rows
+    /// and `k` columns.
+    ///
+    /// # Safety
+    /// AVX-512F and AVX-512BW must be present.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn weight_tile(
+        w: &[half::bf16],
+        k: usize,
+        n: usize,
+        row0: usize,
+        kb: usize,
+        dst: &mut [u32],
+    ) {
+        let k0 = kb * KB;
+        let kn = (k - k0).min(KB);
+        let rows = (n - row0).min(T);
+        assert!(k0 < k && (row0 + rows) * k <= w.len() && dst.len() == T * T);
+        let mask: __mmask32 = if kn == KB { u32::MAX } else { (1u32 << kn) - 1 };
+        let mut r = [_mm512_setzero_ps(); T];
+        for (c, v) in r.iter_mut().enumerate().take(rows) {
+            // SAFETY: row row0 + c has k values from (row0 + c) * k inside `w` (asserted); the
+            // mask stops at its k - k0 values past k0.
+            unsafe {
+                let p = w.as_ptr().add((row0 + c) * k + k0) as *const i16;
+                *v = _mm512_castsi512_ps(_mm512_maskz_loadu_epi16(mask, p));
+            }
+        }
+        let r = transpose(r);
+        for (q, v) in r.iter().enumerate() {
+            // SAFETY: `dst` holds 256 words (asserted).
+            unsafe { _mm512_storeu_ps(dst.as_mut_ptr().add(q * T) as *mut f32, *v) };
+        }
+    }
+
+    /// Rows `row0 .. row0 + rows` of `x` (row stride `k`) at k block `kb` as one A tile in
+    /// `dst`, rounded to bf16 as in [`input_tile`]: 16 rows of 32 values, zero past `rows`
+    /// and `k`.
+    pub(super) fn row_tile(
+        x: &[f32],
+        k: usize,
+        row0: usize,
+        rows: usize,
+        kb: usize,
+        dst: &mut [MaybeUninit<u32>],
+    ) {
+        let k0 = kb * KB;
+        assert!(rows <= T && k0 < k && (row0 + rows) * k <= x.len() && dst.len() == T * T);
+        // SAFETY: `available()` (which gates every caller) saw AVX-512F and AVX512-BF16; the
+        // bounds are asserted above.
+        unsafe { row_tile_avx512(x, k, row0, rows, k0, dst) }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn row_tile_avx512(
+        x: &[f32],
+        k: usize,
+        row0: usize,
+        rows: usize,
+        k0: usize,
+        dst: &mut [MaybeUninit<u32>],
+    ) {
+        let kn = (k - k0).min(KB);
+        let bits = |n: usize| -> __mmask16 {
+            if n >= 16 {
+                0xffff
+            } else {
+                ((1u32 << n) - 1) as __mmask16
+            }
+        };
+        let (m0, m1) = (bits(kn), bits(kn.saturating_sub(16)));
+        for c in 0..T {
+            let v = if c < rows {
+                // SAFETY: row row0 + c has k values from (row0 + c) * k inside `x` (asserted
+                // by the caller); the masks stop at its k - k0 values past k0.
+                unsafe {
+                    let p = x.as_ptr().add((row0 + c) * k + k0);
+                    let a = _mm512_maskz_loadu_ps(m0, p);
+                    let b = _mm512_maskz_loadu_ps(m1, p.add(16.min(kn)));
+                    std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(b, a))
+                }
+            } else {
+                _mm512_setzero_ps()
+            };
+            // SAFETY: `dst` holds 256 words (asserted by the caller).
+            unsafe { _mm512_storeu_ps(dst.as_mut_ptr().add(c * T) as *mut f32, v) };
+        }
+    }
+
+    /// The four accumulator tiles of weight tiles `i0, i0 + 1` by input tiles `j0, j0 + 1`,
+    /// as stored in `acc`, into `out` (those that exist).
+    ///
+    /// # Safety
+    /// As [`write_block`].
+    #[target_feature(enable = "avx512f")]
+    unsafe fn write_acc(
+        ctx: &Ctx,
+        acc: &Acc,
+        i0: usize,
+        two_i: bool,
+        j0: usize,
+        two_j: bool,
+        out: SharedOut,
+    ) {
+        for (t, (di, dj)) in [(0, 0), (0, 1), (1, 0), (1, 1)].into_iter().enumerate() {
+            if (dj == 1 && !two_j) || (di == 1 && !two_i) {
+                continue;
+            }
+            // SAFETY: the caller's contract.
+            unsafe {
+                write_block(
+                    ctx,
+                    &acc.0[t * T * T..(t + 1) * T * T],
+                    i0 + di,
+                    j0 + dj,
+                    out,
+                )
+            };
         }
     }
 
@@ -881,11 +1420,12 @@ mod imp {
     pub(super) unsafe fn rows_block(ctx: &super::RowsCtx, i: usize, out: SharedOut) {
         let (i0, two_i) = (2 * i, 2 * i + 1 < ctx.mt);
         let lda = ctx.kbs * KB;
-        assert!(ctx.a.len() == ctx.mt * T * lda && ctx.bt.len() == ctx.nt * ctx.kbs * T * T);
+        let js = ctx.kbs;
+        assert!(ctx.a.len() == ctx.mt * T * lda && ctx.bt.len() == ctx.nt * js * T * T);
         assert!(out.1 == ctx.m * ctx.n);
         let atile =
             |di: usize, kb: usize| ctx.a.as_ptr().wrapping_add((i0 + di) * T * lda + kb * KB);
-        let btile = |j: usize, kb: usize| ctx.bt.as_ptr().wrapping_add((j * ctx.kbs + kb) * T * T);
+        let btile = |j: usize, kb: usize| ctx.bt.as_ptr().wrapping_add((j * js + kb) * T * T);
         let abytes = lda * 2;
         let mut acc = Acc([0f32; 4 * T * T]);
         // SAFETY (all tile instructions below): the config describes 16 x 64-byte tiles; every
@@ -941,7 +1481,9 @@ mod imp {
     thread_local! {
         /// The weight block of the pass a thread is working on (`a_tiles`), kept between
         /// calls so it is allocated once per thread.
-        static A_TILES: std::cell::RefCell<Vec<half::bf16>> = const { std::cell::RefCell::new(Vec::new()) };
+        static A_TILES: std::cell::RefCell<super::Aligned<half::bf16>> = const { std::cell::RefCell::new(super::Aligned::new()) };
+        /// The same as B tiles (`rows_weight_block`).
+        static W_TILES: std::cell::RefCell<super::Aligned<u32>> = const { std::cell::RefCell::new(super::Aligned::new()) };
     }
 
     /// Four accumulator tiles stored for the transpose, cache-line aligned for the tile stores.
@@ -1227,6 +1769,25 @@ mod imp {
     pub(super) unsafe fn weight_block(_: &Ctx, _: &Pass, _: usize, _: SharedOut, _: SharedOut) {
         unreachable!("the AMX kernel is only reached where `detect` found AMX")
     }
+    pub(super) unsafe fn rows_weight_block(
+        _: &super::RowsWeightCtx,
+        _: &Pass,
+        _: usize,
+        _: SharedOut,
+        _: SharedOut,
+    ) {
+        unreachable!("the AMX kernel is only reached where `detect` found AMX")
+    }
+    pub(super) fn row_tile(
+        _: &[f32],
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: &mut [std::mem::MaybeUninit<u32>],
+    ) {
+        unreachable!("the AMX kernel is only reached where `detect` found AMX")
+    }
     pub(super) fn input_tile(
         _: &[f32],
         _: usize,
@@ -1370,6 +1931,10 @@ mod tests {
             // An output over `SLICE_BYTES`, made in column slices, the last one ragged, and
             // each in several passes.
             (40, 1100, 52_500, true),
+            // Past four input blocks (`weight_rows`): ragged input rows, k blocks and weight
+            // tiles (an odd count of them, the last one partial) with a bias, and column slices.
+            (333, 1000, 100, true),
+            (100, 300, 30_000, true),
         ] {
             let x = Tensor::randn(0f32, 1.0, (1, m, k), &dev).unwrap();
             let w = Tensor::randn(0f32, 1.0, (n, k), &dev)
