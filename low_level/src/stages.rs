@@ -1,11 +1,11 @@
-//! A fixed sequence of parallel stages run by two pool threads that wait for each other by
+//! A fixed sequence of parallel stages run by the pool's threads, which wait for each other by
 //! spinning, instead of handing every op to the pool.
 //!
 //! A denoising step of the small preset is ~30 ops per layer of a few microseconds each. Each
 //! parallel op started from the calling thread wakes a sleeping pool worker and puts the caller
 //! to sleep until it is done: two futex hand-offs (and, in a VM, inter-processor interrupts)
-//! that cost about as much as the op. That step ran no faster on two threads than on one
-//! (25-26 ms a chunk either way). Here the pool is entered once per step; its threads walk the
+//! that cost about as much as the op. The small preset's ten steps ran no faster on two threads
+//! than on one (25-26 ms either way). Here the pool is entered once per step; its threads walk the
 //! stages, claim chunks of each from a counter, and a thread with no chunk left spins until the
 //! stage's last one is done. A thread that never joins (a one-thread pool, a busy worker) costs
 //! nothing: the others claim every chunk.
@@ -32,7 +32,7 @@ impl<'a> Stage<'a> {
 /// for a chunk of a few microseconds, short enough not to starve a thread sharing the core.
 const SPINS_PER_YIELD: u32 = 1 << 12;
 
-/// Runs the stages in order, each one's chunks on up to two threads of the pool.
+/// Runs the stages in order, each one's chunks on the threads of the pool.
 pub fn run(stages: &[Stage]) {
     let counters: Vec<(AtomicUsize, AtomicUsize)> = stages
         .iter()
@@ -60,9 +60,12 @@ pub fn run(stages: &[Stage]) {
             }
         }
     };
-    if rayon::current_num_threads() > 1 {
+    let helpers = rayon::current_num_threads().saturating_sub(1);
+    if helpers > 0 {
         rayon::scope(|s| {
-            s.spawn(|_| walk());
+            for _ in 0..helpers {
+                s.spawn(|_| walk());
+            }
             walk();
         });
     } else {
