@@ -457,8 +457,9 @@ struct RowsWeightCtx<'a> {
 /// out once per call) and each block of 32 weight rows is laid out as B tiles for each pass, so
 /// the four accumulators are blocks of `y` that the tile unit stores into `y` itself. Reading
 /// `yᵀ` accumulators back for a transpose between tile products, as `weight_block` does, held
-/// the tile unit to a fifth of its speed: over the 3.3B backbone's 816 x 2048 x 2048 it ran at
-/// ~0.5 TFLOP/s per core, where the tile unit multiplies from L2 at ~2.5.
+/// a stand-alone tile loop to a fifth to a half of its speed (any vector work between the tile
+/// products does); over the 3.3B backbone's 816 x 2048 x 2048 the old kernel ran at ~0.5
+/// TFLOP/s per core, where the same tile loop runs from L2 at ~1.3-1.6 (`docs/perf.md`).
 fn weight_rows(
     xr: &[u32],
     m: usize,
@@ -1047,8 +1048,7 @@ mod imp {
             part.0
                 .wrapping_add(((i - pass.part_i0) * ctx.mt + j) * T * T)
         };
-        let mut acc = [Acc([0f32; 4 * T * T]), Acc([0f32; 4 * T * T])];
-        let mut pending: Option<(usize, bool)> = None;
+        let mut acc = Acc([0f32; 4 * T * T]);
         // SAFETY (all tile instructions below): the config describes 16 x 64-byte tiles; every
         // weight tile is 16 rows of 64 bytes inside the weight's block rows (asserted) or one
         // tile of this thread's `A_TILES` (filled above for this block and pass, and not
@@ -1103,17 +1103,9 @@ mod imp {
                     }
                     continue;
                 }
-                // The accumulators are read back one input block later: vector loads right
-                // after the tile stores of the same lines stalled the tile unit, and the
-                // kernel ran at a fifth of its speed.
-                let a = acc[(j0 / 2) % 2].0.as_mut_ptr();
+                let a = acc.0.as_mut_ptr();
                 store_acc!(a);
-                if let Some((j, two)) = pending.replace((j0, two_j)) {
-                    write_acc(ctx, &acc[(j / 2) % 2], i0, two_i, j, two, out);
-                }
-            }
-            if let Some((j, two)) = pending {
-                write_acc(ctx, &acc[(j / 2) % 2], i0, two_i, j, two, out);
+                write_acc(ctx, &acc, i0, two_i, j0, two_j, out);
             }
             asm!("tilerelease", options(nostack, nomem));
         }
