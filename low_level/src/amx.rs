@@ -374,9 +374,10 @@ fn weight_columns(
         m,
         n,
         bias,
-        // Where two input blocks or fewer use the weight tiles, they are read in place (at the
-        // weight's row stride) rather than copied, if whole tiles lie there.
-        in_place: mt <= IN_PLACE_MAX_BLOCKS && k.is_multiple_of(KB) && n.is_multiple_of(T),
+        // These products have at most `IN_PLACE_MAX_BLOCKS` input blocks (`products`): the
+        // weight tiles are read in place (at the weight's row stride) rather than copied, if
+        // whole tiles lie there.
+        in_place: k.is_multiple_of(KB) && n.is_multiple_of(T),
     };
     // Weight tiles read in place are not held for a pass, so only the input's tiles bound it:
     // the expert's 51 x 4096 x 1024 product in one pass rather than four made a denoising
@@ -387,16 +388,34 @@ fn weight_columns(
         false => (PASS_BYTES / (mt * TILE_BYTES)).min(PASS_KBS),
     }
     .clamp(1, kbs);
+    let out = SharedOut(y.as_mut_ptr().cast(), y.len());
+    let parallel = m * n * k >= PAR_MIN_FMAS;
+    weight_block_groups(kbs, per_pass, mt, nt, parallel, |pass, b, part| {
+        // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the OS's permission
+        // (asserted by `products`); the tasks write disjoint tiles of `y` (their own weight
+        // blocks' columns) and partial tiles of their own thread.
+        unsafe { imp::weight_block(&ctx, pass, b, out, part) }
+    });
+}
+
+/// Runs `block(pass, b, part)` for every weight block `b` (of 32 rows, `nt` tiles in all) and
+/// every pass over the `kbs` k blocks, `per_pass` at a time, across the pool where `parallel`.
+/// Each task takes a group of weight blocks through every pass, so the group's partial sums
+/// (`part`, `mt` tiles per weight tile) stay in the thread's L2 between passes.
+fn weight_block_groups(
+    kbs: usize,
+    per_pass: usize,
+    mt: usize,
+    nt: usize,
+    parallel: bool,
+    block: impl Fn(&Pass, usize, SharedOut) + Sync,
+) {
     let passes: Vec<(usize, usize)> = (0..kbs)
         .step_by(per_pass)
         .map(|k0| (k0, (k0 + per_pass).min(kbs)))
         .collect();
-    let out = SharedOut(y.as_mut_ptr().cast(), y.len());
     let blocks = nt.div_ceil(2);
     let groups = blocks.div_ceil(GROUP_BLOCKS);
-    let parallel = m * n * k >= PAR_MIN_FMAS && groups > 1 && rayon::current_num_threads() > 1;
-    // Each task takes a group of weight blocks through every pass, so the group's partial sums
-    // stay in the thread's L2 between passes.
     let run = |g: usize| {
         let (b0, b1) = (g * GROUP_BLOCKS, ((g + 1) * GROUP_BLOCKS).min(blocks));
         PARTIAL.with_borrow_mut(|partial| {
@@ -417,15 +436,12 @@ fn weight_columns(
                     part_i0: 2 * b0,
                 };
                 for b in b0..b1 {
-                    // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the
-                    // OS's permission (asserted above); the tasks write disjoint tiles of `y`
-                    // (their own weight blocks' columns) and partial tiles of their own thread.
-                    unsafe { imp::weight_block(&ctx, &pass, b, out, part) }
+                    block(&pass, b, part);
                 }
             }
         })
     };
-    if parallel {
+    if parallel && groups > 1 && rayon::current_num_threads() > 1 {
         (0..groups).into_par_iter().for_each(run);
     } else {
         (0..groups).for_each(run);
@@ -433,7 +449,7 @@ fn weight_columns(
 }
 
 thread_local! {
-    /// A task's partial sums between passes (`weight_columns`), kept between calls so they
+    /// A task's partial sums between passes (`weight_block_groups`), kept between calls so they
     /// are allocated once per thread.
     static PARTIAL: std::cell::RefCell<Aligned<f32>> = const { std::cell::RefCell::new(Aligned::new()) };
 }
@@ -482,48 +498,14 @@ fn weight_rows(
         bias,
     };
     let per_pass = (PASS_BYTES / (mt * TILE_BYTES)).clamp(1, PASS_KBS.min(kbs));
-    let passes: Vec<(usize, usize)> = (0..kbs)
-        .step_by(per_pass)
-        .map(|k0| (k0, (k0 + per_pass).min(kbs)))
-        .collect();
     let out = SharedOut(y.as_mut_ptr().cast(), y.len());
-    let blocks = nt.div_ceil(2);
-    let groups = blocks.div_ceil(GROUP_BLOCKS);
-    let parallel = m * n * k >= PAR_MIN_FMAS && groups > 1 && rayon::current_num_threads() > 1;
-    let run = |g: usize| {
-        let (b0, b1) = (g * GROUP_BLOCKS, ((g + 1) * GROUP_BLOCKS).min(blocks));
-        PARTIAL.with_borrow_mut(|partial| {
-            let tiles = if passes.len() > 1 {
-                2 * (b1 - b0) * mt
-            } else {
-                0
-            };
-            // Every partial tile a later pass reads was stored by the first pass.
-            partial.resize_zeroed(tiles * T * T);
-            let part = SharedOut(partial.as_mut_ptr(), tiles * T * T);
-            for (i, &(k0, k1)) in passes.iter().enumerate() {
-                let pass = Pass {
-                    k0,
-                    k1,
-                    first: i == 0,
-                    last: i + 1 == passes.len(),
-                    part_i0: 2 * b0,
-                };
-                for b in b0..b1 {
-                    // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the
-                    // OS's permission (asserted by `products`); the tasks write disjoint
-                    // blocks of `y` (their own weight blocks' columns) and partial tiles of
-                    // their own thread.
-                    unsafe { imp::rows_weight_block(&ctx, &pass, b, out, part) }
-                }
-            }
-        })
-    };
-    if parallel {
-        (0..groups).into_par_iter().for_each(run);
-    } else {
-        (0..groups).for_each(run);
-    }
+    let parallel = m * n * k >= PAR_MIN_FMAS;
+    weight_block_groups(kbs, per_pass, mt, nt, parallel, |pass, b, part| {
+        // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the OS's permission
+        // (asserted by `products`); the tasks write disjoint blocks of `y` (their own weight
+        // blocks' columns) and partial tiles of their own thread.
+        unsafe { imp::rows_weight_block(&ctx, pass, b, out, part) }
+    });
 }
 
 /// The input as A tiles for [`weight_rows`]: tile `(j, kb)` at `j * kbs + kb`

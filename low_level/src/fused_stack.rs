@@ -12,7 +12,7 @@
 
 use std::sync::OnceLock;
 
-use candle_core::{DType, Layout, Storage, Tensor};
+use candle_core::{DType, Tensor};
 
 use crate::error::{Error, Result};
 use crate::gemma::{GemmaStack, KvCache, Want};
@@ -113,18 +113,16 @@ pub fn forward(
         Some(c) => (contiguous(&c.k)?, contiguous(&c.v)?),
         None => (Vec::new(), Vec::new()),
     };
-    let (kg, vg): (Vec<_>, Vec<_>) = (
-        ks.iter().map(|t| t.storage_and_layout()).collect(),
-        vs.iter().map(|t| t.storage_and_layout()).collect(),
-    );
-    let cache_k = kg
+    let guards: Vec<_> = ks
         .iter()
-        .map(|(s, l)| f32_values(s, l))
-        .collect::<Result<Vec<_>>>()?;
-    let cache_v = vg
+        .chain(&vs)
+        .map(|t| t.storage_and_layout())
+        .collect();
+    let cached_values = guards
         .iter()
-        .map(|(s, l)| f32_values(s, l))
+        .map(|(s, l)| crate::kernels::cpu_values(s, l, "fused stack cache"))
         .collect::<Result<Vec<_>>>()?;
+    let (cache_k, cache_v) = cached_values.split_at(ks.len());
 
     let depth = weights.len();
     let m = b * l;
@@ -356,16 +354,6 @@ impl Buffers {
     fn shared_kv(&mut self) -> Vec<Shared> {
         self.kv.iter_mut().map(|t| Shared::new(t)).collect()
     }
-}
-
-fn f32_values<'a>(s: &'a Storage, l: &Layout) -> Result<&'a [f32]> {
-    let Storage::Cpu(candle_core::CpuStorage::F32(data)) = s else {
-        return Err(Error::Input("fused stack: f32 CPU cache only".into()));
-    };
-    let (start, end) = l
-        .contiguous_offsets()
-        .ok_or_else(|| Error::Input("fused stack: the cache must be contiguous".into()))?;
-    Ok(&data[start..end])
 }
 
 /// `dst`'s rows of `row(j)`'s values.

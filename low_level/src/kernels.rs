@@ -305,6 +305,21 @@ pub(crate) fn contiguous<'a>(
     }
 }
 
+/// The same for a tensor's storage as `Tensor::storage_and_layout` gives it, for the kernels
+/// that read several tensors at once outside a custom op.
+pub(crate) fn cpu_values<'a>(
+    s: &'a candle_core::Storage,
+    l: &Layout,
+    what: &str,
+) -> Result<&'a [f32]> {
+    match s {
+        candle_core::Storage::Cpu(c) => Ok(contiguous(c, l, what)?),
+        _ => Err(crate::error::Error::Input(format!(
+            "{what}: CPU tensors only"
+        ))),
+    }
+}
+
 /// The two same-shape f32 inputs of a row-wise gradient op (`first` and the incoming gradient),
 /// with their row length.
 fn grad_pair<'a>(

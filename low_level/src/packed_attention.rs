@@ -8,7 +8,7 @@
 //! 50-56 to 38-46 ms (`docs/perf.md`). The result is the same sum as the unfused path's, in
 //! another order of additions.
 
-use candle_core::{DType, Storage, Tensor};
+use candle_core::{DType, Tensor};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
@@ -66,13 +66,11 @@ pub fn attention(
         lk,
         hd,
     };
-    let out = with_f32(&q, |q| {
-        with_f32(&k, |k| {
-            with_f32(&v, |v| {
-                with_f32(&mask, |m| Ok(run(&shape, q, k, v, m, scale)))
-            })
-        })
-    })?;
+    let guards = [&q, &k, &v, &mask].map(|t| t.storage_and_layout());
+    let [q_values, k_values, v_values, m_values] =
+        [0, 1, 2, 3].map(|i| crate::kernels::cpu_values(&guards[i].0, guards[i].1, "attention"));
+    let out = run(&shape, q_values?, k_values?, v_values?, m_values?, scale);
+    drop(guards);
     Ok(Some(Tensor::from_vec(out, (b, lq, h * hd), q.device())?))
 }
 
@@ -84,18 +82,6 @@ struct Shape {
     lq: usize,
     lk: usize,
     hd: usize,
-}
-
-/// Calls `f` with a contiguous f32 CPU tensor's values.
-fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
-    let (storage, layout) = t.storage_and_layout();
-    let Storage::Cpu(candle_core::CpuStorage::F32(data)) = &*storage else {
-        return Err(Error::Input("attention: f32 CPU tensors only".into()));
-    };
-    let Some((start, end)) = layout.contiguous_offsets() else {
-        return Err(Error::Input("attention: tensors must be contiguous".into()));
-    };
-    f(&data[start..end])
 }
 
 /// The output, shared by the row-block tasks: each writes only its own rows' heads.
