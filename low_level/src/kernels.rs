@@ -238,7 +238,7 @@ fn fast_exp(x: f32) -> f32 {
         * r
         + 1.666_666_5e-1)
         * r
-        + 5.000_000_1e-1)
+        + 5.0e-1)
         * r)
         * r
         + r
@@ -1408,10 +1408,10 @@ mod train_kernel_tests {
         let probe_q = Tensor::randn(0f32, 1.0, (2, 3, 7, 16), &dev).unwrap();
         assert_same(
             "rope",
-            value_and_grads(&[q.clone()], &probe_q, |t| {
+            value_and_grads(std::slice::from_ref(&q), &probe_q, |t| {
                 rope.apply(t[0], nn::Mode::Train).unwrap()
             }),
-            value_and_grads(&[q.clone()], &probe_q, |t| {
+            value_and_grads(std::slice::from_ref(&q), &probe_q, |t| {
                 rope.apply_composed(t[0]).unwrap()
             }),
         );
@@ -1433,10 +1433,10 @@ mod train_kernel_tests {
         let scale = 0.125;
         assert_same(
             "masked softmax",
-            value_and_grads(&[scores.clone()], &probe, |t| {
+            value_and_grads(std::slice::from_ref(&scores), &probe, |t| {
                 masked_softmax_train(t[0], &mask, scale).unwrap()
             }),
-            value_and_grads(&[scores.clone()], &probe, |t| {
+            value_and_grads(std::slice::from_ref(&scores), &probe, |t| {
                 let s = (t[0] * scale).unwrap().broadcast_add(&mask).unwrap();
                 nn::softmax_last(&s, nn::Mode::Train).unwrap()
             }),

@@ -82,53 +82,6 @@ impl PromptTokenizer {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// A word-level tokenizer with a BOS template, written as the JSON a checkpoint carries.
-    pub(crate) fn write_test_tokenizer(dir: &Path) -> PathBuf {
-        let json = r#"{
-          "version": "1.0", "truncation": null, "padding": null,
-          "added_tokens": [],
-          "normalizer": null,
-          "pre_tokenizer": {"type": "Split", "pattern": {"Regex": "\\s+|[^\\s\\w]"}, "behavior": "Isolated", "invert": false},
-          "post_processor": {"type": "TemplateProcessing",
-            "single": [{"SpecialToken": {"id": "<bos>", "type_id": 0}}, {"Sequence": {"id": "A", "type_id": 0}}],
-            "pair": [{"Sequence": {"id": "A", "type_id": 0}}, {"Sequence": {"id": "B", "type_id": 1}}],
-            "special_tokens": {"<bos>": {"id": "<bos>", "ids": [2], "tokens": ["<bos>"]}}},
-          "decoder": null,
-          "model": {"type": "WordLevel", "vocab": {"<pad>": 0, "<unk>": 1, "<bos>": 2, "pick": 3, "up": 4, "the": 5, "cup": 6, "\n": 7, " ": 8}, "unk_token": "<unk>"}
-        }"#;
-        std::fs::create_dir_all(dir).unwrap();
-        let p = dir.join("tokenizer.json");
-        std::fs::write(&p, json).unwrap();
-        p
-    }
-
-    #[test]
-    fn appends_newline_pads_right_and_masks() {
-        let tmp = tempfile::tempdir().unwrap();
-        let dir = tmp.path().to_path_buf();
-        let p = write_test_tokenizer(&dir);
-        let tok = PromptTokenizer::from_file(&p, 10).unwrap();
-        let t = tok.encode("pick up the cup").unwrap();
-        // <bos> pick ' ' up ' ' the ' ' cup \n, then padding
-        assert_eq!(t.ids, vec![2, 3, 8, 4, 8, 5, 8, 6, 7, 0]);
-        assert_eq!(
-            t.mask,
-            vec![true, true, true, true, true, true, true, true, true, false]
-        );
-        let short = PromptTokenizer::from_file(&p, 3)
-            .unwrap()
-            .encode("pick up the cup")
-            .unwrap();
-        assert_eq!(short.ids, vec![2, 3, 8]);
-        assert!(short.mask.iter().all(|&m| m));
-        assert!(PromptTokenizer::from_file(&dir.join("missing.json"), 4).is_err());
-    }
-}
-
 /// Trains a word-level tokenizer (`tokenizers`' WordLevel trainer, whitespace pre-tokenizer,
 /// `<bos>` prepended) on `corpus` and writes its `tokenizer.json` to `out`: the tokenizer of
 /// in-house checkpoints, whose prompts come from a closed command vocabulary. Ids 0, 1, 2 are
@@ -180,4 +133,51 @@ pub fn train_word_level_with(corpus: &[String], extra_specials: &[&str], out: &P
     tok.with_post_processor(Some(post));
     tok.save(out, false).map_err(|e| fail(e.to_string()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A word-level tokenizer with a BOS template, written as the JSON a checkpoint carries.
+    pub(crate) fn write_test_tokenizer(dir: &Path) -> PathBuf {
+        let json = r#"{
+          "version": "1.0", "truncation": null, "padding": null,
+          "added_tokens": [],
+          "normalizer": null,
+          "pre_tokenizer": {"type": "Split", "pattern": {"Regex": "\\s+|[^\\s\\w]"}, "behavior": "Isolated", "invert": false},
+          "post_processor": {"type": "TemplateProcessing",
+            "single": [{"SpecialToken": {"id": "<bos>", "type_id": 0}}, {"Sequence": {"id": "A", "type_id": 0}}],
+            "pair": [{"Sequence": {"id": "A", "type_id": 0}}, {"Sequence": {"id": "B", "type_id": 1}}],
+            "special_tokens": {"<bos>": {"id": "<bos>", "ids": [2], "tokens": ["<bos>"]}}},
+          "decoder": null,
+          "model": {"type": "WordLevel", "vocab": {"<pad>": 0, "<unk>": 1, "<bos>": 2, "pick": 3, "up": 4, "the": 5, "cup": 6, "\n": 7, " ": 8}, "unk_token": "<unk>"}
+        }"#;
+        std::fs::create_dir_all(dir).unwrap();
+        let p = dir.join("tokenizer.json");
+        std::fs::write(&p, json).unwrap();
+        p
+    }
+
+    #[test]
+    fn appends_newline_pads_right_and_masks() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().to_path_buf();
+        let p = write_test_tokenizer(&dir);
+        let tok = PromptTokenizer::from_file(&p, 10).unwrap();
+        let t = tok.encode("pick up the cup").unwrap();
+        // <bos> pick ' ' up ' ' the ' ' cup \n, then padding
+        assert_eq!(t.ids, vec![2, 3, 8, 4, 8, 5, 8, 6, 7, 0]);
+        assert_eq!(
+            t.mask,
+            vec![true, true, true, true, true, true, true, true, true, false]
+        );
+        let short = PromptTokenizer::from_file(&p, 3)
+            .unwrap()
+            .encode("pick up the cup")
+            .unwrap();
+        assert_eq!(short.ids, vec![2, 3, 8]);
+        assert!(short.mask.iter().all(|&m| m));
+        assert!(PromptTokenizer::from_file(&dir.join("missing.json"), 4).is_err());
+    }
 }

@@ -78,7 +78,9 @@ fn cached_greedy_decoding_equals_full_recomputation() {
     let img = Tensor::randn(0f32, 1.0, (1, 3, 32, 32), &Device::Cpu).unwrap();
     let prompt = vec![2u32, 7, 9, 11, 5];
     // A stop token the model cannot produce: it writes to the length bound.
-    let out = m.generate(&[img.clone()], &prompt, 1000).unwrap();
+    let out = m
+        .generate(std::slice::from_ref(&img), &prompt, 1000)
+        .unwrap();
     assert_eq!(out.len(), cfg.max_target_len);
     // Recompute the whole sequence at once: each generated token is the argmax after its prefix.
     let mut ids = prompt.clone();
@@ -124,7 +126,7 @@ fn constrained_decoding_answers_one_of_the_allowed_sequences() {
 fn training_lowers_the_loss_resumes_exactly_and_plans() {
     let dir = tempfile::tempdir().unwrap();
     let ds = fixture(dir.path());
-    let data = PlannerData::open(&[ds.clone()], 0.0, 0).unwrap();
+    let data = PlannerData::open(std::slice::from_ref(&ds), 0.0, 0).unwrap();
     // 4 episodes x (3 segments + done): decision points are flagged.
     assert_eq!(data.train.iter().filter(|e| e.decision).count(), 16);
     let done = data.train.iter().filter(|e| e.target == "done").count();
@@ -150,8 +152,14 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
         ..Default::default()
     };
     let out = dir.path().join("run");
-    let mut run =
-        PlannerRun::new(cfg.clone(), VlmConfig::tiny(), &[ds.clone()], &out, None).unwrap();
+    let mut run = PlannerRun::new(
+        cfg.clone(),
+        VlmConfig::tiny(),
+        std::slice::from_ref(&ds),
+        &out,
+        None,
+    )
+    .unwrap();
     let mut losses = Vec::new();
     run.run_until(60, |l| losses.push(l.loss)).unwrap();
     // Resume from step 60 in a second run and compare the next steps with the first.
@@ -247,7 +255,9 @@ fn paligemma_folders_load_in_both_key_layouts() {
         let img = Tensor::zeros((1, 3, 32, 32), candle_core::DType::F32, &Device::Cpu).unwrap();
         // The PaliGemma preset writes longer answers than `tiny`; the tokens they share agree.
         let (a, b) = (
-            loaded.generate(&[img.clone()], &[2, 5], 3).unwrap(),
+            loaded
+                .generate(std::slice::from_ref(&img), &[2, 5], 3)
+                .unwrap(),
             m.generate(&[img], &[2, 5], 3).unwrap(),
         );
         let n = a.len().min(b.len());

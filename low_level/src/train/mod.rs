@@ -482,7 +482,7 @@ pub fn train_until<T: Schedule>(
         }
         let step = run.step();
         let last = step == total;
-        let every = |n: u64| n > 0 && step % n == 0;
+        let every = |n: u64| n > 0 && step.is_multiple_of(n);
         if every(run.val_every()) || last {
             log.val_loss = run.validate()?;
         }

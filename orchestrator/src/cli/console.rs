@@ -15,6 +15,9 @@ use orchestrator::server::{self, ServerConfig};
 use rustyline::error::ReadlineError;
 use serde_json::{json, Value};
 
+/// Prints a line above the prompt (rustyline's external printer, or plain stdout).
+type Printer = Arc<Mutex<Box<dyn FnMut(String) + Send>>>;
+
 #[derive(Debug, Args)]
 pub struct ConsoleArgs {
     /// A running server (http://127.0.0.1:8080); without it the console starts its own.
@@ -67,17 +70,16 @@ pub fn run(a: ConsoleArgs) -> anyhow::Result<ExitCode> {
     let mut rl = rustyline::DefaultEditor::new()?;
     let history = a.data_dir.join("console_history.txt");
     let _ = rl.load_history(&history);
-    let printer: Arc<Mutex<Box<dyn FnMut(String) + Send>>> =
-        Arc::new(Mutex::new(match rl.create_external_printer() {
-            Ok(mut p) => Box::new(move |s: String| {
-                use rustyline::ExternalPrinter;
-                let _ = p.print(s);
-            }),
-            Err(_) => Box::new(|s: String| {
-                println!("{s}");
-                let _ = std::io::stdout().flush();
-            }),
-        }));
+    let printer: Printer = Arc::new(Mutex::new(match rl.create_external_printer() {
+        Ok(mut p) => Box::new(move |s: String| {
+            use rustyline::ExternalPrinter;
+            let _ = p.print(s);
+        }),
+        Err(_) => Box::new(|s: String| {
+            println!("{s}");
+            let _ = std::io::stdout().flush();
+        }),
+    }));
     let seen = Arc::new(Mutex::new(Seen::default()));
     let mut c = Session {
         client,
@@ -170,7 +172,7 @@ struct Session {
     episode: Option<String>,
     /// Commands typed into the current episode.
     said: usize,
-    printer: Arc<Mutex<Box<dyn FnMut(String) + Send>>>,
+    printer: Printer,
     seen: Arc<Mutex<Seen>>,
 }
 

@@ -197,7 +197,7 @@ pub fn evaluate(
     for (acc, p) in out.iter_mut().zip(pairs) {
         let mut v: Vec<(String, String, usize)> =
             p.into_iter().map(|((w, g), n)| (w, g, n)).collect();
-        v.sort_by(|a, b| b.2.cmp(&a.2));
+        v.sort_by_key(|m| std::cmp::Reverse(m.2));
         v.truncate(8);
         acc.top_misses = v;
     }

@@ -125,14 +125,22 @@ impl VlmConfig {
                 self.image_size, self.vision.patch_size
             ));
         }
-        if self.vision.num_heads == 0 || self.vision.hidden_size % self.vision.num_heads != 0 {
+        if self.vision.num_heads == 0
+            || !self
+                .vision
+                .hidden_size
+                .is_multiple_of(self.vision.num_heads)
+        {
             return bad(format!(
                 "vision width {} is not a multiple of its {} heads",
                 self.vision.hidden_size, self.vision.num_heads
             ));
         }
         let d = &self.decoder;
-        if d.num_kv_heads == 0 || d.num_heads % d.num_kv_heads != 0 || d.head_dim % 2 != 0 {
+        if d.num_kv_heads == 0
+            || !d.num_heads.is_multiple_of(d.num_kv_heads)
+            || !d.head_dim.is_multiple_of(2)
+        {
             return bad(format!(
                 "decoder heads {} / kv heads {} / head_dim {} do not fit",
                 d.num_heads, d.num_kv_heads, d.head_dim

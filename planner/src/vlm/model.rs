@@ -217,10 +217,10 @@ impl Vlm {
         let (b, l, _) = hidden.dims3()?;
         let ids = inputs.tokens.to_vec2::<u32>()?;
         let (mut labels, mut weights) = (Vec::with_capacity(b * l), Vec::with_capacity(b * l));
-        for r in 0..b {
+        for (r, row) in ids.iter().enumerate() {
             for p in 0..l {
                 let next = p + 1 < l && inputs.is_target[r][p + 1] && inputs.valid[r][p + 1];
-                labels.push(if next { ids[r][p + 1] } else { 0 });
+                labels.push(if next { row[p + 1] } else { 0 });
                 weights.push(if next { 1f32 } else { 0.0 });
             }
         }

@@ -76,6 +76,8 @@ impl Kinematics {
 
     /// Joint positions that put the grasp site at `target`, starting the search from `seed`.
     /// Returns the solution and its final position error in metres.
+    // Index loops here read as the Jacobian's rows and columns do.
+    #[allow(clippy::needless_range_loop)]
     pub fn solve(&mut self, target: &ToolTarget, seed: &[f64; 6]) -> ([f64; 6], f64) {
         let want = desired_rotation(target.finger_axis);
         let mut q = *seed;
@@ -162,6 +164,7 @@ fn dls_step(j: &[[f64; 6]; 6], e: &[f64; 6], lambda: f64) -> [f64; 6] {
 }
 
 /// Gaussian elimination with partial pivoting; the matrix is symmetric positive definite.
+#[allow(clippy::needless_range_loop)] // the row operations read as they are written on paper
 fn solve6(mut a: [[f64; 6]; 6], mut b: [f64; 6]) -> [f64; 6] {
     for col in 0..6 {
         let piv = (col..6)
