@@ -1325,6 +1325,28 @@ mod imp {
         k0: usize,
         dst: &mut [MaybeUninit<u32>],
     ) {
+        // SAFETY: as the caller's bounds.
+        let r = unsafe { rounded_rows(x, k, row0, rows, k0) };
+        for (c, v) in r.iter().enumerate() {
+            // SAFETY: `dst` holds 256 words (asserted by the caller).
+            unsafe { _mm512_storeu_ps(dst.as_mut_ptr().add(c * T) as *mut f32, *v) };
+        }
+    }
+
+    /// Rows `row0 .. row0 + rows` of `x` at k block `k0`, each row's 32 values rounded to bf16
+    /// pairs in one vector (zero past `rows` and `k`): an A tile as it is, a B tile transposed.
+    ///
+    /// # Safety
+    /// Rows `row0 .. row0 + rows` of `k` values lie inside `x`, `k0 < k`, and the CPU has
+    /// AVX-512F and AVX512-BF16.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn rounded_rows(
+        x: &[f32],
+        k: usize,
+        row0: usize,
+        rows: usize,
+        k0: usize,
+    ) -> [__m512; T] {
         let kn = (k - k0).min(KB);
         let bits = |n: usize| -> __mmask16 {
             if n >= 16 {
@@ -1334,22 +1356,18 @@ mod imp {
             }
         };
         let (m0, m1) = (bits(kn), bits(kn.saturating_sub(16)));
-        for c in 0..T {
-            let v = if c < rows {
-                // SAFETY: row row0 + c has k values from (row0 + c) * k inside `x` (asserted
-                // by the caller); the masks stop at its k - k0 values past k0.
-                unsafe {
-                    let p = x.as_ptr().add((row0 + c) * k + k0);
-                    let a = _mm512_maskz_loadu_ps(m0, p);
-                    let b = _mm512_maskz_loadu_ps(m1, p.add(16.min(kn)));
-                    std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(b, a))
-                }
-            } else {
-                _mm512_setzero_ps()
-            };
-            // SAFETY: `dst` holds 256 words (asserted by the caller).
-            unsafe { _mm512_storeu_ps(dst.as_mut_ptr().add(c * T) as *mut f32, v) };
+        let mut r = [_mm512_setzero_ps(); T];
+        for (c, v) in r.iter_mut().enumerate().take(rows) {
+            // SAFETY: row row0 + c has k values from (row0 + c) * k inside `x` (the caller's
+            // contract); the masks stop at its k - k0 values past k0.
+            unsafe {
+                let p = x.as_ptr().add((row0 + c) * k + k0);
+                let a = _mm512_maskz_loadu_ps(m0, p);
+                let b = _mm512_maskz_loadu_ps(m1, p.add(16.min(kn)));
+                *v = std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(b, a));
+            }
         }
+        r
     }
 
     /// The four accumulator tiles of weight tiles `i0, i0 + 1` by input tiles `j0, j0 + 1`,
@@ -1523,26 +1541,8 @@ mod imp {
         k0: usize,
         dst: &mut [MaybeUninit<u32>],
     ) {
-        let kn = (k - k0).min(KB);
-        let bits = |n: usize| -> __mmask16 {
-            if n >= 16 {
-                0xffff
-            } else {
-                ((1u32 << n) - 1) as __mmask16
-            }
-        };
-        let (m0, m1) = (bits(kn), bits(kn.saturating_sub(16)));
-        let mut r = [_mm512_setzero_ps(); T];
-        for (c, v) in r.iter_mut().enumerate().take(rows) {
-            // SAFETY: row row0 + c has k values from (row0 + c) * k inside `x` (asserted by
-            // the caller); the masks stop at its k - k0 values past k0.
-            unsafe {
-                let p = x.as_ptr().add((row0 + c) * k + k0);
-                let a = _mm512_maskz_loadu_ps(m0, p);
-                let b = _mm512_maskz_loadu_ps(m1, p.add(16.min(kn)));
-                *v = std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(b, a));
-            }
-        }
+        // SAFETY: as the caller's bounds.
+        let r = unsafe { rounded_rows(x, k, row0, rows, k0) };
         let r = transpose(r);
         for (q, v) in r.iter().enumerate() {
             // SAFETY: `dst` holds 256 words (asserted by the caller).
