@@ -124,8 +124,8 @@ fn applies(x: &Tensor, weight: &Tensor) -> Result<Option<(usize, usize)>> {
     if !available()
         || x.dtype() != DType::F32
         || weight.dtype() != DType::BF16
-        || !x.device().is_cpu()
-        || !weight.device().is_cpu()
+        || !crate::device::native(x.device())
+        || !crate::device::native(weight.device())
         || x.track_op()
         || !weight.is_contiguous()
     {
@@ -173,6 +173,7 @@ impl Products {
         xs: (&CpuStorage, &Layout),
         ws: &[(&CpuStorage, &Layout)],
     ) -> candle_core::Result<(CpuStorage, Shape)> {
+        crate::device::guard_cpu_kernel("amx linear")?;
         let (CpuStorage::F32(x), l1) = xs else {
             candle_core::bail!("amx linear: f32 input only")
         };

@@ -30,8 +30,8 @@ pub fn applies(x: &Tensor, w: &Tensor) -> bool {
     amx::available()
         && x.dtype() == DType::F32
         && w.dtype() == DType::F32
-        && x.device().is_cpu()
-        && w.device().is_cpu()
+        && crate::device::native(x.device())
+        && crate::device::native(w.device())
 }
 
 /// `x Wᵀ` for f32 `x` `[m, k]` and an f32 weight `[n, k]`, with products in bf16 and a

@@ -133,7 +133,7 @@ pub fn policy(
     dtype: WeightDtype,
     iters: usize,
 ) -> Result<PolicyBench> {
-    let dev = Device::Cpu;
+    let dev = crate::device::default();
     reset_peak_rss();
     let t = Instant::now();
     let mut model = Pi0Model::new(cfg, &mut RandomSource::new(0, dtype, &dev))?;
@@ -152,8 +152,10 @@ pub fn policy(
     for i in 0..iters + 1 {
         let t0 = Instant::now();
         let prefix = model.embed_prefix(&inputs, Mode::Infer)?;
+        crate::device::synchronize(&dev)?;
         let t1 = Instant::now();
         let cache = model.prefill(&prefix, Mode::Infer)?;
+        crate::device::synchronize(&dev)?;
         let t2 = Instant::now();
         let ctx = model.step_context(&prefix.flags.pad)?;
         let dt = -1.0 / cfg.num_steps as f64;
@@ -257,7 +259,7 @@ pub fn train_step(
     bf16_products: bool,
 ) -> Result<TrainBench> {
     use crate::train::optim::{AdamW, AdamWConfig};
-    let dev = Device::Cpu;
+    let dev = crate::device::default();
     let base = Pi0Model::new(cfg, &mut RandomSource::new(0, WeightDtype::F32, &dev))?;
     let (mut model, vars) = base.to_trainable()?;
     let bf16_products = bf16_products && crate::amx::available();
@@ -297,8 +299,10 @@ pub fn train_step(
         let _ = loss.to_scalar::<f32>()?;
         let t1 = Instant::now();
         let grads = loss.backward()?;
+        crate::device::synchronize(&dev)?;
         let t2 = Instant::now();
         opt.update(&vars, &grads, 1.0, 1e-4)?;
+        crate::device::synchronize(&dev)?;
         let t3 = Instant::now();
         if i > 0 {
             fwd.push((t1 - t0).as_secs_f64());

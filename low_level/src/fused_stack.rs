@@ -56,7 +56,8 @@ pub fn forward(
         return Ok(None);
     };
     let (cos, sin) = rope.halves();
-    let f32_cpu = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op();
+    let f32_cpu =
+        |t: &Tensor| t.dtype() == DType::F32 && crate::device::native(t.device()) && !t.track_op();
     let cached = cache.map_or(&[][..], |c| &c.k[..]).iter();
     let cached = cached.chain(cache.map_or(&[][..], |c| &c.v[..]));
     if weights.is_empty()
@@ -66,6 +67,7 @@ pub fn forward(
     {
         return Ok(None);
     }
+    crate::device::guard_cpu_kernel("fused stack")?;
     let outputs = want.outputs_from == 0;
     let c = &stack.cfg;
     let (b, l, w) = x.dims3()?;

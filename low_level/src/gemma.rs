@@ -155,7 +155,7 @@ impl GemmaLayer {
         let up = self.up_proj.forward(x)?;
         let fused = mode == Mode::Infer
             && gate.dtype() == candle_core::DType::F32
-            && gate.device().is_cpu();
+            && crate::device::native(gate.device());
         let h = if fused {
             crate::kernels::geglu(&gate, &up)?
         } else {

@@ -295,6 +295,7 @@ pub(crate) fn contiguous<'a>(
     l: &Layout,
     what: &str,
 ) -> candle_core::Result<&'a [f32]> {
+    crate::device::guard_cpu_kernel(what)?;
     let data = match s {
         CpuStorage::F32(v) => v,
         _ => candle_core::bail!("{what}: f32 only"),

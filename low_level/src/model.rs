@@ -32,6 +32,21 @@ impl ModelInputs {
     pub fn batch(&self) -> usize {
         self.token_masks.len()
     }
+
+    /// The same inputs on `dev` (made on the host, they move to a GPU model's device).
+    pub fn to_device(&self, dev: &Device) -> Result<ModelInputs> {
+        Ok(ModelInputs {
+            images: self
+                .images
+                .iter()
+                .map(|t| t.to_device(dev))
+                .collect::<candle_core::Result<_>>()?,
+            image_masks: self.image_masks.clone(),
+            tokens: self.tokens.to_device(dev)?,
+            token_masks: self.token_masks.clone(),
+            state: self.state.to_device(dev)?,
+        })
+    }
 }
 
 /// The prefix ([images ; language]) embedded, with its flags.
@@ -143,7 +158,7 @@ impl Pi0Model {
     /// gets bf16 copies for it. Neither kernel records a gradient; inputs that do take candle's
     /// matmul. Returns the bytes added.
     pub fn pack_for_inference(&mut self) -> Result<usize> {
-        if !self.device.is_cpu() || !crate::packed::available() {
+        if !crate::device::native(&self.device) || !crate::packed::available() {
             return Ok(0);
         }
         let params = self.params()?;

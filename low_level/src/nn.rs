@@ -34,7 +34,7 @@ const AMX_MIN_WEIGHT: usize = 1 << 20;
 /// weight the AMX kernel multiplies in place (no copy, and faster at these sizes). bf16
 /// weights left unpacked (by `Pi0Model::pack_for_inference`'s budget) go to AMX too.
 pub fn packs_in_f32(weight: &Tensor) -> bool {
-    weight.device().is_cpu()
+    crate::device::native(weight.device())
         && !(weight.dtype() == DType::BF16
             && weight.elem_count() >= AMX_MIN_WEIGHT
             && crate::amx::available())
@@ -104,7 +104,7 @@ impl Linear {
         if self.tiles.is_some()
             || self.packed.is_some()
             || w.dtype() != DType::F32
-            || !w.device().is_cpu()
+            || !crate::device::native(w.device())
             || w.elem_count() < AMX_MIN_WEIGHT
             || !crate::amx::available()
         {
@@ -156,7 +156,7 @@ impl Linear {
         };
         if let Some(b) = &self.bias {
             let b = cast(b, x.dtype())?;
-            y = if y.dtype() == DType::F32 && y.device().is_cpu() {
+            y = if y.dtype() == DType::F32 && crate::device::native(y.device()) {
                 kernels::add_bias_train(&y, &b)?
             } else {
                 y.broadcast_add(&b)?
@@ -182,13 +182,13 @@ pub fn cast(t: &Tensor, dtype: DType) -> Result<Tensor> {
 
 /// Whether a pass may use the fused kernels of `kernels` (f32 inference on CPU only).
 fn fused(mode: Mode, x: &Tensor) -> bool {
-    mode == Mode::Infer && x.dtype() == DType::F32 && x.device().is_cpu()
+    mode == Mode::Infer && x.dtype() == DType::F32 && crate::device::native(x.device())
 }
 
 /// Whether training may use the fused kernels with their own backward (f32 on CPU; elsewhere
 /// the compositions, whose ops candle differentiates on every device).
 fn fused_train(mode: Mode, x: &Tensor) -> bool {
-    mode == Mode::Train && x.dtype() == DType::F32 && x.device().is_cpu()
+    mode == Mode::Train && x.dtype() == DType::F32 && crate::device::native(x.device())
 }
 
 /// Gemma RMSNorm: `x * rsqrt(mean(x²) + eps) * (1 + w)`; the stored weight is zero-centred.
@@ -256,7 +256,7 @@ pub fn gelu_tanh(x: &Tensor, mode: Mode) -> Result<Tensor> {
     if fused(mode, x) {
         return kernels::gelu_tanh(x);
     }
-    if x.dtype() == DType::F32 && x.device().is_cpu() {
+    if x.dtype() == DType::F32 && crate::device::native(x.device()) {
         return kernels::gelu_tanh_train(x);
     }
     let cube = (x.sqr()? * x)?;

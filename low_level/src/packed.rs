@@ -59,7 +59,10 @@ impl PackedWeight {
 
     /// `x Wᵀ + b` for f32 `x` of shape `(..., k)` on the CPU; `None` for any other input.
     pub fn forward(&self, x: &Tensor) -> Result<Option<Tensor>> {
-        if x.dtype() != candle_core::DType::F32 || !x.device().is_cpu() || x.track_op() {
+        if x.dtype() != candle_core::DType::F32
+            || !crate::device::native(x.device())
+            || x.track_op()
+        {
             return Ok(None);
         }
         check_width(x, self.k)?;
@@ -128,6 +131,7 @@ impl CustomOp1 for Apply<'_> {
         "pi0-packed-linear"
     }
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        crate::device::guard_cpu_kernel("packed linear")?;
         let w = self.0;
         let CpuStorage::F32(data) = s else {
             candle_core::bail!("packed linear: f32 input only")

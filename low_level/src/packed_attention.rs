@@ -32,10 +32,11 @@ pub fn attention(
     if !crate::packed::available()
         || all
             .iter()
-            .any(|t| t.dtype() != DType::F32 || !t.device().is_cpu() || t.track_op())
+            .any(|t| t.dtype() != DType::F32 || !crate::device::native(t.device()) || t.track_op())
     {
         return Ok(None);
     }
+    crate::device::guard_cpu_kernel("packed attention")?;
     let (b, h, lq, hd) = q.dims4()?;
     let (kb, hkv, lk, khd) = k.dims4()?;
     if (kb, khd) != (b, hd) || v.dims() != k.dims() || hkv == 0 || !h.is_multiple_of(hkv) {

@@ -107,7 +107,7 @@ pub struct Pi0Policy {
 
 impl Pi0Policy {
     pub fn load(dir: &Path) -> anyhow::Result<Pi0Policy> {
-        let policy = low_level::Policy::load(dir, &candle_core::Device::Cpu)
+        let policy = low_level::Policy::load(dir, &low_level::device::default())
             .with_context(|| format!("loading the π0 checkpoint in {}", dir.display()))?;
         Ok(Pi0Policy::new(
             Box::new(policy),

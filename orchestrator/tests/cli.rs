@@ -140,6 +140,35 @@ fn reference_check_matches_lerobot_golden_tensors() {
     assert!(!o.status.success());
 }
 
+/// What a GPU runs (candle's ops, no CPU kernels) meets the same golden tensors, and a device
+/// this binary cannot use is refused by name.
+#[test]
+fn reference_check_passes_on_the_portable_ops_and_devices_are_checked() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/pi0-reference");
+    let o = pi0(&["--portable-ops", "reference-check", dir]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{out}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(out.contains("within 1e-4"), "{out}");
+    let o = pi0(&["--device", "tpu", "reference-check", dir]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("\"tpu\"") && err.contains("cpu, cuda or cuda:N"),
+        "{err}"
+    );
+    let o = pi0(&["--device", "cuda:7", "reference-check", dir]);
+    assert!(!o.status.success(), "there is no GPU 7 here");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--features cuda") || err.contains("no usable GPU 7"),
+        "{err}"
+    );
+}
+
 #[test]
 fn collect_writes_a_dataset_that_dataset_info_reads() {
     let dir = tempfile::tempdir().unwrap();
@@ -304,6 +333,13 @@ fn train_checkpoints_and_resumes_exactly() {
 #[test]
 fn train_with_bf16_products_resumes_exactly() {
     train_resumes_exactly_with(&["--bf16-products"]);
+}
+
+/// The device-generic ops (a GPU's path) train and resume exactly too: the batch and noise go
+/// to the model's device, candle differentiates the compositions, and AdamW reads any device.
+#[test]
+fn train_on_the_portable_ops_resumes_exactly() {
+    train_resumes_exactly_with(&["--portable-ops"]);
 }
 
 /// `--no-augment` is recorded in the run's state, so a resume trains on the frames as recorded too.

@@ -41,6 +41,16 @@ pub struct Batch {
     pub mask: Tensor,
 }
 
+impl Batch {
+    pub fn to_device(&self, dev: &Device) -> Result<Batch> {
+        Ok(Batch {
+            inputs: self.inputs.to_device(dev)?,
+            actions: self.actions.to_device(dev)?,
+            mask: self.mask.to_device(dev)?,
+        })
+    }
+}
+
 fn dataset_err(e: crate::dataset::DatasetError) -> Error {
     Error::Input(e.to_string())
 }

@@ -187,7 +187,7 @@ impl Run {
             Some(_) => {}
             None => crate::tokenize::train_word_level(&prompts, &tok)?,
         }
-        let dev = Device::Cpu;
+        let dev = crate::device::default();
         let base = match init {
             Some(dir) => {
                 let mut base = checkpoint::load_model(dir, &dev)?;
@@ -273,7 +273,8 @@ impl Run {
             Some(&dir.join("tokenizer.json")),
         )?;
         run.norm = NormStats::load(&dir.join("norm_stats.json"))?;
-        let ema = checkpoint::load_model(&dir.join("ema"), &Device::Cpu)?;
+        let dev = run.model.device().clone();
+        let ema = checkpoint::load_model(&dir.join("ema"), &dev)?;
         let ema_params: HashMap<String, Tensor> = ema.params()?.into_iter().collect();
         for (i, (k, _)) in run.vars.iter().enumerate() {
             run.ema.weights[i] = ema_params
@@ -282,7 +283,7 @@ impl Run {
                 .to_dtype(DType::F32)?;
         }
         let opt_path = dir.join("optimizer.safetensors");
-        let opt_state = candle_core::safetensors::load(&opt_path, &Device::Cpu)?;
+        let opt_state = candle_core::safetensors::load(&opt_path, &dev)?;
         let trained = run.trained_vars();
         run.opt.restore(&trained, &opt_state, st.step, &opt_path)?;
         run.rng = ChaCha8Rng::seed_from_u64(st.rng_seed);
@@ -307,8 +308,9 @@ impl Run {
         let augment = self.cfg.augment && mode == Mode::Train;
         let b = self
             .data
-            .batch(picks, &self.model_cfg, &self.tok, &self.norm, augment, rng)?;
-        let noise = flow::sample_noise(&self.model_cfg, picks.len(), rng, &Device::Cpu)?;
+            .batch(picks, &self.model_cfg, &self.tok, &self.norm, augment, rng)?
+            .to_device(self.model.device())?;
+        let noise = flow::sample_noise(&self.model_cfg, picks.len(), rng, self.model.device())?;
         let t = flow::sample_time(&self.model_cfg, picks.len(), rng)?;
         let out = flow::loss(&self.model, &b.inputs, &b.actions, &noise, &t, mode)?;
         data::masked_mean(&out.per_element, &b.mask, self.model_cfg.action_dim)

@@ -42,7 +42,7 @@ pub fn run(a: PolicyServerBenchArgs) -> anyhow::Result<ExitCode> {
             tmp.clone()
         }
     };
-    let policy = low_level::Policy::load(&dir, &candle_core::Device::Cpu)?;
+    let policy = low_level::Policy::load(&dir, &low_level::device::default())?;
     let cfg = policy.model.cfg.clone();
     let rt = tokio::runtime::Runtime::new()?;
     let (tx, rx) = std::sync::mpsc::channel();

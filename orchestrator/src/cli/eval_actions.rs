@@ -63,7 +63,7 @@ fn table(name: &str, r: &OpenLoopReport) -> String {
 }
 
 pub fn run(a: EvalActionsArgs) -> anyhow::Result<ExitCode> {
-    let policy = low_level::Policy::load(&a.checkpoint, &candle_core::Device::Cpu)
+    let policy = low_level::Policy::load(&a.checkpoint, &low_level::device::default())
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     let mut md = format!(
         "Checkpoint {} (delta action dims: {:?}).\n\n",

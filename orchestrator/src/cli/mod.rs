@@ -31,6 +31,14 @@ use clap::{Parser, Subcommand};
     about = "π0 vision-language-action policy in a hierarchical agent, on a MuJoCo tabletop"
 )]
 pub struct Cli {
+    /// Where π0 and the planner run: cpu, or cuda / cuda:N in a binary built with
+    /// `--features cuda`.
+    #[arg(long, global = true, env = "PI0_DEVICE", default_value = "cpu")]
+    device: String,
+    /// Bypass the CPU kernels for the device-generic candle ops a GPU runs (to check that
+    /// path here; slower).
+    #[arg(long, global = true, env = "PI0_PORTABLE_OPS")]
+    portable_ops: bool,
     #[command(subcommand)]
     command: Command,
 }
@@ -78,6 +86,8 @@ enum Command {
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    low_level::device::set_portable(cli.portable_ops);
+    low_level::device::set_default(low_level::device::parse(&cli.device)?)?;
     match cli.command {
         Command::Sim(c) => sim::run(c),
         Command::Run(a) => run::run(a),

@@ -35,7 +35,7 @@ pub fn run(a: ServePolicyArgs) -> anyhow::Result<ExitCode> {
         .map(str::parse::<Robot>)
         .transpose()
         .map_err(|e| anyhow::anyhow!("--robot: {e}"))?;
-    let policy = low_level::Policy::load(&a.checkpoint, &candle_core::Device::Cpu)
+    let policy = low_level::Policy::load(&a.checkpoint, &low_level::device::default())
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     let cfg = ServeConfig {
         addr: a.addr,

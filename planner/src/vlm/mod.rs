@@ -21,7 +21,7 @@ pub mod train;
 
 use std::path::{Path, PathBuf};
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use low_level::preprocess::{image_to_model, missing_image, Image};
 
 pub use config::VlmConfig;
@@ -57,7 +57,7 @@ pub struct VlmPlanner {
 
 impl VlmPlanner {
     pub fn load(dir: &Path) -> Result<VlmPlanner> {
-        let (model, tok) = checkpoint::load(dir, &Device::Cpu)?;
+        let (model, tok) = checkpoint::load(dir, &low_level::device::default())?;
         let tok = PlannerTokenizer::from_file(&tok)?;
         if tok.vocab_size() > model.cfg.vocab_size {
             return Err(VlmError::Config(format!(

@@ -64,6 +64,21 @@ pub struct VlmInputs {
     pub is_target: Vec<Vec<bool>>,
 }
 
+impl VlmInputs {
+    pub fn to_device(&self, dev: &Device) -> Result<VlmInputs> {
+        Ok(VlmInputs {
+            images: self
+                .images
+                .iter()
+                .map(|t| t.to_device(dev))
+                .collect::<candle_core::Result<_>>()?,
+            tokens: self.tokens.to_device(dev)?,
+            valid: self.valid.clone(),
+            is_target: self.is_target.clone(),
+        })
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct Vlm {
     pub cfg: VlmConfig,

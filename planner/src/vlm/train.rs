@@ -111,7 +111,7 @@ impl PlannerRun {
             Some(dir) => {
                 std::fs::copy(dir.join("tokenizer.json"), &tok_path)
                     .map_err(|e| io(&dir.join("tokenizer.json"), e))?;
-                checkpoint::load(dir, &Device::Cpu)?.0
+                checkpoint::load(dir, &low_level::device::default())?.0
             }
             None => {
                 // The planner looks at the cameras the data has (the preset's names are
@@ -130,7 +130,11 @@ impl PlannerRun {
                 model_cfg.vocab_size = tok.vocab_size();
                 Vlm::new(
                     &model_cfg,
-                    &mut RandomSource::new(cfg.seed, WeightDtype::F32, &Device::Cpu),
+                    &mut RandomSource::new(
+                        cfg.seed,
+                        WeightDtype::F32,
+                        &low_level::device::default(),
+                    ),
                     super::model::LM,
                 )?
             }
@@ -169,7 +173,8 @@ impl PlannerRun {
             out,
             Some(&dir),
         )?;
-        let (ema, _) = checkpoint::load(&dir.join("ema"), &Device::Cpu)?;
+        let dev = run.model.device().clone();
+        let (ema, _) = checkpoint::load(&dir.join("ema"), &dev)?;
         let ema: HashMap<String, Tensor> = ema.params()?.into_iter().collect();
         for (i, (k, _)) in run.vars.iter().enumerate() {
             run.ema.weights[i] = ema
@@ -178,7 +183,7 @@ impl PlannerRun {
                 .clone();
         }
         let opt_path = dir.join("optimizer.safetensors");
-        let state = candle_core::safetensors::load(&opt_path, &Device::Cpu)?;
+        let state = candle_core::safetensors::load(&opt_path, &dev)?;
         run.opt.restore(&run.vars, &state, st.step, &opt_path)?;
         run.rng = ChaCha8Rng::seed_from_u64(st.rng_seed);
         run.rng.set_word_pos(st.rng_word_pos);
@@ -199,14 +204,17 @@ impl PlannerRun {
         let mut rng = self.rng.clone();
         let picks = self.data.draw(self.cfg.batch, &mut rng);
         let examples: Vec<_> = picks.iter().map(|&i| &self.data.train[i]).collect();
-        let inputs = self.data.batch(
-            &examples,
-            &self.model_cfg,
-            &self.tok,
-            self.cfg.augment,
-            self.cfg.image_dropout,
-            &mut rng,
-        )?;
+        let inputs = self
+            .data
+            .batch(
+                &examples,
+                &self.model_cfg,
+                &self.tok,
+                self.cfg.augment,
+                self.cfg.image_dropout,
+                &mut rng,
+            )?
+            .to_device(self.model.device())?;
         self.rng = rng;
         let loss = self.model.loss(&inputs, Mode::Train)?;
         let grads = loss.backward()?;
@@ -242,9 +250,10 @@ impl PlannerRun {
             let examples: Vec<_> = (0..self.cfg.batch)
                 .map(|_| &self.data.val[rand::Rng::gen_range(&mut rng, 0..self.data.val.len())])
                 .collect();
-            let inputs =
-                self.data
-                    .batch(&examples, &self.model_cfg, &self.tok, false, 0.0, &mut rng)?;
+            let inputs = self
+                .data
+                .batch(&examples, &self.model_cfg, &self.tok, false, 0.0, &mut rng)?
+                .to_device(self.model.device())?;
             total += self.model.loss(&inputs, Mode::Infer)?.to_scalar::<f32>()? as f64;
         }
         Ok(Some(total / self.cfg.val_batches as f64))

@@ -1,0 +1,110 @@
+//! Where the model runs. The CPU is the default; a CUDA GPU is an option of binaries built with
+//! the `cuda` cargo feature. The project's own kernels (`kernels`, `packed`, `amx`,
+//! `fused_stack`, `packed_attention`) are CPU code: every call site asks [`native`] first and
+//! otherwise takes the composition of candle ops, which candle runs, and differentiates, on
+//! every device. `--portable-ops` makes the CPU take those compositions too, so the path a GPU
+//! runs is checked against the golden tensors on machines that have none.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::OnceLock;
+
+use candle_core::Device;
+
+use crate::error::{Error, Result};
+
+static PORTABLE: AtomicBool = AtomicBool::new(false);
+static DEFAULT: OnceLock<Device> = OnceLock::new();
+
+/// Whether a tensor on `dev` may take the project's CPU kernels.
+#[inline]
+pub fn native(dev: &Device) -> bool {
+    dev.is_cpu() && !PORTABLE.load(Ordering::Relaxed)
+}
+
+/// Makes every op take the device-generic composition (process-wide; for checks).
+pub fn set_portable(on: bool) {
+    PORTABLE.store(on, Ordering::Relaxed);
+}
+
+pub fn portable() -> bool {
+    PORTABLE.load(Ordering::Relaxed)
+}
+
+/// Refuses a CPU kernel under `--portable-ops`, as a GPU would (candle finds no CUDA
+/// implementation of the op), so the portable checks prove that no call site skips [`native`].
+pub(crate) fn guard_cpu_kernel(what: &str) -> candle_core::Result<()> {
+    if portable() {
+        candle_core::bail!("{what}: a CPU kernel was reached with portable ops on (its call site skips device::native)");
+    }
+    Ok(())
+}
+
+/// `cpu`, `cuda` (GPU 0) or `cuda:N`.
+pub fn parse(spec: &str) -> Result<Device> {
+    let spec = spec.trim();
+    let ordinal = match spec {
+        "cpu" => return Ok(Device::Cpu),
+        "cuda" => Some(0),
+        s => s
+            .strip_prefix("cuda:")
+            .map(|n| {
+                n.parse::<usize>().map_err(|_| {
+                    Error::Input(format!("device {spec:?}: {n:?} is not a GPU number"))
+                })
+            })
+            .transpose()?,
+    };
+    let Some(ordinal) = ordinal else {
+        return Err(Error::Input(format!(
+            "device {spec:?}: expected cpu, cuda or cuda:N"
+        )));
+    };
+    if !cfg!(feature = "cuda") {
+        return Err(Error::Input(format!(
+            "device {spec:?}: this binary was built without CUDA; rebuild it with \
+             `cargo build --release --features cuda` (needs the CUDA toolkit's nvcc)"
+        )));
+    }
+    Device::new_cuda(ordinal)
+        .map_err(|e| Error::Input(format!("device {spec:?}: no usable GPU {ordinal}: {e}")))
+}
+
+/// Sets the device [`default`] returns (once per process; the CLI's `--device`).
+pub fn set_default(dev: Device) -> Result<()> {
+    let wanted = format!("{dev:?}");
+    DEFAULT.set(dev).map_err(|_| {
+        Error::Input(format!(
+            "device already chosen as {:?}; cannot switch to {wanted}",
+            DEFAULT.get()
+        ))
+    })
+}
+
+/// The device models are loaded on where a caller names none: the CPU unless
+/// [`set_default`] chose another.
+pub fn default() -> Device {
+    DEFAULT.get().cloned().unwrap_or(Device::Cpu)
+}
+
+/// Waits for the device's queued work (timings on a GPU would otherwise stop early).
+pub fn synchronize(dev: &Device) -> Result<()> {
+    Ok(dev.synchronize()?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn device_specs_parse_or_name_what_is_wrong() {
+        assert!(parse("cpu").unwrap().is_cpu());
+        for bad in ["gpu", "cuda:x", "cuda:", ""] {
+            let e = parse(bad).unwrap_err().to_string();
+            assert!(e.contains(&format!("{bad:?}")), "{e}");
+        }
+        if !cfg!(feature = "cuda") {
+            let e = parse("cuda:1").unwrap_err().to_string();
+            assert!(e.contains("--features cuda"), "{e}");
+        }
+    }
+}
