@@ -168,7 +168,7 @@ impl GemmaLayer {
 /// (B, L, H*hd) -> (B, H, L, hd)
 fn heads(x: &Tensor, n: usize, hd: usize) -> Result<Tensor> {
     let (b, l, _) = x.dims3()?;
-    Ok(x.reshape((b, l, n, hd))?.transpose(1, 2)?.contiguous()?)
+    crate::nn::swap_heads(&x.reshape((b, l, n, hd))?)
 }
 
 /// What a caller of [`forward_shared`] reads back.

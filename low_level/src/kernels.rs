@@ -16,6 +16,19 @@ use crate::error::Result;
 const PAR_MIN: usize = 1 << 16;
 const PAR_PIECE: usize = 1 << 14;
 
+/// An output of `len` values that `fill` writes in full before anything reads it. Zeroing it
+/// first (`vec![0.0; len]`) was a serial memset on the calling thread while the pool waited:
+/// ~30 ms of each 3.3B chunk in the prefix's softmax alone (`docs/perf.md`).
+fn written_in_full(len: usize, fill: impl FnOnce(&mut [f32])) -> Vec<f32> {
+    let mut v = crate::amx::uninit_vec::<f32>(len);
+    // SAFETY: `MaybeUninit<f32>` has f32's layout, and `fill` only writes until it returns
+    // (every caller's row function stores each value of its piece, as the pieces of `dst`
+    // match those of its inputs, whose shapes the op checked).
+    fill(unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr().cast::<f32>(), len) });
+    // SAFETY: as above, every value was written.
+    unsafe { crate::amx::init_vec(v) }
+}
+
 /// Defines a function whose body is compiled three times (AVX-512, AVX2 + FMA, baseline
 /// x86-64) and runs the widest version this CPU supports. The crate targets baseline x86-64,
 /// where the row loops below vectorise four lanes wide at best; the body and the small
@@ -195,28 +208,29 @@ multiversion! {
 
 /// `f(src, dst)` over pieces of `src`, on the thread pool when it is large.
 fn map_pieces(src: &[f32], f: fn(&[f32], &mut [f32])) -> Vec<f32> {
-    let mut dst = vec![0f32; src.len()];
-    if src.len() >= PAR_MIN {
-        dst.par_chunks_mut(PAR_PIECE)
-            .zip(src.par_chunks(PAR_PIECE))
-            .for_each(|(d, s)| f(s, d));
-    } else {
-        f(src, &mut dst);
-    }
-    dst
+    written_in_full(src.len(), |dst| {
+        if src.len() >= PAR_MIN {
+            dst.par_chunks_mut(PAR_PIECE)
+                .zip(src.par_chunks(PAR_PIECE))
+                .for_each(|(d, s)| f(s, d));
+        } else {
+            f(src, dst);
+        }
+    })
 }
 
 /// `map_pieces` over two inputs of the same length.
 fn map_pieces2(a: &[f32], b: &[f32], f: fn(&[f32], &[f32], &mut [f32])) -> Vec<f32> {
-    let mut dst = vec![0f32; a.len()];
-    if a.len() >= PAR_MIN {
-        dst.par_chunks_mut(PAR_PIECE)
-            .zip(a.par_chunks(PAR_PIECE).zip(b.par_chunks(PAR_PIECE)))
-            .for_each(|(d, (a, b))| f(a, b, d));
-    } else {
-        f(a, b, &mut dst);
-    }
-    dst
+    assert_eq!(a.len(), b.len(), "map_pieces2: inputs of different lengths");
+    written_in_full(a.len(), |dst| {
+        if a.len() >= PAR_MIN {
+            dst.par_chunks_mut(PAR_PIECE)
+                .zip(a.par_chunks(PAR_PIECE).zip(b.par_chunks(PAR_PIECE)))
+                .for_each(|(d, (a, b))| f(a, b, d));
+        } else {
+            f(a, b, dst);
+        }
+    })
 }
 
 /// `exp` by range reduction to [-ln2/2, ln2/2] and Cephes' polynomial (~1 ulp), written
@@ -255,18 +269,18 @@ fn fast_exp(x: f32) -> f32 {
 }
 
 fn rows_map(src: &[f32], dim: usize, f: impl Fn(&[f32], &mut [f32]) + Sync) -> Vec<f32> {
-    let mut dst = vec![0f32; src.len()];
-    if src.len() >= PAR_MIN {
-        dst.par_chunks_mut(dim)
-            .zip(src.par_chunks(dim))
-            .with_min_len((PAR_PIECE / dim.max(1)).max(1))
-            .for_each(|(d, s)| f(s, d));
-    } else {
-        dst.chunks_mut(dim)
-            .zip(src.chunks(dim))
-            .for_each(|(d, s)| f(s, d));
-    }
-    dst
+    written_in_full(src.len(), |dst| {
+        if src.len() >= PAR_MIN {
+            dst.par_chunks_mut(dim)
+                .zip(src.par_chunks(dim))
+                .with_min_len((PAR_PIECE / dim.max(1)).max(1))
+                .for_each(|(d, s)| f(s, d));
+        } else {
+            dst.chunks_mut(dim)
+                .zip(src.chunks(dim))
+                .for_each(|(d, s)| f(s, d));
+        }
+    })
 }
 
 /// `rows_map` over two inputs of the same shape, row by row.
@@ -276,18 +290,19 @@ fn rows_map2(
     dim: usize,
     f: impl Fn(&[f32], &[f32], &mut [f32]) + Sync,
 ) -> Vec<f32> {
-    let mut dst = vec![0f32; a.len()];
-    if a.len() >= PAR_MIN {
-        dst.par_chunks_mut(dim)
-            .zip(a.par_chunks(dim).zip(b.par_chunks(dim)))
-            .with_min_len((PAR_PIECE / dim.max(1)).max(1))
-            .for_each(|(d, (a, b))| f(a, b, d));
-    } else {
-        dst.chunks_mut(dim)
-            .zip(a.chunks(dim).zip(b.chunks(dim)))
-            .for_each(|(d, (a, b))| f(a, b, d));
-    }
-    dst
+    assert_eq!(a.len(), b.len(), "rows_map2: inputs of different lengths");
+    written_in_full(a.len(), |dst| {
+        if a.len() >= PAR_MIN {
+            dst.par_chunks_mut(dim)
+                .zip(a.par_chunks(dim).zip(b.par_chunks(dim)))
+                .with_min_len((PAR_PIECE / dim.max(1)).max(1))
+                .for_each(|(d, (a, b))| f(a, b, d));
+        } else {
+            dst.chunks_mut(dim)
+                .zip(a.chunks(dim).zip(b.chunks(dim)))
+                .for_each(|(d, (a, b))| f(a, b, d));
+        }
+    })
 }
 
 pub(crate) fn contiguous<'a>(
@@ -413,19 +428,20 @@ impl CustomOp2 for MaskedSoftmax {
             let mrow = &mask[(bi * lq + qi) * lk..(bi * lq + qi + 1) * lk];
             masked_softmax_row(x, mrow, scale, y);
         };
-        let mut dst = vec![0f32; src.len()];
-        if src.len() >= PAR_MIN {
-            dst.par_chunks_mut(lk)
-                .zip(src.par_chunks(lk))
-                .with_min_len((PAR_PIECE / lk.max(1)).max(1))
-                .enumerate()
-                .for_each(|(r, (y, x))| row(r, x, y));
-        } else {
-            dst.chunks_mut(lk)
-                .zip(src.chunks(lk))
-                .enumerate()
-                .for_each(|(r, (y, x))| row(r, x, y));
-        }
+        let dst = written_in_full(src.len(), |dst| {
+            if src.len() >= PAR_MIN {
+                dst.par_chunks_mut(lk)
+                    .zip(src.par_chunks(lk))
+                    .with_min_len((PAR_PIECE / lk.max(1)).max(1))
+                    .enumerate()
+                    .for_each(|(r, (y, x))| row(r, x, y));
+            } else {
+                dst.chunks_mut(lk)
+                    .zip(src.chunks(lk))
+                    .enumerate()
+                    .for_each(|(r, (y, x))| row(r, x, y));
+            }
+        });
         Ok((CpuStorage::F32(dst), l.shape().clone()))
     }
 }
@@ -472,6 +488,9 @@ impl CustomOp2 for RmsNorm {
         let src = contiguous(s, l, "rms_norm")?;
         let alpha = contiguous(a, al, "rms_norm alpha")?;
         let dim = alpha.len();
+        if l.dims().last() != Some(&dim) || dim == 0 {
+            candle_core::bail!("rms_norm: weight {:?} does not fit {:?}", al.dims(), l.dims());
+        }
         let (eps, shift) = (self.0, if self.1 { 1.0 } else { 0.0 });
         let dst = rows_map(src, dim, |x, y| rms_norm_row(x, alpha, eps, shift, y));
         Ok((CpuStorage::F32(dst), l.shape().clone()))
@@ -499,6 +518,14 @@ impl CustomOp3 for LayerNorm {
             contiguous(b, bl, "layer_norm bias")?,
         );
         let dim = w.len();
+        if l.dims().last() != Some(&dim) || b.len() != dim || dim == 0 {
+            candle_core::bail!(
+                "layer_norm: weight {:?} and bias {:?} do not fit {:?}",
+                wl.dims(),
+                bl.dims(),
+                l.dims()
+            );
+        }
         let eps = self.0;
         let dst = rows_map(src, dim, |x, y| layer_norm_row(x, w, b, eps, y));
         Ok((CpuStorage::F32(dst), l.shape().clone()))
@@ -575,6 +602,51 @@ fn gelu_scalar(x: f32) -> f32 {
 fn tanh(x: f32) -> f32 {
     let e = fast_exp(2.0 * x.abs().min(15.0));
     (1.0 - 2.0 / (e + 1.0)).copysign(x)
+}
+
+/// `(A, B, C, D) -> (A, C, B, D)`, contiguous: a layer's `(B, L, H, hd)` projections as
+/// `(B, H, L, hd)` heads and back. candle copies a transposed tensor on the calling thread alone;
+/// at the 3.3B preset those copies were ~4% of a chunk with the pool idle (`docs/perf.md`).
+struct SwapMiddle;
+
+impl CustomOp1 for SwapMiddle {
+    fn name(&self) -> &'static str {
+        "pi0-swap-middle"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous(s, l, "head transpose")?;
+        let &[a, b, c, d] = l.dims() else {
+            candle_core::bail!("head transpose: expected 4 dims, got {:?}", l.dims())
+        };
+        let shape = Shape::from((a, c, b, d));
+        if x.is_empty() {
+            return Ok((CpuStorage::F32(Vec::new()), shape));
+        }
+        // Output piece r = (i, j) holds rows (i, j, k) for every k, row (i, k, j) of x.
+        let piece = |(r, out): (usize, &mut [f32])| {
+            let (i, j) = (r / c, r % c);
+            for (k, row) in out.chunks_exact_mut(d).enumerate() {
+                let at = ((i * b + k) * c + j) * d;
+                row.copy_from_slice(&x[at..at + d]);
+            }
+        };
+        let dst = written_in_full(x.len(), |dst| {
+            if x.len() >= PAR_MIN {
+                dst.par_chunks_mut(b * d)
+                    .with_min_len((PAR_PIECE / (b * d)).max(1))
+                    .enumerate()
+                    .for_each(piece);
+            } else {
+                dst.chunks_mut(b * d).enumerate().for_each(piece);
+            }
+        });
+        Ok((CpuStorage::F32(dst), shape))
+    }
+}
+
+/// [`SwapMiddle`] (no backward: inference only).
+pub fn swap_middle(x: &Tensor) -> Result<Tensor> {
+    Ok(x.contiguous()?.apply_op1_no_bwd(&SwapMiddle)?)
 }
 
 pub fn masked_softmax(scores: &Tensor, mask: &Tensor, scale: f64) -> Result<Tensor> {
@@ -1022,10 +1094,11 @@ impl CustomOp2 for SoftmaxGrad {
     }
 }
 
-/// Rotary embedding for training, in the split-half layout: `y1 = x1 c - x2 s`,
-/// `y2 = x2 c + x1 s` (candle's fused rope has no backward). The backward is the rotation by
-/// the opposite angle: the same kernel with `sign = -1`.
-struct RopeTrain {
+/// Rotary embedding in the split-half layout: `y1 = x1 c - x2 s`, `y2 = x2 c + x1 s`, the
+/// products and sums of candle's fused rope, which has no backward (and zeroes its output
+/// first). The backward is the rotation by the opposite angle: the same kernel with
+/// `sign = -1`.
+struct Rotary {
     sign: f32,
 }
 
@@ -1058,32 +1131,35 @@ fn rope_cpu(
     };
     let (b, h, l, hd) = (*b, *h, *l, *hd);
     let half = hd / 2;
-    if hd % 2 != 0 || cos.len() != b * l * half || sin.len() != cos.len() {
+    if hd % 2 != 0 || hd == 0 || cos.len() != b * l * half || sin.len() != cos.len() {
         candle_core::bail!("rope: tables of {} values do not fit x {dims:?}", cos.len());
     }
-    let mut dst = vec![0f32; x.len()];
     // i indexes (b, h) pairs; each holds L rows of hd and uses its sample's tables.
     let head = |(i, (d, x)): (usize, (&mut [f32], &[f32]))| {
         let tab = (i / h) * l * half..(i / h + 1) * l * half;
         rope_head(x, &cos[tab.clone()], &sin[tab], hd, sign, d);
     };
-    if x.len() >= PAR_MIN {
-        dst.par_chunks_mut(l * hd)
-            .zip(x.par_chunks(l * hd))
-            .enumerate()
-            .for_each(head);
-    } else {
-        dst.chunks_mut(l * hd)
-            .zip(x.chunks(l * hd))
-            .enumerate()
-            .for_each(head);
+    if l == 0 {
+        return Ok(Vec::new());
     }
-    Ok(dst)
+    Ok(written_in_full(x.len(), |dst| {
+        if x.len() >= PAR_MIN {
+            dst.par_chunks_mut(l * hd)
+                .zip(x.par_chunks(l * hd))
+                .enumerate()
+                .for_each(head);
+        } else {
+            dst.chunks_mut(l * hd)
+                .zip(x.chunks(l * hd))
+                .enumerate()
+                .for_each(head);
+        }
+    }))
 }
 
-impl CustomOp3 for RopeTrain {
+impl CustomOp3 for Rotary {
     fn name(&self) -> &'static str {
-        "pi0-rope-train"
+        "pi0-rope"
     }
     fn cpu_fwd(
         &self,
@@ -1111,18 +1187,18 @@ impl CustomOp3 for RopeTrain {
         let dx = g.contiguous()?.apply_op3_no_bwd(
             &cos.contiguous()?,
             &sin.contiguous()?,
-            &RopeTrain { sign: -self.sign },
+            &Rotary { sign: -self.sign },
         )?;
         Ok((Some(dx), None, None))
     }
 }
 
 /// `x` (B, H, L, hd); `cos`/`sin` (B, L, hd/2), the halves of the split-half tables.
-pub fn rope_train(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
     Ok(x.contiguous()?.apply_op3(
         &cos.contiguous()?,
         &sin.contiguous()?,
-        RopeTrain { sign: 1.0 },
+        Rotary { sign: 1.0 },
     )?)
 }
 
@@ -1238,6 +1314,23 @@ mod tests {
 
     fn close(a: &Tensor, b: &Tensor) -> f32 {
         crate::reference::max_abs_diff("kernel", a, b).unwrap()
+    }
+
+    #[test]
+    fn the_head_transpose_equals_candles() {
+        let dev = Device::Cpu;
+        // Below and above the size that takes the pool, and one head.
+        for dims in [(1, 7, 3, 5), (2, 816, 8, 256), (1, 51, 1, 256), (2, 0, 3, 4)] {
+            let x = Tensor::randn(0f32, 1.0, dims, &dev).unwrap();
+            let want = x.transpose(1, 2).unwrap().contiguous().unwrap();
+            let got = swap_middle(&x).unwrap();
+            assert_eq!(got.dims(), want.dims());
+            let (g, w): (Vec<f32>, Vec<f32>) = (
+                got.flatten_all().unwrap().to_vec1().unwrap(),
+                want.flatten_all().unwrap().to_vec1().unwrap(),
+            );
+            assert_eq!(g, w, "{dims:?}");
+        }
     }
 
     #[test]

@@ -264,6 +264,15 @@ pub fn gelu_tanh(x: &Tensor, mode: Mode) -> Result<Tensor> {
     Ok(((x * 0.5)? * (inner.tanh()? + 1.0)?)?)
 }
 
+/// `(A, B, C, D) -> (A, C, B, D)`, contiguous: projections `(B, L, H, hd)` as heads
+/// `(B, H, L, hd)` and back. On the thread pool where no gradient is recorded (f32, CPU).
+pub fn swap_heads(x: &Tensor) -> Result<Tensor> {
+    if x.dtype() == DType::F32 && crate::device::native(x.device()) && !x.track_op() {
+        return kernels::swap_middle(x);
+    }
+    Ok(x.transpose(1, 2)?.contiguous()?)
+}
+
 /// Multi-head attention with grouped K/V (`num_kv_heads` may be smaller than `num_heads`).
 /// q: (B, H, Lq, hd), k/v: (B, Hkv, Lk, hd), mask: additive (B, 1, Lq, Lk). Returns (B, Lq, H*hd).
 /// Query heads sharing a K/V head are folded into rows so each group is one matmul, which also
@@ -322,7 +331,7 @@ pub fn attention(
         probs.matmul(&v.contiguous()?)?
     };
     let out = out.reshape((b, h, lq, hd))?;
-    Ok(out.transpose(1, 2)?.reshape((b, lq, h * hd))?)
+    Ok(swap_heads(&out)?.reshape((b, lq, h * hd))?)
 }
 
 /// Rotary embedding tables for per-sample positions (positions are compacted over padding, so
@@ -399,15 +408,8 @@ impl Rope {
 
     /// `x*cos + rotate_half(x)*sin` with `rotate_half(x) = [-x2, x1]`; x: (B, H, L, hd).
     pub fn apply(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        if fused(mode, x) {
-            return Ok(candle_nn::rotary_emb::rope(
-                &x.contiguous()?,
-                &self.cos_half,
-                &self.sin_half,
-            )?);
-        }
-        if fused_train(mode, x) && self.cos_half.dtype() == DType::F32 {
-            return kernels::rope_train(x, &self.cos_half, &self.sin_half);
+        if (fused(mode, x) || fused_train(mode, x)) && self.cos_half.dtype() == DType::F32 {
+            return kernels::rope(x, &self.cos_half, &self.sin_half);
         }
         self.apply_composed(x)
     }

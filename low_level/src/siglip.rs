@@ -234,7 +234,7 @@ impl VisionTower {
         let eps = self.cfg.layer_norm_eps;
         let no_mask = Tensor::zeros((b, 1, n, n), x.dtype(), x.device())?;
         let split = |t: Tensor| -> Result<Tensor> {
-            Ok(t.reshape((b, n, nh, hd))?.transpose(1, 2)?.contiguous()?)
+            crate::nn::swap_heads(&t.reshape((b, n, nh, hd))?)
         };
         for l in &self.layers {
             let h = layer_norm(&x, &l.layer_norm1.weight, &l.layer_norm1.bias, eps, mode)?;
