@@ -18,12 +18,12 @@ const PAR_PIECE: usize = 1 << 14;
 
 /// An output of `len` values that `fill` writes in full before anything reads it. Zeroing it
 /// first (`vec![0.0; len]`) was a serial memset on the calling thread while the pool waited:
-/// ~30 ms of each 3.3B chunk in the prefix's softmax alone (`docs/perf.md`).
+/// ~35 ms of each 3.3B chunk in the prefix's softmax alone (`docs/perf.md`).
 fn written_in_full(len: usize, fill: impl FnOnce(&mut [f32])) -> Vec<f32> {
     let mut v = crate::amx::uninit_vec::<f32>(len);
-    // SAFETY: `MaybeUninit<f32>` has f32's layout, and `fill` only writes until it returns
-    // (every caller's row function stores each value of its piece, as the pieces of `dst`
-    // match those of its inputs, whose shapes the op checked).
+    // SAFETY: `MaybeUninit<f32>` has f32's layout. `fill` stores into the values and reads
+    // none: each caller's row function writes every value of its piece of `dst`, whose pieces
+    // match those of its inputs (their shapes checked by the op).
     fill(unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr().cast::<f32>(), len) });
     // SAFETY: as above, every value was written.
     unsafe { crate::amx::init_vec(v) }
@@ -489,7 +489,11 @@ impl CustomOp2 for RmsNorm {
         let alpha = contiguous(a, al, "rms_norm alpha")?;
         let dim = alpha.len();
         if l.dims().last() != Some(&dim) || dim == 0 {
-            candle_core::bail!("rms_norm: weight {:?} does not fit {:?}", al.dims(), l.dims());
+            candle_core::bail!(
+                "rms_norm: weight {:?} does not fit {:?}",
+                al.dims(),
+                l.dims()
+            );
         }
         let (eps, shift) = (self.0, if self.1 { 1.0 } else { 0.0 });
         let dst = rows_map(src, dim, |x, y| rms_norm_row(x, alpha, eps, shift, y));
@@ -606,7 +610,7 @@ fn tanh(x: f32) -> f32 {
 
 /// `(A, B, C, D) -> (A, C, B, D)`, contiguous: a layer's `(B, L, H, hd)` projections as
 /// `(B, H, L, hd)` heads and back. candle copies a transposed tensor on the calling thread alone;
-/// at the 3.3B preset those copies were ~4% of a chunk with the pool idle (`docs/perf.md`).
+/// at the 3.3B preset those copies were ~2% of a chunk with the pool idle (`docs/perf.md`).
 struct SwapMiddle;
 
 impl CustomOp1 for SwapMiddle {
@@ -1195,11 +1199,8 @@ impl CustomOp3 for Rotary {
 
 /// `x` (B, H, L, hd); `cos`/`sin` (B, L, hd/2), the halves of the split-half tables.
 pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
-    Ok(x.contiguous()?.apply_op3(
-        &cos.contiguous()?,
-        &sin.contiguous()?,
-        Rotary { sign: 1.0 },
-    )?)
+    Ok(x.contiguous()?
+        .apply_op3(&cos.contiguous()?, &sin.contiguous()?, Rotary { sign: 1.0 })?)
 }
 
 pub fn gemma_rms_norm_train(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
@@ -1320,7 +1321,12 @@ mod tests {
     fn the_head_transpose_equals_candles() {
         let dev = Device::Cpu;
         // Below and above the size that takes the pool, and one head.
-        for dims in [(1, 7, 3, 5), (2, 816, 8, 256), (1, 51, 1, 256), (2, 0, 3, 4)] {
+        for dims in [
+            (1, 7, 3, 5),
+            (2, 816, 8, 256),
+            (1, 51, 1, 256),
+            (2, 0, 3, 4),
+        ] {
             let x = Tensor::randn(0f32, 1.0, dims, &dev).unwrap();
             let want = x.transpose(1, 2).unwrap().contiguous().unwrap();
             let got = swap_middle(&x).unwrap();

@@ -233,9 +233,8 @@ impl VisionTower {
         let hd = self.cfg.hidden_size / nh;
         let eps = self.cfg.layer_norm_eps;
         let no_mask = Tensor::zeros((b, 1, n, n), x.dtype(), x.device())?;
-        let split = |t: Tensor| -> Result<Tensor> {
-            crate::nn::swap_heads(&t.reshape((b, n, nh, hd))?)
-        };
+        let split =
+            |t: Tensor| -> Result<Tensor> { crate::nn::swap_heads(&t.reshape((b, n, nh, hd))?) };
         for l in &self.layers {
             let h = layer_norm(&x, &l.layer_norm1.weight, &l.layer_norm1.bias, eps, mode)?;
             let q = split(l.q_proj.forward(&h)?)?;
