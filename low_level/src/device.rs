@@ -69,15 +69,21 @@ pub fn parse(spec: &str) -> Result<Device> {
         .map_err(|e| Error::Input(format!("device {spec:?}: no usable GPU {ordinal}: {e}")))
 }
 
-/// Sets the device [`default`] returns (once per process; the CLI's `--device`).
+/// Sets the device [`default`] returns (the CLI's `--device`): once per process, since models
+/// already loaded stay where they are; choosing the same device again is a no-op.
 pub fn set_default(dev: Device) -> Result<()> {
-    let wanted = format!("{dev:?}");
-    DEFAULT.set(dev).map_err(|_| {
-        Error::Input(format!(
-            "device already chosen as {:?}; cannot switch to {wanted}",
-            DEFAULT.get()
-        ))
-    })
+    match DEFAULT.get() {
+        Some(d) if d.same_device(&dev) => Ok(()),
+        Some(d) => Err(Error::Input(format!(
+            "device already chosen as {d:?}; cannot switch to {dev:?}"
+        ))),
+        None => {
+            let wanted = format!("{dev:?}");
+            DEFAULT
+                .set(dev)
+                .map_err(|_| Error::Input(format!("device chosen twice at once; wanted {wanted}")))
+        }
+    }
 }
 
 /// The device models are loaded on where a caller names none: the CPU unless
@@ -106,5 +112,12 @@ mod tests {
             let e = parse("cuda:1").unwrap_err().to_string();
             assert!(e.contains("--features cuda"), "{e}");
         }
+    }
+
+    #[test]
+    fn the_default_device_is_chosen_once() {
+        set_default(Device::Cpu).unwrap();
+        set_default(Device::Cpu).unwrap();
+        assert!(default().is_cpu());
     }
 }
