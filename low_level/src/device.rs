@@ -72,18 +72,22 @@ pub fn parse(spec: &str) -> Result<Device> {
 /// Sets the device [`default`] returns (the CLI's `--device`): once per process, since models
 /// already loaded stay where they are; choosing the same device again is a no-op.
 pub fn set_default(dev: Device) -> Result<()> {
-    match DEFAULT.get() {
-        Some(d) if d.same_device(&dev) => Ok(()),
-        Some(d) => Err(Error::Input(format!(
-            "device already chosen as {d:?}; cannot switch to {dev:?}"
-        ))),
-        None => {
-            let wanted = format!("{dev:?}");
-            DEFAULT
-                .set(dev)
-                .map_err(|_| Error::Input(format!("device chosen twice at once; wanted {wanted}")))
-        }
+    let chosen = DEFAULT.get_or_init(|| dev.clone());
+    if chosen.same_device(&dev) {
+        Ok(())
+    } else {
+        Err(Error::Input(format!(
+            "device already chosen as {chosen:?}; cannot switch to {dev:?}"
+        )))
     }
+}
+
+/// `ts` on `dev` (inputs made on the host, moved to a GPU model's device).
+pub fn moved(
+    ts: &[candle_core::Tensor],
+    dev: &Device,
+) -> candle_core::Result<Vec<candle_core::Tensor>> {
+    ts.iter().map(|t| t.to_device(dev)).collect()
 }
 
 /// The device models are loaded on where a caller names none: the CPU unless

@@ -153,10 +153,7 @@ impl GemmaLayer {
         }
         let gate = self.gate_proj.forward(x)?;
         let up = self.up_proj.forward(x)?;
-        let fused = mode == Mode::Infer
-            && gate.dtype() == candle_core::DType::F32
-            && crate::device::native(gate.device());
-        let h = if fused {
+        let h = if crate::nn::fused(mode, &gate) {
             crate::kernels::geglu(&gate, &up)?
         } else {
             (gelu_tanh(&gate, mode)? * up)?

@@ -36,11 +36,7 @@ impl ModelInputs {
     /// The same inputs on `dev` (made on the host, they move to a GPU model's device).
     pub fn to_device(&self, dev: &Device) -> Result<ModelInputs> {
         Ok(ModelInputs {
-            images: self
-                .images
-                .iter()
-                .map(|t| t.to_device(dev))
-                .collect::<candle_core::Result<_>>()?,
+            images: crate::device::moved(&self.images, dev)?,
             image_masks: self.image_masks.clone(),
             tokens: self.tokens.to_device(dev)?,
             token_masks: self.token_masks.clone(),

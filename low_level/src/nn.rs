@@ -181,7 +181,7 @@ pub fn cast(t: &Tensor, dtype: DType) -> Result<Tensor> {
 }
 
 /// Whether a pass may use the fused kernels of `kernels` (f32 inference on CPU only).
-fn fused(mode: Mode, x: &Tensor) -> bool {
+pub(crate) fn fused(mode: Mode, x: &Tensor) -> bool {
     mode == Mode::Infer && x.dtype() == DType::F32 && crate::device::native(x.device())
 }
 

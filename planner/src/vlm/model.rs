@@ -67,11 +67,7 @@ pub struct VlmInputs {
 impl VlmInputs {
     pub fn to_device(&self, dev: &Device) -> Result<VlmInputs> {
         Ok(VlmInputs {
-            images: self
-                .images
-                .iter()
-                .map(|t| t.to_device(dev))
-                .collect::<candle_core::Result<_>>()?,
+            images: low_level::device::moved(&self.images, dev)?,
             tokens: self.tokens.to_device(dev)?,
             valid: self.valid.clone(),
             is_target: self.is_target.clone(),
