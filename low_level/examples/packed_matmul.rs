@@ -278,16 +278,37 @@ fn stream_prefix(dev: &Device) -> Result<(), low_level::Error> {
         .iter()
         .map(|w| 2 * m * w.elem_count())
         .sum();
-    let go = || products.run(&products.weights);
-    go()?;
-    let best = (0..3).map(|_| go()).collect::<Result<Vec<_>, _>>()?;
-    let t = best.iter().cloned().fold(f64::MAX, f64::min);
-    println!(
-        "four backbone layers' products over {m} rows: {:.0} ms ({:.0} GFLOP/s), runs {:?}",
-        t * 1e3,
-        flops as f64 / t / 1e9,
-        best.iter().map(|x| (x * 1e3).round()).collect::<Vec<_>>()
-    );
+    // The same weights laid out as tiles once (`amx::TiledWeight`, as `Pi0Model` does at load),
+    // timed alternately with the rows.
+    let tiled = products
+        .weights
+        .iter()
+        .map(|w| Ok(low_level::amx::TiledWeight::new(w)?.expect("AMX is here")))
+        .collect::<Result<Vec<_>, low_level::Error>>()?;
+    let run_tiled = || -> Result<f64, low_level::Error> {
+        let t = std::time::Instant::now();
+        for w in &tiled {
+            let x = &products.inputs[&w.dims().1];
+            low_level::amx::linear(x, w, None)?;
+        }
+        Ok(t.elapsed().as_secs_f64())
+    };
+    products.run(&products.weights)?;
+    run_tiled()?;
+    let (mut rows, mut tiles) = (Vec::new(), Vec::new());
+    for _ in 0..3 {
+        rows.push(products.run(&products.weights)?);
+        tiles.push(run_tiled()?);
+    }
+    for (name, runs) in [("rows laid out per pass", &rows), ("tiled at load", &tiles)] {
+        let t = runs.iter().cloned().fold(f64::MAX, f64::min);
+        println!(
+            "four backbone layers' products over {m} rows, weights {name}: {:.0} ms ({:.0} GFLOP/s), runs {:?}",
+            t * 1e3,
+            flops as f64 / t / 1e9,
+            runs.iter().map(|x| (x * 1e3).round()).collect::<Vec<_>>()
+        );
+    }
     Ok(())
 }
 

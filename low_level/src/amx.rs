@@ -63,9 +63,125 @@ pub fn available() -> bool {
     })
 }
 
+/// A bf16 weight as the tile kernel takes it: its `[n, k]` rows where they lie, or laid out
+/// once as B tiles ([`TiledWeight`]).
+#[derive(Clone, Copy)]
+pub enum Weight<'a> {
+    Rows(&'a Tensor),
+    Tiled(&'a TiledWeight),
+}
+
+impl<'a> From<&'a Tensor> for Weight<'a> {
+    fn from(w: &'a Tensor) -> Self {
+        Weight::Rows(w)
+    }
+}
+
+impl<'a> From<&'a TiledWeight> for Weight<'a> {
+    fn from(w: &'a TiledWeight) -> Self {
+        Weight::Tiled(w)
+    }
+}
+
+/// A weight laid out once, at load, as the B tiles that the products over many input rows
+/// (the prefix, the vision tower) would otherwise lay out from its `[n, k]` rows on every
+/// pass: that layout was 7.8% of a 3.3B bf16 chunk (`docs/perf.md`). Held in place of the rows,
+/// not beside them, so it costs no memory; [`TiledWeight::to_tensor`] gives the rows back.
+pub struct TiledWeight {
+    n: usize,
+    k: usize,
+    /// Tile `(i, kb)` (weight rows `16 i ..`, k block `kb`) at `(i * kbs + kb) * 256`: its row
+    /// `r` holds, for each of the 16 rows, the pair of k values `32 kb + 2r, 32 kb + 2r + 1`.
+    /// Zero past `n` rows and `k` columns.
+    tiles: Aligned<u32>,
+}
+
+impl std::fmt::Debug for TiledWeight {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "TiledWeight({}x{}, bf16 tiles)", self.n, self.k)
+    }
+}
+
+impl TiledWeight {
+    /// The tiles of a 2-D `[n, k]` weight (f32 values are rounded to bf16, as the kernel
+    /// rounds its inputs); `None` where the tile kernel does not run (no AMX, a device other
+    /// than this CPU's kernels).
+    pub fn new(weight: &Tensor) -> Result<Option<Self>> {
+        if !available() || !crate::device::native(weight.device()) {
+            return Ok(None);
+        }
+        let (n, k) = weight.dims2()?;
+        if n == 0 || k == 0 {
+            return Ok(None);
+        }
+        let w = weight.to_dtype(candle_core::DType::BF16)?.contiguous()?;
+        let (storage, layout) = w.storage_and_layout();
+        let (candle_core::Storage::Cpu(CpuStorage::BF16(values)), Some((a, b))) =
+            (&*storage, layout.contiguous_offsets())
+        else {
+            return Ok(None);
+        };
+        let w = &values[a..b];
+        let (nt, kbs) = (n.div_ceil(T), k.div_ceil(KB));
+        let stride = kbs * T * T;
+        let fill = |(i, dst): (usize, &mut [MaybeUninit<u32>])| {
+            for (kb, tile) in dst.chunks_exact_mut(T * T).enumerate() {
+                // SAFETY: `available()` saw AVX-512F/BW; the tile lies in `dst`.
+                unsafe { imp::weight_tile(w, k, n, i * T, kb, tile) }
+            }
+        };
+        // SAFETY: `weight_tile` stores all 256 words of every tile.
+        let tiles = unsafe {
+            Aligned::with_init(nt * stride, |out| {
+                out.par_chunks_mut(stride).enumerate().for_each(fill)
+            })
+        };
+        Ok(Some(TiledWeight { n, k, tiles }))
+    }
+
+    /// `(n, k)`, the `[out, in]` shape of the weight.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.n, self.k)
+    }
+
+    /// Bytes the tiles take.
+    pub fn size_bytes(&self) -> usize {
+        self.tiles.len() * 4
+    }
+
+    /// The `[n, k]` bf16 rows back (for saving and listing parameters; not a fast path).
+    pub fn to_tensor(&self, device: &candle_core::Device) -> Result<Tensor> {
+        let (n, k, kbs) = (self.n, self.k, self.k.div_ceil(KB));
+        let mut w = vec![bf16::ZERO; n * k];
+        w.par_chunks_mut(T * k).enumerate().for_each(|(i, rows)| {
+            for kb in 0..kbs {
+                let tile = &self.tiles[(i * kbs + kb) * T * T..][..T * T];
+                for (c, row) in rows.chunks_exact_mut(k).enumerate() {
+                    for r in 0..T {
+                        let word = tile[r * T + c];
+                        for (h, bits) in [word as u16, (word >> 16) as u16].into_iter().enumerate()
+                        {
+                            let kk = kb * KB + 2 * r + h;
+                            if kk < k {
+                                row[kk] = bf16::from_bits(bits);
+                            }
+                        }
+                    }
+                }
+            }
+        });
+        Ok(Tensor::from_vec(w, (n, k), device)?)
+    }
+}
+
 /// `x Wᵀ + b` for f32 `x` of shape `(..., k)` and a bf16 `[n, k]` weight, on AMX; `None` where
 /// this path does not apply (no AMX, other dtypes or devices, inputs with a graph).
-pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Option<Tensor>> {
+pub fn linear<'a>(
+    x: &Tensor,
+    weight: impl Into<Weight<'a>>,
+    bias: Option<&Tensor>,
+) -> Result<Option<Tensor>> {
+    let weight = weight.into();
     let Some((n, k)) = applies(x, weight)? else {
         return Ok(None);
     };
@@ -75,7 +191,7 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Opti
         bias: crate::packed::bias_values(bias, n)?,
         epilogue: Epilogue::None,
     };
-    Ok(Some(x.contiguous()?.apply_op2_no_bwd(weight, &op)?))
+    op.apply(x, &[weight])
 }
 
 /// Gemma's MLP input `gelu_tanh(x W_gᵀ) * (x W_uᵀ)` for f32 `x` `(..., k)` and bf16 `[n, k]`
@@ -84,26 +200,36 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Opti
 /// so neither product is written out whole, copied in from slices, and read back by a separate
 /// GeGLU: over the 3.3B backbone's 816 x 2048 x 16384 that was 320 MB of memory traffic per
 /// layer.
-pub fn geglu_linear(x: &Tensor, gate: &Tensor, up: &Tensor) -> Result<Option<Tensor>> {
-    if gate.dims() != up.dims() || applies(x, up)?.is_none() {
-        return Ok(None);
-    }
-    let Some((n, k)) = applies(x, gate)? else {
+pub fn geglu_linear<'a>(
+    x: &Tensor,
+    gate: impl Into<Weight<'a>>,
+    up: impl Into<Weight<'a>>,
+) -> Result<Option<Tensor>> {
+    let (gate, up) = (gate.into(), up.into());
+    let (Some(g), Some(u)) = (applies(x, gate)?, applies(x, up)?) else {
         return Ok(None);
     };
+    if g != u {
+        return Ok(None);
+    }
     let op = Products {
-        n,
-        k,
+        n: g.0,
+        k: g.1,
         bias: None,
         epilogue: Epilogue::Geglu,
     };
-    Ok(Some(x.contiguous()?.apply_op3_no_bwd(gate, up, &op)?))
+    op.apply(x, &[gate, up])
 }
 
 /// SigLIP's MLP input `gelu_tanh(x Wᵀ + b)` in the same way: the GELU of each column slice
 /// goes straight into the output (the 3.3B vision tower's 768 x 1152 x 4304, 13 MB, was made
 /// in slices, copied in, and read back by the GELU).
-pub fn gelu_linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Option<Tensor>> {
+pub fn gelu_linear<'a>(
+    x: &Tensor,
+    weight: impl Into<Weight<'a>>,
+    bias: Option<&Tensor>,
+) -> Result<Option<Tensor>> {
+    let weight = weight.into();
     let Some((n, k)) = applies(x, weight)? else {
         return Ok(None);
     };
@@ -113,25 +239,29 @@ pub fn gelu_linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result
         bias: crate::packed::bias_values(bias, n)?,
         epilogue: Epilogue::Gelu,
     };
-    Ok(Some(x.contiguous()?.apply_op2_no_bwd(weight, &op)?))
+    op.apply(x, &[weight])
 }
 
 /// The weight's `(n, k)` where the tile kernel takes `x` and `weight`: AMX here, an f32 input
-/// that records no graph and a contiguous bf16 weight, both on the CPU, neither size zero.
+/// that records no graph and a contiguous bf16 weight (or its tiles), both on the CPU, neither
+/// size zero.
 /// An input of the wrong width is an error.
-fn applies(x: &Tensor, weight: &Tensor) -> Result<Option<(usize, usize)>> {
+fn applies(x: &Tensor, weight: Weight) -> Result<Option<(usize, usize)>> {
     use candle_core::DType;
-    if !available()
-        || x.dtype() != DType::F32
-        || weight.dtype() != DType::BF16
-        || !crate::device::native(x.device())
-        || !crate::device::native(weight.device())
-        || x.track_op()
-        || !weight.is_contiguous()
+    if !available() || x.dtype() != DType::F32 || !crate::device::native(x.device()) || x.track_op()
     {
         return Ok(None);
     }
-    let (n, k) = weight.dims2()?;
+    let (n, k) = match weight {
+        Weight::Tiled(t) => t.dims(),
+        Weight::Rows(w) => {
+            if w.dtype() != DType::BF16 || !crate::device::native(w.device()) || !w.is_contiguous()
+            {
+                return Ok(None);
+            }
+            w.dims2()?
+        }
+    };
     if n == 0 || k == 0 {
         return Ok(None);
     }
@@ -151,6 +281,7 @@ enum Epilogue {
 }
 
 /// [`linear`] and [`gelu_linear`] (two operands) and [`geglu_linear`] (three).
+#[derive(Clone)]
 struct Products {
     n: usize,
     k: usize,
@@ -158,7 +289,48 @@ struct Products {
     epilogue: Epilogue,
 }
 
+/// [`Products`] whose weights are tiles, which candle's ops carry as part of the op rather than
+/// as tensors.
+struct TiledProducts<'a> {
+    op: Products,
+    tiled: Vec<&'a TiledWeight>,
+}
+
+impl candle_core::CustomOp1 for TiledProducts<'_> {
+    fn name(&self) -> &'static str {
+        self.op.name()
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let weights: Vec<WeightRef> = self
+            .tiled
+            .iter()
+            .map(|t| WeightRef::Tiled(&t.tiles))
+            .collect();
+        self.op.products((s1, l1), &weights)
+    }
+}
+
 impl Products {
+    /// The products of `x` with `weights` (all rows, or all tiles).
+    fn apply(self, x: &Tensor, weights: &[Weight]) -> Result<Option<Tensor>> {
+        let x = x.contiguous()?;
+        let y = match weights {
+            [Weight::Rows(w)] => x.apply_op2_no_bwd(w, &self)?,
+            [Weight::Rows(g), Weight::Rows(u)] => x.apply_op3_no_bwd(g, u, &self)?,
+            _ => {
+                let mut tiled = Vec::with_capacity(weights.len());
+                for w in weights {
+                    let Weight::Tiled(t) = w else {
+                        return Ok(None);
+                    };
+                    tiled.push(*t);
+                }
+                x.apply_op1_no_bwd(&TiledProducts { op: self, tiled })?
+            }
+        };
+        Ok(Some(y))
+    }
+
     fn name(&self) -> &'static str {
         match self.epilogue {
             Epilogue::None => "pi0-amx-linear",
@@ -173,13 +345,6 @@ impl Products {
         xs: (&CpuStorage, &Layout),
         ws: &[(&CpuStorage, &Layout)],
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        crate::device::guard_cpu_kernel("amx linear")?;
-        let (CpuStorage::F32(x), l1) = xs else {
-            candle_core::bail!("amx linear: f32 input only")
-        };
-        let Some((xa, xb)) = l1.contiguous_offsets() else {
-            candle_core::bail!("amx linear: the input must be contiguous")
-        };
         let (n, k) = (self.n, self.k);
         let mut weights = Vec::with_capacity(ws.len());
         for (s, l) in ws {
@@ -189,8 +354,25 @@ impl Products {
             if b - a != n * k {
                 candle_core::bail!("amx linear: weight of {} values, not {n}x{k}", b - a)
             }
-            weights.push(&w[a..b]);
+            weights.push(WeightRef::Rows(&w[a..b]));
         }
+        self.products(xs, &weights)
+    }
+
+    /// `x` and the weights' rows or tiles.
+    fn products(
+        &self,
+        xs: (&CpuStorage, &Layout),
+        weights: &[WeightRef],
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        crate::device::guard_cpu_kernel("amx linear")?;
+        let (CpuStorage::F32(x), l1) = xs else {
+            candle_core::bail!("amx linear: f32 input only")
+        };
+        let Some((xa, xb)) = l1.contiguous_offsets() else {
+            candle_core::bail!("amx linear: the input must be contiguous")
+        };
+        let (n, k) = (self.n, self.k);
         let x = &x[xa..xb];
         let m = x.len() / k;
         // Every element is written once by `products`; zeroing a buffer this size first cost
@@ -200,7 +382,7 @@ impl Products {
             x,
             m,
             k,
-            &weights,
+            weights,
             n,
             self.bias.as_deref(),
             self.epilogue,
@@ -260,7 +442,7 @@ fn products(
     x: &[f32],
     m: usize,
     k: usize,
-    weights: &[&[bf16]],
+    weights: &[WeightRef],
     n: usize,
     bias: Option<&[f32]>,
     epilogue: Epilogue,
@@ -272,15 +454,21 @@ fn products(
     );
     let two = epilogue == Epilogue::Geglu;
     assert!(weights.len() == if two { 2 } else { 1 });
-    assert!(x.len() == m * k && y.len() == m * n && weights.iter().all(|w| w.len() == n * k));
+    let (mt, kbs) = (m.div_ceil(T), k.div_ceil(KB));
+    let tiled = weights.iter().any(|w| matches!(w, WeightRef::Tiled(_)));
+    assert!(x.len() == m * k && y.len() == m * n);
+    assert!(weights.iter().all(|w| match w {
+        WeightRef::Rows(w) => w.len() == n * k,
+        WeightRef::Tiled(t) => t.len() == n.div_ceil(T) * kbs * T * T,
+    }));
     assert!(bias.is_none_or(|b| b.len() == n));
     if m == 0 || n == 0 {
         return;
     }
-    let (mt, kbs) = (m.div_ceil(T), k.div_ceil(KB));
     // Past four input blocks the weights are the B tiles and the input rows the A tiles, so
     // each tile product is a block of `y` itself, stored by the tile unit where it belongs.
-    let xt = match mt > IN_PLACE_MAX_BLOCKS {
+    // Weights laid out as B tiles at load are always multiplied that way.
+    let xt = match mt > IN_PLACE_MAX_BLOCKS || tiled {
         true => InputTiles::Rows(row_tiles(x, m, k, mt, kbs)),
         false => InputTiles::Cols(b_tiles(Input::Rows(x), m, k, mt, kbs)),
     };
@@ -301,7 +489,7 @@ fn products(
         let nc = cols.min(n - n0);
         let bias = bias.map(|b| &b[n0..n0 + nc]);
         for (w, part) in weights.iter().zip(parts.iter_mut()) {
-            let w = &w[n0 * k..(n0 + nc) * k];
+            let w = w.columns(n0, nc, k);
             weight_columns(&xt, m, k, w, nc, bias, &mut part[..m * nc]);
         }
         // SAFETY: `weight_columns` wrote all m * nc values of each slice; `MaybeUninit<f32>`
@@ -339,6 +527,29 @@ fn products(
     }
 }
 
+/// A weight's values in [`products`]: `[n, k]` rows, or B tiles laid out at load
+/// ([`TiledWeight::tiles`]).
+#[derive(Clone, Copy)]
+enum WeightRef<'a> {
+    Rows(&'a [bf16]),
+    Tiled(&'a [u32]),
+}
+
+impl<'a> WeightRef<'a> {
+    /// Output columns (weight rows) `n0 .. n0 + nc` of a weight of `k` columns; `n0` is a
+    /// multiple of the tile's 16 rows.
+    fn columns(self, n0: usize, nc: usize, k: usize) -> WeightRef<'a> {
+        match self {
+            WeightRef::Rows(w) => WeightRef::Rows(&w[n0 * k..(n0 + nc) * k]),
+            WeightRef::Tiled(t) => {
+                assert!(n0.is_multiple_of(T));
+                let per_row = k.div_ceil(KB) * T * T;
+                WeightRef::Tiled(&t[n0 / T * per_row..(n0 + nc).div_ceil(T) * per_row])
+            }
+        }
+    }
+}
+
 /// The input of [`products`] as tiles: B tiles for the products that read the weight tiles
 /// in place (`Ctx::xt`), A tiles (`row_tiles`) for the others.
 enum InputTiles {
@@ -355,14 +566,17 @@ fn weight_columns(
     xt: &InputTiles,
     m: usize,
     k: usize,
-    w: &[bf16],
+    w: WeightRef,
     n: usize,
     bias: Option<&[f32]>,
     y: &mut [MaybeUninit<f32>],
 ) {
-    let xt = match xt {
-        InputTiles::Cols(xt) => xt,
-        InputTiles::Rows(xr) => return weight_rows(xr, m, k, w, n, bias, y),
+    let (xt, w) = match (xt, w) {
+        (InputTiles::Rows(xr), w) => return weight_rows(xr, m, k, w, n, bias, y),
+        (InputTiles::Cols(xt), WeightRef::Rows(w)) => (xt, w),
+        (InputTiles::Cols(_), WeightRef::Tiled(_)) => {
+            unreachable!("tiled weights take the input's rows as A tiles (`products`)")
+        }
     };
     let (mt, nt, kbs) = (m.div_ceil(T), n.div_ceil(T), k.div_ceil(KB));
     let ctx = Ctx {
@@ -457,8 +671,8 @@ thread_local! {
 
 /// What every weight block of a [`weight_rows`] call shares.
 struct RowsWeightCtx<'a> {
-    /// The weight, `n` rows of `k` values.
-    w: &'a [bf16],
+    /// The weight, `n` rows of `k` values or their B tiles.
+    w: WeightRef<'a>,
     k: usize,
     /// The input's A tiles (`row_tiles`).
     xr: &'a [u32],
@@ -471,8 +685,9 @@ struct RowsWeightCtx<'a> {
 }
 
 /// `y = x wᵀ + b` with the roles of the tiles swapped: the input's rows are the A tiles (laid
-/// out once per call) and each block of 32 weight rows is laid out as B tiles for each pass, so
-/// the four accumulators are blocks of `y` that the tile unit stores into `y` itself. Reading
+/// out once per call) and each block of 32 weight rows is laid out as B tiles for each pass
+/// (unless it was at load), so the four accumulators are blocks of `y` that the tile unit
+/// stores into `y` itself. Reading
 /// `yᵀ` accumulators back for a transpose between tile products, as `weight_block` does, held
 /// a stand-alone tile loop to a fifth to a half of its speed (any vector work between the tile
 /// products does); over the 3.3B backbone's 816 x 2048 x 2048 the old kernel ran at ~0.5
@@ -481,7 +696,7 @@ fn weight_rows(
     xr: &[u32],
     m: usize,
     k: usize,
-    w: &[bf16],
+    w: WeightRef,
     n: usize,
     bias: Option<&[f32]>,
     y: &mut [MaybeUninit<f32>],
@@ -1115,30 +1330,39 @@ mod imp {
         let ntiles = if two_i { 2 } else { 1 };
         let js = ctx.kbs;
         assert!(ctx.xr.len() == ctx.mt * js * T * T && pass.k1 <= ctx.kbs);
-        assert!(out.1 == ctx.m * ctx.n && ctx.w.len() == ctx.n * ctx.k);
+        assert!(out.1 == ctx.m * ctx.n);
         assert!(pass.first && pass.last || (i0 + ntiles - pass.part_i0) * ctx.mt * T * T <= part.1);
-        W_TILES.with_borrow_mut(|wt| {
-            wt.resize_zeroed((pass.k1 - pass.k0) * ntiles * T * T);
-            for kb in pass.k0..pass.k1 {
-                for di in 0..ntiles {
-                    let at = ((kb - pass.k0) * ntiles + di) * T * T;
-                    // SAFETY: AVX-512F/BW (this function's features); the tile lies in `wt`.
-                    unsafe {
-                        weight_tile(
-                            ctx.w,
-                            ctx.k,
-                            ctx.n,
-                            (i0 + di) * T,
-                            kb,
-                            &mut wt[at..at + T * T],
-                        )
-                    };
-                }
+        // Tile (di, kb) of this block: where the tiles were laid out at load, at its place
+        // among them; otherwise laid out now for this pass, in this thread's `W_TILES`.
+        let (wtiles, tiled) = match ctx.w {
+            super::WeightRef::Tiled(t) => {
+                assert!(t.len() == ctx.nt * ctx.kbs * T * T);
+                (t.as_ptr(), true)
             }
-        });
-        let wtiles = W_TILES.with_borrow(|wt| wt.as_ptr());
-        let wtile =
-            |di: usize, kb: usize| wtiles.wrapping_add(((kb - pass.k0) * ntiles + di) * T * T);
+            super::WeightRef::Rows(w) => {
+                assert!(w.len() == ctx.n * ctx.k);
+                W_TILES.with_borrow_mut(|wt| {
+                    wt.resize_zeroed((pass.k1 - pass.k0) * ntiles * T * T);
+                    for kb in pass.k0..pass.k1 {
+                        for di in 0..ntiles {
+                            let at = ((kb - pass.k0) * ntiles + di) * T * T;
+                            let tile: &mut [u32] = &mut wt[at..at + T * T];
+                            // SAFETY: AVX-512F/BW (this function's features); the tile lies in
+                            // `wt`, whose words `weight_tile` only writes.
+                            unsafe {
+                                let tile = &mut *(tile as *mut [u32] as *mut [MaybeUninit<u32>]);
+                                weight_tile(w, ctx.k, ctx.n, (i0 + di) * T, kb, tile)
+                            };
+                        }
+                    }
+                });
+                (W_TILES.with_borrow(|wt| wt.as_ptr()), false)
+            }
+        };
+        let wtile = |di: usize, kb: usize| match tiled {
+            true => wtiles.wrapping_add(((i0 + di) * ctx.kbs + kb) * T * T),
+            false => wtiles.wrapping_add(((kb - pass.k0) * ntiles + di) * T * T),
+        };
         let xtile = |j: usize, kb: usize| ctx.xr.as_ptr().wrapping_add((j * js + kb) * T * T);
         let ptile = |i: usize, j: usize| {
             part.0
@@ -1159,9 +1383,9 @@ mod imp {
         let ybytes = ctx.n * 4;
         let mut acc = Acc([0f32; 4 * T * T]);
         // SAFETY (all tile instructions below): the config describes 16 x 64-byte tiles; every
-        // A tile is one tile of `ctx.xr` (asserted), every B tile one tile of this thread's
-        // `W_TILES` (filled above for this block and pass, and not touched again until this call
-        // returns), every partial tile one tile of `part`, which holds the task's group of
+        // A tile is one tile of `ctx.xr` (asserted), every B tile one tile of the tiled weight
+        // (asserted) or of this thread's `W_TILES` (filled above for this block and pass, and
+        // not touched again until this call returns), every partial tile one tile of `part`, which holds the task's group of
         // weight tiles' (asserted); a tile stored into `out` covers 16 whole rows of 16 columns
         // of `y` inside it (checked per tile), the others go to `acc`.
         unsafe {
@@ -1270,13 +1494,13 @@ mod imp {
     /// # Safety
     /// AVX-512F and AVX-512BW must be present.
     #[target_feature(enable = "avx512f,avx512bw")]
-    unsafe fn weight_tile(
+    pub(super) unsafe fn weight_tile(
         w: &[half::bf16],
         k: usize,
         n: usize,
         row0: usize,
         kb: usize,
-        dst: &mut [u32],
+        dst: &mut [MaybeUninit<u32>],
     ) {
         let k0 = kb * KB;
         let kn = (k - k0).min(KB);
@@ -1763,6 +1987,16 @@ mod imp {
     ) {
         unreachable!("the AMX kernel is only reached where `detect` found AMX")
     }
+    pub(super) unsafe fn weight_tile(
+        _: &[half::bf16],
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: &mut [std::mem::MaybeUninit<u32>],
+    ) {
+        unreachable!("the AMX kernel is only reached where `detect` found AMX")
+    }
     pub(super) fn input_tile(
         _: &[f32],
         _: usize,
@@ -1941,6 +2175,71 @@ mod tests {
         let bad = Tensor::zeros((2, 5), DType::F32, &dev).unwrap();
         let err = linear(&bad, &w, None).unwrap_err().to_string();
         assert!(err.contains("width 8"), "{err}");
+    }
+
+    /// A weight laid out as tiles at load gives the products of its rows, bit for bit where
+    /// those take the same roles (past four input blocks), within rounding elsewhere, for the
+    /// plain product and both epilogues; and its rows come back unchanged.
+    #[test]
+    fn tiled_weights_give_the_products_of_their_rows() {
+        if !available() {
+            eprintln!("no AMX on this CPU: nothing to test");
+            return;
+        }
+        let dev = Device::Cpu;
+        for (m, k, n) in [
+            (333, 1000, 100),
+            (100, 300, 30_000),
+            (80, 64, 48),
+            (7, 17, 33),
+            (51, 1024, 96),
+        ] {
+            let x = Tensor::randn(0f32, 1.0, (m, k), &dev).unwrap();
+            let wf = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
+            let w = wf.to_dtype(DType::BF16).unwrap();
+            let u = Tensor::randn(0f32, 1.0, (n, k), &dev)
+                .unwrap()
+                .to_dtype(DType::BF16)
+                .unwrap();
+            let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+            let tw = TiledWeight::new(&w).unwrap().unwrap();
+            let tu = TiledWeight::new(&u).unwrap().unwrap();
+            assert_eq!(tw.dims(), (n, k));
+            assert_eq!(
+                tw.to_tensor(&dev).unwrap().to_vec2::<bf16>().unwrap(),
+                w.to_vec2::<bf16>().unwrap()
+            );
+            let from_f32 = TiledWeight::new(&wf).unwrap().unwrap();
+            assert_eq!(
+                from_f32.tiles[..],
+                tw.tiles[..],
+                "f32 weights are rounded to bf16"
+            );
+            let pairs = [
+                (linear(&x, &w, Some(&b)), linear(&x, &tw, Some(&b))),
+                (
+                    gelu_linear(&x, &w, Some(&b)),
+                    gelu_linear(&x, &tw, Some(&b)),
+                ),
+                (geglu_linear(&x, &w, &u), geglu_linear(&x, &tw, &tu)),
+            ];
+            for (i, (rows, tiles)) in pairs.into_iter().enumerate() {
+                let (rows, tiles) = (rows.unwrap().unwrap(), tiles.unwrap().unwrap());
+                assert_eq!(tiles.dims(), &[m, n]);
+                let diff = crate::reference::max_abs_diff("tiled", &tiles, &rows).unwrap();
+                let tol = if m > IN_PLACE_MAX_BLOCKS * T {
+                    0.0
+                } else {
+                    1e-4 * (k as f32).sqrt()
+                };
+                assert!(diff <= tol, "{m}x{k}x{n}, product {i}: {diff}");
+            }
+        }
+        let w = Tensor::zeros((32, 64), DType::BF16, &dev).unwrap();
+        let tw = TiledWeight::new(&w).unwrap().unwrap();
+        let bad = Tensor::zeros((2, 5), DType::F32, &dev).unwrap();
+        let err = linear(&bad, &tw, None).unwrap_err().to_string();
+        assert!(err.contains("width 64"), "{err}");
     }
 
     /// `Linear` sends large bf16 weights to the tile kernel rather than packing them in f32,

@@ -137,8 +137,7 @@ pub fn policy(
     reset_peak_rss();
     let t = Instant::now();
     let mut model = Pi0Model::new(cfg, &mut RandomSource::new(0, dtype, &dev))?;
-    model.pack_for_inference()?;
-    let build_s = t.elapsed().as_secs_f64();
+    // Counted before packing: the weights it lays out as tiles would be rebuilt to be listed.
     let params = model.params()?;
     let weight_bytes = params
         .iter()
@@ -146,6 +145,8 @@ pub fn policy(
         .sum();
     let n_params = params.iter().map(|(_, t)| t.elem_count()).sum();
     drop(params);
+    model.pack_for_inference()?;
+    let build_s = t.elapsed().as_secs_f64();
     let inputs = example_inputs(cfg, &dev)?;
     let noise = Tensor::randn(0f32, 1.0, (1, cfg.chunk_size, cfg.max_action_dim), &dev)?;
     let (mut enc, mut pre, mut suf, mut tot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());

@@ -94,7 +94,7 @@ impl SuffixEmbedding {
         })
     }
 
-    pub fn params(&self, out: &mut Vec<(String, Tensor)>) {
+    pub fn params(&self, out: &mut Vec<(String, Tensor)>) -> Result<()> {
         for (name, l) in [
             ("state_proj", &self.state_proj),
             ("action_in_proj", &self.action_in_proj),
@@ -102,11 +102,12 @@ impl SuffixEmbedding {
             ("action_time_mlp_out", &self.action_time_mlp_out),
             ("action_out_proj", &self.action_out_proj),
         ] {
-            out.push((format!("{name}.weight"), l.weight.clone()));
+            out.push((format!("{name}.weight"), l.weight()?));
             if let Some(b) = &l.bias {
                 out.push((format!("{name}.bias"), b.clone()));
             }
         }
+        Ok(())
     }
 
     /// Every projection, for `Pi0Model::pack_for_inference`.

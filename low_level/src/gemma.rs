@@ -117,7 +117,7 @@ impl GemmaStack {
         out
     }
 
-    pub fn params(&self, prefix: &str, out: &mut Vec<(String, Tensor)>) {
+    pub fn params(&self, prefix: &str, out: &mut Vec<(String, Tensor)>) -> Result<()> {
         for (i, l) in self.layers.iter().enumerate() {
             let p = format!("{prefix}layers.{i}.");
             for (name, t) in [
@@ -126,18 +126,23 @@ impl GemmaStack {
                     "post_attention_layernorm.weight",
                     &l.post_attention_layernorm,
                 ),
-                ("self_attn.q_proj.weight", &l.q_proj.weight),
-                ("self_attn.k_proj.weight", &l.k_proj.weight),
-                ("self_attn.v_proj.weight", &l.v_proj.weight),
-                ("self_attn.o_proj.weight", &l.o_proj.weight),
-                ("mlp.gate_proj.weight", &l.gate_proj.weight),
-                ("mlp.up_proj.weight", &l.up_proj.weight),
-                ("mlp.down_proj.weight", &l.down_proj.weight),
             ] {
                 out.push((format!("{p}{name}"), t.clone()));
             }
+            for (name, lin) in [
+                ("self_attn.q_proj.weight", &l.q_proj),
+                ("self_attn.k_proj.weight", &l.k_proj),
+                ("self_attn.v_proj.weight", &l.v_proj),
+                ("self_attn.o_proj.weight", &l.o_proj),
+                ("mlp.gate_proj.weight", &l.gate_proj),
+                ("mlp.up_proj.weight", &l.up_proj),
+                ("mlp.down_proj.weight", &l.down_proj),
+            ] {
+                out.push((format!("{p}{name}"), lin.weight()?));
+            }
         }
         out.push((format!("{prefix}norm.weight"), self.norm.clone()));
+        Ok(())
     }
 }
 
@@ -145,7 +150,8 @@ impl GemmaLayer {
     fn mlp(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
         let no_bias = self.gate_proj.bias.is_none() && self.up_proj.bias.is_none();
         if mode == Mode::Infer && no_bias {
-            if let (Some(g), Some(u)) = (self.gate_proj.tile_weight(), self.up_proj.tile_weight()) {
+            if let (Some(g), Some(u)) = (self.gate_proj.tile_operand(), self.up_proj.tile_operand())
+            {
                 if let Some(h) = crate::amx::geglu_linear(x, g, u)? {
                     return self.down_proj.forward(&h);
                 }

@@ -91,6 +91,8 @@ pub struct Pi0Model {
     /// error of their own.
     pub compute: DType,
     device: Device,
+    /// `pack_for_inference` has run (a second call does nothing).
+    packed_for_inference: bool,
 }
 
 impl Pi0Model {
@@ -115,6 +117,7 @@ impl Pi0Model {
             suffix,
             compute: DType::F32,
             device,
+            packed_for_inference: false,
         })
     }
 
@@ -157,11 +160,18 @@ impl Pi0Model {
         if !crate::device::native(&self.device) || !crate::packed::available() {
             return Ok(0);
         }
+        if self.packed_for_inference {
+            return Ok(0);
+        }
+        self.packed_for_inference = true;
         let params = self.params()?;
         let weight_bytes: usize = params
             .iter()
             .map(|(_, t)| t.elem_count() * t.dtype().size_in_bytes())
             .sum();
+        let any_bf16 = params.iter().any(|(_, t)| t.dtype() == DType::BF16);
+        // These hold the weights: the rows `tile_in_place` replaces are freed only without them.
+        drop(params);
         let budget_bytes = (256usize << 20).max(weight_bytes / 100 * 15);
         let mut added = 0;
         // A stack whose large weights go to the tile units sends its small bf16 ones (the
@@ -172,10 +182,10 @@ impl Pi0Model {
             stack
                 .layers
                 .first()
-                .is_some_and(|l| !crate::nn::packs_in_f32(&l.q_proj.weight))
+                .is_some_and(|l| !l.q_proj.packs_in_f32())
         };
         let (lm_tiles, expert_tiles) = (on_tiles(&self.lm), on_tiles(&self.expert));
-        if params.iter().any(|(_, t)| t.dtype() == DType::BF16) {
+        if any_bf16 {
             let mut vision_tiles = 0;
             for l in self.vision.linears_mut() {
                 vision_tiles += l.pack_tiles()?;
@@ -193,11 +203,20 @@ impl Pi0Model {
             if lm_tiles {
                 self.lm.set_bf16_attention(true);
             }
+            // The backbone only ever multiplies the prefix's many rows, for which the tile
+            // kernel lays each weight out as B tiles per pass; laid out once here, in place of
+            // the rows, the 3.3B prefix's products take ~10% less time (`packed_matmul --
+            // stream prefix`, docs/perf.md). The expert's 51 rows read its weights in place.
+            for l in self.lm.linears_mut() {
+                if lm_tiles || !l.packs_in_f32() {
+                    l.tile_in_place()?;
+                }
+            }
             if expert_tiles {
                 self.expert.set_bf16_attention(true);
             }
         }
-        let bf16 = |l: &crate::nn::Linear| l.weight.dtype() == DType::BF16;
+        let bf16 = |l: &crate::nn::Linear| l.weight_dtype() == DType::BF16;
         let expert = self
             .expert
             .linears_mut()
@@ -245,9 +264,9 @@ impl Pi0Model {
             format!("{}embed_tokens.weight", keys::LM),
             self.embed_tokens.clone(),
         ));
-        self.lm.params(keys::LM, &mut out);
-        self.expert.params(keys::EXPERT, &mut out);
-        self.suffix.params(&mut out);
+        self.lm.params(keys::LM, &mut out)?;
+        self.expert.params(keys::EXPERT, &mut out)?;
+        self.suffix.params(&mut out)?;
         Ok(out)
     }
 

@@ -8,6 +8,7 @@ use std::sync::Arc;
 
 use candle_core::{DType, Tensor, D};
 
+use crate::amx::TiledWeight;
 use crate::error::Result;
 use crate::kernels;
 use crate::packed::PackedWeight;
@@ -33,11 +34,19 @@ const AMX_MIN_WEIGHT: usize = 1 << 20;
 /// Whether `Linear::pack` lays this weight out in f32 panels: on the CPU, unless it is a bf16
 /// weight the AMX kernel multiplies in place (no copy, and faster at these sizes). bf16
 /// weights left unpacked (by `Pi0Model::pack_for_inference`'s budget) go to AMX too.
-pub fn packs_in_f32(weight: &Tensor) -> bool {
+fn packs_in_f32(weight: &Tensor) -> bool {
     crate::device::native(weight.device())
         && !(weight.dtype() == DType::BF16
             && weight.elem_count() >= AMX_MIN_WEIGHT
             && crate::amx::available())
+}
+
+/// A layer's weight: the `[out, in]` tensor, or (for inference on the tile units) its values
+/// laid out once as tiles in its place (`Linear::tile_in_place`).
+#[derive(Debug, Clone)]
+enum Weight {
+    Rows(Tensor),
+    Tiled(Arc<TiledWeight>),
 }
 
 /// `y = x W^T + b` with W stored [out, in] as in PyTorch. Activations stay f32 when the weights
@@ -45,13 +54,13 @@ pub fn packs_in_f32(weight: &Tensor) -> bool {
 /// are; elsewhere they are widened (once, by `pack`, or per call: candle has no bf16 CPU gemm).
 #[derive(Debug, Clone)]
 pub struct Linear {
-    pub weight: Tensor,
+    weight: Weight,
     pub bias: Option<Tensor>,
     /// The weight laid out for the CPU inference kernel (`Linear::pack`), used for f32 inputs
     /// that record no gradient.
     packed: Option<Arc<PackedWeight>>,
-    /// A bf16 copy of an f32 weight for the AMX kernel (`Linear::pack_tiles`).
-    tiles: Option<Tensor>,
+    /// An f32 weight rounded to bf16 tiles for the AMX kernel (`Linear::pack_tiles`).
+    tiles: Option<Arc<TiledWeight>>,
     /// Products in bf16 on AMX where it is there, gradients included (`amx_train`).
     bf16_products: bool,
 }
@@ -59,11 +68,35 @@ pub struct Linear {
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
         Linear {
-            weight,
+            weight: Weight::Rows(weight),
             bias,
             packed: None,
             tiles: None,
             bf16_products: false,
+        }
+    }
+
+    /// The `[out, in]` weight. A weight laid out as tiles (`tile_in_place`) is rebuilt from
+    /// them, a copy: for saving and listing parameters, not for a forward pass.
+    pub fn weight(&self) -> Result<Tensor> {
+        match &self.weight {
+            Weight::Rows(w) => Ok(w.clone()),
+            Weight::Tiled(t) => t.to_tensor(&candle_core::Device::Cpu),
+        }
+    }
+
+    /// `(out, in)`.
+    pub fn weight_dims(&self) -> (usize, usize) {
+        match &self.weight {
+            Weight::Rows(w) => w.dims2().unwrap_or((0, 0)),
+            Weight::Tiled(t) => t.dims(),
+        }
+    }
+
+    pub fn weight_dtype(&self) -> DType {
+        match &self.weight {
+            Weight::Rows(w) => w.dtype(),
+            Weight::Tiled(_) => DType::BF16,
         }
     }
 
@@ -73,13 +106,25 @@ impl Linear {
         self.bf16_products = on;
     }
 
+    /// Whether `pack` would lay the weight out in f32 panels (rather than leave a large bf16
+    /// weight to the tile kernel).
+    pub fn packs_in_f32(&self) -> bool {
+        match &self.weight {
+            Weight::Rows(w) => packs_in_f32(w),
+            Weight::Tiled(_) => false,
+        }
+    }
+
     /// Lays the weight out for `packed`'s CPU kernel (a copy in f32 beside the weight), where
     /// this CPU runs it; returns the bytes added.
     pub fn pack(&mut self) -> Result<usize> {
         if self.pack_bytes() == 0 {
             return Ok(0);
         }
-        self.packed = PackedWeight::new(&self.weight, self.bias.as_ref())?.map(Arc::new);
+        let Weight::Rows(w) = &self.weight else {
+            return Ok(0);
+        };
+        self.packed = PackedWeight::new(w, self.bias.as_ref())?.map(Arc::new);
         Ok(self.packed.as_ref().map_or(0, |p| p.size_bytes()))
     }
 
@@ -87,43 +132,66 @@ impl Linear {
     pub fn pack_bytes(&self) -> usize {
         if self.packed.is_some()
             || self.tiles.is_some()
-            || !packs_in_f32(&self.weight)
+            || !self.packs_in_f32()
             || !crate::packed::available()
         {
             return 0;
         }
-        let (n, k) = self.weight.dims2().unwrap_or((0, 0));
+        let (n, k) = self.weight_dims();
         (n.div_ceil(32) * 32 * k + n) * 4
     }
 
-    /// Gives a large f32 weight a bf16 copy for the AMX kernel, where this CPU has one; returns
-    /// the bytes added. For bf16 models, whose vision tower lerobot keeps in f32: its matmuls
-    /// then round their inputs to bf16 as the backbone's do, at tile speed.
+    /// Gives a large f32 weight a bf16 copy, laid out as the AMX kernel's tiles, where this CPU
+    /// has them; returns the bytes added. For bf16 models, whose vision tower lerobot keeps in
+    /// f32: its matmuls then round their inputs to bf16 as the backbone's do, at tile speed.
     pub fn pack_tiles(&mut self) -> Result<usize> {
-        let w = &self.weight;
+        let Weight::Rows(w) = &self.weight else {
+            return Ok(0);
+        };
         if self.tiles.is_some()
             || self.packed.is_some()
             || w.dtype() != DType::F32
-            || !crate::device::native(w.device())
             || w.elem_count() < AMX_MIN_WEIGHT
-            || !crate::amx::available()
         {
             return Ok(0);
         }
-        let tiles = w.to_dtype(DType::BF16)?;
-        let bytes = tiles.elem_count() * 2;
-        self.tiles = Some(tiles);
-        Ok(bytes)
+        self.tiles = TiledWeight::new(w)?.map(Arc::new);
+        Ok(self.tiles.as_ref().map_or(0, |t| t.size_bytes()))
     }
 
-    /// The bf16 weight `forward` hands the AMX kernel (its tile copy, or the weight itself),
+    /// Lays a bf16 weight out as the AMX kernel's tiles in place of its rows, where this CPU
+    /// has the tile units: the products over many rows (the prefix) then skip laying each
+    /// block of the weight out on every pass. No memory is added (the rows are dropped, unless
+    /// something else holds them); `weight` rebuilds them. Returns whether it was done.
+    pub fn tile_in_place(&mut self) -> Result<bool> {
+        let Weight::Rows(w) = &self.weight else {
+            return Ok(false);
+        };
+        if w.dtype() != DType::BF16 || self.packed.is_some() {
+            return Ok(false);
+        }
+        match TiledWeight::new(w)? {
+            Some(t) => {
+                self.weight = Weight::Tiled(Arc::new(t));
+                Ok(true)
+            }
+            None => Ok(false),
+        }
+    }
+
+    /// The bf16 operand `forward` hands the AMX kernel (its tiles, or the bf16 weight itself),
     /// where it has no f32 panels; for the fused kernels (`amx::geglu_linear`, `gelu_linear`).
-    pub fn tile_weight(&self) -> Option<&Tensor> {
+    pub fn tile_operand(&self) -> Option<crate::amx::Weight<'_>> {
         if self.packed.is_some() {
             return None;
         }
-        let w = self.tiles.as_ref().unwrap_or(&self.weight);
-        (w.dtype() == DType::BF16).then_some(w)
+        if let Some(t) = &self.tiles {
+            return Some(crate::amx::Weight::Tiled(t));
+        }
+        match &self.weight {
+            Weight::Tiled(t) => Some(crate::amx::Weight::Tiled(t)),
+            Weight::Rows(w) => (w.dtype() == DType::BF16).then_some(crate::amx::Weight::Rows(w)),
+        }
     }
 
     /// The f32 panels `pack` laid out, for the fused stack (`fused_stack`).
@@ -137,11 +205,14 @@ impl Linear {
                 return Ok(y);
             }
         }
-        let w = self.tiles.as_ref().unwrap_or(&self.weight);
-        if let Some(y) = crate::amx::linear(x, w, self.bias.as_ref())? {
-            return Ok(y);
+        if let Some(w) = self.tile_operand() {
+            if let Some(y) = crate::amx::linear(x, w, self.bias.as_ref())? {
+                return Ok(y);
+            }
         }
-        let w = cast(&self.weight, x.dtype())?;
+        // A tiled weight reaches here only for inputs the tile kernel does not take (a graph
+        // recorded): its rows are rebuilt per call.
+        let w = cast(&self.weight()?, x.dtype())?;
         let dims = x.dims().to_vec();
         let (lead, inner) = dims.split_at(dims.len() - 1);
         let rows: usize = lead.iter().product();
@@ -168,7 +239,7 @@ impl Linear {
     }
 
     pub fn out_dim(&self) -> usize {
-        self.weight.dims().first().copied().unwrap_or(0)
+        self.weight_dims().0
     }
 }
 

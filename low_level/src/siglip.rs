@@ -33,7 +33,7 @@ impl EncoderLayer {
     /// `gelu_tanh(fc1(h))`, fused on the tile units where fc1's weight is there.
     fn mlp_input(&self, h: &Tensor, mode: Mode) -> Result<Tensor> {
         if mode == Mode::Infer {
-            if let Some(w) = self.fc1.tile_weight() {
+            if let Some(w) = self.fc1.tile_operand() {
                 if let Some(y) = crate::amx::gelu_linear(h, w, self.fc1.bias.as_ref())? {
                     return Ok(y);
                 }
@@ -139,7 +139,7 @@ impl VisionTower {
         let mut push = |k: String, t: &Tensor| out.push((k, t.clone()));
         push(
             format!("{v}embeddings.patch_embedding.weight"),
-            &self.patch.weight.reshape((w, 3, p, p))?,
+            &self.patch.weight()?.reshape((w, 3, p, p))?,
         );
         if let Some(b) = &self.patch.bias {
             push(format!("{v}embeddings.patch_embedding.bias"), b);
@@ -165,7 +165,7 @@ impl VisionTower {
                 ("mlp.fc1", &l.fc1),
                 ("mlp.fc2", &l.fc2),
             ] {
-                push(format!("{pre}{name}.weight"), &lin.weight);
+                push(format!("{pre}{name}.weight"), &lin.weight()?);
                 if let Some(b) = &lin.bias {
                     push(format!("{pre}{name}.bias"), b);
                 }
@@ -178,7 +178,7 @@ impl VisionTower {
         push(format!("{v}post_layernorm.bias"), &self.post_layernorm.bias);
         push(
             format!("{}.weight", keys::PROJECTOR),
-            &self.projector.weight,
+            &self.projector.weight()?,
         );
         if let Some(b) = &self.projector.bias {
             push(format!("{}.bias", keys::PROJECTOR), b);

@@ -508,15 +508,39 @@ fn bf16_weights_on_the_tile_kernel_match_the_widened_path() {
     let mut cfg = Pi0Config::tiny();
     cfg.backbone.mlp_dim = 1 << 14;
     cfg.expert.mlp_dim = 1 << 15;
-    let (widened, tiles) = widened_and_tiles(&cfg, 5);
-    let large: Vec<_> = tiles
-        .params()
-        .unwrap()
+    let (widened, mut tiles) = widened_and_tiles(&cfg, 5);
+    let large = tiles
+        .lm
+        .linears_mut()
         .into_iter()
-        .filter(|(_, t)| t.dtype() == DType::BF16 && !low_level::nn::packs_in_f32(t))
-        .collect();
-    assert!(large.len() >= 6, "the MLP weights go to the tile kernel");
+        .chain(tiles.expert.linears_mut())
+        .filter(|l| l.weight_dtype() == DType::BF16 && !l.packs_in_f32())
+        .count();
+    assert!(large >= 6, "the MLP weights go to the tile kernel");
+    let tiled = |l: &low_level::nn::Linear| {
+        matches!(l.tile_operand(), Some(low_level::amx::Weight::Tiled(_)))
+    };
+    let backbone = &tiles.lm.layers[0];
+    assert!(
+        tiled(&backbone.gate_proj) && tiled(&backbone.up_proj) && tiled(&backbone.down_proj),
+        "the backbone's large weights are laid out as tiles at load"
+    );
+    assert!(
+        !tiled(&tiles.expert.layers[0].q_proj),
+        "the expert's are read where they lie"
+    );
     assert_tiles_sample_like_widened(&cfg, &widened, &tiles);
+    // The parameters (what a checkpoint saves) are unchanged by the layout.
+    let before: std::collections::HashMap<_, _> = widened.params().unwrap().into_iter().collect();
+    for (k, t) in tiles.params().unwrap() {
+        let b = &before[&k];
+        assert_eq!(t.dims(), b.dims(), "{k}");
+        let (t, b) = (
+            t.to_dtype(DType::F32).unwrap(),
+            b.to_dtype(DType::F32).unwrap(),
+        );
+        assert_eq!(max_diff(&t, &b), 0.0, "{k}");
+    }
 }
 
 #[test]
@@ -534,7 +558,7 @@ fn a_stack_on_the_tiles_keeps_its_small_bf16_weights_there() {
     cfg.expert.mlp_dim = 1024;
     let (widened, tiles) = widened_and_tiles(&cfg, 6);
     let (expert, lm) = (&tiles.expert.layers[0], &tiles.lm.layers[0]);
-    assert!(!low_level::nn::packs_in_f32(&expert.q_proj.weight));
+    assert!(!expert.q_proj.packs_in_f32());
     assert!(
         expert.k_proj.pack_bytes() > 0 && expert.v_proj.pack_bytes() > 0,
         "the expert's K/V projections were given f32 panels"

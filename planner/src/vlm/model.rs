@@ -123,7 +123,7 @@ impl Vlm {
             format!("{LM}embed_tokens.weight"),
             self.embed_tokens.clone(),
         ));
-        self.decoder.params(LM, &mut out);
+        self.decoder.params(LM, &mut out)?;
         Ok(out)
     }
 
