@@ -6,18 +6,18 @@
 //! (`TDPBF16PS`: a 16x16 f32 block += a 16x32 by 32x16 bf16 product) at up to 1024 FLOP per
 //! cycle, which is what torch uses for lerobot's bf16 PI0.
 //!
-//! The weight is read where it lies, `[n, k]` row-major bf16 (PyTorch's `[out, in]`), no
-//! packed copy kept. For a few input rows (a denoising step's 51) sixteen of its rows at one k
-//! block are read in place as an A tile, the activations (f32) are rounded to bf16 per call and
-//! laid out as B tiles (pairs of consecutive k for each of 16 rows), and each tile product is
-//! a block of `yᵀ`, transposed into `y` when its k sum is complete. For more rows (the prefix,
-//! the vision tower) the roles swap: the activations' rows are the A tiles, each block of
-//! weight rows is laid out as B tiles once per pass, and each tile product is a block of `y`
-//! that the tile unit stores where it belongs. Every tile buffer is 64-byte aligned
-//! (`Aligned`). Products of bf16 values are exact in
-//! f32 and the sums run in f32, so the result is the f32 product of the bf16-rounded inputs up
-//! to summation order, which is fixed: each output block is one task's chain over k, whatever
-//! the thread count.
+//! The weight is read where it lies, `[n, k]` row-major bf16 (PyTorch's `[out, in]`), or from
+//! the B tiles it was laid out as once at load ([`TiledWeight`], held in place of the rows, so
+//! no copy is kept either way). For a few input rows (a denoising step's 51) sixteen of its
+//! rows at one k block are read in place as an A tile, the activations (f32) are rounded to
+//! bf16 per call and laid out as B tiles (pairs of consecutive k for each of 16 rows), and each
+//! tile product is a block of `yᵀ`, transposed into `y` when its k sum is complete. For more
+//! rows (the prefix, the vision tower) the roles swap: the activations' rows are the A tiles,
+//! each block of weight rows is laid out as B tiles once per pass (or was at load), and each
+//! tile product is a block of `y` that the tile unit stores where it belongs. Every tile buffer
+//! is 64-byte aligned (`Aligned`). Products of bf16 values are exact in f32 and the sums run in
+//! f32, so the result is the f32 product of the bf16-rounded inputs up to summation order,
+//! which is fixed: each output block is one task's chain over k, whatever the thread count.
 
 use std::mem::MaybeUninit;
 
