@@ -85,8 +85,9 @@ impl<'a> From<&'a TiledWeight> for Weight<'a> {
 
 /// A weight laid out once, at load, as the B tiles that the products over many input rows
 /// (the prefix, the vision tower) would otherwise lay out from its `[n, k]` rows on every
-/// pass: that layout was 7.8% of a 3.3B bf16 chunk (`docs/perf.md`). Held in place of the rows,
-/// not beside them, so it costs no memory; [`TiledWeight::to_tensor`] gives the rows back.
+/// pass: that layout was 7.8% of a 3.3B bf16 chunk (`docs/perf.md`). Held in place of a bf16
+/// weight's rows (`Linear::tile_in_place`) it costs no memory; [`TiledWeight::to_tensor`] gives
+/// the rows back.
 pub struct TiledWeight {
     n: usize,
     k: usize,
