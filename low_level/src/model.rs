@@ -149,13 +149,16 @@ impl Pi0Model {
 
     /// Lays the weights out for the CPU inference matmuls, where this CPU runs them: the action
     /// expert and suffix projections always (they run at every denoising step), the vision
-    /// tower and backbone too when all packed copies together stay under the larger of 256 MiB
-    /// and 15% of the weights' bytes (so the 3.3B preset keeps within ~1.2x its weights in
-    /// RAM). The copies are f32 (`packed`) beside the weights, except that on CPUs with AMX
-    /// large bf16 weights are not copied, the tile kernel (`amx`) multiplies them where they
-    /// lie (and a stack's small bf16 weights with them), and a bf16 model's f32 vision tower
-    /// gets bf16 copies for it. Neither kernel records a gradient; inputs that do take candle's
-    /// matmul. Returns the bytes added.
+    /// tower and backbone too when all their panels together stay under the larger of 256 MiB
+    /// and 15% of the weights' bytes. The f32 panels (`packed`) take the place of the rows
+    /// (bf16 rows are widened into them); the budget keeps the 3.3B preset's vision tower and
+    /// backbone, whose hundreds of rows candle's gemm multiplies faster than the panels, on
+    /// their rows. On CPUs with AMX large bf16 weights go to the tile kernel (`amx`) instead
+    /// (and a stack's small bf16 weights with them): the backbone's laid out as tiles in place
+    /// of the rows, the expert's read where they lie, and a bf16 model's f32 vision tower gets
+    /// bf16 tile copies. Neither kernel records a gradient; inputs that do take candle's matmul
+    /// over rebuilt rows. `Linear::weight` rebuilds any weight as it was. Returns the bytes of
+    /// the panels and tile copies.
     pub fn pack_for_inference(&mut self) -> Result<usize> {
         if !crate::device::native(&self.device) || !crate::packed::available() {
             return Ok(0);

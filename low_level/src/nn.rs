@@ -41,12 +41,14 @@ fn packs_in_f32(weight: &Tensor) -> bool {
             && crate::amx::available())
 }
 
-/// A layer's weight: the `[out, in]` tensor, or (for inference on the tile units) its values
-/// laid out once as tiles in its place (`Linear::tile_in_place`).
+/// A layer's weight: the `[out, in]` tensor, or (for inference) its values laid out once in
+/// its place, as the tile units' tiles (`Linear::tile_in_place`) or as the f32 panels in
+/// `Linear::packed` (`Linear::pack`), with the dtype the rows had.
 #[derive(Debug, Clone)]
 enum Weight {
     Rows(Tensor),
     Tiled(Arc<TiledWeight>),
+    Panels(DType),
 }
 
 /// `y = x W^T + b` with W stored [out, in] as in PyTorch. Activations stay f32 when the weights
@@ -79,17 +81,22 @@ impl Linear {
     /// The `[out, in]` weight. A weight laid out as tiles (`tile_in_place`) is rebuilt from
     /// them, a copy: for saving and listing parameters, not for a forward pass.
     pub fn weight(&self) -> Result<Tensor> {
-        match &self.weight {
-            Weight::Rows(w) => Ok(w.clone()),
-            Weight::Tiled(t) => t.to_tensor(&candle_core::Device::Cpu),
+        let cpu = candle_core::Device::Cpu;
+        match (&self.weight, &self.packed) {
+            (Weight::Rows(w), _) => Ok(w.clone()),
+            (Weight::Tiled(t), _) => t.to_tensor(&cpu),
+            // bf16 rows widen to f32 exactly, so they come back as they were.
+            (Weight::Panels(dtype), Some(p)) => Ok(p.to_tensor(&cpu)?.to_dtype(*dtype)?),
+            (Weight::Panels(_), None) => unreachable!("panels in place of the rows are kept"),
         }
     }
 
     /// `(out, in)`.
     pub fn weight_dims(&self) -> (usize, usize) {
-        match &self.weight {
-            Weight::Rows(w) => w.dims2().unwrap_or((0, 0)),
-            Weight::Tiled(t) => t.dims(),
+        match (&self.weight, &self.packed) {
+            (Weight::Rows(w), _) => w.dims2().unwrap_or((0, 0)),
+            (Weight::Tiled(t), _) => t.dims(),
+            (Weight::Panels(_), p) => p.as_ref().map_or((0, 0), |p| p.dims()),
         }
     }
 
@@ -97,6 +104,7 @@ impl Linear {
         match &self.weight {
             Weight::Rows(w) => w.dtype(),
             Weight::Tiled(_) => DType::BF16,
+            Weight::Panels(dtype) => *dtype,
         }
     }
 
@@ -112,11 +120,14 @@ impl Linear {
         match &self.weight {
             Weight::Rows(w) => packs_in_f32(w),
             Weight::Tiled(_) => false,
+            Weight::Panels(_) => true,
         }
     }
 
-    /// Lays the weight out for `packed`'s CPU kernel (a copy in f32 beside the weight), where
-    /// this CPU runs it; returns the bytes added.
+    /// Lays the weight out for `packed`'s CPU kernel in f32 panels, in place of its rows (which
+    /// are dropped, unless something else holds them; `weight` rebuilds them), where this CPU
+    /// runs it; returns the bytes the panels take. Inputs the kernel does not take (a graph
+    /// recorded) then multiply rebuilt rows, per call.
     pub fn pack(&mut self) -> Result<usize> {
         if self.pack_bytes() == 0 {
             return Ok(0);
@@ -124,7 +135,11 @@ impl Linear {
         let Weight::Rows(w) = &self.weight else {
             return Ok(0);
         };
+        let dtype = w.dtype();
         self.packed = PackedWeight::new(w, self.bias.as_ref())?.map(Arc::new);
+        if self.packed.is_some() {
+            self.weight = Weight::Panels(dtype);
+        }
         Ok(self.packed.as_ref().map_or(0, |p| p.size_bytes()))
     }
 
@@ -191,11 +206,12 @@ impl Linear {
         match &self.weight {
             Weight::Tiled(t) => Some(crate::amx::Weight::Tiled(t)),
             Weight::Rows(w) => (w.dtype() == DType::BF16).then_some(crate::amx::Weight::Rows(w)),
+            Weight::Panels(_) => None,
         }
     }
 
     /// The f32 panels `pack` laid out, for the fused stack (`fused_stack`).
-    pub(crate) fn packed(&self) -> Option<&PackedWeight> {
+    pub fn packed(&self) -> Option<&PackedWeight> {
         self.packed.as_deref()
     }
 
@@ -210,8 +226,8 @@ impl Linear {
                 return Ok(y);
             }
         }
-        // A tiled weight reaches here only for inputs the tile kernel does not take (a graph
-        // recorded): its rows are rebuilt per call.
+        // A weight laid out in place reaches here only for inputs its kernel does not take (a
+        // graph recorded): its rows are rebuilt per call.
         let w = cast(&self.weight()?, x.dtype())?;
         let dims = x.dims().to_vec();
         let (lead, inner) = dims.split_at(dims.len() - 1);

@@ -72,6 +72,20 @@ impl PackedWeight {
     pub fn size_bytes(&self) -> usize {
         (self.panels.len() + self.bias.as_ref().map_or(0, Vec::len)) * 4
     }
+
+    /// The `[n, k]` f32 rows back (for saving and listing parameters; not a fast path).
+    pub fn to_tensor(&self, device: &candle_core::Device) -> Result<Tensor> {
+        let (n, k) = (self.n, self.k);
+        let mut w = vec![0f32; n * k];
+        w.par_chunks_mut(k).enumerate().for_each(|(j, row)| {
+            let (p, c) = (j / NR, j % NR);
+            let panel = &self.panels[p * k * NR..(p + 1) * k * NR];
+            for (kk, v) in row.iter_mut().enumerate() {
+                *v = panel[kk * NR + c];
+            }
+        });
+        Ok(Tensor::from_vec(w, (n, k), device)?)
+    }
 }
 
 /// A linear layer's bias as f32 values, checked against its `n` outputs (for the CPU kernels

@@ -607,3 +607,51 @@ fn bf16_weights_run_and_stay_close_to_f32() {
         0.0
     );
 }
+
+/// The layouts `pack_for_inference` puts in place of the weights' rows (f32 panels, tiles)
+/// give every parameter back as it was, dtype included: what a checkpoint saves after it.
+#[test]
+fn packing_for_inference_keeps_every_parameter() {
+    let cfg = Pi0Config::tiny();
+    for dtype in [WeightDtype::F32, WeightDtype::Bf16] {
+        let build = || Pi0Model::new(&cfg, &mut RandomSource::new(9, dtype, &Device::Cpu)).unwrap();
+        let (plain, mut packed) = (build(), build());
+        let added = packed.pack_for_inference().unwrap();
+        if low_level::packed::available() {
+            assert!(added > 0, "{dtype:?}: nothing was packed");
+            assert!(
+                packed
+                    .suffix
+                    .linears_mut()
+                    .iter()
+                    .all(|l| l.packed().is_some()),
+                "{dtype:?}: the suffix projections are packed"
+            );
+        }
+        let before: std::collections::HashMap<_, _> = plain.params().unwrap().into_iter().collect();
+        let after = packed.params().unwrap();
+        assert_eq!(after.len(), before.len());
+        for (k, t) in after {
+            let b = &before[&k];
+            assert_eq!((t.dims(), t.dtype()), (b.dims(), b.dtype()), "{k}");
+            let (t, b) = (
+                t.to_dtype(DType::F32).unwrap(),
+                b.to_dtype(DType::F32).unwrap(),
+            );
+            assert_eq!(max_diff(&t, &b), 0.0, "{dtype:?} {k}");
+        }
+        let inputs = tiny_batch(&cfg, 2);
+        let noise = chunk_noise(&cfg, 2);
+        let a = flow::sample_actions(&plain, &inputs, &noise).unwrap();
+        let b = flow::sample_actions(&packed, &inputs, &noise).unwrap();
+        // A bf16 model samples ~1e-2 apart packed and unpacked (as much with the panels beside
+        // the rows as in their place), within `assert_tiles_sample_like_widened`'s bound; f32
+        // is held to rounding error.
+        let tol = if dtype == WeightDtype::F32 {
+            1e-3
+        } else {
+            0.05
+        };
+        assert!(max_diff(&a, &b) < tol, "{dtype:?}: {}", max_diff(&a, &b));
+    }
+}
