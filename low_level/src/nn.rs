@@ -78,8 +78,9 @@ impl Linear {
         }
     }
 
-    /// The `[out, in]` weight. A weight laid out as tiles (`tile_in_place`) is rebuilt from
-    /// them, a copy: for saving and listing parameters, not for a forward pass.
+    /// The `[out, in]` weight. A weight laid out in place of its rows (as tiles by
+    /// `tile_in_place`, as panels by `pack`) is rebuilt from them, a copy: for saving and
+    /// listing parameters, not for a forward pass.
     pub fn weight(&self) -> Result<Tensor> {
         let cpu = candle_core::Device::Cpu;
         match (&self.weight, &self.packed) {
@@ -87,7 +88,9 @@ impl Linear {
             (Weight::Tiled(t), _) => t.to_tensor(&cpu),
             // bf16 rows widen to f32 exactly, so they come back as they were.
             (Weight::Panels(dtype), Some(p)) => Ok(p.to_tensor(&cpu)?.to_dtype(*dtype)?),
-            (Weight::Panels(_), None) => unreachable!("panels in place of the rows are kept"),
+            (Weight::Panels(_), None) => Err(crate::error::Error::Input(
+                "a linear layer lost the panels that hold its weight".into(),
+            )),
         }
     }
 
