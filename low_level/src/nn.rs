@@ -42,13 +42,13 @@ fn packs_in_f32(weight: &Tensor) -> bool {
 }
 
 /// A layer's weight: the `[out, in]` tensor, or (for inference) its values laid out once in
-/// its place, as the tile units' tiles (`Linear::tile_in_place`) or as the f32 panels in
-/// `Linear::packed` (`Linear::pack`), with the dtype the rows had.
+/// its place, as the tile units' tiles (`Linear::tile_in_place`) or as the CPU kernel's f32
+/// panels (`Linear::pack`), with the dtype the rows had.
 #[derive(Debug, Clone)]
 enum Weight {
     Rows(Tensor),
     Tiled(Arc<TiledWeight>),
-    Panels(DType),
+    Panels(Arc<PackedWeight>, DType),
 }
 
 /// `y = x W^T + b` with W stored [out, in] as in PyTorch. Activations stay f32 when the weights
@@ -58,9 +58,6 @@ enum Weight {
 pub struct Linear {
     weight: Weight,
     pub bias: Option<Tensor>,
-    /// The weight laid out for the CPU inference kernel (`Linear::pack`), used for f32 inputs
-    /// that record no gradient.
-    packed: Option<Arc<PackedWeight>>,
     /// An f32 weight rounded to bf16 tiles for the AMX kernel (`Linear::pack_tiles`).
     tiles: Option<Arc<TiledWeight>>,
     /// Products in bf16 on AMX where it is there, gradients included (`amx_train`).
@@ -72,7 +69,6 @@ impl Linear {
         Linear {
             weight: Weight::Rows(weight),
             bias,
-            packed: None,
             tiles: None,
             bf16_products: false,
         }
@@ -83,23 +79,20 @@ impl Linear {
     /// listing parameters, not for a forward pass.
     pub fn weight(&self) -> Result<Tensor> {
         let cpu = candle_core::Device::Cpu;
-        match (&self.weight, &self.packed) {
-            (Weight::Rows(w), _) => Ok(w.clone()),
-            (Weight::Tiled(t), _) => t.to_tensor(&cpu),
+        match &self.weight {
+            Weight::Rows(w) => Ok(w.clone()),
+            Weight::Tiled(t) => t.to_tensor(&cpu),
             // bf16 rows widen to f32 exactly, so they come back as they were.
-            (Weight::Panels(dtype), Some(p)) => Ok(p.to_tensor(&cpu)?.to_dtype(*dtype)?),
-            (Weight::Panels(_), None) => Err(crate::error::Error::Input(
-                "a linear layer lost the panels that hold its weight".into(),
-            )),
+            Weight::Panels(p, dtype) => Ok(p.to_tensor(&cpu)?.to_dtype(*dtype)?),
         }
     }
 
     /// `(out, in)`.
     pub fn weight_dims(&self) -> (usize, usize) {
-        match (&self.weight, &self.packed) {
-            (Weight::Rows(w), _) => w.dims2().unwrap_or((0, 0)),
-            (Weight::Tiled(t), _) => t.dims(),
-            (Weight::Panels(_), p) => p.as_ref().map_or((0, 0), |p| p.dims()),
+        match &self.weight {
+            Weight::Rows(w) => w.dims2().unwrap_or((0, 0)),
+            Weight::Tiled(t) => t.dims(),
+            Weight::Panels(p, _) => p.dims(),
         }
     }
 
@@ -107,7 +100,7 @@ impl Linear {
         match &self.weight {
             Weight::Rows(w) => w.dtype(),
             Weight::Tiled(_) => DType::BF16,
-            Weight::Panels(dtype) => *dtype,
+            Weight::Panels(_, dtype) => *dtype,
         }
     }
 
@@ -123,7 +116,7 @@ impl Linear {
         match &self.weight {
             Weight::Rows(w) => packs_in_f32(w),
             Weight::Tiled(_) => false,
-            Weight::Panels(_) => true,
+            Weight::Panels(..) => true,
         }
     }
 
@@ -138,17 +131,17 @@ impl Linear {
         let Weight::Rows(w) = &self.weight else {
             return Ok(0);
         };
-        let dtype = w.dtype();
-        self.packed = PackedWeight::new(w, self.bias.as_ref())?.map(Arc::new);
-        if self.packed.is_some() {
-            self.weight = Weight::Panels(dtype);
-        }
-        Ok(self.packed.as_ref().map_or(0, |p| p.size_bytes()))
+        let Some(p) = PackedWeight::new(w, self.bias.as_ref())? else {
+            return Ok(0);
+        };
+        let bytes = p.size_bytes();
+        self.weight = Weight::Panels(Arc::new(p), w.dtype());
+        Ok(bytes)
     }
 
     /// What `pack` would add, in bytes (0 where it would do nothing).
     pub fn pack_bytes(&self) -> usize {
-        if self.packed.is_some()
+        if self.packed().is_some()
             || self.tiles.is_some()
             || !self.packs_in_f32()
             || !crate::packed::available()
@@ -166,11 +159,7 @@ impl Linear {
         let Weight::Rows(w) = &self.weight else {
             return Ok(0);
         };
-        if self.tiles.is_some()
-            || self.packed.is_some()
-            || w.dtype() != DType::F32
-            || w.elem_count() < AMX_MIN_WEIGHT
-        {
+        if self.tiles.is_some() || w.dtype() != DType::F32 || w.elem_count() < AMX_MIN_WEIGHT {
             return Ok(0);
         }
         self.tiles = TiledWeight::new(w)?.map(Arc::new);
@@ -185,7 +174,7 @@ impl Linear {
         let Weight::Rows(w) = &self.weight else {
             return Ok(false);
         };
-        if w.dtype() != DType::BF16 || self.packed.is_some() {
+        if w.dtype() != DType::BF16 {
             return Ok(false);
         }
         match TiledWeight::new(w)? {
@@ -200,26 +189,26 @@ impl Linear {
     /// The bf16 operand `forward` hands the AMX kernel (its tiles, or the bf16 weight itself),
     /// where it has no f32 panels; for the fused kernels (`amx::geglu_linear`, `gelu_linear`).
     pub fn tile_operand(&self) -> Option<crate::amx::Weight<'_>> {
-        if self.packed.is_some() {
-            return None;
-        }
         if let Some(t) = &self.tiles {
             return Some(crate::amx::Weight::Tiled(t));
         }
         match &self.weight {
             Weight::Tiled(t) => Some(crate::amx::Weight::Tiled(t)),
             Weight::Rows(w) => (w.dtype() == DType::BF16).then_some(crate::amx::Weight::Rows(w)),
-            Weight::Panels(_) => None,
+            Weight::Panels(..) => None,
         }
     }
 
     /// The f32 panels `pack` laid out, for the fused stack (`fused_stack`).
     pub fn packed(&self) -> Option<&PackedWeight> {
-        self.packed.as_deref()
+        match &self.weight {
+            Weight::Panels(p, _) => Some(p),
+            _ => None,
+        }
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if let Some(p) = &self.packed {
+        if let Some(p) = self.packed() {
             if let Some(y) = p.forward(x)? {
                 return Ok(y);
             }
