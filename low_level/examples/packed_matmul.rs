@@ -7,7 +7,7 @@
 //! Set `RAYON_NUM_THREADS=1` for one core. `-- train`: the small preset's training shapes.
 //! `-- stream` (and `-- stream prefix`): the 3.3B expert's (backbone's) products over distinct
 //! weights, as a denoising step (the prefix) reads them from memory. `-- product M K N`: one
-//! bf16 product on the tile kernel, its weight cached. `-- attention`: the 3.3B
+//! bf16 product on the tile kernel, its weight cached, as rows and tiled at load. `-- attention`: the 3.3B
 //! attention products, f32 against the tiles.
 
 use candle_core::{DType, Device, Tensor};
@@ -140,18 +140,26 @@ fn product(dev: &Device) -> Result<(), low_level::Error> {
     let (m, k, n) = (dim(2)?, dim(3)?, dim(4)?);
     let w = Tensor::randn(0f32, 1., (n, k), dev)?.to_dtype(DType::BF16)?;
     let x = Tensor::randn(0f32, 1., (m, k), dev)?;
-    low_level::amx::linear(&x, &w, None)?;
-    let reps = 50;
-    let t = std::time::Instant::now();
-    for _ in 0..reps {
-        low_level::amx::linear(&x, &w, None)?;
+    let tiled = low_level::amx::TiledWeight::new(&w)?
+        .ok_or_else(|| low_level::Error::Input("the tile kernel does not run here".into()))?;
+    // The weight as rows (laid out as B tiles per pass past four input blocks) and laid out as
+    // tiles once, as `Pi0Model::pack_for_inference` does for the backbone.
+    let weights: [(&str, low_level::amx::Weight); 2] =
+        [("rows", (&w).into()), ("tiled at load", (&tiled).into())];
+    for (name, weight) in weights {
+        low_level::amx::linear(&x, weight, None)?;
+        let reps = 50;
+        let t = std::time::Instant::now();
+        for _ in 0..reps {
+            low_level::amx::linear(&x, weight, None)?;
+        }
+        let s = t.elapsed().as_secs_f64() / reps as f64;
+        println!(
+            "{m} x {k} x {n}, weight {name}: {:.2} ms ({:.0} GFLOP/s)",
+            s * 1e3,
+            2.0 * (m * n * k) as f64 / s / 1e9
+        );
     }
-    let s = t.elapsed().as_secs_f64() / reps as f64;
-    println!(
-        "{m} x {k} x {n}: {:.2} ms ({:.0} GFLOP/s)",
-        s * 1e3,
-        2.0 * (m * n * k) as f64 / s / 1e9
-    );
     Ok(())
 }
 

@@ -46,6 +46,16 @@ const PASS_KBS: usize = 32;
 /// one block per pass wrote out all of a product's partial sums, 6.5 MB for a 2048-wide one,
 /// and read them back the next pass; the change measured no faster on its own.)
 const GROUP_BLOCKS: usize = 4;
+/// k blocks per pass where the input rows are the A tiles (`weight_rows`): the pass's two
+/// weight tiles per k block (16 KB) and an input block's pair of row tiles (16 KB) stay in
+/// the 48 KB L1 between their uses, so of the four tiles each step loads only the input's come
+/// from L2. With `ROWS_GROUP_BLOCKS` this took 11-12% off the 3.3B bf16 prefix against 15 k
+/// blocks (the input tiles' 768 KB budget) in groups of 4 (docs/perf.md).
+const ROWS_PASS_KBS: usize = 8;
+/// Weight blocks per task in `weight_rows`: a pass's input tiles, read from L3 once per task,
+/// serve twice as many weight blocks from L2 as `GROUP_BLOCKS`; the partial sums (816 KB at 816
+/// rows) and the pass's input tiles (408 KB) still fit the 2 MB L2.
+const ROWS_GROUP_BLOCKS: usize = 8;
 /// Multiply-adds under which a matmul stays on the calling thread.
 const PAR_MIN_FMAS: usize = 1 << 22;
 
@@ -606,7 +616,8 @@ fn weight_columns(
     .clamp(1, kbs);
     let out = SharedOut(y.as_mut_ptr().cast(), y.len());
     let parallel = m * n * k >= PAR_MIN_FMAS;
-    weight_block_groups(kbs, per_pass, mt, nt, parallel, |pass, b, part| {
+    let groups = (per_pass, GROUP_BLOCKS);
+    weight_block_groups(kbs, groups, mt, nt, parallel, |pass, b, part| {
         // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the OS's permission
         // (asserted by `products`); the tasks write disjoint tiles of `y` (their own weight
         // blocks' columns) and partial tiles of their own thread.
@@ -616,11 +627,11 @@ fn weight_columns(
 
 /// Runs `block(pass, b, part)` for every weight block `b` (of 32 rows, `nt` tiles in all) and
 /// every pass over the `kbs` k blocks, `per_pass` at a time, across the pool where `parallel`.
-/// Each task takes a group of weight blocks through every pass, so the group's partial sums
+/// Each task takes a group of up to `group_blocks` weight blocks through every pass, so the group's partial sums
 /// (`part`, `mt` tiles per weight tile) stay in the thread's L2 between passes.
 fn weight_block_groups(
     kbs: usize,
-    per_pass: usize,
+    (per_pass, group_blocks): (usize, usize),
     mt: usize,
     nt: usize,
     parallel: bool,
@@ -631,9 +642,17 @@ fn weight_block_groups(
         .map(|k0| (k0, (k0 + per_pass).min(kbs)))
         .collect();
     let blocks = nt.div_ceil(2);
-    let groups = blocks.div_ceil(GROUP_BLOCKS);
+    // A product of few blocks (the backbone's single-head K/V projections, 8) still goes to
+    // every thread.
+    let threads = if parallel {
+        rayon::current_num_threads()
+    } else {
+        1
+    };
+    let group_blocks = group_blocks.min(blocks.div_ceil(threads));
+    let groups = blocks.div_ceil(group_blocks);
     let run = |g: usize| {
-        let (b0, b1) = (g * GROUP_BLOCKS, ((g + 1) * GROUP_BLOCKS).min(blocks));
+        let (b0, b1) = (g * group_blocks, ((g + 1) * group_blocks).min(blocks));
         PARTIAL.with_borrow_mut(|partial| {
             let tiles = if passes.len() > 1 {
                 2 * (b1 - b0) * mt
@@ -714,10 +733,11 @@ fn weight_rows(
         n,
         bias,
     };
-    let per_pass = (PASS_BYTES / (mt * TILE_BYTES)).clamp(1, PASS_KBS.min(kbs));
+    let per_pass = (PASS_BYTES / (mt * TILE_BYTES)).clamp(1, ROWS_PASS_KBS.min(kbs));
     let out = SharedOut(y.as_mut_ptr().cast(), y.len());
     let parallel = m * n * k >= PAR_MIN_FMAS;
-    weight_block_groups(kbs, per_pass, mt, nt, parallel, |pass, b, part| {
+    let groups = (per_pass, ROWS_GROUP_BLOCKS);
+    weight_block_groups(kbs, groups, mt, nt, parallel, |pass, b, part| {
         // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the OS's permission
         // (asserted by `products`); the tasks write disjoint blocks of `y` (their own weight
         // blocks' columns) and partial tiles of their own thread.

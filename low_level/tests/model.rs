@@ -644,9 +644,11 @@ fn packing_for_inference_keeps_every_parameter() {
         let noise = chunk_noise(&cfg, 2);
         let a = flow::sample_actions(&plain, &inputs, &noise).unwrap();
         let b = flow::sample_actions(&packed, &inputs, &noise).unwrap();
-        // A bf16 model samples ~1e-2 apart packed and unpacked (as much with the panels beside
-        // the rows as in their place), within `assert_tiles_sample_like_widened`'s bound; f32
-        // is held to rounding error.
+        // Unpacked, a bf16 model's weights go to the tile kernel, which rounds the activations
+        // to bf16; packed, this tiny model's small weights become f32 panels and multiply f32
+        // activations (the same samples as an f32 model of the same values, to 1.4e-6). So the
+        // two sample ~1e-2 apart, within `assert_tiles_sample_like_widened`'s bound; f32 is
+        // held to rounding error.
         let tol = if dtype == WeightDtype::F32 {
             1e-3
         } else {
