@@ -7,8 +7,8 @@
 //! Set `RAYON_NUM_THREADS=1` for one core. `-- train`: the small preset's training shapes.
 //! `-- stream` (and `-- stream prefix`): the 3.3B expert's (backbone's) products over distinct
 //! weights, as a denoising step (the prefix) reads them from memory. `-- product M K N`: one
-//! bf16 product on the tile kernel, its weight cached, as rows and tiled at load. `-- attention`: the 3.3B
-//! attention products, f32 against the tiles.
+//! bf16 product on the tile kernel, its weight cached, as rows and tiled at load.
+//! `-- attention`: the 3.3B attention products, f32 against the tiles.
 
 use candle_core::{DType, Device, Tensor};
 use low_level::packed::PackedWeight;

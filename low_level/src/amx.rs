@@ -49,7 +49,7 @@ const GROUP_BLOCKS: usize = 4;
 /// k blocks per pass where the input rows are the A tiles (`weight_rows`): the pass's two
 /// weight tiles per k block (16 KB) and an input block's pair of row tiles (16 KB) stay in
 /// the 48 KB L1 between their uses, so of the four tiles each step loads only the input's come
-/// from L2. With `ROWS_GROUP_BLOCKS` this took 11-12% off the 3.3B bf16 prefix against 15 k
+/// from L2. With `ROWS_GROUP_BLOCKS` this took ~10% off the 3.3B bf16 prefix against 15 k
 /// blocks (the input tiles' 768 KB budget) in groups of 4 (docs/perf.md).
 const ROWS_PASS_KBS: usize = 8;
 /// Weight blocks per task in `weight_rows`: a pass's input tiles, read from L3 once per task,
@@ -627,8 +627,9 @@ fn weight_columns(
 
 /// Runs `block(pass, b, part)` for every weight block `b` (of 32 rows, `nt` tiles in all) and
 /// every pass over the `kbs` k blocks, `per_pass` at a time, across the pool where `parallel`.
-/// Each task takes a group of up to `group_blocks` weight blocks through every pass, so the group's partial sums
-/// (`part`, `mt` tiles per weight tile) stay in the thread's L2 between passes.
+/// Each task takes a group of up to `group_blocks` weight blocks through every pass, so the
+/// group's partial sums (`part`, `mt` tiles per weight tile) stay in the thread's L2 between
+/// passes.
 fn weight_block_groups(
     kbs: usize,
     (per_pass, group_blocks): (usize, usize),

@@ -644,16 +644,31 @@ fn packing_for_inference_keeps_every_parameter() {
         let noise = chunk_noise(&cfg, 2);
         let a = flow::sample_actions(&plain, &inputs, &noise).unwrap();
         let b = flow::sample_actions(&packed, &inputs, &noise).unwrap();
-        // Unpacked, a bf16 model's weights go to the tile kernel, which rounds the activations
-        // to bf16; packed, this tiny model's small weights become f32 panels and multiply f32
-        // activations (the same samples as an f32 model of the same values, to 1.4e-6). So the
-        // two sample ~1e-2 apart, within `assert_tiles_sample_like_widened`'s bound; f32 is
-        // held to rounding error.
+        // Unpacked, a bf16 model's weights go to the tile kernel where the CPU has one, which
+        // rounds the activations to bf16; packed, this tiny model's small weights become f32
+        // panels and multiply f32 activations, as an f32 model of the same values does. So the
+        // two sample ~1e-2 apart there, within `assert_tiles_sample_like_widened`'s bound; f32
+        // is held to rounding error.
         let tol = if dtype == WeightDtype::F32 {
             1e-3
         } else {
             0.05
         };
         assert!(max_diff(&a, &b) < tol, "{dtype:?}: {}", max_diff(&a, &b));
+        if dtype == WeightDtype::Bf16 {
+            let tensors = plain
+                .params()
+                .unwrap()
+                .into_iter()
+                .map(|(k, t)| (k, t.to_dtype(DType::F32).unwrap()))
+                .collect();
+            let f32_model = Pi0Model::new(&cfg, &mut checkpoint::MapSource { tensors }).unwrap();
+            let c = flow::sample_actions(&f32_model, &inputs, &noise).unwrap();
+            assert!(
+                max_diff(&b, &c) < 1e-4,
+                "packed bf16 against f32 of the same values: {}",
+                max_diff(&b, &c)
+            );
+        }
     }
 }
