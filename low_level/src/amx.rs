@@ -616,13 +616,20 @@ fn weight_columns(
     .clamp(1, kbs);
     let out = SharedOut(y.as_mut_ptr().cast(), y.len());
     let parallel = m * n * k >= PAR_MIN_FMAS;
-    let groups = (per_pass, GROUP_BLOCKS);
-    weight_block_groups(kbs, groups, mt, nt, parallel, |pass, b, part| {
-        // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the OS's permission
-        // (asserted by `products`); the tasks write disjoint tiles of `y` (their own weight
-        // blocks' columns) and partial tiles of their own thread.
-        unsafe { imp::weight_block(&ctx, pass, b, out, part) }
-    });
+    weight_block_groups(
+        kbs,
+        per_pass,
+        GROUP_BLOCKS,
+        mt,
+        nt,
+        parallel,
+        |pass, b, part| {
+            // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the OS's permission
+            // (asserted by `products`); the tasks write disjoint tiles of `y` (their own weight
+            // blocks' columns) and partial tiles of their own thread.
+            unsafe { imp::weight_block(&ctx, pass, b, out, part) }
+        },
+    );
 }
 
 /// Runs `block(pass, b, part)` for every weight block `b` (of 32 rows, `nt` tiles in all) and
@@ -632,7 +639,8 @@ fn weight_columns(
 /// passes.
 fn weight_block_groups(
     kbs: usize,
-    (per_pass, group_blocks): (usize, usize),
+    per_pass: usize,
+    group_blocks: usize,
     mt: usize,
     nt: usize,
     parallel: bool,
@@ -677,7 +685,7 @@ fn weight_block_groups(
             }
         })
     };
-    if parallel && groups > 1 && rayon::current_num_threads() > 1 {
+    if groups > 1 && threads > 1 {
         (0..groups).into_par_iter().for_each(run);
     } else {
         (0..groups).for_each(run);
@@ -737,13 +745,20 @@ fn weight_rows(
     let per_pass = (PASS_BYTES / (mt * TILE_BYTES)).clamp(1, ROWS_PASS_KBS.min(kbs));
     let out = SharedOut(y.as_mut_ptr().cast(), y.len());
     let parallel = m * n * k >= PAR_MIN_FMAS;
-    let groups = (per_pass, ROWS_GROUP_BLOCKS);
-    weight_block_groups(kbs, groups, mt, nt, parallel, |pass, b, part| {
-        // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the OS's permission
-        // (asserted by `products`); the tasks write disjoint blocks of `y` (their own weight
-        // blocks' columns) and partial tiles of their own thread.
-        unsafe { imp::rows_weight_block(&ctx, pass, b, out, part) }
-    });
+    weight_block_groups(
+        kbs,
+        per_pass,
+        ROWS_GROUP_BLOCKS,
+        mt,
+        nt,
+        parallel,
+        |pass, b, part| {
+            // SAFETY: `available()` saw AMX-TILE, AMX-BF16 and AVX-512F and got the OS's permission
+            // (asserted by `products`); the tasks write disjoint blocks of `y` (their own weight
+            // blocks' columns) and partial tiles of their own thread.
+            unsafe { imp::rows_weight_block(&ctx, pass, b, out, part) }
+        },
+    );
 }
 
 /// The input as A tiles for [`weight_rows`]: tile `(j, kb)` at `j * kbs + kb`

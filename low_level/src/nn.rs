@@ -141,11 +141,10 @@ impl Linear {
 
     /// What `pack` would add, in bytes (0 where it would do nothing).
     pub fn pack_bytes(&self) -> usize {
-        if self.packed().is_some()
-            || self.tiles.is_some()
-            || !self.packs_in_f32()
-            || !crate::packed::available()
-        {
+        let Weight::Rows(w) = &self.weight else {
+            return 0;
+        };
+        if self.tiles.is_some() || !packs_in_f32(w) || !crate::packed::available() {
             return 0;
         }
         let (n, k) = self.weight_dims();

@@ -656,13 +656,7 @@ fn packing_for_inference_keeps_every_parameter() {
         };
         assert!(max_diff(&a, &b) < tol, "{dtype:?}: {}", max_diff(&a, &b));
         if dtype == WeightDtype::Bf16 {
-            let tensors = plain
-                .params()
-                .unwrap()
-                .into_iter()
-                .map(|(k, t)| (k, t.to_dtype(DType::F32).unwrap()))
-                .collect();
-            let f32_model = Pi0Model::new(&cfg, &mut checkpoint::MapSource { tensors }).unwrap();
+            let f32_model = plain.with_compute_dtype(DType::F32).unwrap();
             let c = flow::sample_actions(&f32_model, &inputs, &noise).unwrap();
             assert!(
                 max_diff(&b, &c) < 1e-4,
