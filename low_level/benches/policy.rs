@@ -22,7 +22,13 @@ fn main() -> Result<(), low_level::Error> {
         let cfg = Pi0Config::preset(name)?;
         for dtype in [WeightDtype::F32, WeightDtype::Bf16] {
             let n = if name == "pi0" { iters.min(2) } else { iters };
-            rows.push(bench::policy(name, &cfg, dtype, n)?);
+            rows.push(bench::policy(
+                name,
+                &cfg,
+                dtype,
+                n,
+                bench::Observed::full(&cfg),
+            )?);
         }
     }
     print!(

@@ -21,7 +21,7 @@ fn main() -> Result<(), low_level::Error> {
         let cfg = Pi0Config::preset(name)?;
         for &dtype in &dtypes {
             let n = if name == "pi0" { iters.min(2) } else { iters };
-            let r = bench::policy(name, &cfg, dtype, n)?;
+            let r = bench::policy(name, &cfg, dtype, n, bench::Observed::full(&cfg))?;
             eprintln!(
                 "{}",
                 bench::format_table(std::slice::from_ref(&r), 0.0)

@@ -18,7 +18,13 @@ fn main() -> Result<(), low_level::Error> {
     for round in 0..rounds {
         for (i, &thr) in settings.iter().enumerate() {
             gemm::set_threading_threshold(thr);
-            let r = bench::policy(name, &cfg, WeightDtype::F32, iters)?;
+            let r = bench::policy(
+                name,
+                &cfg,
+                WeightDtype::F32,
+                iters,
+                bench::Observed::full(&cfg),
+            )?;
             eprintln!(
                 "round {round} threshold {thr:>20}: images {:.1} prefix {:.1} suffix {:.1} total {:.1} ms",
                 r.image_encoders_ms, r.prefix_ms, r.suffix_ms, r.total_ms

@@ -28,6 +28,46 @@ pub struct PolicyBench {
     pub peak_rss_mib: f64,
     pub flops_per_chunk: f64,
     pub build_s: f64,
+    /// What the timed observation holds.
+    pub observed: Observed,
+}
+
+/// How much of the model's input an observation fills: the sampler leaves missing cameras and
+/// padded prompt slots out of the prefix, where lerobot computes every slot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Observed {
+    /// Valid prompt tokens, of `max_token_len` slots.
+    pub prompt_tokens: usize,
+    /// Cameras present, the first ones of `Pi0Config::cameras`.
+    pub cameras: usize,
+}
+
+impl Observed {
+    /// Every camera and every token slot: the configuration lerobot's bench times.
+    pub fn full(cfg: &Pi0Config) -> Self {
+        Observed {
+            prompt_tokens: cfg.max_token_len,
+            cameras: cfg.cameras.len(),
+        }
+    }
+
+    fn check(&self, cfg: &Pi0Config) -> Result<()> {
+        let bad = |what: String| Err(crate::error::Error::Input(what));
+        if self.prompt_tokens == 0 || self.prompt_tokens > cfg.max_token_len {
+            return bad(format!(
+                "a prompt of {} tokens does not fit the model's 1..={} token slots",
+                self.prompt_tokens, cfg.max_token_len
+            ));
+        }
+        if self.cameras > cfg.cameras.len() {
+            return bad(format!(
+                "{} cameras present, but the model has {}",
+                self.cameras,
+                cfg.cameras.len()
+            ));
+        }
+        Ok(())
+    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -68,9 +108,9 @@ pub fn matmul_gflops(n: usize) -> Result<f64> {
     Ok(2.0 * (n as f64).powi(3) / median(times) / 1e9)
 }
 
-/// Matmul FLOPs of one chunk for one observation with every camera present and a full prompt,
-/// as this sampler computes them.
-pub fn flops_per_chunk(cfg: &Pi0Config) -> f64 {
+/// Matmul FLOPs of one chunk for one observation, as this sampler computes them (without the
+/// cameras missing and the prompt slots padded).
+pub fn flops_per_chunk(cfg: &Pi0Config, observed: Observed) -> f64 {
     let f = |x: usize| x as f64;
     let v = &cfg.vision;
     let n = f(cfg.image_tokens_per_camera());
@@ -80,7 +120,7 @@ pub fn flops_per_chunk(cfg: &Pi0Config) -> f64 {
     let per_image = f(v.num_layers) * vision_layer
         + 2.0 * n * 3.0 * p * p * w
         + 2.0 * n * w * f(cfg.backbone.width);
-    let vision = f(cfg.cameras.len()) * per_image;
+    let vision = f(observed.cameras) * per_image;
     let gemma = |c: &crate::config::GemmaConfig, l: f64, keys: f64| {
         let (w, q, kv) = (
             f(c.width),
@@ -91,7 +131,7 @@ pub fn flops_per_chunk(cfg: &Pi0Config) -> f64 {
         let att = 4.0 * f(c.num_heads) * l * keys * f(c.head_dim);
         f(c.depth) * (proj + att)
     };
-    let lp = f(cfg.prefix_len());
+    let lp = f(observed.cameras * cfg.image_tokens_per_camera() + observed.prompt_tokens.max(1));
     let ls = f(cfg.suffix_len());
     // The backbone's last layer computes its keys and values only (`gemma::Want`).
     let c = &cfg.backbone;
@@ -106,14 +146,17 @@ pub fn flops_per_chunk(cfg: &Pi0Config) -> f64 {
     vision + prefix + f(cfg.num_steps) * step
 }
 
-/// One observation with every camera present and every token slot used.
-pub fn example_inputs(cfg: &Pi0Config, dev: &Device) -> Result<ModelInputs> {
+/// One observation of random images and tokens holding what `observed` says: the first
+/// cameras and the first token slots.
+pub fn example_inputs(cfg: &Pi0Config, observed: Observed, dev: &Device) -> Result<ModelInputs> {
     let s = cfg.image_size;
     Ok(ModelInputs {
         images: (0..cfg.cameras.len())
             .map(|_| Tensor::rand(-1f32, 1.0, (1, 3, s, s), dev))
             .collect::<candle_core::Result<_>>()?,
-        image_masks: vec![vec![true]; cfg.cameras.len()],
+        image_masks: (0..cfg.cameras.len())
+            .map(|c| vec![c < observed.cameras])
+            .collect(),
         tokens: Tensor::from_vec(
             (0..cfg.max_token_len)
                 .map(|i| (i * 31 % cfg.vocab_size) as u32)
@@ -121,18 +164,23 @@ pub fn example_inputs(cfg: &Pi0Config, dev: &Device) -> Result<ModelInputs> {
             (1, cfg.max_token_len),
             dev,
         )?,
-        token_masks: vec![vec![true; cfg.max_token_len]],
+        token_masks: vec![(0..cfg.max_token_len)
+            .map(|i| i < observed.prompt_tokens)
+            .collect()],
         state: Tensor::randn(0f32, 1.0, (1, cfg.max_state_dim), dev)?,
     })
 }
 
-/// Builds `cfg` with random weights in `dtype` and times `iters` chunks (after one warm-up).
+/// Builds `cfg` with random weights in `dtype` and times `iters` chunks (after one warm-up) of
+/// an observation holding what `observed` says.
 pub fn policy(
     name: &str,
     cfg: &Pi0Config,
     dtype: WeightDtype,
     iters: usize,
+    observed: Observed,
 ) -> Result<PolicyBench> {
+    observed.check(cfg)?;
     let dev = crate::device::default();
     reset_peak_rss();
     let t = Instant::now();
@@ -147,12 +195,12 @@ pub fn policy(
     drop(params);
     model.pack_for_inference()?;
     let build_s = t.elapsed().as_secs_f64();
-    let inputs = example_inputs(cfg, &dev)?;
+    let inputs = example_inputs(cfg, observed, &dev)?;
     let noise = Tensor::randn(0f32, 1.0, (1, cfg.chunk_size, cfg.max_action_dim), &dev)?;
     let (mut enc, mut pre, mut suf, mut tot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for i in 0..iters + 1 {
         let t0 = Instant::now();
-        let prefix = model.embed_prefix(&inputs, Mode::Infer)?;
+        let prefix = model.embed_prefix_attended(&inputs)?;
         crate::device::synchronize(&dev)?;
         let t1 = Instant::now();
         let cache = model.prefill(&prefix, Mode::Infer)?;
@@ -191,17 +239,20 @@ pub fn policy(
         suffix_ms: median(suf),
         total_ms: median(tot),
         peak_rss_mib: peak_rss_mib(),
-        flops_per_chunk: flops_per_chunk(cfg),
+        flops_per_chunk: flops_per_chunk(cfg, observed),
         build_s,
+        observed,
     })
 }
 
 /// The table `pi0 bench policy` and `cargo bench` print.
 pub fn format_table(rows: &[PolicyBench], matmul_gflops: f64) -> String {
     let mut s = format!(
-        "{:<8} {:<5} {:>8} {:>10} {:>10} {:>12} {:>10} {:>9} {:>9} {:>9}\n",
+        "{:<8} {:<5} {:>4} {:>6} {:>8} {:>10} {:>10} {:>12} {:>10} {:>9} {:>9} {:>9}\n",
         "preset",
         "dtype",
+        "cams",
+        "tokens",
         "params",
         "images ms",
         "prefix ms",
@@ -213,9 +264,11 @@ pub fn format_table(rows: &[PolicyBench], matmul_gflops: f64) -> String {
     );
     for r in rows {
         s.push_str(&format!(
-            "{:<8} {:<5} {:>7.1}M {:>10.1} {:>10.1} {:>12.1} {:>10.1} {:>9.0} {:>9.1} {:>9.1}\n",
+            "{:<8} {:<5} {:>4} {:>6} {:>7.1}M {:>10.1} {:>10.1} {:>12.1} {:>10.1} {:>9.0} {:>9.1} {:>9.1}\n",
             r.name,
             format!("{:?}", r.dtype).to_lowercase(),
+            r.observed.cameras,
+            r.observed.prompt_tokens,
             r.params as f64 / 1e6,
             r.image_encoders_ms,
             r.prefix_ms,
@@ -266,7 +319,7 @@ pub fn train_step(
     let bf16_products = bf16_products && crate::amx::available();
     model.set_bf16_products(bf16_products);
     let mut opt = AdamW::new(AdamWConfig::default(), &vars)?;
-    let one = example_inputs(cfg, &dev)?;
+    let one = example_inputs(cfg, Observed::full(cfg), &dev)?;
     let cat = |t: &Tensor| Tensor::cat(&vec![t.clone(); batch], 0);
     let inputs = ModelInputs {
         images: one
@@ -315,7 +368,7 @@ pub fn train_step(
     let step = f + b + u;
     let mut one_step = cfg.clone();
     one_step.num_steps = 1;
-    let flops = 3.0 * batch as f64 * flops_per_chunk(&one_step);
+    let flops = 3.0 * batch as f64 * flops_per_chunk(&one_step, Observed::full(&one_step));
     Ok(TrainBench {
         preset: name.to_string(),
         batch,

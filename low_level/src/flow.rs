@@ -27,7 +27,8 @@ pub struct SampleTrace {
 }
 
 /// Samples an action chunk (B, H, max_action_dim) from `noise` (x at t = 1): the prefix runs
-/// once and fills the KV cache, then N Euler steps recompute only the suffix.
+/// once and fills the KV cache, then N Euler steps recompute only the suffix. Cameras missing
+/// and prompt slots padded in every sample are left out of the prefix (no token attends them).
 pub fn sample_actions(model: &Pi0Model, inputs: &ModelInputs, noise: &Tensor) -> Result<Tensor> {
     sample_actions_traced(model, inputs, noise, None)
 }
@@ -40,7 +41,13 @@ pub fn sample_actions_traced(
 ) -> Result<Tensor> {
     let cfg = &model.cfg;
     check_noise(cfg, inputs.batch(), noise)?;
-    let prefix = model.embed_prefix(inputs, Mode::Infer)?;
+    // A trace keeps every slot, so its tensors line up with lerobot's; sampling alone leaves
+    // out what no token attends.
+    let prefix = if trace.is_some() {
+        model.embed_prefix(inputs, Mode::Infer)?
+    } else {
+        model.embed_prefix_attended(inputs)?
+    };
     // Only a trace keeps the prefix's final-norm output, which sampling never reads.
     let (final_norm, cache) = if trace.is_some() {
         let (out, cache) = model.prefill_with_output(&prefix, Mode::Infer)?;

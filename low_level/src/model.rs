@@ -58,6 +58,14 @@ pub struct Prefix {
     pub lang_emb: Tensor,
 }
 
+/// Which prefix slots [`Pi0Model::embed_prefix_slots`] embeds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Slots {
+    All,
+    /// Only those some sample of the batch attends.
+    Attended,
+}
+
 /// candle's CPU matmul asks for the thread count on every call, and without
 /// `RAYON_NUM_THREADS` that re-reads /proc/cpuinfo each time (about 15% of a small model's
 /// chunk). Fixing the variable once, before any model runs, makes it a lookup.
@@ -293,7 +301,21 @@ impl Pi0Model {
         Ok((e.reshape((b, l, w))? * (w as f32).sqrt() as f64)?)
     }
 
+    /// [images ; language] embedded over every slot of the inputs, as lerobot lays it out.
     pub fn embed_prefix(&self, inputs: &ModelInputs, mode: Mode) -> Result<Prefix> {
+        self.embed_prefix_slots(inputs, mode, Slots::All)
+    }
+
+    /// The prefix sampling needs: a camera missing from every sample of the batch skips the
+    /// vision tower, and a token slot padded in every sample is left out. Padding is masked out
+    /// as a key and does not advance the positions, so each kept token attends the same keys at
+    /// the same positions as over every slot, and the actions are the same; only the prefix and
+    /// its KV cache are shorter. `vision_hidden` and `image_embs` hold the cameras kept.
+    pub fn embed_prefix_attended(&self, inputs: &ModelInputs) -> Result<Prefix> {
+        self.embed_prefix_slots(inputs, Mode::Infer, Slots::Attended)
+    }
+
+    fn embed_prefix_slots(&self, inputs: &ModelInputs, mode: Mode, slots: Slots) -> Result<Prefix> {
         let b = inputs.batch();
         if inputs.images.len() != self.cfg.cameras.len()
             || inputs.image_masks.len() != inputs.images.len()
@@ -306,7 +328,6 @@ impl Pi0Model {
                 inputs.image_masks.len()
             )));
         }
-        let mut pad: Vec<Vec<bool>> = vec![Vec::new(); b];
         for m in &inputs.image_masks {
             if m.len() != b {
                 return Err(Error::Input(format!(
@@ -315,31 +336,60 @@ impl Pi0Model {
                 )));
             }
         }
-        // All cameras go through the tower as one batch: bigger matmuls, same per-image result.
-        let n_cam = inputs.images.len();
-        let all = Tensor::cat(&inputs.images, 0)?;
-        let hidden = self.vision.encode(&cast(&all, self.compute)?, mode)?;
-        let emb = self.vision.project(&hidden)?;
-        let n = emb.dim(1)?;
-        let (mut vision_hidden, mut image_embs) =
-            (Vec::with_capacity(n_cam), Vec::with_capacity(n_cam));
-        for (c, m) in inputs.image_masks.iter().enumerate() {
-            for (row, &valid) in pad.iter_mut().zip(m) {
-                row.extend(std::iter::repeat_n(valid, n));
-            }
-            vision_hidden.push(hidden.narrow(0, c * b, b)?);
-            image_embs.push(emb.narrow(0, c * b, b)?);
-        }
-        let lang_emb = self.embed_language(&inputs.tokens)?;
-        for (row, tm) in pad.iter_mut().zip(&inputs.token_masks) {
-            if tm.len() != lang_emb.dim(1)? {
+        let l = inputs.tokens.dim(1)?;
+        for tm in &inputs.token_masks {
+            if tm.len() != l {
                 return Err(Error::Input(format!(
-                    "token mask has {} entries for {} tokens",
-                    tm.len(),
-                    lang_emb.dim(1)?
+                    "token mask has {} entries for {l} tokens",
+                    tm.len()
                 )));
             }
-            row.extend_from_slice(tm);
+        }
+        let cams: Vec<usize> = (0..inputs.images.len())
+            .filter(|&c| slots == Slots::All || inputs.image_masks[c].iter().any(|&v| v))
+            .collect();
+        let mut token_slots: Vec<usize> = (0..l)
+            .filter(|&j| slots == Slots::All || inputs.token_masks.iter().any(|m| m[j]))
+            .collect();
+        // A prompt padded in every sample keeps one slot: a masked key changes nothing, and an
+        // empty language block would not embed.
+        if token_slots.is_empty() && l > 0 {
+            token_slots.push(0);
+        }
+
+        let mut pad: Vec<Vec<bool>> = vec![Vec::new(); b];
+        let (mut vision_hidden, mut image_embs) = (
+            Vec::with_capacity(cams.len()),
+            Vec::with_capacity(cams.len()),
+        );
+        if !cams.is_empty() {
+            // The cameras go through the tower as one batch: bigger matmuls, same per-image result.
+            let kept: Vec<&Tensor> = cams.iter().map(|&c| &inputs.images[c]).collect();
+            let all = Tensor::cat(&kept, 0)?;
+            let hidden = self.vision.encode(&cast(&all, self.compute)?, mode)?;
+            let emb = self.vision.project(&hidden)?;
+            let n = emb.dim(1)?;
+            for (i, &c) in cams.iter().enumerate() {
+                for (row, &valid) in pad.iter_mut().zip(&inputs.image_masks[c]) {
+                    row.extend(std::iter::repeat_n(valid, n));
+                }
+                vision_hidden.push(hidden.narrow(0, i * b, b)?);
+                image_embs.push(emb.narrow(0, i * b, b)?);
+            }
+        }
+        let tokens = if token_slots.len() == l {
+            inputs.tokens.clone()
+        } else {
+            let idx = Tensor::from_vec(
+                token_slots.iter().map(|&j| j as u32).collect::<Vec<_>>(),
+                token_slots.len(),
+                inputs.tokens.device(),
+            )?;
+            inputs.tokens.index_select(&idx, 1)?
+        };
+        let lang_emb = self.embed_language(&tokens)?;
+        for (row, tm) in pad.iter_mut().zip(&inputs.token_masks) {
+            row.extend(token_slots.iter().map(|&j| tm[j]));
         }
         let mut parts: Vec<&Tensor> = image_embs.iter().collect();
         parts.push(&lang_emb);

@@ -62,6 +62,62 @@ fn cached_sampler_equals_uncached_recomputation() {
 }
 
 #[test]
+fn sampling_without_the_unattended_slots_gives_the_same_actions() {
+    // A camera missing from every sample and the prompt slots padded in every sample are left
+    // out of the sampler's prefix; a traced run keeps every slot, as lerobot does.
+    let g = Golden::load(&golden_dir()).unwrap();
+    let mut inputs = g.model_inputs().unwrap();
+    let b = inputs.batch();
+    let cfg = &g.model.cfg;
+    assert!(
+        cfg.cameras.len() >= 2,
+        "the golden model has {} cameras",
+        cfg.cameras.len()
+    );
+    inputs.image_masks[1] = vec![false; b];
+    let l = cfg.max_token_len;
+    for (i, m) in inputs.token_masks.iter_mut().enumerate() {
+        // Different prompt lengths per sample: slots 0..3+i valid.
+        *m = (0..l).map(|j| j < (3 + i).min(l)).collect();
+    }
+    let noise = g.input("sample_noise").unwrap();
+    let attended = g.model.embed_prefix_attended(&inputs).unwrap();
+    let full = g.model.embed_prefix(&inputs, Mode::Infer).unwrap();
+    let n = cfg.image_tokens_per_camera();
+    let want_len = n * (cfg.cameras.len() - 1) + (3 + b - 1).min(l);
+    assert_eq!(attended.flags.len(), want_len);
+    assert_eq!(full.flags.len(), cfg.prefix_len());
+
+    let short = flow::sample_actions(&g.model, &inputs, noise).unwrap();
+    let mut trace = flow::SampleTrace::default();
+    let whole = flow::sample_actions_traced(&g.model, &inputs, noise, Some(&mut trace)).unwrap();
+    assert_eq!(trace.prefix.unwrap().flags.len(), cfg.prefix_len());
+    let d = max_diff(&short, &whole);
+    assert!(d < 1e-5, "attended slots vs every slot: {d:e}");
+
+    // A prompt padded in every slot keeps one masked slot and still samples the same.
+    for m in inputs.token_masks.iter_mut() {
+        *m = vec![false; l];
+    }
+    let short = flow::sample_actions(&g.model, &inputs, noise).unwrap();
+    let whole =
+        flow::sample_actions_traced(&g.model, &inputs, noise, Some(&mut Default::default()))
+            .unwrap();
+    let d = max_diff(&short, &whole);
+    assert!(short
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .all(|v| v.is_finite()));
+    assert!(
+        d < 1e-5,
+        "empty prompt, attended slots vs every slot: {d:e}"
+    );
+}
+
+#[test]
 fn the_cache_alone_equals_the_prefill_run_to_the_end() {
     // `prefill` stops the backbone's last layer at its keys and values; what it skips must not
     // touch the cache.

@@ -33,6 +33,14 @@ pub struct PolicyBenchArgs {
     /// Timed chunks per configuration, after one warm-up.
     #[arg(long, default_value_t = 3)]
     iters: usize,
+    /// Valid prompt tokens of the timed observation (default: every slot, as lerobot's bench
+    /// fills them). The sampler leaves padded slots out of the prefix; lerobot computes them.
+    #[arg(long)]
+    prompt_tokens: Option<usize>,
+    /// Cameras missing from the timed observation (the last ones of the preset's list; default
+    /// none). The sampler skips them; lerobot encodes a missing camera's blank image.
+    #[arg(long, default_value_t = 0)]
+    missing_cameras: usize,
 }
 
 #[derive(Debug, Args)]
@@ -134,8 +142,20 @@ fn policy(a: PolicyBenchArgs) -> anyhow::Result<ExitCode> {
     let mut rows = Vec::new();
     for name in &a.presets {
         let cfg = Pi0Config::preset(name)?;
+        let full = bench::Observed::full(&cfg);
+        let Some(cameras) = full.cameras.checked_sub(a.missing_cameras) else {
+            anyhow::bail!(
+                "--missing-cameras {} is more than {name}'s {} cameras",
+                a.missing_cameras,
+                full.cameras
+            );
+        };
+        let observed = bench::Observed {
+            prompt_tokens: a.prompt_tokens.unwrap_or(full.prompt_tokens),
+            cameras,
+        };
         for &dtype in &dtypes {
-            rows.push(bench::policy(name, &cfg, dtype, a.iters)?);
+            rows.push(bench::policy(name, &cfg, dtype, a.iters, observed)?);
         }
     }
     let gflops = bench::matmul_gflops(2048)?;
