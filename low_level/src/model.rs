@@ -51,7 +51,8 @@ pub struct Prefix {
     /// (B, Lp, backbone width)
     pub embs: Tensor,
     pub flags: TokenFlags,
-    /// Per camera: the vision tower output (B, N, vision width) and the projected tokens.
+    /// Per camera embedded (every camera, but for `embed_prefix_attended`): the vision tower
+    /// output (B, N, vision width) and the projected tokens.
     pub vision_hidden: Vec<Tensor>,
     pub image_embs: Vec<Tensor>,
     /// (B, L, width): token embeddings times sqrt(width).
