@@ -337,11 +337,11 @@ impl Pi0Model {
                 )));
             }
         }
-        let l = inputs.tokens.dim(1)?;
+        let n_tokens = inputs.tokens.dim(1)?;
         for tm in &inputs.token_masks {
-            if tm.len() != l {
+            if tm.len() != n_tokens {
                 return Err(Error::Input(format!(
-                    "token mask has {} entries for {l} tokens",
+                    "token mask has {} entries for {n_tokens} tokens",
                     tm.len()
                 )));
             }
@@ -349,12 +349,12 @@ impl Pi0Model {
         let cams: Vec<usize> = (0..inputs.images.len())
             .filter(|&c| slots == Slots::All || inputs.image_masks[c].iter().any(|&v| v))
             .collect();
-        let mut token_slots: Vec<usize> = (0..l)
+        let mut token_slots: Vec<usize> = (0..n_tokens)
             .filter(|&j| slots == Slots::All || inputs.token_masks.iter().any(|m| m[j]))
             .collect();
         // A prompt padded in every sample keeps one slot: a masked key changes nothing, and an
         // empty language block would not embed.
-        if token_slots.is_empty() && l > 0 {
+        if token_slots.is_empty() && n_tokens > 0 {
             token_slots.push(0);
         }
 
@@ -378,7 +378,7 @@ impl Pi0Model {
                 image_embs.push(emb.narrow(0, i * b, b)?);
             }
         }
-        let tokens = if token_slots.len() == l {
+        let tokens = if token_slots.len() == n_tokens {
             inputs.tokens.clone()
         } else {
             let idx = Tensor::from_vec(
