@@ -107,6 +107,28 @@ pub enum EndReason {
     Stopped,
     /// The source said the task is done before the score reached 1.
     SourceDone,
+    /// A part failed (the simulator, the policy, the command source): see the episode's error.
+    Failed,
+}
+
+/// The error of an episode that failed part way, with its report up to then (commands closed
+/// as `error`), so that what it did is not lost with it.
+#[derive(Debug)]
+pub struct EpisodeFailed {
+    pub report: Box<EpisodeReport>,
+    pub error: anyhow::Error,
+}
+
+impl std::fmt::Display for EpisodeFailed {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "the episode failed at tick {}", self.report.ticks)
+    }
+}
+
+impl std::error::Error for EpisodeFailed {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        Some(self.error.as_ref())
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -281,179 +303,192 @@ pub fn run_observed(
         source.replan_chunks()
     };
 
-    let end = loop {
-        if stop.load(Ordering::Relaxed) {
-            break EndReason::Stopped;
-        }
-        if last_score >= 1.0 {
-            break EndReason::Completed;
-        }
-        if world.tick() >= cfg.max_steps {
-            break EndReason::StepLimit;
-        }
-        let mut frame_obs = None;
-        if frame_every > 0 && world.tick() % frame_every == 0 {
-            let obs = world.observe(size, size)?;
-            observer.frame(world.tick(), &obs);
-            observer.event(&Event::Frame {
-                tick: world.tick(),
-                cameras: obs.images.iter().map(|(name, _)| name.clone()).collect(),
-            });
-            frame_obs = Some(obs);
-        }
-        if queue.is_empty() {
-            // A decision point: between chunks.
-            let (done, stalled, replan) = match &active {
-                None => (false, false, false),
-                Some(a) => {
-                    let outcome = predicate(&world, a);
-                    (
-                        a.policy_finished || outcome == Some(Outcome::Done),
-                        world.tick() - a.progress_tick >= cfg.stall_ticks,
-                        replan_chunks > 0 && a.chunks >= replan_chunks,
-                    )
-                }
-            };
-            if active.is_none() || done || stalled || replan {
-                let images = match source.image_size() {
-                    Some(s) => world
-                        .observe(s, s)?
-                        .images
-                        .into_iter()
-                        .map(|(name, img)| (name, img.data, img.width, img.height))
-                        .collect(),
-                    None => Vec::new(),
-                };
-                let ctx = PlanContext {
-                    task_prompt: prompt.clone(),
-                    history: log
-                        .iter()
-                        .map(|c| Ended {
-                            text: c.text.clone(),
-                            done: c.outcome == Some(Outcome::Done),
-                        })
-                        .collect(),
-                    current: active.as_ref().map(|a| a.text.clone()),
-                    current_done: done,
-                    vocabulary: vocabulary.clone(),
-                    oracle_next: world.oracle_next().map(|c| c.to_string()),
-                    images,
-                };
-                let proposal = source
-                    .propose(&ctx)
-                    .with_context(|| format!("the {} command source", source.name()))?;
-                match proposal {
-                    Proposal::Command(text) => {
-                        let same = active.as_ref().is_some_and(|a| a.text == text);
-                        if same && !done {
-                            // Hi Robot: the same command again lets the low level continue.
-                            if let Some(a) = active.as_mut() {
-                                a.chunks = 0;
-                                a.progress_tick = world.tick();
-                            }
-                        } else {
-                            let why = if done {
-                                "done"
-                            } else if stalled {
-                                "stalled"
-                            } else if replan {
-                                "replanned"
-                            } else {
-                                "replaced"
-                            };
-                            close(&world, &mut active, &mut log, why, &mut observer);
-                            waiting = false;
-                            let now = world.task_state();
-                            observer.event(&Event::Command {
-                                tick: world.tick(),
-                                text: text.clone(),
-                                source: source.name().into(),
-                            });
-                            active = Some(Active {
-                                text,
-                                source: source.name().to_string(),
-                                start_tick: world.tick(),
-                                progress_mark: progress_mark(&now),
-                                start_state: now,
-                                progress_tick: world.tick(),
-                                chunks: 0,
-                                policy_finished: false,
-                            });
-                        }
-                    }
-                    // Nothing new: the low level goes on with the current command (finishing
-                    // its motion) until a new one arrives.
-                    Proposal::Wait => {
-                        let finished = active.as_ref().is_none_or(|a| a.policy_finished);
-                        if finished && !waiting {
-                            waiting = true;
-                            let after = active.as_ref().map(|a| a.text.clone());
-                            observer.event(&Event::Waiting {
-                                tick: world.tick(),
-                                after,
-                            });
-                        }
-                    }
-                    Proposal::Done => break EndReason::SourceDone,
-                }
+    // The loop's errors end the episode, but after its commands are closed and reported.
+    let outcome = (|| -> anyhow::Result<EndReason> {
+        let end = loop {
+            if stop.load(Ordering::Relaxed) {
+                break EndReason::Stopped;
             }
-            match active.as_mut() {
-                Some(a) if !a.policy_finished => {
-                    let obs = match frame_obs.take() {
-                        Some(obs) => obs,
-                        None => world.observe(size, size)?,
-                    };
-                    let t0 = Instant::now();
-                    let chunk = policy.chunk(&world, &obs, &a.text, cfg.horizon, cfg.n_exec)?;
-                    let ms = t0.elapsed().as_secs_f64() * 1e3;
-                    policy_ms += ms;
-                    chunks += 1;
-                    a.chunks += 1;
-                    if chunk.is_empty() {
-                        a.policy_finished = true;
-                    }
-                    queue.extend(chunk.into_iter().take(cfg.n_exec));
-                    observer.event(&Event::Chunk {
-                        tick: world.tick(),
-                        actions: queue.len(),
-                        policy_ms: ms,
-                    });
-                }
-                _ => {}
+            if last_score >= 1.0 {
+                break EndReason::Completed;
+            }
+            if world.tick() >= cfg.max_steps {
+                break EndReason::StepLimit;
+            }
+            let mut frame_obs = None;
+            if frame_every > 0 && world.tick() % frame_every == 0 {
+                let obs = world.observe(size, size)?;
+                observer.frame(world.tick(), &obs);
+                observer.event(&Event::Frame {
+                    tick: world.tick(),
+                    cameras: obs.images.iter().map(|(name, _)| name.clone()).collect(),
+                });
+                frame_obs = Some(obs);
             }
             if queue.is_empty() {
-                // Nothing to do (waiting for a person, or the policy has finished): hold still.
-                queue.push_back(world.commanded());
+                // A decision point: between chunks.
+                let (done, stalled, replan) = match &active {
+                    None => (false, false, false),
+                    Some(a) => {
+                        let outcome = predicate(&world, a);
+                        (
+                            a.policy_finished || outcome == Some(Outcome::Done),
+                            world.tick() - a.progress_tick >= cfg.stall_ticks,
+                            replan_chunks > 0 && a.chunks >= replan_chunks,
+                        )
+                    }
+                };
+                if active.is_none() || done || stalled || replan {
+                    let images = match source.image_size() {
+                        Some(s) => world
+                            .observe(s, s)?
+                            .images
+                            .into_iter()
+                            .map(|(name, img)| (name, img.data, img.width, img.height))
+                            .collect(),
+                        None => Vec::new(),
+                    };
+                    let ctx = PlanContext {
+                        task_prompt: prompt.clone(),
+                        history: log
+                            .iter()
+                            .map(|c| Ended {
+                                text: c.text.clone(),
+                                done: c.outcome == Some(Outcome::Done),
+                            })
+                            .collect(),
+                        current: active.as_ref().map(|a| a.text.clone()),
+                        current_done: done,
+                        vocabulary: vocabulary.clone(),
+                        oracle_next: world.oracle_next().map(|c| c.to_string()),
+                        images,
+                    };
+                    let proposal = source
+                        .propose(&ctx)
+                        .with_context(|| format!("the {} command source", source.name()))?;
+                    match proposal {
+                        Proposal::Command(text) => {
+                            let same = active.as_ref().is_some_and(|a| a.text == text);
+                            if same && !done {
+                                // Hi Robot: the same command again lets the low level continue.
+                                if let Some(a) = active.as_mut() {
+                                    a.chunks = 0;
+                                    a.progress_tick = world.tick();
+                                }
+                            } else {
+                                let why = if done {
+                                    "done"
+                                } else if stalled {
+                                    "stalled"
+                                } else if replan {
+                                    "replanned"
+                                } else {
+                                    "replaced"
+                                };
+                                close(&world, &mut active, &mut log, why, &mut observer);
+                                waiting = false;
+                                let now = world.task_state();
+                                observer.event(&Event::Command {
+                                    tick: world.tick(),
+                                    text: text.clone(),
+                                    source: source.name().into(),
+                                });
+                                active = Some(Active {
+                                    text,
+                                    source: source.name().to_string(),
+                                    start_tick: world.tick(),
+                                    progress_mark: progress_mark(&now),
+                                    start_state: now,
+                                    progress_tick: world.tick(),
+                                    chunks: 0,
+                                    policy_finished: false,
+                                });
+                            }
+                        }
+                        // Nothing new: the low level goes on with the current command (finishing
+                        // its motion) until a new one arrives.
+                        Proposal::Wait => {
+                            let finished = active.as_ref().is_none_or(|a| a.policy_finished);
+                            if finished && !waiting {
+                                waiting = true;
+                                let after = active.as_ref().map(|a| a.text.clone());
+                                observer.event(&Event::Waiting {
+                                    tick: world.tick(),
+                                    after,
+                                });
+                            }
+                        }
+                        Proposal::Done => break EndReason::SourceDone,
+                    }
+                }
+                match active.as_mut() {
+                    Some(a) if !a.policy_finished => {
+                        let obs = match frame_obs.take() {
+                            Some(obs) => obs,
+                            None => world.observe(size, size)?,
+                        };
+                        let t0 = Instant::now();
+                        let chunk = policy.chunk(&world, &obs, &a.text, cfg.horizon, cfg.n_exec)?;
+                        let ms = t0.elapsed().as_secs_f64() * 1e3;
+                        policy_ms += ms;
+                        chunks += 1;
+                        a.chunks += 1;
+                        if chunk.is_empty() {
+                            a.policy_finished = true;
+                        }
+                        queue.extend(chunk.into_iter().take(cfg.n_exec));
+                        observer.event(&Event::Chunk {
+                            tick: world.tick(),
+                            actions: queue.len(),
+                            policy_ms: ms,
+                        });
+                    }
+                    _ => {}
+                }
+                if queue.is_empty() {
+                    // Nothing to do (waiting for a person, or the policy has finished): hold still.
+                    queue.push_back(world.commanded());
+                }
             }
-        }
-        let action = queue.pop_front().expect("queue filled above");
-        world.step(&action)?;
-        if cfg.realtime {
-            let due =
-                started + std::time::Duration::from_secs_f64(world.tick() as f64 / sim::CONTROL_HZ);
-            if let Some(ahead) = due.checked_duration_since(Instant::now()) {
-                std::thread::sleep(ahead);
+            let action = queue.pop_front().expect("queue filled above");
+            world.step(&action)?;
+            if cfg.realtime {
+                let due = started
+                    + std::time::Duration::from_secs_f64(world.tick() as f64 / sim::CONTROL_HZ);
+                if let Some(ahead) = due.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(ahead);
+                }
             }
-        }
-        // Read the privileged state once per tick: progress, then the score.
-        let state = world.task_state();
-        if let Some(a) = active.as_mut() {
-            let mark = progress_mark(&state);
-            if (mark - a.progress_mark).abs() > 0.01 {
-                a.progress_mark = mark;
-                a.progress_tick = world.tick();
+            // Read the privileged state once per tick: progress, then the score.
+            let state = world.task_state();
+            if let Some(a) = active.as_mut() {
+                let mark = progress_mark(&state);
+                if (mark - a.progress_mark).abs() > 0.01 {
+                    a.progress_mark = mark;
+                    a.progress_tick = world.tick();
+                }
             }
-        }
-        let score = world.layout().score(&state);
-        if (score - last_score).abs() > 1e-9 {
-            last_score = score;
-            observer.event(&Event::Progress {
-                tick: world.tick(),
-                score,
-            });
-        }
+            let score = world.layout().score(&state);
+            if (score - last_score).abs() > 1e-9 {
+                last_score = score;
+                observer.event(&Event::Progress {
+                    tick: world.tick(),
+                    score,
+                });
+            }
+        };
+        Ok(end)
+    })();
+    let (end, error) = match outcome {
+        Ok(end) => (end, None),
+        Err(e) => (EndReason::Failed, Some(e)),
     };
-    close(&world, &mut active, &mut log, "episode_end", &mut observer);
+    let why = if error.is_some() {
+        "error"
+    } else {
+        "episode_end"
+    };
+    close(&world, &mut active, &mut log, why, &mut observer);
     let score = world.score();
     observer.event(&Event::Finished {
         tick: world.tick(),
@@ -468,7 +503,7 @@ pub fn run_observed(
             .count() as f64
             / judged.len() as f64
     });
-    Ok(EpisodeReport {
+    let report = EpisodeReport {
         config: cfg.clone(),
         prompt,
         policy: policy.name(),
@@ -484,7 +519,14 @@ pub fn run_observed(
         } else {
             0.0
         },
-    })
+    };
+    match error {
+        None => Ok(report),
+        Some(error) => Err(anyhow::Error::new(EpisodeFailed {
+            report: Box::new(report),
+            error,
+        })),
+    }
 }
 
 /// The predicate's outcome of the active command, if its text is a command of the task.

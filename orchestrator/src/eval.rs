@@ -131,6 +131,13 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
         crate::planners::check_spec(&spec.planner)
             .map_err(|e| anyhow::anyhow!("--planner: {e}"))?;
     }
+    // Built once before any episode, so a planner that cannot load fails the command up front
+    // rather than after hours of episodes whose results would then be lost.
+    let sources = spec
+        .conditions
+        .iter()
+        .map(|&c| Ok((c, c.source(None, &spec.planner)?.name().to_string())))
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let started = Instant::now();
     let mut work = Vec::new();
     for &task in &spec.tasks {
@@ -186,11 +193,6 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
             });
         }
     }
-    let sources = spec
-        .conditions
-        .iter()
-        .map(|&c| Ok((c, c.source(None, &spec.planner)?.name().to_string())))
-        .collect::<anyhow::Result<_>>()?;
     Ok(EvalResults {
         spec: spec.clone(),
         sources,
@@ -223,18 +225,25 @@ fn one(spec: &EvalSpec, task: TaskKind, condition: Condition, seed: u64) -> Epis
             wall_s: r.wall_s,
             error: None,
         },
-        Err(e) => EpisodeResult {
-            task: task.name().to_string(),
-            condition,
-            seed,
-            score: None,
-            language_following: None,
-            commands: 0,
-            end: None,
-            ticks: 0,
-            wall_s: 0.0,
-            error: Some(format!("{e:#}")),
-        },
+        // A failed episode counts as failed, not scored; its partial report still says how far
+        // it got.
+        Err(e) => {
+            let partial = e
+                .downcast_ref::<episode::EpisodeFailed>()
+                .map(|f| &f.report);
+            EpisodeResult {
+                task: task.name().to_string(),
+                condition,
+                seed,
+                score: None,
+                language_following: None,
+                commands: partial.map_or(0, |r| r.commands.len()),
+                end: partial.map(|r| r.end.clone()),
+                ticks: partial.map_or(0, |r| r.ticks),
+                wall_s: partial.map_or(0.0, |r| r.wall_s),
+                error: Some(format!("{e:#}")),
+            }
+        }
     }
 }
 

@@ -48,6 +48,10 @@ pub struct PlannerQuery {
     pub images: Vec<(String, Vec<u8>)>,
 }
 
+/// Images one request may carry: each is decoded in full (up to the PNG decoder's 64 MiB), so
+/// the body limit alone does not bound the memory a request takes.
+const MAX_IMAGES: usize = 8;
+
 /// Reads the last user message of a chat-completions request.
 pub fn parse_request(body: &Value) -> Result<PlannerQuery, String> {
     let messages = body["messages"]
@@ -84,6 +88,11 @@ pub fn parse_request(body: &Value) -> Result<PlannerQuery, String> {
                         let png = base64::engine::general_purpose::STANDARD
                             .decode(b64)
                             .map_err(|e| format!("an image is not valid base64: {e}"))?;
+                        if images.len() == MAX_IMAGES {
+                            return Err(format!(
+                                "more than {MAX_IMAGES} images in the message: the planner reads one per camera"
+                            ));
+                        }
                         images.push((std::mem::take(&mut camera), png));
                     }
                     other => return Err(format!("unsupported content part type {other:?}")),
@@ -133,7 +142,7 @@ async fn completions(
             .get("authorization")
             .and_then(|v| v.to_str().ok())
             .and_then(|v| v.strip_prefix("Bearer "));
-        if given != Some(key.as_ref()) {
+        if !given.is_some_and(|g| low_level::serving::keys_match(g, key)) {
             return error(
                 StatusCode::UNAUTHORIZED,
                 "invalid_api_key",

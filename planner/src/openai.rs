@@ -171,7 +171,7 @@ impl OpenAiPlanner {
     }
 
     /// One round trip: the reply's text, or why there is none.
-    fn ask(&self, body: &Value) -> std::result::Result<String, String> {
+    fn ask(&self, body: &Value) -> std::result::Result<String, Failed> {
         let url = format!("{}/chat/completions", self.cfg.base_url);
         let mut req = ureq::http::Request::builder()
             .method("POST")
@@ -182,27 +182,55 @@ impl OpenAiPlanner {
         }
         let req = req
             .body(body.to_string().into_bytes())
-            .map_err(|e| e.to_string())?;
+            .map_err(|e| Failed::retry(e.to_string()))?;
         let mut resp = self
             .agent
             .run(req)
-            .map_err(|e| format!("POST {url}: {e}"))?;
+            .map_err(|e| Failed::retry(format!("POST {url}: {e}")))?;
         let status = resp.status().as_u16();
         let text = resp
             .body_mut()
             .with_config()
             .limit(16 * 1024 * 1024)
             .read_to_string()
-            .map_err(|e| format!("reading the reply of {url}: {e}"))?;
+            .map_err(|e| Failed::retry(format!("reading the reply of {url}: {e}")))?;
         if status >= 400 {
-            return Err(format!("{url} answered {status}: {}", clip(&text)));
+            let msg = format!("{url} answered {status}: {}", clip(&text));
+            // A refused key or a malformed request fails the same way every time; a timeout
+            // or a rate limit may not.
+            let transient = status >= 500 || status == 408 || status == 429;
+            return Err(Failed { msg, transient });
         }
-        let v: Value = serde_json::from_str(&text)
-            .map_err(|e| format!("{url} answered invalid JSON ({e}): {}", clip(&text)))?;
+        let v: Value = serde_json::from_str(&text).map_err(|e| {
+            Failed::retry(format!(
+                "{url} answered invalid JSON ({e}): {}",
+                clip(&text)
+            ))
+        })?;
         v["choices"][0]["message"]["content"]
             .as_str()
             .map(str::to_string)
-            .ok_or_else(|| format!("{url}: no choices[0].message.content in {}", clip(&text)))
+            .ok_or_else(|| {
+                Failed::retry(format!(
+                    "{url}: no choices[0].message.content in {}",
+                    clip(&text)
+                ))
+            })
+    }
+}
+
+/// Why a round trip gave no reply, and whether asking again may help.
+struct Failed {
+    msg: String,
+    transient: bool,
+}
+
+impl Failed {
+    fn retry(msg: String) -> Failed {
+        Failed {
+            msg,
+            transient: true,
+        }
     }
 }
 
@@ -247,7 +275,12 @@ impl CommandSource for OpenAiPlanner {
                         )
                     }
                 },
-                Err(e) => last = e,
+                Err(Failed { msg, transient }) => {
+                    if !transient {
+                        return Err(Error::Backend(msg));
+                    }
+                    last = msg;
+                }
             }
             tracing::warn!("planner attempt {} failed: {last}", attempt + 1);
         }

@@ -113,3 +113,75 @@ fn a_stop_request_ends_the_episode() {
     assert_eq!(report.end, EndReason::Stopped);
     assert!(report.ticks < 80);
 }
+
+/// The expert until its `n`-th chunk, then an error, as a policy server that goes away would.
+struct FailsAfter {
+    inner: ExpertPolicy,
+    chunks: usize,
+    n: usize,
+}
+
+impl orchestrator::policies::LowLevelPolicy for FailsAfter {
+    fn name(&self) -> String {
+        "fails-after".into()
+    }
+
+    fn image_size(&self) -> u32 {
+        32
+    }
+
+    fn chunk(
+        &mut self,
+        world: &sim::World,
+        obs: &sim::Observation,
+        command: &str,
+        horizon: usize,
+        executes: usize,
+    ) -> anyhow::Result<Vec<orchestrator::policies::Action>> {
+        self.chunks += 1;
+        if self.chunks > self.n {
+            anyhow::bail!("the policy server closed the connection");
+        }
+        self.inner.chunk(world, obs, command, horizon, executes)
+    }
+}
+
+#[test]
+fn an_episode_that_fails_part_way_keeps_its_report() {
+    let stop = episode::stop_flag();
+    let cfg = EpisodeConfig::new("bussing", Condition::Human, 0);
+    let mut policy = FailsAfter {
+        inner: ExpertPolicy::new(),
+        chunks: 0,
+        n: 3,
+    };
+    let mut events = Vec::new();
+    let err = episode::run(&cfg, &mut policy, &mut Oracle::as_human(), &stop, |e| {
+        events.push(e.clone())
+    })
+    .unwrap_err();
+    let text = format!("{err:#}");
+    assert!(
+        text.contains("the policy server closed the connection"),
+        "{text}"
+    );
+    let failed = err
+        .downcast_ref::<episode::EpisodeFailed>()
+        .expect("the error carries the partial report");
+    let r = &failed.report;
+    assert_eq!(r.end, EndReason::Failed);
+    assert_eq!(r.chunks, 3);
+    assert!(r.ticks > 0, "{r:#?}");
+    let last = r
+        .commands
+        .last()
+        .expect("the command in progress is logged");
+    assert_eq!(last.ended_by, "error");
+    assert!(matches!(
+        events.last(),
+        Some(Event::Finished {
+            end: EndReason::Failed,
+            ..
+        })
+    ));
+}

@@ -248,7 +248,13 @@ fn refused(
 
 #[test]
 fn bad_input_on_every_route_gets_a_json_4xx_naming_the_field() {
-    let s = start(|_| {});
+    // Offered, so that what answers these is the check of the spec itself.
+    let s = start(|cfg| {
+        cfg.manager.allowed_policies = vec!["magic".into(), "pi0:/nonexistent".into()];
+        cfg.manager.allowed_planners = ["gpt", "vlm:/nonexistent", "openai:ftp://x"]
+            .map(String::from)
+            .to_vec();
+    });
     let c = &s.client;
     let post =
         |body: &str, field: &str| refused(c, "POST", "/v1/episodes", Some(body), 400, Some(field));
@@ -267,6 +273,10 @@ fn bad_input_on_every_route_gets_a_json_4xx_naming_the_field() {
     );
     post(
         r#"{"task": "bussing", "condition": "flat", "seed": -1}"#,
+        "seed",
+    );
+    post(
+        r#"{"task": "bussing", "condition": "flat", "seed": 9223372036854775808}"#,
         "seed",
     );
     post(
@@ -548,12 +558,15 @@ fn the_token_guards_mutations_and_a_full_queue_says_429() {
     );
     until(c, &a, 120, "the first to run", |e| e["status"] == "running");
     assert_eq!(c.episode(&b).unwrap()["status"], "queued");
+    // A queued episode stops at once, not when a runner frees up (a, driven by nobody, would
+    // hold its runner for its whole tick budget).
     c.stop(&b).unwrap();
-    c.stop(&a).unwrap();
     assert_eq!(
-        until(c, &b, 120, "b to stop", finished)["status"],
+        until(c, &b, 10, "b to stop while a still runs", finished)["status"],
         "stopped"
     );
+    assert_eq!(c.episode(&a).unwrap()["status"], "running");
+    c.stop(&a).unwrap();
     assert_eq!(
         until(c, &a, 120, "a to stop", finished)["status"],
         "stopped"
@@ -591,4 +604,126 @@ fn the_openapi_document_covers_every_route_and_the_page_is_served() {
     let page = s.client.raw("GET", "/", None).unwrap();
     assert!(page.content_type.starts_with("text/html"));
     assert!(String::from_utf8_lossy(&page.body).contains("EventSource"));
+}
+
+/// One request by hand, with the headers a browser would send; returns (status, body).
+fn browser_like(
+    base: &str,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: &str,
+) -> (u16, Value) {
+    use std::io::{Read, Write};
+    let addr = base.strip_prefix("http://").unwrap();
+    let mut tcp = std::net::TcpStream::connect(addr).unwrap();
+    let mut req = format!(
+        "{method} {path} HTTP/1.1\r\nConnection: close\r\nContent-Length: {}\r\n",
+        body.len()
+    );
+    if !headers.iter().any(|(k, _)| k.eq_ignore_ascii_case("host")) {
+        req.push_str(&format!("Host: {addr}\r\n"));
+    }
+    for (k, v) in headers {
+        req.push_str(&format!("{k}: {v}\r\n"));
+    }
+    req.push_str("\r\n");
+    req.push_str(body);
+    tcp.write_all(req.as_bytes()).unwrap();
+    let mut reply = String::new();
+    tcp.read_to_string(&mut reply).unwrap();
+    let status = reply[9..12].parse().unwrap();
+    let json = reply
+        .split_once("\r\n\r\n")
+        .and_then(|(_, b)| serde_json::from_str(b).ok())
+        .unwrap_or(Value::Null);
+    (status, json)
+}
+
+#[test]
+fn a_web_page_elsewhere_cannot_drive_a_loopback_server() {
+    let s = start(|_| {});
+    let body = r#"{"task": "bussing", "condition": "flat", "seed": 0, "max_steps": 1}"#;
+    let json_ct = ("Content-Type", "application/json");
+    let check = |(status, v): (u16, Value), want: u16, field: &str| {
+        assert_eq!(status, want, "{v}");
+        assert_eq!(v["field"], field, "{v}");
+    };
+    // A cross-site form or `no-cors` fetch can send text/plain without a preflight.
+    check(
+        browser_like(
+            &s.base,
+            "POST",
+            "/v1/episodes",
+            &[("Content-Type", "text/plain")],
+            body,
+        ),
+        415,
+        "Content-Type",
+    );
+    check(
+        browser_like(
+            &s.base,
+            "POST",
+            "/v1/episodes",
+            &[json_ct, ("Origin", "http://evil.example")],
+            body,
+        ),
+        403,
+        "Origin",
+    );
+    // DNS rebinding: the browser thinks it talks to evil.example, which resolves to loopback.
+    check(
+        browser_like(
+            &s.base,
+            "GET",
+            "/v1/episodes",
+            &[("Host", "evil.example:8080")],
+            "",
+        ),
+        421,
+        "Host",
+    );
+    // The server's own page, and clients that send no Origin, are served.
+    let own = s.base.clone();
+    let (status, v) = browser_like(
+        &s.base,
+        "POST",
+        "/v1/episodes",
+        &[json_ct, ("Origin", &own)],
+        body,
+    );
+    assert_eq!(status, 202, "{v}");
+    let (status, v) = browser_like(
+        &s.base,
+        "GET",
+        "/v1/episodes",
+        &[("Host", "localhost:1")],
+        "",
+    );
+    assert_eq!(status, 200, "{v}");
+
+    // Specs the operator did not offer are refused before they are looked at: a folder would
+    // be read, a server would be sent this server's API keys.
+    let c = &s.client;
+    for (req, field) in [
+        (
+            r#"{"task": "bussing", "condition": "flat", "policy": "pi0:/etc"}"#,
+            "policy",
+        ),
+        (
+            r#"{"task": "bussing", "condition": "flat", "policy": "ws://198.51.100.7:8000"}"#,
+            "policy",
+        ),
+        (
+            r#"{"task": "bussing", "condition": "hl", "planner": "openai:http://198.51.100.7/v1"}"#,
+            "planner",
+        ),
+    ] {
+        refused(c, "POST", "/v1/episodes", Some(req), 403, Some(field));
+    }
+    let ok = c.submit(
+        &json!({"task": "bussing", "condition": "hl", "planner": "oracle", "max_steps": 1}),
+    );
+    assert!(ok.is_ok(), "{ok:?}");
 }

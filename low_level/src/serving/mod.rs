@@ -7,5 +7,5 @@ pub mod server;
 pub mod transforms;
 
 pub use client::{RemoteError, RemotePolicy, Timing};
-pub use server::{metadata, router, serve, ServeConfig};
+pub use server::{keys_match, metadata, router, serve, ServeConfig};
 pub use transforms::Robot;

@@ -98,17 +98,22 @@ pub async fn serve(
 }
 
 fn authorized(headers: &HeaderMap, key: &str) -> bool {
-    let given = headers
+    headers
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Api-Key "));
-    given.is_some_and(|g| {
-        g.len() == key.len()
-            && g.bytes()
-                .zip(key.bytes())
-                .fold(0u8, |a, (x, y)| a | (x ^ y))
-                == 0
-    })
+        .and_then(|v| v.strip_prefix("Api-Key "))
+        .is_some_and(|given| keys_match(given, key))
+}
+
+/// Compares a presented key with the expected one in time that depends on their lengths only,
+/// so a client cannot find the key a prefix at a time.
+pub fn keys_match(given: &str, key: &str) -> bool {
+    given.len() == key.len()
+        && given
+            .bytes()
+            .zip(key.bytes())
+            .fold(0u8, |acc, (a, b)| acc | (a ^ b))
+            == 0
 }
 
 async fn upgrade(

@@ -57,9 +57,12 @@ struct Seen {
 }
 
 pub fn run(a: ConsoleArgs) -> anyhow::Result<ExitCode> {
-    let base = match &a.server {
-        Some(url) => url.clone(),
-        None => start_in_process(&a)?,
+    let (base, in_process) = match &a.server {
+        Some(url) => (url.clone(), None),
+        None => {
+            let (url, server) = start_in_process(&a)?;
+            (url, Some(server))
+        }
     };
     let client = Client::new(&base, a.token.clone().filter(|t| !t.is_empty()));
     client
@@ -129,17 +132,38 @@ pub fn run(a: ConsoleArgs) -> anyhow::Result<ExitCode> {
         let _ = std::fs::create_dir_all(dir);
     }
     let _ = rl.save_history(&history);
+    if let Some(server) = in_process {
+        server.shutdown();
+    }
     Ok(ExitCode::SUCCESS)
 }
 
+/// The console's own server, running on its thread until `shutdown`.
+struct InProcess {
+    stop: tokio::sync::oneshot::Sender<()>,
+    thread: std::thread::JoinHandle<()>,
+}
+
+impl InProcess {
+    /// Stops the episodes still running (stored as `stopped`, with their reports) and waits for
+    /// the server to end.
+    fn shutdown(self) {
+        if self.stop.send(()).is_ok() {
+            println!("stopping the episodes still running");
+        }
+        let _ = self.thread.join();
+    }
+}
+
 /// Starts the server on a free loopback port on its own thread; returns its URL.
-fn start_in_process(a: &ConsoleArgs) -> anyhow::Result<String> {
+fn start_in_process(a: &ConsoleArgs) -> anyhow::Result<(String, InProcess)> {
     let mut cfg = ServerConfig::new(a.data_dir.clone());
     cfg.addr = ([127, 0, 0, 1], 0).into();
     cfg.manager.default_policy = a.policy.clone();
     cfg.manager.default_planner = a.planner.clone();
     let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let thread = std::thread::spawn(move || {
         let rt = match tokio::runtime::Runtime::new() {
             Ok(rt) => rt,
             Err(e) => {
@@ -151,17 +175,20 @@ fn start_in_process(a: &ConsoleArgs) -> anyhow::Result<String> {
             match server::start(cfg).await {
                 Ok(running) => {
                     let _ = tx.send(Ok(running.addr));
-                    // Serve until the process ends.
-                    std::future::pending::<()>().await;
+                    let _ = stopped.await;
+                    if let Err(e) = running.shutdown().await {
+                        eprintln!("stopping the console's server: {e:#}");
+                    }
                 }
                 Err(e) => {
                     let _ = tx.send(Err(e));
                 }
             }
         });
+        rt.shutdown_timeout(std::time::Duration::from_secs(1));
     });
     let addr = rx.recv()??;
-    Ok(format!("http://{addr}"))
+    Ok((format!("http://{addr}"), InProcess { stop, thread }))
 }
 
 struct Session {

@@ -28,9 +28,18 @@ pub struct ServeArgs {
     /// Low-level policy for requests that name none: `expert` or `pi0:CHECKPOINT_DIR`.
     #[arg(long, default_value = "expert")]
     pub policy: String,
-    /// Planner of `hl` requests that name none: `vlm:DIR`, `openai:URL[#MODEL]` or `oracle`.
-    #[arg(long, default_value = orchestrator::planners::DEFAULT_PLANNER)]
-    pub planner: String,
+    /// Planner of `hl` requests that name none: `vlm:DIR`, `openai:URL[#MODEL]` or `oracle`
+    /// [default: vlm:checkpoints/planner]
+    #[arg(long)]
+    pub planner: Option<String>,
+    /// Another policy a request may name (repeatable). Requests may always name `expert` and
+    /// --policy; any other spec is refused, since it reads a folder or connects to a server with
+    /// PI0_POLICY_API_KEY.
+    #[arg(long = "allow-policy", value_name = "SPEC")]
+    pub allow_policy: Vec<String>,
+    /// Another planner a request may name (repeatable), besides `oracle` and --planner.
+    #[arg(long = "allow-planner", value_name = "SPEC")]
+    pub allow_planner: Vec<String>,
     /// Ticks between saved camera frames (0: none).
     #[arg(long, default_value_t = 16)]
     pub frame_every: u64,
@@ -38,8 +47,27 @@ pub struct ServeArgs {
 
 impl ServeArgs {
     pub fn config(&self) -> anyhow::Result<ServerConfig> {
-        orchestrator::policies::check_spec(&self.policy)
-            .map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
+        for (flag, spec) in std::iter::once(("--policy", &self.policy))
+            .chain(self.allow_policy.iter().map(|p| ("--allow-policy", p)))
+        {
+            orchestrator::policies::check_spec(spec).map_err(|e| anyhow::anyhow!("{flag}: {e}"))?;
+        }
+        for spec in self.planner.iter().chain(&self.allow_planner) {
+            orchestrator::planners::check_spec(spec)
+                .map_err(|e| anyhow::anyhow!("--planner/--allow-planner: {e}"))?;
+        }
+        let planner = self
+            .planner
+            .clone()
+            .unwrap_or_else(|| orchestrator::planners::DEFAULT_PLANNER.to_string());
+        if self.planner.is_none() {
+            if let Err(e) = orchestrator::planners::check_spec(&planner) {
+                tracing::warn!(
+                    "the default planner is not here ({e}): hl requests must name one (run from \
+                     the project root, or pass --planner)"
+                );
+            }
+        }
         if self.max_running == 0 {
             anyhow::bail!("--max-running must be at least 1");
         }
@@ -49,7 +77,9 @@ impl ServeArgs {
         cfg.manager.max_running = self.max_running;
         cfg.manager.max_queued = self.max_queued;
         cfg.manager.default_policy = self.policy.clone();
-        cfg.manager.default_planner = self.planner.clone();
+        cfg.manager.default_planner = planner;
+        cfg.manager.allowed_policies = self.allow_policy.clone();
+        cfg.manager.allowed_planners = self.allow_planner.clone();
         cfg.manager.frame_every = self.frame_every;
         Ok(cfg)
     }
@@ -75,6 +105,9 @@ pub fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
         println!("shutting down: stopping live episodes");
         running.shutdown().await
     })?;
+    // An episode thread still blocked in a planner or policy call was stored as interrupted;
+    // the process need not wait for the call to time out.
+    rt.shutdown_timeout(std::time::Duration::from_secs(1));
     Ok(ExitCode::SUCCESS)
 }
 

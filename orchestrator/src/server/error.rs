@@ -83,6 +83,26 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
     type Rejection = ApiError;
 
     async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
+        // A browser sends a cross-site `text/plain` POST without asking first; insisting on JSON
+        // makes it ask (a CORS preflight), which this API never grants.
+        let content_type = req
+            .headers()
+            .get(axum::http::header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("");
+        let essence = content_type.split(';').next().unwrap_or("").trim();
+        if !essence.eq_ignore_ascii_case("application/json") {
+            return Err(ApiError {
+                field: Some("Content-Type".into()),
+                ..ApiError::new(
+                    StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                    "unsupported_media_type",
+                    format!(
+                        "the body must be sent as `Content-Type: application/json`, not {content_type:?}"
+                    ),
+                )
+            });
+        }
         let bytes = axum::body::Bytes::from_request(req, state)
             .await
             .map_err(|r| {

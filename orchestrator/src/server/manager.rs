@@ -28,6 +28,44 @@ pub struct ManagerConfig {
     pub default_planner: String,
     /// Ticks between saved camera frames (0: none).
     pub frame_every: u64,
+    /// Policies a request may name besides `expert` and the default. A spec is a folder to read
+    /// or a server to connect to (with `PI0_POLICY_API_KEY`), so only the operator picks them.
+    pub allowed_policies: Vec<String>,
+    /// Planners a request may name besides `oracle` and the default, for the same reason.
+    pub allowed_planners: Vec<String>,
+}
+
+impl ManagerConfig {
+    pub fn allows_policy(&self, spec: &str) -> bool {
+        spec == "expert"
+            || spec == self.default_policy
+            || self.allowed_policies.iter().any(|p| p == spec)
+    }
+
+    pub fn allows_planner(&self, spec: &str) -> bool {
+        spec == "oracle"
+            || spec == self.default_planner
+            || self.allowed_planners.iter().any(|p| p == spec)
+    }
+
+    /// The policies a request may name, for error messages.
+    pub fn policies_offered(&self) -> Vec<String> {
+        offered("expert", &self.default_policy, &self.allowed_policies)
+    }
+
+    pub fn planners_offered(&self) -> Vec<String> {
+        offered("oracle", &self.default_planner, &self.allowed_planners)
+    }
+}
+
+fn offered(builtin: &str, default: &str, extra: &[String]) -> Vec<String> {
+    let mut all = vec![builtin.to_string()];
+    for s in std::iter::once(default).chain(extra.iter().map(String::as_str)) {
+        if !all.iter().any(|a| a == s) {
+            all.push(s.to_string());
+        }
+    }
+    all
 }
 
 /// A validated request to run an episode.
@@ -59,6 +97,8 @@ pub struct LiveState {
 pub struct Live {
     pub condition: Condition,
     stop: Arc<AtomicBool>,
+    /// Wakes an episode still waiting for a runner when it is stopped.
+    stopped: tokio::sync::Notify,
     person: Option<HumanQueue>,
     state: Mutex<LiveState>,
     /// The seq of the last stored event, and whether the episode has ended and all its events
@@ -86,6 +126,8 @@ impl Live {
 
     pub fn stop(&self) {
         self.stop.store(true, Ordering::Relaxed);
+        // A stored permit if nobody waits yet, so a stop just before the wait is not missed.
+        self.stopped.notify_one();
     }
 }
 
@@ -100,6 +142,8 @@ pub struct Manager {
     /// Permits for queued + running episodes.
     slots: Arc<Semaphore>,
     running: Arc<Semaphore>,
+    /// Set once the server shuts down: new episodes are refused.
+    draining: AtomicBool,
 }
 
 /// Why a submission was refused.
@@ -107,6 +151,8 @@ pub struct Manager {
 pub enum SubmitError {
     #[error("{queued} episodes are queued or running, the most this server takes; retry later")]
     Full { queued: usize },
+    #[error("the server is shutting down and takes no more episodes")]
+    ShuttingDown,
     #[error(transparent)]
     Store(#[from] crate::store::StoreError),
 }
@@ -117,6 +163,7 @@ impl Manager {
             slots: Arc::new(Semaphore::new(cfg.max_running + cfg.max_queued)),
             running: Arc::new(Semaphore::new(cfg.max_running.max(1))),
             live: Mutex::new(HashMap::new()),
+            draining: AtomicBool::new(false),
             store,
             cfg,
         })
@@ -133,6 +180,9 @@ impl Manager {
 
     /// Accepts an episode into the queue and returns its id; it starts when a runner is free.
     pub async fn submit(self: &Arc<Self>, sub: Submission) -> Result<String, SubmitError> {
+        if self.draining.load(Ordering::SeqCst) {
+            return Err(SubmitError::ShuttingDown);
+        }
         let permit = self
             .slots
             .clone()
@@ -148,6 +198,7 @@ impl Manager {
         let live = Arc::new(Live {
             condition: sub.config.condition,
             stop: episode::stop_flag(),
+            stopped: tokio::sync::Notify::new(),
             person,
             state: Mutex::new(LiveState::default()),
             progress: watch::Sender::new((0, false)),
@@ -157,8 +208,11 @@ impl Manager {
         Ok(id)
     }
 
-    /// Asks every live episode to stop and waits (up to `patience`) for them to be stored.
+    /// Refuses new episodes, asks every live one to stop and waits (up to `patience`) for them
+    /// to be stored. Those still running then (an episode blocked in a planner or policy call)
+    /// are stored as `interrupted`, so none is left `running` by a server that has gone.
     pub async fn stop_all(&self, patience: std::time::Duration) {
+        self.draining.store(true, Ordering::SeqCst);
         let all: Vec<Arc<Live>> = lock(&self.live).values().cloned().collect();
         for l in &all {
             l.stop();
@@ -166,6 +220,25 @@ impl Manager {
         let deadline = tokio::time::Instant::now() + patience;
         while self.active() > 0 && tokio::time::Instant::now() < deadline {
             tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+        let left: Vec<(String, Arc<Live>)> = lock(&self.live)
+            .iter()
+            .map(|(id, l)| (id.clone(), l.clone()))
+            .collect();
+        for (id, live) in left {
+            let why = format!(
+                "the server shut down while the episode was still running ({} s after asking it to stop)",
+                patience.as_secs()
+            );
+            tracing::warn!(episode = %id, "{why}");
+            if let Err(e) = self
+                .store
+                .finish_episode(&id, "interrupted", None, Some(&why))
+                .await
+            {
+                tracing::error!(episode = %id, "storing the end of the episode: {e}");
+            }
+            live.progress.send_modify(|p| p.1 = true);
         }
     }
 
@@ -189,7 +262,10 @@ impl Manager {
             }
             Err(e) => {
                 tracing::warn!(episode = %id, "episode failed: {e:#}");
-                ("failed", None, Some(format!("{e:#}")))
+                let partial = e
+                    .downcast_ref::<episode::EpisodeFailed>()
+                    .map(|f| (*f.report).clone());
+                ("failed", partial, Some(format!("{e:#}")))
             }
         };
         if let Err(e) = self
@@ -214,7 +290,10 @@ impl Manager {
         sub: Submission,
         live: &Arc<Live>,
     ) -> anyhow::Result<Option<episode::EpisodeReport>> {
-        let _runner = self.running.clone().acquire_owned().await?;
+        let _runner = tokio::select! {
+            permit = self.running.clone().acquire_owned() => permit?,
+            _ = live.stopped.notified() => return Ok(None),
+        };
         if live.stop.load(Ordering::Relaxed) {
             return Ok(None);
         }

@@ -1,6 +1,8 @@
 //! The HTTP API (axum): submit episodes, follow them live, type commands into them, stop them,
 //! read their frames; a small web page at `/`; the OpenAPI document at `/openapi.json`. Binds to
 //! loopback unless told otherwise; with a token, every mutating route wants `Bearer <token>`.
+//! Without one, a loopback server still refuses what a web page elsewhere could send it: a
+//! request naming another host (DNS rebinding) and a mutating request from another origin.
 
 mod error;
 mod events;
@@ -13,7 +15,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use axum::extract::{DefaultBodyLimit, Request, State};
-use axum::http::Method;
+use axum::http::{header, Method, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -48,6 +50,8 @@ impl ServerConfig {
                 default_policy: "expert".into(),
                 default_planner: crate::planners::DEFAULT_PLANNER.into(),
                 frame_every: 16,
+                allowed_policies: Vec::new(),
+                allowed_planners: Vec::new(),
             },
             token: None,
         }
@@ -57,12 +61,15 @@ impl ServerConfig {
 #[derive(Clone)]
 struct Auth {
     token: Option<Arc<str>>,
+    /// Bound to loopback: only loopback host names may be asked for.
+    loopback: bool,
 }
 
-/// The whole API over a manager.
-pub fn router(manager: Arc<Manager>, token: Option<String>) -> Router {
+/// The whole API over a manager, for a server bound to `bound`.
+pub fn router(manager: Arc<Manager>, token: Option<String>, bound: SocketAddr) -> Router {
     let auth = Auth {
         token: token.map(Into::into),
+        loopback: bound.ip().is_loopback(),
     };
     Router::new()
         .route("/", get(routes::page))
@@ -83,13 +90,51 @@ pub fn router(manager: Arc<Manager>, token: Option<String>) -> Router {
 }
 
 async fn guard(State(auth): State<Auth>, req: Request, next: Next) -> Response {
+    let headers = req.headers();
+    let host = headers
+        .get(header::HOST)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    if auth.loopback && !host.is_empty() && !routes::is_loopback_host(host) {
+        return ApiError {
+            field: Some("Host".into()),
+            ..ApiError::new(
+                StatusCode::MISDIRECTED_REQUEST,
+                "wrong_host",
+                format!(
+                    "this server listens on loopback and answers for localhost only, not Host {host:?}"
+                ),
+            )
+        }
+        .into_response();
+    }
     let reads = matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
-    if let (Some(token), false) = (&auth.token, reads) {
-        if !routes::authorized(req.headers(), token) {
+    if reads {
+        return next.run(req).await;
+    }
+    if let Some(origin) = headers.get(header::ORIGIN) {
+        let origin = origin.to_str().unwrap_or("");
+        if !routes::same_origin(origin, host) {
+            return ApiError {
+                field: Some("Origin".into()),
+                ..ApiError::new(
+                    StatusCode::FORBIDDEN,
+                    "cross_origin",
+                    format!(
+                        "a mutating request from the page at {origin:?} is refused: only this \
+                         server's own page, or a client that sends no Origin, may drive the robot"
+                    ),
+                )
+            }
+            .into_response();
+        }
+    }
+    if let Some(token) = &auth.token {
+        if !routes::authorized(headers, token) {
             return ApiError {
                 field: Some("Authorization".into()),
                 ..ApiError::new(
-                    axum::http::StatusCode::UNAUTHORIZED,
+                    StatusCode::UNAUTHORIZED,
                     "unauthorized",
                     "this server wants `Authorization: Bearer <token>` on every mutating route",
                 )
@@ -125,7 +170,7 @@ pub async fn start(cfg: ServerConfig) -> anyhow::Result<Running> {
         .await
         .map_err(|e| anyhow::anyhow!("binding {}: {e}", cfg.addr))?;
     let addr = listener.local_addr()?;
-    let app = router(manager.clone(), cfg.token.clone());
+    let app = router(manager.clone(), cfg.token.clone(), addr);
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     let m = manager.clone();
     let task = tokio::spawn(async move {

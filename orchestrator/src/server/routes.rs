@@ -54,6 +54,13 @@ pub async fn submit(
         .parse()
         .map_err(|e: sim::SimError| ApiError::field("task", e.to_string()))?;
     let seed = req.seed.unwrap_or_else(|| rand::random::<u32>() as u64);
+    // The store keeps seeds as SQLite integers (i64).
+    if seed > i64::MAX as u64 {
+        return Err(ApiError::field(
+            "seed",
+            format!("seed must be 0 to {}, not {seed}", i64::MAX),
+        ));
+    }
     let mut config = EpisodeConfig::new(task.name(), req.condition, seed);
     if let Some(n) = req.max_steps {
         if n == 0 || n > MAX_STEPS_LIMIT {
@@ -65,6 +72,14 @@ pub async fn submit(
         config.max_steps = n;
     }
     let policy = req.policy.unwrap_or_else(|| m.cfg.default_policy.clone());
+    if !m.cfg.allows_policy(&policy) {
+        return Err(not_offered(
+            "policy",
+            &policy,
+            &m.cfg.policies_offered(),
+            "--allow-policy",
+        ));
+    }
     crate::policies::check_spec(&policy).map_err(|e| ApiError::field("policy", e))?;
     let planner = match (req.condition, req.planner) {
         (Condition::Hl, p) => p.unwrap_or_else(|| m.cfg.default_planner.clone()),
@@ -80,6 +95,14 @@ pub async fn submit(
         }
     };
     if req.condition == Condition::Hl {
+        if !m.cfg.allows_planner(&planner) {
+            return Err(not_offered(
+                "planner",
+                &planner,
+                &m.cfg.planners_offered(),
+                "--allow-planner",
+            ));
+        }
         crate::planners::check_spec(&planner).map_err(|e| ApiError::field("planner", e))?;
     }
     let person = match (req.condition, req.human) {
@@ -106,6 +129,11 @@ pub async fn submit(
         SubmitError::Full { .. } => {
             ApiError::new(StatusCode::TOO_MANY_REQUESTS, "queue_full", e.to_string())
         }
+        SubmitError::ShuttingDown => ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "shutting_down",
+            e.to_string(),
+        ),
         SubmitError::Store(s) => s.into(),
     })?;
     let body = json!({
@@ -123,6 +151,23 @@ pub async fn submit(
         Json(body),
     )
         .into_response())
+}
+
+/// A spec the operator did not offer: refused before it is looked at, since looking means reading
+/// a folder or connecting to a server with this server's API keys.
+fn not_offered(field: &str, spec: &str, offered: &[String], flag: &str) -> ApiError {
+    ApiError {
+        field: Some(field.into()),
+        ..ApiError::new(
+            StatusCode::FORBIDDEN,
+            "not_offered",
+            format!(
+                "{field} {spec:?} is not one this server offers: {} (its operator adds others with \
+                 `pi0 serve {flag} SPEC`)",
+                offered.join(", ")
+            ),
+        )
+    }
 }
 
 const STATUSES: &[&str] = &[
@@ -309,8 +354,8 @@ pub async fn frames(
     let dir = m.store.frame_path(&id, 0, "x");
     let dir = dir.parent().expect("frame paths sit in a folder");
     let mut ticks = std::collections::BTreeSet::new();
-    if let Ok(rd) = std::fs::read_dir(dir) {
-        for e in rd.flatten() {
+    if let Ok(mut rd) = tokio::fs::read_dir(dir).await {
+        while let Ok(Some(e)) = rd.next_entry().await {
             let name = e.file_name().to_string_lossy().to_string();
             if let Some(t) = name
                 .strip_suffix(".png")
@@ -388,20 +433,33 @@ pub async fn wrong_method(method: axum::http::Method, uri: axum::http::Uri) -> A
     )
 }
 
+/// Whether a `Host` header names this machine's loopback interface (`localhost`, `127.x.x.x`,
+/// `[::1]`, any port): anything else reaching a loopback server came through a browser that was
+/// pointed at it under another name.
+pub fn is_loopback_host(host: &str) -> bool {
+    let name = match host.strip_prefix('[') {
+        Some(rest) => rest.split(']').next().unwrap_or(""),
+        None => host.rsplit_once(':').map_or(host, |(h, _)| h),
+    };
+    name.eq_ignore_ascii_case("localhost")
+        || name
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback())
+}
+
+/// Whether an `Origin` header is the server's own (`http://` or `https://` and the `Host`).
+pub fn same_origin(origin: &str, host: &str) -> bool {
+    let rest = origin
+        .strip_prefix("http://")
+        .or_else(|| origin.strip_prefix("https://"));
+    rest.is_some_and(|r| !host.is_empty() && r.eq_ignore_ascii_case(host))
+}
+
 /// Mutating routes need `Authorization: Bearer <token>` when the server has a token.
 pub fn authorized(headers: &HeaderMap, token: &str) -> bool {
-    let Some(given) = headers
+    headers
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.strip_prefix("Bearer "))
-    else {
-        return false;
-    };
-    // Constant time in the token's length, so the comparison leaks no prefix.
-    given.len() == token.len()
-        && given
-            .bytes()
-            .zip(token.bytes())
-            .fold(0u8, |acc, (a, b)| acc | (a ^ b))
-            == 0
+        .is_some_and(|given| low_level::serving::keys_match(given, token))
 }
