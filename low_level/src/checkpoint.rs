@@ -290,24 +290,27 @@ impl WeightSource for MapSource {
     }
 }
 
-/// A checkpoint folder's config, in either layout.
-pub fn read_config(dir: &Path, weights: &SafetensorsSource) -> Result<Pi0Config> {
+/// A checkpoint folder's config, in either layout. A lerobot config takes its sizes from
+/// `hf_configs` when given, else from `dir/hf_configs.json` when there is one, else from its
+/// variant names and the weights' shapes.
+pub fn read_config(
+    dir: &Path,
+    weights: &SafetensorsSource,
+    hf_configs: Option<&Path>,
+) -> Result<Pi0Config> {
     let path = dir.join("config.json");
     let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
     let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::json(&path, e))?;
     if json.get("paligemma_variant").is_some() || json.get("type").is_some() {
-        // lerobot layout; the golden folders keep the true sizes one level up.
-        let hf = [
-            dir.join("hf_configs.json"),
-            dir.join("..").join("hf_configs.json"),
-        ]
-        .into_iter()
-        .find(|p| p.is_file())
-        .map(|p| -> Result<serde_json::Value> {
-            let t = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
-            serde_json::from_str(&t).map_err(|e| Error::json(&p, e))
-        })
-        .transpose()?;
+        let beside = dir.join("hf_configs.json");
+        let hf = hf_configs
+            .map(Path::to_path_buf)
+            .or_else(|| beside.is_file().then_some(beside))
+            .map(|p| -> Result<serde_json::Value> {
+                let t = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
+                serde_json::from_str(&t).map_err(|e| Error::json(&p, e))
+            })
+            .transpose()?;
         Pi0Config::from_lerobot(&json, hf.as_ref(), &weights.shapes())
     } else {
         let cfg: Pi0Config = serde_json::from_value(json).map_err(|e| Error::json(&path, e))?;
@@ -318,9 +321,19 @@ pub fn read_config(dir: &Path, weights: &SafetensorsSource) -> Result<Pi0Config>
 
 /// Loads `dir/model.safetensors` with `dir/config.json` (lerobot's or ours).
 pub fn load_model(dir: &Path, device: &Device) -> Result<Pi0Model> {
+    load_model_with_sizes(dir, None, device)
+}
+
+/// [`load_model`] with a lerobot config's sizes from `hf_configs` (a `make_golden.py` folder
+/// keeps them beside `policy/`, not in it).
+pub fn load_model_with_sizes(
+    dir: &Path,
+    hf_configs: Option<&Path>,
+    device: &Device,
+) -> Result<Pi0Model> {
     let st_path = dir.join("model.safetensors");
     let mut src = SafetensorsSource::open(&st_path, device)?;
-    let cfg = read_config(dir, &src)?;
+    let cfg = read_config(dir, &src, hf_configs)?;
     let model = Pi0Model::new(&cfg, &mut src)?;
     let unused = src.unused();
     if !unused.is_empty() {

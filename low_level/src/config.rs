@@ -471,6 +471,43 @@ impl Pi0Config {
             }
         }
 
+        // lerobot's relative actions (openpi's DeltaActions): every action dim an offset from
+        // the state but the joints named in `relative_exclude_joints` (matched, lower-cased,
+        // as equal to or inside `action_feature_names`, as lerobot's mask does).
+        if f("use_relative_actions").and_then(|v| v.as_bool()) == Some(true) {
+            let strings = |key: &str| -> Option<Vec<String>> {
+                f(key)?.as_array().map(|a| {
+                    a.iter()
+                        .filter_map(|x| x.as_str().map(str::to_lowercase))
+                        .collect()
+                })
+            };
+            let exclude: Vec<String> = strings("relative_exclude_joints")
+                .unwrap_or_else(|| vec!["gripper".into()])
+                .into_iter()
+                .filter(|t| !t.is_empty())
+                .collect();
+            let names = strings("action_feature_names");
+            let n = cfg.action_dim.min(cfg.state_dim);
+            cfg.delta_action_mask = (0..n)
+                .map(|i| match &names {
+                    Some(names) if !exclude.is_empty() => names.get(i).is_none_or(|name| {
+                        !exclude
+                            .iter()
+                            .any(|t| t == name || name.contains(t.as_str()))
+                    }),
+                    _ => true,
+                })
+                .collect();
+            if cfg.action_dim > cfg.state_dim {
+                return Err(Error::Config(format!(
+                    "lerobot config has use_relative_actions with {} action dims but {} state dims: \
+                     the actions past the state have nothing to be relative to",
+                    cfg.action_dim, cfg.state_dim
+                )));
+            }
+        }
+
         let variant = |key: &str, default: &str| -> Result<GemmaConfig> {
             match f(key).and_then(|v| v.as_str()).unwrap_or(default) {
                 "gemma_2b" => Ok(gemma_2b()),

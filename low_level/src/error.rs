@@ -57,6 +57,9 @@ pub enum Error {
 
     #[error("reference check: {0}")]
     Reference(String),
+
+    #[error("numerical failure: {0}")]
+    Numerical(String),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;

@@ -1,5 +1,7 @@
 //! State/action normalization with statistics in openpi's `norm_stats.json` layout:
-//! `{"norm_stats": {"state": {"mean", "std", "q01", "q99"}, "actions": {...}}}`.
+//! `{"norm_stats": {"state": {"mean", "std", "q01", "q99"}, "actions": {...}}}`, or in the
+//! processor files a lerobot `PI0Policy` folder carries (`policy_preprocessor.json` and its
+//! normalizer's safetensors), with the modes its `norm_map` names.
 
 use std::path::Path;
 
@@ -15,6 +17,10 @@ pub struct Stats {
     pub q01: Option<Vec<f32>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub q99: Option<Vec<f32>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min: Option<Vec<f32>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max: Option<Vec<f32>>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -37,6 +43,8 @@ pub enum NormMode {
     MeanStd,
     /// `(x - q01) / (q99 - q01 + 1e-6) * 2 - 1` (openpi's quantile mode, later models).
     Quantile,
+    /// `2 (x - min) / (max - min) - 1`, 1e-8 for a zero range (lerobot's MIN_MAX).
+    MinMax,
     Identity,
 }
 
@@ -45,6 +53,119 @@ impl NormStats {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
         let f: File = serde_json::from_str(&text).map_err(|e| Error::json(path, e))?;
         Ok(f.norm_stats)
+    }
+
+    /// Checks, once at load, that the stats a mode reads are there, finite, cover the robot's
+    /// `state_dim` / `action_dim` (exactly, or padded to the model's max dims as openpi writes
+    /// them), and that no spread is negative: a request should not be the first to find out.
+    pub fn validate(
+        &self,
+        (state_dim, max_state_dim, state_mode): (usize, usize, NormMode),
+        (action_dim, max_action_dim, action_mode): (usize, usize, NormMode),
+    ) -> Result<()> {
+        self.state
+            .validate("state", state_dim, max_state_dim, state_mode)?;
+        self.actions
+            .validate("actions", action_dim, max_action_dim, action_mode)
+    }
+
+    /// The stats and modes of a lerobot policy folder's processors, if it has them: the
+    /// `normalizer_processor` step of `policy_preprocessor.json`, its `norm_map`, and the
+    /// `<feature>.<stat>` tensors of its `state_file`.
+    pub fn from_lerobot_processor(dir: &Path) -> Result<Option<(NormStats, NormMode, NormMode)>> {
+        let path = dir.join("policy_preprocessor.json");
+        if !path.is_file() {
+            return Ok(None);
+        }
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        let pipeline: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| Error::json(&path, e))?;
+        let bad = |what: String| Error::Config(format!("{}: {what}", path.display()));
+        let steps = pipeline["steps"]
+            .as_array()
+            .ok_or_else(|| bad("no `steps` list".into()))?;
+        let Some(step) = steps
+            .iter()
+            .find(|s| s["registry_name"] == "normalizer_processor")
+        else {
+            return Ok(None);
+        };
+        let config = &step["config"];
+        let mode = |ty: &str| -> Result<NormMode> {
+            match config["norm_map"][ty].as_str().unwrap_or("IDENTITY") {
+                "MEAN_STD" => Ok(NormMode::MeanStd),
+                "MIN_MAX" => Ok(NormMode::MinMax),
+                // openpi's formula; lerobot's differs only in taking 1e-8 for a zero range
+                // where openpi adds 1e-6 to every range.
+                "QUANTILES" => Ok(NormMode::Quantile),
+                "IDENTITY" => Ok(NormMode::Identity),
+                other => Err(bad(format!(
+                    "normalization mode {other} for {ty} is not supported (MEAN_STD, MIN_MAX, \
+                     QUANTILES, IDENTITY are)"
+                ))),
+            }
+        };
+        let (state_mode, action_mode) = (mode("STATE")?, mode("ACTION")?);
+        let feature = |ty: &str, default: &str| -> String {
+            config["features"]
+                .as_object()
+                .and_then(|m| m.iter().find(|(_, f)| f["type"] == ty))
+                .map_or(default.to_string(), |(name, _)| name.clone())
+        };
+        let (state_key, action_key) = (
+            feature("STATE", "observation.state"),
+            feature("ACTION", "action"),
+        );
+        let file = step["state_file"]
+            .as_str()
+            .ok_or_else(|| bad("the normalizer step names no `state_file`".into()))?;
+        let st_path = dir.join(file);
+        if !st_path.is_file() {
+            return Err(bad(format!(
+                "its normalizer state {file} is not in the folder"
+            )));
+        }
+        let tensors = candle_core::safetensors::load(&st_path, &candle_core::Device::Cpu)?;
+        let read = |key: &str, stat: &str| -> Result<Option<Vec<f32>>> {
+            tensors
+                .get(&format!("{key}.{stat}"))
+                .map(|t| {
+                    t.to_dtype(candle_core::DType::F32)?
+                        .flatten_all()?
+                        .to_vec1::<f32>()
+                })
+                .transpose()
+                .map_err(|e| bad(format!("{file}: `{key}.{stat}`: {e}")))
+        };
+        let stats = |key: &str, mode: NormMode| -> Result<Stats> {
+            let need = |stat: &str| -> Result<Vec<f32>> {
+                read(key, stat)?.ok_or_else(|| {
+                    bad(format!(
+                        "{file} has no `{key}.{stat}`, which {mode:?} needs"
+                    ))
+                })
+            };
+            let (mean, std) = match mode {
+                NormMode::MeanStd => (need("mean")?, need("std")?),
+                _ => (
+                    read(key, "mean")?.unwrap_or_default(),
+                    read(key, "std")?.unwrap_or_default(),
+                ),
+            };
+            Ok(Stats {
+                mean,
+                std,
+                q01: read(key, "q01")?,
+                q99: read(key, "q99")?,
+                min: read(key, "min")?,
+                max: read(key, "max")?,
+            })
+        };
+        let ns = NormStats {
+            state: stats(&state_key, state_mode)?,
+            actions: stats(&action_key, action_mode)?,
+        };
+        Ok(Some((ns, state_mode, action_mode)))
     }
 
     pub fn save(&self, path: &Path) -> Result<()> {
@@ -67,17 +188,73 @@ fn check<'a>(what: &str, field: &str, v: &'a [f32], n: usize) -> Result<&'a [f32
 }
 
 fn quantiles<'a>(what: &str, s: &'a Stats, n: usize) -> Result<(&'a [f32], &'a [f32])> {
+    range(what, n, ("q01", &s.q01), ("q99", &s.q99), "quantile")
+}
+
+fn range<'a>(
+    what: &str,
+    n: usize,
+    (lo_name, lo): (&str, &'a Option<Vec<f32>>),
+    (hi_name, hi): (&str, &'a Option<Vec<f32>>),
+    mode: &str,
+) -> Result<(&'a [f32], &'a [f32])> {
     let missing = |f: &str| {
         Error::Input(format!(
-            "quantile normalization needs `{what}.{f}` in norm_stats.json"
+            "{mode} normalization needs `{what}.{f}` in the norm stats"
         ))
     };
-    let q01 = s.q01.as_deref().ok_or_else(|| missing("q01"))?;
-    let q99 = s.q99.as_deref().ok_or_else(|| missing("q99"))?;
-    Ok((check(what, "q01", q01, n)?, check(what, "q99", q99, n)?))
+    let lo = lo.as_deref().ok_or_else(|| missing(lo_name))?;
+    let hi = hi.as_deref().ok_or_else(|| missing(hi_name))?;
+    Ok((check(what, lo_name, lo, n)?, check(what, hi_name, hi, n)?))
+}
+
+/// lerobot's MIN_MAX range: a zero range becomes 1e-8.
+fn min_max_range(lo: f32, hi: f32) -> f32 {
+    if hi == lo {
+        1e-8
+    } else {
+        hi - lo
+    }
 }
 
 impl Stats {
+    fn validate(&self, what: &str, dim: usize, max_dim: usize, mode: NormMode) -> Result<()> {
+        let fields: &[(&str, Option<&[f32]>)] = match mode {
+            NormMode::Identity => &[],
+            NormMode::MeanStd => &[("mean", Some(&self.mean)), ("std", Some(&self.std))],
+            NormMode::Quantile => &[("q01", self.q01.as_deref()), ("q99", self.q99.as_deref())],
+            NormMode::MinMax => &[("min", self.min.as_deref()), ("max", self.max.as_deref())],
+        };
+        for (field, v) in fields {
+            let v = v.ok_or_else(|| {
+                Error::Config(format!(
+                    "{mode:?} normalization needs `{what}.{field}` in the norm stats"
+                ))
+            })?;
+            if v.len() != dim && v.len() != max_dim {
+                return Err(Error::Config(format!(
+                    "norm stats `{what}.{field}` has {} entries; the robot has {dim} dims (or {max_dim} padded)",
+                    v.len()
+                )));
+            }
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(Error::Config(format!(
+                    "norm stats `{what}.{field}[{i}]` is {}",
+                    v[i]
+                )));
+            }
+            if *field == "std" {
+                if let Some(i) = v.iter().position(|x| *x < 0.0) {
+                    return Err(Error::Config(format!(
+                        "norm stats `{what}.std[{i}]` is negative ({})",
+                        v[i]
+                    )));
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// `what` names the stats in errors ("state" or "actions").
     pub fn normalize(&self, what: &str, x: &mut [f32], mode: NormMode) -> Result<()> {
         let n = x.len();
@@ -96,6 +273,12 @@ impl Stats {
                 let (lo, hi) = quantiles(what, self, n)?;
                 for i in 0..n {
                     x[i] = (x[i] - lo[i]) / (hi[i] - lo[i] + 1e-6) * 2.0 - 1.0;
+                }
+            }
+            NormMode::MinMax => {
+                let (lo, hi) = range(what, n, ("min", &self.min), ("max", &self.max), "min-max")?;
+                for i in 0..n {
+                    x[i] = 2.0 * (x[i] - lo[i]) / min_max_range(lo[i], hi[i]) - 1.0;
                 }
             }
         }
@@ -121,6 +304,12 @@ impl Stats {
                     x[i] = (x[i] + 1.0) / 2.0 * (hi[i] - lo[i] + 1e-6) + lo[i];
                 }
             }
+            NormMode::MinMax => {
+                let (lo, hi) = range(what, n, ("min", &self.min), ("max", &self.max), "min-max")?;
+                for i in 0..n {
+                    x[i] = (x[i] + 1.0) / 2.0 * min_max_range(lo[i], hi[i]) + lo[i];
+                }
+            }
         }
         Ok(())
     }
@@ -136,6 +325,8 @@ mod tests {
             std: vec![2.0, 0.5],
             q01: Some(vec![-1.0, 0.0]),
             q99: Some(vec![3.0, 10.0]),
+            min: Some(vec![-3.0, 1.0]),
+            max: Some(vec![5.0, 1.0]),
         }
     }
 

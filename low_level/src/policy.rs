@@ -59,12 +59,29 @@ pub struct Policy {
 
 impl Policy {
     /// `tokenizer_json` is needed to run text prompts; without norm stats state and actions
-    /// pass through unnormalized.
+    /// pass through unnormalized. Stats are z-scores (π0's MEAN_STD).
     pub fn new(
-        mut model: Pi0Model,
+        model: Pi0Model,
         norm_stats: Option<NormStats>,
         tokenizer_json: Option<&Path>,
     ) -> Result<Self> {
+        let norm = norm_stats.map(|ns| (ns, NormMode::MeanStd, NormMode::MeanStd));
+        Policy::with_norm(model, norm, tokenizer_json)
+    }
+
+    /// [`Policy::new`] with the state's and the actions' normalization modes given.
+    pub fn with_norm(
+        mut model: Pi0Model,
+        norm: Option<(NormStats, NormMode, NormMode)>,
+        tokenizer_json: Option<&Path>,
+    ) -> Result<Self> {
+        let cfg = &model.cfg;
+        if let Some((ns, sm, am)) = &norm {
+            ns.validate(
+                (cfg.state_dim, cfg.max_state_dim, *sm),
+                (cfg.action_dim, cfg.max_action_dim, *am),
+            )?;
+        }
         let packed = model.pack_for_inference()?;
         if packed > 0 {
             tracing::debug!("packed {} MiB of weights for CPU inference", packed >> 20);
@@ -72,32 +89,52 @@ impl Policy {
         let tokenizer = tokenizer_json
             .map(|p| PromptTokenizer::from_file(p, model.cfg.max_token_len))
             .transpose()?;
+        let (norm_stats, state_norm, action_norm) = match norm {
+            Some((ns, sm, am)) => (Some(ns), sm, am),
+            None => (None, NormMode::MeanStd, NormMode::MeanStd),
+        };
         Ok(Policy {
             model,
             norm_stats,
-            state_norm: NormMode::MeanStd,
-            action_norm: NormMode::MeanStd,
+            state_norm,
+            action_norm,
             tokenizer,
             tokenizer_path: tokenizer_json.map(Path::to_path_buf),
         })
     }
 
-    /// Loads a checkpoint folder: `model.safetensors` + `config.json` (lerobot's or ours), and
-    /// `norm_stats.json` / `tokenizer.json` when present.
+    /// Loads a checkpoint folder: `model.safetensors` + `config.json` (lerobot's or ours), the
+    /// norm stats of `norm_stats.json` (openpi's layout, z-scores) or else of a lerobot folder's
+    /// processor files (with their modes), and `tokenizer.json` when present.
     pub fn load(dir: &Path, device: &Device) -> Result<Self> {
         let model = checkpoint::load_model(dir, device)?;
         let ns_path = dir.join("norm_stats.json");
-        let norm_stats = if ns_path.is_file() {
-            Some(NormStats::load(&ns_path)?)
+        let norm = if ns_path.is_file() {
+            Some((
+                NormStats::load(&ns_path)?,
+                NormMode::MeanStd,
+                NormMode::MeanStd,
+            ))
         } else {
-            tracing::warn!(
-                "{} has no norm_stats.json: state and actions are not normalized",
-                dir.display()
-            );
-            None
+            let lerobot = NormStats::from_lerobot_processor(dir)?;
+            if lerobot.is_none() {
+                tracing::warn!(
+                    "{} has neither norm_stats.json nor lerobot's policy_preprocessor.json: \
+                     state and actions are not normalized",
+                    dir.display()
+                );
+            }
+            lerobot
         };
         let tok = dir.join("tokenizer.json");
-        Policy::new(model, norm_stats, tok.is_file().then_some(tok.as_path()))
+        if !tok.is_file() {
+            tracing::warn!(
+                "{} has no tokenizer.json: the policy will refuse prompts (put PaliGemma's \
+                 tokenizer.json there for a lerobot checkpoint)",
+                dir.display()
+            );
+        }
+        Policy::with_norm(model, norm, tok.is_file().then_some(tok.as_path()))
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
@@ -160,6 +197,12 @@ impl Policy {
                 cfg.state_dim
             )));
         }
+        if let Some(i) = obs.state.iter().position(|x| !x.is_finite()) {
+            return Err(Error::Input(format!(
+                "state[{i}] is {}: the state must be finite",
+                obs.state[i]
+            )));
+        }
         let mut state = obs.state.clone();
         if let Some(ns) = &self.norm_stats {
             ns.state.normalize("state", &mut state, self.state_norm)?;
@@ -209,6 +252,16 @@ impl Policy {
             }
             preprocess::absolute_actions(&cfg.delta_action_mask, &obs.state, &mut a);
             actions.push(a);
+        }
+        // Never hand a robot a NaN: a diverged model or broken stats fail here, loudly.
+        if let Some((t, row)) = actions
+            .iter()
+            .enumerate()
+            .find(|(_, r)| r.iter().any(|x| !x.is_finite()))
+        {
+            return Err(Error::Numerical(format!(
+                "the policy produced a non-finite action at step {t} of the chunk: {row:?}"
+            )));
         }
         Ok(ActionChunk { actions })
     }

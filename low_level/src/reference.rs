@@ -39,7 +39,12 @@ fn load_st(path: &Path) -> Result<HashMap<String, Tensor>> {
 
 impl Golden {
     pub fn load(dir: &Path) -> Result<Self> {
-        let model = checkpoint::load_model(&dir.join("policy"), &Device::Cpu)?;
+        let hf = dir.join("hf_configs.json");
+        let model = checkpoint::load_model_with_sizes(
+            &dir.join("policy"),
+            hf.is_file().then_some(hf.as_path()),
+            &Device::Cpu,
+        )?;
         let mut model = match std::env::var("PI0_REFERENCE_F64") {
             Ok(_) => model.with_compute_dtype(DType::F64)?,
             Err(_) => model,

@@ -1,6 +1,7 @@
 //! Prompt tokenization with a checkpoint's `tokenizer.json` (the PaliGemma tokenizer for real
-//! π0 checkpoints): append "\n", encode with the special tokens (BOS), truncate, right-pad to
-//! the model's token length, and mark the padding.
+//! π0 checkpoints): append "\n" unless the prompt ends with one (lerobot's
+//! `Pi0NewLineProcessor`), encode with the special tokens (BOS), truncate, right-pad to the
+//! model's token length, and mark the padding.
 
 use std::path::{Path, PathBuf};
 
@@ -22,7 +23,7 @@ pub struct Tokens {
 
 impl PromptTokenizer {
     pub fn from_file(path: &Path, max_len: usize) -> Result<Self> {
-        let inner = tokenizers::Tokenizer::from_file(path).map_err(|e| Error::Tokenizer {
+        let mut inner = tokenizers::Tokenizer::from_file(path).map_err(|e| Error::Tokenizer {
             path: path.to_path_buf(),
             message: e.to_string(),
         })?;
@@ -32,6 +33,13 @@ impl PromptTokenizer {
             .map(|p| p.pad_id)
             .or_else(|| inner.token_to_id("<pad>"))
             .unwrap_or(0);
+        // Padding and truncation are done here, to the model's slots and with the mask; a
+        // tokenizer.json that pads itself would otherwise have its padding counted as prompt.
+        inner.with_padding(None);
+        inner.with_truncation(None).map_err(|e| Error::Tokenizer {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
         Ok(PromptTokenizer {
             inner,
             path: path.to_path_buf(),
@@ -48,7 +56,7 @@ impl PromptTokenizer {
     pub fn count(&self, prompt: &str) -> Result<usize> {
         let enc = self
             .inner
-            .encode(format!("{prompt}\n"), true)
+            .encode(with_newline(prompt), true)
             .map_err(|e| Error::Tokenizer {
                 path: self.path.clone(),
                 message: format!("cannot encode prompt {prompt:?}: {e}"),
@@ -57,7 +65,7 @@ impl PromptTokenizer {
     }
 
     pub fn encode(&self, prompt: &str) -> Result<Tokens> {
-        let text = format!("{prompt}\n");
+        let text = with_newline(prompt);
         let enc = self
             .inner
             .encode(text, true)
@@ -79,6 +87,15 @@ impl PromptTokenizer {
         ids.resize(self.max_len, self.pad_id);
         let mask = (0..self.max_len).map(|i| i < n).collect();
         Ok(Tokens { ids, mask })
+    }
+}
+
+/// PaliGemma's prompt ends in "\n" (the prefix-LM separator); lerobot adds it when missing.
+fn with_newline(prompt: &str) -> String {
+    if prompt.ends_with('\n') {
+        prompt.to_string()
+    } else {
+        format!("{prompt}\n")
     }
 }
 
@@ -179,5 +196,26 @@ mod tests {
         assert_eq!(short.ids, vec![2, 3, 8]);
         assert!(short.mask.iter().all(|&m| m));
         assert!(PromptTokenizer::from_file(&dir.join("missing.json"), 4).is_err());
+        // A prompt that already ends in the newline gets no second one, as in lerobot.
+        assert_eq!(tok.encode("pick up the cup\n").unwrap(), t);
+        assert_eq!(tok.count("pick up the cup\n").unwrap(), 9);
+    }
+
+    #[test]
+    fn a_tokenizer_that_pads_itself_is_padded_here_instead() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = write_test_tokenizer(tmp.path());
+        let json = std::fs::read_to_string(&p).unwrap().replace(
+            r#""truncation": null, "padding": null"#,
+            r#""truncation": {"direction": "Right", "max_length": 4, "strategy": "LongestFirst", "stride": 0},
+               "padding": {"strategy": {"Fixed": 12}, "direction": "Right", "pad_to_multiple_of": null,
+                           "pad_id": 0, "pad_type_id": 0, "pad_token": "<pad>"}"#,
+        );
+        std::fs::write(&p, json).unwrap();
+        let tok = PromptTokenizer::from_file(&p, 10).unwrap();
+        assert_eq!(tok.count("pick up the cup").unwrap(), 9);
+        let t = tok.encode("pick up the cup").unwrap();
+        assert_eq!(t.ids, vec![2, 3, 8, 4, 8, 5, 8, 6, 7, 0]);
+        assert_eq!(t.mask.iter().filter(|&&m| m).count(), 9);
     }
 }

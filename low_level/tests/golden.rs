@@ -320,7 +320,12 @@ fn training_intermediates_match() {
 #[test]
 fn unpacked_weights_match_too() {
     let g = golden();
-    let plain = low_level::checkpoint::load_model(&dir().join("policy"), &Device::Cpu).unwrap();
+    let plain = low_level::checkpoint::load_model_with_sizes(
+        &dir().join("policy"),
+        Some(&dir().join("hf_configs.json")),
+        &Device::Cpu,
+    )
+    .unwrap();
     let inputs = g.model_inputs().unwrap();
     let noise = g.input("sample_noise").unwrap();
     let a = flow::sample_actions(&plain, &inputs, noise).unwrap();

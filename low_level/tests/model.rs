@@ -422,6 +422,8 @@ fn policy_infers_a_chunk_with_norm_stats_tokenizer_and_a_missing_camera() {
         std: vec![2.0; cfg.action_dim],
         q01: None,
         q99: None,
+        min: None,
+        max: None,
     };
     let ns = NormStats {
         state: stats.clone(),
@@ -721,4 +723,157 @@ fn packing_for_inference_keeps_every_parameter() {
             );
         }
     }
+}
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data")).join(name)
+}
+
+fn floats(v: &serde_json::Value) -> Vec<f32> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap() as f32)
+        .collect()
+}
+
+/// Fixtures written by lerobot 0.6.1's own processor steps (`tools/make_lerobot_processor.py`),
+/// with a state and a model output run through them.
+#[test]
+fn lerobot_processor_stats_normalize_as_lerobot_does() {
+    use low_level::normalize::NormMode;
+    for (name, modes) in [
+        ("lerobot_processor", (NormMode::MeanStd, NormMode::MeanStd)),
+        (
+            "lerobot_processor_ranges",
+            (NormMode::MinMax, NormMode::Quantile),
+        ),
+    ] {
+        let dir = fixture(name);
+        let (ns, sm, am) = NormStats::from_lerobot_processor(&dir).unwrap().unwrap();
+        assert_eq!((sm, am), modes, "{name}");
+        let want: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("expected.json")).unwrap())
+                .unwrap();
+        let mut x = floats(&want["state"]);
+        ns.state.normalize("state", &mut x, sm).unwrap();
+        let mut a = floats(&want["model_action"]);
+        ns.actions.unnormalize("actions", &mut a, am).unwrap();
+        for (got, key) in [(x, "state_normalized"), (a, "action")] {
+            let diff = got
+                .iter()
+                .zip(floats(&want[key]))
+                .map(|(g, w)| (g - w).abs())
+                .fold(0f32, f32::max);
+            assert!(diff < 1e-5, "{name} {key}: {diff}");
+        }
+    }
+    assert!(
+        NormStats::from_lerobot_processor(&golden_dir().join("policy"))
+            .unwrap()
+            .is_none()
+    );
+}
+
+/// A lerobot folder as `save_pretrained` leaves it: its cameras in the config's order (not
+/// sorted), its stats from the processor files, relative actions as the delta mask.
+#[test]
+fn a_lerobot_folder_loads_its_camera_order_stats_and_relative_actions() {
+    let dir_guard = tmp("lerobot-folder");
+    let dir = dir_guard.path().to_path_buf();
+    let policy = golden_dir().join("policy");
+    std::fs::copy(
+        policy.join("model.safetensors"),
+        dir.join("model.safetensors"),
+    )
+    .unwrap();
+    for e in std::fs::read_dir(fixture("lerobot_processor")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), dir.join(e.file_name())).unwrap();
+    }
+    let text = std::fs::read_to_string(policy.join("config.json")).unwrap();
+    let mut cfg: serde_json::Value = serde_json::from_str(&text).unwrap();
+    // The wrist camera first: lerobot stacks the images in this order.
+    let feats = cfg["input_features"].as_object().unwrap().clone();
+    let mut reordered = serde_json::Map::new();
+    for key in [
+        "observation.images.left_wrist_0_rgb",
+        "observation.images.base_0_rgb",
+        "observation.state",
+    ] {
+        reordered.insert(key.to_string(), feats[key].clone());
+    }
+    cfg["input_features"] = reordered.into();
+    cfg["use_relative_actions"] = true.into();
+    cfg["relative_exclude_joints"] = serde_json::json!(["gripper"]);
+    cfg["action_feature_names"] = serde_json::json!([
+        "shoulder",
+        "elbow",
+        "wrist_1",
+        "wrist_2",
+        "wrist_3",
+        "left_gripper"
+    ]);
+    std::fs::write(dir.join("config.json"), cfg.to_string()).unwrap();
+
+    let p = Policy::load(&dir, &Device::Cpu).unwrap();
+    assert_eq!(p.model.cfg.cameras, ["left_wrist_0_rgb", "base_0_rgb"]);
+    assert_eq!(
+        p.model.cfg.delta_action_mask,
+        [true, true, true, true, true, false]
+    );
+    assert!(p.norm_stats.is_some());
+
+    // Without names every dim is relative, as lerobot's mask has it.
+    cfg.as_object_mut().unwrap().remove("action_feature_names");
+    std::fs::write(dir.join("config.json"), cfg.to_string()).unwrap();
+    let p = Policy::load(&dir, &Device::Cpu).unwrap();
+    assert_eq!(p.model.cfg.delta_action_mask, [true; 6]);
+}
+
+#[test]
+fn bad_norm_stats_fail_at_load_and_a_non_finite_state_fails_the_request() {
+    let cfg = Pi0Config::tiny();
+    let model = || {
+        Pi0Model::new(
+            &cfg,
+            &mut RandomSource::new(7, WeightDtype::F32, &Device::Cpu),
+        )
+        .unwrap()
+    };
+    let stats = |n: usize, std: f32| low_level::normalize::Stats {
+        mean: vec![0.0; n],
+        std: vec![std; n],
+        q01: None,
+        q99: None,
+        min: None,
+        max: None,
+    };
+    let ns = |s: low_level::normalize::Stats| NormStats {
+        state: s,
+        actions: stats(cfg.action_dim, 1.0),
+    };
+    for (bad, says) in [
+        (ns(stats(3, 1.0)), "`state.mean` has 3 entries"),
+        (ns(stats(cfg.state_dim, -1.0)), "`state.std[0]` is negative"),
+        (ns(stats(cfg.state_dim, f32::NAN)), "`state.std[0]` is NaN"),
+    ] {
+        let err = Policy::new(model(), Some(bad), None).err().expect(says);
+        assert!(err.to_string().contains(says), "{err}");
+    }
+    // Padded to the model's max dims, as openpi writes them, is fine.
+    Policy::new(model(), Some(ns(stats(cfg.max_state_dim, 1.0))), None).unwrap();
+
+    let p = Policy::new(model(), Some(ns(stats(cfg.state_dim, 1.0))), None).unwrap();
+    let mut state = vec![0.0; cfg.state_dim];
+    state[1] = f32::INFINITY;
+    let obs = Observation {
+        images: BTreeMap::new(),
+        state,
+        prompt: "pick cup".into(),
+    };
+    let Err(err) = p.prepare(&obs) else {
+        panic!("an infinite state is refused")
+    };
+    assert!(err.to_string().contains("state[1] is inf"), "{err}");
 }

@@ -34,10 +34,9 @@ impl Default for PromptSource {
 /// One training sample.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Sample {
-    /// (feature key, HWC RGB bytes) per camera, in the dataset's key order.
-    pub images: Vec<(String, Vec<u8>)>,
-    /// (height, width), as `DatasetSpec::image_size`.
-    pub image_size: (u32, u32),
+    /// (feature key, HWC RGB bytes, (height, width)) per camera, in the dataset's key order:
+    /// a dataset's cameras may differ in size.
+    pub images: Vec<(String, Vec<u8>, (u32, u32))>,
     pub state: Vec<f32>,
     /// H actions from this frame on; past the episode's end, copies of its last action.
     pub actions: Vec<Vec<f32>>,
@@ -266,6 +265,14 @@ impl LeRobotDataset {
                 )));
             }
         }
+        let listed: std::collections::HashSet<_> =
+            self.episodes.iter().map(|e| e.episode_index).collect();
+        if let Some(row) = self.episode_index.iter().position(|e| !listed.contains(e)) {
+            return Err(DatasetError::Invalid(format!(
+                "row {row} belongs to episode {}, which meta/episodes does not list",
+                self.episode_index[row]
+            )));
+        }
         if let Some(&t) = self.task_index.iter().find(|&&t| t >= self.tasks.len()) {
             return Err(DatasetError::Invalid(format!(
                 "a frame has task_index {t}, but meta/tasks.parquet lists {} tasks",
@@ -358,11 +365,9 @@ impl LeRobotDataset {
             actions.push(self.action(j.min(last)).to_vec());
         }
         let mut images = Vec::with_capacity(self.image_keys.len());
-        let mut size = (0, 0);
         for (c, key) in self.image_keys.iter().enumerate() {
-            let (rgb, s) = self.image(c, i)?;
-            size = s;
-            images.push((key.clone(), rgb));
+            let (rgb, size) = self.image(c, i)?;
+            images.push((key.clone(), rgb, size));
         }
         let annotation = self.annotation(i).to_string();
         let task = self.task(i).to_string();
@@ -370,7 +375,6 @@ impl LeRobotDataset {
             !annotation.is_empty() && rng.gen_bool(source.annotation_prob.clamp(0.0, 1.0));
         Ok(Sample {
             images,
-            image_size: size,
             state: self.state(i).to_vec(),
             actions,
             action_mask: mask,

@@ -244,14 +244,13 @@ impl Mixture {
                     rng,
                 )
                 .map_err(dataset_err)?;
-            let (hh, w) = sample.image_size;
             for (c, cam) in cfg.cameras.iter().enumerate() {
                 let found = sample
                     .images
                     .iter()
-                    .find(|(k, _)| k.strip_prefix(IMAGE_PREFIX).unwrap_or(k) == cam);
+                    .find(|(k, ..)| k.strip_prefix(IMAGE_PREFIX).unwrap_or(k) == cam);
                 match found {
-                    Some((_, rgb)) => {
+                    Some(&(_, ref rgb, (hh, w))) => {
                         let mut rgb = rgb.clone();
                         if augment {
                             super::augment::augment(&mut rgb, hh as usize, w as usize, cam, rng);
@@ -343,5 +342,7 @@ fn stats(rows: &[Vec<f32>]) -> Stats {
         std: var.iter().map(|&v| v.sqrt() as f32).collect(),
         q01: Some(quantile(0.01)),
         q99: Some(quantile(0.99)),
+        min: None,
+        max: None,
     }
 }
