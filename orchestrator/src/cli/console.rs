@@ -148,9 +148,7 @@ impl InProcess {
     /// Stops the episodes still running (stored as `stopped`, with their reports) and waits for
     /// the server to end.
     fn shutdown(self) {
-        if self.stop.send(()).is_ok() {
-            println!("stopping the episodes still running");
-        }
+        let _ = self.stop.send(());
         let _ = self.thread.join();
     }
 }
