@@ -1,6 +1,7 @@
 //! Per-robot input transforms, as openpi's `policies/*_policy.py`: which keys of an observation
 //! dict hold which camera, the state and the prompt, and how images are laid out. Cameras go to
-//! the model's camera slots in order; a slot with no image is masked by the policy.
+//! the model's camera slots in order (ALOHA's by name when the model's cameras are named
+//! `cam_*`, as lerobot's ALOHA checkpoints are); a slot with no image is masked by the policy.
 //!
 //! | robot | images | state | prompt |
 //! | --- | --- | --- | --- |
@@ -94,15 +95,31 @@ impl Robot {
                         return Err(format!("unknown ALOHA camera `images.{key}`"));
                     }
                 }
-                for (slot, key) in ["cam_high", "cam_left_wrist", "cam_right_wrist"]
-                    .iter()
-                    .enumerate()
-                {
-                    if let (Some(item), Some(cam)) = (m.get(*key), cameras.get(slot)) {
-                        images.insert(
-                            cam.clone(),
-                            image(item, &format!("images.{key}"), Layout::Chw)?,
-                        );
+                // A model trained on lerobot's ALOHA data names its cameras `cam_*`: match
+                // them by name. One with openpi's names takes openpi's order (cam_high as the
+                // base camera, then the left and the right wrist; cam_low is not used).
+                let by_name = cameras.iter().any(|c| m.contains_key(c.as_str()));
+                if by_name {
+                    for (key, item) in m {
+                        if !cameras.contains(key) {
+                            return Err(format!(
+                                "camera `images.{key}` is not one of the model's {cameras:?}"
+                            ));
+                        }
+                        let img = image(item, &format!("images.{key}"), Layout::Chw)?;
+                        images.insert(key.clone(), img);
+                    }
+                } else {
+                    for (slot, key) in ["cam_high", "cam_left_wrist", "cam_right_wrist"]
+                        .iter()
+                        .enumerate()
+                    {
+                        if let (Some(item), Some(cam)) = (m.get(*key), cameras.get(slot)) {
+                            images.insert(
+                                cam.clone(),
+                                image(item, &format!("images.{key}"), Layout::Chw)?,
+                            );
+                        }
                     }
                 }
                 (images, "state")
@@ -401,6 +418,11 @@ mod tests {
             panic!()
         };
         assert_eq!(&data[..6], &[0, 10, 20, 1, 11, 21]);
+
+        // A model whose cameras carry ALOHA's own names takes them by name, in any order.
+        let named: Vec<String> = ["cam_low", "cam_high"].map(String::from).to_vec();
+        let o = Robot::Aloha.to_observation(&obs, &named).unwrap();
+        assert_eq!(o.images.keys().collect::<Vec<_>>(), ["cam_high"]);
     }
 
     #[test]
