@@ -132,6 +132,22 @@ impl Store {
         }
     }
 
+    /// An episode this server gives up waiting for, unless it has ended meanwhile (its own end,
+    /// with its report, is the better record). Returns whether it was still unfinished.
+    pub async fn interrupt(&self, id: &str, why: &str) -> Result<bool> {
+        let r = sqlx::query(
+            "UPDATE episodes SET status = 'interrupted', error = ?,
+             finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now')
+             WHERE id = ? AND status IN ('running', 'queued')",
+        )
+        .bind(why)
+        .bind(id)
+        .execute(&self.pool)
+        .await
+        .map_err(|e| self.db(e))?;
+        Ok(r.rows_affected() > 0)
+    }
+
     /// Episodes a previous server left unfinished.
     async fn mark_interrupted(&self) -> Result<u64> {
         let r = sqlx::query(
@@ -237,6 +253,7 @@ impl Store {
         report: Option<&EpisodeReport>,
         error: Option<&str>,
     ) -> Result<()> {
+        let scored = report.filter(|_| status != "failed");
         let mut tx = self.pool.begin().await.map_err(|e| self.db(e))?;
         if let Some(r) = report {
             for (seq, c) in r.commands.iter().enumerate() {
@@ -251,8 +268,10 @@ impl Store {
         )
         .bind(status)
         .bind(report.map(|r| serde_json::to_string(r).expect("report serializes")))
-        .bind(report.map(|r| r.score))
-        .bind(report.and_then(|r| r.language_following))
+        // A failed episode keeps its partial report but no score: like `pi0 eval`, it counts as
+        // failed rather than as the score it had reached.
+        .bind(scored.map(|r| r.score))
+        .bind(scored.and_then(|r| r.language_following))
         .bind(error)
         .bind(id)
         .execute(&mut *tx)

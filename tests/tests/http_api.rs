@@ -727,3 +727,40 @@ fn a_web_page_elsewhere_cannot_drive_a_loopback_server() {
     );
     assert!(ok.is_ok(), "{ok:?}");
 }
+
+#[test]
+fn once_shutdown_begins_no_episode_is_taken_and_the_live_ones_are_stored() {
+    use orchestrator::episode::{Condition, EpisodeConfig};
+    use orchestrator::server::manager::{Submission, SubmitError};
+    let dir = tempfile::tempdir().unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let store = orchestrator::store::Store::open(dir.path()).await.unwrap();
+        let cfg = ServerConfig::new(dir.path().to_path_buf()).manager;
+        let m = server::Manager::new(store, cfg);
+        let sub = || Submission {
+            config: EpisodeConfig::new("bussing", Condition::Human, 0),
+            policy: "expert".into(),
+            planner: String::new(),
+            person: true,
+        };
+        // Driven by nobody, it waits for a command until it is stopped.
+        let id = m.submit(sub()).await.unwrap();
+        for _ in 0..200 {
+            if m.store.episode(&id).await.unwrap().status == "running" {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        m.stop_all(Duration::from_secs(30)).await;
+        assert_eq!(m.store.episode(&id).await.unwrap().status, "stopped");
+        assert!(matches!(
+            m.submit(sub()).await,
+            Err(SubmitError::ShuttingDown)
+        ));
+    });
+}

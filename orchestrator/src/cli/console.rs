@@ -132,24 +132,25 @@ pub fn run(a: ConsoleArgs) -> anyhow::Result<ExitCode> {
         let _ = std::fs::create_dir_all(dir);
     }
     let _ = rl.save_history(&history);
-    if let Some(server) = in_process {
-        server.shutdown();
-    }
+    drop(in_process);
     Ok(ExitCode::SUCCESS)
 }
 
-/// The console's own server, running on its thread until `shutdown`.
+/// The console's own server, running on its thread until this is dropped (on every way out of
+/// the console): the episodes still running are then stopped and stored with their reports.
 struct InProcess {
-    stop: tokio::sync::oneshot::Sender<()>,
-    thread: std::thread::JoinHandle<()>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<()>>,
 }
 
-impl InProcess {
-    /// Stops the episodes still running (stored as `stopped`, with their reports) and waits for
-    /// the server to end.
-    fn shutdown(self) {
-        let _ = self.stop.send(());
-        let _ = self.thread.join();
+impl Drop for InProcess {
+    fn drop(&mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
     }
 }
 
@@ -174,6 +175,9 @@ fn start_in_process(a: &ConsoleArgs) -> anyhow::Result<(String, InProcess)> {
                 Ok(running) => {
                     let _ = tx.send(Ok(running.addr));
                     let _ = stopped.await;
+                    if running.manager.active() > 0 {
+                        println!("stopping the episodes still running");
+                    }
                     if let Err(e) = running.shutdown().await {
                         eprintln!("stopping the console's server: {e:#}");
                     }
@@ -186,7 +190,13 @@ fn start_in_process(a: &ConsoleArgs) -> anyhow::Result<(String, InProcess)> {
         rt.shutdown_timeout(std::time::Duration::from_secs(1));
     });
     let addr = rx.recv()??;
-    Ok((format!("http://{addr}"), InProcess { stop, thread }))
+    Ok((
+        format!("http://{addr}"),
+        InProcess {
+            stop: Some(stop),
+            thread: Some(thread),
+        },
+    ))
 }
 
 struct Session {

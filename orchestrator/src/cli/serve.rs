@@ -88,7 +88,7 @@ impl ServeArgs {
 pub fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
     let cfg = a.config()?;
     let rt = tokio::runtime::Runtime::new()?;
-    rt.block_on(async move {
+    let served = rt.block_on(async move {
         let running = server::start(cfg.clone()).await?;
         if !running.addr.ip().is_loopback() && cfg.token.is_none() {
             tracing::warn!(
@@ -104,10 +104,11 @@ pub fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
         shutdown_signal().await;
         println!("shutting down: stopping live episodes");
         running.shutdown().await
-    })?;
+    });
     // An episode thread still blocked in a planner or policy call was stored as interrupted;
     // the process need not wait for the call to time out.
     rt.shutdown_timeout(std::time::Duration::from_secs(1));
+    served?;
     Ok(ExitCode::SUCCESS)
 }
 

@@ -203,7 +203,23 @@ impl Manager {
             state: Mutex::new(LiveState::default()),
             progress: watch::Sender::new((0, false)),
         });
-        lock(&self.live).insert(id.clone(), live.clone());
+        // Checked again under the lock `stop_all` takes, so an episode is either in the list it
+        // stops or refused here.
+        let refused = {
+            let mut all = lock(&self.live);
+            let draining = self.draining.load(Ordering::SeqCst);
+            if !draining {
+                all.insert(id.clone(), live.clone());
+            }
+            draining
+        };
+        if refused {
+            let why = "the server shut down before the episode started";
+            self.store
+                .finish_episode(&id, "stopped", None, Some(why))
+                .await?;
+            return Err(SubmitError::ShuttingDown);
+        }
         tokio::spawn(self.clone().drive(id.clone(), sub, live, permit));
         Ok(id)
     }
@@ -212,8 +228,11 @@ impl Manager {
     /// to be stored. Those still running then (an episode blocked in a planner or policy call)
     /// are stored as `interrupted`, so none is left `running` by a server that has gone.
     pub async fn stop_all(&self, patience: std::time::Duration) {
-        self.draining.store(true, Ordering::SeqCst);
-        let all: Vec<Arc<Live>> = lock(&self.live).values().cloned().collect();
+        let all: Vec<Arc<Live>> = {
+            let live = lock(&self.live);
+            self.draining.store(true, Ordering::SeqCst);
+            live.values().cloned().collect()
+        };
         for l in &all {
             l.stop();
         }
@@ -230,13 +249,10 @@ impl Manager {
                 "the server shut down while the episode was still running ({} s after asking it to stop)",
                 patience.as_secs()
             );
-            tracing::warn!(episode = %id, "{why}");
-            if let Err(e) = self
-                .store
-                .finish_episode(&id, "interrupted", None, Some(&why))
-                .await
-            {
-                tracing::error!(episode = %id, "storing the end of the episode: {e}");
+            match self.store.interrupt(&id, &why).await {
+                Ok(true) => tracing::warn!(episode = %id, "{why}"),
+                Ok(false) => {} // it ended, and was stored, just now
+                Err(e) => tracing::error!(episode = %id, "storing the end of the episode: {e}"),
             }
             live.progress.send_modify(|p| p.1 = true);
         }
