@@ -12,7 +12,7 @@ reproduce, so `expected.json` beside them holds a state and its normalized value
 output and its unnormalized action, as lerobot's own steps compute them. The tests' fixtures
 under low_level/tests/data/lerobot_processor*/ were made with this from
 shared/pi0-reference/policy/config.json (the second with `--state-mode MIN_MAX --action-mode
-QUANTILES --seed 1`).
+QUANTILES --seed 1 --zero-range-dim 2`).
 """
 
 import argparse
@@ -43,6 +43,7 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--state-mode", default=None)
     ap.add_argument("--action-mode", default=None)
+    ap.add_argument("--zero-range-dim", type=int, default=None, help="give this dim min == max and q01 == q99")
     a = ap.parse_args()
     cfg = json.loads(a.config.read_text())
     if a.state_mode:
@@ -62,7 +63,11 @@ def main():
             std = torch.rand(n, generator=g) + 0.1
             lo = mean - 2 * std
             hi = mean + 2 * std
-            stats[name] = {"mean": mean, "std": std, "min": lo - 0.5, "max": hi + 0.5, "q01": lo, "q99": hi}
+            mn, mx = lo - 0.5, hi + 0.5
+            if a.zero_range_dim is not None:
+                k = a.zero_range_dim
+                mx[k], hi[k] = mn[k], lo[k]
+            stats[name] = {"mean": mean, "std": std, "min": mn, "max": mx, "q01": lo, "q99": hi}
     names = cfg.get("action_feature_names")
     relative = RelativeActionsProcessorStep(
         enabled=cfg.get("use_relative_actions", False),

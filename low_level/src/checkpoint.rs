@@ -319,6 +319,32 @@ pub fn read_config(
     }
 }
 
+/// The file a lerobot `PI0Policy` folder keeps its input processor pipeline in.
+pub const LEROBOT_PREPROCESSOR: &str = "policy_preprocessor.json";
+
+/// The entry (`registry_name`, `config`, `state_file`) of step `registry_name` in a lerobot
+/// folder's [`LEROBOT_PREPROCESSOR`], if the folder has the file and the file has the step: what
+/// lerobot applies at inference is what these say, even where `config.json` differs.
+pub fn lerobot_processor_step(
+    dir: &Path,
+    registry_name: &str,
+) -> Result<Option<serde_json::Value>> {
+    let path = dir.join(LEROBOT_PREPROCESSOR);
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+    let pipeline: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| Error::json(&path, e))?;
+    let steps = pipeline["steps"]
+        .as_array()
+        .ok_or_else(|| Error::Config(format!("{}: no `steps` list", path.display())))?;
+    Ok(steps
+        .iter()
+        .find(|s| s["registry_name"] == registry_name)
+        .cloned())
+}
+
 /// Loads `dir/model.safetensors` with `dir/config.json` (lerobot's or ours).
 pub fn load_model(dir: &Path, device: &Device) -> Result<Pi0Model> {
     load_model_with_sizes(dir, None, device)

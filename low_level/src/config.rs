@@ -475,37 +475,8 @@ impl Pi0Config {
         // the state but the joints named in `relative_exclude_joints` (matched, lower-cased,
         // as equal to or inside `action_feature_names`, as lerobot's mask does).
         if f("use_relative_actions").and_then(|v| v.as_bool()) == Some(true) {
-            let strings = |key: &str| -> Option<Vec<String>> {
-                f(key)?.as_array().map(|a| {
-                    a.iter()
-                        .filter_map(|x| x.as_str().map(str::to_lowercase))
-                        .collect()
-                })
-            };
-            let exclude: Vec<String> = strings("relative_exclude_joints")
-                .unwrap_or_else(|| vec!["gripper".into()])
-                .into_iter()
-                .filter(|t| !t.is_empty())
-                .collect();
-            let names = strings("action_feature_names");
-            let n = cfg.action_dim.min(cfg.state_dim);
-            cfg.delta_action_mask = (0..n)
-                .map(|i| match &names {
-                    Some(names) if !exclude.is_empty() => names.get(i).is_none_or(|name| {
-                        !exclude
-                            .iter()
-                            .any(|t| t == name || name.contains(t.as_str()))
-                    }),
-                    _ => true,
-                })
-                .collect();
-            if cfg.action_dim > cfg.state_dim {
-                return Err(Error::Config(format!(
-                    "lerobot config has use_relative_actions with {} action dims but {} state dims: \
-                     the actions past the state have nothing to be relative to",
-                    cfg.action_dim, cfg.state_dim
-                )));
-            }
+            let exclude = f("relative_exclude_joints");
+            cfg.set_relative_actions(exclude, f("action_feature_names"))?;
         }
 
         let variant = |key: &str, default: &str| -> Result<GemmaConfig> {
@@ -526,6 +497,45 @@ impl Pi0Config {
         }
         cfg.validate()?;
         Ok(cfg)
+    }
+
+    /// lerobot's relative actions (openpi's DeltaActions) as the delta mask: every action dim
+    /// an offset from the state but the joints `exclude` names (matched, lower-cased, as equal
+    /// to or inside `names`, lerobot's `action_feature_names`; `gripper` when not given). No
+    /// names, or nothing to exclude: every dim, as lerobot's mask has it.
+    pub fn set_relative_actions(
+        &mut self,
+        exclude: Option<&serde_json::Value>,
+        names: Option<&serde_json::Value>,
+    ) -> Result<()> {
+        let strings = |v: Option<&serde_json::Value>| -> Option<Vec<String>> {
+            v?.as_array().map(|a| {
+                a.iter()
+                    .filter_map(|x| x.as_str().map(str::to_lowercase))
+                    .filter(|t| !t.is_empty())
+                    .collect()
+            })
+        };
+        if self.action_dim > self.state_dim {
+            return Err(Error::Config(format!(
+                "relative actions with {} action dims but {} state dims: the actions past the \
+                 state have nothing to be relative to",
+                self.action_dim, self.state_dim
+            )));
+        }
+        let exclude = strings(exclude).unwrap_or_else(|| vec!["gripper".into()]);
+        let names = strings(names);
+        self.delta_action_mask = (0..self.action_dim)
+            .map(|i| match &names {
+                Some(names) if !exclude.is_empty() => names.get(i).is_none_or(|name| {
+                    !exclude
+                        .iter()
+                        .any(|t| t == name || name.contains(t.as_str()))
+                }),
+                _ => true,
+            })
+            .collect();
+        Ok(())
     }
 
     fn apply_hf_configs(&mut self, hf: &serde_json::Value) -> Result<()> {

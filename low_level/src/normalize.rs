@@ -45,6 +45,9 @@ pub enum NormMode {
     Quantile,
     /// `2 (x - min) / (max - min) - 1`, 1e-8 for a zero range (lerobot's MIN_MAX).
     MinMax,
+    /// `2 (x - q01) / (q99 - q01) - 1`, 1e-8 for a zero range (lerobot's QUANTILES, which
+    /// differs from openpi's in the range's epsilon).
+    LerobotQuantiles,
     Identity,
 }
 
@@ -73,31 +76,18 @@ impl NormStats {
     /// `normalizer_processor` step of `policy_preprocessor.json`, its `norm_map`, and the
     /// `<feature>.<stat>` tensors of its `state_file`.
     pub fn from_lerobot_processor(dir: &Path) -> Result<Option<(NormStats, NormMode, NormMode)>> {
-        let path = dir.join("policy_preprocessor.json");
-        if !path.is_file() {
-            return Ok(None);
-        }
-        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-        let pipeline: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| Error::json(&path, e))?;
-        let bad = |what: String| Error::Config(format!("{}: {what}", path.display()));
-        let steps = pipeline["steps"]
-            .as_array()
-            .ok_or_else(|| bad("no `steps` list".into()))?;
-        let Some(step) = steps
-            .iter()
-            .find(|s| s["registry_name"] == "normalizer_processor")
+        let Some(step) = crate::checkpoint::lerobot_processor_step(dir, "normalizer_processor")?
         else {
             return Ok(None);
         };
+        let path = dir.join(crate::checkpoint::LEROBOT_PREPROCESSOR);
+        let bad = |what: String| Error::Config(format!("{}: {what}", path.display()));
         let config = &step["config"];
         let mode = |ty: &str| -> Result<NormMode> {
             match config["norm_map"][ty].as_str().unwrap_or("IDENTITY") {
                 "MEAN_STD" => Ok(NormMode::MeanStd),
                 "MIN_MAX" => Ok(NormMode::MinMax),
-                // openpi's formula; lerobot's differs only in taking 1e-8 for a zero range
-                // where openpi adds 1e-6 to every range.
-                "QUANTILES" => Ok(NormMode::Quantile),
+                "QUANTILES" => Ok(NormMode::LerobotQuantiles),
                 "IDENTITY" => Ok(NormMode::Identity),
                 other => Err(bad(format!(
                     "normalization mode {other} for {ty} is not supported (MEAN_STD, MIN_MAX, \
@@ -106,6 +96,14 @@ impl NormStats {
             }
         };
         let (state_mode, action_mode) = (mode("STATE")?, mode("ACTION")?);
+        // The formulas above are lerobot's with its default epsilon.
+        if let Some(eps) = config["eps"].as_f64() {
+            if (eps - 1e-8).abs() > 1e-12 {
+                return Err(bad(format!(
+                    "the normalizer's eps is {eps}; only lerobot's default 1e-8 is supported"
+                )));
+            }
+        }
         let feature = |ty: &str, default: &str| -> String {
             config["features"]
                 .as_object()
@@ -125,7 +123,8 @@ impl NormStats {
                 "its normalizer state {file} is not in the folder"
             )));
         }
-        let tensors = candle_core::safetensors::load(&st_path, &candle_core::Device::Cpu)?;
+        let tensors = candle_core::safetensors::load(&st_path, &candle_core::Device::Cpu)
+            .map_err(|e| bad(format!("reading its normalizer state {file}: {e}")))?;
         let read = |key: &str, stat: &str| -> Result<Option<Vec<f32>>> {
             tensors
                 .get(&format!("{key}.{stat}"))
@@ -208,8 +207,8 @@ fn range<'a>(
     Ok((check(what, lo_name, lo, n)?, check(what, hi_name, hi, n)?))
 }
 
-/// lerobot's MIN_MAX range: a zero range becomes 1e-8.
-fn min_max_range(lo: f32, hi: f32) -> f32 {
+/// lerobot's MIN_MAX and QUANTILES range: a zero range becomes its eps, 1e-8.
+fn lerobot_range(lo: f32, hi: f32) -> f32 {
     if hi == lo {
         1e-8
     } else {
@@ -224,6 +223,9 @@ impl Stats {
             NormMode::MeanStd => &[("mean", Some(&self.mean)), ("std", Some(&self.std))],
             NormMode::Quantile => &[("q01", self.q01.as_deref()), ("q99", self.q99.as_deref())],
             NormMode::MinMax => &[("min", self.min.as_deref()), ("max", self.max.as_deref())],
+            NormMode::LerobotQuantiles => {
+                &[("q01", self.q01.as_deref()), ("q99", self.q99.as_deref())]
+            }
         };
         for (field, v) in fields {
             let v = v.ok_or_else(|| {
@@ -278,7 +280,13 @@ impl Stats {
             NormMode::MinMax => {
                 let (lo, hi) = range(what, n, ("min", &self.min), ("max", &self.max), "min-max")?;
                 for i in 0..n {
-                    x[i] = 2.0 * (x[i] - lo[i]) / min_max_range(lo[i], hi[i]) - 1.0;
+                    x[i] = 2.0 * (x[i] - lo[i]) / lerobot_range(lo[i], hi[i]) - 1.0;
+                }
+            }
+            NormMode::LerobotQuantiles => {
+                let (lo, hi) = quantiles(what, self, n)?;
+                for i in 0..n {
+                    x[i] = 2.0 * (x[i] - lo[i]) / lerobot_range(lo[i], hi[i]) - 1.0;
                 }
             }
         }
@@ -307,7 +315,13 @@ impl Stats {
             NormMode::MinMax => {
                 let (lo, hi) = range(what, n, ("min", &self.min), ("max", &self.max), "min-max")?;
                 for i in 0..n {
-                    x[i] = (x[i] + 1.0) / 2.0 * min_max_range(lo[i], hi[i]) + lo[i];
+                    x[i] = (x[i] + 1.0) / 2.0 * lerobot_range(lo[i], hi[i]) + lo[i];
+                }
+            }
+            NormMode::LerobotQuantiles => {
+                let (lo, hi) = quantiles(what, self, n)?;
+                for i in 0..n {
+                    x[i] = (x[i] + 1.0) * lerobot_range(lo[i], hi[i]) / 2.0 + lo[i];
                 }
             }
         }

@@ -107,7 +107,18 @@ impl Policy {
     /// norm stats of `norm_stats.json` (openpi's layout, z-scores) or else of a lerobot folder's
     /// processor files (with their modes), and `tokenizer.json` when present.
     pub fn load(dir: &Path, device: &Device) -> Result<Self> {
-        let model = checkpoint::load_model(dir, device)?;
+        let mut model = checkpoint::load_model(dir, device)?;
+        if let Some(step) = checkpoint::lerobot_processor_step(dir, "relative_actions_processor")? {
+            let c = &step["config"];
+            if c["enabled"].as_bool() == Some(true) {
+                let names = c.get("action_names");
+                model
+                    .cfg
+                    .set_relative_actions(c.get("exclude_joints"), names)?;
+            } else {
+                model.cfg.delta_action_mask.clear();
+            }
+        }
         let ns_path = dir.join("norm_stats.json");
         let norm = if ns_path.is_file() {
             Some((
@@ -119,8 +130,8 @@ impl Policy {
             let lerobot = NormStats::from_lerobot_processor(dir)?;
             if lerobot.is_none() {
                 tracing::warn!(
-                    "{} has neither norm_stats.json nor lerobot's policy_preprocessor.json: \
-                     state and actions are not normalized",
+                    "{} has no norm_stats.json, nor a lerobot policy_preprocessor.json with a \
+                     normalizer step: state and actions are not normalized",
                     dir.display()
                 );
             }
@@ -137,7 +148,18 @@ impl Policy {
         Policy::with_norm(model, norm, tok.is_file().then_some(tok.as_path()))
     }
 
+    /// Writes the project's checkpoint layout, whose `norm_stats.json` (openpi's) holds z-score
+    /// stats: a policy normalized otherwise (a lerobot folder's MIN_MAX, say) is refused rather
+    /// than saved into a file that would load as z-scores.
     pub fn save(&self, dir: &Path) -> Result<()> {
+        let z = NormMode::MeanStd;
+        if self.norm_stats.is_some() && (self.state_norm != z || self.action_norm != z) {
+            return Err(Error::Config(format!(
+                "this policy normalizes the state as {:?} and the actions as {:?}; norm_stats.json \
+                 holds z-score stats only, so it cannot be saved in this layout",
+                self.state_norm, self.action_norm
+            )));
+        }
         checkpoint::save(
             dir,
             &self.model,

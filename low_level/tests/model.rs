@@ -746,7 +746,7 @@ fn lerobot_processor_stats_normalize_as_lerobot_does() {
         ("lerobot_processor", (NormMode::MeanStd, NormMode::MeanStd)),
         (
             "lerobot_processor_ranges",
-            (NormMode::MinMax, NormMode::Quantile),
+            (NormMode::MinMax, NormMode::LerobotQuantiles),
         ),
     ] {
         let dir = fixture(name);
@@ -760,10 +760,11 @@ fn lerobot_processor_stats_normalize_as_lerobot_does() {
         let mut a = floats(&want["model_action"]);
         ns.actions.unnormalize("actions", &mut a, am).unwrap();
         for (got, key) in [(x, "state_normalized"), (a, "action")] {
+            // Relative past 1: a zero range (dim 2 of the second fixture) divides by 1e-8.
             let diff = got
                 .iter()
                 .zip(floats(&want[key]))
-                .map(|(g, w)| (g - w).abs())
+                .map(|(g, w)| (g - w).abs() / w.abs().max(1.0))
                 .fold(0f32, f32::max);
             assert!(diff < 1e-5, "{name} {key}: {diff}");
         }
@@ -806,7 +807,7 @@ fn a_lerobot_folder_loads_its_camera_order_stats_and_relative_actions() {
     cfg["input_features"] = reordered.into();
     cfg["use_relative_actions"] = true.into();
     cfg["relative_exclude_joints"] = serde_json::json!(["gripper"]);
-    cfg["action_feature_names"] = serde_json::json!([
+    let names = serde_json::json!([
         "shoulder",
         "elbow",
         "wrist_1",
@@ -814,21 +815,62 @@ fn a_lerobot_folder_loads_its_camera_order_stats_and_relative_actions() {
         "wrist_3",
         "left_gripper"
     ]);
+    cfg["action_feature_names"] = names.clone();
     std::fs::write(dir.join("config.json"), cfg.to_string()).unwrap();
+    let from_config = checkpoint::load_model(&dir, &Device::Cpu).unwrap().cfg;
+    assert_eq!(from_config.cameras, ["left_wrist_0_rgb", "base_0_rgb"]);
+    assert_eq!(
+        from_config.delta_action_mask,
+        [true, true, true, true, true, false]
+    );
 
+    // What lerobot applies is its processor's relative step, which here is off.
     let p = Policy::load(&dir, &Device::Cpu).unwrap();
-    assert_eq!(p.model.cfg.cameras, ["left_wrist_0_rgb", "base_0_rgb"]);
+    assert!(p.model.cfg.delta_action_mask.is_empty());
+    assert!(p.norm_stats.is_some());
+
+    let pre = dir.join("policy_preprocessor.json");
+    let mut pipeline: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&pre).unwrap()).unwrap();
+    let step = pipeline["steps"]
+        .as_array_mut()
+        .unwrap()
+        .iter_mut()
+        .find(|s| s["registry_name"] == "relative_actions_processor")
+        .unwrap();
+    step["config"]["enabled"] = true.into();
+    step["config"]["action_names"] = names;
+    std::fs::write(&pre, pipeline.to_string()).unwrap();
+    let p = Policy::load(&dir, &Device::Cpu).unwrap();
     assert_eq!(
         p.model.cfg.delta_action_mask,
         [true, true, true, true, true, false]
     );
-    assert!(p.norm_stats.is_some());
 
     // Without names every dim is relative, as lerobot's mask has it.
-    cfg.as_object_mut().unwrap().remove("action_feature_names");
-    std::fs::write(dir.join("config.json"), cfg.to_string()).unwrap();
+    let step = pipeline["steps"]
+        .as_array_mut()
+        .unwrap()
+        .iter_mut()
+        .find(|s| s["registry_name"] == "relative_actions_processor")
+        .unwrap();
+    step["config"]["action_names"] = serde_json::Value::Null;
+    std::fs::write(&pre, pipeline.to_string()).unwrap();
     let p = Policy::load(&dir, &Device::Cpu).unwrap();
     assert_eq!(p.model.cfg.delta_action_mask, [true; 6]);
+    p.save(&dir.join("saved")).unwrap();
+
+    // Other modes load, but cannot be saved as openpi's z-score norm_stats.json.
+    for e in std::fs::read_dir(fixture("lerobot_processor_ranges")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), dir.join(e.file_name())).unwrap();
+    }
+    let p = Policy::load(&dir, &Device::Cpu).unwrap();
+    assert_eq!(p.state_norm, low_level::normalize::NormMode::MinMax);
+    let Err(err) = p.save(&dir.join("saved2")) else {
+        panic!("a MIN_MAX policy is not saved as z-scores")
+    };
+    assert!(err.to_string().contains("z-score"), "{err}");
 }
 
 #[test]

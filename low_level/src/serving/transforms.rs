@@ -100,12 +100,9 @@ impl Robot {
                 // base camera, then the left and the right wrist; cam_low is not used).
                 let by_name = cameras.iter().any(|c| m.contains_key(c.as_str()));
                 if by_name {
-                    for (key, item) in m {
-                        if !cameras.contains(key) {
-                            return Err(format!(
-                                "camera `images.{key}` is not one of the model's {cameras:?}"
-                            ));
-                        }
+                    // openpi's ALOHA clients send all four cameras; a model trained on three
+                    // leaves the other out, as openpi's own transform leaves cam_low.
+                    for (key, item) in m.iter().filter(|(k, _)| cameras.contains(k)) {
                         let img = image(item, &format!("images.{key}"), Layout::Chw)?;
                         images.insert(key.clone(), img);
                     }
@@ -420,8 +417,14 @@ mod tests {
         assert_eq!(&data[..6], &[0, 10, 20, 1, 11, 21]);
 
         // A model whose cameras carry ALOHA's own names takes them by name, in any order.
-        let named: Vec<String> = ["cam_low", "cam_high"].map(String::from).to_vec();
-        let o = Robot::Aloha.to_observation(&obs, &named).unwrap();
+        let named: Vec<String> = ["cam_left_wrist", "cam_high"].map(String::from).to_vec();
+        let Item::Map(mut m) = obs["images"].clone() else {
+            panic!()
+        };
+        m.insert("cam_low".into(), m["cam_high"].clone());
+        let mut four = obs.clone();
+        four.insert("images".into(), Item::Map(m));
+        let o = Robot::Aloha.to_observation(&four, &named).unwrap();
         assert_eq!(o.images.keys().collect::<Vec<_>>(), ["cam_high"]);
     }
 
