@@ -829,34 +829,29 @@ fn a_lerobot_folder_loads_its_camera_order_stats_and_relative_actions() {
     assert!(p.model.cfg.delta_action_mask.is_empty());
     assert!(p.norm_stats.is_some());
 
+    // Rewrites the processor's relative step and loads the folder again.
     let pre = dir.join("policy_preprocessor.json");
     let mut pipeline: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&pre).unwrap()).unwrap();
-    let step = pipeline["steps"]
-        .as_array_mut()
-        .unwrap()
-        .iter_mut()
-        .find(|s| s["registry_name"] == "relative_actions_processor")
-        .unwrap();
-    step["config"]["enabled"] = true.into();
-    step["config"]["action_names"] = names;
-    std::fs::write(&pre, pipeline.to_string()).unwrap();
-    let p = Policy::load(&dir, &Device::Cpu).unwrap();
+    let mut load_with = |enabled: bool, action_names: serde_json::Value| {
+        let step = pipeline["steps"]
+            .as_array_mut()
+            .unwrap()
+            .iter_mut()
+            .find(|s| s["registry_name"] == "relative_actions_processor")
+            .unwrap();
+        step["config"]["enabled"] = enabled.into();
+        step["config"]["action_names"] = action_names;
+        std::fs::write(&pre, pipeline.to_string()).unwrap();
+        Policy::load(&dir, &Device::Cpu).unwrap()
+    };
+    let p = load_with(true, names);
     assert_eq!(
         p.model.cfg.delta_action_mask,
         [true, true, true, true, true, false]
     );
-
     // Without names every dim is relative, as lerobot's mask has it.
-    let step = pipeline["steps"]
-        .as_array_mut()
-        .unwrap()
-        .iter_mut()
-        .find(|s| s["registry_name"] == "relative_actions_processor")
-        .unwrap();
-    step["config"]["action_names"] = serde_json::Value::Null;
-    std::fs::write(&pre, pipeline.to_string()).unwrap();
-    let p = Policy::load(&dir, &Device::Cpu).unwrap();
+    let p = load_with(true, serde_json::Value::Null);
     assert_eq!(p.model.cfg.delta_action_mask, [true; 6]);
     p.save(&dir.join("saved")).unwrap();
 
