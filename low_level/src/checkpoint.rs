@@ -322,27 +322,29 @@ pub fn read_config(
 /// The file a lerobot `PI0Policy` folder keeps its input processor pipeline in.
 pub const LEROBOT_PREPROCESSOR: &str = "policy_preprocessor.json";
 
-/// The entry (`registry_name`, `config`, `state_file`) of step `registry_name` in a lerobot
-/// folder's [`LEROBOT_PREPROCESSOR`], if the folder has the file and the file has the step: what
-/// lerobot applies at inference is what these say, even where `config.json` differs.
-pub fn lerobot_processor_step(
-    dir: &Path,
-    registry_name: &str,
-) -> Result<Option<serde_json::Value>> {
+/// The steps (`registry_name`, `config`, `state_file`) of a lerobot folder's
+/// [`LEROBOT_PREPROCESSOR`], none if it has no such file: what lerobot applies at inference is
+/// what these say, even where `config.json` differs. Pick one with [`lerobot_step`].
+pub fn lerobot_processor_steps(dir: &Path) -> Result<Vec<serde_json::Value>> {
     let path = dir.join(LEROBOT_PREPROCESSOR);
     if !path.is_file() {
-        return Ok(None);
+        return Ok(Vec::new());
     }
     let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
     let pipeline: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| Error::json(&path, e))?;
-    let steps = pipeline["steps"]
+    pipeline["steps"]
         .as_array()
-        .ok_or_else(|| Error::Config(format!("{}: no `steps` list", path.display())))?;
-    Ok(steps
-        .iter()
-        .find(|s| s["registry_name"] == registry_name)
-        .cloned())
+        .cloned()
+        .ok_or_else(|| Error::Config(format!("{}: no `steps` list", path.display())))
+}
+
+/// The step `registry_name` among `steps`.
+pub fn lerobot_step<'a>(
+    steps: &'a [serde_json::Value],
+    registry_name: &str,
+) -> Option<&'a serde_json::Value> {
+    steps.iter().find(|s| s["registry_name"] == registry_name)
 }
 
 /// Loads `dir/model.safetensors` with `dir/config.json` (lerobot's or ours).

@@ -76,10 +76,17 @@ impl NormStats {
     /// `normalizer_processor` step of `policy_preprocessor.json`, its `norm_map`, and the
     /// `<feature>.<stat>` tensors of its `state_file`.
     pub fn from_lerobot_processor(dir: &Path) -> Result<Option<(NormStats, NormMode, NormMode)>> {
-        let Some(step) = crate::checkpoint::lerobot_processor_step(dir, "normalizer_processor")?
-        else {
-            return Ok(None);
-        };
+        let steps = crate::checkpoint::lerobot_processor_steps(dir)?;
+        crate::checkpoint::lerobot_step(&steps, "normalizer_processor")
+            .map(|step| Self::from_lerobot_normalizer(dir, step))
+            .transpose()
+    }
+
+    /// [`NormStats::from_lerobot_processor`] for its `normalizer_processor` step, already read.
+    pub fn from_lerobot_normalizer(
+        dir: &Path,
+        step: &serde_json::Value,
+    ) -> Result<(NormStats, NormMode, NormMode)> {
         let path = dir.join(crate::checkpoint::LEROBOT_PREPROCESSOR);
         let bad = |what: String| Error::Config(format!("{}: {what}", path.display()));
         let config = &step["config"];
@@ -164,7 +171,7 @@ impl NormStats {
             state: stats(&state_key, state_mode)?,
             actions: stats(&action_key, action_mode)?,
         };
-        Ok(Some((ns, state_mode, action_mode)))
+        Ok((ns, state_mode, action_mode))
     }
 
     pub fn save(&self, path: &Path) -> Result<()> {

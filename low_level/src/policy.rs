@@ -108,7 +108,9 @@ impl Policy {
     /// processor files (with their modes), and `tokenizer.json` when present.
     pub fn load(dir: &Path, device: &Device) -> Result<Self> {
         let mut model = checkpoint::load_model(dir, device)?;
-        if let Some(step) = checkpoint::lerobot_processor_step(dir, "relative_actions_processor")? {
+        let lerobot_steps = checkpoint::lerobot_processor_steps(dir)?;
+        let step = |name| checkpoint::lerobot_step(&lerobot_steps, name);
+        if let Some(step) = step("relative_actions_processor") {
             let c = &step["config"];
             if c["enabled"].as_bool() == Some(true) {
                 let names = c.get("action_names");
@@ -127,7 +129,9 @@ impl Policy {
                 NormMode::MeanStd,
             ))
         } else {
-            let lerobot = NormStats::from_lerobot_processor(dir)?;
+            let lerobot = step("normalizer_processor")
+                .map(|s| NormStats::from_lerobot_normalizer(dir, s))
+                .transpose()?;
             if lerobot.is_none() {
                 tracing::warn!(
                     "{} has no norm_stats.json, nor a lerobot policy_preprocessor.json with a \

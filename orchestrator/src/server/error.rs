@@ -31,9 +31,14 @@ impl ApiError {
 
     /// A field of the request with a value the API cannot take.
     pub fn field(field: &str, message: impl Into<String>) -> ApiError {
+        ApiError::new(StatusCode::BAD_REQUEST, "invalid_field", message).on(field)
+    }
+
+    /// The same error, naming the request field (or header) at fault.
+    pub fn on(self, field: &str) -> ApiError {
         ApiError {
             field: Some(field.to_string()),
-            ..ApiError::new(StatusCode::BAD_REQUEST, "invalid_field", message)
+            ..self
         }
     }
 
@@ -92,16 +97,14 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
             .unwrap_or("");
         let essence = content_type.split(';').next().unwrap_or("").trim();
         if !essence.eq_ignore_ascii_case("application/json") {
-            return Err(ApiError {
-                field: Some("Content-Type".into()),
-                ..ApiError::new(
+            return Err(ApiError::new(
                     StatusCode::UNSUPPORTED_MEDIA_TYPE,
                     "unsupported_media_type",
                     format!(
                         "the body must be sent as `Content-Type: application/json`, not {content_type:?}"
                     ),
                 )
-            });
+                .on("Content-Type"));
         }
         let bytes = axum::body::Bytes::from_request(req, state)
             .await
@@ -112,28 +115,23 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
                 } else {
                     "invalid_body"
                 };
-                ApiError {
-                    field: Some("body".into()),
-                    ..ApiError::new(status, code, r.body_text())
-                }
+                ApiError::new(status, code, r.body_text()).on("body")
             })?;
-        let value: serde_json::Value = serde_json::from_slice(&bytes).map_err(|e| ApiError {
-            field: Some("body".into()),
-            ..ApiError::new(
+        let value: serde_json::Value = serde_json::from_slice(&bytes).map_err(|e| {
+            ApiError::new(
                 StatusCode::BAD_REQUEST,
                 "malformed_json",
                 format!("the body is not valid JSON: {e}"),
             )
+            .on("body")
         })?;
         if !value.is_object() {
-            return Err(ApiError {
-                field: Some("body".into()),
-                ..ApiError::new(
-                    StatusCode::BAD_REQUEST,
-                    "invalid_body",
-                    "the body must be a JSON object",
-                )
-            });
+            return Err(ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "invalid_body",
+                "the body must be a JSON object",
+            )
+            .on("body"));
         }
         serde_path_to_error::deserialize(value)
             .map(ApiJson)

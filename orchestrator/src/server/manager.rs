@@ -36,19 +36,7 @@ pub struct ManagerConfig {
 }
 
 impl ManagerConfig {
-    pub fn allows_policy(&self, spec: &str) -> bool {
-        spec == "expert"
-            || spec == self.default_policy
-            || self.allowed_policies.iter().any(|p| p == spec)
-    }
-
-    pub fn allows_planner(&self, spec: &str) -> bool {
-        spec == "oracle"
-            || spec == self.default_planner
-            || self.allowed_planners.iter().any(|p| p == spec)
-    }
-
-    /// The policies a request may name, for error messages.
+    /// The policies a request may name.
     pub fn policies_offered(&self) -> Vec<String> {
         offered("expert", &self.default_policy, &self.allowed_policies)
     }

@@ -96,16 +96,14 @@ async fn guard(State(auth): State<Auth>, req: Request, next: Next) -> Response {
         .and_then(|v| v.to_str().ok())
         .unwrap_or("");
     if auth.loopback && !host.is_empty() && !routes::is_loopback_host(host) {
-        return ApiError {
-            field: Some("Host".into()),
-            ..ApiError::new(
-                StatusCode::MISDIRECTED_REQUEST,
-                "wrong_host",
-                format!(
-                    "this server listens on loopback and answers for localhost only, not Host {host:?}"
-                ),
-            )
-        }
+        return ApiError::new(
+            StatusCode::MISDIRECTED_REQUEST,
+            "wrong_host",
+            format!(
+                "this server listens on loopback and answers for localhost only, not Host {host:?}"
+            ),
+        )
+        .on("Host")
         .into_response();
     }
     let reads = matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
@@ -115,30 +113,26 @@ async fn guard(State(auth): State<Auth>, req: Request, next: Next) -> Response {
     if let Some(origin) = headers.get(header::ORIGIN) {
         let origin = origin.to_str().unwrap_or("");
         if !routes::same_origin(origin, host) {
-            return ApiError {
-                field: Some("Origin".into()),
-                ..ApiError::new(
-                    StatusCode::FORBIDDEN,
-                    "cross_origin",
-                    format!(
-                        "a mutating request from the page at {origin:?} is refused: only this \
+            return ApiError::new(
+                StatusCode::FORBIDDEN,
+                "cross_origin",
+                format!(
+                    "a mutating request from the page at {origin:?} is refused: only this \
                          server's own page, or a client that sends no Origin, may drive the robot"
-                    ),
-                )
-            }
+                ),
+            )
+            .on("Origin")
             .into_response();
         }
     }
     if let Some(token) = &auth.token {
         if !routes::authorized(headers, token) {
-            return ApiError {
-                field: Some("Authorization".into()),
-                ..ApiError::new(
-                    StatusCode::UNAUTHORIZED,
-                    "unauthorized",
-                    "this server wants `Authorization: Bearer <token>` on every mutating route",
-                )
-            }
+            return ApiError::new(
+                StatusCode::UNAUTHORIZED,
+                "unauthorized",
+                "this server wants `Authorization: Bearer <token>` on every mutating route",
+            )
+            .on("Authorization")
             .into_response();
         }
     }

@@ -72,14 +72,12 @@ pub async fn submit(
         config.max_steps = n;
     }
     let policy = req.policy.unwrap_or_else(|| m.cfg.default_policy.clone());
-    if !m.cfg.allows_policy(&policy) {
-        return Err(not_offered(
-            "policy",
-            &policy,
-            &m.cfg.policies_offered(),
-            "--allow-policy",
-        ));
-    }
+    offered(
+        "policy",
+        &policy,
+        &m.cfg.policies_offered(),
+        "--allow-policy",
+    )?;
     crate::policies::check_spec(&policy).map_err(|e| ApiError::field("policy", e))?;
     let planner = match (req.condition, req.planner) {
         (Condition::Hl, p) => p.unwrap_or_else(|| m.cfg.default_planner.clone()),
@@ -95,14 +93,12 @@ pub async fn submit(
         }
     };
     if req.condition == Condition::Hl {
-        if !m.cfg.allows_planner(&planner) {
-            return Err(not_offered(
-                "planner",
-                &planner,
-                &m.cfg.planners_offered(),
-                "--allow-planner",
-            ));
-        }
+        offered(
+            "planner",
+            &planner,
+            &m.cfg.planners_offered(),
+            "--allow-planner",
+        )?;
         crate::planners::check_spec(&planner).map_err(|e| ApiError::field("planner", e))?;
     }
     let person = match (req.condition, req.human) {
@@ -153,21 +149,22 @@ pub async fn submit(
         .into_response())
 }
 
-/// A spec the operator did not offer: refused before it is looked at, since looking means reading
+/// Refuses a spec the operator did not offer before it is looked at, since looking means reading
 /// a folder or connecting to a server with this server's API keys.
-fn not_offered(field: &str, spec: &str, offered: &[String], flag: &str) -> ApiError {
-    ApiError {
-        field: Some(field.into()),
-        ..ApiError::new(
-            StatusCode::FORBIDDEN,
-            "not_offered",
-            format!(
-                "{field} {spec:?} is not one this server offers: {} (its operator adds others with \
-                 `pi0 serve {flag} SPEC`)",
-                offered.join(", ")
-            ),
-        )
+fn offered(field: &str, spec: &str, offered: &[String], flag: &str) -> Result<(), ApiError> {
+    if offered.iter().any(|o| o == spec) {
+        return Ok(());
     }
+    Err(ApiError::new(
+        StatusCode::FORBIDDEN,
+        "not_offered",
+        format!(
+            "{field} {spec:?} is not one this server offers: {} (its operator adds others with \
+             `pi0 serve {flag} SPEC`)",
+            offered.join(", ")
+        ),
+    )
+    .on(field))
 }
 
 const STATUSES: &[&str] = &[
