@@ -54,36 +54,6 @@ fi
 # The crate links against libmujoco.so; the loader asks for the versioned soname.
 ln -sf "libmujoco.so.$MUJOCO_VERSION" "$dest/lib/libmujoco.so"
 
-# --- candle-core with the gradient-accumulation patch -----------------------------------------
-# Cargo.toml's [patch.crates-io] builds candle-core from here: the crates.io 0.11.1 source (the
-# same checksum as Cargo.lock's) rewritten by scripts/patch_candle.py, which says why.
-CANDLE_VERSION=0.11.1
-CANDLE_CRATE_SHA256=d11c8be87cfbaef9ebb62fb3f850d1fc8e00cc1d11d393fdbe55a4d5c2cdb325
-candle_dest="$root/third_party/candle-core"
-candle_stamp="$CANDLE_CRATE_SHA256 $(sha256sum "$root/scripts/patch_candle.py" | cut -d' ' -f1)"
-if [ "$(cat "$candle_dest/.pi0-patch" 2>/dev/null)" != "$candle_stamp" ]; then
-  ctmp="$(mktemp -d)"
-  crate="$ctmp/candle-core-$CANDLE_VERSION.crate"
-  cached="$(ls "${CARGO_HOME:-$HOME/.cargo}"/registry/cache/*/candle-core-$CANDLE_VERSION.crate 2>/dev/null | head -1 || true)"
-  if [ -n "$cached" ]; then
-    cp "$cached" "$crate"
-  else
-    log "fetching candle-core $CANDLE_VERSION from crates.io"
-    python3 -c 'import sys, urllib.request; urllib.request.urlretrieve(sys.argv[1], sys.argv[2])' \
-      "https://static.crates.io/crates/candle-core/candle-core-$CANDLE_VERSION.crate" "$crate"
-  fi
-  echo "$CANDLE_CRATE_SHA256  $crate" | sha256sum --check --quiet - || {
-    log "sha256 mismatch for $crate: refusing to use it"; rm -rf "$ctmp"; exit 1; }
-  tar -xzf "$crate" -C "$ctmp"
-  python3 "$root/scripts/patch_candle.py" "$ctmp/candle-core-$CANDLE_VERSION" || { rm -rf "$ctmp"; exit 1; }
-  rm -rf "$candle_dest"
-  mkdir -p "$root/third_party"
-  mv "$ctmp/candle-core-$CANDLE_VERSION" "$candle_dest"
-  echo "$candle_stamp" > "$candle_dest/.pi0-patch"
-  rm -rf "$ctmp"
-  log "candle-core $CANDLE_VERSION patched in $candle_dest"
-fi
-
 # --- openpi's own client, for the test that drives `pi0 serve-policy` with it -----------------
 OPENPI_VENV="$root/.venv-openpi"
 if ! "$OPENPI_VENV/bin/python" -c "import openpi_client.websocket_client_policy" 2>/dev/null; then

@@ -9,7 +9,7 @@ Usage:  .venv-lerobot/bin/python tools/bench_lerobot.py --preset small|pi0 --dty
             (one training step: PI0's flow-matching forward, backward, torch AdamW, as `pi0 bench train`)
 
 Nothing is downloaded. For `small`, the sizes lerobot hard-codes (Gemma variants, vocab, SigLIP) are replaced
-just before its modules are built, the way shared/pi0-reference/make_golden.py does; `pi0` is lerobot's default
+just before its modules are built, the way low_level/tests/data/pi0_reference/make_golden.py does; `pi0` is lerobot's default
 3.3B configuration with its own random initialisation.
 """
 
@@ -28,7 +28,7 @@ from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
 from lerobot.policies.pi0 import modeling_pi0  # noqa: E402
 from lerobot.policies.pi0.configuration_pi0 import PI0Config  # noqa: E402
 
-# Mirrors low_level's Pi0Config::small() (DESIGN.md's CPU comparison configuration).
+# Mirrors low_level's Pi0Config::small() (docs/architecture.md's CPU comparison configuration).
 SMALL = {
     "vocab": 1000,
     "image": 96,

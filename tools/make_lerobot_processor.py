@@ -11,7 +11,7 @@ The statistics are random, seeded; the point is the file layout and the numbers 
 reproduce, so `expected.json` beside them holds a state and its normalized value, and a model
 output and its unnormalized action, as lerobot's own steps compute them. The tests' fixtures
 under low_level/tests/data/lerobot_processor*/ were made with this from
-shared/pi0-reference/policy/config.json (the second with `--state-mode MIN_MAX --action-mode
+low_level/tests/data/pi0_reference/policy/config.json (the second with `--state-mode MIN_MAX --action-mode
 QUANTILES --seed 1 --zero-range-dim 2`).
 """
 

@@ -2,7 +2,7 @@
 //! (random weights, f32 and bf16), as `examples/bench_policy.rs` prints it. Defaults to the
 //! small preset; the 3.3B preset needs ~14 GB of RAM in f32.
 
-use low_level::bench;
+use low_level::tools::bench;
 use low_level::{Pi0Config, WeightDtype};
 
 fn main() -> Result<(), low_level::Error> {

@@ -1,7 +1,7 @@
 //! `cargo run --release -p low_level --example bench_policy -- [small|pi0|all] [iters] [f32|bf16]`:
 //! prints the π0 policy latency table (random weights, f32 and bf16, or the one named).
 
-use low_level::bench;
+use low_level::tools::bench;
 use low_level::{Pi0Config, WeightDtype};
 
 fn main() -> Result<(), low_level::Error> {

@@ -3,7 +3,7 @@
 //! (the m·n·k below which a matmul runs on the calling thread), interleaved round by round so
 //! the machine's background load hits every setting alike.
 
-use low_level::bench;
+use low_level::tools::bench;
 use low_level::{Pi0Config, WeightDtype};
 
 fn main() -> Result<(), low_level::Error> {

@@ -1,6 +1,6 @@
 //! `cargo run --release -p low_level --example packed_matmul`: candle's matmul against the
-//! packed-weight inference kernel (`low_level::packed`, f32 weights) and the AMX tile kernel
-//! (`low_level::amx`, the same weights in bf16), as microseconds and GFLOP/s per call, on the
+//! packed-weight inference kernel (`low_level::cpu::packed`, f32 weights) and the AMX tile kernel
+//! (`low_level::cpu::amx`, the same weights in bf16), as microseconds and GFLOP/s per call, on the
 //! small preset's shapes (suffix: 51 rows, prefix: 144, vision: 128) and the 3.3B preset's
 //! (expert: 51 rows at width 1024, backbone: 560 rows at 2048 and 816 with three cameras,
 //! vision: 512 and 768 rows at 1152).
@@ -11,15 +11,15 @@
 //! `-- attention`: the 3.3B attention products, f32 against the tiles.
 
 use candle_core::{DType, Device, Tensor};
-use low_level::packed::PackedWeight;
+use low_level::cpu::packed::PackedWeight;
 
 fn main() -> Result<(), low_level::Error> {
     let dev = Device::Cpu;
-    if !low_level::packed::available() {
+    if !low_level::cpu::packed::available() {
         println!("this CPU has no AVX-512: the packed kernel is not used here");
         return Ok(());
     }
-    let amx = low_level::amx::available();
+    let amx = low_level::cpu::amx::available();
     // `-- train`: the small preset's training shapes at batch 8 (prefix 8 x 144 rows, vision
     // 8 x 2 x 64, suffix 8 x 51), each layer's forward and its two backward products.
     let train = std::env::args().any(|a| a == "train");
@@ -107,12 +107,12 @@ fn main() -> Result<(), low_level::Error> {
             })
         };
         let tiles = amx_cell(&|| {
-            low_level::amx::linear(&x, &wb, None)?;
+            low_level::cpu::amx::linear(&x, &wb, None)?;
             Ok(())
         })?;
         // The training product (`amx_train`, f32 weight rounded per call), forward only.
         let train_fwd = amx_cell(&|| {
-            low_level::amx_train::linear(&x, &w)?;
+            low_level::cpu::amx_train::linear(&x, &w)?;
             Ok(())
         })?;
         println!(
@@ -127,7 +127,7 @@ fn main() -> Result<(), low_level::Error> {
 /// `-- product M K N`: `x[M, K] wᵀ` for a bf16 `[N, K]` weight on the tile kernel, 50 times
 /// over the same weight (cached where it fits), the time and FLOP rate of one.
 fn product(dev: &Device) -> Result<(), low_level::Error> {
-    if !low_level::amx::available() {
+    if !low_level::cpu::amx::available() {
         println!("no AMX here");
         return Ok(());
     }
@@ -140,18 +140,18 @@ fn product(dev: &Device) -> Result<(), low_level::Error> {
     let (m, k, n) = (dim(2)?, dim(3)?, dim(4)?);
     let w = Tensor::randn(0f32, 1., (n, k), dev)?.to_dtype(DType::BF16)?;
     let x = Tensor::randn(0f32, 1., (m, k), dev)?;
-    let tiled = low_level::amx::TiledWeight::new(&w)?
+    let tiled = low_level::cpu::amx::TiledWeight::new(&w)?
         .ok_or_else(|| low_level::Error::Input("the tile kernel does not run here".into()))?;
     // The weight as rows (laid out as B tiles per pass past four input blocks) and laid out as
-    // tiles once, as `Pi0Model::pack_for_inference` does for the backbone.
-    let weights: [(&str, low_level::amx::Weight); 2] =
+    // tiles once, as `exec::InferencePlan` does for the backbone.
+    let weights: [(&str, low_level::cpu::amx::Weight); 2] =
         [("rows", (&w).into()), ("tiled at load", (&tiled).into())];
     for (name, weight) in weights {
-        low_level::amx::linear(&x, weight, None)?;
+        low_level::cpu::amx::linear(&x, weight, None)?;
         let reps = 50;
         let t = std::time::Instant::now();
         for _ in 0..reps {
-            low_level::amx::linear(&x, weight, None)?;
+            low_level::cpu::amx::linear(&x, weight, None)?;
         }
         let s = t.elapsed().as_secs_f64() / reps as f64;
         println!(
@@ -167,7 +167,7 @@ fn product(dev: &Device) -> Result<(), low_level::Error> {
 /// bf16 weights (~600 MB, more than the caches hold), as a denoising step streams them, against
 /// the same products on one weight per shape that stays cached.
 fn stream(dev: &Device) -> Result<(), low_level::Error> {
-    if !low_level::amx::available() {
+    if !low_level::cpu::amx::available() {
         println!("no AMX here");
         return Ok(());
     }
@@ -212,7 +212,7 @@ fn stream(dev: &Device) -> Result<(), low_level::Error> {
 /// `-- attention`: the 3.3B preset's attention products (8 query heads on one K/V head of 256),
 /// candle's f32 matmul against the bf16 tile product of both operands (`amx_train::matmul_nt`).
 fn attention(dev: &Device) -> Result<(), low_level::Error> {
-    if !low_level::amx::available() {
+    if !low_level::cpu::amx::available() {
         println!("no AMX here");
         return Ok(());
     }
@@ -241,16 +241,16 @@ fn attention(dev: &Device) -> Result<(), low_level::Error> {
             Ok(())
         })?;
         let qk_amx = time(&|| {
-            low_level::amx_train::matmul_nt(&q, &k)?;
+            low_level::cpu::amx_train::matmul_nt(&q, &k)?;
             Ok(())
         })?;
         let pv_amx = time(&|| {
             let vt = v.transpose(1, 2)?.contiguous()?;
-            low_level::amx_train::matmul_nt(&p, &vt)?;
+            low_level::cpu::amx_train::matmul_nt(&p, &vt)?;
             Ok(())
         })?;
         let pv_nn = time(&|| {
-            low_level::amx_train::matmul_nn(&p, &v)?;
+            low_level::cpu::amx_train::matmul_nn(&p, &v)?;
             Ok(())
         })?;
         let gf = |us: f64, n: usize| 2.0 * (rows * lk * hd) as f64 / us / 1e3 / n as f64;
@@ -265,7 +265,7 @@ fn attention(dev: &Device) -> Result<(), low_level::Error> {
 /// `-- stream prefix`: the backbone's products over the 3-camera prefix (816 rows), four layers
 /// of distinct weights (840 MB), best of three.
 fn stream_prefix(dev: &Device) -> Result<(), low_level::Error> {
-    if !low_level::amx::available() {
+    if !low_level::cpu::amx::available() {
         println!("no AMX here");
         return Ok(());
     }
@@ -291,13 +291,13 @@ fn stream_prefix(dev: &Device) -> Result<(), low_level::Error> {
     let tiled = products
         .weights
         .iter()
-        .map(|w| Ok(low_level::amx::TiledWeight::new(w)?.expect("AMX is here")))
+        .map(|w| Ok(low_level::cpu::amx::TiledWeight::new(w)?.expect("AMX is here")))
         .collect::<Result<Vec<_>, low_level::Error>>()?;
     let run_tiled = || -> Result<f64, low_level::Error> {
         let t = std::time::Instant::now();
         for w in &tiled {
             let x = &products.inputs[&w.dims().1];
-            low_level::amx::linear(x, w, None)?;
+            low_level::cpu::amx::linear(x, w, None)?;
         }
         Ok(t.elapsed().as_secs_f64())
     };
@@ -352,7 +352,7 @@ impl DistinctLayers {
         let t = std::time::Instant::now();
         for w in ws {
             let x = &self.inputs[&w.dims2()?.1];
-            low_level::amx::linear(x, w, None)?;
+            low_level::cpu::amx::linear(x, w, None)?;
         }
         Ok(t.elapsed().as_secs_f64())
     }

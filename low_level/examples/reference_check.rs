@@ -4,8 +4,8 @@
 fn main() {
     let dir = std::env::args()
         .nth(1)
-        .unwrap_or_else(|| "../shared/pi0-reference".into());
-    match low_level::reference::check(std::path::Path::new(&dir)) {
+        .unwrap_or_else(|| "low_level/tests/data/pi0_reference".into());
+    match low_level::tools::reference::check(std::path::Path::new(&dir)) {
         Ok(diffs) => {
             let mut bad = false;
             for d in &diffs {

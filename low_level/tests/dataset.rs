@@ -1,7 +1,9 @@
 //! LeRobot v3.0 datasets: a written dataset reads back bit-identically, chunks are padded at
 //! episode ends, stats match a direct computation, and bad files give errors naming file and field.
 
-use low_level::dataset::{DatasetSpec, DatasetWriter, Frame, LeRobotDataset, PromptSource};
+use low_level::lerobot::dataset::{
+    DatasetSpec, DatasetWriter, Frame, LeRobotDataset, PromptSource,
+};
 use rand::SeedableRng;
 
 fn spec() -> DatasetSpec {
@@ -400,9 +402,10 @@ fn delta_actions_enter_norm_stats_and_targets() {
 
     let tok_dir = tempfile::tempdir().unwrap();
     let tok_path = tok_dir.path().join("tokenizer.json");
-    low_level::tokenize::train_word_level(&mix.prompts(), &tok_path).unwrap();
+    low_level::transforms::tokenize::train_word_level(&mix.prompts(), &tok_path).unwrap();
     let tok =
-        low_level::tokenize::PromptTokenizer::from_file(&tok_path, model.max_token_len).unwrap();
+        low_level::transforms::tokenize::PromptTokenizer::from_file(&tok_path, model.max_token_len)
+            .unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let batch = mix
         .batch(&[(0, 2)], &model, &tok, &ns, false, &mut rng)
@@ -438,7 +441,7 @@ fn open_loop_scores_windows_and_the_hold_baseline() {
     let cfg = fixture_model();
     let model = low_level::Pi0Model::new(
         &cfg,
-        &mut low_level::checkpoint::RandomSource::new(
+        &mut low_level::model::weights::RandomSource::new(
             5,
             low_level::WeightDtype::F32,
             &candle_core::Device::Cpu,
@@ -449,10 +452,10 @@ fn open_loop_scores_windows_and_the_hold_baseline() {
     let prompts: Vec<String> = ["bus the table", "set the table", "segment 0", "segment 1"]
         .map(String::from)
         .into();
-    low_level::tokenize::train_word_level(&prompts, &tok).unwrap();
+    low_level::transforms::tokenize::train_word_level(&prompts, &tok).unwrap();
     let policy = low_level::Policy::new(model, None, Some(&tok)).unwrap();
     // Episodes of 5 and 4 frames; a window of 3 fits frames 0-2 and 5-6; every 2nd: 0, 2, 6.
-    let r = low_level::open_loop::open_loop(&policy, &ds, 2, 3, 0).unwrap();
+    let r = low_level::tools::open_loop::open_loop(&policy, &ds, 2, 3, 0).unwrap();
     assert_eq!((r.frames, r.executes), (3, 3));
     assert!(
         r.hold_err.iter().all(|e| (e - 1.5).abs() < 1e-5),
@@ -477,8 +480,8 @@ fn open_loop_scores_windows_and_the_hold_baseline() {
         r.image_effect.iter().any(|e| *e > 0.0),
         "masking the cameras changes the chunk"
     );
-    let err = low_level::open_loop::open_loop(&policy, &ds, 0, 3, 0).unwrap_err();
+    let err = low_level::tools::open_loop::open_loop(&policy, &ds, 0, 3, 0).unwrap_err();
     assert!(err.to_string().contains("every"), "{err}");
-    let err = low_level::open_loop::open_loop(&policy, &ds, 1, 6, 0).unwrap_err();
+    let err = low_level::tools::open_loop::open_loop(&policy, &ds, 1, 6, 0).unwrap_err();
     assert!(err.to_string().contains("no frame"), "{err}");
 }

@@ -1,14 +1,14 @@
-//! Golden parity with lerobot 0.6.1's PI0 (`../shared/pi0-reference/`), layer by layer, so a
+//! Golden parity with lerobot 0.6.1's PI0 (`tests/data/pi0_reference/`), layer by layer, so a
 //! mismatch points at the layer that broke.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
 
 use candle_core::{DType, Device, Tensor};
-use low_level::flow::{self, SampleTrace};
-use low_level::mask;
-use low_level::nn::Mode;
-use low_level::reference::{self, Golden};
+use low_level::model::flow::{self, SampleTrace};
+use low_level::model::mask;
+use low_level::model::nn::Mode;
+use low_level::tools::reference::{self, Golden};
 
 const TOL: f32 = 1e-5;
 
@@ -33,7 +33,7 @@ fn assert_close_squared(name: &str, got: &Tensor, want: &Tensor) {
 fn dir() -> PathBuf {
     PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../../shared/pi0-reference"
+        "/tests/data/pi0_reference"
     ))
 }
 
@@ -46,7 +46,7 @@ fn intermediates() -> HashMap<String, Tensor> {
 }
 
 fn diff(got: &Tensor, want: &Tensor) -> f32 {
-    low_level::reference::max_abs_diff("tensor", got, want).unwrap()
+    low_level::compare::max_abs_diff("tensor", got, want).unwrap()
 }
 
 fn assert_close(name: &str, got: &Tensor, want: &Tensor) {
@@ -320,7 +320,7 @@ fn training_intermediates_match() {
 #[test]
 fn unpacked_weights_match_too() {
     let g = golden();
-    let plain = low_level::checkpoint::load_model_with_sizes(
+    let plain = low_level::lerobot::checkpoint::load_model_with_sizes(
         &dir().join("policy"),
         Some(&dir().join("hf_configs.json")),
         &Device::Cpu,

@@ -7,16 +7,17 @@ use std::path::PathBuf;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::Optimizer;
-use low_level::checkpoint::{self, RandomSource, SafetensorsSource};
-use low_level::flow;
-use low_level::nn::Mode;
-use low_level::reference::Golden;
+use low_level::lerobot::checkpoint;
+use low_level::model::flow;
+use low_level::model::nn::Mode;
+use low_level::model::weights::{RandomSource, SafetensorsSource};
+use low_level::tools::reference::Golden;
 use low_level::{Error, Image, NormStats, Observation, Pi0Config, Pi0Model, Policy, WeightDtype};
 
 fn golden_dir() -> PathBuf {
     PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../../shared/pi0-reference"
+        "/tests/data/pi0_reference"
     ))
 }
 
@@ -29,7 +30,7 @@ fn tmp(name: &str) -> tempfile::TempDir {
 }
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    low_level::reference::max_abs_diff("tensor", a, b).unwrap()
+    low_level::compare::max_abs_diff("tensor", a, b).unwrap()
 }
 
 #[test]
@@ -218,7 +219,7 @@ fn gradients_reach_every_weight_and_adamw_reduces_the_loss() {
     // outputs that nothing reads (the expert reads the backbone's K/V, not its hidden states),
     // so they get no gradient in π0 (in lerobot too); everything else must.
     let last = cfg.backbone.depth - 1;
-    let lm = checkpoint::keys::LM;
+    let lm = low_level::model::weights::keys::LM;
     let mut dead: Vec<String> = [
         "self_attn.q_proj",
         "self_attn.o_proj",
@@ -274,7 +275,7 @@ fn fused_inference_kernels_would_drop_gradients() {
         .sum_all()
         .unwrap();
     assert!(fused.backward().unwrap().get(x.as_tensor()).is_none());
-    let ours = low_level::nn::gemma_rms_norm(x.as_tensor(), &w, 1e-6, Mode::Train)
+    let ours = low_level::model::nn::gemma_rms_norm(x.as_tensor(), &w, 1e-6, Mode::Train)
         .unwrap()
         .sqr()
         .unwrap()
@@ -285,7 +286,7 @@ fn fused_inference_kernels_would_drop_gradients() {
 
 #[test]
 fn backward_sums_the_gradients_an_input_gets_from_several_ops() {
-    // The patched candle-core (scripts/patch_candle.py) stores an input's first gradient as it
+    // The patched candle-core (vendor/README.md) stores an input's first gradient as it
     // comes instead of adding it to zeros; later ones must still add, whatever their layout
     // (a transposed matmul operand, a broadcast sum, a subtraction's negation).
     let dev = Device::Cpu;
@@ -333,7 +334,7 @@ fn checkpoint_round_trips_and_hub_layout_loads() {
     }
     let mut back = checkpoint::load_model(&dir, &Device::Cpu).unwrap();
     // The same matmul kernels as the golden model (packed where the CPU has AVX-512).
-    back.pack_for_inference().unwrap();
+    low_level::exec::prepare(&mut back).unwrap();
     assert_eq!(back.cfg, g.model.cfg);
     assert_eq!(
         max_diff(&flow::sample_actions(&back, &inputs, noise).unwrap(), &want),
@@ -346,7 +347,7 @@ fn checkpoint_round_trips_and_hub_layout_loads() {
     let mut tensors: HashMap<String, Tensor> = HashMap::new();
     for (k, t) in g.model.params().unwrap() {
         if k.ends_with("language_model.embed_tokens.weight") {
-            tensors.insert(checkpoint::keys::LM_HEAD.to_string(), t);
+            tensors.insert(low_level::model::weights::keys::LM_HEAD.to_string(), t);
         } else {
             tensors.insert(k, t);
         }
@@ -354,7 +355,7 @@ fn checkpoint_round_trips_and_hub_layout_loads() {
     candle_core::safetensors::save(&tensors, hub.join("model.safetensors")).unwrap();
     let mut src = SafetensorsSource::open(&hub.join("model.safetensors"), &Device::Cpu).unwrap();
     let mut m = Pi0Model::new(&g.model.cfg, &mut src).unwrap();
-    m.pack_for_inference().unwrap();
+    low_level::exec::prepare(&mut m).unwrap();
     assert_eq!(
         max_diff(&flow::sample_actions(&m, &inputs, noise).unwrap(), &want),
         0.0
@@ -417,7 +418,7 @@ fn policy_infers_a_chunk_with_norm_stats_tokenizer_and_a_missing_camera() {
     std::fs::write(&tok, r#"{"version":"1.0","truncation":null,"padding":null,"added_tokens":[],"normalizer":null,
       "pre_tokenizer":{"type":"Whitespace"},"post_processor":null,"decoder":null,
       "model":{"type":"WordLevel","vocab":{"<pad>":0,"<unk>":1,"pick":2,"cup":3},"unk_token":"<unk>"}}"#).unwrap();
-    let stats = low_level::normalize::Stats {
+    let stats = low_level::transforms::normalize::Stats {
         mean: vec![0.5; cfg.action_dim],
         std: vec![2.0; cfg.action_dim],
         q01: None,
@@ -538,7 +539,7 @@ fn widened_and_tiles(cfg: &Pi0Config, seed: u64) -> (Pi0Model, Pi0Model) {
     };
     let widened = build();
     let mut tiles = build();
-    tiles.pack_for_inference().unwrap();
+    low_level::exec::prepare(&mut tiles).unwrap();
     (widened, tiles)
 }
 
@@ -559,7 +560,7 @@ fn assert_tiles_sample_like_widened(cfg: &Pi0Config, widened: &Pi0Model, tiles: 
 /// one) samples what the widening path does, up to the rounding of the activations to bf16.
 #[test]
 fn bf16_weights_on_the_tile_kernel_match_the_widened_path() {
-    if !low_level::amx::available() {
+    if !low_level::cpu::amx::available() {
         eprintln!("no AMX on this CPU: the tile kernel is not used, nothing to compare");
         return;
     }
@@ -575,8 +576,11 @@ fn bf16_weights_on_the_tile_kernel_match_the_widened_path() {
         .filter(|l| l.weight_dtype() == DType::BF16 && !l.packs_in_f32())
         .count();
     assert!(large >= 6, "the MLP weights go to the tile kernel");
-    let tiled = |l: &low_level::nn::Linear| {
-        matches!(l.tile_operand(), Some(low_level::amx::Weight::Tiled(_)))
+    let tiled = |l: &low_level::model::nn::Linear| {
+        matches!(
+            l.tile_operand(),
+            Some(low_level::cpu::amx::Weight::Tiled(_))
+        )
     };
     let backbone = &tiles.lm.layers[0];
     assert!(
@@ -603,7 +607,7 @@ fn bf16_weights_on_the_tile_kernel_match_the_widened_path() {
 
 #[test]
 fn a_stack_on_the_tiles_keeps_its_small_bf16_weights_there() {
-    if !low_level::amx::available() {
+    if !low_level::cpu::amx::available() {
         eprintln!("no AMX on this CPU: the tile kernel is not used, nothing to compare");
         return;
     }
@@ -666,7 +670,7 @@ fn bf16_weights_run_and_stay_close_to_f32() {
     );
 }
 
-/// The layouts `pack_for_inference` puts in place of the weights' rows (f32 panels, tiles)
+/// The layouts `exec::prepare` puts in place of the weights' rows (f32 panels, tiles)
 /// give every parameter back as it was, dtype included: what a checkpoint saves after it.
 #[test]
 fn packing_for_inference_keeps_every_parameter() {
@@ -674,8 +678,8 @@ fn packing_for_inference_keeps_every_parameter() {
     for dtype in [WeightDtype::F32, WeightDtype::Bf16] {
         let build = || Pi0Model::new(&cfg, &mut RandomSource::new(9, dtype, &Device::Cpu)).unwrap();
         let (plain, mut packed) = (build(), build());
-        let added = packed.pack_for_inference().unwrap();
-        if low_level::packed::available() {
+        let added = low_level::exec::prepare(&mut packed).unwrap();
+        if low_level::cpu::packed::available() {
             assert!(added > 0, "{dtype:?}: nothing was packed");
             assert!(
                 packed
@@ -741,7 +745,7 @@ fn floats(v: &serde_json::Value) -> Vec<f32> {
 /// with a state and a model output run through them.
 #[test]
 fn lerobot_processor_stats_normalize_as_lerobot_does() {
-    use low_level::normalize::NormMode;
+    use low_level::transforms::normalize::NormMode;
     for (name, modes) in [
         ("lerobot_processor", (NormMode::MeanStd, NormMode::MeanStd)),
         (
@@ -861,7 +865,10 @@ fn a_lerobot_folder_loads_its_camera_order_stats_and_relative_actions() {
         std::fs::copy(e.path(), dir.join(e.file_name())).unwrap();
     }
     let p = Policy::load(&dir, &Device::Cpu).unwrap();
-    assert_eq!(p.state_norm, low_level::normalize::NormMode::MinMax);
+    assert_eq!(
+        p.state_norm,
+        low_level::transforms::normalize::NormMode::MinMax
+    );
     let Err(err) = p.save(&dir.join("saved2")) else {
         panic!("a MIN_MAX policy is not saved as z-scores")
     };
@@ -878,7 +885,7 @@ fn bad_norm_stats_fail_at_load_and_a_non_finite_state_fails_the_request() {
         )
         .unwrap()
     };
-    let stats = |n: usize, std: f32| low_level::normalize::Stats {
+    let stats = |n: usize, std: f32| low_level::transforms::normalize::Stats {
         mean: vec![0.0; n],
         std: vec![std; n],
         q01: None,
@@ -886,7 +893,7 @@ fn bad_norm_stats_fail_at_load_and_a_non_finite_state_fails_the_request() {
         min: None,
         max: None,
     };
-    let ns = |s: low_level::normalize::Stats| NormStats {
+    let ns = |s: low_level::transforms::normalize::Stats| NormStats {
         state: s,
         actions: stats(cfg.action_dim, 1.0),
     };

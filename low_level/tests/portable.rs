@@ -6,9 +6,9 @@ use std::path::PathBuf;
 use std::sync::Mutex;
 
 use candle_core::{Device, Tensor};
-use low_level::checkpoint::RandomSource;
-use low_level::nn::Mode;
-use low_level::{device, flow, reference, Pi0Config, Pi0Model, WeightDtype};
+use low_level::model::nn::Mode;
+use low_level::model::weights::RandomSource;
+use low_level::{device, model::flow, tools::reference, Pi0Config, Pi0Model, WeightDtype};
 
 static SWITCH: Mutex<()> = Mutex::new(());
 
@@ -23,7 +23,7 @@ fn with_ops<T>(portable: bool, f: impl FnOnce() -> T) -> T {
 fn dir() -> PathBuf {
     PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../../shared/pi0-reference"
+        "/tests/data/pi0_reference"
     ))
 }
 
@@ -99,7 +99,7 @@ fn the_portable_backward_gives_the_kernels_gradients() {
         match (a, b) {
             (None, None) => {}
             (Some(a), Some(b)) => {
-                let d = reference::max_abs_diff(k, a, b).unwrap();
+                let d = low_level::compare::max_abs_diff(k, a, b).unwrap();
                 let scale = a
                     .abs()
                     .unwrap()

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use candle_core::Device;
-use low_level::checkpoint::RandomSource;
+use low_level::model::weights::RandomSource;
 use low_level::serving::numpy::{self, Item, NdArray};
 use low_level::serving::{RemoteError, RemotePolicy, ServeConfig};
 use low_level::{Image, Observation, Pi0Config, Pi0Model, Policy, WeightDtype};
@@ -38,7 +38,7 @@ fn tiny_policy(dir: &Path) -> Policy {
     .iter()
     .map(|s| s.to_string())
     .collect();
-    low_level::tokenize::train_word_level(&corpus, &tok).unwrap();
+    low_level::transforms::tokenize::train_word_level(&corpus, &tok).unwrap();
     Policy::new(model, None, Some(&tok)).unwrap()
 }
 

@@ -5,14 +5,16 @@
 //!
 //! `cargo run --release -p orchestrator --example trace_pick -- POLICY TASK SEED CHUNKS`
 //! (POLICY as `pi0 run --policy`: `expert`, `pi0:DIR`, `ws://HOST:PORT`).
-use orchestrator::policies::from_spec;
+use orchestrator::models::Models;
+use orchestrator::policies::PolicySpec;
 
 fn main() -> anyhow::Result<()> {
     let a: Vec<String> = std::env::args().skip(1).collect();
     if a.len() != 4 {
         anyhow::bail!("usage: trace_pick POLICY TASK SEED CHUNKS");
     }
-    let mut policy = from_spec(&a[0])?;
+    let spec: PolicySpec = a[0].parse().map_err(anyhow::Error::msg)?;
+    let mut policy = spec.low_level(&Models::new())?;
     let mut world = sim::World::new(&a[1], a[2].parse()?)?;
     let chunks: usize = a[3].parse()?;
     let cmd = world

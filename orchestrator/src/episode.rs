@@ -1,8 +1,9 @@
-//! One episode: the loop of DESIGN.md's data flow. Every control tick the robot observes; when the
-//! action queue is empty the low-level policy gives a chunk for the current command and the first
-//! `n_exec` actions are executed open loop (16 of 50 at 20 Hz, as the paper). The command source
-//! is asked again when the current command is done, stalled, or the re-plan period is up. Each
-//! command records its source, its ticks and the task predicate's outcome.
+//! One episode, the loop of `docs/architecture.md`'s data flow. Every control tick the robot
+//! observes; when the action queue is empty the command source may be asked for a command
+//! ([`Episode::decide`]: when the current command is done, stalled, or the re-plan period is
+//! up), the low level gives a chunk for the command in force ([`Episode::chunk`]) and its first
+//! `n_exec` actions run open loop, one per tick ([`Episode::tick`]: 16 of 50 at 20 Hz, as the
+//! paper). Each command records its source, its ticks and the task predicate's outcome.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -14,7 +15,9 @@ use planner::{CommandSource, Ended, Flat, Human, HumanQueue, Oracle, PlanContext
 use serde::{Deserialize, Serialize};
 use sim::{Observation, Outcome, TaskState, World};
 
-use crate::policies::{Action, LowLevelPolicy};
+use crate::models::Models;
+use crate::planners::PlannerSpec;
+use crate::policies::{Action, LowLevel};
 
 /// The paper's three command conditions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -39,17 +42,18 @@ impl Condition {
 
     /// The command source of this condition. Under `human`, `person` is the queue a person
     /// types into; without one (automated runs) the oracle plays the expert human. Under `hl`,
-    /// `planner` is a planner spec (`crate::planners`).
+    /// `planner` is the planner, loaded through `models`.
     pub fn source(
         self,
         person: Option<HumanQueue>,
-        planner: &str,
+        planner: &PlannerSpec,
+        models: &Models,
     ) -> anyhow::Result<Box<dyn CommandSource>> {
         Ok(match (self, person) {
             (Condition::Flat, _) => Box::new(Flat),
             (Condition::Human, Some(queue)) => Box::new(Human::new(queue)),
             (Condition::Human, None) => Box::new(Oracle::as_human()),
-            (Condition::Hl, _) => crate::planners::from_spec(planner)?,
+            (Condition::Hl, _) => planner.source(models)?,
         })
     }
 }
@@ -131,7 +135,46 @@ impl std::error::Error for EpisodeFailed {
     }
 }
 
-#[derive(Debug, Clone, Serialize)]
+/// Why a command stopped being the one in force.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EndedBy {
+    /// Its predicate said done (or the low level finished it).
+    Done,
+    /// Nothing moved towards the goal for `stall_ticks`.
+    Stalled,
+    /// The re-plan period came and the source gave another command.
+    Replanned,
+    /// The source gave another command before it was done.
+    Replaced,
+    /// The episode ended with it in force.
+    EpisodeEnd,
+    /// A part failed with it in force.
+    Error,
+}
+
+impl EndedBy {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EndedBy::Done => "done",
+            EndedBy::Stalled => "stalled",
+            EndedBy::Replanned => "replanned",
+            EndedBy::Replaced => "replaced",
+            EndedBy::EpisodeEnd => "episode_end",
+            EndedBy::Error => "error",
+        }
+    }
+}
+
+impl std::fmt::Display for EndedBy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// A command from its start to its end: the report's entry, carried whole by the
+/// `command_ended` event and stored from it as the `commands` row.
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct CommandLog {
     pub text: String,
     pub source: String,
@@ -140,8 +183,7 @@ pub struct CommandLog {
     /// The task predicate's verdict; `None` for text outside the task's vocabulary (the flat
     /// condition's whole-task prompt).
     pub outcome: Option<Outcome>,
-    /// Why it ended: done, stalled, replaced, replanned, episode_end.
-    pub ended_by: String,
+    pub ended_by: EndedBy,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -175,13 +217,11 @@ pub enum Event {
         text: String,
         source: String,
     },
+    /// The command's whole log (the event's tick is its `end_tick`: every event has a tick).
     CommandEnded {
         tick: u64,
-        text: String,
-        source: String,
-        start_tick: u64,
-        outcome: Option<Outcome>,
-        ended_by: String,
+        #[serde(flatten)]
+        command: CommandLog,
     },
     Chunk {
         tick: u64,
@@ -242,6 +282,7 @@ impl Event {
     }
 }
 
+/// The command in force.
 struct Active {
     text: String,
     source: String,
@@ -258,7 +299,7 @@ struct Active {
 /// final report is returned.
 pub fn run(
     cfg: &EpisodeConfig,
-    policy: &mut dyn LowLevelPolicy,
+    policy: &mut LowLevel,
     source: &mut dyn CommandSource,
     stop: &AtomicBool,
     on_event: impl FnMut(&Event),
@@ -269,263 +310,403 @@ pub fn run(
 /// [`run`] with an observer that may also take camera frames.
 pub fn run_observed(
     cfg: &EpisodeConfig,
-    policy: &mut dyn LowLevelPolicy,
+    policy: &mut LowLevel,
     source: &mut dyn CommandSource,
     stop: &AtomicBool,
     mut observer: impl EpisodeObserver,
 ) -> anyhow::Result<EpisodeReport> {
-    let started = Instant::now();
-    let mut world = World::new(&cfg.task, cfg.seed)?;
-    let prompt = world.prompt().to_string();
-    observer.event(&Event::Started {
-        task: world.task().name().into(),
-        condition: cfg.condition,
-        seed: cfg.seed,
-        prompt: prompt.clone(),
-    });
-    let size = policy.image_size();
-    let mut log: Vec<CommandLog> = Vec::new();
-    let mut active: Option<Active> = None;
-    let mut queue: std::collections::VecDeque<Action> = Default::default();
-    let (mut chunks, mut policy_ms) = (0usize, 0f64);
-    let mut last_score = world.score();
-    let mut waiting = false;
-    let frame_every = observer.frame_every();
-    let vocabulary: Vec<String> = world
-        .layout()
-        .vocabulary()
-        .iter()
-        .map(|c| c.to_string())
-        .collect();
-    let replan_chunks = if cfg.replan_chunks > 0 {
-        cfg.replan_chunks
-    } else {
-        source.replan_chunks()
-    };
-
+    let mut episode = Episode::start(cfg, policy, source, &mut observer)?;
     // The loop's errors end the episode, but after its commands are closed and reported.
-    let outcome = (|| -> anyhow::Result<EndReason> {
-        let end = loop {
-            if stop.load(Ordering::Relaxed) {
-                break EndReason::Stopped;
-            }
-            if last_score >= 1.0 {
-                break EndReason::Completed;
-            }
-            if world.tick() >= cfg.max_steps {
-                break EndReason::StepLimit;
-            }
-            let mut frame_obs = None;
-            if frame_every > 0 && world.tick() % frame_every == 0 {
-                let obs = world.observe(size, size)?;
-                observer.frame(world.tick(), &obs);
-                observer.event(&Event::Frame {
-                    tick: world.tick(),
-                    cameras: obs.images.iter().map(|(name, _)| name.clone()).collect(),
-                });
-                frame_obs = Some(obs);
-            }
-            if queue.is_empty() {
-                // A decision point: between chunks.
-                let (done, stalled, replan) = match &active {
-                    None => (false, false, false),
-                    Some(a) => {
-                        let outcome = predicate(&world, a);
-                        (
-                            a.policy_finished || outcome == Some(Outcome::Done),
-                            world.tick() - a.progress_tick >= cfg.stall_ticks,
-                            replan_chunks > 0 && a.chunks >= replan_chunks,
-                        )
-                    }
-                };
-                if active.is_none() || done || stalled || replan {
-                    let images = match source.image_size() {
-                        Some(s) => world
-                            .observe(s, s)?
-                            .images
-                            .into_iter()
-                            .map(|(name, img)| (name, img.data, img.width, img.height))
-                            .collect(),
-                        None => Vec::new(),
-                    };
-                    let ctx = PlanContext {
-                        task_prompt: prompt.clone(),
-                        history: log
-                            .iter()
-                            .map(|c| Ended {
-                                text: c.text.clone(),
-                                done: c.outcome == Some(Outcome::Done),
-                            })
-                            .collect(),
-                        current: active.as_ref().map(|a| a.text.clone()),
-                        current_done: done,
-                        vocabulary: vocabulary.clone(),
-                        oracle_next: world.oracle_next().map(|c| c.to_string()),
-                        images,
-                    };
-                    let proposal = source
-                        .propose(&ctx)
-                        .with_context(|| format!("the {} command source", source.name()))?;
-                    match proposal {
-                        Proposal::Command(text) => {
-                            let same = active.as_ref().is_some_and(|a| a.text == text);
-                            if same && !done {
-                                // Hi Robot: the same command again lets the low level continue.
-                                if let Some(a) = active.as_mut() {
-                                    a.chunks = 0;
-                                    a.progress_tick = world.tick();
-                                }
-                            } else {
-                                let why = if done {
-                                    "done"
-                                } else if stalled {
-                                    "stalled"
-                                } else if replan {
-                                    "replanned"
-                                } else {
-                                    "replaced"
-                                };
-                                close(&world, &mut active, &mut log, why, &mut observer);
-                                waiting = false;
-                                let now = world.task_state();
-                                observer.event(&Event::Command {
-                                    tick: world.tick(),
-                                    text: text.clone(),
-                                    source: source.name().into(),
-                                });
-                                active = Some(Active {
-                                    text,
-                                    source: source.name().to_string(),
-                                    start_tick: world.tick(),
-                                    progress_mark: progress_mark(&now),
-                                    start_state: now,
-                                    progress_tick: world.tick(),
-                                    chunks: 0,
-                                    policy_finished: false,
-                                });
-                            }
-                        }
-                        // Nothing new: the low level goes on with the current command (finishing
-                        // its motion) until a new one arrives.
-                        Proposal::Wait => {
-                            let finished = active.as_ref().is_none_or(|a| a.policy_finished);
-                            if finished && !waiting {
-                                waiting = true;
-                                let after = active.as_ref().map(|a| a.text.clone());
-                                observer.event(&Event::Waiting {
-                                    tick: world.tick(),
-                                    after,
-                                });
-                            }
-                        }
-                        Proposal::Done => break EndReason::SourceDone,
-                    }
-                }
-                match active.as_mut() {
-                    Some(a) if !a.policy_finished => {
-                        let obs = match frame_obs.take() {
-                            Some(obs) => obs,
-                            None => world.observe(size, size)?,
-                        };
-                        let t0 = Instant::now();
-                        let chunk = policy.chunk(&world, &obs, &a.text, cfg.horizon, cfg.n_exec)?;
-                        let ms = t0.elapsed().as_secs_f64() * 1e3;
-                        policy_ms += ms;
-                        chunks += 1;
-                        a.chunks += 1;
-                        if chunk.is_empty() {
-                            a.policy_finished = true;
-                        }
-                        queue.extend(chunk.into_iter().take(cfg.n_exec));
-                        observer.event(&Event::Chunk {
-                            tick: world.tick(),
-                            actions: queue.len(),
-                            policy_ms: ms,
-                        });
-                    }
-                    _ => {}
-                }
-                if queue.is_empty() {
-                    // Nothing to do (waiting for a person, or the policy has finished): hold still.
-                    queue.push_back(world.commanded());
-                }
-            }
-            let action = queue.pop_front().expect("queue filled above");
-            world.step(&action)?;
-            if cfg.realtime {
-                let due = started
-                    + std::time::Duration::from_secs_f64(world.tick() as f64 / sim::CONTROL_HZ);
-                if let Some(ahead) = due.checked_duration_since(Instant::now()) {
-                    std::thread::sleep(ahead);
-                }
-            }
-            // Read the privileged state once per tick: progress, then the score.
-            let state = world.task_state();
-            if let Some(a) = active.as_mut() {
-                let mark = progress_mark(&state);
-                if (mark - a.progress_mark).abs() > 0.01 {
-                    a.progress_mark = mark;
-                    a.progress_tick = world.tick();
-                }
-            }
-            let score = world.layout().score(&state);
-            if (score - last_score).abs() > 1e-9 {
-                last_score = score;
-                observer.event(&Event::Progress {
-                    tick: world.tick(),
-                    score,
-                });
-            }
-        };
-        Ok(end)
-    })();
-    let (end, error) = match outcome {
-        Ok(end) => (end, None),
-        Err(e) => (EndReason::Failed, Some(e)),
-    };
-    let why = if error.is_some() {
-        "error"
-    } else {
-        "episode_end"
-    };
-    close(&world, &mut active, &mut log, why, &mut observer);
-    let score = world.score();
-    observer.event(&Event::Finished {
-        tick: world.tick(),
-        score,
-        end: end.clone(),
-    });
-    let judged: Vec<&CommandLog> = log.iter().filter(|c| c.outcome.is_some()).collect();
-    let language_following = (!judged.is_empty()).then(|| {
-        judged
+    let end = episode.run_to_end(stop, &mut observer);
+    episode.finish(end, &mut observer)
+}
+
+/// An episode under way: the world, the two levels, and what has happened so far.
+pub struct Episode<'a> {
+    cfg: &'a EpisodeConfig,
+    world: World,
+    policy: &'a mut LowLevel,
+    source: &'a mut dyn CommandSource,
+    started: Instant,
+    prompt: String,
+    /// The size observations are rendered at for the low level.
+    image_size: u32,
+    vocabulary: Vec<String>,
+    replan_chunks: usize,
+    log: Vec<CommandLog>,
+    active: Option<Active>,
+    /// The rest of the chunk being executed.
+    queue: std::collections::VecDeque<Action>,
+    chunks: usize,
+    policy_ms: f64,
+    last_score: f64,
+    /// A `waiting` event has been sent since the last command.
+    waiting: bool,
+}
+
+impl<'a> Episode<'a> {
+    /// A fresh layout of the task, announced to the observer.
+    pub fn start(
+        cfg: &'a EpisodeConfig,
+        policy: &'a mut LowLevel,
+        source: &'a mut dyn CommandSource,
+        observer: &mut impl EpisodeObserver,
+    ) -> anyhow::Result<Episode<'a>> {
+        let started = Instant::now();
+        let world = World::new(&cfg.task, cfg.seed)?;
+        let prompt = world.prompt().to_string();
+        observer.event(&Event::Started {
+            task: world.task().name().into(),
+            condition: cfg.condition,
+            seed: cfg.seed,
+            prompt: prompt.clone(),
+        });
+        let vocabulary = world
+            .layout()
+            .vocabulary()
             .iter()
-            .filter(|c| c.outcome == Some(Outcome::Done))
-            .count() as f64
-            / judged.len() as f64
-    });
-    let report = EpisodeReport {
-        config: cfg.clone(),
-        prompt,
-        policy: policy.name(),
-        commands: log,
-        score,
-        language_following,
-        ticks: world.tick(),
-        chunks,
-        end,
-        wall_s: started.elapsed().as_secs_f64(),
-        policy_ms_mean: if chunks > 0 {
-            policy_ms / chunks as f64
+            .map(|c| c.to_string())
+            .collect();
+        let replan_chunks = if cfg.replan_chunks > 0 {
+            cfg.replan_chunks
         } else {
-            0.0
-        },
-    };
-    match error {
-        None => Ok(report),
-        Some(error) => Err(anyhow::Error::new(EpisodeFailed {
-            report: Box::new(report),
-            error,
-        })),
+            source.replan_chunks()
+        };
+        Ok(Episode {
+            cfg,
+            image_size: policy.image_size(),
+            last_score: world.score(),
+            world,
+            policy,
+            source,
+            started,
+            prompt,
+            vocabulary,
+            replan_chunks,
+            log: Vec::new(),
+            active: None,
+            queue: Default::default(),
+            chunks: 0,
+            policy_ms: 0.0,
+            waiting: false,
+        })
+    }
+
+    /// Ticks until the episode ends, or a part fails.
+    pub fn run_to_end(
+        &mut self,
+        stop: &AtomicBool,
+        observer: &mut impl EpisodeObserver,
+    ) -> anyhow::Result<EndReason> {
+        loop {
+            if let Some(end) = self.ended(stop) {
+                return Ok(end);
+            }
+            let frame = self.frame(observer)?;
+            if self.queue.is_empty() {
+                // A decision point: between chunks.
+                if let Some(end) = self.decide(observer)? {
+                    return Ok(end);
+                }
+                self.chunk(frame, observer)?;
+            }
+            self.tick(observer)?;
+        }
+    }
+
+    /// Whether the episode is over before this tick.
+    fn ended(&self, stop: &AtomicBool) -> Option<EndReason> {
+        if stop.load(Ordering::Relaxed) {
+            Some(EndReason::Stopped)
+        } else if self.last_score >= 1.0 {
+            Some(EndReason::Completed)
+        } else if self.world.tick() >= self.cfg.max_steps {
+            Some(EndReason::StepLimit)
+        } else {
+            None
+        }
+    }
+
+    /// The camera frames of this tick, for an observer that wants them now; the observation
+    /// is kept for the policy if it is asked at this tick.
+    fn frame(
+        &mut self,
+        observer: &mut impl EpisodeObserver,
+    ) -> anyhow::Result<Option<Observation>> {
+        let every = observer.frame_every();
+        if every == 0 || self.world.tick() % every != 0 {
+            return Ok(None);
+        }
+        let obs = self.world.observe(self.image_size, self.image_size)?;
+        observer.frame(self.world.tick(), &obs);
+        observer.event(&Event::Frame {
+            tick: self.world.tick(),
+            cameras: obs.images.iter().map(|(name, _)| name.clone()).collect(),
+        });
+        Ok(Some(obs))
+    }
+
+    /// Asks the command source when the command in force is done, stalled or due for a
+    /// re-plan (or there is none yet), and acts on its answer; `Some` when it says the task is
+    /// finished.
+    pub fn decide(
+        &mut self,
+        observer: &mut impl EpisodeObserver,
+    ) -> anyhow::Result<Option<EndReason>> {
+        let (done, stalled, replan) = match &self.active {
+            None => (false, false, false),
+            Some(a) => (
+                a.policy_finished || predicate(&self.world, a) == Some(Outcome::Done),
+                self.world.tick() - a.progress_tick >= self.cfg.stall_ticks,
+                self.replan_chunks > 0 && a.chunks >= self.replan_chunks,
+            ),
+        };
+        if !(self.active.is_none() || done || stalled || replan) {
+            return Ok(None);
+        }
+        let ctx = self.plan_context(done)?;
+        let proposal = self
+            .source
+            .propose(&ctx)
+            .with_context(|| format!("the {} command source", self.source.name()))?;
+        match proposal {
+            Proposal::Command(text) => {
+                let same = self.active.as_ref().is_some_and(|a| a.text == text);
+                if same && !done {
+                    // Hi Robot: the same command again lets the low level continue.
+                    if let Some(a) = self.active.as_mut() {
+                        a.chunks = 0;
+                        a.progress_tick = self.world.tick();
+                    }
+                } else {
+                    let why = if done {
+                        EndedBy::Done
+                    } else if stalled {
+                        EndedBy::Stalled
+                    } else if replan {
+                        EndedBy::Replanned
+                    } else {
+                        EndedBy::Replaced
+                    };
+                    self.close(why, observer);
+                    self.begin(text, observer);
+                }
+            }
+            // Nothing new: the low level goes on with the current command (finishing its
+            // motion) until a new one arrives.
+            Proposal::Wait => {
+                let finished = self.active.as_ref().is_none_or(|a| a.policy_finished);
+                if finished && !self.waiting {
+                    self.waiting = true;
+                    observer.event(&Event::Waiting {
+                        tick: self.world.tick(),
+                        after: self.active.as_ref().map(|a| a.text.clone()),
+                    });
+                }
+            }
+            Proposal::Done => return Ok(Some(EndReason::SourceDone)),
+        }
+        Ok(None)
+    }
+
+    /// What the command source is shown at a decision point.
+    fn plan_context(&mut self, current_done: bool) -> anyhow::Result<PlanContext> {
+        let images = match self.source.image_size() {
+            Some(s) => self
+                .world
+                .observe(s, s)?
+                .images
+                .into_iter()
+                .map(|(name, img)| (name, img.data, img.width, img.height))
+                .collect(),
+            None => Vec::new(),
+        };
+        Ok(PlanContext {
+            task_prompt: self.prompt.clone(),
+            history: self
+                .log
+                .iter()
+                .map(|c| Ended {
+                    text: c.text.clone(),
+                    done: c.outcome == Some(Outcome::Done),
+                })
+                .collect(),
+            current: self.active.as_ref().map(|a| a.text.clone()),
+            current_done,
+            vocabulary: self.vocabulary.clone(),
+            oracle_next: self.world.oracle_next().map(|c| c.to_string()),
+            images,
+        })
+    }
+
+    /// Puts `text` in force.
+    fn begin(&mut self, text: String, observer: &mut impl EpisodeObserver) {
+        self.waiting = false;
+        let now = self.world.task_state();
+        observer.event(&Event::Command {
+            tick: self.world.tick(),
+            text: text.clone(),
+            source: self.source.name().into(),
+        });
+        self.active = Some(Active {
+            text,
+            source: self.source.name().to_string(),
+            start_tick: self.world.tick(),
+            progress_mark: progress_mark(&now),
+            start_state: now,
+            progress_tick: self.world.tick(),
+            chunks: 0,
+            policy_finished: false,
+        });
+    }
+
+    /// Asks the low level for a chunk of the command in force (unless it has finished it);
+    /// with nothing to do, the arm holds still for a tick. `frame` is this tick's observation
+    /// when one was rendered already.
+    pub fn chunk(
+        &mut self,
+        frame: Option<Observation>,
+        observer: &mut impl EpisodeObserver,
+    ) -> anyhow::Result<()> {
+        if let Some(a) = self.active.as_mut().filter(|a| !a.policy_finished) {
+            let obs = match frame {
+                Some(obs) => obs,
+                None => self.world.observe(self.image_size, self.image_size)?,
+            };
+            let t0 = Instant::now();
+            let chunk = self.policy.chunk(
+                &self.world,
+                &obs,
+                &a.text,
+                self.cfg.horizon,
+                self.cfg.n_exec,
+            )?;
+            let ms = t0.elapsed().as_secs_f64() * 1e3;
+            self.policy_ms += ms;
+            self.chunks += 1;
+            a.chunks += 1;
+            if chunk.is_empty() {
+                a.policy_finished = true;
+            }
+            self.queue.extend(chunk.into_iter().take(self.cfg.n_exec));
+            observer.event(&Event::Chunk {
+                tick: self.world.tick(),
+                actions: self.queue.len(),
+                policy_ms: ms,
+            });
+        }
+        if self.queue.is_empty() {
+            // Nothing to do (waiting for a person, or the policy has finished): hold still.
+            self.queue.push_back(self.world.commanded());
+        }
+        Ok(())
+    }
+
+    /// Executes the next action, paced at 20 Hz if asked, and records what moved.
+    pub fn tick(&mut self, observer: &mut impl EpisodeObserver) -> anyhow::Result<()> {
+        let action = self
+            .queue
+            .pop_front()
+            .ok_or_else(|| anyhow::anyhow!("no action to execute at tick {}", self.world.tick()))?;
+        self.world.step(&action)?;
+        if self.cfg.realtime {
+            let due = self.started
+                + std::time::Duration::from_secs_f64(self.world.tick() as f64 / sim::CONTROL_HZ);
+            if let Some(ahead) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(ahead);
+            }
+        }
+        // Read the privileged state once per tick: progress, then the score.
+        let state = self.world.task_state();
+        if let Some(a) = self.active.as_mut() {
+            let mark = progress_mark(&state);
+            if (mark - a.progress_mark).abs() > 0.01 {
+                a.progress_mark = mark;
+                a.progress_tick = self.world.tick();
+            }
+        }
+        let score = self.world.layout().score(&state);
+        if (score - self.last_score).abs() > 1e-9 {
+            self.last_score = score;
+            observer.event(&Event::Progress {
+                tick: self.world.tick(),
+                score,
+            });
+        }
+        Ok(())
+    }
+
+    /// Closes the command in force, logs it and tells the observer.
+    fn close(&mut self, why: EndedBy, observer: &mut impl EpisodeObserver) {
+        let Some(a) = self.active.take() else { return };
+        let entry = CommandLog {
+            outcome: predicate(&self.world, &a),
+            text: a.text,
+            source: a.source,
+            start_tick: a.start_tick,
+            end_tick: self.world.tick(),
+            ended_by: why,
+        };
+        observer.event(&Event::CommandEnded {
+            tick: entry.end_tick,
+            command: entry.clone(),
+        });
+        self.log.push(entry);
+    }
+
+    /// Closes the last command and reports; a failed episode's report rides on its error.
+    pub fn finish(
+        mut self,
+        end: anyhow::Result<EndReason>,
+        observer: &mut impl EpisodeObserver,
+    ) -> anyhow::Result<EpisodeReport> {
+        let (end, error) = match end {
+            Ok(end) => (end, None),
+            Err(e) => (EndReason::Failed, Some(e)),
+        };
+        let why = match error {
+            Some(_) => EndedBy::Error,
+            None => EndedBy::EpisodeEnd,
+        };
+        self.close(why, observer);
+        let score = self.world.score();
+        observer.event(&Event::Finished {
+            tick: self.world.tick(),
+            score,
+            end: end.clone(),
+        });
+        let judged: Vec<&CommandLog> = self.log.iter().filter(|c| c.outcome.is_some()).collect();
+        let language_following = (!judged.is_empty()).then(|| {
+            judged
+                .iter()
+                .filter(|c| c.outcome == Some(Outcome::Done))
+                .count() as f64
+                / judged.len() as f64
+        });
+        let report = EpisodeReport {
+            config: self.cfg.clone(),
+            prompt: self.prompt,
+            policy: self.policy.name(),
+            commands: self.log,
+            score,
+            language_following,
+            ticks: self.world.tick(),
+            chunks: self.chunks,
+            end,
+            wall_s: self.started.elapsed().as_secs_f64(),
+            policy_ms_mean: if self.chunks > 0 {
+                self.policy_ms / self.chunks as f64
+            } else {
+                0.0
+            },
+        };
+        match error {
+            None => Ok(report),
+            Some(error) => Err(anyhow::Error::new(EpisodeFailed {
+                report: Box::new(report),
+                error,
+            })),
+        }
     }
 }
 
@@ -543,35 +724,6 @@ fn progress_mark(s: &TaskState) -> f64 {
         .map(|o| (o.pos[0] + o.pos[1] + o.pos[2]) * 100.0)
         .sum();
     objects + (s.gripper_pos[0] + s.gripper_pos[1] + s.gripper_pos[2]) * 100.0
-}
-
-fn close(
-    world: &World,
-    active: &mut Option<Active>,
-    log: &mut Vec<CommandLog>,
-    why: &str,
-    observer: &mut impl EpisodeObserver,
-) {
-    let Some(a) = active.take() else { return };
-    let outcome = predicate(world, &a);
-    let entry = CommandLog {
-        text: a.text,
-        source: a.source,
-        start_tick: a.start_tick,
-        end_tick: world.tick(),
-        outcome,
-        ended_by: why.to_string(),
-    };
-    let ev = Event::CommandEnded {
-        tick: entry.end_tick,
-        text: entry.text.clone(),
-        source: entry.source.clone(),
-        start_tick: entry.start_tick,
-        outcome: entry.outcome.clone(),
-        ended_by: entry.ended_by.clone(),
-    };
-    log.push(entry);
-    observer.event(&ev);
 }
 
 /// A stop flag shared with whoever may end the episode early.

@@ -14,7 +14,9 @@ use serde::Serialize;
 use sim::TaskKind;
 
 use crate::episode::{self, Condition, EndReason, EpisodeConfig, EpisodeReport};
-use crate::policies;
+use crate::models::Models;
+use crate::planners::PlannerSpec;
+use crate::policies::PolicySpec;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalSpec {
@@ -126,17 +128,26 @@ pub struct EvalResults {
 /// Runs every episode of the spec, `jobs` at a time; `tick` is called after each episode with
 /// (episodes done, total).
 pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Result<EvalResults> {
-    crate::policies::check_spec(&spec.policy).map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
-    if spec.conditions.contains(&Condition::Hl) {
-        crate::planners::check_spec(&spec.planner)
-            .map_err(|e| anyhow::anyhow!("--planner: {e}"))?;
-    }
-    // Built once before any episode, so a planner that cannot load fails the command up front
-    // rather than after hours of episodes whose results would then be lost.
+    let policy: PolicySpec = spec
+        .policy
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
+    let planner: PlannerSpec = if spec.conditions.contains(&Condition::Hl) {
+        spec.planner
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--planner: {e}"))?
+    } else {
+        PlannerSpec::Oracle
+    };
+    // Every episode shares the checkpoints loaded here. Built once before any episode, so a
+    // policy or planner that cannot load fails the command up front rather than after hours of
+    // episodes whose results would then be lost.
+    let models = Models::new();
+    drop(policy.low_level(&models)?);
     let sources = spec
         .conditions
         .iter()
-        .map(|&c| Ok((c, c.source(None, &spec.planner)?.name().to_string())))
+        .map(|&c| Ok((c, c.source(None, &planner, &models)?.name().to_string())))
         .collect::<anyhow::Result<Vec<_>>>()?;
     let started = Instant::now();
     let mut work = Vec::new();
@@ -158,7 +169,7 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
                 let Some(&(task, condition, seed)) = work.get(i) else {
                     break;
                 };
-                let r = one(spec, task, condition, seed);
+                let r = one(spec, &policy, &planner, &models, task, condition, seed);
                 results.lock().unwrap_or_else(|p| p.into_inner())[i] = Some(r);
                 tick(done.fetch_add(1, Ordering::Relaxed) + 1, total);
             });
@@ -202,15 +213,23 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
     })
 }
 
-fn one(spec: &EvalSpec, task: TaskKind, condition: Condition, seed: u64) -> EpisodeResult {
+fn one(
+    spec: &EvalSpec,
+    policy: &PolicySpec,
+    planner: &PlannerSpec,
+    models: &Models,
+    task: TaskKind,
+    condition: Condition,
+    seed: u64,
+) -> EpisodeResult {
     let mut cfg = EpisodeConfig::new(task.name(), condition, seed);
     cfg.max_steps = spec.max_steps;
     cfg.n_exec = spec.n_exec;
     let stop = episode::stop_flag();
     let report: anyhow::Result<EpisodeReport> = (|| {
-        let mut policy = policies::from_spec(&spec.policy)?;
-        let mut source = condition.source(None, &spec.planner)?;
-        episode::run(&cfg, policy.as_mut(), source.as_mut(), &stop, |_| {})
+        let mut policy = policy.low_level(models)?;
+        let mut source = condition.source(None, planner, models)?;
+        episode::run(&cfg, &mut policy, source.as_mut(), &stop, |_| {})
     })();
     match report {
         Ok(r) => EpisodeResult {

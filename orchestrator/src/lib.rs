@@ -5,6 +5,7 @@ pub mod charts;
 pub mod client;
 pub mod episode;
 pub mod eval;
+pub mod models;
 pub mod planner_server;
 pub mod planners;
 pub mod policies;

@@ -25,7 +25,7 @@ fn main() -> std::process::ExitCode {
 
 /// The model's passes free and reallocate the same large activation buffers over and over; with
 /// glibc's defaults each one is a fresh mmap and a storm of page faults (a third of a training
-/// step, DESIGN.md). Serving them from a heap that is not trimmed keeps the pages mapped.
+/// step, docs/architecture.md). Serving them from a heap that is not trimmed keeps the pages mapped.
 fn keep_large_buffers() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only tunes the allocator; it is called before any other thread exists.

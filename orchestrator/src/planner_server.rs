@@ -164,8 +164,8 @@ async fn completions(
         let cams = &planner.config().cameras;
         let mut images = Vec::new();
         for (i, (name, png)) in query.images.iter().enumerate() {
-            let (rgb, (h, w)) =
-                low_level::dataset::decode_png(png).map_err(|e| format!("image {i}: {e}"))?;
+            let (rgb, (h, w)) = low_level::lerobot::dataset::decode_png(png)
+                .map_err(|e| format!("image {i}: {e}"))?;
             let name = if name.is_empty() {
                 cams.get(i).cloned().unwrap_or_default()
             } else {

@@ -1,81 +1,130 @@
 //! High-level planners for the `hl` condition, named by a spec wherever a planner is taken (the
-//! CLI's `--planner`, the API's `planner` field): `vlm:DIR` (the in-house VLM checkpoint, the
-//! default), `openai:URL[#MODEL[@SIZE]]` (an OpenAI-compatible chat-completions server, images
-//! sent at SIZE px, 224 by default; the key, if it wants one, from `PI0_PLANNER_API_KEY`; prompt
-//! templates from the folder `PI0_PLANNER_PROMPTS` names, else those compiled in from
-//! `prompts/`), or `oracle` (the privileged oracle standing in, for checks of the pipeline;
-//! labelled as such in every report).
+//! CLI's `--planner`, the API's `planner` field) and parsed once there: `vlm:DIR` (the in-house
+//! VLM checkpoint, the default), `openai:URL[#MODEL[@SIZE]]` (an OpenAI-compatible
+//! chat-completions server, images sent at SIZE px, 224 by default; the key, if it wants one,
+//! from `PI0_PLANNER_API_KEY`; prompt templates from the folder `PI0_PLANNER_PROMPTS` names,
+//! else those compiled in from `prompts/`), or `oracle` (the privileged oracle standing in, for
+//! checks of the pipeline; labelled as such in every report).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-use anyhow::Context;
 use planner::openai::{OpenAiConfig, OpenAiPlanner, Templates};
-use planner::vlm::VlmPlanner;
 use planner::{CommandSource, Oracle};
+
+use crate::models::Models;
 
 /// The shipped planner checkpoint.
 pub const DEFAULT_PLANNER: &str = "vlm:checkpoints/planner";
 
-pub fn from_spec(spec: &str) -> anyhow::Result<Box<dyn CommandSource>> {
-    check_spec(spec).map_err(anyhow::Error::msg)?;
-    if spec == "oracle" {
-        return Ok(Box::new(Oracle::as_planner_standin()));
-    }
-    if let Some(dir) = spec.strip_prefix("vlm:") {
-        let p = VlmPlanner::load(Path::new(dir))
-            .with_context(|| format!("loading the planner checkpoint {dir}"))?;
-        return Ok(Box::new(p));
-    }
-    let rest = spec.strip_prefix("openai:").unwrap_or(spec);
-    let (url, model) = rest.split_once('#').unwrap_or((rest, "pi0-planner"));
-    let (model, size) = match model.split_once('@') {
-        Some((m, s)) => (m, Some(s.parse::<u32>().context("the planner image size")?)),
-        None => (model, None),
-    };
-    let mut cfg = OpenAiConfig::new(url, model);
-    if let Some(s) = size {
-        cfg.image_size = s;
-    }
-    cfg.api_key = std::env::var("PI0_PLANNER_API_KEY")
-        .ok()
-        .filter(|k| !k.is_empty());
-    let templates = match std::env::var_os("PI0_PLANNER_PROMPTS") {
-        Some(dir) => Templates::from_dir(Path::new(&dir))?,
-        None => Templates::default(),
-    };
-    Ok(Box::new(OpenAiPlanner::new(cfg, templates)))
+/// A planner as a user names it; its `Display` gives back the text it was parsed from.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub enum PlannerSpec {
+    Oracle,
+    Vlm(PathBuf),
+    OpenAi {
+        url: String,
+        /// `None`: `pi0-planner`, the name `pi0 serve-planner` answers to.
+        model: Option<String>,
+        image_size: Option<u32>,
+    },
 }
 
-/// Whether a spec is well formed (and a `vlm:` folder exists), with the reason if not.
-pub fn check_spec(spec: &str) -> Result<(), String> {
-    if spec == "oracle" {
-        return Ok(());
-    }
-    if let Some(dir) = spec.strip_prefix("vlm:") {
-        let p = Path::new(dir);
-        if dir.is_empty() || !p.is_dir() {
-            return Err(format!("planner checkpoint folder {dir:?} does not exist"));
+impl std::str::FromStr for PlannerSpec {
+    type Err = String;
+
+    /// Checks the spec (a `vlm:` folder must exist) without loading anything.
+    fn from_str(spec: &str) -> Result<PlannerSpec, String> {
+        if spec == "oracle" {
+            return Ok(PlannerSpec::Oracle);
         }
-        return Ok(());
-    }
-    if let Some(rest) = spec.strip_prefix("openai:") {
-        let (url, model) = rest.split_once('#').unwrap_or((rest, ""));
-        if let Some((_, size)) = model.split_once('@') {
-            if !size.parse::<u32>().is_ok_and(|s| (16..=1024).contains(&s)) {
+        if let Some(dir) = spec.strip_prefix("vlm:") {
+            if dir.is_empty() || !Path::new(dir).is_dir() {
+                return Err(format!("planner checkpoint folder {dir:?} does not exist"));
+            }
+            return Ok(PlannerSpec::Vlm(PathBuf::from(dir)));
+        }
+        if let Some(rest) = spec.strip_prefix("openai:") {
+            let (url, model) = match rest.split_once('#') {
+                Some((url, model)) => (url, Some(model)),
+                None => (rest, None),
+            };
+            let (model, image_size) = match model.map(|m| m.split_once('@')) {
+                Some(Some((m, size))) => match size.parse::<u32>() {
+                    Ok(s) if (16..=1024).contains(&s) => (Some(m), Some(s)),
+                    _ => {
+                        return Err(format!(
+                            "openai planner image size {size:?} must be a number of pixels, \
+                             16 to 1024"
+                        ))
+                    }
+                },
+                _ => (model, None),
+            };
+            if !(url.starts_with("http://") || url.starts_with("https://")) {
                 return Err(format!(
-                    "openai planner image size {size:?} must be a number of pixels, 16 to 1024"
+                    "openai planner URL {url:?} must start with http:// or https:// (e.g. \
+                     openai:http://127.0.0.1:8090/v1#pi0-planner@96)"
                 ));
             }
+            return Ok(PlannerSpec::OpenAi {
+                url: url.to_string(),
+                model: model.map(str::to_string),
+                image_size,
+            });
         }
-        if url.starts_with("http://") || url.starts_with("https://") {
-            return Ok(());
-        }
-        return Err(format!(
-            "openai planner URL {url:?} must start with http:// or https:// (e.g. \
-             openai:http://127.0.0.1:8090/v1#pi0-planner@96)"
-        ));
+        Err(format!(
+            "unknown planner {spec:?}: use vlm:DIR, openai:URL[#MODEL[@SIZE]] or oracle"
+        ))
     }
-    Err(format!(
-        "unknown planner {spec:?}: use vlm:DIR, openai:URL[#MODEL[@SIZE]] or oracle"
-    ))
+}
+
+impl std::fmt::Display for PlannerSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PlannerSpec::Oracle => write!(f, "oracle"),
+            PlannerSpec::Vlm(dir) => write!(f, "vlm:{}", dir.display()),
+            PlannerSpec::OpenAi {
+                url,
+                model,
+                image_size,
+            } => {
+                write!(f, "openai:{url}")?;
+                if let Some(m) = model {
+                    write!(f, "#{m}")?;
+                }
+                match image_size {
+                    Some(s) => write!(f, "@{s}"),
+                    None => Ok(()),
+                }
+            }
+        }
+    }
+}
+
+impl PlannerSpec {
+    /// The planner for one episode; a VLM checkpoint comes from `models`, loaded once.
+    pub fn source(&self, models: &Models) -> anyhow::Result<Box<dyn CommandSource>> {
+        Ok(match self {
+            PlannerSpec::Oracle => Box::new(Oracle::as_planner_standin()),
+            PlannerSpec::Vlm(dir) => Box::new(models.planner(dir)?),
+            PlannerSpec::OpenAi {
+                url,
+                model,
+                image_size,
+            } => {
+                let mut cfg = OpenAiConfig::new(url, model.as_deref().unwrap_or("pi0-planner"));
+                if let Some(s) = image_size {
+                    cfg.image_size = *s;
+                }
+                cfg.api_key = std::env::var("PI0_PLANNER_API_KEY")
+                    .ok()
+                    .filter(|k| !k.is_empty());
+                let templates = match std::env::var_os("PI0_PLANNER_PROMPTS") {
+                    Some(dir) => Templates::from_dir(Path::new(&dir))?,
+                    None => Templates::default(),
+                };
+                Box::new(OpenAiPlanner::new(cfg, templates))
+            }
+        })
+    }
 }

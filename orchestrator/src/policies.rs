@@ -1,9 +1,10 @@
-//! Low-level policies behind one trait: the scripted expert (a privileged stand-in until a trained
-//! checkpoint exists), a local π0 checkpoint, and a remote policy server speaking openpi's
-//! websocket protocol. Each turns (observation, command) into a chunk of joint-position actions.
+//! The low levels an episode can drive, each turning a command into a chunk of joint-position
+//! actions: π0 (a local checkpoint, or a policy server speaking openpi's websocket protocol),
+//! which observes as a robot would, and the scripted expert, which reads the world's privileged
+//! state. [`LowLevel`] keeps the two apart in the type, so no learned policy is handed the world.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use sim::expert::{Expert, ExpertStatus};
@@ -11,8 +12,10 @@ use sim::{Observation, World, ACTION_DIM};
 
 pub type Action = [f32; ACTION_DIM];
 
-pub trait LowLevelPolicy {
-    /// Recorded in episode reports ("expert", "pi0:checkpoints/pi0_sim").
+/// A learned low-level policy: it sees what a robot would (the cameras, the proprio state) and
+/// the command, never the simulator's state.
+pub trait LowLevelPolicy: Send {
+    /// Recorded in episode reports ("pi0:checkpoints/pi0", "ws://127.0.0.1:8000").
     fn name(&self) -> String;
     /// The image size the policy wants its observations at.
     fn image_size(&self) -> u32;
@@ -21,12 +24,69 @@ pub trait LowLevelPolicy {
     /// than that. An empty chunk means the policy considers the command finished.
     fn chunk(
         &mut self,
-        world: &World,
         obs: &Observation,
         command: &str,
         horizon: usize,
         executes: usize,
     ) -> anyhow::Result<Vec<Action>>;
+}
+
+/// A low level that reads the world's privileged state instead of observing it: the scripted
+/// expert, which labels demonstrations and stands in where no trained policy is wanted.
+pub trait PrivilegedPolicy: Send {
+    fn name(&self) -> String;
+    /// As [`LowLevelPolicy::chunk`], planned from the world itself.
+    fn chunk(
+        &mut self,
+        world: &World,
+        command: &str,
+        horizon: usize,
+        executes: usize,
+    ) -> anyhow::Result<Vec<Action>>;
+}
+
+/// What the episode loop drives: the type says which kind of low level may read the world.
+pub enum LowLevel {
+    Learned(Box<dyn LowLevelPolicy>),
+    Privileged(Box<dyn PrivilegedPolicy>),
+}
+
+impl LowLevel {
+    /// The scripted expert.
+    pub fn expert() -> LowLevel {
+        LowLevel::Privileged(Box::new(ExpertPolicy::new()))
+    }
+
+    pub fn name(&self) -> String {
+        match self {
+            LowLevel::Learned(p) => p.name(),
+            LowLevel::Privileged(p) => p.name(),
+        }
+    }
+
+    /// The size observations are rendered at: the learned policy's, or 96 px for the record
+    /// where the expert reads privileged state.
+    pub fn image_size(&self) -> u32 {
+        match self {
+            LowLevel::Learned(p) => p.image_size(),
+            LowLevel::Privileged(_) => 96,
+        }
+    }
+
+    /// The next chunk: a learned policy from `obs`, a privileged one from `world`.
+    pub fn chunk(
+        &mut self,
+        world: &World,
+        obs: &Observation,
+        command: &str,
+        horizon: usize,
+        executes: usize,
+    ) -> anyhow::Result<Vec<Action>> {
+        match self {
+            LowLevel::Learned(p) => p.chunk(obs, command, horizon, executes),
+            LowLevel::Privileged(p) => p.chunk(world, command, horizon, executes),
+        }
+    }
 }
 
 /// The scripted expert. A command from the task's vocabulary is carried out as given; any other
@@ -52,20 +112,14 @@ impl Default for ExpertPolicy {
     }
 }
 
-impl LowLevelPolicy for ExpertPolicy {
+impl PrivilegedPolicy for ExpertPolicy {
     fn name(&self) -> String {
         "expert".into()
-    }
-
-    fn image_size(&self) -> u32 {
-        // The expert reads privileged state; observations are rendered for the record only.
-        96
     }
 
     fn chunk(
         &mut self,
         world: &World,
-        _obs: &Observation,
         command: &str,
         horizon: usize,
         executes: usize,
@@ -135,7 +189,7 @@ impl Pi0Policy {
         Ok(Pi0Policy::new(Box::new(remote), url.to_string()))
     }
 
-    fn new(policy: Box<dyn low_level::ChunkPolicy>, label: String) -> Pi0Policy {
+    pub fn new(policy: Box<dyn low_level::ChunkPolicy>, label: String) -> Pi0Policy {
         // openpi's own servers send no image size: render at the model's usual 224.
         let size = policy.image_size().unwrap_or(224);
         Pi0Policy {
@@ -157,7 +211,6 @@ impl LowLevelPolicy for Pi0Policy {
 
     fn chunk(
         &mut self,
-        _world: &World,
         obs: &Observation,
         command: &str,
         horizon: usize,
@@ -207,38 +260,64 @@ fn robot_actions(chunk: &low_level::ActionChunk, horizon: usize) -> anyhow::Resu
         .collect()
 }
 
-/// Picks a policy by name: `expert`, `pi0:DIR` for a checkpoint folder, or `ws://HOST:PORT`
-/// for a policy server.
-pub fn from_spec(spec: &str) -> anyhow::Result<Box<dyn LowLevelPolicy>> {
-    match spec {
-        "expert" => Ok(Box::new(ExpertPolicy::new())),
-        s if s.starts_with("pi0:") => Ok(Box::new(Pi0Policy::load(Path::new(&s[4..]))?)),
-        s if s.starts_with("ws://") => Ok(Box::new(Pi0Policy::connect(s)?)),
-        other => anyhow::bail!(
-            "unknown policy {other:?}: use `expert`, `pi0:CHECKPOINT_DIR` or `ws://HOST:PORT`"
-        ),
+/// A low-level policy as a user names it (`--policy`, the API's `policy`), parsed once where
+/// it comes in: `expert`, `pi0:DIR` for a checkpoint folder, or `ws://HOST:PORT[?robot=R]` for
+/// a policy server.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub enum PolicySpec {
+    Expert,
+    Checkpoint(PathBuf),
+    Server(String),
+}
+
+impl std::str::FromStr for PolicySpec {
+    type Err = String;
+
+    /// Checks the spec without loading it (a folder must hold a `config.json`), so a typo fails
+    /// a request or a command up front and not each episode.
+    fn from_str(spec: &str) -> Result<PolicySpec, String> {
+        match spec {
+            "expert" => Ok(PolicySpec::Expert),
+            s if s.starts_with("pi0:") => {
+                let dir = Path::new(&s[4..]);
+                if dir.join("config.json").is_file() {
+                    Ok(PolicySpec::Checkpoint(dir.to_path_buf()))
+                } else {
+                    Err(format!(
+                        "{}: no config.json there, so not a π0 checkpoint folder",
+                        dir.display()
+                    ))
+                }
+            }
+            s if s.starts_with("ws://") && s.len() > 5 => Ok(PolicySpec::Server(s.to_string())),
+            other => Err(format!(
+                "unknown policy {other:?}: use \"expert\", \"pi0:CHECKPOINT_DIR\" or \"ws://HOST:PORT\""
+            )),
+        }
     }
 }
 
-/// Checks a policy spec without loading it, so a typo fails a request or a command up front and
-/// not each episode.
-pub fn check_spec(spec: &str) -> Result<(), String> {
-    match spec {
-        "expert" => Ok(()),
-        s if s.starts_with("pi0:") => {
-            let dir = Path::new(&s[4..]);
-            if dir.join("config.json").is_file() {
-                Ok(())
-            } else {
-                Err(format!(
-                    "{}: no config.json there, so not a π0 checkpoint folder",
-                    dir.display()
-                ))
-            }
+impl std::fmt::Display for PolicySpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PolicySpec::Expert => write!(f, "expert"),
+            PolicySpec::Checkpoint(dir) => write!(f, "pi0:{}", dir.display()),
+            PolicySpec::Server(url) => write!(f, "{url}"),
         }
-        s if s.starts_with("ws://") && s.len() > 5 => Ok(()),
-        other => Err(format!(
-            "unknown policy {other:?}: use \"expert\", \"pi0:CHECKPOINT_DIR\" or \"ws://HOST:PORT\""
-        )),
+    }
+}
+
+impl PolicySpec {
+    /// A fresh low level for one episode: checkpoints come from `models`, loaded once and
+    /// shared; a server gets a connection of its own.
+    pub fn low_level(&self, models: &crate::models::Models) -> anyhow::Result<LowLevel> {
+        Ok(match self {
+            PolicySpec::Expert => LowLevel::expert(),
+            PolicySpec::Checkpoint(dir) => {
+                let policy = models.policy(dir)?;
+                LowLevel::Learned(Box::new(Pi0Policy::new(Box::new(policy), self.to_string())))
+            }
+            PolicySpec::Server(url) => LowLevel::Learned(Box::new(Pi0Policy::connect(url)?)),
+        })
     }
 }

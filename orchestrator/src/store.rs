@@ -41,6 +41,65 @@ pub enum StoreError {
 
 pub type Result<T> = std::result::Result<T, StoreError>;
 
+/// Where an episode is in its life, as stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeStatus {
+    Queued,
+    Running,
+    Finished,
+    Stopped,
+    Failed,
+    /// Its server stopped or died while it was queued or running.
+    Interrupted,
+}
+
+impl EpisodeStatus {
+    pub const ALL: [EpisodeStatus; 6] = [
+        EpisodeStatus::Queued,
+        EpisodeStatus::Running,
+        EpisodeStatus::Finished,
+        EpisodeStatus::Stopped,
+        EpisodeStatus::Failed,
+        EpisodeStatus::Interrupted,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EpisodeStatus::Queued => "queued",
+            EpisodeStatus::Running => "running",
+            EpisodeStatus::Finished => "finished",
+            EpisodeStatus::Stopped => "stopped",
+            EpisodeStatus::Failed => "failed",
+            EpisodeStatus::Interrupted => "interrupted",
+        }
+    }
+
+    /// Queued or running.
+    pub fn is_live(self) -> bool {
+        matches!(self, EpisodeStatus::Queued | EpisodeStatus::Running)
+    }
+}
+
+impl std::str::FromStr for EpisodeStatus {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<EpisodeStatus, String> {
+        EpisodeStatus::ALL
+            .into_iter()
+            .find(|st| st.as_str() == s)
+            .ok_or_else(|| {
+                let all: Vec<&str> = EpisodeStatus::ALL.iter().map(|s| s.as_str()).collect();
+                format!("unknown status {s:?}: use one of {}", all.join(", "))
+            })
+    }
+}
+
+impl std::fmt::Display for EpisodeStatus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// An episode as listed and fetched.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct EpisodeRow {
@@ -69,7 +128,7 @@ pub struct StoredEvent {
 /// Filters for listing episodes; `None` matches anything.
 #[derive(Debug, Clone, Default)]
 pub struct EpisodeFilter {
-    pub status: Option<String>,
+    pub status: Option<EpisodeStatus>,
     pub task: Option<String>,
     pub condition: Option<String>,
     pub limit: i64,
@@ -214,29 +273,13 @@ impl Store {
         .execute(&mut *tx)
         .await
         .map_err(|e| self.db(e))?;
-        if let Event::CommandEnded {
-            tick,
-            text,
-            source,
-            start_tick,
-            outcome,
-            ended_by,
-        } = ev
-        {
+        if let Event::CommandEnded { command: c, .. } = ev {
             let seq: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM commands WHERE episode_id = ?")
                 .bind(id)
                 .fetch_one(&mut *tx)
                 .await
                 .map_err(|e| self.db(e))?;
-            let c = CommandLog {
-                text: text.clone(),
-                source: source.clone(),
-                start_tick: *start_tick,
-                end_tick: *tick,
-                outcome: outcome.clone(),
-                ended_by: ended_by.clone(),
-            };
-            insert_command(&mut tx, id, seq, &c)
+            insert_command(&mut tx, id, seq, c)
                 .await
                 .map_err(|e| self.db(e))?;
         }
@@ -244,29 +287,21 @@ impl Store {
         Ok(())
     }
 
-    /// Writes the final report: status, score, and the commands (those already stored from
-    /// their events are kept as they are).
+    /// Writes the final report: status and score. Its commands are stored already, each with
+    /// the event that ended it.
     pub async fn finish_episode(
         &self,
         id: &str,
-        status: &str,
+        status: EpisodeStatus,
         report: Option<&EpisodeReport>,
         error: Option<&str>,
     ) -> Result<()> {
-        let scored = report.filter(|_| status != "failed");
-        let mut tx = self.pool.begin().await.map_err(|e| self.db(e))?;
-        if let Some(r) = report {
-            for (seq, c) in r.commands.iter().enumerate() {
-                insert_command(&mut tx, id, seq as i64, c)
-                    .await
-                    .map_err(|e| self.db(e))?;
-            }
-        }
+        let scored = report.filter(|_| status != EpisodeStatus::Failed);
         let res = sqlx::query(
             "UPDATE episodes SET status = ?, report_json = ?, score = ?, language_following = ?, error = ?,
              finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ?",
         )
-        .bind(status)
+        .bind(status.as_str())
         .bind(report.map(|r| serde_json::to_string(r).expect("report serializes")))
         // A failed episode keeps its partial report but no score: like `pi0 eval`, it counts as
         // failed rather than as the score it had reached.
@@ -274,13 +309,12 @@ impl Store {
         .bind(scored.and_then(|r| r.language_following))
         .bind(error)
         .bind(id)
-        .execute(&mut *tx)
+        .execute(&self.pool)
         .await
         .map_err(|e| self.db(e))?;
         if res.rows_affected() == 0 {
             return Err(StoreError::NotFound(id.to_string()));
         }
-        tx.commit().await.map_err(|e| self.db(e))?;
         Ok(())
     }
 
@@ -311,7 +345,7 @@ impl Store {
             "{SELECT_EPISODE} WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR task = ?2)
              AND (?3 IS NULL OR condition = ?3) ORDER BY created_at DESC, id LIMIT ?4 OFFSET ?5"
         ))
-        .bind(&f.status)
+        .bind(f.status.map(EpisodeStatus::as_str))
         .bind(&f.task)
         .bind(&f.condition)
         .bind(if f.limit > 0 { f.limit } else { 50 })
@@ -431,7 +465,7 @@ async fn insert_command(
     .bind(c.start_tick as i64)
     .bind(c.end_tick as i64)
     .bind(c.outcome.as_ref().map(|o| serde_json::to_string(o).expect("outcome serializes")))
-    .bind(&c.ended_by)
+    .bind(c.ended_by.as_str())
     .execute(&mut **tx)
     .await?;
     Ok(())

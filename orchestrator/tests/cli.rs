@@ -124,7 +124,10 @@ fn bad_input_exits_nonzero_with_a_clear_message() {
 
 #[test]
 fn reference_check_matches_lerobot_golden_tensors() {
-    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/pi0-reference");
+    let dir = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../low_level/tests/data/pi0_reference"
+    );
     let o = pi0(&["reference-check", dir]);
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(
@@ -144,7 +147,10 @@ fn reference_check_matches_lerobot_golden_tensors() {
 /// this binary cannot use is refused by name.
 #[test]
 fn reference_check_passes_on_the_portable_ops_and_devices_are_checked() {
-    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/pi0-reference");
+    let dir = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../low_level/tests/data/pi0_reference"
+    );
     let o = pi0(&["--portable-ops", "reference-check", dir]);
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(

@@ -2,8 +2,8 @@
 //! concurrent episodes write without losing or mixing rows.
 
 use orchestrator::episode::{self, Condition, EpisodeConfig, EpisodeReport, Event};
-use orchestrator::policies::ExpertPolicy;
-use orchestrator::store::{EpisodeFilter, Store, StoreError};
+use orchestrator::policies::LowLevel;
+use orchestrator::store::{EpisodeFilter, EpisodeStatus, Store, StoreError};
 use planner::Oracle;
 
 /// A short real episode: its events and report.
@@ -13,7 +13,7 @@ fn short_episode(seed: u64) -> (EpisodeConfig, Vec<Event>, EpisodeReport) {
     let mut events = Vec::new();
     let report = episode::run(
         &cfg,
-        &mut ExpertPolicy::new(),
+        &mut LowLevel::expert(),
         &mut Oracle::as_human(),
         &episode::stop_flag(),
         |e| events.push(e.clone()),
@@ -34,7 +34,7 @@ async fn an_episode_round_trips() {
         store.append_event("ep1", i as i64, e).await.unwrap();
     }
     store
-        .finish_episode("ep1", "finished", Some(&report), None)
+        .finish_episode("ep1", EpisodeStatus::Finished, Some(&report), None)
         .await
         .unwrap();
     let row = store.episode("ep1").await.unwrap();
@@ -83,7 +83,7 @@ async fn a_restart_marks_unfinished_episodes_interrupted_and_loses_no_rows() {
             store.append_event("done", i as i64, e).await.unwrap();
         }
         store
-            .finish_episode("done", "finished", Some(&report), None)
+            .finish_episode("done", EpisodeStatus::Finished, Some(&report), None)
             .await
             .unwrap();
         store.create_episode("mid", &cfg, "expert").await.unwrap();
@@ -147,7 +147,7 @@ async fn concurrent_episodes_do_not_corrupt_each_other() {
     }
     let running = store
         .list(&EpisodeFilter {
-            status: Some("running".into()),
+            status: Some(EpisodeStatus::Running),
             limit: 5,
             ..Default::default()
         })
@@ -156,7 +156,7 @@ async fn concurrent_episodes_do_not_corrupt_each_other() {
     assert_eq!(running.len(), 5, "pagination limit");
     let page2 = store
         .list(&EpisodeFilter {
-            status: Some("running".into()),
+            status: Some(EpisodeStatus::Running),
             limit: 5,
             offset: 5,
             ..Default::default()

@@ -150,7 +150,7 @@ impl OpenAiPlanner {
         let mut content = vec![json!({"type": "text", "text": self.templates.user_message(ctx)})];
         for (name, rgb, w, h) in &ctx.images {
             let b64 = base64::engine::general_purpose::STANDARD.encode(
-                low_level::dataset::encode_png(rgb, *w, *h)
+                low_level::lerobot::dataset::encode_png(rgb, *w, *h)
                     .map_err(|e| Error::Backend(format!("camera {name}: {e}")))?,
             );
             content.push(json!({"type": "text", "text": format!("camera: {name}")}));

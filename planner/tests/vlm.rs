@@ -5,9 +5,9 @@
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
-use low_level::checkpoint::RandomSource;
-use low_level::dataset::{DatasetSpec, DatasetWriter, Frame};
-use low_level::nn::Mode;
+use low_level::lerobot::dataset::{DatasetSpec, DatasetWriter, Frame};
+use low_level::model::nn::Mode;
+use low_level::model::weights::RandomSource;
 use planner::vlm::data::PlannerData;
 use planner::vlm::model::{Vlm, VlmInputs, LM};
 use planner::vlm::train::{PlannerRun, PlannerTrainConfig};
@@ -120,6 +120,29 @@ fn constrained_decoding_answers_one_of_the_allowed_sequences() {
         with_eos.push(3);
         assert!(allowed.contains(&with_eos), "{out:?}");
     }
+    // Sampled at a high temperature (candle-transformers' LogitsProcessor), the answer is
+    // still held to the allowed sequences, and over many draws it is not always the same one.
+    let img = Tensor::randn(0f32, 1.0, (1, 3, 32, 32), &Device::Cpu).unwrap();
+    let mut sampler = candle_transformers::generation::LogitsProcessor::from_sampling(
+        7,
+        candle_transformers::generation::Sampling::All { temperature: 50.0 },
+    );
+    let mut seen = std::collections::HashSet::new();
+    for _ in 0..24 {
+        let mut out = m
+            .generate_with(
+                std::slice::from_ref(&img),
+                &[2, 5, 6],
+                3,
+                Some(&allowed),
+                &mut sampler,
+            )
+            .unwrap();
+        out.push(3);
+        assert!(allowed.contains(&out), "{out:?}");
+        seen.insert(out);
+    }
+    assert!(seen.len() > 1, "{seen:?}");
 }
 
 #[test]

@@ -1,7 +1,7 @@
 //! Whole episodes across sim, planner and orchestrator with the scripted expert as the policy.
 
-use orchestrator::episode::{self, Condition, EndReason, EpisodeConfig, Event};
-use orchestrator::policies::ExpertPolicy;
+use orchestrator::episode::{self, Condition, EndReason, EndedBy, EpisodeConfig, Event};
+use orchestrator::policies::{ExpertPolicy, LowLevel, PrivilegedPolicy};
 use planner::{Flat, Human, HumanQueue, Oracle};
 use sim::Outcome;
 
@@ -9,7 +9,7 @@ use sim::Outcome;
 fn flat_and_oracle_episodes_complete_with_the_expert() {
     let stop = episode::stop_flag();
     let cfg = EpisodeConfig::new("bussing", Condition::Flat, 2);
-    let flat = episode::run(&cfg, &mut ExpertPolicy::new(), &mut Flat, &stop, |_| {}).unwrap();
+    let flat = episode::run(&cfg, &mut LowLevel::expert(), &mut Flat, &stop, |_| {}).unwrap();
     assert_eq!(flat.score, 1.0, "{:#?}", flat.commands);
     assert_eq!(flat.end, EndReason::Completed);
     assert!(flat
@@ -22,7 +22,7 @@ fn flat_and_oracle_episodes_complete_with_the_expert() {
     let mut events = Vec::new();
     let hl = episode::run(
         &cfg,
-        &mut ExpertPolicy::new(),
+        &mut LowLevel::expert(),
         &mut Oracle::as_planner_standin(),
         &stop,
         |e| events.push(e.clone()),
@@ -64,7 +64,7 @@ fn human_commands_typed_mid_run_drive_the_episode() {
     let mut cfg = EpisodeConfig::new("grocery_bagging", Condition::Human, 1);
     cfg.max_steps = 400;
     let mut typed = 0;
-    let report = episode::run(&cfg, &mut ExpertPolicy::new(), &mut source, &stop, |e| {
+    let report = episode::run(&cfg, &mut LowLevel::expert(), &mut source, &stop, |e| {
         // A person types a command whenever the robot waits for one.
         let due = matches!(e, Event::Started { .. } | Event::Waiting { .. });
         if due && typed < plan.len() {
@@ -100,7 +100,7 @@ fn a_stop_request_ends_the_episode() {
     let flag = stop.clone();
     let report = episode::run(
         &cfg,
-        &mut ExpertPolicy::new(),
+        &mut LowLevel::expert(),
         &mut Oracle::as_human(),
         &stop,
         |e| {
@@ -121,19 +121,14 @@ struct FailsAfter {
     n: usize,
 }
 
-impl orchestrator::policies::LowLevelPolicy for FailsAfter {
+impl PrivilegedPolicy for FailsAfter {
     fn name(&self) -> String {
         "fails-after".into()
-    }
-
-    fn image_size(&self) -> u32 {
-        32
     }
 
     fn chunk(
         &mut self,
         world: &sim::World,
-        obs: &sim::Observation,
         command: &str,
         horizon: usize,
         executes: usize,
@@ -142,7 +137,7 @@ impl orchestrator::policies::LowLevelPolicy for FailsAfter {
         if self.chunks > self.n {
             anyhow::bail!("the policy server closed the connection");
         }
-        self.inner.chunk(world, obs, command, horizon, executes)
+        self.inner.chunk(world, command, horizon, executes)
     }
 }
 
@@ -150,11 +145,11 @@ impl orchestrator::policies::LowLevelPolicy for FailsAfter {
 fn an_episode_that_fails_part_way_keeps_its_report() {
     let stop = episode::stop_flag();
     let cfg = EpisodeConfig::new("bussing", Condition::Human, 0);
-    let mut policy = FailsAfter {
+    let mut policy = LowLevel::Privileged(Box::new(FailsAfter {
         inner: ExpertPolicy::new(),
         chunks: 0,
         n: 3,
-    };
+    }));
     let mut events = Vec::new();
     let err = episode::run(&cfg, &mut policy, &mut Oracle::as_human(), &stop, |e| {
         events.push(e.clone())
@@ -176,7 +171,7 @@ fn an_episode_that_fails_part_way_keeps_its_report() {
         .commands
         .last()
         .expect("the command in progress is logged");
-    assert_eq!(last.ended_by, "error");
+    assert_eq!(last.ended_by, EndedBy::Error);
     assert!(matches!(
         events.last(),
         Some(Event::Finished {

@@ -246,18 +246,47 @@ fn refused(
     }
 }
 
+/// Ten episodes of the shipped π0 (the small preset) on one server read its checkpoint once:
+/// the models are kept by the manager and shared by every episode that names them.
+#[test]
+fn a_server_loads_a_checkpoint_once_for_all_its_episodes() {
+    let ckpt = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/pi0");
+    let spec = format!("pi0:{ckpt}");
+    let s = start(|cfg| {
+        cfg.manager.max_running = 2;
+        cfg.manager.allowed_policies = vec![spec.parse().unwrap()];
+    });
+    let c = &s.client;
+    let ids: Vec<String> = (0..10)
+        .map(|seed| {
+            let r = c
+                .submit(
+                    &json!({"task": "bussing", "condition": "human", "human": "oracle",
+                    "seed": seed, "max_steps": 16, "policy": spec}),
+                )
+                .unwrap();
+            r["id"].as_str().unwrap().to_string()
+        })
+        .collect();
+    for id in &ids {
+        let e = until(c, id, 300, "the episode to end", finished);
+        assert_eq!(e["status"], "finished", "{e:#}");
+        assert_eq!(e["policy"], spec.as_str());
+    }
+    let health = c.call("GET", "/healthz", None).unwrap();
+    assert_eq!(health["checkpoints_loaded"], 1, "{health:#}");
+}
+
 #[test]
 fn bad_input_on_every_route_gets_a_json_4xx_naming_the_field() {
-    // Offered, so that what answers these is the check of the spec itself.
-    let s = start(|cfg| {
-        cfg.manager.allowed_policies = vec!["magic".into(), "pi0:/nonexistent".into()];
-        cfg.manager.allowed_planners = ["gpt", "vlm:/nonexistent", "openai:ftp://x"]
-            .map(String::from)
-            .to_vec();
-    });
+    let s = start(|_| {});
     let c = &s.client;
     let post =
         |body: &str, field: &str| refused(c, "POST", "/v1/episodes", Some(body), 400, Some(field));
+    // A spec is matched against those the operator offered (parsed, so well formed, when the
+    // server started): any other is refused before it is read.
+    let not_offered =
+        |body: &str, field: &str| refused(c, "POST", "/v1/episodes", Some(body), 403, Some(field));
     post("{\"task\": ", "body");
     post("not json", "body");
     post(r#"{"condition": "flat"}"#, "task");
@@ -287,11 +316,11 @@ fn bad_input_on_every_route_gets_a_json_4xx_naming_the_field() {
         r#"{"task": "bussing", "condition": "flat", "max_steps": 99999999}"#,
         "max_steps",
     );
-    post(
+    not_offered(
         r#"{"task": "bussing", "condition": "flat", "policy": "magic"}"#,
         "policy",
     );
-    post(
+    not_offered(
         r#"{"task": "bussing", "condition": "flat", "policy": "pi0:/nonexistent"}"#,
         "policy",
     );
@@ -299,15 +328,15 @@ fn bad_input_on_every_route_gets_a_json_4xx_naming_the_field() {
         r#"{"task": "bussing", "condition": "flat", "planner": "oracle"}"#,
         "planner",
     );
-    post(
+    not_offered(
         r#"{"task": "bussing", "condition": "hl", "planner": "gpt"}"#,
         "planner",
     );
-    post(
+    not_offered(
         r#"{"task": "bussing", "condition": "hl", "planner": "vlm:/nonexistent"}"#,
         "planner",
     );
-    post(
+    not_offered(
         r#"{"task": "bussing", "condition": "hl", "planner": "openai:ftp://x"}"#,
         "planner",
     );
@@ -744,8 +773,8 @@ fn once_shutdown_begins_no_episode_is_taken_and_the_live_ones_are_stored() {
         let m = server::Manager::new(store, cfg);
         let sub = || Submission {
             config: EpisodeConfig::new("bussing", Condition::Human, 0),
-            policy: "expert".into(),
-            planner: String::new(),
+            policy: orchestrator::policies::PolicySpec::Expert,
+            planner: None,
             person: true,
         };
         // Driven by nobody, it waits for a command until it is stopped.

@@ -4,10 +4,11 @@
 //! (observation conversion, tokenization, chunking, action shapes) end to end.
 
 use candle_core::Device;
-use low_level::checkpoint::RandomSource;
+use low_level::model::weights::RandomSource;
 use low_level::{Pi0Config, Pi0Model, Policy, WeightDtype};
 use orchestrator::episode::{self, Condition, EndReason, EpisodeConfig, Event};
-use orchestrator::policies::{LowLevelPolicy, Pi0Policy};
+use orchestrator::models::Models;
+use orchestrator::policies::{LowLevel, LowLevelPolicy, Pi0Policy, PolicySpec};
 use planner::Oracle;
 
 fn tiny_checkpoint(dir: &std::path::Path) {
@@ -56,9 +57,10 @@ fn tiny_checkpoint(dir: &std::path::Path) {
 fn a_pi0_checkpoint_drives_an_episode() {
     let dir = tempfile::tempdir().unwrap();
     tiny_checkpoint(dir.path());
-    let mut policy = Pi0Policy::load(&dir.path().join("ckpt")).unwrap();
+    let policy = Pi0Policy::load(&dir.path().join("ckpt")).unwrap();
     assert_eq!(policy.image_size(), 32);
     assert!(policy.name().starts_with("pi0:"));
+    let mut policy = LowLevel::Learned(Box::new(policy));
     let mut cfg = EpisodeConfig::new("bussing", Condition::Human, 0);
     cfg.max_steps = 40;
     let stop = episode::stop_flag();
@@ -84,14 +86,37 @@ fn a_pi0_checkpoint_drives_an_episode() {
 
 #[test]
 fn a_missing_checkpoint_is_a_clear_error() {
-    let err = orchestrator::policies::from_spec("pi0:/nonexistent/ckpt")
-        .err()
+    let err = "pi0:/nonexistent/ckpt".parse::<PolicySpec>().unwrap_err();
+    assert!(err.contains("/nonexistent/ckpt"), "{err}");
+    let err = "diffusion".parse::<PolicySpec>().unwrap_err();
+    assert!(err.contains("unknown policy"));
+}
+
+/// Episodes share one load of a checkpoint: the second episode of a spec reads nothing.
+#[test]
+fn episodes_of_one_checkpoint_share_one_load() {
+    let dir = tempfile::tempdir().unwrap();
+    tiny_checkpoint(dir.path());
+    let spec: PolicySpec = format!("pi0:{}", dir.path().join("ckpt").display())
+        .parse()
         .unwrap();
-    assert!(format!("{err:#}").contains("/nonexistent/ckpt"), "{err:#}");
-    let err = orchestrator::policies::from_spec("diffusion")
-        .err()
+    let models = Models::new();
+    for seed in 0..3 {
+        let mut policy = spec.low_level(&models).unwrap();
+        let mut cfg = EpisodeConfig::new("bussing", Condition::Human, seed);
+        cfg.max_steps = 16;
+        let r = episode::run(
+            &cfg,
+            &mut policy,
+            &mut Oracle::as_human(),
+            &episode::stop_flag(),
+            |_| {},
+        )
         .unwrap();
-    assert!(err.to_string().contains("unknown policy"));
+        assert_eq!(r.ticks, 16);
+        assert_eq!(r.policy, spec.to_string());
+    }
+    assert_eq!(models.loads(), 1);
 }
 
 #[test]
@@ -113,7 +138,8 @@ fn an_episode_runs_on_a_policy_server_by_configuration() {
     let addr = rx.recv_timeout(std::time::Duration::from_secs(10)).unwrap();
 
     // The same spec string a run, the API or an eval takes.
-    let mut policy = orchestrator::policies::from_spec(&format!("ws://{addr}")).unwrap();
+    let spec: PolicySpec = format!("ws://{addr}").parse().unwrap();
+    let mut policy = spec.low_level(&Models::new()).unwrap();
     assert_eq!(
         policy.image_size(),
         32,
@@ -124,7 +150,7 @@ fn an_episode_runs_on_a_policy_server_by_configuration() {
     let mut chunks = 0;
     let report = episode::run(
         &cfg,
-        policy.as_mut(),
+        &mut policy,
         &mut Oracle::as_planner_standin(),
         &episode::stop_flag(),
         |e| chunks += matches!(e, Event::Chunk { actions: 8, .. }) as usize,
@@ -133,9 +159,8 @@ fn an_episode_runs_on_a_policy_server_by_configuration() {
     assert_eq!(report.ticks, 24);
     assert_eq!(chunks, 3);
     assert!(report.policy.starts_with("ws://"));
-    let err = orchestrator::policies::from_spec("ws://127.0.0.1:1")
-        .err()
-        .unwrap();
+    let spec: PolicySpec = "ws://127.0.0.1:1".parse().unwrap();
+    let err = spec.low_level(&Models::new()).err().unwrap();
     assert!(
         err.to_string().contains("connecting to ws://127.0.0.1:1"),
         "{err}"
@@ -153,7 +178,7 @@ fn the_shipped_checkpoint_loads_and_acts() {
     assert_eq!(s, 96);
     let obs = world.observe(s, s).unwrap();
     let command = world.oracle_next().unwrap().to_string();
-    let chunk = policy.chunk(&world, &obs, &command, 50, 16).unwrap();
+    let chunk = policy.chunk(&obs, &command, 50, 16).unwrap();
     assert_eq!(chunk.len(), 50);
     assert!(chunk.iter().flatten().all(|a| a.is_finite()));
     // Joint targets stay near the robot's reach (radians), the gripper in [0, 1] give or take.

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use orchestrator::episode::{self, Condition, EpisodeConfig};
-use orchestrator::policies::ExpertPolicy;
+use orchestrator::policies::LowLevel;
 use planner::openai::{OpenAiConfig, OpenAiPlanner, Templates};
 use planner::vlm::VlmPlanner;
 use planner::{CommandSource, PlanContext, Proposal};
@@ -44,7 +44,7 @@ fn the_openai_backend_drives_an_hl_episode_through_serve_planner() {
     let layout = sim::Layout::generate(sim::TaskKind::Bussing, 1000);
     let vocab: Vec<String> = layout.vocabulary().iter().map(|c| c.to_string()).collect();
     let stop = episode::stop_flag();
-    let r = episode::run(&cfg, &mut ExpertPolicy::new(), &mut source, &stop, |_| {}).unwrap();
+    let r = episode::run(&cfg, &mut LowLevel::expert(), &mut source, &stop, |_| {}).unwrap();
     assert!(!r.commands.is_empty());
     for c in &r.commands {
         assert!(

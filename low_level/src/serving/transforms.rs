@@ -18,7 +18,7 @@ use std::str::FromStr;
 
 use super::numpy::{Dtype, Item, NdArray};
 use crate::policy::Observation;
-use crate::preprocess::Image;
+use crate::transforms::preprocess::Image;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Robot {

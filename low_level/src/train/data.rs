@@ -9,13 +9,13 @@ use candle_core::{Device, Tensor};
 use rand::Rng;
 
 use super::TrainConfig;
-use crate::dataset::IMAGE_PREFIX;
-use crate::dataset::{LeRobotDataset, PromptSource};
 use crate::error::{Error, Result};
+use crate::lerobot::dataset::IMAGE_PREFIX;
+use crate::lerobot::dataset::{LeRobotDataset, PromptSource};
 use crate::model::ModelInputs;
-use crate::normalize::{NormMode, NormStats, Stats};
-use crate::preprocess::{self, Image};
-use crate::tokenize::PromptTokenizer;
+use crate::transforms::normalize::{NormMode, NormStats, Stats};
+use crate::transforms::preprocess::{self, Image};
+use crate::transforms::tokenize::PromptTokenizer;
 use crate::Pi0Config;
 
 /// Chunk offsets between the delta actions that enter the norm stats.
@@ -51,7 +51,7 @@ impl Batch {
     }
 }
 
-fn dataset_err(e: crate::dataset::DatasetError) -> Error {
+fn dataset_err(e: crate::lerobot::dataset::DatasetError) -> Error {
     Error::Input(e.to_string())
 }
 

@@ -19,12 +19,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::{self, keys, MapSource};
 use crate::error::{Error, Result};
-use crate::flow;
+use crate::lerobot::checkpoint;
+use crate::model::flow;
+use crate::model::nn::Mode;
+use crate::model::weights::{keys, MapSource};
 use crate::model::Pi0Model;
-use crate::nn::Mode;
-use crate::normalize::NormStats;
+use crate::transforms::normalize::NormStats;
 use crate::Pi0Config;
 use data::Mixture;
 use optim::{AdamW, AdamWConfig, Ema};
@@ -154,7 +155,7 @@ pub struct Run {
     ema: Ema,
     norm: NormStats,
     tokenizer: PathBuf,
-    tok: crate::tokenize::PromptTokenizer,
+    tok: crate::transforms::tokenize::PromptTokenizer,
     rng: ChaCha8Rng,
     pub step: u64,
 }
@@ -185,7 +186,7 @@ impl Run {
                 std::fs::copy(t, &tok).map_err(|e| io(t, e))?;
             }
             Some(_) => {}
-            None => crate::tokenize::train_word_level(&prompts, &tok)?,
+            None => crate::transforms::tokenize::train_word_level(&prompts, &tok)?,
         }
         let dev = crate::device::default();
         let base = match init {
@@ -202,7 +203,8 @@ impl Run {
                 // A fresh model's token budget fits the longest prompt of the data (the text
                 // positions carry no weights, so this changes no shapes).
                 let mut model_cfg = model_cfg;
-                let counter = crate::tokenize::PromptTokenizer::from_file(&tok, usize::MAX)?;
+                let counter =
+                    crate::transforms::tokenize::PromptTokenizer::from_file(&tok, usize::MAX)?;
                 let longest = prompts
                     .iter()
                     .map(|p| counter.count(p))
@@ -219,7 +221,11 @@ impl Run {
                 }
                 Pi0Model::new(
                     &model_cfg,
-                    &mut checkpoint::RandomSource::new(cfg.seed, crate::WeightDtype::F32, &dev),
+                    &mut crate::model::weights::RandomSource::new(
+                        cfg.seed,
+                        crate::WeightDtype::F32,
+                        &dev,
+                    ),
                 )?
             }
         };
@@ -227,7 +233,7 @@ impl Run {
         data.check_model(&model_cfg)?;
         let norm = data.norm_stats(&model_cfg.delta_action_mask);
         let (mut model, vars) = base.to_trainable()?;
-        if cfg.bf16_products && !crate::amx::available() {
+        if cfg.bf16_products && !crate::cpu::amx::available() {
             tracing::warn!("bf16 products asked for, but this CPU has no AMX: training in f32");
         }
         model.set_bf16_products(cfg.bf16_products);
@@ -238,7 +244,7 @@ impl Run {
         let opt = AdamW::new(cfg.adamw, &trained)?;
         let ema = Ema::new(cfg.ema_decay, &vars)?;
         let prompt_tok =
-            crate::tokenize::PromptTokenizer::from_file(&tok, model_cfg.max_token_len)?;
+            crate::transforms::tokenize::PromptTokenizer::from_file(&tok, model_cfg.max_token_len)?;
         Ok(Run {
             tok: prompt_tok,
             rng: ChaCha8Rng::seed_from_u64(cfg.seed),
@@ -416,37 +422,38 @@ impl Run {
     }
 }
 
-/// A training run as the shared loop drives it: π0's [`Run`] and the planner's.
-pub trait Schedule {
-    type Error: From<Error>;
+/// Where a run stands, as the shared loop reads it.
+#[derive(Debug, Clone, Copy)]
+pub struct Progress<'a> {
     /// Steps taken, and the schedule's length.
-    fn step(&self) -> u64;
-    fn total_steps(&self) -> u64;
-    fn val_every(&self) -> u64;
-    fn save_every(&self) -> u64;
+    pub step: u64,
+    pub total_steps: u64,
+    pub val_every: u64,
+    pub save_every: u64,
     /// The run's folder (`metrics.jsonl` goes there).
-    fn out(&self) -> &Path;
+    pub out: &'a Path,
+}
+
+/// A training run as the shared loop ([`train_until`]) drives it: π0's [`Run`] and the
+/// planner's.
+pub trait TrainingRun {
+    type Error: From<Error>;
+    fn progress(&self) -> Progress<'_>;
     fn step_once(&mut self) -> std::result::Result<StepLog, Self::Error>;
     fn validate(&self) -> std::result::Result<Option<f64>, Self::Error>;
     fn save(&self) -> std::result::Result<PathBuf, Self::Error>;
 }
 
-impl Schedule for Run {
+impl TrainingRun for Run {
     type Error = Error;
-    fn step(&self) -> u64 {
-        self.step
-    }
-    fn total_steps(&self) -> u64 {
-        self.cfg.steps
-    }
-    fn val_every(&self) -> u64 {
-        self.cfg.val_every
-    }
-    fn save_every(&self) -> u64 {
-        self.cfg.save_every
-    }
-    fn out(&self) -> &Path {
-        &self.out
+    fn progress(&self) -> Progress<'_> {
+        Progress {
+            step: self.step,
+            total_steps: self.cfg.steps,
+            val_every: self.cfg.val_every,
+            save_every: self.cfg.save_every,
+            out: &self.out,
+        }
     }
     fn step_once(&mut self) -> Result<StepLog> {
         Run::step_once(self)
@@ -462,30 +469,31 @@ impl Schedule for Run {
 /// Trains to `stop_at` (at most the schedule's length), validating and saving on their periods
 /// and at the end (and at `stop_at`, so that a resume continues there), appending each step's
 /// line to `metrics.jsonl`; `on_step` sees every line.
-pub fn train_until<T: Schedule>(
+pub fn train_until<T: TrainingRun>(
     run: &mut T,
     stop_at: u64,
     mut on_step: impl FnMut(&StepLog),
 ) -> std::result::Result<(), T::Error> {
-    let total = run.total_steps();
+    let p = run.progress();
+    let (total, val_every, save_every) = (p.total_steps, p.val_every, p.save_every);
     let stop_at = stop_at.min(total);
-    let metrics = run.out().join("metrics.jsonl");
+    let metrics = p.out.join("metrics.jsonl");
     let mut f = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(&metrics)
         .map_err(|e| io(&metrics, e))?;
-    while run.step() < stop_at {
+    while run.progress().step < stop_at {
         let mut log = run.step_once()?;
         if !log.loss.is_finite() {
             return Err(
                 Error::Input(format!("the loss is {} at step {}", log.loss, log.step)).into(),
             );
         }
-        let step = run.step();
+        let step = run.progress().step;
         let last = step == total;
         let every = |n: u64| n > 0 && step.is_multiple_of(n);
-        if every(run.val_every()) || last {
+        if every(val_every) || last {
             log.val_loss = run.validate()?;
         }
         use std::io::Write;
@@ -496,7 +504,7 @@ pub fn train_until<T: Schedule>(
         )
         .map_err(|e| io(&metrics, e))?;
         on_step(&log);
-        if every(run.save_every()) || last || step == stop_at {
+        if every(save_every) || last || step == stop_at {
             run.save()?;
         }
     }

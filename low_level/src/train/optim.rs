@@ -75,7 +75,7 @@ impl AdamW {
         let c = self.cfg;
         let bc1 = 1.0 - c.beta1.powi(self.step as i32);
         let bc2 = 1.0 - c.beta2.powi(self.step as i32);
-        let k = crate::kernels::AdamWStep {
+        let k = crate::cpu::ops::AdamWStep {
             beta1: c.beta1 as f32,
             beta2: c.beta2 as f32,
             eps: c.eps as f32,
@@ -103,7 +103,7 @@ impl AdamW {
                     self.m[i].len()
                 )));
             }
-            crate::kernels::adamw_slice(&k, &g, &mut self.m[i], &mut self.v[i], &mut wv);
+            crate::cpu::ops::adamw_slice(&k, &g, &mut self.m[i], &mut self.v[i], &mut wv);
             var.set(&Tensor::from_vec(wv, w.dims(), w.device())?)?;
         }
         Ok(())

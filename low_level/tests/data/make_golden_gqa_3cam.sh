@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Regenerates tests/data/golden_gqa_3cam/ with shared/pi0-reference/make_golden.py at other sizes:
+# Regenerates tests/data/golden_gqa_3cam/ with pi0_reference/make_golden.py at other sizes:
 # 3 cameras, 2 KV heads (grouped queries), head_dim 8, chunk 5, 3 steps, 48px images with patch 12,
 # state 7 / action 5, 6 token slots. Needs the lerobot venv of tools/bench_lerobot.py.
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
-src="$here/../../../../shared/pi0-reference/make_golden.py"
+src="$here/pi0_reference/make_golden.py"
 py="${PYTHON:-$here/../../../.venv-lerobot/bin/python}"
 tmp="$(mktemp -d)"
 sed -e 's/^VOCAB = 300/VOCAB = 500/' -e 's/^IMG = 32/IMG = 48/' -e 's/^PATCH = 8/PATCH = 12/' \

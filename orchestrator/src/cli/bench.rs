@@ -117,9 +117,14 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<ExitCode> {
         BenchCommand::Api(a) => super::bench_api::run(a),
         BenchCommand::Train(a) => {
             let cfg = low_level::Pi0Config::preset(&a.preset)?;
-            let b =
-                low_level::bench::train_step(&a.preset, &cfg, a.batch, a.iters, a.bf16_products)?;
-            let peak = low_level::bench::matmul_gflops(2048)?;
+            let b = low_level::tools::bench::train_step(
+                &a.preset,
+                &cfg,
+                a.batch,
+                a.iters,
+                a.bf16_products,
+            )?;
+            let peak = low_level::tools::bench::matmul_gflops(2048)?;
             println!(
                 "{}{} batch {}: forward {:.0} ms, backward {:.0} ms, AdamW {:.0} ms; step {:.0} ms = {:.1} samples/s, {:.1} GFLOP/s ({:.0}% of a 2048^3 matmul's {:.0})",
                 b.preset, if b.bf16_products { " (bf16 products)" } else { "" }, b.batch, b.forward_ms, b.backward_ms, b.optimizer_ms, b.step_ms, b.samples_per_s, b.gflops,
@@ -133,7 +138,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<ExitCode> {
 }
 
 fn policy(a: PolicyBenchArgs) -> anyhow::Result<ExitCode> {
-    use low_level::{bench, Pi0Config, WeightDtype};
+    use low_level::{tools::bench, Pi0Config, WeightDtype};
     let dtypes = a
         .dtypes
         .iter()

@@ -8,7 +8,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use low_level::checkpoint::RandomSource;
+use low_level::model::weights::RandomSource;
 use low_level::{Pi0Config, Pi0Model, Policy, WeightDtype};
 
 #[derive(Debug, Subcommand)]
@@ -83,7 +83,7 @@ pub fn init_random(
     // Trained beside the folder, then copied in by `save` with the rest.
     let tok = out.join(".tokenizer.trained.json");
     let corpus = command_corpus();
-    low_level::tokenize::train_word_level(&corpus, &tok)?;
+    low_level::transforms::tokenize::train_word_level(&corpus, &tok)?;
     let policy = Policy::new(model, None, Some(&tok))?;
     if let Some(Err(e)) = corpus
         .iter()

@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use low_level::dataset::{DatasetSpec, DatasetWriter, Frame};
+use low_level::lerobot::dataset::{DatasetSpec, DatasetWriter, Frame};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use sim::expert::{run_episode, Order};

@@ -158,8 +158,17 @@ impl Drop for InProcess {
 fn start_in_process(a: &ConsoleArgs) -> anyhow::Result<(String, InProcess)> {
     let mut cfg = ServerConfig::new(a.data_dir.clone());
     cfg.addr = ([127, 0, 0, 1], 0).into();
-    cfg.manager.default_policy = a.policy.clone();
-    cfg.manager.default_planner = a.planner.clone();
+    cfg.manager.default_policy = a
+        .policy
+        .parse()
+        .map_err(|e: String| anyhow::anyhow!("--policy: {e}"))?;
+    cfg.manager.default_planner = match a.planner.parse() {
+        Ok(p) => Some(p),
+        Err(e) => {
+            tracing::warn!("--planner: {e}; hl episodes will not start");
+            None
+        }
+    };
     let (tx, rx) = std::sync::mpsc::channel();
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let thread = std::thread::spawn(move || {

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Subcommand;
-use low_level::dataset::LeRobotDataset;
+use low_level::lerobot::dataset::LeRobotDataset;
 
 #[derive(Debug, Subcommand)]
 pub enum DatasetCommand {

@@ -7,8 +7,8 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Args;
-use low_level::dataset::LeRobotDataset;
-use low_level::open_loop::{open_loop, OpenLoopReport};
+use low_level::lerobot::dataset::LeRobotDataset;
+use low_level::tools::open_loop::{open_loop, OpenLoopReport};
 
 #[derive(Debug, Args)]
 pub struct EvalActionsArgs {

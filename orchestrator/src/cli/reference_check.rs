@@ -15,7 +15,7 @@ pub struct ReferenceCheckArgs {
 }
 
 pub fn run(a: ReferenceCheckArgs) -> anyhow::Result<ExitCode> {
-    let diffs = low_level::reference::check(&a.dir)?;
+    let diffs = low_level::tools::reference::check(&a.dir)?;
     let mut worst = 0f32;
     for d in &diffs {
         let verdict = if d.max_abs_diff <= TOLERANCE {

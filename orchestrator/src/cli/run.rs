@@ -6,7 +6,9 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Args;
 use orchestrator::episode::{self, Condition, EpisodeConfig, Event};
-use orchestrator::policies;
+use orchestrator::models::Models;
+use orchestrator::planners::PlannerSpec;
+use orchestrator::policies::PolicySpec;
 
 /// The low-level policy and the episode length, as `run` and `eval` take them.
 #[derive(Debug, Args)]
@@ -41,6 +43,22 @@ impl PolicyArgs {
         cfg.n_exec = self.execute;
         Ok(())
     }
+
+    pub fn policy(&self) -> anyhow::Result<PolicySpec> {
+        self.policy
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--policy: {e}"))
+    }
+
+    /// The planner, read only under `hl` (elsewhere the default need not exist).
+    pub fn planner_for(&self, condition: Condition) -> anyhow::Result<PlannerSpec> {
+        if condition != Condition::Hl {
+            return Ok(PlannerSpec::Oracle);
+        }
+        self.planner
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--planner: {e}"))
+    }
 }
 
 #[derive(Debug, Args)]
@@ -63,34 +81,30 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
     let task: sim::TaskKind = a.task.parse()?;
     let mut cfg = EpisodeConfig::new(task.name(), a.condition, a.seed);
     a.low_level.configure(&mut cfg)?;
-    let mut policy = policies::from_spec(&a.low_level.policy)?;
+    let models = Models::new();
+    let mut policy = a.low_level.policy()?.low_level(&models)?;
     // Automated runs: the oracle plays the expert human.
-    let mut source = a.condition.source(None, &a.low_level.planner)?;
+    let mut source = a
+        .condition
+        .source(None, &a.low_level.planner_for(a.condition)?, &models)?;
     let stop = episode::stop_flag();
-    let report = episode::run(
-        &cfg,
-        policy.as_mut(),
-        source.as_mut(),
-        &stop,
-        |ev| match ev {
-            Event::Command { tick, text, source } => println!("[{tick:>5}] {source}: {text}"),
-            Event::CommandEnded {
-                tick,
-                outcome,
-                ended_by,
-                ..
-            } => {
-                println!(
-                    "[{tick:>5}]   -> {} ({ended_by})",
-                    outcome.as_ref().map_or("n/a".into(), |o| format!("{o:?}"))
-                )
-            }
-            Event::Finished { tick, score, end } => {
-                println!("[{tick:>5}] finished: {end:?}, score {score:.2}")
-            }
-            _ => {}
-        },
-    )?;
+    let report = episode::run(&cfg, &mut policy, source.as_mut(), &stop, |ev| match ev {
+        Event::Command { tick, text, source } => println!("[{tick:>5}] {source}: {text}"),
+        Event::CommandEnded { command: c, .. } => {
+            println!(
+                "[{:>5}]   -> {} ({})",
+                c.end_tick,
+                c.outcome
+                    .as_ref()
+                    .map_or("n/a".into(), |o| format!("{o:?}")),
+                c.ended_by
+            )
+        }
+        Event::Finished { tick, score, end } => {
+            println!("[{tick:>5}] finished: {end:?}, score {score:.2}")
+        }
+        _ => {}
+    })?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let path = a.out.join("report.json");
     std::fs::write(&path, serde_json::to_string_pretty(&report)?)

@@ -5,6 +5,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Args;
+use orchestrator::planners::PlannerSpec;
+use orchestrator::policies::PolicySpec;
 use orchestrator::server::{self, ServerConfig};
 
 #[derive(Debug, Args)]
@@ -47,27 +49,36 @@ pub struct ServeArgs {
 
 impl ServeArgs {
     pub fn config(&self) -> anyhow::Result<ServerConfig> {
-        for (flag, spec) in std::iter::once(("--policy", &self.policy))
-            .chain(self.allow_policy.iter().map(|p| ("--allow-policy", p)))
-        {
-            orchestrator::policies::check_spec(spec).map_err(|e| anyhow::anyhow!("{flag}: {e}"))?;
-        }
-        for spec in self.planner.iter().chain(&self.allow_planner) {
-            orchestrator::planners::check_spec(spec)
-                .map_err(|e| anyhow::anyhow!("--planner/--allow-planner: {e}"))?;
-        }
-        let planner = self
-            .planner
-            .clone()
-            .unwrap_or_else(|| orchestrator::planners::DEFAULT_PLANNER.to_string());
-        if self.planner.is_none() {
-            if let Err(e) = orchestrator::planners::check_spec(&planner) {
-                tracing::warn!(
-                    "the default planner is not here ({e}): hl requests must name one (run from \
-                     the project root, or pass --planner)"
-                );
-            }
-        }
+        let policy = |flag: &str, spec: &str| -> anyhow::Result<PolicySpec> {
+            spec.parse().map_err(|e| anyhow::anyhow!("{flag}: {e}"))
+        };
+        let planner_spec = |flag: &str, spec: &str| -> anyhow::Result<PlannerSpec> {
+            spec.parse().map_err(|e| anyhow::anyhow!("{flag}: {e}"))
+        };
+        let default_policy = policy("--policy", &self.policy)?;
+        let allowed_policies = self
+            .allow_policy
+            .iter()
+            .map(|p| policy("--allow-policy", p))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let allowed_planners = self
+            .allow_planner
+            .iter()
+            .map(|p| planner_spec("--allow-planner", p))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let default_planner = match &self.planner {
+            Some(p) => Some(planner_spec("--planner", p)?),
+            None => match orchestrator::planners::DEFAULT_PLANNER.parse::<PlannerSpec>() {
+                Ok(p) => Some(p),
+                Err(e) => {
+                    tracing::warn!(
+                        "the default planner is not here ({e}): hl requests must name one (run \
+                         from the project root, or pass --planner)"
+                    );
+                    None
+                }
+            },
+        };
         if self.max_running == 0 {
             anyhow::bail!("--max-running must be at least 1");
         }
@@ -76,10 +87,10 @@ impl ServeArgs {
         cfg.token = self.token.clone().filter(|t| !t.is_empty());
         cfg.manager.max_running = self.max_running;
         cfg.manager.max_queued = self.max_queued;
-        cfg.manager.default_policy = self.policy.clone();
-        cfg.manager.default_planner = planner;
-        cfg.manager.allowed_policies = self.allow_policy.clone();
-        cfg.manager.allowed_planners = self.allow_planner.clone();
+        cfg.manager.default_policy = default_policy;
+        cfg.manager.default_planner = default_planner;
+        cfg.manager.allowed_policies = allowed_policies;
+        cfg.manager.allowed_planners = allowed_planners;
         cfg.manager.frame_every = self.frame_every;
         Ok(cfg)
     }

@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use low_level::train::{Run, StepLog, TrainConfig, Trainable};
+use low_level::train::{Run, StepLog, TrainConfig, Trainable, TrainingRun};
 use low_level::Pi0Config;
 
 #[derive(Debug, Args)]
@@ -23,26 +23,15 @@ pub struct TrainArgs {
     steps: u64,
     #[arg(long, default_value_t = 8)]
     batch: usize,
-    #[arg(long)]
-    out: PathBuf,
     /// Fine-tune from this checkpoint folder instead of random weights.
     #[arg(long)]
     init: Option<PathBuf>,
-    /// Continue the run saved in OUT/latest (its config and data; --steps may extend it).
-    #[arg(long)]
-    resume: bool,
+    #[command(flatten)]
+    run: RunArgs,
     /// A tokenizer.json to use unchanged (PaliGemma's, say); by default one is trained on the
     /// datasets' tasks and annotations.
     #[arg(long)]
     tokenizer: Option<PathBuf>,
-    #[arg(long, default_value_t = 1e-3)]
-    lr: f64,
-    #[arg(long, default_value_t = 100)]
-    warmup: u64,
-    #[arg(long, default_value_t = 500)]
-    save_every: u64,
-    #[arg(long, default_value_t = 100)]
-    val_every: u64,
     /// Probability of the segment annotation (not the task name) as a sample's prompt.
     #[arg(long, default_value_t = 0.5)]
     annotation_prob: f64,
@@ -56,8 +45,6 @@ pub struct TrainArgs {
     /// DeltaActions; 6 = this arm's joints, the gripper staying absolute). 0: absolute actions.
     #[arg(long, default_value_t = 0)]
     delta_actions: usize,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
     /// Seed of the held-out validation episodes (default: --seed). When fine-tuning a run of
     /// this project on the same data, give that run's seed so validation stays on unseen
     /// episodes.
@@ -68,31 +55,52 @@ pub struct TrainArgs {
     /// this 2-core machine (docs/perf.md).
     #[arg(long)]
     bf16_products: bool,
+}
+
+/// The flags `train` and `train-planner` share: where the run lives, its schedule and seed.
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue the run saved in OUT/latest (its config and data; --steps may extend it).
+    #[arg(long)]
+    pub resume: bool,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 100)]
+    pub warmup: u64,
+    #[arg(long, default_value_t = 500)]
+    pub save_every: u64,
+    #[arg(long, default_value_t = 100)]
+    pub val_every: u64,
     /// Train on the frames as recorded, without openpi's crop, rotation and colour jitter.
     #[arg(long)]
-    no_augment: bool,
+    pub no_augment: bool,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
     /// Stop (saved) at this step, to continue later with --resume on the same schedule.
     #[arg(long)]
-    stop_at: Option<u64>,
+    pub stop_at: Option<u64>,
 }
 
 pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
-    let mut run = if a.resume {
-        let mut r = Run::resume(&a.out)?;
+    let r = &a.run;
+    let mut run = if r.resume {
+        let mut r = Run::resume(&r.out)?;
         r.cfg.steps = r.cfg.steps.max(a.steps);
         r
     } else {
         let cfg = TrainConfig {
             steps: a.steps,
             batch: a.batch,
-            peak_lr: a.lr,
-            end_lr: a.lr * 0.1,
-            warmup: a.warmup,
-            save_every: a.save_every,
-            val_every: a.val_every,
+            peak_lr: r.lr,
+            end_lr: r.lr * 0.1,
+            warmup: r.warmup,
+            save_every: r.save_every,
+            val_every: r.val_every,
             annotation_prob: a.annotation_prob,
             bf16_products: a.bf16_products,
-            augment: !a.no_augment,
+            augment: !r.no_augment,
             trainable: if a.expert_only {
                 Trainable::ExpertOnly
             } else if a.freeze_vision {
@@ -100,13 +108,13 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             } else {
                 Trainable::All
             },
-            seed: a.seed,
+            seed: r.seed,
             val_seed: a.val_seed,
             ..TrainConfig::default()
         };
         let mut model_cfg = Pi0Config::preset(&a.preset)?;
         let first = a.data.first().context("--data names no dataset")?;
-        let ds = low_level::dataset::LeRobotDataset::open(first)
+        let ds = low_level::lerobot::dataset::LeRobotDataset::open(first)
             .map_err(|e| anyhow::anyhow!("{}: {e}", first.display()))?;
         model_cfg.cameras = ds
             .image_keys()
@@ -135,7 +143,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             cfg,
             model_cfg,
             &a.data,
-            &a.out,
+            &r.out,
             a.init.as_deref(),
             a.tokenizer.as_deref(),
         )?
@@ -153,23 +161,37 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             .collect::<Vec<_>>(),
         run.out.display()
     );
-    let bar = progress_bar(run.cfg.steps, run.step);
-    let stop_at = a.stop_at.unwrap_or(run.cfg.steps);
-    run.run_until(stop_at, |log: &StepLog| show_step(&bar, log))?;
-    bar.finish();
-    let metrics = a.out.join("metrics.jsonl");
-    let png = a.out.join("loss.png");
-    orchestrator::charts::loss_curve(&metrics, &png)?;
-    if run.step < run.cfg.steps {
-        println!("stopped at step {}: continue with --resume", run.step);
-    }
-    println!("checkpoint: {}", a.out.join("latest").display());
-    println!("metrics: {}, curve: {}", metrics.display(), png.display());
+    drive(&mut run, r, "")?;
     Ok(ExitCode::SUCCESS)
 }
 
-/// The training progress bar, at `pos` of `total` steps (π0's and the planner's).
-pub(super) fn progress_bar(total: u64, pos: u64) -> ProgressBar {
+/// Trains `run` to `--stop-at` (or its end) with a progress bar, then draws the loss curve
+/// beside `metrics.jsonl` and says where the checkpoint is (`note` after its path).
+pub(super) fn drive<T>(run: &mut T, a: &RunArgs, note: &str) -> anyhow::Result<()>
+where
+    T: TrainingRun,
+    T::Error: std::error::Error + Send + Sync + 'static,
+{
+    let p = run.progress();
+    let bar = progress_bar(p.total_steps, p.step);
+    let stop_at = a.stop_at.unwrap_or(p.total_steps);
+    low_level::train::train_until(run, stop_at, |log: &StepLog| show_step(&bar, log))?;
+    bar.finish();
+    let metrics = a.out.join("metrics.jsonl");
+    let png = a.out.join("loss.png");
+    orchestrator::charts::loss_curve(&metrics, &png)
+        .with_context(|| format!("drawing {}", png.display()))?;
+    let p = run.progress();
+    if p.step < p.total_steps {
+        println!("stopped at step {}: continue with --resume", p.step);
+    }
+    println!("checkpoint: {}{note}", a.out.join("latest").display());
+    println!("metrics: {}, curve: {}", metrics.display(), png.display());
+    Ok(())
+}
+
+/// The training progress bar, at `pos` of `total` steps.
+fn progress_bar(total: u64, pos: u64) -> ProgressBar {
     ProgressBar::new(total).with_position(pos).with_style(
         ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed} < {eta}]")
             .expect("a valid template"),
@@ -177,7 +199,7 @@ pub(super) fn progress_bar(total: u64, pos: u64) -> ProgressBar {
 }
 
 /// One step's loss, learning rate, throughput and validation loss on the bar.
-pub(super) fn show_step(bar: &ProgressBar, log: &StepLog) {
+fn show_step(bar: &ProgressBar, log: &StepLog) {
     bar.set_position(log.step);
     bar.set_message(format!(
         "loss {:.4} lr {:.2e} {:.1} samples/s{}",

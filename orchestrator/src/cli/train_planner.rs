@@ -5,7 +5,6 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::Context;
 use clap::Args;
 use planner::vlm::train::{PlannerRun, PlannerTrainConfig};
 use planner::vlm::VlmConfig;
@@ -22,52 +21,34 @@ pub struct TrainPlannerArgs {
     steps: u64,
     #[arg(long, default_value_t = 16)]
     batch: usize,
-    #[arg(long)]
-    out: PathBuf,
     /// Fine-tune from this planner checkpoint (its tokenizer is kept).
     #[arg(long)]
     init: Option<PathBuf>,
-    /// Continue the run saved in OUT/latest (--steps may extend it).
-    #[arg(long)]
-    resume: bool,
-    #[arg(long, default_value_t = 1e-3)]
-    lr: f64,
-    #[arg(long, default_value_t = 100)]
-    warmup: u64,
-    #[arg(long, default_value_t = 500)]
-    save_every: u64,
-    #[arg(long, default_value_t = 100)]
-    val_every: u64,
-    /// No image augmentation.
-    #[arg(long)]
-    no_augment: bool,
+    #[command(flatten)]
+    run: super::train::RunArgs,
     /// Share of training examples shown with blank cameras.
     #[arg(long, default_value_t = 0.0)]
     image_dropout: f64,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Stop (saved) at this step, to continue later with --resume.
-    #[arg(long)]
-    stop_at: Option<u64>,
 }
 
 pub fn run(a: TrainPlannerArgs) -> anyhow::Result<ExitCode> {
-    let mut run = if a.resume {
-        let mut r = PlannerRun::resume(&a.out)?;
+    let r = &a.run;
+    let mut run = if r.resume {
+        let mut r = PlannerRun::resume(&r.out)?;
         r.cfg.steps = r.cfg.steps.max(a.steps);
         r
     } else {
         let cfg = PlannerTrainConfig {
             steps: a.steps,
             batch: a.batch,
-            peak_lr: a.lr,
-            end_lr: a.lr * 0.1,
-            warmup: a.warmup,
-            save_every: a.save_every,
-            val_every: a.val_every,
-            augment: !a.no_augment,
+            peak_lr: r.lr,
+            end_lr: r.lr * 0.1,
+            warmup: r.warmup,
+            save_every: r.save_every,
+            val_every: r.val_every,
+            augment: !r.no_augment,
             image_dropout: a.image_dropout,
-            seed: a.seed,
+            seed: r.seed,
             ..PlannerTrainConfig::default()
         };
         anyhow::ensure!(!a.data.is_empty(), "--data names no dataset");
@@ -75,7 +56,7 @@ pub fn run(a: TrainPlannerArgs) -> anyhow::Result<ExitCode> {
             cfg,
             VlmConfig::preset(&a.preset)?,
             &a.data,
-            &a.out,
+            &r.out,
             a.init.as_deref(),
         )?
     };
@@ -90,21 +71,6 @@ pub fn run(a: TrainPlannerArgs) -> anyhow::Result<ExitCode> {
         run.model().num_params()?,
         run.out.display()
     );
-    let bar = super::train::progress_bar(run.cfg.steps, run.step);
-    let stop_at = a.stop_at.unwrap_or(run.cfg.steps);
-    run.run_until(stop_at, |log| super::train::show_step(&bar, log))?;
-    bar.finish();
-    let metrics = a.out.join("metrics.jsonl");
-    let png = a.out.join("loss.png");
-    orchestrator::charts::loss_curve(&metrics, &png)
-        .with_context(|| format!("drawing {}", png.display()))?;
-    if run.step < run.cfg.steps {
-        println!("stopped at step {}: continue with --resume", run.step);
-    }
-    println!(
-        "checkpoint: {} (EMA weights in ema/)",
-        a.out.join("latest").display()
-    );
-    println!("metrics: {}, curve: {}", metrics.display(), png.display());
+    super::train::drive(&mut run, r, " (EMA weights in ema/)")?;
     Ok(ExitCode::SUCCESS)
 }

@@ -13,8 +13,10 @@ use sim::Observation;
 use tokio::sync::{mpsc, watch, OwnedSemaphorePermit, Semaphore};
 
 use crate::episode::{self, Condition, EndReason, EpisodeConfig, EpisodeObserver, Event};
-use crate::policies;
-use crate::store::Store;
+use crate::models::Models;
+use crate::planners::PlannerSpec;
+use crate::policies::PolicySpec;
+use crate::store::{EpisodeStatus, Store};
 
 /// How many episodes may wait and run, and how they are recorded.
 #[derive(Debug, Clone)]
@@ -23,34 +25,42 @@ pub struct ManagerConfig {
     /// Episodes accepted beyond those running; more are refused with 429.
     pub max_queued: usize,
     /// Policy for requests that name none.
-    pub default_policy: String,
-    /// The `hl` planner for requests that name none.
-    pub default_planner: String,
+    pub default_policy: PolicySpec,
+    /// The `hl` planner for requests that name none; `None` when the default one is not here.
+    pub default_planner: Option<PlannerSpec>,
     /// Ticks between saved camera frames (0: none).
     pub frame_every: u64,
     /// Policies a request may name besides `expert` and the default. A spec is a folder to read
     /// or a server to connect to (with `PI0_POLICY_API_KEY`), so only the operator picks them.
-    pub allowed_policies: Vec<String>,
+    pub allowed_policies: Vec<PolicySpec>,
     /// Planners a request may name besides `oracle` and the default, for the same reason.
-    pub allowed_planners: Vec<String>,
+    pub allowed_planners: Vec<PlannerSpec>,
 }
 
 impl ManagerConfig {
     /// The policies a request may name.
-    pub fn policies_offered(&self) -> Vec<String> {
-        offered("expert", &self.default_policy, &self.allowed_policies)
+    pub fn policies_offered(&self) -> Vec<PolicySpec> {
+        offered(
+            PolicySpec::Expert,
+            &self.default_policy,
+            &self.allowed_policies,
+        )
     }
 
-    pub fn planners_offered(&self) -> Vec<String> {
-        offered("oracle", &self.default_planner, &self.allowed_planners)
+    pub fn planners_offered(&self) -> Vec<PlannerSpec> {
+        let default = self
+            .default_planner
+            .as_ref()
+            .unwrap_or(&PlannerSpec::Oracle);
+        offered(PlannerSpec::Oracle, default, &self.allowed_planners)
     }
 }
 
-fn offered(builtin: &str, default: &str, extra: &[String]) -> Vec<String> {
-    let mut all = vec![builtin.to_string()];
-    for s in std::iter::once(default).chain(extra.iter().map(String::as_str)) {
-        if !all.iter().any(|a| a == s) {
-            all.push(s.to_string());
+fn offered<S: Clone + PartialEq>(builtin: S, default: &S, extra: &[S]) -> Vec<S> {
+    let mut all = vec![builtin];
+    for s in std::iter::once(default).chain(extra) {
+        if !all.contains(s) {
+            all.push(s.clone());
         }
     }
     all
@@ -60,9 +70,9 @@ fn offered(builtin: &str, default: &str, extra: &[String]) -> Vec<String> {
 #[derive(Debug, Clone)]
 pub struct Submission {
     pub config: EpisodeConfig,
-    pub policy: String,
-    /// The planner spec under `hl`.
-    pub planner: String,
+    pub policy: PolicySpec,
+    /// The planner under `hl`.
+    pub planner: Option<PlannerSpec>,
     /// Under `human`: a person posts the commands (true) or the oracle plays the expert human.
     pub person: bool,
 }
@@ -126,6 +136,8 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 pub struct Manager {
     pub store: Store,
     pub cfg: ManagerConfig,
+    /// Checkpoints loaded for earlier episodes, kept for later ones.
+    pub models: Arc<Models>,
     live: Mutex<HashMap<String, Arc<Live>>>,
     /// Permits for queued + running episodes.
     slots: Arc<Semaphore>,
@@ -152,6 +164,7 @@ impl Manager {
             running: Arc::new(Semaphore::new(cfg.max_running.max(1))),
             live: Mutex::new(HashMap::new()),
             draining: AtomicBool::new(false),
+            models: Arc::new(Models::new()),
             store,
             cfg,
         })
@@ -180,7 +193,7 @@ impl Manager {
             })?;
         let id = new_id();
         self.store
-            .create_episode(&id, &sub.config, &sub.policy)
+            .create_episode(&id, &sub.config, &sub.policy.to_string())
             .await?;
         let person = (sub.config.condition == Condition::Human && sub.person).then(HumanQueue::new);
         let live = Arc::new(Live {
@@ -204,7 +217,7 @@ impl Manager {
         if refused {
             let why = "the server shut down before the episode started";
             self.store
-                .finish_episode(&id, "stopped", None, Some(why))
+                .finish_episode(&id, EpisodeStatus::Stopped, None, Some(why))
                 .await?;
             return Err(SubmitError::ShuttingDown);
         }
@@ -255,12 +268,12 @@ impl Manager {
     ) {
         let result = self.run_one(&id, sub, &live).await;
         let (status, report, error) = match result {
-            Ok(None) => ("stopped", None, None),
+            Ok(None) => (EpisodeStatus::Stopped, None, None),
             Ok(Some(report)) => {
                 let status = if report.end == EndReason::Stopped {
-                    "stopped"
+                    EpisodeStatus::Stopped
                 } else {
-                    "finished"
+                    EpisodeStatus::Finished
                 };
                 (status, Some(report), None)
             }
@@ -269,7 +282,7 @@ impl Manager {
                 let partial = e
                     .downcast_ref::<episode::EpisodeFailed>()
                     .map(|f| (*f.report).clone());
-                ("failed", partial, Some(format!("{e:#}")))
+                (EpisodeStatus::Failed, partial, Some(format!("{e:#}")))
             }
         };
         if let Err(e) = self
@@ -328,15 +341,17 @@ impl Manager {
             live: live.clone(),
         };
         let sim_live = live.clone();
+        let models = self.models.clone();
         let report = tokio::task::spawn_blocking(move || {
-            let mut policy = policies::from_spec(&sub.policy)?;
-            let mut source = sub
-                .config
-                .condition
-                .source(sim_live.person.clone(), &sub.planner)?;
+            let mut policy = sub.policy.low_level(&models)?;
+            let planner = sub.planner.unwrap_or(PlannerSpec::Oracle);
+            let mut source =
+                sub.config
+                    .condition
+                    .source(sim_live.person.clone(), &planner, &models)?;
             episode::run_observed(
                 &sub.config,
-                policy.as_mut(),
+                &mut policy,
                 source.as_mut(),
                 &sim_live.stop,
                 recorder,

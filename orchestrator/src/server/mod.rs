@@ -47,8 +47,8 @@ impl ServerConfig {
             manager: ManagerConfig {
                 max_running: 2,
                 max_queued: 16,
-                default_policy: "expert".into(),
-                default_planner: crate::planners::DEFAULT_PLANNER.into(),
+                default_policy: crate::policies::PolicySpec::Expert,
+                default_planner: crate::planners::DEFAULT_PLANNER.parse().ok(),
                 frame_every: 16,
                 allowed_policies: Vec::new(),
                 allowed_planners: Vec::new(),

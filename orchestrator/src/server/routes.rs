@@ -13,7 +13,7 @@ use serde_json::{json, Value};
 use super::error::{ApiError, ApiJson};
 use super::manager::{plausible_id, Manager, Submission, SubmitError};
 use crate::episode::{Condition, EpisodeConfig};
-use crate::store::EpisodeFilter;
+use crate::store::{EpisodeFilter, EpisodeStatus};
 
 pub type AppState = Arc<Manager>;
 
@@ -71,17 +71,30 @@ pub async fn submit(
         }
         config.max_steps = n;
     }
-    let policy = req.policy.unwrap_or_else(|| m.cfg.default_policy.clone());
-    offered(
-        "policy",
-        &policy,
-        &m.cfg.policies_offered(),
-        "--allow-policy",
-    )?;
-    crate::policies::check_spec(&policy).map_err(|e| ApiError::field("policy", e))?;
-    let planner = match (req.condition, req.planner) {
-        (Condition::Hl, p) => p.unwrap_or_else(|| m.cfg.default_planner.clone()),
-        (_, None) => String::new(),
+    // Specs are matched as text against those the operator offered (parsed when the server
+    // started), so a request never makes this server look at a folder or a URL.
+    let policy = match &req.policy {
+        None => m.cfg.default_policy.clone(),
+        Some(name) => offered("policy", name, &m.cfg.policies_offered(), "--allow-policy")?,
+    };
+    let planner = match (req.condition, &req.planner) {
+        (Condition::Hl, None) => Some(m.cfg.default_planner.clone().ok_or_else(|| {
+            ApiError::field(
+                "planner",
+                format!(
+                    "this server has no default planner ({} is not there): name one of {}",
+                    crate::planners::DEFAULT_PLANNER,
+                    names(&m.cfg.planners_offered())
+                ),
+            )
+        })?),
+        (Condition::Hl, Some(name)) => Some(offered(
+            "planner",
+            name,
+            &m.cfg.planners_offered(),
+            "--allow-planner",
+        )?),
+        (_, None) => None,
         (c, Some(_)) => {
             return Err(ApiError::field(
                 "planner",
@@ -92,15 +105,6 @@ pub async fn submit(
             ))
         }
     };
-    if req.condition == Condition::Hl {
-        offered(
-            "planner",
-            &planner,
-            &m.cfg.planners_offered(),
-            "--allow-planner",
-        )?;
-        crate::planners::check_spec(&planner).map_err(|e| ApiError::field("planner", e))?;
-    }
     let person = match (req.condition, req.human) {
         (Condition::Human, h) => h != Some(HumanDriver::Oracle),
         (_, None) => false,
@@ -134,7 +138,7 @@ pub async fn submit(
     })?;
     let body = json!({
         "id": id,
-        "status": "queued",
+        "status": EpisodeStatus::Queued,
         "task": task.name(),
         "condition": req.condition.name(),
         "seed": seed,
@@ -149,11 +153,17 @@ pub async fn submit(
         .into_response())
 }
 
-/// Refuses a spec the operator did not offer before it is looked at, since looking means reading
-/// a folder or connecting to a server with this server's API keys.
-fn offered(field: &str, spec: &str, offered: &[String], flag: &str) -> Result<(), ApiError> {
-    if offered.iter().any(|o| o == spec) {
-        return Ok(());
+/// The offered spec a request names, or a refusal: a spec the operator did not offer is never
+/// looked at, since looking means reading a folder or connecting to a server with this
+/// server's API keys.
+fn offered<S: Clone + std::fmt::Display>(
+    field: &str,
+    spec: &str,
+    offered: &[S],
+    flag: &str,
+) -> Result<S, ApiError> {
+    if let Some(s) = offered.iter().find(|o| o.to_string() == spec) {
+        return Ok(s.clone());
     }
     Err(ApiError::new(
         StatusCode::FORBIDDEN,
@@ -161,20 +171,19 @@ fn offered(field: &str, spec: &str, offered: &[String], flag: &str) -> Result<()
         format!(
             "{field} {spec:?} is not one this server offers: {} (its operator adds others with \
              `pi0 serve {flag} SPEC`)",
-            offered.join(", ")
+            names(offered)
         ),
     )
     .on(field))
 }
 
-const STATUSES: &[&str] = &[
-    "queued",
-    "running",
-    "finished",
-    "stopped",
-    "failed",
-    "interrupted",
-];
+fn names<S: std::fmt::Display>(specs: &[S]) -> String {
+    specs
+        .iter()
+        .map(|s| s.to_string())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
 
 pub async fn list(
     State(m): State<AppState>,
@@ -187,13 +196,7 @@ pub async fn list(
     for (k, v) in &q {
         match k.as_str() {
             "status" => {
-                if !STATUSES.contains(&v.as_str()) {
-                    return Err(ApiError::field(
-                        "status",
-                        format!("unknown status {v:?}: one of {}", STATUSES.join(", ")),
-                    ));
-                }
-                f.status = Some(v.clone());
+                f.status = Some(v.parse().map_err(|e| ApiError::field("status", e))?);
             }
             "task" => {
                 let t: sim::TaskKind = v
@@ -403,7 +406,11 @@ pub async fn frame(
 }
 
 pub async fn healthz(State(m): State<AppState>) -> Json<Value> {
-    Json(json!({"status": "ok", "active_episodes": m.active()}))
+    Json(json!({
+        "status": "ok",
+        "active_episodes": m.active(),
+        "checkpoints_loaded": m.models.loads(),
+    }))
 }
 
 pub async fn openapi() -> Response {

@@ -6,7 +6,7 @@ use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
-use low_level::checkpoint::{SafetensorsSource, WeightSource};
+use low_level::model::weights::{SafetensorsSource, WeightSource};
 
 use super::config::VlmConfig;
 use super::model::{Vlm, LM};

@@ -7,8 +7,8 @@
 use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
-use low_level::dataset::{LeRobotDataset, IMAGE_PREFIX};
-use low_level::preprocess::{image_to_model, Image};
+use low_level::lerobot::dataset::{LeRobotDataset, IMAGE_PREFIX};
+use low_level::transforms::preprocess::{image_to_model, Image};
 use rand::Rng;
 
 use super::config::VlmConfig;
@@ -226,7 +226,7 @@ impl PlannerData {
                         };
                         images[c].extend(image_to_model(&img, cam, s)?);
                     }
-                    _ => images[c].extend(low_level::preprocess::missing_image(s)),
+                    _ => images[c].extend(low_level::transforms::preprocess::missing_image(s)),
                 }
             }
             let prompt = text::prompt(&ex.task, &ex.objects, &ex.finished);

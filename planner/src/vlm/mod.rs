@@ -22,7 +22,7 @@ pub mod train;
 use std::path::{Path, PathBuf};
 
 use candle_core::Tensor;
-use low_level::preprocess::{image_to_model, missing_image, Image};
+use low_level::transforms::preprocess::{image_to_model, missing_image, Image};
 
 pub use config::VlmConfig;
 pub use model::Vlm;
@@ -128,20 +128,9 @@ impl VlmPlanner {
     }
 }
 
-impl CommandSource for VlmPlanner {
-    fn name(&self) -> &str {
-        &self.label
-    }
-
-    fn replan_chunks(&self) -> usize {
-        crate::PLANNER_REPLAN_CHUNKS
-    }
-
-    fn image_size(&self) -> Option<u32> {
-        Some(self.model.cfg.image_size as u32)
-    }
-
-    fn propose(&mut self, ctx: &PlanContext) -> crate::Result<Proposal> {
+impl VlmPlanner {
+    /// The answer to a decision point of an episode.
+    fn answer(&self, ctx: &PlanContext) -> crate::Result<Proposal> {
         let objects = text::scene_objects(&ctx.vocabulary);
         // In an episode the scene's commands are known: the answer is held to them (or done).
         let answers: Vec<String> = ctx
@@ -163,5 +152,42 @@ impl CommandSource for VlmPlanner {
         } else {
             Proposal::Command(text)
         })
+    }
+}
+
+impl CommandSource for VlmPlanner {
+    fn name(&self) -> &str {
+        &self.label
+    }
+
+    fn replan_chunks(&self) -> usize {
+        crate::PLANNER_REPLAN_CHUNKS
+    }
+
+    fn image_size(&self) -> Option<u32> {
+        Some(self.model.cfg.image_size as u32)
+    }
+
+    fn propose(&mut self, ctx: &PlanContext) -> crate::Result<Proposal> {
+        self.answer(ctx)
+    }
+}
+
+/// One loaded planner shared by several episodes: it keeps nothing between calls.
+impl CommandSource for std::sync::Arc<VlmPlanner> {
+    fn name(&self) -> &str {
+        &self.label
+    }
+
+    fn replan_chunks(&self) -> usize {
+        crate::PLANNER_REPLAN_CHUNKS
+    }
+
+    fn image_size(&self) -> Option<u32> {
+        Some(self.model.cfg.image_size as u32)
+    }
+
+    fn propose(&mut self, ctx: &PlanContext) -> crate::Result<Proposal> {
+        self.answer(ctx)
     }
 }

@@ -11,11 +11,12 @@
 use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor, D};
-use low_level::checkpoint::{keys, WeightSource};
-use low_level::gemma::{forward_shared, GemmaStack, KvCache, Want};
-use low_level::mask::{self, TokenFlags};
-use low_level::nn::{Mode, Rope};
-use low_level::siglip::VisionTower;
+use candle_transformers::generation::{LogitsProcessor, Sampling};
+use low_level::model::gemma::{forward_shared, GemmaStack, KvCache, Want};
+use low_level::model::mask::{self, TokenFlags};
+use low_level::model::nn::{Mode, Rope};
+use low_level::model::siglip::VisionTower;
+use low_level::model::weights::{keys, WeightSource};
 
 use super::config::VlmConfig;
 use super::Result;
@@ -142,7 +143,7 @@ impl Vlm {
         }
         let m = Vlm::new(
             &self.cfg,
-            &mut low_level::checkpoint::MapSource { tensors },
+            &mut low_level::model::weights::MapSource { tensors },
             LM,
         )?;
         Ok((m, vars))
@@ -250,15 +251,29 @@ impl Vlm {
         self.generate_within(images, prompt, eos, None)
     }
 
-    /// [`generate`](Self::generate), with each step's argmax taken only over the tokens that
-    /// continue one of `allowed` (token sequences ending in `eos`) when it is given: the answer
-    /// is then always one of them.
+    /// [`generate`](Self::generate), each step's token taken only among those that continue
+    /// one of `allowed` (token sequences ending in `eos`) when it is given: the answer is then
+    /// always one of them.
     pub fn generate_within(
         &self,
         images: &[Tensor],
         prompt: &[u32],
         eos: u32,
         allowed: Option<&[Vec<u32>]>,
+    ) -> Result<Vec<u32>> {
+        let mut greedy = LogitsProcessor::from_sampling(0, Sampling::ArgMax);
+        self.generate_with(images, prompt, eos, allowed, &mut greedy)
+    }
+
+    /// [`generate_within`](Self::generate_within) with each token drawn by `sampler`
+    /// (candle-transformers' temperature, top-k and top-p sampling, or argmax).
+    pub fn generate_with(
+        &self,
+        images: &[Tensor],
+        prompt: &[u32],
+        eos: u32,
+        allowed: Option<&[Vec<u32>]>,
+        sampler: &mut LogitsProcessor,
     ) -> Result<Vec<u32>> {
         let img = self.embed_images(images, Mode::Infer)?;
         let ids = Tensor::from_vec(prompt.to_vec(), (1, prompt.len()), &self.device)?;
@@ -288,24 +303,29 @@ impl Vlm {
         for step in 0..self.cfg.max_target_len {
             let logits = self.logits(&last)?.flatten_all()?;
             let next = match allowed {
-                None => logits.argmax(0)?.to_scalar::<u32>()?,
+                None => sampler.sample(&logits)?,
                 Some(seqs) => {
-                    let scores = logits.to_vec1::<f32>()?;
-                    let mut best: Option<(u32, f32)> = None;
+                    // The tokens that continue an allowed sequence; the others cannot be drawn.
+                    let mut open = vec![false; logits.dim(0)?];
                     for s in seqs
                         .iter()
                         .filter(|s| s.len() > step && s[..step] == out[..])
                     {
-                        let (t, v) = (s[step], scores.get(s[step] as usize).copied());
-                        let v = v.unwrap_or(f32::NEG_INFINITY);
-                        if best.is_none_or(|(_, b)| v > b) {
-                            best = Some((t, v));
+                        if let Some(o) = open.get_mut(s[step] as usize) {
+                            *o = true;
                         }
                     }
-                    match best {
-                        Some((t, _)) => t,
+                    if open.iter().any(|&o| o) {
+                        let masked: Vec<f32> = logits
+                            .to_vec1::<f32>()?
+                            .into_iter()
+                            .zip(&open)
+                            .map(|(v, &o)| if o { v } else { f32::NEG_INFINITY })
+                            .collect();
+                        sampler.sample(&Tensor::new(masked, &self.device)?)?
+                    } else {
                         // Nothing allowed continues this prefix: stop here.
-                        None => eos,
+                        eos
                     }
                 }
             };

@@ -81,7 +81,7 @@ impl PlannerTokenizer {
         let mut corpus = corpus.to_vec();
         // Words that appear in prompts and answers whatever the data holds.
         corpus.push(format!("{DONE} | left : nothing , last : start"));
-        low_level::tokenize::train_word_level_with(&corpus, &["<eos>"], out)?;
+        low_level::transforms::tokenize::train_word_level_with(&corpus, &["<eos>"], out)?;
         Self::from_file(out)
     }
 

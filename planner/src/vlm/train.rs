@@ -7,10 +7,10 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor, Var};
-use low_level::checkpoint::{MapSource, RandomSource};
-use low_level::nn::Mode;
+use low_level::model::nn::Mode;
+use low_level::model::weights::{MapSource, RandomSource};
 use low_level::train::optim::{self, AdamW, AdamWConfig, Ema};
-use low_level::train::{Schedule, StepLog};
+use low_level::train::{Progress, StepLog, TrainingRun};
 use low_level::WeightDtype;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -120,7 +120,7 @@ impl PlannerRun {
                     .image_keys()
                     .iter()
                     .map(|k| {
-                        k.strip_prefix(low_level::dataset::IMAGE_PREFIX)
+                        k.strip_prefix(low_level::lerobot::dataset::IMAGE_PREFIX)
                             .unwrap_or(k)
                             .to_string()
                     })
@@ -302,22 +302,16 @@ impl PlannerRun {
     }
 }
 
-impl Schedule for PlannerRun {
+impl TrainingRun for PlannerRun {
     type Error = VlmError;
-    fn step(&self) -> u64 {
-        self.step
-    }
-    fn total_steps(&self) -> u64 {
-        self.cfg.steps
-    }
-    fn val_every(&self) -> u64 {
-        self.cfg.val_every
-    }
-    fn save_every(&self) -> u64 {
-        self.cfg.save_every
-    }
-    fn out(&self) -> &Path {
-        &self.out
+    fn progress(&self) -> Progress<'_> {
+        Progress {
+            step: self.step,
+            total_steps: self.cfg.steps,
+            val_every: self.cfg.val_every,
+            save_every: self.cfg.save_every,
+            out: &self.out,
+        }
     }
     fn step_once(&mut self) -> Result<StepLog> {
         PlannerRun::step_once(self)
