@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """Times lerobot 0.6.1's PI0 `sample_actions` on CPU for the configurations of the Rust bench
-(`cargo run --release -p low_level --example bench_policy`): one observation, every camera
+(`pi0 bench policy`, or `cargo bench -p low_level`): one observation, every camera
 present, a full prompt, random weights.
 
 Setup (Python 3.12):  python -m venv .venv-lerobot && .venv-lerobot/bin/pip install "lerobot[pi]==0.6.1" torch==2.11.0

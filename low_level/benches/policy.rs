@@ -1,5 +1,5 @@
 //! `cargo bench -p low_level [-- small|pi0|all [ITERS]]`: the π0 policy latency table
-//! (random weights, f32 and bf16), as `examples/bench_policy.rs` prints it. Defaults to the
+//! (random weights, f32 and bf16), as `pi0 bench policy` prints it. Defaults to the
 //! small preset; the 3.3B preset needs ~14 GB of RAM in f32.
 
 use low_level::tools::bench;

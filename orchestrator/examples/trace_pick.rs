@@ -25,7 +25,7 @@ fn main() -> anyhow::Result<()> {
     let size = policy.image_size();
     for c in 0..chunks {
         let obs = world.observe(size, size)?;
-        let actions = policy.chunk(&world, &obs, &text, 50, 16)?;
+        let actions = policy.chunk(&world, obs, &text, 50, 16)?;
         for act in actions.iter().take(16) {
             world.step(act)?;
         }

@@ -331,6 +331,8 @@ pub struct Episode<'a> {
     prompt: String,
     /// The size observations are rendered at for the low level.
     image_size: u32,
+    /// The layout's objects and commands, as the command source is told them.
+    objects: Vec<String>,
     vocabulary: Vec<String>,
     replan_chunks: usize,
     log: Vec<CommandLog>,
@@ -361,6 +363,12 @@ impl<'a> Episode<'a> {
             seed: cfg.seed,
             prompt: prompt.clone(),
         });
+        let objects = world
+            .layout()
+            .objects
+            .iter()
+            .map(|o| o.name.clone())
+            .collect();
         let vocabulary = world
             .layout()
             .vocabulary()
@@ -381,6 +389,7 @@ impl<'a> Episode<'a> {
             source,
             started,
             prompt,
+            objects,
             vocabulary,
             replan_chunks,
             log: Vec::new(),
@@ -512,14 +521,8 @@ impl<'a> Episode<'a> {
     /// What the command source is shown at a decision point.
     fn plan_context(&mut self, current_done: bool) -> anyhow::Result<PlanContext> {
         let images = match self.source.image_size() {
-            Some(s) => self
-                .world
-                .observe(s, s)?
-                .images
-                .into_iter()
-                .map(|(name, img)| (name, img.data, img.width, img.height))
-                .collect(),
-            None => Vec::new(),
+            Some(s) => crate::policies::model_images(self.world.observe(s, s)?),
+            None => Default::default(),
         };
         Ok(PlanContext {
             task_prompt: self.prompt.clone(),
@@ -533,6 +536,7 @@ impl<'a> Episode<'a> {
                 .collect(),
             current: self.active.as_ref().map(|a| a.text.clone()),
             current_done,
+            objects: self.objects.clone(),
             vocabulary: self.vocabulary.clone(),
             oracle_next: self.world.oracle_next().map(|c| c.to_string()),
             images,
@@ -574,13 +578,9 @@ impl<'a> Episode<'a> {
                 None => self.world.observe(self.image_size, self.image_size)?,
             };
             let t0 = Instant::now();
-            let chunk = self.policy.chunk(
-                &self.world,
-                &obs,
-                &a.text,
-                self.cfg.horizon,
-                self.cfg.n_exec,
-            )?;
+            let chunk =
+                self.policy
+                    .chunk(&self.world, obs, &a.text, self.cfg.horizon, self.cfg.n_exec)?;
             let ms = t0.elapsed().as_secs_f64() * 1e3;
             self.policy_ms += ms;
             self.chunks += 1;

@@ -6,7 +6,6 @@ pub mod client;
 pub mod episode;
 pub mod eval;
 pub mod models;
-pub mod planner_server;
 pub mod planners;
 pub mod policies;
 pub mod server;

@@ -24,7 +24,7 @@ pub trait LowLevelPolicy: Send {
     /// than that. An empty chunk means the policy considers the command finished.
     fn chunk(
         &mut self,
-        obs: &Observation,
+        obs: Observation,
         command: &str,
         horizon: usize,
         executes: usize,
@@ -77,7 +77,7 @@ impl LowLevel {
     pub fn chunk(
         &mut self,
         world: &World,
-        obs: &Observation,
+        obs: Observation,
         command: &str,
         horizon: usize,
         executes: usize,
@@ -211,7 +211,7 @@ impl LowLevelPolicy for Pi0Policy {
 
     fn chunk(
         &mut self,
-        obs: &Observation,
+        obs: Observation,
         command: &str,
         horizon: usize,
         _executes: usize,
@@ -221,27 +221,29 @@ impl LowLevelPolicy for Pi0Policy {
     }
 }
 
-/// The sim's observation as the model's: camera images by name, state, the command as prompt.
-fn model_observation(obs: &Observation, command: &str) -> low_level::Observation {
-    let images: BTreeMap<String, low_level::Image> = obs
-        .images
-        .iter()
-        .map(|(name, img)| {
-            (
-                name.clone(),
-                low_level::Image::U8 {
-                    height: img.height as usize,
-                    width: img.width as usize,
-                    data: img.data.clone(),
-                },
-            )
-        })
-        .collect();
+/// The sim's observation as the model's: camera images by name (their pixels moved, not
+/// copied), state, the command as prompt.
+fn model_observation(obs: Observation, command: &str) -> low_level::Observation {
     low_level::Observation {
-        images,
         state: obs.state.to_vec(),
+        images: model_images(obs),
         prompt: command.to_string(),
     }
+}
+
+/// The sim's camera images as the policy's and the planner's image type, by name.
+pub fn model_images(obs: Observation) -> BTreeMap<String, low_level::Image> {
+    obs.images
+        .into_iter()
+        .map(|(name, img)| {
+            let image = low_level::Image::U8 {
+                height: img.height as usize,
+                width: img.width as usize,
+                data: img.data,
+            };
+            (name, image)
+        })
+        .collect()
 }
 
 fn robot_actions(chunk: &low_level::ActionChunk, horizon: usize) -> anyhow::Result<Vec<Action>> {

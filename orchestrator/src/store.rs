@@ -74,11 +74,6 @@ impl EpisodeStatus {
             EpisodeStatus::Interrupted => "interrupted",
         }
     }
-
-    /// Queued or running.
-    pub fn is_live(self) -> bool {
-        matches!(self, EpisodeStatus::Queued | EpisodeStatus::Running)
-    }
 }
 
 impl std::str::FromStr for EpisodeStatus {

@@ -9,14 +9,18 @@
 //!   name; it is never presented as a VLM).
 //!
 //! The planner knows nothing of the simulator: the episode loop hands it the task, the images,
-//! the command history, the commands the scene understands, and (for the oracle only) the
-//! privileged next command.
+//! the command history, the scene's objects and the commands it understands, and (for the
+//! oracle only) the privileged next command. `server` puts the VLM planner behind OpenAI's
+//! chat-completions shape.
 
 pub mod openai;
+pub mod server;
 pub mod vlm;
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Arc, Mutex};
+
+use low_level::Image;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
@@ -46,13 +50,15 @@ pub struct PlanContext {
     /// says done). Sources are asked then, when it stalls, and on a period while it runs.
     pub current: Option<String>,
     pub current_done: bool,
-    /// Every command this scene understands (for backends that must answer one of them).
+    /// The scene's objects by name ("red cup"), in the layout's order, and every command it
+    /// understands (for backends that must answer one of them).
+    pub objects: Vec<String>,
     pub vocabulary: Vec<String>,
     /// The command the privileged oracle would give now; `None` when the task is done. Only
     /// oracle sources read it.
     pub oracle_next: Option<String>,
-    /// Camera images (name, HWC RGB, width, height), for sources that look.
-    pub images: Vec<(String, Vec<u8>, u32, u32)>,
+    /// Camera images by name, for sources that look (the policy's image type).
+    pub images: BTreeMap<String, Image>,
 }
 
 impl PlanContext {
@@ -130,7 +136,7 @@ impl Oracle {
         }
     }
 
-    /// The oracle standing in for the high-level planner until the VLM planner exists.
+    /// The oracle standing in for the high-level planner, for checks of the pipeline.
     pub fn as_planner_standin() -> Oracle {
         Oracle {
             label: "oracle (planner stand-in, not a VLM)".into(),

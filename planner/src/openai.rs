@@ -59,9 +59,10 @@ impl Templates {
             (Some(c), false) => c.clone(),
             _ => "none".into(),
         };
-        let cameras: Vec<&str> = ctx.images.iter().map(|(n, ..)| n.as_str()).collect();
+        let cameras: Vec<&str> = ctx.images.keys().map(String::as_str).collect();
         self.user
             .replace("{task}", &ctx.task_prompt)
+            .replace("{objects}", &list(&ctx.objects))
             .replace("{finished}", &list(&finished))
             .replace("{current}", &current)
             .replace("{vocabulary}", &ctx.vocabulary.join("\n"))
@@ -148,9 +149,10 @@ impl OpenAiPlanner {
     /// The chat-completions request body for a context.
     pub fn request(&self, ctx: &PlanContext) -> Result<Value> {
         let mut content = vec![json!({"type": "text", "text": self.templates.user_message(ctx)})];
-        for (name, rgb, w, h) in &ctx.images {
+        for (name, img) in &ctx.images {
+            let (h, w) = img.dims();
             let b64 = base64::engine::general_purpose::STANDARD.encode(
-                low_level::lerobot::dataset::encode_png(rgb, *w, *h)
+                low_level::lerobot::dataset::encode_png(&img.to_u8(), w as u32, h as u32)
                     .map_err(|e| Error::Backend(format!("camera {name}: {e}")))?,
             );
             content.push(json!({"type": "text", "text": format!("camera: {name}")}));
@@ -335,12 +337,22 @@ mod tests {
             ],
             current: Some("put the red cup in the dish bin".into()),
             current_done: true,
+            objects: vec!["red cup".into()],
             vocabulary: vec!["pick up the red cup".into()],
-            images: vec![("base_0_rgb".into(), vec![0; 12], 2, 2)],
+            images: [(
+                "base_0_rgb".to_string(),
+                low_level::Image::U8 {
+                    height: 2,
+                    width: 2,
+                    data: vec![0; 12],
+                },
+            )]
+            .into(),
             ..Default::default()
         };
         let m = Templates::default().user_message(&ctx);
         assert!(m.contains("Task: bus the table"));
+        assert!(m.contains("Objects on the table: red cup"));
         assert!(m.contains("Finished so far: pick up the red cup; put the red cup in the dish bin"));
         assert!(m.contains("Current command: none"));
         assert!(m.contains("(base_0_rgb)"));

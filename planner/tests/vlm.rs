@@ -200,15 +200,23 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
     let planner = VlmPlanner::load(&out.join("latest")).unwrap();
     let objects: Vec<String> = ["red cup", "blue bowl"].map(String::from).to_vec();
     let mut finished: Vec<String> = Vec::new();
+    let camera = |rgb| {
+        let image = low_level::Image::U8 {
+            height: SIZE as usize,
+            width: SIZE as usize,
+            data: image(rgb),
+        };
+        std::collections::BTreeMap::from([("base_0_rgb".to_string(), image)])
+    };
     for (text, rgb) in SEGMENTS {
-        let images = vec![("base_0_rgb".to_string(), image(rgb), SIZE, SIZE)];
+        let images = camera(rgb);
         let got = planner
             .next_command("bus the table", &objects, &finished, &images)
             .unwrap();
         assert_eq!(got, text);
         finished.push(text.to_string());
     }
-    let images = vec![("base_0_rgb".to_string(), image(SEGMENTS[2].1), SIZE, SIZE)];
+    let images = camera(SEGMENTS[2].1);
     assert_eq!(
         planner
             .next_command("bus the table", &objects, &finished, &images)

@@ -470,13 +470,6 @@ impl Layout {
         }
     }
 
-    /// Where an object currently is, among this task's destinations.
-    pub fn location_of(&self, obj: &ObjectState) -> Option<Destination> {
-        self.destinations()
-            .into_iter()
-            .find(|d| self.is_at(*d, obj))
-    }
-
     /// The per-episode score: objects at their goal / objects.
     pub fn score(&self, state: &TaskState) -> f64 {
         if self.objects.is_empty() {
@@ -492,10 +485,6 @@ impl Layout {
             })
             .count();
         done as f64 / self.objects.len() as f64
-    }
-
-    pub fn is_complete(&self, state: &TaskState) -> bool {
-        self.score(state) >= 1.0
     }
 
     /// The command predicate: what `cmd`, issued when the scene was `start`, has achieved by `now`.

@@ -178,7 +178,7 @@ fn the_shipped_checkpoint_loads_and_acts() {
     assert_eq!(s, 96);
     let obs = world.observe(s, s).unwrap();
     let command = world.oracle_next().unwrap().to_string();
-    let chunk = policy.chunk(&obs, &command, 50, 16).unwrap();
+    let chunk = policy.chunk(obs, &command, 50, 16).unwrap();
     assert_eq!(chunk.len(), 50);
     assert!(chunk.iter().flatten().all(|a| a.is_finite()));
     // Joint targets stay near the robot's reach (radians), the gripper in [0, 1] give or take.

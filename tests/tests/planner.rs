@@ -17,12 +17,11 @@ fn shipped() -> PathBuf {
 /// `pi0 serve-planner` in-process on a free loopback port; returns its `/v1` URL.
 fn serve(api_key: Option<&str>) -> String {
     let planner = VlmPlanner::load(&shipped()).unwrap();
-    let router =
-        orchestrator::planner_server::router(planner, "pi0-planner", api_key.map(Into::into));
+    let router = planner::server::router(planner, "pi0-planner", api_key.map(Into::into));
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
         let rt = tokio::runtime::Runtime::new().unwrap();
-        rt.block_on(orchestrator::planner_server::serve(
+        rt.block_on(planner::server::serve(
             "127.0.0.1:0".parse().unwrap(),
             router,
             move |addr| tx.send(addr).unwrap(),
@@ -96,7 +95,7 @@ fn a_wrong_key_or_a_dead_server_is_a_clear_error() {
 
 #[test]
 fn the_vlm_planner_starts_each_task_with_the_oracles_first_command() {
-    let mut planner = VlmPlanner::load(&shipped()).unwrap();
+    let mut planner = std::sync::Arc::new(VlmPlanner::load(&shipped()).unwrap());
     for task in [
         sim::TaskKind::Bussing,
         sim::TaskKind::TableSetting,
@@ -107,17 +106,19 @@ fn the_vlm_planner_starts_each_task_with_the_oracles_first_command() {
         let obs = world.observe(s, s).unwrap();
         let ctx = PlanContext {
             task_prompt: world.prompt().to_string(),
+            objects: world
+                .layout()
+                .objects
+                .iter()
+                .map(|o| o.name.clone())
+                .collect(),
             vocabulary: world
                 .layout()
                 .vocabulary()
                 .iter()
                 .map(|c| c.to_string())
                 .collect(),
-            images: obs
-                .images
-                .into_iter()
-                .map(|(n, i)| (n, i.data, i.width, i.height))
-                .collect(),
+            images: orchestrator::policies::model_images(obs),
             ..Default::default()
         };
         let want = world.oracle_next().unwrap().to_string();

@@ -246,10 +246,6 @@ impl Linear {
         out_shape.push(w.dim(0)?);
         Ok(y.reshape(out_shape)?)
     }
-
-    pub fn out_dim(&self) -> usize {
-        self.weight_dims().0
-    }
 }
 
 pub fn cast(t: &Tensor, dtype: DType) -> Result<Tensor> {

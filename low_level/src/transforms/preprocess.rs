@@ -28,6 +28,18 @@ impl Image {
         }
     }
 
+    /// HWC bytes: as they are, or a float image's values rounded from [0, 1] (clamped).
+    pub fn to_u8(&self) -> std::borrow::Cow<'_, [u8]> {
+        match self {
+            Image::U8 { data, .. } => std::borrow::Cow::Borrowed(data),
+            Image::F32 { data, .. } => std::borrow::Cow::Owned(
+                data.iter()
+                    .map(|&x| (x.clamp(0.0, 1.0) * 255.0).round() as u8)
+                    .collect(),
+            ),
+        }
+    }
+
     /// HWC f32 in [0, 1], with the buffer length checked.
     pub fn to_unit_f32(&self, name: &str) -> Result<Vec<f32>> {
         let (h, w) = self.dims();

@@ -20,6 +20,20 @@ pub enum BenchCommand {
     Train(TrainBenchArgs),
     /// The websocket policy server: round trip vs server and model time, 1 and N clients.
     PolicyServer(super::bench_policy_server::PolicyServerBenchArgs),
+    /// Episode start: how long each of N episodes of one policy takes to get its low level
+    /// and first observation, with checkpoints loaded once per process and shared.
+    EpisodeStart(EpisodeStartBenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct EpisodeStartBenchArgs {
+    /// The policy, as `pi0 run --policy` takes it (`pi0:DIR`, `expert`, `ws://HOST:PORT`).
+    #[arg(long)]
+    policy: String,
+    #[arg(long, default_value_t = 3)]
+    episodes: u64,
+    #[arg(long, default_value = "bussing")]
+    task: String,
 }
 
 #[derive(Debug, Args)]
@@ -134,7 +148,38 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         BenchCommand::PolicyServer(a) => super::bench_policy_server::run(a),
+        BenchCommand::EpisodeStart(a) => episode_start(a),
     }
+}
+
+fn episode_start(a: EpisodeStartBenchArgs) -> anyhow::Result<ExitCode> {
+    let spec: orchestrator::policies::PolicySpec = a
+        .policy
+        .parse()
+        .map_err(|e: String| anyhow::anyhow!("--policy: {e}"))?;
+    let models = orchestrator::models::Models::new();
+    let mut starts = Vec::new();
+    for seed in 0..a.episodes {
+        let t0 = std::time::Instant::now();
+        let policy = spec.low_level(&models)?;
+        let mut world = sim::World::new(&a.task, seed)?;
+        let s = policy.image_size();
+        world.observe(s, s)?;
+        let secs = t0.elapsed().as_secs_f64();
+        println!(
+            "episode {}: low level and first observation in {secs:.3} s (checkpoints read: {}, \
+             peak RSS {:.0} MiB)",
+            seed + 1,
+            models.loads(),
+            low_level::tools::bench::peak_rss_mib()
+        );
+        starts.push(secs);
+    }
+    println!(
+        "{}",
+        serde_json::json!({"policy": spec.to_string(), "start_s": starts, "loads": models.loads()})
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 fn policy(a: PolicyBenchArgs) -> anyhow::Result<ExitCode> {

@@ -33,18 +33,14 @@ pub fn run(a: ServePlannerArgs) -> anyhow::Result<ExitCode> {
     }
     // The size the planner was trained at: a client sending it keeps the images as trained.
     let size = planner.config().image_size;
-    let router = orchestrator::planner_server::router(planner, &a.model, key);
+    let router = planner::server::router(planner, &a.model, key);
     let rt = tokio::runtime::Runtime::new()?;
     let model = a.model.clone();
-    rt.block_on(orchestrator::planner_server::serve(
-        a.addr,
-        router,
-        |addr| {
-            println!(
-                "pi0 planner on http://{addr}/v1 (model {model}; use --planner \
+    rt.block_on(planner::server::serve(a.addr, router, |addr| {
+        println!(
+            "pi0 planner on http://{addr}/v1 (model {model}; use --planner \
              'openai:http://{addr}/v1#{model}@{size}')"
-            );
-        },
-    ))?;
+        );
+    }))?;
     Ok(ExitCode::SUCCESS)
 }

@@ -149,18 +149,11 @@ pub fn evaluate(
         .collect();
     let mut pairs: Vec<BTreeMap<(String, String), usize>> = vec![BTreeMap::new(); out.len()];
     for (k, ex) in picked.iter().enumerate() {
-        let images: Vec<(String, Vec<u8>, u32, u32)> = data
+        let images: BTreeMap<String, low_level::Image> = data
             .images(ex, planner.config())?
             .into_iter()
             .zip(&planner.config().cameras)
-            .filter_map(|(img, cam)| match img {
-                Some(low_level::Image::U8 {
-                    height,
-                    width,
-                    data,
-                }) => Some((cam.clone(), data, width as u32, height as u32)),
-                _ => None,
-            })
+            .filter_map(|(img, cam)| Some((cam.clone(), img?)))
             .collect();
         let answers = constrained.then(|| scene_answers(ex, &destinations[ex.dataset]));
         let got = planner.next_command_within(

@@ -106,11 +106,6 @@ impl VlmConfig {
         }
     }
 
-    pub fn image_tokens(&self) -> usize {
-        let side = self.image_size / self.vision.patch_size;
-        side * side * self.cameras.len()
-    }
-
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(VlmError::Config(m));
         if self.vocab_size == 0 {

@@ -19,6 +19,7 @@ pub mod model;
 pub mod text;
 pub mod train;
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::Tensor;
@@ -79,14 +80,14 @@ impl VlmPlanner {
     }
 
     /// The next command (or [`text::DONE`]) for a task, the scene's objects, the commands
-    /// finished so far and the camera images (name, HWC RGB, width, height); missing cameras
-    /// are blank. Free greedy decoding.
+    /// finished so far and the camera images by name; missing cameras are blank. Free greedy
+    /// decoding.
     pub fn next_command(
         &self,
         task: &str,
         objects: &[String],
         finished: &[String],
-        images: &[(String, Vec<u8>, u32, u32)],
+        images: &BTreeMap<String, Image>,
     ) -> Result<String> {
         self.next_command_within(task, objects, finished, images, None)
     }
@@ -98,22 +99,15 @@ impl VlmPlanner {
         task: &str,
         objects: &[String],
         finished: &[String],
-        images: &[(String, Vec<u8>, u32, u32)],
+        images: &BTreeMap<String, Image>,
         answers: Option<&[String]>,
     ) -> Result<String> {
         let cfg = &self.model.cfg;
         let s = cfg.image_size;
         let mut tensors = Vec::with_capacity(cfg.cameras.len());
         for cam in &cfg.cameras {
-            let chw = match images.iter().find(|(n, ..)| n == cam) {
-                Some((_, rgb, w, h)) => {
-                    let img = Image::U8 {
-                        height: *h as usize,
-                        width: *w as usize,
-                        data: rgb.clone(),
-                    };
-                    image_to_model(&img, cam, s)?
-                }
+            let chw = match images.get(cam) {
+                Some(img) => image_to_model(img, cam, s)?,
                 None => missing_image(s),
             };
             tensors.push(Tensor::from_vec(chw, (1, 3, s, s), self.model.device())?);
@@ -131,7 +125,6 @@ impl VlmPlanner {
 impl VlmPlanner {
     /// The answer to a decision point of an episode.
     fn answer(&self, ctx: &PlanContext) -> crate::Result<Proposal> {
-        let objects = text::scene_objects(&ctx.vocabulary);
         // In an episode the scene's commands are known: the answer is held to them (or done).
         let answers: Vec<String> = ctx
             .vocabulary
@@ -142,7 +135,7 @@ impl VlmPlanner {
         let within = (!ctx.vocabulary.is_empty()).then_some(answers.as_slice());
         let text = self.next_command_within(
             &ctx.task_prompt,
-            &objects,
+            &ctx.objects,
             &ctx.finished(),
             &ctx.images,
             within,
@@ -155,25 +148,8 @@ impl VlmPlanner {
     }
 }
 
-impl CommandSource for VlmPlanner {
-    fn name(&self) -> &str {
-        &self.label
-    }
-
-    fn replan_chunks(&self) -> usize {
-        crate::PLANNER_REPLAN_CHUNKS
-    }
-
-    fn image_size(&self) -> Option<u32> {
-        Some(self.model.cfg.image_size as u32)
-    }
-
-    fn propose(&mut self, ctx: &PlanContext) -> crate::Result<Proposal> {
-        self.answer(ctx)
-    }
-}
-
-/// One loaded planner shared by several episodes: it keeps nothing between calls.
+/// The planner as a command source, one load shared by several episodes: it keeps nothing
+/// between calls.
 impl CommandSource for std::sync::Arc<VlmPlanner> {
     fn name(&self) -> &str {
         &self.label

@@ -9,14 +9,6 @@ use super::{Result, VlmError};
 /// The answer that ends the task.
 pub const DONE: &str = "done";
 
-/// The objects a scene's command vocabulary names ("pick up the X" entries), in its order.
-pub fn scene_objects(vocabulary: &[String]) -> Vec<String> {
-    vocabulary
-        .iter()
-        .filter_map(|c| c.strip_prefix("pick up the ").map(str::to_string))
-        .collect()
-}
-
 /// The prompt: the task, the scene's objects not yet put away, in the order given (the house
 /// order of kinds then colours, which the oracle follows), and the last finished command. The
 /// planner decides the step: put away what was just picked (and where), pick the next object,
@@ -187,10 +179,6 @@ mod tests {
             prompt("bus the table", &objects, &done),
             "bus the table | left : blue bowl | last : put the red cup in the dish bin"
         );
-        let vocab: Vec<String> = ["pick up the red cup", "put the red cup in the dish bin"]
-            .map(String::from)
-            .to_vec();
-        assert_eq!(scene_objects(&vocab), vec!["red cup".to_string()]);
     }
 
     #[test]

@@ -330,11 +330,6 @@ impl LeRobotDataset {
         self.timestamp[i]
     }
 
-    /// The PNG bytes of camera `c` at frame `i`.
-    pub fn image_png(&self, c: usize, i: usize) -> &[u8] {
-        &self.images[c][i]
-    }
-
     /// Decodes camera `c` at frame `i` to HWC RGB, with (height, width).
     pub fn image(&self, c: usize, i: usize) -> Result<(Vec<u8>, (u32, u32))> {
         decode_png(&self.images[c][i])

@@ -131,10 +131,6 @@ impl DatasetWriter {
         self.total_frames
     }
 
-    pub fn episodes_written(&self) -> usize {
-        self.episodes.len()
-    }
-
     /// Adds a frame to the current episode, checking it against the spec.
     pub fn add_frame(&mut self, frame: Frame) -> Result<()> {
         let (h, w) = self.spec.image_size;

@@ -1,9 +1,10 @@
 //! A planner checkpoint behind the OpenAI chat-completions shape (`pi0 serve-planner`), so that
 //! any OpenAI-compatible client, and the project's own `openai` backend, can use the in-house
-//! VLM: `POST /v1/chat/completions` (the user message's `Task:` and `Finished so far:` lines and
-//! the listed commands of `prompts/planner_user.txt`, images as PNG data URLs, each after a `camera: NAME` text part or
-//! in the planner's camera order), `GET /v1/models`, `GET /healthz`. Loopback by default; an
-//! API key, when set, is wanted as `Authorization: Bearer KEY`.
+//! VLM: `POST /v1/chat/completions` (the user message's `Task:`, `Objects on the table:` and
+//! `Finished so far:` lines and the listed commands of `prompts/planner_user.txt`, images as PNG
+//! data URLs, each after a `camera: NAME` text part or in the planner's camera order),
+//! `GET /v1/models`, `GET /healthz`. Loopback by default; an API key, when set, is wanted as
+//! `Authorization: Bearer KEY`.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -14,8 +15,9 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use base64::Engine;
-use planner::vlm::VlmPlanner;
 use serde_json::{json, Value};
+
+use crate::vlm::VlmPlanner;
 
 #[derive(Clone)]
 struct App {
@@ -39,7 +41,7 @@ fn bad(message: impl Into<String>) -> Response {
 #[derive(Debug, PartialEq)]
 pub struct PlannerQuery {
     pub task: String,
-    /// The scene's objects, from the listed commands ("pick up the X" lines).
+    /// The scene's objects, from the `Objects on the table:` line.
     pub objects: Vec<String>,
     /// The listed commands (pick and put lines): the answer is held to them and `done`.
     pub commands: Vec<String>,
@@ -109,20 +111,23 @@ pub fn parse_request(body: &Value) -> Result<PlannerQuery, String> {
     if task.is_empty() {
         return Err("the `Task:` line is empty".into());
     }
-    let finished = match line("Finished so far:").as_deref() {
-        None | Some("") | Some("none") => Vec::new(),
-        Some(list) => list
-            .split(';')
-            .map(|c| c.trim().to_string())
-            .filter(|c| !c.is_empty())
-            .collect(),
+    let items = |list: Option<String>| -> Vec<String> {
+        match list.as_deref() {
+            None | Some("") | Some("none") => Vec::new(),
+            Some(list) => list
+                .split(';')
+                .map(|c| c.trim().to_string())
+                .filter(|c| !c.is_empty())
+                .collect(),
+        }
     };
+    let finished = items(line("Finished so far:"));
+    let objects = items(line("Objects on the table:"));
     let commands: Vec<String> = text
         .lines()
         .map(|l| l.trim().to_string())
         .filter(|l| l.starts_with("pick up the ") || l.starts_with("put the "))
         .collect();
-    let objects = planner::vlm::text::scene_objects(&commands);
     Ok(PlannerQuery {
         task,
         objects,
@@ -162,23 +167,31 @@ async fn completions(
     let t0 = std::time::Instant::now();
     let answer = tokio::task::spawn_blocking(move || -> Result<String, String> {
         let cams = &planner.config().cameras;
-        let mut images = Vec::new();
+        let mut images = std::collections::BTreeMap::new();
         for (i, (name, png)) in query.images.iter().enumerate() {
-            let (rgb, (h, w)) = low_level::lerobot::dataset::decode_png(png)
+            let (data, (height, width)) = low_level::lerobot::dataset::decode_png(png)
                 .map_err(|e| format!("image {i}: {e}"))?;
             let name = if name.is_empty() {
                 cams.get(i).cloned().unwrap_or_default()
             } else {
                 name.clone()
             };
-            images.push((name, rgb, w, h));
+            let (height, width) = (height as usize, width as usize);
+            images.insert(
+                name,
+                low_level::Image::U8 {
+                    height,
+                    width,
+                    data,
+                },
+            );
         }
         // With the scene's commands listed, the answer is one of them or done; without, free.
         let answers: Vec<String> = query
             .commands
             .iter()
             .cloned()
-            .chain([planner::vlm::text::DONE.to_string()])
+            .chain([crate::vlm::text::DONE.to_string()])
             .collect();
         let within = (!query.commands.is_empty()).then_some(answers.as_slice());
         planner
@@ -268,7 +281,7 @@ mod tests {
         let body = json!({"model": "m", "messages": [
             {"role": "system", "content": "rules"},
             {"role": "user", "content": [
-                {"type": "text", "text": "Task: bus the table\nFinished so far: pick up the red cup; put the red cup in the dish bin\nCommands you may give, in order:\npick up the red cup\npick up the blue bowl\nput the red cup in the dish bin\n"},
+                {"type": "text", "text": "Task: bus the table\nObjects on the table: red cup; blue bowl\nFinished so far: pick up the red cup; put the red cup in the dish bin\nCommands you may give, in order:\npick up the red cup\npick up the blue bowl\nput the red cup in the dish bin\n"},
                 {"type": "text", "text": "camera: base_0_rgb"},
                 {"type": "image_url", "image_url": {"url": "data:image/png;base64,AAAA"}},
             ]},
