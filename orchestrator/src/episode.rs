@@ -443,7 +443,7 @@ impl<'a> Episode<'a> {
         observer: &mut impl EpisodeObserver,
     ) -> anyhow::Result<Option<Observation>> {
         let every = observer.frame_every();
-        if every == 0 || self.world.tick() % every != 0 {
+        if every == 0 || !self.world.tick().is_multiple_of(every) {
             return Ok(None);
         }
         let obs = self.world.observe(self.image_size, self.image_size)?;

@@ -12,30 +12,13 @@ use sim::{Observation, World, ACTION_DIM};
 
 pub type Action = [f32; ACTION_DIM];
 
-/// A learned low-level policy: it sees what a robot would (the cameras, the proprio state) and
-/// the command, never the simulator's state.
-pub trait LowLevelPolicy: Send {
-    /// Recorded in episode reports ("pi0:checkpoints/pi0", "ws://127.0.0.1:8000").
-    fn name(&self) -> String;
-    /// The image size the policy wants its observations at.
-    fn image_size(&self) -> u32;
-    /// Up to `horizon` actions for `command` from this observation. The caller executes the
-    /// first `executes` of them and then asks again, so a stateful policy must not consume more
-    /// than that. An empty chunk means the policy considers the command finished.
-    fn chunk(
-        &mut self,
-        obs: Observation,
-        command: &str,
-        horizon: usize,
-        executes: usize,
-    ) -> anyhow::Result<Vec<Action>>;
-}
-
 /// A low level that reads the world's privileged state instead of observing it: the scripted
 /// expert, which labels demonstrations and stands in where no trained policy is wanted.
 pub trait PrivilegedPolicy: Send {
     fn name(&self) -> String;
-    /// As [`LowLevelPolicy::chunk`], planned from the world itself.
+    /// Up to `horizon` actions for `command`, planned from the world itself. The caller executes
+    /// the first `executes` of them and then asks again, so a stateful policy must not consume
+    /// more than that. An empty chunk means the policy considers the command finished.
     fn chunk(
         &mut self,
         world: &World,
@@ -47,7 +30,8 @@ pub trait PrivilegedPolicy: Send {
 
 /// What the episode loop drives: the type says which kind of low level may read the world.
 pub enum LowLevel {
-    Learned(Box<dyn LowLevelPolicy>),
+    /// π0, which sees what a robot would (the cameras, the proprio state) and the command.
+    Learned(Pi0Policy),
     Privileged(Box<dyn PrivilegedPolicy>),
 }
 
@@ -83,7 +67,7 @@ impl LowLevel {
         executes: usize,
     ) -> anyhow::Result<Vec<Action>> {
         match self {
-            LowLevel::Learned(p) => p.chunk(obs, command, horizon, executes),
+            LowLevel::Learned(p) => p.chunk(obs, command, horizon),
             LowLevel::Privileged(p) => p.chunk(world, command, horizon, executes),
         }
     }
@@ -200,21 +184,24 @@ impl Pi0Policy {
     }
 }
 
-impl LowLevelPolicy for Pi0Policy {
-    fn name(&self) -> String {
+impl Pi0Policy {
+    /// Recorded in episode reports ("pi0:checkpoints/pi0", "ws://127.0.0.1:8000").
+    pub fn name(&self) -> String {
         self.label.clone()
     }
 
-    fn image_size(&self) -> u32 {
+    /// The image size the policy wants its observations at.
+    pub fn image_size(&self) -> u32 {
         self.image_size
     }
 
-    fn chunk(
+    /// Up to `horizon` actions for `command` from this observation (a chunk of the model's
+    /// length, cut to `horizon`); the caller executes the first ones and asks again.
+    pub fn chunk(
         &mut self,
         obs: Observation,
         command: &str,
         horizon: usize,
-        _executes: usize,
     ) -> anyhow::Result<Vec<Action>> {
         let chunk = self.policy.infer_chunk(&model_observation(obs, command))?;
         robot_actions(&chunk, horizon)
@@ -317,9 +304,9 @@ impl PolicySpec {
             PolicySpec::Expert => LowLevel::expert(),
             PolicySpec::Checkpoint(dir) => {
                 let policy = models.policy(dir)?;
-                LowLevel::Learned(Box::new(Pi0Policy::new(Box::new(policy), self.to_string())))
+                LowLevel::Learned(Pi0Policy::new(Box::new(policy), self.to_string()))
             }
-            PolicySpec::Server(url) => LowLevel::Learned(Box::new(Pi0Policy::connect(url)?)),
+            PolicySpec::Server(url) => LowLevel::Learned(Pi0Policy::connect(url)?),
         })
     }
 }

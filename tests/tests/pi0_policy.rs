@@ -8,7 +8,7 @@ use low_level::model::weights::RandomSource;
 use low_level::{Pi0Config, Pi0Model, Policy, WeightDtype};
 use orchestrator::episode::{self, Condition, EndReason, EpisodeConfig, Event};
 use orchestrator::models::Models;
-use orchestrator::policies::{LowLevel, LowLevelPolicy, Pi0Policy, PolicySpec};
+use orchestrator::policies::{LowLevel, Pi0Policy, PolicySpec};
 use planner::Oracle;
 
 fn tiny_checkpoint(dir: &std::path::Path) {
@@ -60,7 +60,7 @@ fn a_pi0_checkpoint_drives_an_episode() {
     let policy = Pi0Policy::load(&dir.path().join("ckpt")).unwrap();
     assert_eq!(policy.image_size(), 32);
     assert!(policy.name().starts_with("pi0:"));
-    let mut policy = LowLevel::Learned(Box::new(policy));
+    let mut policy = LowLevel::Learned(policy);
     let mut cfg = EpisodeConfig::new("bussing", Condition::Human, 0);
     cfg.max_steps = 40;
     let stop = episode::stop_flag();
@@ -178,7 +178,7 @@ fn the_shipped_checkpoint_loads_and_acts() {
     assert_eq!(s, 96);
     let obs = world.observe(s, s).unwrap();
     let command = world.oracle_next().unwrap().to_string();
-    let chunk = policy.chunk(obs, &command, 50, 16).unwrap();
+    let chunk = policy.chunk(obs, &command, 50).unwrap();
     assert_eq!(chunk.len(), 50);
     assert!(chunk.iter().flatten().all(|a| a.is_finite()));
     // Joint targets stay near the robot's reach (radians), the gripper in [0, 1] give or take.

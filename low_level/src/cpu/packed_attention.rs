@@ -4,9 +4,8 @@
 //!
 //! candle's gemm packs both operands of both products on every call, and at π0's head sizes
 //! the scores' product is short in k. Here a block's scores never leave L1 between the three
-//! steps, and the row blocks are spread over the pool: the small preset's f32 chunk went from
-//! 50-56 to 38-46 ms (`docs/perf.md`). The result is the same sum as the unfused path's, in
-//! another order of additions.
+//! steps, and the row blocks are spread over the pool (`docs/perf.md`). The result is the same
+//! sum as the unfused path's, in another order of additions.
 
 use candle_core::{DType, Tensor};
 use rayon::prelude::*;

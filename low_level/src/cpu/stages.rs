@@ -4,8 +4,8 @@
 //! A denoising step of the small preset is ~30 ops per layer of a few microseconds each. Each
 //! parallel op started from the calling thread wakes a sleeping pool worker and puts the caller
 //! to sleep until it is done: two futex hand-offs (and, in a VM, inter-processor interrupts)
-//! that cost about as much as the op. The small preset's ten steps ran no faster on two threads
-//! than on one (25-26 ms either way). Here the pool is entered once per step; its threads walk the
+//! that cost about as much as the op, so two threads ran no faster than one (`docs/perf.md`).
+//! Here the pool is entered once per step; its threads walk the
 //! stages, claim chunks of each from a counter, and a thread with no chunk left spins until the
 //! stage's last one is done. A thread that never joins (a one-thread pool, a busy worker) costs
 //! nothing: the others claim every chunk.

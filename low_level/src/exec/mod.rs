@@ -4,6 +4,7 @@
 //! one definition; the fused path is proven equal to it by `fused_stack`'s tests.
 
 pub mod fused_stack;
+pub mod layout;
 pub mod plan;
 
 pub use plan::{prepare, InferencePlan};

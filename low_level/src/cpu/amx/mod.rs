@@ -38,20 +38,17 @@ const PASS_BYTES: usize = 768 << 10;
 /// Outputs larger than this many bytes are made in column slices (see `matmul`).
 const SLICE_BYTES: usize = 8 << 20;
 /// At most this many k blocks per pass: a task's weight tiles for a pass (64 KB) stay in L2
-/// while it walks the input blocks, and the partial sums go out and back in less often. 32
-/// made a 3.3B bf16 chunk 4-5% faster than 16 (two alternated pairs), 8 was slower.
+/// while it walks the input blocks, and the partial sums go out and back in less often
+/// (measured against 8 and 16 in `docs/perf.md`).
 const PASS_KBS: usize = 32;
 /// Weight blocks (of 32 rows) per task, which takes them through every pass: their partial
 /// sums between passes (408 KB at the 3.3B prefix's 816 rows) stay in the thread's L2 beside
-/// a pass's input tiles, and the threads do not wait for each other between passes. (Tasks of
-/// one block per pass wrote out all of a product's partial sums, 6.5 MB for a 2048-wide one,
-/// and read them back the next pass; the change measured no faster on its own.)
+/// a pass's input tiles, and the threads do not wait for each other between passes.
 const GROUP_BLOCKS: usize = 4;
 /// k blocks per pass where the input rows are the A tiles (`weight_rows`): the pass's two
 /// weight tiles per k block (16 KB) and an input block's pair of row tiles (16 KB) stay in
 /// the 48 KB L1 between their uses, so of the four tiles each step loads only the input's come
-/// from L2. With `ROWS_GROUP_BLOCKS` this took ~10% off the 3.3B bf16 prefix against 15 k
-/// blocks (the input tiles' 768 KB budget) in groups of 4 (docs/perf.md).
+/// from L2 (`docs/perf.md` has the measurement against larger passes).
 const ROWS_PASS_KBS: usize = 8;
 /// Weight blocks per task in `weight_rows`: a pass's input tiles, read from L3 once per task,
 /// serve twice as many weight blocks from L2 as `GROUP_BLOCKS`; the partial sums (816 KB at 816
@@ -485,10 +482,9 @@ fn products(
         false => InputTiles::Cols(b_tiles(Input::Rows(x), m, k, mt, kbs)),
     };
     // A wide output is made in column slices, each into a buffer of its own and then copied
-    // into `y` row by row: written in place, 16 rows at a time at a row stride of 64 KB (the
-    // 3.3B backbone's 816 x 16384 MLP input), the product ran at half the speed of its
-    // 2048-wide slices (577 against 1013 GFLOP/s). The epilogues work on those slices too, so
-    // that no whole product is written and read back.
+    // into `y` row by row: written in place, 16 rows at a time at a row stride as large as the
+    // 3.3B backbone's MLP input has, the tile stores thrash (`docs/perf.md`). The epilogues work
+    // on those slices too, so that no whole product is written and read back.
     let cols = ((SLICE_BYTES / (m * 4)).max(2 * T) / (2 * T) * (2 * T)).min(n);
     if cols == n && epilogue == Epilogue::None {
         weight_columns(&xt, m, k, weights[0], n, bias, y);
@@ -607,9 +603,7 @@ fn weight_columns(
         in_place: k.is_multiple_of(KB) && n.is_multiple_of(T),
     };
     // Weight tiles read in place are not held for a pass, so only the input's tiles bound it:
-    // the expert's 51 x 4096 x 1024 product in one pass rather than four made a denoising
-    // step's products 21% faster (`packed_matmul -- stream`), its partial sums never leaving
-    // the tiles.
+    // the expert's products then take one pass, their partial sums never leaving the tiles.
     let per_pass = match ctx.in_place {
         true => PASS_BYTES / (mt * TILE_BYTES),
         false => (PASS_BYTES / (mt * TILE_BYTES)).min(PASS_KBS),
