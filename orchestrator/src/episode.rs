@@ -13,11 +13,12 @@ use anyhow::Context;
 
 use planner::{CommandSource, Ended, Flat, Human, HumanQueue, Oracle, PlanContext, Proposal};
 use serde::{Deserialize, Serialize};
-use sim::{Observation, Outcome, TaskState, World};
+use sim::{Command, Observation, Outcome, TaskState, World};
 
 use crate::models::Models;
 use crate::planners::PlannerSpec;
 use crate::policies::{Action, LowLevel};
+use crate::segment::{Motion, MotionTracker, SegmentCounts};
 
 /// The paper's three command conditions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -184,6 +185,8 @@ pub struct CommandLog {
     /// condition's whole-task prompt).
     pub outcome: Option<Outcome>,
     pub ended_by: EndedBy,
+    /// What the arm did about the named object (`None` where the text names none).
+    pub motion: Option<Motion>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -200,6 +203,8 @@ pub struct EpisodeReport {
     pub end: EndReason,
     pub wall_s: f64,
     pub policy_ms_mean: f64,
+    /// What the commanded segments did: approaches, grasps, lifts, drops, places, time-outs.
+    pub segments: SegmentCounts,
 }
 
 /// Live events, in order, for stores and subscribers.
@@ -285,9 +290,12 @@ impl Event {
 /// The command in force.
 struct Active {
     text: String,
+    /// The text as a command of the task, if it is one.
+    command: Option<Command>,
     source: String,
     start_tick: u64,
     start_state: TaskState,
+    motion: Option<MotionTracker>,
     /// Last tick at which something moved towards the goal.
     progress_tick: u64,
     progress_mark: f64,
@@ -344,6 +352,7 @@ pub struct Episode<'a> {
     last_score: f64,
     /// A `waiting` event has been sent since the last command.
     waiting: bool,
+    segments: SegmentCounts,
 }
 
 impl<'a> Episode<'a> {
@@ -398,6 +407,7 @@ impl<'a> Episode<'a> {
             chunks: 0,
             policy_ms: 0.0,
             waiting: false,
+            segments: SegmentCounts::default(),
         })
     }
 
@@ -552,7 +562,10 @@ impl<'a> Episode<'a> {
             text: text.clone(),
             source: self.source.name().into(),
         });
+        let command = self.world.layout().parse_command(&text).ok();
         self.active = Some(Active {
+            motion: command.as_ref().and_then(|c| MotionTracker::new(c, &now)),
+            command,
             text,
             source: self.source.name().to_string(),
             start_tick: self.world.tick(),
@@ -619,6 +632,9 @@ impl<'a> Episode<'a> {
         // Read the privileged state once per tick: progress, then the score.
         let state = self.world.task_state();
         if let Some(a) = self.active.as_mut() {
+            if let Some(m) = a.motion.as_mut() {
+                m.observe(&state);
+            }
             let mark = progress_mark(&state);
             if (mark - a.progress_mark).abs() > 0.01 {
                 a.progress_mark = mark;
@@ -639,13 +655,19 @@ impl<'a> Episode<'a> {
     /// Closes the command in force, logs it and tells the observer.
     fn close(&mut self, why: EndedBy, observer: &mut impl EpisodeObserver) {
         let Some(a) = self.active.take() else { return };
+        let outcome = predicate(&self.world, &a);
+        let motion = a.motion.map(|m| m.finish(outcome.as_ref()));
+        if let (Some(m), Some(cmd)) = (&motion, &a.command) {
+            self.segments.add(m, cmd, outcome.as_ref(), why);
+        }
         let entry = CommandLog {
-            outcome: predicate(&self.world, &a),
+            outcome,
             text: a.text,
             source: a.source,
             start_tick: a.start_tick,
             end_tick: self.world.tick(),
             ended_by: why,
+            motion,
         };
         observer.event(&Event::CommandEnded {
             tick: entry.end_tick,
@@ -699,6 +721,7 @@ impl<'a> Episode<'a> {
             } else {
                 0.0
             },
+            segments: self.segments,
         };
         match error {
             None => Ok(report),
@@ -712,8 +735,7 @@ impl<'a> Episode<'a> {
 
 /// The predicate's outcome of the active command, if its text is a command of the task.
 fn predicate(world: &World, a: &Active) -> Option<Outcome> {
-    let cmd = world.layout().parse_command(&a.text).ok()?;
-    Some(world.outcome(&cmd, &a.start_state))
+    Some(world.outcome(a.command.as_ref()?, &a.start_state))
 }
 
 /// A scalar that changes whenever an object or the gripper moves noticeably (in cm).

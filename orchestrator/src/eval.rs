@@ -17,6 +17,7 @@ use crate::episode::{self, Condition, EndReason, EpisodeConfig, EpisodeReport};
 use crate::models::Models;
 use crate::planners::PlannerSpec;
 use crate::policies::PolicySpec;
+use crate::segment::SegmentCounts;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalSpec {
@@ -45,6 +46,8 @@ pub struct EpisodeResult {
     pub score: Option<f64>,
     pub language_following: Option<f64>,
     pub commands: usize,
+    /// What its commanded segments did (of a failed episode, those before the failure).
+    pub segments: SegmentCounts,
     pub end: Option<EndReason>,
     pub ticks: u64,
     pub wall_s: f64,
@@ -113,6 +116,8 @@ pub struct Cell {
     pub progress: Option<Stat>,
     /// `None` under `flat`, which issues no step commands to judge.
     pub language_following: Option<Stat>,
+    /// What the commanded segments of every episode did, summed.
+    pub segments: SegmentCounts,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -201,6 +206,10 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
                     .count(),
                 progress: Stat::of(&scores),
                 language_following: Stat::of(&lf),
+                segments: mine.iter().fold(SegmentCounts::default(), |mut s, e| {
+                    s.merge(&e.segments);
+                    s
+                }),
             });
         }
     }
@@ -239,6 +248,7 @@ fn one(
             score: Some(r.score),
             language_following: r.language_following,
             commands: r.commands.len(),
+            segments: r.segments,
             end: Some(r.end),
             ticks: r.ticks,
             wall_s: r.wall_s,
@@ -257,6 +267,7 @@ fn one(
                 score: None,
                 language_following: None,
                 commands: partial.map_or(0, |r| r.commands.len()),
+                segments: partial.map_or_else(SegmentCounts::default, |r| r.segments.clone()),
                 end: partial.map(|r| r.end.clone()),
                 ticks: partial.map_or(0, |r| r.ticks),
                 wall_s: partial.map_or(0.0, |r| r.wall_s),
@@ -307,7 +318,40 @@ pub fn markdown(r: &EvalResults) -> String {
             c.failed
         ));
     }
-    out.push_str("\nMeans over episodes with 95% intervals (Student t). Language following: commands whose outcome matched their object and destination / commands with a predicate; `flat` issues no step commands, so it has none.\n\nCommand sources:\n");
+    out.push_str("\nMeans over episodes with 95% intervals (Student t). Language following: commands whose outcome matched their object and destination / commands with a predicate; `flat` issues no step commands, so it has none.\n");
+    out.push_str(
+        "\nWhat the commanded segments did (approached, grasped, lifted: of pick commands; placed: of place commands; dropped, timed out: of all):\n\n\
+         | task | condition | segments | picks | approached | grasped any | grasped the named | lifted | dropped | placed right | placed wrong | timed out |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for c in &r.cells {
+        let s = &c.segments;
+        let of = |n: usize, d: usize| match d {
+            0 => "n/a".to_string(),
+            d => format!("{:.0}%", 100.0 * n as f64 / d as f64),
+        };
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            c.task,
+            c.condition.name(),
+            s.segments,
+            s.picks,
+            of(s.approached, s.picks),
+            of(s.grasped_any, s.picks),
+            of(s.grasped_named, s.picks),
+            of(s.lifted, s.picks),
+            of(s.dropped, s.segments),
+            of(s.placed_right, s.places),
+            of(s.placed_wrong, s.places),
+            of(s.timed_out, s.segments),
+        ));
+    }
+    out.push_str(&format!(
+        "\nApproached: the grasp point within {:.0} cm of the named object; lifted: held {:.0} cm above where the command found it; dropped: held, let go, and not done; timed out: stalled or still in force at the episode's end, not done. `flat` names no object, so it has no segments here.\n",
+        crate::segment::APPROACH_M * 100.0,
+        crate::segment::LIFT_M * 100.0
+    ));
+    out.push_str("\nCommand sources:\n");
     for (c, s) in &r.sources {
         out.push_str(&format!("- `{}`: {s}\n", c.name()));
     }

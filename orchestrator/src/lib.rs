@@ -8,5 +8,6 @@ pub mod eval;
 pub mod models;
 pub mod planners;
 pub mod policies;
+pub mod segment;
 pub mod server;
 pub mod store;

@@ -180,3 +180,85 @@ fn an_episode_that_fails_part_way_keeps_its_report() {
         })
     ));
 }
+
+/// A low level that never moves the arm.
+struct HoldsStill;
+
+impl PrivilegedPolicy for HoldsStill {
+    fn name(&self) -> String {
+        "holds-still".into()
+    }
+
+    fn chunk(
+        &mut self,
+        world: &sim::World,
+        _command: &str,
+        _horizon: usize,
+        executes: usize,
+    ) -> anyhow::Result<Vec<orchestrator::policies::Action>> {
+        Ok(vec![world.commanded(); executes])
+    }
+}
+
+/// Each segment says what the arm did about the object its command names: the expert reaches,
+/// grasps and lifts what it is told to and drops nothing; an arm that never moves reaches
+/// nothing and runs out of time.
+#[test]
+fn segments_say_what_the_arm_did() {
+    let stop = episode::stop_flag();
+    let mut cfg = EpisodeConfig::new("bussing", Condition::Human, 3);
+    cfg.max_steps = 400;
+    let r = episode::run(
+        &cfg,
+        &mut LowLevel::expert(),
+        &mut Oracle::as_human(),
+        &stop,
+        |_| {},
+    )
+    .unwrap();
+    let done: Vec<_> = r
+        .commands
+        .iter()
+        .filter(|c| c.outcome == Some(Outcome::Done))
+        .collect();
+    assert!(done.len() >= 2, "{:#?}", r.commands);
+    for c in &done {
+        let m = c.motion.as_ref().expect("a task command has its motion");
+        assert!(m.approached && m.grasped_named && !m.dropped, "{c:#?}");
+        if c.text.starts_with("pick up") {
+            assert!(m.lifted, "{c:#?}");
+        }
+    }
+    let s = &r.segments;
+    assert_eq!(s.segments, r.commands.len());
+    let places_done = done.iter().filter(|c| c.text.starts_with("put")).count();
+    assert_eq!(s.placed_right, places_done);
+    assert_eq!((s.dropped, s.placed_wrong), (0, 0));
+
+    let mut cfg = EpisodeConfig::new("bussing", Condition::Human, 3);
+    cfg.max_steps = 450;
+    let r = episode::run(
+        &cfg,
+        &mut LowLevel::Privileged(Box::new(HoldsStill)),
+        &mut Oracle::as_human(),
+        &stop,
+        |_| {},
+    )
+    .unwrap();
+    let s = &r.segments;
+    assert_eq!(s.segments, 1, "{:#?}", r.commands);
+    assert_eq!(
+        (s.approached, s.grasped_any, s.lifted, s.timed_out),
+        (0, 0, 0, 1),
+        "{s:#?}"
+    );
+    let m = r.commands[0].motion.as_ref().unwrap();
+    assert!(m.closest_m > orchestrator::segment::APPROACH_M, "{m:#?}");
+
+    // The flat condition's whole-task prompt names no object: no motion, no segments.
+    let mut cfg = EpisodeConfig::new("bussing", Condition::Flat, 3);
+    cfg.max_steps = 40;
+    let r = episode::run(&cfg, &mut LowLevel::expert(), &mut Flat, &stop, |_| {}).unwrap();
+    assert!(r.commands.iter().all(|c| c.motion.is_none()));
+    assert_eq!(r.segments.segments, 0);
+}
