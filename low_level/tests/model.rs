@@ -174,6 +174,105 @@ fn chunk_noise(cfg: &Pi0Config, b: usize) -> Tensor {
     .unwrap()
 }
 
+/// The trained weights that got no (or an all-zero) gradient, sorted.
+fn without_gradient(
+    vars: &[(String, candle_core::Var)],
+    grads: &candle_core::backprop::GradStore,
+) -> Vec<String> {
+    let mut missing: Vec<String> = vars
+        .iter()
+        .filter(|(_, v)| {
+            grads.get(v.as_tensor()).is_none_or(|g| {
+                g.sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    == 0.0
+            })
+        })
+        .map(|(k, _)| k.clone())
+        .collect();
+    missing.sort();
+    missing
+}
+
+/// The backbone's last-layer queries, attention output, MLP and final norm only shape prefix
+/// outputs that nothing reads (the expert reads the backbone's K/V, not its hidden states), so
+/// they get no gradient in π0 (in lerobot too); everything else must.
+fn dead_ends(cfg: &Pi0Config) -> Vec<String> {
+    let last = cfg.backbone.depth - 1;
+    let lm = low_level::model::weights::keys::LM;
+    let mut dead: Vec<String> = [
+        "self_attn.q_proj",
+        "self_attn.o_proj",
+        "post_attention_layernorm",
+        "mlp.gate_proj",
+        "mlp.up_proj",
+        "mlp.down_proj",
+    ]
+    .iter()
+    .map(|n| format!("{lm}layers.{last}.{n}.weight"))
+    .collect();
+    dead.push(format!("{lm}norm.weight"));
+    dead.sort();
+    dead
+}
+
+/// Several (noise, time) draws on one prefix pass give each draw the loss the joint forward
+/// gives it, so the multi-draw loss is the mean of the single-draw losses on the same draws;
+/// and its gradient reaches every weight, the prefix's through the shared keys and values.
+#[test]
+fn the_multi_draw_loss_is_the_mean_of_single_draw_losses() {
+    let cfg = Pi0Config::tiny();
+    let base = Pi0Model::new(
+        &cfg,
+        &mut RandomSource::new(4, WeightDtype::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let (model, vars) = base.to_trainable().unwrap();
+    let b = 2;
+    let inputs = tiny_batch(&cfg, b);
+    let actions = chunk_noise(&cfg, b);
+    let draws: Vec<flow::Draw> = (0..3)
+        .map(|d| flow::Draw {
+            noise: chunk_noise(&cfg, b),
+            t: vec![0.2 + 0.3 * d as f32, 0.9 - 0.25 * d as f32],
+        })
+        .collect();
+    let multi = flow::loss_draws(&model, &inputs, &actions, &draws, Mode::Train).unwrap();
+    assert_eq!(multi.len(), draws.len());
+    let mut singles = Vec::new();
+    for (d, per_element) in draws.iter().zip(&multi) {
+        let single = flow::loss(&model, &inputs, &actions, &d.noise, &d.t, Mode::Train).unwrap();
+        let diff = max_diff(&single.per_element, per_element);
+        assert!(diff < 1e-5, "draw at t {:?}: {diff}", d.t);
+        singles.push(flow::mean_over_dims(&single.per_element, cfg.action_dim).unwrap());
+    }
+    let per_draw: Vec<Tensor> = multi
+        .iter()
+        .map(|p| flow::mean_over_dims(p, cfg.action_dim).unwrap())
+        .collect();
+    let mean = |v: &[Tensor]| -> f32 {
+        Tensor::stack(v, 0)
+            .unwrap()
+            .mean_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    };
+    let (got, want) = (mean(&per_draw), mean(&singles));
+    assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+    let grads = Tensor::stack(&per_draw, 0)
+        .unwrap()
+        .mean_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    assert_eq!(without_gradient(&vars, &grads), dead_ends(&cfg));
+}
+
 #[test]
 fn gradients_reach_every_weight_and_adamw_reduces_the_loss() {
     let cfg = Pi0Config::tiny();
@@ -201,40 +300,11 @@ fn gradients_reach_every_weight_and_adamw_reduces_the_loss() {
 
     let l0 = loss(&model);
     let grads = l0.backward().unwrap();
-    let mut missing = Vec::new();
-    for (k, v) in &vars {
-        match grads.get(v.as_tensor()) {
-            Some(g)
-                if g.sqr()
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap()
-                    > 0.0 => {}
-            _ => missing.push(k.clone()),
-        }
-    }
-    // The backbone's last-layer queries, attention output, MLP and final norm only shape prefix
-    // outputs that nothing reads (the expert reads the backbone's K/V, not its hidden states),
-    // so they get no gradient in π0 (in lerobot too); everything else must.
-    let last = cfg.backbone.depth - 1;
-    let lm = low_level::model::weights::keys::LM;
-    let mut dead: Vec<String> = [
-        "self_attn.q_proj",
-        "self_attn.o_proj",
-        "post_attention_layernorm",
-        "mlp.gate_proj",
-        "mlp.up_proj",
-        "mlp.down_proj",
-    ]
-    .iter()
-    .map(|n| format!("{lm}layers.{last}.{n}.weight"))
-    .collect();
-    dead.push(format!("{lm}norm.weight"));
-    missing.sort();
-    dead.sort();
-    assert_eq!(missing, dead, "weights without gradient");
+    assert_eq!(
+        without_gradient(&vars, &grads),
+        dead_ends(&cfg),
+        "weights without gradient"
+    );
     assert_eq!(
         vars.len(),
         90 - 2,

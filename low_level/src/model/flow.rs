@@ -153,6 +153,58 @@ pub fn loss(
     })
 }
 
+/// One (noise, flow time) draw for an observation batch: noise (B, H, max_action_dim) and a
+/// time per sample.
+#[derive(Debug, Clone)]
+pub struct Draw {
+    pub noise: Tensor,
+    pub t: Vec<f32>,
+}
+
+/// The per-element losses of several (noise, time) draws on one batch, with the prefix (images
+/// and prompt through the backbone, most of a step's cost) computed once and its keys and
+/// values shared by every draw's suffix pass, gradients included. Since no prefix token attends
+/// the suffix, each draw's loss is the one [`loss`] gives at that draw, up to the order of the
+/// floating-point sums; flow matching's gradient is noisy in t, so more draws per observation
+/// give more signal per prefix pass.
+pub fn loss_draws(
+    model: &Pi0Model,
+    inputs: &ModelInputs,
+    actions: &Tensor,
+    draws: &[Draw],
+    mode: Mode,
+) -> Result<Vec<Tensor>> {
+    let b = inputs.batch();
+    if draws.is_empty() {
+        return Err(Error::Input("loss_draws needs at least one draw".into()));
+    }
+    let actions = &crate::model::nn::cast(actions, model.compute)?;
+    let prefix = model.embed_prefix(inputs, mode)?;
+    let cache = model.prefill(&prefix, mode)?;
+    let ctx = model.step_context(&prefix.flags.pad)?;
+    draws
+        .iter()
+        .map(|d| {
+            check_noise(&model.cfg, b, &d.noise)?;
+            if actions.dims() != d.noise.dims() || d.t.len() != b {
+                return Err(Error::Input(format!(
+                    "actions {:?}, noise {:?} and {} times must agree (batch {b})",
+                    actions.dims(),
+                    d.noise.dims(),
+                    d.t.len()
+                )));
+            }
+            let noise = &crate::model::nn::cast(&d.noise, model.compute)?;
+            let tt = Tensor::from_vec(d.t.clone(), (b, 1, 1), noise.device())?
+                .to_dtype(model.compute)?;
+            let x_t = (noise.broadcast_mul(&tt)? + actions.broadcast_mul(&(1.0 - &tt)?)?)?;
+            let u_t = (noise - actions)?;
+            let (v_t, _, _) = model.denoise_step(&inputs.state, &ctx, &cache, &x_t, &d.t, mode)?;
+            Ok((&u_t - &v_t)?.sqr()?)
+        })
+        .collect()
+}
+
 /// The mean over the first `dims` action dims (lerobot's convention: the robot's real dims);
 /// `dims = max_action_dim` gives openpi's mean over all padded dims.
 pub fn mean_over_dims(per_element: &Tensor, dims: usize) -> Result<Tensor> {

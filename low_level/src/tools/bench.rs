@@ -295,10 +295,15 @@ pub struct TrainBench {
     pub optimizer_ms: f64,
     pub step_ms: f64,
     pub samples_per_s: f64,
-    /// Matmul FLOPs of the step (forward + 2x for the backward) over its time.
+    /// Matmul FLOPs of one draw's step (forward + 2x for the backward) over the step's time:
+    /// with several draws the extra suffix passes are not counted.
     pub gflops: f64,
     /// Whether the linear layers' and attention's products ran in bf16 (`amx_train`).
     pub bf16_products: bool,
+    /// (noise, time) draws per observation, sharing one prefix pass (`flow::loss_draws`).
+    pub draws: usize,
+    /// Observations x draws per second: the loss terms a second of training gives.
+    pub draws_per_s: f64,
 }
 
 /// Times `iters` training steps (after one warm-up) of `cfg` with random weights on a random
@@ -311,6 +316,7 @@ pub fn train_step(
     batch: usize,
     iters: usize,
     bf16_products: bool,
+    draws: usize,
 ) -> Result<TrainBench> {
     use crate::train::optim::{AdamW, AdamWConfig};
     let dev = crate::device::default();
@@ -338,18 +344,31 @@ pub fn train_step(
     let t: Vec<f32> = (0..batch)
         .map(|i| 0.1 + 0.8 * i as f32 / batch as f32)
         .collect();
+    let draws = draws.max(1);
+    let multi: Vec<crate::model::flow::Draw> = (0..draws)
+        .map(|d| {
+            Ok(crate::model::flow::Draw {
+                noise: Tensor::randn(0f32, 1.0, shape, &dev)?,
+                t: t.iter()
+                    .map(|x| (x + 0.37 * d as f32).fract().max(0.001))
+                    .collect(),
+            })
+        })
+        .collect::<Result<_>>()?;
     let (mut fwd, mut bwd, mut upd) = (Vec::new(), Vec::new(), Vec::new());
     for i in 0..=iters {
         let t0 = Instant::now();
-        let out = crate::model::flow::loss(
-            &model,
-            &inputs,
-            &actions,
-            &noise,
-            &t,
-            crate::model::nn::Mode::Train,
-        )?;
-        let loss = crate::model::flow::mean_over_dims(&out.per_element, cfg.action_dim)?;
+        let mode = crate::model::nn::Mode::Train;
+        let loss = if draws == 1 {
+            let out = crate::model::flow::loss(&model, &inputs, &actions, &noise, &t, mode)?;
+            crate::model::flow::mean_over_dims(&out.per_element, cfg.action_dim)?
+        } else {
+            let per = crate::model::flow::loss_draws(&model, &inputs, &actions, &multi, mode)?
+                .iter()
+                .map(|p| crate::model::flow::mean_over_dims(p, cfg.action_dim))
+                .collect::<Result<Vec<_>>>()?;
+            Tensor::stack(&per, 0)?.mean_all()?
+        };
         let _ = loss.to_scalar::<f32>()?;
         let t1 = Instant::now();
         let grads = loss.backward()?;
@@ -379,5 +398,7 @@ pub fn train_step(
         samples_per_s: batch as f64 / step,
         gflops: flops / step / 1e9,
         bf16_products,
+        draws,
+        draws_per_s: (batch * draws) as f64 / step,
     })
 }

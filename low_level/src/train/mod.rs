@@ -87,6 +87,14 @@ pub struct TrainConfig {
     /// on the same data passes that run's seed here, so its validation episodes stay unseen.
     #[serde(default)]
     pub val_seed: Option<u64>,
+    /// (noise, flow time) draws per observation in a training step, sharing one prefix pass
+    /// (`flow::loss_draws`); 1 is the joint forward over [prefix ; suffix] lerobot runs.
+    #[serde(default = "one")]
+    pub draws: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl Default for TrainConfig {
@@ -112,6 +120,7 @@ impl Default for TrainConfig {
             trainable: Trainable::All,
             seed: 0,
             val_seed: None,
+            draws: 1,
         }
     }
 }
@@ -316,10 +325,35 @@ impl Run {
             .data
             .batch(picks, &self.model_cfg, &self.tok, &self.norm, augment, rng)?
             .to_device(self.model.device())?;
-        let noise = flow::sample_noise(&self.model_cfg, picks.len(), rng, self.model.device())?;
-        let t = flow::sample_time(&self.model_cfg, picks.len(), rng)?;
-        let out = flow::loss(&self.model, &b.inputs, &b.actions, &noise, &t, mode)?;
-        data::masked_mean(&out.per_element, &b.mask, self.model_cfg.action_dim)
+        let draws = if mode == Mode::Train {
+            self.cfg.draws
+        } else {
+            1
+        };
+        if draws <= 1 {
+            let noise = flow::sample_noise(&self.model_cfg, picks.len(), rng, self.model.device())?;
+            let t = flow::sample_time(&self.model_cfg, picks.len(), rng)?;
+            let out = flow::loss(&self.model, &b.inputs, &b.actions, &noise, &t, mode)?;
+            return data::masked_mean(&out.per_element, &b.mask, self.model_cfg.action_dim);
+        }
+        let draws = (0..draws)
+            .map(|_| {
+                Ok(flow::Draw {
+                    noise: flow::sample_noise(
+                        &self.model_cfg,
+                        picks.len(),
+                        rng,
+                        self.model.device(),
+                    )?,
+                    t: flow::sample_time(&self.model_cfg, picks.len(), rng)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let losses = flow::loss_draws(&self.model, &b.inputs, &b.actions, &draws, mode)?
+            .iter()
+            .map(|per_element| data::masked_mean(per_element, &b.mask, self.model_cfg.action_dim))
+            .collect::<Result<Vec<_>>>()?;
+        Ok((Tensor::stack(&losses, 0)?.mean_all())?)
     }
 
     /// One optimizer step; returns its log line (without validation).

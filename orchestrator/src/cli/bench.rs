@@ -69,6 +69,9 @@ pub struct TrainBenchArgs {
     /// The linear layers' and attention's products in bf16 on AMX (`pi0 train --bf16-products`).
     #[arg(long)]
     bf16_products: bool,
+    /// (noise, time) draws per observation, sharing one prefix pass (`pi0 train --draws`).
+    #[arg(long, default_value_t = 1)]
+    draws: usize,
 }
 
 #[derive(Debug, Args)]
@@ -137,11 +140,12 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<ExitCode> {
                 a.batch,
                 a.iters,
                 a.bf16_products,
+                a.draws,
             )?;
             let peak = low_level::tools::bench::matmul_gflops(2048)?;
             println!(
-                "{}{} batch {}: forward {:.0} ms, backward {:.0} ms, AdamW {:.0} ms; step {:.0} ms = {:.1} samples/s, {:.1} GFLOP/s ({:.0}% of a 2048^3 matmul's {:.0})",
-                b.preset, if b.bf16_products { " (bf16 products)" } else { "" }, b.batch, b.forward_ms, b.backward_ms, b.optimizer_ms, b.step_ms, b.samples_per_s, b.gflops,
+                "{}{} batch {} x {} draws: forward {:.0} ms, backward {:.0} ms, AdamW {:.0} ms; step {:.0} ms = {:.1} samples/s ({:.1} sample-draws/s), {:.1} GFLOP/s ({:.0}% of a 2048^3 matmul's {:.0})",
+                b.preset, if b.bf16_products { " (bf16 products)" } else { "" }, b.batch, b.draws, b.forward_ms, b.backward_ms, b.optimizer_ms, b.step_ms, b.samples_per_s, b.draws_per_s, b.gflops,
                 100.0 * b.gflops / peak, peak
             );
             println!("{}", serde_json::to_string(&b)?);

@@ -55,6 +55,10 @@ pub struct TrainArgs {
     /// this 2-core machine (docs/perf.md).
     #[arg(long)]
     bf16_products: bool,
+    /// (noise, flow time) draws per observation in a step, sharing one pass of the prefix
+    /// (images and prompt through the backbone); 1 is lerobot's joint forward.
+    #[arg(long, default_value_t = 1)]
+    draws: usize,
 }
 
 /// The flags `train` and `train-planner` share: where the run lives, its schedule and seed.
@@ -100,6 +104,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             val_every: r.val_every,
             annotation_prob: a.annotation_prob,
             bf16_products: a.bf16_products,
+            draws: a.draws.max(1),
             augment: !r.no_augment,
             trainable: if a.expert_only {
                 Trainable::ExpertOnly
