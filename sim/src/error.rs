@@ -29,6 +29,8 @@ pub enum SimError {
     Model(String),
     #[error("offscreen rendering failed: {0} (is Mesa's EGL installed? run scripts/setup.sh)")]
     Render(String),
+    #[error("{0}")]
+    Scene(String),
     #[error("writing {path}: {source}")]
     Io {
         path: String,

@@ -86,6 +86,11 @@ pub struct ExpertBenchArgs {
     /// Print every failed command.
     #[arg(long)]
     verbose: bool,
+    /// Start each command from a perturbed state instead (the arm anywhere, the gripper closed
+    /// on nothing, the object nudged, a place without the object in hand, a place handed over
+    /// to a fresh expert) and tabulate a fresh expert's success from each.
+    #[arg(long)]
+    perturbed: bool,
 }
 
 #[derive(Debug, Args)]
@@ -218,6 +223,9 @@ fn policy(a: PolicyBenchArgs) -> anyhow::Result<ExitCode> {
 }
 
 fn expert(a: ExpertBenchArgs) -> anyhow::Result<ExitCode> {
+    if a.perturbed {
+        return expert_perturbed(a);
+    }
     println!(
         "| task | episodes | task success | mean score | commands | command success | retried |"
     );
@@ -244,6 +252,36 @@ fn expert(a: ExpertBenchArgs) -> anyhow::Result<ExitCode> {
             }
         }
         reports.push(r);
+    }
+    println!("{}", serde_json::to_string(&reports)?);
+    Ok(ExitCode::SUCCESS)
+}
+
+fn expert_perturbed(a: ExpertBenchArgs) -> anyhow::Result<ExitCode> {
+    use sim::expert::perturbed::{evaluate_perturbed, Perturbation};
+    println!("| task | start | starts | success |");
+    println!("| --- | --- | --- | --- |");
+    let mut reports = Vec::new();
+    for t in &a.tasks {
+        let task: sim::TaskKind = t.parse()?;
+        let seeds = a.first_seed..a.first_seed + a.seeds;
+        for r in evaluate_perturbed(task, seeds, &Perturbation::ALL)? {
+            println!(
+                "| {} | {} | {} | {:.1}% |",
+                task,
+                serde_json::to_value(r.perturbation)?
+                    .as_str()
+                    .unwrap_or("?"),
+                r.starts,
+                100.0 * r.success
+            );
+            if a.verbose {
+                for f in &r.failures {
+                    println!("    {f}");
+                }
+            }
+            reports.push(r);
+        }
     }
     println!("{}", serde_json::to_string(&reports)?);
     Ok(ExitCode::SUCCESS)

@@ -8,6 +8,7 @@
 
 mod episode;
 mod kinematics;
+pub mod perturbed;
 mod trajectory;
 
 use std::collections::VecDeque;
@@ -219,13 +220,18 @@ impl Expert {
             Stage::Approach => {
                 let axis = self.finger_axis_for(world, &spec, &obj);
                 self.grasp_axis = axis;
-                let mut path = Vec::new();
+                let above = [obj.pos[0], obj.pos[1], TRANSIT_Z];
                 let (here, _) = self.kin.forward(&self.last);
-                if here[2] < TRANSIT_Z - 0.03 {
-                    path.push([here[0], here[1], TRANSIT_Z]);
+                let lift = [here[0], here[1], TRANSIT_Z];
+                // Straight up first where the arm is low; where that is out of reach (an arm a
+                // learned policy left stretched out), straight to the point above the object.
+                if here[2] >= TRANSIT_Z - 0.03
+                    || self
+                        .move_through(&[lift, above], axis, [self.grip, 0.0], 0.6)
+                        .is_err()
+                {
+                    self.move_through(&[above], axis, [self.grip, 0.0], 0.6)?;
                 }
-                path.push([obj.pos[0], obj.pos[1], TRANSIT_Z]);
-                self.move_through(&path, axis, [self.grip, 0.0], 0.6)?;
             }
             Stage::Descend => {
                 let axis = self.grasp_axis;
@@ -417,13 +423,17 @@ impl Expert {
         let mut seed = self.last;
         let mut waypoints = Vec::with_capacity(points.len());
         for p in points {
-            let (q, err) = self.kin.solve(
-                &ToolTarget {
-                    pos: *p,
-                    finger_axis,
-                },
-                &seed,
-            );
+            let target = ToolTarget {
+                pos: *p,
+                finger_axis,
+            };
+            let (mut q, mut err) = self.kin.solve(&target, &seed);
+            if err > IK_TOLERANCE {
+                // From a pose no motion of its own left the arm in (a learned policy's), the
+                // solver can settle in a poor local minimum: start it again from the working
+                // posture.
+                (q, err) = self.kin.solve(&target, &crate::scene::HOME);
+            }
             if err > IK_TOLERANCE {
                 return Err(format!(
                     "({:.3}, {:.3}, {:.3}) is out of reach (IK error {:.3} m)",
