@@ -5,17 +5,22 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 use anyhow::Context;
 use planner::vlm::VlmPlanner;
 
+/// One folder's model, loaded at most once: its own lock, so that episodes starting together
+/// wait for one load of it while other folders' models stay at hand.
+type Slot<T> = Arc<Mutex<Option<Arc<T>>>>;
+
 /// Loaded checkpoints by folder.
 #[derive(Default)]
 pub struct Models {
-    policies: Mutex<HashMap<PathBuf, Arc<low_level::Policy>>>,
-    planners: Mutex<HashMap<PathBuf, Arc<VlmPlanner>>>,
-    loads: std::sync::atomic::AtomicUsize,
+    policies: Mutex<HashMap<PathBuf, Slot<low_level::Policy>>>,
+    planners: Mutex<HashMap<PathBuf, Slot<VlmPlanner>>>,
+    loads: AtomicUsize,
 }
 
 impl Models {
@@ -23,50 +28,47 @@ impl Models {
         Models::default()
     }
 
-    /// The π0 policy in `dir`, loaded on first use. Loading holds the lock, so episodes that
-    /// start together wait for one load rather than making several.
+    /// The π0 policy in `dir`, loaded on first use.
     pub fn policy(&self, dir: &Path) -> anyhow::Result<Arc<low_level::Policy>> {
-        let mut all = lock(&self.policies);
-        if let Some(p) = all.get(&key(dir)) {
-            return Ok(p.clone());
-        }
-        let policy = low_level::Policy::load(dir, &low_level::device::default())
-            .with_context(|| format!("loading the π0 checkpoint in {}", dir.display()))?;
-        self.loaded(dir);
-        let policy = Arc::new(policy);
-        all.insert(key(dir), policy.clone());
-        Ok(policy)
+        self.cached(&self.policies, dir, || {
+            low_level::Policy::load(dir, &low_level::device::default())
+                .with_context(|| format!("loading the π0 checkpoint in {}", dir.display()))
+        })
     }
 
     /// The VLM planner in `dir`, loaded on first use.
     pub fn planner(&self, dir: &Path) -> anyhow::Result<Arc<VlmPlanner>> {
-        let mut all = lock(&self.planners);
-        if let Some(p) = all.get(&key(dir)) {
-            return Ok(p.clone());
-        }
-        let planner = VlmPlanner::load(dir)
-            .with_context(|| format!("loading the planner checkpoint {}", dir.display()))?;
-        self.loaded(dir);
-        let planner = Arc::new(planner);
-        all.insert(key(dir), planner.clone());
-        Ok(planner)
+        self.cached(&self.planners, dir, || {
+            VlmPlanner::load(dir)
+                .with_context(|| format!("loading the planner checkpoint {}", dir.display()))
+        })
     }
 
     /// Checkpoints read from disk so far (each folder counts once).
     pub fn loads(&self) -> usize {
-        self.loads.load(std::sync::atomic::Ordering::Relaxed)
+        self.loads.load(Ordering::Relaxed)
     }
 
-    fn loaded(&self, dir: &Path) {
-        self.loads
-            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    fn cached<T>(
+        &self,
+        all: &Mutex<HashMap<PathBuf, Slot<T>>>,
+        dir: &Path,
+        load: impl FnOnce() -> anyhow::Result<T>,
+    ) -> anyhow::Result<Arc<T>> {
+        // Two spellings of one folder share a slot.
+        let key = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
+        let slot = lock(all).entry(key).or_default().clone();
+        let mut slot = lock(&slot);
+        if let Some(m) = slot.as_ref() {
+            return Ok(m.clone());
+        }
+        // A failed load leaves the slot empty: the next episode tries again.
+        let m = Arc::new(load()?);
+        self.loads.fetch_add(1, Ordering::Relaxed);
         tracing::info!("loaded {} (kept for later episodes)", dir.display());
+        *slot = Some(m.clone());
+        Ok(m)
     }
-}
-
-/// Two spellings of one folder share an entry.
-fn key(dir: &Path) -> PathBuf {
-    dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf())
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
