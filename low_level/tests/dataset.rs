@@ -2,7 +2,7 @@
 //! episode ends, stats match a direct computation, and bad files give errors naming file and field.
 
 use low_level::lerobot::dataset::{
-    DatasetSpec, DatasetWriter, Frame, LeRobotDataset, PromptSource,
+    DatasetSpec, DatasetWriter, Frame, LeRobotDataset, PromptSource, Relabel, Source,
 };
 use rand::SeedableRng;
 
@@ -14,6 +14,7 @@ fn spec() -> DatasetSpec {
         image_size: (8, 6),
         state_names: (0..7).map(|i| format!("s{i}")).collect(),
         action_names: (0..7).map(|i| format!("a{i}")).collect(),
+        expert_horizon: 0,
     }
 }
 
@@ -34,6 +35,7 @@ fn frame(ep: usize, k: usize) -> Frame {
         state: v(0.0),
         action: v(0.5),
         annotation: format!("segment {}", k / 3),
+        relabel: None,
     }
 }
 
@@ -484,4 +486,63 @@ fn open_loop_scores_windows_and_the_hold_baseline() {
     assert!(err.to_string().contains("every"), "{err}");
     let err = low_level::tools::open_loop::open_loop(&policy, &ds, 1, 6, 0).unwrap_err();
     assert!(err.to_string().contains("no frame"), "{err}");
+}
+
+/// A relabelled (DAgger) dataset: each frame's training chunk is the expert chunk stored with it,
+/// masked where the expert's plan ends, not the actions that follow; the source column reads
+/// back; a frame without its label is refused.
+#[test]
+fn relabelled_frames_train_on_their_expert_chunk() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("dagger");
+    let mut spec = spec();
+    spec.expert_horizon = 4;
+    let mut w = DatasetWriter::create(&root, spec).unwrap();
+    let mut unlabelled = frame(0, 0);
+    assert!(w.add_frame(unlabelled.clone()).is_err());
+    for k in 0..3 {
+        let mut f = frame(0, k);
+        // Frame k's expert plans k + 2 actions (the last frame's 4, the horizon).
+        let chunk: Vec<Vec<f32>> = (0..k + 2)
+            .map(|j| {
+                (0..7)
+                    .map(|d| 100.0 * k as f32 + j as f32 + d as f32 * 0.01)
+                    .collect()
+            })
+            .collect();
+        f.action = chunk[0].clone();
+        f.relabel = Some(Relabel {
+            source: if k == 1 {
+                Source::Policy
+            } else {
+                Source::Expert
+            },
+            expert_chunk: chunk,
+        });
+        w.add_frame(f).unwrap();
+    }
+    unlabelled.relabel = Some(Relabel {
+        source: Source::Expert,
+        expert_chunk: vec![vec![0.0; 7]; 5],
+    });
+    assert!(w.add_frame(unlabelled).is_err(), "a chunk past the horizon");
+    w.save_episode("bus the table").unwrap();
+    w.finish().unwrap();
+
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    assert_eq!(ds.source(1), Some("policy"));
+    assert_eq!(ds.source(2), Some("expert"));
+    let s = ds.sample(1, 6, PromptSource::default(), &mut rng).unwrap();
+    assert_eq!(s.action_mask, vec![true, true, true, false, false, false]);
+    assert_eq!(s.actions[0][0], 100.0);
+    assert_eq!(s.actions[2][1], 102.01);
+    assert_eq!(
+        s.actions[5], s.actions[2],
+        "padded with the plan's last action"
+    );
+    // The last frame of the episode still has its whole plan: no episode-end padding.
+    let s = ds.sample(2, 4, PromptSource::default(), &mut rng).unwrap();
+    assert_eq!(s.action_mask, vec![true; 4]);
+    assert_eq!(s.actions[3][0], 203.0);
 }

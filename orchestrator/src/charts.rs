@@ -161,6 +161,86 @@ pub fn loss_curve(metrics: &Path, path: &Path) -> anyhow::Result<()> {
     write_png(&rgb, size, path)
 }
 
+/// One DAgger round's held-out language following per task (round -1: the starting policy).
+pub struct RoundFigures {
+    pub round: i64,
+    pub language_following: Vec<(String, Option<f64>)>,
+}
+
+/// Held-out language following per task across DAgger rounds.
+pub fn rounds_curve(rounds: &[RoundFigures], path: &Path) -> anyhow::Result<()> {
+    register_font()?;
+    let mut tasks: Vec<String> = Vec::new();
+    for r in rounds {
+        for (t, _) in &r.language_following {
+            if !tasks.contains(t) {
+                tasks.push(t.clone());
+            }
+        }
+    }
+    let first = rounds.iter().map(|r| r.round).min().unwrap_or(0) as f64;
+    let last = rounds.iter().map(|r| r.round).max().unwrap_or(0) as f64;
+    let size = (900u32, 480u32);
+    let palette = [
+        RGBColor(0x3b, 0x6f, 0xb6),
+        RGBColor(0xe0, 0x8a, 0x1e),
+        RGBColor(0x4c, 0xa0, 0x4a),
+        RGBColor(0x9e, 0x3a, 0x8c),
+    ];
+    let mut rgb = vec![255u8; (size.0 * size.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(
+                "Held-out language following (human) across DAgger rounds",
+                ("sans-serif", 20),
+            )
+            .margin(14)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .build_cartesian_2d((first - 0.3)..(last + 0.3).max(first + 0.7), 0f64..1.05f64)
+            .map_err(plot_err)?;
+        chart
+            .configure_mesh()
+            .x_desc("round (-1: the starting checkpoint)")
+            .x_labels(((last - first) as usize + 1).max(2))
+            .x_label_formatter(&|x| format!("{:.0}", x))
+            .y_labels(6)
+            .y_label_formatter(&|y| format!("{:.0}%", y * 100.0))
+            .label_style(("sans-serif", 14))
+            .draw()
+            .map_err(plot_err)?;
+        for (k, task) in tasks.iter().enumerate() {
+            let c = palette[k % palette.len()];
+            let points: Vec<(f64, f64)> = rounds
+                .iter()
+                .filter_map(|r| {
+                    let v = r.language_following.iter().find(|e| &e.0 == task)?.1?;
+                    Some((r.round as f64, v))
+                })
+                .collect();
+            chart
+                .draw_series(LineSeries::new(points.clone(), c.stroke_width(2)))
+                .map_err(plot_err)?
+                .label(task.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c));
+            chart
+                .draw_series(points.into_iter().map(|p| Circle::new(p, 4, c.filled())))
+                .map_err(plot_err)?;
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE)
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()
+            .map_err(plot_err)?;
+        root.present().map_err(plot_err)?;
+    }
+    write_png(&rgb, size, path)
+}
+
 fn panel(
     area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
     r: &EvalResults,

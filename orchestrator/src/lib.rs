@@ -3,11 +3,13 @@
 
 pub mod charts;
 pub mod client;
+pub mod dagger;
 pub mod episode;
 pub mod eval;
 pub mod models;
 pub mod planners;
 pub mod policies;
+pub mod recording;
 pub mod segment;
 pub mod server;
 pub mod store;

@@ -468,3 +468,125 @@ fn train_resumes_exactly_with(flags: &[&str]) {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+/// A tiny DAgger round end to end: a π0 checkpoint rolls out (β-mixed with the expert), every
+/// visited step is relabelled with the expert's chunk and written as a LeRobot dataset with a
+/// source column, the checkpoint fine-tunes on demonstrations plus that data, and the result is
+/// evaluated; a second start resumes (nothing redone) and one with other settings is refused.
+#[test]
+fn dagger_rolls_out_relabels_writes_and_fine_tunes() {
+    let dir = tempfile::tempdir().unwrap();
+    let demos = dir.path().join("bus");
+    collect_bussing(2, &demos);
+    let start = dir.path().join("start");
+    let o = pi0(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--data",
+        demos.to_str().unwrap(),
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--warmup",
+        "1",
+        "--out",
+        start.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = dir.path().join("dagger");
+    let policy = start.join("latest/ema");
+    let dagger = |extra: &[&str]| {
+        let mut args = vec![
+            "dagger",
+            "--policy",
+            policy.to_str().unwrap(),
+            "--demos",
+            demos.to_str().unwrap(),
+            "--tasks",
+            "bussing",
+            "--rounds",
+            "1",
+            "--episodes",
+            "2",
+            "--beta",
+            "0.5",
+            "--steps",
+            "1",
+            "--batch",
+            "2",
+            "--eval-episodes",
+            "1",
+            "--max-steps",
+            "60",
+            "--execute",
+            "8",
+            "--jobs",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        pi0(&args)
+    };
+    let o = dagger(&[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let round = out.join("round-000");
+    let ds = low_level::lerobot::dataset::LeRobotDataset::open(&round.join("data")).unwrap();
+    let rollout: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(round.join("rollout.json")).unwrap())
+            .unwrap();
+    assert_eq!(ds.episodes.len(), 2);
+    assert_eq!(ds.len(), rollout["frames"].as_u64().unwrap() as usize);
+    assert_eq!(
+        ds.len() + rollout["unlabelled"].as_u64().unwrap() as usize,
+        120
+    );
+    let (mut expert, mut policy_frames) = (0, 0);
+    for i in 0..ds.len() {
+        match ds.source(i) {
+            Some("expert") => expert += 1,
+            Some("policy") => policy_frames += 1,
+            other => panic!("frame {i}: source {other:?}"),
+        }
+        let chunk = ds.expert_chunk(i).unwrap();
+        assert!(
+            !chunk.is_empty() && chunk.len() <= 8,
+            "the checkpoint's H = 8"
+        );
+        assert_eq!(chunk[0], ds.action(i), "the action is the label's first");
+        assert!(ds.annotation(i).starts_with("pick up") || ds.annotation(i).starts_with("put"));
+    }
+    assert_eq!(expert, rollout["expert_frames"].as_u64().unwrap());
+    assert_eq!(policy_frames, rollout["policy_frames"].as_u64().unwrap());
+    assert!(expert > 0 && policy_frames > 0, "β = 0.5 mixes both");
+    // One fine-tuning step, from the checkpoint, on the demonstrations and the new data.
+    let metrics = std::fs::read_to_string(round.join("train/metrics.jsonl")).unwrap();
+    assert_eq!(metrics.lines().count(), 1);
+    let state = std::fs::read_to_string(round.join("train/latest/train_state.json")).unwrap();
+    assert!(state.contains("round-000/data"), "{state}");
+    assert!(round.join("eval/results.json").is_file());
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("dagger.json")).unwrap()).unwrap();
+    assert_eq!(
+        summary.as_array().unwrap().len(),
+        2,
+        "the start and round 0"
+    );
+    assert!(out.join("dagger.png").is_file() && out.join("dagger.md").is_file());
+
+    // Started again: every phase is found done.
+    let o = dagger(&[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("already written"));
+    assert_eq!(
+        std::fs::read_to_string(round.join("train/metrics.jsonl")).unwrap(),
+        metrics
+    );
+    // Other settings on the same folder are refused, naming what differs.
+    let o = dagger(&["--beta-decay", "0.9"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("beta_decay"));
+}

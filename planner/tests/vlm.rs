@@ -39,6 +39,7 @@ fn fixture(dir: &Path) -> PathBuf {
         image_size: (SIZE, SIZE),
         state_names: vec!["j".into()],
         action_names: vec!["j".into()],
+        expert_horizon: 0,
     };
     let mut w = DatasetWriter::create(&root, spec).unwrap();
     for _ in 0..4 {
@@ -49,6 +50,7 @@ fn fixture(dir: &Path) -> PathBuf {
                     state: vec![0.0],
                     action: vec![0.0],
                     annotation: text.into(),
+                    relabel: None,
                 })
                 .unwrap();
             }

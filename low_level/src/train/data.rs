@@ -175,9 +175,8 @@ impl Mixture {
         let mut rows = Vec::new();
         for (ds, frames) in self.datasets.iter().zip(&self.train) {
             for &i in frames {
-                let last = ds.episode_of(i).to - 1;
                 for k in (0..self.horizon).step_by(DELTA_STATS_STRIDE) {
-                    let mut a = ds.action((i + k).min(last)).to_vec();
+                    let mut a = ds.chunk_action(i, k).0.to_vec();
                     preprocess::delta_actions(delta_mask, ds.state(i), &mut a);
                     rows.push(a);
                 }

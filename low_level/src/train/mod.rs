@@ -187,7 +187,24 @@ impl Run {
         tokenizer: Option<&Path>,
     ) -> Result<Run> {
         std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
-        let data = Mixture::open(datasets, &cfg, &model_cfg)?;
+        let dev = crate::device::default();
+        // A fine-tune's shapes (its chunk length above all) are the checkpoint's.
+        let init_model = init
+            .map(|dir| -> Result<Pi0Model> {
+                let mut base = checkpoint::load_model(dir, &dev)?;
+                // Fine-tuning may switch to delta actions; it never silently drops them.
+                if !model_cfg.delta_action_mask.is_empty() {
+                    base.cfg.delta_action_mask = model_cfg.delta_action_mask.clone();
+                    base.cfg.validate()?;
+                }
+                Ok(base)
+            })
+            .transpose()?;
+        let data = Mixture::open(
+            datasets,
+            &cfg,
+            init_model.as_ref().map_or(&model_cfg, |m| &m.cfg),
+        )?;
         let tok = out.join("tokenizer.json");
         let prompts = data.prompts();
         match tokenizer {
@@ -197,17 +214,8 @@ impl Run {
             Some(_) => {}
             None => crate::transforms::tokenize::train_word_level(&prompts, &tok)?,
         }
-        let dev = crate::device::default();
-        let base = match init {
-            Some(dir) => {
-                let mut base = checkpoint::load_model(dir, &dev)?;
-                // Fine-tuning may switch to delta actions; it never silently drops them.
-                if !model_cfg.delta_action_mask.is_empty() {
-                    base.cfg.delta_action_mask = model_cfg.delta_action_mask.clone();
-                    base.cfg.validate()?;
-                }
-                base
-            }
+        let base = match init_model {
+            Some(base) => base,
             None => {
                 // A fresh model's token budget fits the longest prompt of the data (the text
                 // positions carry no weights, so this changes no shapes).

@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use low_level::lerobot::dataset::{DatasetSpec, DatasetWriter, Frame};
+use low_level::lerobot::dataset::{DatasetWriter, Frame};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use sim::expert::{run_episode, Order};
@@ -45,14 +45,7 @@ pub struct CollectArgs {
 
 pub fn run(a: CollectArgs) -> anyhow::Result<ExitCode> {
     let task: sim::TaskKind = a.task.parse()?;
-    let spec = DatasetSpec {
-        robot_type: "ur5e_sim".into(),
-        fps: sim::CONTROL_HZ as u32,
-        cameras: sim::scene::CAMERAS.iter().map(|c| c.to_string()).collect(),
-        image_size: (a.image_size, a.image_size),
-        state_names: joint_names("gripper"),
-        action_names: joint_names("gripper"),
-    };
+    let spec = orchestrator::recording::dataset_spec(a.image_size, 0);
     let mut writer = DatasetWriter::create(&a.out, spec)?;
     let bar = ProgressBar::new(a.episodes as u64);
     bar.set_style(
@@ -84,6 +77,7 @@ pub fn run(a: CollectArgs) -> anyhow::Result<ExitCode> {
                 state: obs.state.to_vec(),
                 action: action.to_vec(),
                 annotation: cmd.to_string(),
+                relabel: None,
             })?;
             Ok(())
         })?;
@@ -130,15 +124,7 @@ pub fn run(a: CollectArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn joint_names(last: &str) -> Vec<String> {
-    sim::scene::ARM_JOINTS
-        .iter()
-        .map(|(n, _)| n.to_string())
-        .chain([last.to_string()])
-        .collect()
-}
-
-fn dir_size(dir: &std::path::Path) -> u64 {
+pub(super) fn dir_size(dir: &std::path::Path) -> u64 {
     let Ok(rd) = std::fs::read_dir(dir) else {
         return 0;
     };

@@ -6,6 +6,7 @@ mod bench_policy_server;
 mod checkpoint;
 mod collect;
 mod console;
+mod dagger;
 mod dataset;
 mod demo;
 mod eval;
@@ -75,6 +76,9 @@ enum Command {
     Demo(demo::DemoArgs),
     /// Scripted-expert demonstrations written as a LeRobot v3.0 dataset.
     Collect(collect::CollectArgs),
+    /// DAgger rounds from a π0 checkpoint: β-mixed rollouts under `human`, every visited step
+    /// labelled by the scripted expert, aggregated with the demonstrations, fine-tuned, evaluated.
+    Dagger(dagger::DaggerArgs),
     /// Inspect LeRobot datasets.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
@@ -104,6 +108,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Demo(a) => demo::run(a),
         Command::Bench(c) => bench::run(c),
         Command::Collect(a) => collect::run(a),
+        Command::Dagger(a) => dagger::run(a),
         Command::ReferenceCheck(a) => reference_check::run(a),
         Command::Dataset(c) => dataset::run(c),
     }

@@ -31,6 +31,10 @@ const FINGERTIP_CLEARANCE: f64 = 0.006;
 const RELEASE_GAP: f64 = 0.012;
 /// An IK solution further than this from its target means the place is out of reach.
 const IK_TOLERANCE: f64 = 0.01;
+/// A take-over finds the gripper over its target within this distance in the plane...
+const TAKE_OVER_XY: f64 = 0.015;
+/// ...and at its grasp or release height within this one.
+const TAKE_OVER_Z: f64 = 0.01;
 /// Attempts per command: the first try and one retry.
 const MAX_ATTEMPTS: u32 = 2;
 
@@ -128,6 +132,61 @@ impl Expert {
         }
     }
 
+    /// A fresh expert for `cmd` from the world as it is, at the stage the world is in, as DAgger
+    /// needs it to label a learned policy's states: the gripper already above the object goes
+    /// straight down, at the object it closes, with the object in hand a pick lifts and a place
+    /// over its drop point lowers or lets go. Anywhere else the stages start from the beginning
+    /// (an approach from wherever the arm is; a place whose object is not held picks it first).
+    pub fn take_over(world: &World, cmd: Command) -> Expert {
+        let state = world.task_state();
+        let found = world
+            .layout()
+            .object(cmd.object())
+            .cloned()
+            .zip(state.object(cmd.object()).cloned());
+        let is_pick = matches!(cmd, Command::Pick { .. });
+        let mut expert = Expert::new(world);
+        expert.set_command(cmd);
+        let Some((spec, obj)) = found else {
+            return expert; // the first stage names what is missing
+        };
+        let (tool, _) = expert.kin.forward(&expert.last);
+        let below_transit = tool[2] < TRANSIT_Z - 0.01;
+        let near = |xy: [f64; 2]| (tool[0] - xy[0]).hypot(tool[1] - xy[1]) < TAKE_OVER_XY;
+        let stages: &[Stage] = if obj.held {
+            expert.grasp_offset = tool[2] - (obj.pos[2] - spec.shape().half_height());
+            let over_drop = expert.destination().ok().and_then(|dest| {
+                let xy = expert.drop_point(world, dest, &spec.name).ok()?;
+                near(xy).then(|| expert.release_height(dest))
+            });
+            match (is_pick, over_drop) {
+                (true, _) => &[Stage::Lift, Stage::VerifyGrasp { then_place: false }],
+                (false, Some(z)) if tool[2] - z < TAKE_OVER_Z => {
+                    &[Stage::Open, Stage::Retreat, Stage::VerifyPlace]
+                }
+                (false, Some(_)) => &[
+                    Stage::Lower,
+                    Stage::Open,
+                    Stage::Retreat,
+                    Stage::VerifyPlace,
+                ],
+                (false, None) => &PLACE,
+            }
+        } else if is_pick && near([obj.pos[0], obj.pos[1]]) && below_transit {
+            expert.grasp_axis = expert.finger_axis_for(world, &spec, &obj);
+            let verify = Stage::VerifyGrasp { then_place: false };
+            if tool[2] - grasp_height(&spec, &obj).0 < TAKE_OVER_Z {
+                &[Stage::Close, Stage::Lift, verify]
+            } else {
+                &[Stage::Descend, Stage::Close, Stage::Lift, verify]
+            }
+        } else {
+            return expert;
+        };
+        expert.stages = stages.iter().copied().collect();
+        expert
+    }
+
     pub fn status(&self) -> &ExpertStatus {
         &self.status
     }
@@ -192,6 +251,23 @@ impl Expert {
         chunk
     }
 
+    /// Up to `n` actions planned open loop from the world as it is now, through every stage but
+    /// the checks of an outcome (a grasp, a placement), which only the executed motion can
+    /// answer: the chunk this expert would execute from here, DAgger's label for the state.
+    pub fn plan_ahead(&mut self, world: &World, n: usize) -> Vec<[f32; ACTION_DIM]> {
+        let mut chunk = Vec::with_capacity(n);
+        while chunk.len() < n {
+            if self.queue.is_empty() && self.stages.front().is_some_and(|s| s.checks_outcome()) {
+                break;
+            }
+            match self.next_action(world) {
+                Some(a) => chunk.push(a),
+                None => break,
+            }
+        }
+        chunk
+    }
+
     fn finish(&mut self, status: ExpertStatus) {
         if let ExpertStatus::Failed(why) = &status {
             self.log.push(format!("failed: {why}"));
@@ -235,11 +311,11 @@ impl Expert {
             }
             Stage::Descend => {
                 let axis = self.grasp_axis;
-                let hh = spec.shape().half_height();
-                let bottom = obj.pos[2] - hh;
-                let z = obj.pos[2].max(bottom + FINGERTIP_BELOW_SITE + FINGERTIP_CLEARANCE);
+                let (z, bottom) = grasp_height(&spec, &obj);
                 self.grasp_offset = z - bottom;
-                let line = vertical([obj.pos[0], obj.pos[1]], TRANSIT_Z, z, 5);
+                // From the transit height, or lower where a take-over finds the arm on its way.
+                let (here, _) = self.kin.forward(&self.last);
+                let line = vertical([obj.pos[0], obj.pos[1]], here[2].min(TRANSIT_Z), z, 5);
                 self.move_through(&line, axis, [0.0, 0.0], 0.7)?;
             }
             Stage::Close => self.hold([self.grip, 1.0], 0.45),
@@ -277,10 +353,9 @@ impl Expert {
                     return self.retry("object dropped while carrying", held);
                 }
                 let dest = self.destination()?;
-                let floor = floor_height(dest);
                 let (here, m) = self.kin.forward(&self.last);
                 let axis = [m[0], m[3], m[6]];
-                let z = floor + self.grasp_offset + RELEASE_GAP;
+                let z = self.release_height(dest);
                 let line = vertical([here[0], here[1]], here[2], z, 4);
                 self.move_through(&line, axis, [1.0, 1.0], 0.6)?;
             }
@@ -328,6 +403,11 @@ impl Expert {
             Some(Command::Place { destination, .. }) => Ok(*destination),
             _ => Err("not a place command".into()),
         }
+    }
+
+    /// Height of the grasp site when the held object is let go over `dest`.
+    fn release_height(&self, dest: Destination) -> f64 {
+        floor_height(dest) + self.grasp_offset + RELEASE_GAP
     }
 
     /// Where in a destination to let go: a spot's centre, or the free-most point of a bin.
@@ -462,6 +542,10 @@ impl Stage {
     fn reads_world(&self) -> bool {
         !matches!(self, Stage::Close | Stage::Open)
     }
+
+    fn checks_outcome(&self) -> bool {
+        matches!(self, Stage::VerifyGrasp { .. } | Stage::VerifyPlace)
+    }
 }
 
 /// Free room around a table point: distance to the nearest other object's footprint or wall.
@@ -508,6 +592,15 @@ fn inside_bin(c: [f64; 2], hx: f64, hy: f64, p: [f64; 2]) -> bool {
 fn normalize2(a: [f64; 2]) -> [f64; 2] {
     let n = (a[0] * a[0] + a[1] * a[1]).sqrt().max(1e-12);
     [a[0] / n, a[1] / n]
+}
+
+/// The grasp site's height for grasping `obj`, and the object's bottom.
+fn grasp_height(spec: &ObjectSpec, obj: &ObjectState) -> (f64, f64) {
+    let bottom = obj.pos[2] - spec.shape().half_height();
+    (
+        obj.pos[2].max(bottom + FINGERTIP_BELOW_SITE + FINGERTIP_CLEARANCE),
+        bottom,
+    )
 }
 
 fn vertical(xy: [f64; 2], from: f64, to: f64, n: usize) -> Vec<[f64; 3]> {

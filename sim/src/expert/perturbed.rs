@@ -31,15 +31,19 @@ pub enum Perturbation {
     PlaceNotHeld,
     /// The object picked by one expert, the place command taken over by a fresh one.
     PlaceHandedOver,
+    /// The object grasped by one expert but not yet lifted, the pick taken over by a fresh one
+    /// (which must lift it, not let go to grasp again).
+    PickInHand,
 }
 
 impl Perturbation {
-    pub const ALL: [Perturbation; 5] = [
+    pub const ALL: [Perturbation; 6] = [
         Perturbation::ArmAnywhere,
         Perturbation::GripperClosed,
         Perturbation::ObjectNudged,
         Perturbation::PlaceNotHeld,
         Perturbation::PlaceHandedOver,
+        Perturbation::PickInHand,
     ];
 }
 
@@ -120,14 +124,27 @@ pub fn perturb(world: &mut World, p: Perturbation, seed: u64) -> Result<Command,
             }
             Ok(place)
         }
+        Perturbation::PickInHand => {
+            let mut picker = Expert::new(world);
+            picker.set_command(first.clone());
+            let held = |w: &World| w.task_state().object(&object).is_some_and(|o| o.held);
+            let mut ticks = 0;
+            while let Some(a) = picker.next_action(world) {
+                world.step(&a)?;
+                ticks += 1;
+                if held(world) || ticks > BUDGET_TICKS {
+                    break;
+                }
+            }
+            Ok(first)
+        }
     }
 }
 
 /// A fresh expert carries `cmd` out from the world as it is; returns its outcome.
 pub fn carry_out(world: &mut World, cmd: &Command) -> Result<Outcome, SimError> {
     let start = world.task_state();
-    let mut expert = Expert::new(world);
-    expert.set_command(cmd.clone());
+    let mut expert = Expert::take_over(world, cmd.clone());
     let until = world.tick() + BUDGET_TICKS;
     while world.tick() < until {
         match expert.next_action(world) {

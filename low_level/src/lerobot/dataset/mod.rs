@@ -12,6 +12,11 @@
 //! Besides lerobot's standard columns every frame carries `annotation`: the segment command
 //! ("pick up the blue cup") the demonstrator was carrying out, so that training can prompt with
 //! either the task name or the segment, as the paper's data does.
+//!
+//! Relabelled datasets (`pi0 dagger`'s) add three: `expert_chunk`, the chunk the scripted expert
+//! would execute from the frame's state (flattened, padded with its last action),
+//! `expert_chunk_length`, and `source`, who moved the arm (`expert` or `policy`). Training reads
+//! a frame's chunk from them instead of from the actions that follow, which the policy chose.
 
 mod info;
 mod reader;
@@ -23,13 +28,16 @@ use std::path::{Path, PathBuf};
 pub use info::{Feature, Info};
 pub use reader::{decode_png, EpisodeMeta, LeRobotDataset, PromptSource, Sample};
 pub use stats::{FeatureStats, RunningStats};
-pub use writer::{encode_png, DatasetSpec, DatasetWriter, Frame};
+pub use writer::{encode_png, DatasetSpec, DatasetWriter, Frame, Relabel, Source};
 
 pub const CODEBASE_VERSION: &str = "v3.0";
 pub const STATE_KEY: &str = "observation.state";
 pub const ACTION_KEY: &str = "action";
 pub const ANNOTATION_KEY: &str = "annotation";
 pub const IMAGE_PREFIX: &str = "observation.images.";
+pub const EXPERT_CHUNK_KEY: &str = "expert_chunk";
+pub const EXPERT_CHUNK_LENGTH_KEY: &str = "expert_chunk_length";
+pub const SOURCE_KEY: &str = "source";
 
 /// What can be wrong with a dataset on disk; each names the file and, where there is one, the field.
 #[derive(Debug, thiserror::Error)]

@@ -13,7 +13,10 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use rand::Rng;
 
 use super::info::Info;
-use super::{chunk_path, DatasetError, Result, ACTION_KEY, ANNOTATION_KEY, STATE_KEY};
+use super::{
+    chunk_path, DatasetError, Result, ACTION_KEY, ANNOTATION_KEY, EXPERT_CHUNK_KEY,
+    EXPERT_CHUNK_LENGTH_KEY, SOURCE_KEY, STATE_KEY,
+};
 
 /// Where a sample's prompt comes from.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -38,7 +41,8 @@ pub struct Sample {
     /// a dataset's cameras may differ in size.
     pub images: Vec<(String, Vec<u8>, (u32, u32))>,
     pub state: Vec<f32>,
-    /// H actions from this frame on; past the episode's end, copies of its last action.
+    /// H actions from this frame on (in a relabelled dataset, the expert's chunk from this
+    /// frame's state); past the episode's or the chunk's end, copies of its last action.
     pub actions: Vec<Vec<f32>>,
     /// Which of the H actions are real.
     pub action_mask: Vec<bool>,
@@ -74,6 +78,12 @@ pub struct LeRobotDataset {
     task_index: Vec<usize>,
     timestamp: Vec<f32>,
     annotation: Vec<String>,
+    /// Relabelled datasets: actions per expert chunk (0: a demonstration dataset), the chunks
+    /// flattened, their lengths, and who moved the arm at each frame.
+    expert_horizon: usize,
+    expert_chunk: Vec<f32>,
+    expert_chunk_length: Vec<usize>,
+    source: Vec<String>,
     /// Raw `meta/stats.json`.
     pub stats: serde_json::Value,
 }
@@ -110,6 +120,17 @@ impl LeRobotDataset {
             ));
         }
 
+        let expert_horizon = match info.vector_len(EXPERT_CHUNK_KEY) {
+            None => 0,
+            Some(n) if n > 0 && n % action_dim == 0 => n / action_dim,
+            Some(n) => {
+                return Err(DatasetError::field(
+                    &info_path,
+                    EXPERT_CHUNK_KEY,
+                    format!("{n} values is not a whole number of {action_dim}-dim actions"),
+                ))
+            }
+        };
         let tasks = read_tasks(&root.join("meta/tasks.parquet"))?;
         let episodes = read_episodes(root)?;
 
@@ -126,6 +147,10 @@ impl LeRobotDataset {
             task_index: Vec::new(),
             timestamp: Vec::new(),
             annotation: Vec::new(),
+            expert_horizon,
+            expert_chunk: Vec::new(),
+            expert_chunk_length: Vec::new(),
+            source: Vec::new(),
             stats: serde_json::Value::Null,
             tasks,
             episodes,
@@ -179,29 +204,7 @@ impl LeRobotDataset {
             (STATE_KEY, self.state_dim, &mut self.state),
             (ACTION_KEY, self.action_dim, &mut self.action),
         ] {
-            let col = column(path, b, key)?;
-            let list = col.as_fixed_size_list_opt().ok_or_else(|| {
-                DatasetError::field(
-                    path,
-                    key,
-                    format!("expected a fixed-size list of {dim} float32"),
-                )
-            })?;
-            if list.value_length() as usize != dim {
-                return Err(DatasetError::field(
-                    path,
-                    key,
-                    format!(
-                        "rows have {} values, info.json says {dim}",
-                        list.value_length()
-                    ),
-                ));
-            }
-            let values = list
-                .values()
-                .as_primitive_opt::<Float32Type>()
-                .ok_or_else(|| DatasetError::field(path, key, "values are not float32"))?;
-            out.extend_from_slice(&values.values()[..list.len() * dim]);
+            out.extend_from_slice(float_list(path, b, key, dim)?);
         }
         for (key, out) in [
             ("episode_index", &mut self.episode_index),
@@ -231,6 +234,29 @@ impl LeRobotDataset {
             None => self
                 .annotation
                 .extend(std::iter::repeat_n(String::new(), b.num_rows())),
+        }
+        if self.expert_horizon > 0 {
+            let dims = self.expert_horizon * self.action_dim;
+            self.expert_chunk
+                .extend_from_slice(float_list(path, b, EXPERT_CHUNK_KEY, dims)?);
+            let lengths = int_col(path, b, EXPERT_CHUNK_LENGTH_KEY)?;
+            if let Some(&l) = lengths.iter().find(|&&l| l == 0 || l > self.expert_horizon) {
+                return Err(DatasetError::field(
+                    path,
+                    EXPERT_CHUNK_LENGTH_KEY,
+                    format!(
+                        "a chunk of length {l}, expected 1 to {}",
+                        self.expert_horizon
+                    ),
+                ));
+            }
+            self.expert_chunk_length.extend(lengths);
+            let col = column(path, b, SOURCE_KEY)?;
+            let s = col
+                .as_string_opt::<i32>()
+                .ok_or_else(|| DatasetError::field(path, SOURCE_KEY, "expected strings"))?;
+            self.source
+                .extend((0..s.len()).map(|i| s.value(i).to_string()));
         }
         Ok(())
     }
@@ -326,6 +352,36 @@ impl LeRobotDataset {
             .expect("validated: every row's episode is listed")
     }
 
+    /// The `k`-th action of frame `i`'s chunk, and whether it is real: the expert chunk's in a
+    /// relabelled dataset, otherwise the episode's action `k` frames on; past either's end, its
+    /// last action (not real).
+    pub fn chunk_action(&self, i: usize, k: usize) -> (&[f32], bool) {
+        if self.expert_horizon > 0 {
+            let n = self.expert_chunk_length[i];
+            let a = self.action_dim;
+            let at = (i * self.expert_horizon + k.min(n - 1)) * a;
+            return (&self.expert_chunk[at..at + a], k < n);
+        }
+        let last = self.episode_of(i).to - 1;
+        (self.action((i + k).min(last)), i + k <= last)
+    }
+
+    /// A relabelled frame's expert chunk, its real actions only.
+    pub fn expert_chunk(&self, i: usize) -> Option<Vec<&[f32]>> {
+        if self.expert_horizon == 0 {
+            return None;
+        }
+        let a = self.action_dim;
+        let row =
+            &self.expert_chunk[i * self.expert_horizon * a..(i + 1) * self.expert_horizon * a];
+        Some(row.chunks(a).take(self.expert_chunk_length[i]).collect())
+    }
+
+    /// Who moved the arm at frame `i` of a relabelled dataset (`expert` or `policy`).
+    pub fn source(&self, i: usize) -> Option<&str> {
+        self.source.get(i).map(|s| s.as_str())
+    }
+
     pub fn timestamp(&self, i: usize) -> f32 {
         self.timestamp[i]
     }
@@ -351,14 +407,12 @@ impl LeRobotDataset {
             )));
         }
         let ep = self.episode_of(i);
-        let last = ep.to - 1;
-        let mut actions = Vec::with_capacity(horizon);
-        let mut mask = Vec::with_capacity(horizon);
-        for k in 0..horizon {
-            let j = i + k;
-            mask.push(j <= last);
-            actions.push(self.action(j.min(last)).to_vec());
-        }
+        let (actions, mask) = (0..horizon)
+            .map(|k| {
+                let (a, real) = self.chunk_action(i, k);
+                (a.to_vec(), real)
+            })
+            .unzip();
         let mut images = Vec::with_capacity(self.image_keys.len());
         for (c, key) in self.image_keys.iter().enumerate() {
             let (rgb, size) = self.image(c, i)?;
@@ -399,6 +453,33 @@ fn column<'a>(path: &Path, b: &'a RecordBatch, key: &str) -> Result<&'a dyn Arra
     b.column_by_name(key)
         .map(|c| c.as_ref())
         .ok_or_else(|| DatasetError::field(path, key, "column missing"))
+}
+
+/// A column of fixed-size float32 lists of `dim` values, as one flat slice.
+fn float_list<'a>(path: &Path, b: &'a RecordBatch, key: &str, dim: usize) -> Result<&'a [f32]> {
+    let col = column(path, b, key)?;
+    let list = col.as_fixed_size_list_opt().ok_or_else(|| {
+        DatasetError::field(
+            path,
+            key,
+            format!("expected a fixed-size list of {dim} float32"),
+        )
+    })?;
+    if list.value_length() as usize != dim {
+        return Err(DatasetError::field(
+            path,
+            key,
+            format!(
+                "rows have {} values, info.json says {dim}",
+                list.value_length()
+            ),
+        ));
+    }
+    let values = list
+        .values()
+        .as_primitive_opt::<Float32Type>()
+        .ok_or_else(|| DatasetError::field(path, key, "values are not float32"))?;
+    Ok(&values.values()[..list.len() * dim])
 }
 
 fn read_batches(path: &Path) -> Result<Vec<RecordBatch>> {

@@ -22,8 +22,8 @@ use serde_json::json;
 use super::info::{Feature, Info};
 use super::stats::RunningStats;
 use super::{
-    chunk_path, DatasetError, Result, ACTION_KEY, ANNOTATION_KEY, CODEBASE_VERSION, IMAGE_PREFIX,
-    STATE_KEY,
+    chunk_path, DatasetError, Result, ACTION_KEY, ANNOTATION_KEY, CODEBASE_VERSION,
+    EXPERT_CHUNK_KEY, EXPERT_CHUNK_LENGTH_KEY, IMAGE_PREFIX, SOURCE_KEY, STATE_KEY,
 };
 
 const DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
@@ -43,6 +43,9 @@ pub struct DatasetSpec {
     pub image_size: (u32, u32),
     pub state_names: Vec<String>,
     pub action_names: Vec<String>,
+    /// Relabelled datasets (DAgger's): the length of the expert chunk every frame carries, 0 for
+    /// demonstrations, whose chunk is the actions that follow.
+    pub expert_horizon: usize,
 }
 
 /// One time step: an RGB image (HWC, row-major) per camera in the spec's order, the state, the
@@ -53,6 +56,33 @@ pub struct Frame {
     pub state: Vec<f32>,
     pub action: Vec<f32>,
     pub annotation: String,
+    /// Required where the spec has an `expert_horizon`, absent otherwise.
+    pub relabel: Option<Relabel>,
+}
+
+/// Who moved the arm at a frame of a relabelled episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source {
+    Expert,
+    Policy,
+}
+
+impl Source {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Source::Expert => "expert",
+            Source::Policy => "policy",
+        }
+    }
+}
+
+/// A DAgger frame's label: the chunk the expert would execute from this frame's state (at most
+/// `expert_horizon` actions, fewer where its plan waits on an outcome), and who moved the arm.
+/// The frame's `action` is the chunk's first action.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Relabel {
+    pub source: Source,
+    pub expert_chunk: Vec<Vec<f32>>,
 }
 
 struct EpisodeRow {
@@ -167,6 +197,7 @@ impl DatasetWriter {
                 )));
             }
         }
+        self.check_relabel(&frame)?;
         let pngs = frame
             .images
             .iter()
@@ -174,6 +205,38 @@ impl DatasetWriter {
             .collect::<Result<Vec<_>>>()?;
         self.pending.push((pngs, frame));
         Ok(())
+    }
+
+    fn check_relabel(&self, frame: &Frame) -> Result<()> {
+        let horizon = self.spec.expert_horizon;
+        match (&frame.relabel, horizon) {
+            (None, 0) => Ok(()),
+            (Some(_), 0) => Err(DatasetError::Invalid(
+                "frame carries an expert chunk, but the dataset's spec has no expert_horizon".into(),
+            )),
+            (None, _) => Err(DatasetError::Invalid(format!(
+                "this dataset is relabelled (expert_horizon {horizon}): every frame needs its expert chunk"
+            ))),
+            (Some(r), _) => {
+                if r.expert_chunk.is_empty() || r.expert_chunk.len() > horizon {
+                    return Err(DatasetError::Invalid(format!(
+                        "expert chunk of {} actions, expected 1 to {horizon}",
+                        r.expert_chunk.len()
+                    )));
+                }
+                let dims = self.spec.action_names.len();
+                if r
+                    .expert_chunk
+                    .iter()
+                    .any(|a| a.len() != dims || a.iter().any(|x| !x.is_finite()))
+                {
+                    return Err(DatasetError::Invalid(format!(
+                        "expert chunk actions must have {dims} finite values"
+                    )));
+                }
+                Ok(())
+            }
+        }
     }
 
     /// Drops the frames of the episode under way (a failed demonstration).
@@ -331,6 +394,40 @@ impl DatasetWriter {
                 .map(|(_, f)| f.annotation.as_str())
                 .collect::<Vec<_>>(),
         )));
+        let horizon = self.spec.expert_horizon;
+        if horizon > 0 {
+            let dims = self.spec.action_names.len();
+            let relabels: Vec<&Relabel> = frames
+                .iter()
+                .filter_map(|(_, f)| f.relabel.as_ref())
+                .collect();
+            let mut values = Vec::with_capacity(n * horizon * dims);
+            for r in &relabels {
+                // Padded with the last action; the length column says where the plan ends.
+                let last = r.expert_chunk.last().expect("checked non-empty");
+                for k in 0..horizon {
+                    values.extend_from_slice(r.expert_chunk.get(k).unwrap_or(last));
+                }
+            }
+            cols.push(Arc::new(FixedSizeListArray::new(
+                Arc::new(Field::new("item", DataType::Float32, true)),
+                (horizon * dims) as i32,
+                Arc::new(Float32Array::from(values)),
+                None,
+            )));
+            cols.push(Arc::new(Int64Array::from(
+                relabels
+                    .iter()
+                    .map(|r| r.expert_chunk.len() as i64)
+                    .collect::<Vec<_>>(),
+            )));
+            cols.push(Arc::new(StringArray::from(
+                relabels
+                    .iter()
+                    .map(|r| r.source.as_str())
+                    .collect::<Vec<_>>(),
+            )));
+        }
         RecordBatch::try_new(self.schema.clone(), cols)
             .map_err(|e| DatasetError::Invalid(format!("building a record batch: {e}")))
     }
@@ -401,6 +498,28 @@ impl DatasetWriter {
                     names: None,
                 },
             );
+        }
+        if self.spec.expert_horizon > 0 {
+            let h = self.spec.expert_horizon;
+            let a = self.spec.action_names.len();
+            features.insert(
+                EXPERT_CHUNK_KEY.into(),
+                Feature {
+                    dtype: "float32".into(),
+                    shape: vec![h * a],
+                    names: None,
+                },
+            );
+            for (k, dtype) in [(EXPERT_CHUNK_LENGTH_KEY, "int64"), (SOURCE_KEY, "string")] {
+                features.insert(
+                    k.into(),
+                    Feature {
+                        dtype: dtype.into(),
+                        shape: vec![1],
+                        names: None,
+                    },
+                );
+            }
         }
         Info {
             codebase_version: CODEBASE_VERSION.into(),
@@ -584,6 +703,12 @@ fn data_schema(spec: &DatasetSpec) -> Schema {
         fields.push(Field::new(k, DataType::Int64, false));
     }
     fields.push(Field::new(ANNOTATION_KEY, DataType::Utf8, false));
+    if spec.expert_horizon > 0 {
+        let dims = spec.expert_horizon * spec.action_names.len();
+        fields.push(Field::new(EXPERT_CHUNK_KEY, list(dims), false));
+        fields.push(Field::new(EXPERT_CHUNK_LENGTH_KEY, DataType::Int64, false));
+        fields.push(Field::new(SOURCE_KEY, DataType::Utf8, false));
+    }
     Schema::new(fields)
 }
 
