@@ -19,6 +19,10 @@ use sim::{Outcome, TaskKind, World};
 
 use crate::policies::{Action, Pi0Policy};
 
+/// Consecutive steps without a label after which a rollout ends: the command's object has left
+/// the arm's reach (knocked off the table), and the oracle would name it again and again.
+const UNREACHABLE_TICKS: usize = 40;
+
 /// One rollout's settings.
 #[derive(Debug, Clone)]
 pub struct RolloutConfig {
@@ -52,6 +56,8 @@ pub struct Rollout {
     pub policy_frames: usize,
     /// Visited steps the expert could not label (an IK target out of reach): not recorded.
     pub unlabelled: usize,
+    /// The rollout ended early: the object of the command in force was out of reach.
+    pub out_of_reach: bool,
     pub ticks: u64,
     pub policy_s: f64,
     pub wall_s: f64,
@@ -80,6 +86,7 @@ pub fn rollout(policy: &mut Pi0Policy, cfg: &RolloutConfig) -> anyhow::Result<Ro
     let (mut start, mut since) = (world.task_state(), 0);
     let mut queue: VecDeque<Action> = VecDeque::new();
     let mut source = Source::Policy;
+    let mut unlabelled_run = 0;
     while world.tick() < cfg.max_steps && world.score() < 1.0 {
         let Some(cmd) = command.clone() else { break };
         let outcome = world.outcome(&cmd, &start);
@@ -92,7 +99,15 @@ pub fn rollout(policy: &mut Pi0Policy, cfg: &RolloutConfig) -> anyhow::Result<Ro
             continue;
         }
         let obs = world.observe(size, size)?;
-        let label = Expert::take_over(&world, cmd.clone()).plan_ahead(&world, cfg.horizon);
+        let mut expert = Expert::take_over(&world, cmd.clone());
+        let label = expert.plan_ahead(&world, cfg.horizon);
+        if label.is_empty() {
+            tracing::debug!(
+                "tick {}: no label for {cmd}: {:?}",
+                world.tick(),
+                expert.status()
+            );
+        }
         if queue.is_empty() {
             source = if rng.gen_bool(cfg.beta) {
                 Source::Expert
@@ -129,7 +144,17 @@ pub fn rollout(policy: &mut Pi0Policy, cfg: &RolloutConfig) -> anyhow::Result<Ro
                     }),
                 });
             }
-            None => out.unlabelled += 1,
+            None => {
+                out.unlabelled += 1;
+                unlabelled_run += 1;
+                if unlabelled_run >= UNREACHABLE_TICKS {
+                    out.out_of_reach = true;
+                    break;
+                }
+            }
+        }
+        if !label.is_empty() {
+            unlabelled_run = 0;
         }
         let action = queue.pop_front().expect("the queue was filled above");
         world.step(&action)?;

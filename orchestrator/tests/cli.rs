@@ -540,10 +540,14 @@ fn dagger_rolls_out_relabels_writes_and_fine_tunes() {
             .unwrap();
     assert_eq!(ds.episodes.len(), 2);
     assert_eq!(ds.len(), rollout["frames"].as_u64().unwrap() as usize);
-    assert_eq!(
-        ds.len() + rollout["unlabelled"].as_u64().unwrap() as usize,
-        120
-    );
+    // Every visited step is a frame or counted unlabelled, over 2 x 60 ticks (fewer where a
+    // rollout ended with its object out of reach).
+    let visited = ds.len() + rollout["unlabelled"].as_u64().unwrap() as usize;
+    if rollout["out_of_reach"] == 0 {
+        assert_eq!(visited, 120);
+    } else {
+        assert!(visited < 120);
+    }
     let (mut expert, mut policy_frames) = (0, 0);
     for i in 0..ds.len() {
         match ds.source(i) {

@@ -520,6 +520,7 @@ pub fn train_until<T: TrainingRun>(
     let (total, val_every, save_every) = (p.total_steps, p.val_every, p.save_every);
     let stop_at = stop_at.min(total);
     let metrics = p.out.join("metrics.jsonl");
+    drop_lines_after(&metrics, p.step).map_err(|e| io(&metrics, e))?;
     let mut f = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -549,6 +550,28 @@ pub fn train_until<T: TrainingRun>(
         if every(save_every) || last || step == stop_at {
             run.save()?;
         }
+    }
+    Ok(())
+}
+
+/// Removes the lines of steps after `step` from a metrics file: those a run stopped without a
+/// save logged, which its resume from the last save logs again.
+fn drop_lines_after(metrics: &Path, step: u64) -> std::io::Result<()> {
+    let text = match std::fs::read_to_string(metrics) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(e),
+    };
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<StepLog>(l).map_or(true, |log| log.step <= step)
+        })
+        .collect();
+    if kept.len() < text.lines().count() {
+        let mut out = kept.join("\n");
+        out.push('\n');
+        std::fs::write(metrics, out)?;
     }
     Ok(())
 }
@@ -586,4 +609,38 @@ pub(crate) fn shuffled(n: usize, seed: u64) -> Vec<usize> {
         v.swap(i, rng.gen_range(0..=i));
     }
     v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A run killed after its step-4 save but past step 6 resumes at 4: the lines of 5 and 6,
+    /// which it logs again, go.
+    #[test]
+    fn a_resume_drops_the_metrics_of_unsaved_steps() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.jsonl");
+        let line = |step| {
+            serde_json::to_string(&StepLog {
+                step,
+                loss: 1.0 / step as f64,
+                lr: 1e-4,
+                grad_norm: 1.0,
+                samples_per_s: 10.0,
+                val_loss: None,
+            })
+            .unwrap()
+        };
+        let all: Vec<String> = (1..=6).map(line).collect();
+        std::fs::write(&path, all.join("\n") + "\n").unwrap();
+        drop_lines_after(&path, 6).unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), all.join("\n") + "\n");
+        drop_lines_after(&path, 4).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            all[..4].join("\n") + "\n"
+        );
+        drop_lines_after(&dir.path().join("absent.jsonl"), 0).unwrap();
+    }
 }

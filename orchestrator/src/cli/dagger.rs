@@ -287,6 +287,9 @@ struct RolloutSummary {
     expert_frames: usize,
     policy_frames: usize,
     unlabelled: usize,
+    /// Rollouts ended early because the command's object left the arm's reach.
+    #[serde(default)]
+    out_of_reach: usize,
     commands_done: f64,
     wall_s: f64,
     policy_s: f64,
@@ -376,6 +379,7 @@ fn roll_out(
         sum.expert_frames += r.expert_frames;
         sum.policy_frames += r.policy_frames;
         sum.unlabelled += r.unlabelled;
+        sum.out_of_reach += usize::from(r.out_of_reach);
         sum.policy_s += r.policy_s;
         commands += r.commands;
         done += r.commands_done;
@@ -393,13 +397,14 @@ fn roll_out(
     sum.commands_done = done as f64 / commands.max(1) as f64;
     sum.wall_s = started.elapsed().as_secs_f64();
     println!(
-        "round {round}: {} episodes, {} frames ({} expert, {} policy, {} unlabelled), {:.0}% of \
-         commands done, {:.0} s ({:.0} s of π0 inference)",
+        "round {round}: {} episodes, {} frames ({} expert, {} policy, {} unlabelled; {} ended with \
+         the object out of reach), {:.0}% of commands done, {:.0} s ({:.0} s of π0 inference)",
         sum.episodes,
         sum.frames,
         sum.expert_frames,
         sum.policy_frames,
         sum.unlabelled,
+        sum.out_of_reach,
         100.0 * sum.commands_done,
         sum.wall_s,
         sum.policy_s
