@@ -564,9 +564,7 @@ fn drop_lines_after(metrics: &Path, step: u64) -> std::io::Result<()> {
     };
     let kept: Vec<&str> = text
         .lines()
-        .filter(|l| {
-            serde_json::from_str::<StepLog>(l).map_or(true, |log| log.step <= step)
-        })
+        .filter(|l| serde_json::from_str::<StepLog>(l).map_or(true, |log| log.step <= step))
         .collect();
     if kept.len() < text.lines().count() {
         let mut out = kept.join("\n");
@@ -635,7 +633,10 @@ mod tests {
         let all: Vec<String> = (1..=6).map(line).collect();
         std::fs::write(&path, all.join("\n") + "\n").unwrap();
         drop_lines_after(&path, 6).unwrap();
-        assert_eq!(std::fs::read_to_string(&path).unwrap(), all.join("\n") + "\n");
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            all.join("\n") + "\n"
+        );
         drop_lines_after(&path, 4).unwrap();
         assert_eq!(
             std::fs::read_to_string(&path).unwrap(),

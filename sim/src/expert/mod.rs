@@ -35,6 +35,8 @@ const IK_TOLERANCE: f64 = 0.01;
 const TAKE_OVER_XY: f64 = 0.015;
 /// ...and at its grasp or release height within this one.
 const TAKE_OVER_Z: f64 = 0.01;
+/// A commanded gripper past this has finished closing (a closing one still may grasp).
+const CLOSED_GRIP: f64 = 0.9;
 /// Attempts per command: the first try and one retry.
 const MAX_ATTEMPTS: u32 = 2;
 
@@ -134,9 +136,10 @@ impl Expert {
 
     /// A fresh expert for `cmd` from the world as it is, at the stage the world is in, as DAgger
     /// needs it to label a learned policy's states: the gripper already above the object goes
-    /// straight down, at the object it closes, with the object in hand a pick lifts and a place
-    /// over its drop point lowers or lets go. Anywhere else the stages start from the beginning
-    /// (an approach from wherever the arm is; a place whose object is not held picks it first).
+    /// straight down (opening fingers shut on nothing), at the object it closes, with the object
+    /// in hand a pick lifts and a place over its drop point lowers or lets go. Anywhere else the
+    /// stages start from the beginning (an approach from wherever the arm is; a place whose
+    /// object is not held picks it first).
     pub fn take_over(world: &World, cmd: Command) -> Expert {
         let state = world.task_state();
         let found = world
@@ -175,7 +178,9 @@ impl Expert {
         } else if is_pick && near([obj.pos[0], obj.pos[1]]) && below_transit {
             expert.grasp_axis = expert.finger_axis_for(world, &spec, &obj);
             let verify = Stage::VerifyGrasp { then_place: false };
-            if tool[2] - grasp_height(&spec, &obj).0 < TAKE_OVER_Z {
+            // Fingers shut on nothing open again on the way down (Descend opens them).
+            let closed_on_nothing = expert.grip > CLOSED_GRIP;
+            if tool[2] - grasp_height(&spec, &obj).0 < TAKE_OVER_Z && !closed_on_nothing {
                 &[Stage::Close, Stage::Lift, verify]
             } else {
                 &[Stage::Descend, Stage::Close, Stage::Lift, verify]
