@@ -101,13 +101,6 @@ pub fn rollout(policy: &mut Pi0Policy, cfg: &RolloutConfig) -> anyhow::Result<Ro
         let obs = world.observe(size, size)?;
         let mut expert = Expert::take_over(&world, cmd.clone());
         let label = expert.plan_ahead(&world, cfg.horizon);
-        if label.is_empty() {
-            tracing::debug!(
-                "tick {}: no label for {cmd}: {:?}",
-                world.tick(),
-                expert.status()
-            );
-        }
         if queue.is_empty() {
             source = if rng.gen_bool(cfg.beta) {
                 Source::Expert
@@ -129,6 +122,7 @@ pub fn rollout(policy: &mut Pi0Policy, cfg: &RolloutConfig) -> anyhow::Result<Ro
         }
         match label.first() {
             Some(first) => {
+                unlabelled_run = 0;
                 match source {
                     Source::Expert => out.expert_frames += 1,
                     Source::Policy => out.policy_frames += 1,
@@ -145,6 +139,11 @@ pub fn rollout(policy: &mut Pi0Policy, cfg: &RolloutConfig) -> anyhow::Result<Ro
                 });
             }
             None => {
+                tracing::debug!(
+                    "tick {}: no label for {cmd}: {:?}",
+                    world.tick(),
+                    expert.status()
+                );
                 out.unlabelled += 1;
                 unlabelled_run += 1;
                 if unlabelled_run >= UNREACHABLE_TICKS {
@@ -152,9 +151,6 @@ pub fn rollout(policy: &mut Pi0Policy, cfg: &RolloutConfig) -> anyhow::Result<Ro
                     break;
                 }
             }
-        }
-        if !label.is_empty() {
-            unlabelled_run = 0;
         }
         let action = queue.pop_front().expect("the queue was filled above");
         world.step(&action)?;
