@@ -5,6 +5,8 @@
 //!
 //! Every write is its own committed transaction, so a killed server loses nothing that was
 //! finished; on open, episodes left `running` or `queued` by a dead server become `interrupted`.
+//! One store has one server: the data dir's `pi0.lock` is held (flock) while a store is open,
+//! and a second open is refused with the holder's process id.
 
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
@@ -37,6 +39,11 @@ pub enum StoreError {
     },
     #[error("no episode with id {0:?}")]
     NotFound(String),
+    #[error(
+        "{dir} is in use by {holder}: one server per data dir (stop that one, or pass another \
+         --data-dir)"
+    )]
+    Locked { dir: PathBuf, holder: String },
 }
 
 pub type Result<T> = std::result::Result<T, StoreError>;
@@ -135,6 +142,58 @@ pub struct Store {
     pool: SqlitePool,
     db_path: PathBuf,
     frames_dir: PathBuf,
+    /// Released when the last clone of the store is dropped.
+    _lock: std::sync::Arc<DirLock>,
+}
+
+/// Why an episode found unfinished when a store is opened is `interrupted`.
+pub const PROCESS_DIED: &str =
+    "process died: the server running it ended without storing its end (killed or crashed)";
+
+/// An exclusive `flock` on `pi0.lock` in a data dir, which holds the holder's description.
+/// The kernel drops it with the process, so a killed server leaves no stale lock.
+struct DirLock(#[allow(dead_code)] std::fs::File);
+
+impl DirLock {
+    fn take(dir: &Path) -> Result<DirLock> {
+        use std::io::{Read, Seek, Write};
+        use std::os::fd::AsRawFd;
+        let path = dir.join("pi0.lock");
+        let io = |source| StoreError::Io {
+            path: path.clone(),
+            source,
+        };
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(io)?;
+        // SAFETY: flock on a descriptor this function owns.
+        if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+            let err = std::io::Error::last_os_error();
+            if err.kind() != std::io::ErrorKind::WouldBlock {
+                return Err(io(err));
+            }
+            let mut holder = String::new();
+            let _ = file.read_to_string(&mut holder);
+            let holder = holder.trim();
+            return Err(StoreError::Locked {
+                dir: dir.to_path_buf(),
+                holder: if holder.is_empty() {
+                    "another process".into()
+                } else {
+                    holder.to_string()
+                },
+            });
+        }
+        let me = std::env::args().take(2).collect::<Vec<_>>().join(" ");
+        file.set_len(0).map_err(io)?;
+        file.rewind().map_err(io)?;
+        writeln!(file, "process {} ({me})", std::process::id()).map_err(io)?;
+        Ok(DirLock(file))
+    }
 }
 
 impl Store {
@@ -144,6 +203,7 @@ impl Store {
             path: data_dir.to_path_buf(),
             source,
         })?;
+        let lock = DirLock::take(data_dir)?;
         let db_path = data_dir.join("pi0.sqlite");
         let db = |source| StoreError::Db {
             path: db_path.clone(),
@@ -174,6 +234,7 @@ impl Store {
             pool,
             frames_dir: data_dir.join("frames"),
             db_path,
+            _lock: std::sync::Arc::new(lock),
         };
         store.mark_interrupted().await?;
         Ok(store)
@@ -205,9 +266,11 @@ impl Store {
     /// Episodes a previous server left unfinished.
     async fn mark_interrupted(&self) -> Result<u64> {
         let r = sqlx::query(
-            "UPDATE episodes SET status = 'interrupted', finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now')
+            "UPDATE episodes SET status = 'interrupted', error = ?,
+             finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now')
              WHERE status IN ('running', 'queued')",
         )
+        .bind(PROCESS_DIED)
         .execute(&self.pool)
         .await
         .map_err(|e| self.db(e))?;

@@ -24,9 +24,14 @@ impl Drop for Server {
 
 /// Starts `pi0 serve` on a free loopback port over `data`, and reads its address off stdout.
 fn serve(data: &Path) -> Server {
+    serve_with(data, &[])
+}
+
+fn serve_with(data: &Path, flags: &[&str]) -> Server {
     let mut child = Command::new(env!("CARGO_BIN_EXE_pi0"))
         .args(["serve", "--addr", "127.0.0.1:0", "--data-dir"])
         .arg(data)
+        .args(flags)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .spawn()
@@ -111,6 +116,11 @@ fn a_killed_server_loses_no_rows_and_marks_the_running_episode_interrupted() {
     let c = &second.client;
     let after = c.episode(&live).unwrap();
     assert_eq!(after["status"], "interrupted", "{after:#}");
+    assert_eq!(
+        after["error"],
+        orchestrator::store::PROCESS_DIED,
+        "{after:#}"
+    );
     assert!(after["finished_at"].is_string());
     // Every event a subscriber saw before the kill is still there, in the same order.
     let stored = all_events(c, &live);
@@ -125,6 +135,93 @@ fn a_killed_server_loses_no_rows_and_marks_the_running_episode_interrupted() {
         .call("GET", "/v1/episodes?status=interrupted", None)
         .unwrap();
     assert_eq!(listed["episodes"].as_array().unwrap().len(), 1);
+}
+
+#[test]
+fn a_second_server_on_the_same_data_dir_is_refused_naming_the_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = serve(dir.path());
+    let second = Command::new(env!("CARGO_BIN_EXE_pi0"))
+        .args(["serve", "--addr", "127.0.0.1:0", "--data-dir"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(!second.status.success());
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(
+        err.contains("is in use by process") && err.contains(&first.child.id().to_string()),
+        "{err}"
+    );
+    // The first is unharmed.
+    assert_eq!(
+        first.client.call("GET", "/healthz", None).unwrap()["status"],
+        "ok"
+    );
+}
+
+#[test]
+fn an_empty_token_is_an_error_not_an_open_server() {
+    let dir = tempfile::tempdir().unwrap();
+    for (args, env) in [
+        (vec!["--token", ""], None),
+        (vec![], Some("")),
+        (vec![], Some("  ")),
+    ] {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_pi0"));
+        cmd.args(["serve", "--addr", "127.0.0.1:0", "--data-dir"])
+            .arg(dir.path())
+            .args(&args)
+            .env_remove("PI0_API_TOKEN");
+        if let Some(v) = env {
+            cmd.env("PI0_API_TOKEN", v);
+        }
+        let out = cmd.output().unwrap();
+        assert!(!out.status.success(), "{args:?} {env:?} served");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("is empty"), "{err}");
+    }
+}
+
+#[test]
+fn sigterm_with_a_stalled_client_exits_within_20_s() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    // A header timeout longer than the test, so only the shutdown's own bound can end it.
+    let mut s = serve_with(dir.path(), &["--header-timeout", "600"]);
+    let addr = s.base.strip_prefix("http://").unwrap().to_string();
+    let mut stalled = std::net::TcpStream::connect(&addr).unwrap();
+    stalled
+        .write_all(b"POST /v1/episodes HTTP/1.1\r\nHost: loc")
+        .unwrap();
+    // And one kept-alive connection in the middle of a live event stream.
+    let id = s
+        .client
+        .submit(&json!({"task": "bussing", "condition": "human", "seed": 0}))
+        .unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let follower = {
+        let c = s.client.clone();
+        std::thread::spawn(move || c.events(&id, 0).map(|e| e.map_while(Result::ok).count()))
+    };
+    std::thread::sleep(Duration::from_millis(500));
+    let t0 = Instant::now();
+    // SAFETY: signalling a child process this test owns.
+    assert_eq!(unsafe { libc::kill(s.child.id() as i32, libc::SIGTERM) }, 0);
+    let status = loop {
+        if let Some(status) = s.child.try_wait().unwrap() {
+            break status;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "still running 20 s after SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(status.success(), "{status:?}");
+    assert!(follower.join().unwrap().unwrap() >= 1);
+    drop(stalled);
 }
 
 /// A page open in headless Chromium, read through the DevTools protocol while it stays open, so

@@ -173,3 +173,25 @@ async fn concurrent_episodes_do_not_corrupt_each_other() {
         .unwrap();
     assert!(none.is_empty());
 }
+
+#[tokio::test]
+async fn a_data_dir_has_one_store_at_a_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = Store::open(dir.path()).await.unwrap();
+    match Store::open(dir.path()).await {
+        Err(StoreError::Locked { holder, .. }) => {
+            assert!(
+                holder.contains(&format!("process {}", std::process::id())),
+                "{holder}"
+            );
+        }
+        Err(e) => panic!("refused for another reason: {e}"),
+        Ok(_) => panic!("a second store opened on the same data dir"),
+    }
+    // The lock goes with the last clone.
+    let clone = first.clone();
+    drop(first);
+    assert!(Store::open(dir.path()).await.is_err());
+    drop(clone);
+    Store::open(dir.path()).await.unwrap();
+}

@@ -260,15 +260,24 @@ pub fn router(planner: VlmPlanner, model: &str, api_key: Option<String>) -> Rout
         .with_state(app)
 }
 
-/// Binds `addr` and serves until the process ends; returns the bound address through `bound`.
+/// Binds `addr` and serves, under the project's connection limits, until the process ends;
+/// returns the bound address through `bound`.
 pub async fn serve(
     addr: SocketAddr,
     router: Router,
     bound: impl FnOnce(SocketAddr),
 ) -> anyhow::Result<()> {
-    let listener = tokio::net::TcpListener::bind(addr).await?;
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|e| anyhow::anyhow!("binding {addr}: {e}"))?;
     bound(listener.local_addr()?);
-    axum::serve(listener, router).await?;
+    low_level::serving::listen::serve(
+        listener,
+        router,
+        low_level::serving::listen::Limits::default(),
+        std::future::pending(),
+    )
+    .await?;
     Ok(())
 }
 

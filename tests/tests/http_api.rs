@@ -793,3 +793,112 @@ fn once_shutdown_begins_no_episode_is_taken_and_the_live_ones_are_stored() {
         ));
     });
 }
+
+/// Sends `request` as it is, bytes and all; returns (status, body).
+fn raw_request(base: &str, request: &[u8]) -> (u16, Value) {
+    use std::io::{Read, Write};
+    let mut tcp = std::net::TcpStream::connect(base.strip_prefix("http://").unwrap()).unwrap();
+    tcp.write_all(request).unwrap();
+    let mut reply = Vec::new();
+    tcp.read_to_end(&mut reply).unwrap();
+    let reply = String::from_utf8_lossy(&reply);
+    let status = reply[9..12].parse().unwrap();
+    let json = reply
+        .split_once("\r\n\r\n")
+        .and_then(|(_, b)| serde_json::from_str(b).ok())
+        .unwrap_or(Value::Null);
+    (status, json)
+}
+
+#[test]
+fn a_host_that_is_not_text_or_comes_twice_is_refused() {
+    let s = start(|_| {});
+    let (status, v) = raw_request(
+        &s.base,
+        b"GET /v1/episodes HTTP/1.1\r\nConnection: close\r\nHost: \xff\xfelocalhost\r\n\r\n",
+    );
+    assert_eq!((status, v["field"].as_str()), (421, Some("Host")), "{v}");
+    let (status, v) = raw_request(
+        &s.base,
+        b"GET /v1/episodes HTTP/1.1\r\nConnection: close\r\nHost: localhost\r\nHost: evil.com\r\n\r\n",
+    );
+    assert_eq!(status, 400, "{v}");
+    assert_eq!(v["error"], "duplicate_host", "{v}");
+    let (status, _) = raw_request(
+        &s.base,
+        b"GET /healthz HTTP/1.1\r\nConnection: close\r\nHost: localhost\r\n\r\n",
+    );
+    assert_eq!(status, 200);
+}
+
+#[test]
+fn with_token_reads_every_v1_read_wants_the_token() {
+    let s = start(|cfg| {
+        cfg.token = Some("s3cret".into());
+        cfg.token_reads = true;
+    });
+    let anonymous = Client::new(&s.base, None);
+    for path in [
+        "/v1/episodes",
+        "/v1/episodes/ep_x/events",
+        "/v1/episodes/ep_x/frames",
+    ] {
+        refused(&anonymous, "GET", path, None, 401, Some("Authorization"));
+    }
+    // What holds no episode data stays open: health checks, the page, the API document.
+    for path in ["/healthz", "/", "/openapi.json"] {
+        assert_eq!(
+            anonymous.raw("GET", path, None).unwrap().status,
+            200,
+            "{path}"
+        );
+    }
+    assert!(s.client.call("GET", "/v1/episodes", None).is_ok());
+}
+
+#[test]
+fn stalled_clients_are_dropped_after_the_header_timeout_while_a_real_client_is_served() {
+    use std::io::{Read, Write};
+    let s = start(|cfg| cfg.limits.header_read = Duration::from_secs(1));
+    let addr = s.base.strip_prefix("http://").unwrap().to_string();
+    // Each sends half a request line's headers and then nothing.
+    let mut stalled: Vec<std::net::TcpStream> = (0..200)
+        .map(|_| {
+            let mut t = std::net::TcpStream::connect(&addr).unwrap();
+            t.write_all(b"GET /healthz HTTP/1.1\r\nHo").unwrap();
+            t
+        })
+        .collect();
+    let t0 = std::time::Instant::now();
+    assert_eq!(
+        s.client.call("GET", "/healthz", None).unwrap()["status"],
+        "ok"
+    );
+    assert!(
+        t0.elapsed() < Duration::from_millis(900),
+        "the real client waited {:?} behind 200 stalled ones",
+        t0.elapsed()
+    );
+    for (i, t) in stalled.iter_mut().enumerate() {
+        t.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        let mut rest = Vec::new();
+        match t.read_to_end(&mut rest) {
+            Ok(_) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::ConnectionReset => {}
+            Err(e) => panic!("stalled client {i} was not dropped: {e}"),
+        }
+    }
+}
+
+#[test]
+fn a_body_sent_too_slowly_gets_408() {
+    let s = start(|cfg| cfg.request_timeout = Duration::from_secs(1));
+    let t0 = std::time::Instant::now();
+    let (status, _) = raw_request(
+        &s.base,
+        b"POST /v1/episodes HTTP/1.1\r\nConnection: close\r\nHost: localhost\r\n\
+          Content-Type: application/json\r\nContent-Length: 100\r\n\r\n{\"task\"",
+    );
+    assert_eq!(status, 408);
+    assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
+}

@@ -2,6 +2,7 @@
 //! msgpack-numpy wire format, the per-robot observation transforms, the server and the client.
 
 pub mod client;
+pub mod listen;
 pub mod numpy;
 pub mod server;
 pub mod transforms;

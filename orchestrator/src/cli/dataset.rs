@@ -45,7 +45,14 @@ pub fn run(cmd: DatasetCommand) -> anyhow::Result<ExitCode> {
                 println!("  {i}: {t:?} ({n} episodes)");
             }
             let counts = ds.annotation_counts();
-            println!("annotations: {} distinct", counts.len());
+            if info
+                .features
+                .contains_key(low_level::lerobot::dataset::ANNOTATION_KEY)
+            {
+                println!("annotations: {} distinct", counts.len());
+            } else {
+                println!("annotations: no annotation column (the task stands in for it)");
+            }
             if annotations {
                 for (a, n) in &counts {
                     println!("  {n:>6}  {a}");

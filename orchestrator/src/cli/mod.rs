@@ -89,6 +89,17 @@ enum Command {
     Bench(bench::BenchCommand),
 }
 
+/// A token or key from its flag or environment variable: absent is none, empty is an error (an
+/// unset-looking variable must not silently turn authentication off).
+fn secret(source: &str, value: Option<String>) -> anyhow::Result<Option<String>> {
+    match value {
+        Some(v) if v.trim().is_empty() => anyhow::bail!(
+            "{source} is empty: give a non-empty secret, or unset it to serve without one"
+        ),
+        v => Ok(v),
+    }
+}
+
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     low_level::device::set_portable(cli.portable_ops);
     low_level::device::set_default(low_level::device::parse(&cli.device)?)?;

@@ -27,6 +27,16 @@ pub struct ServeArgs {
     /// Bearer token required on every mutating route (also from PI0_API_TOKEN).
     #[arg(long, env = "PI0_API_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// With --token, every /v1 read (episodes, events, camera frames) wants it too.
+    #[arg(long, requires = "token")]
+    pub token_reads: bool,
+    /// Connections served at once; lowered to what the descriptor limit leaves.
+    #[arg(long, default_value_t = 512)]
+    pub max_connections: usize,
+    /// Seconds a client has to send a request's headers (and to start the next request on a
+    /// kept-alive connection) before it is disconnected.
+    #[arg(long, default_value_t = 10.0)]
+    pub header_timeout: f64,
     /// Low-level policy for requests that name none: `expert` or `pi0:CHECKPOINT_DIR`.
     #[arg(long, default_value = "expert")]
     pub policy: String,
@@ -84,7 +94,19 @@ impl ServeArgs {
         }
         let mut cfg = ServerConfig::new(self.data_dir.clone());
         cfg.addr = self.addr;
-        cfg.token = self.token.clone().filter(|t| !t.is_empty());
+        cfg.token = super::secret("--token/PI0_API_TOKEN", self.token.clone())?;
+        cfg.token_reads = self.token_reads;
+        if self.max_connections == 0 {
+            anyhow::bail!("--max-connections must be at least 1");
+        }
+        cfg.limits.max_connections = self.max_connections;
+        if !(self.header_timeout.is_finite() && self.header_timeout > 0.0) {
+            anyhow::bail!(
+                "--header-timeout must be a positive number of seconds, not {}",
+                self.header_timeout
+            );
+        }
+        cfg.limits.header_read = std::time::Duration::from_secs_f64(self.header_timeout);
         cfg.manager.max_running = self.max_running;
         cfg.manager.max_queued = self.max_queued;
         cfg.manager.default_policy = default_policy;
@@ -113,7 +135,10 @@ pub fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
             cfg.data_dir.display()
         );
         shutdown_signal().await;
-        println!("shutting down: stopping live episodes");
+        // Not println: a closed stdout (a supervisor gone, a pipe read once) must not turn the
+        // shutdown into a panic.
+        use std::io::Write;
+        let _ = writeln!(std::io::stdout(), "shutting down: stopping live episodes");
         running.shutdown().await
     });
     // An episode thread still blocked in a planner or policy call was stored as interrupted;

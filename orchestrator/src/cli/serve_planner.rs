@@ -25,9 +25,9 @@ pub struct ServePlannerArgs {
 }
 
 pub fn run(a: ServePlannerArgs) -> anyhow::Result<ExitCode> {
+    let key = super::secret("--api-key/PI0_PLANNER_API_KEY", a.api_key)?;
     let planner = VlmPlanner::load(&a.checkpoint)
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
-    let key = a.api_key.filter(|k| !k.is_empty());
     if !a.addr.ip().is_loopback() && key.is_none() {
         tracing::warn!("serving on {} with no API key", a.addr);
     }

@@ -29,6 +29,7 @@ pub struct ServePolicyArgs {
 }
 
 pub fn run(a: ServePolicyArgs) -> anyhow::Result<ExitCode> {
+    let api_key = super::secret("--api-key/PI0_POLICY_API_KEY", a.api_key)?;
     let robot = a
         .robot
         .as_deref()
@@ -39,7 +40,7 @@ pub fn run(a: ServePolicyArgs) -> anyhow::Result<ExitCode> {
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     let cfg = ServeConfig {
         addr: a.addr,
-        api_key: a.api_key.filter(|k| !k.is_empty()),
+        api_key,
         robot,
         parallel: a.parallel,
     };

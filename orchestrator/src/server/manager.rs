@@ -247,7 +247,8 @@ impl Manager {
             .collect();
         for (id, live) in left {
             let why = format!(
-                "the server shut down while the episode was still running ({} s after asking it to stop)",
+                "server stopped: it shut down while the episode was still running ({} s after \
+                 asking it to stop)",
                 patience.as_secs()
             );
             match self.store.interrupt(&id, &why).await {

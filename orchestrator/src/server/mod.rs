@@ -1,8 +1,10 @@
 //! The HTTP API (axum): submit episodes, follow them live, type commands into them, stop them,
 //! read their frames; a small web page at `/`; the OpenAPI document at `/openapi.json`. Binds to
-//! loopback unless told otherwise; with a token, every mutating route wants `Bearer <token>`.
-//! Without one, a loopback server still refuses what a web page elsewhere could send it: a
-//! request naming another host (DNS rebinding) and a mutating request from another origin.
+//! loopback unless told otherwise; with a token, every mutating route wants `Bearer <token>`
+//! (and, with `token_reads`, every `/v1` read too). Without one, a loopback server still refuses
+//! what a web page elsewhere could send it: a request naming another host (DNS rebinding) and a
+//! mutating request from another origin. Connections are bounded by [`listen::Limits`], and a
+//! request has [`REQUEST_TIMEOUT`] to be answered.
 
 mod error;
 mod events;
@@ -20,6 +22,8 @@ use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Router;
+use low_level::serving::listen;
+use tower_http::timeout::TimeoutLayer;
 
 pub use error::ApiError;
 pub use manager::{Manager, ManagerConfig};
@@ -30,6 +34,14 @@ use crate::store::Store;
 /// Request bodies are small JSON documents.
 pub const BODY_LIMIT: usize = 64 * 1024;
 
+/// Time from a request's headers to its response's headers, a slowly sent body included (408
+/// after it), by default. A live event stream answers at once, so it is not cut by this.
+pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// After the shutdown signal, live episodes get this long to stop and be stored, then open
+/// connections get [`listen::Limits::drain`]; together they stay within the documented 20 s.
+pub const EPISODE_PATIENCE: Duration = Duration::from_secs(15);
+
 #[derive(Debug, Clone)]
 pub struct ServerConfig {
     pub addr: SocketAddr,
@@ -37,6 +49,11 @@ pub struct ServerConfig {
     pub manager: ManagerConfig,
     /// Guards the mutating routes when set.
     pub token: Option<String>,
+    /// With a token, guard the `/v1` reads (episodes, events, frames) too.
+    pub token_reads: bool,
+    pub limits: listen::Limits,
+    /// See [`REQUEST_TIMEOUT`].
+    pub request_timeout: Duration,
 }
 
 impl ServerConfig {
@@ -54,6 +71,9 @@ impl ServerConfig {
                 allowed_planners: Vec::new(),
             },
             token: None,
+            token_reads: false,
+            limits: listen::Limits::default(),
+            request_timeout: REQUEST_TIMEOUT,
         }
     }
 }
@@ -61,14 +81,16 @@ impl ServerConfig {
 #[derive(Clone)]
 struct Auth {
     token: Option<Arc<str>>,
+    token_reads: bool,
     /// Bound to loopback: only loopback host names may be asked for.
     loopback: bool,
 }
 
-/// The whole API over a manager, for a server bound to `bound`.
-pub fn router(manager: Arc<Manager>, token: Option<String>, bound: SocketAddr) -> Router {
+/// The whole API over a manager, for a server configured by `cfg` bound to `bound`.
+pub fn router(manager: Arc<Manager>, cfg: &ServerConfig, bound: SocketAddr) -> Router {
     let auth = Auth {
-        token: token.map(Into::into),
+        token: cfg.token.clone().map(Into::into),
+        token_reads: cfg.token_reads,
         loopback: bound.ip().is_loopback(),
     };
     Router::new()
@@ -86,51 +108,76 @@ pub fn router(manager: Arc<Manager>, token: Option<String>, bound: SocketAddr) -
         .method_not_allowed_fallback(routes::wrong_method)
         .layer(axum::middleware::from_fn_with_state(auth, guard))
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
+        .layer(TimeoutLayer::with_status_code(
+            StatusCode::REQUEST_TIMEOUT,
+            cfg.request_timeout,
+        ))
         .with_state(manager)
 }
 
 async fn guard(State(auth): State<Auth>, req: Request, next: Next) -> Response {
     let headers = req.headers();
-    let host = headers
-        .get(header::HOST)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("");
-    if auth.loopback && !host.is_empty() && !routes::is_loopback_host(host) {
+    // Checked on the raw bytes: a Host that is not text is refused, not read as empty, and of
+    // two Host headers neither is trusted over the other.
+    let mut hosts = headers.get_all(header::HOST).iter();
+    let first = hosts.next();
+    if hosts.next().is_some() {
+        return ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "duplicate_host",
+            "the request has more than one Host header",
+        )
+        .on("Host")
+        .into_response();
+    }
+    let raw_host = first.map_or(&b""[..], |v| v.as_bytes());
+    let host = std::str::from_utf8(raw_host).ok();
+    if auth.loopback && !raw_host.is_empty() && !host.is_some_and(routes::is_loopback_host) {
         return ApiError::new(
             StatusCode::MISDIRECTED_REQUEST,
             "wrong_host",
             format!(
-                "this server listens on loopback and answers for localhost only, not Host {host:?}"
+                "this server listens on loopback and answers for localhost only, not Host {:?}",
+                String::from_utf8_lossy(raw_host)
             ),
         )
         .on("Host")
         .into_response();
     }
+    let host = host.unwrap_or("");
     let reads = matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
-    if reads {
+    let guarded_read = auth.token_reads && req.uri().path().starts_with("/v1/");
+    if reads && !guarded_read {
         return next.run(req).await;
     }
-    if let Some(origin) = headers.get(header::ORIGIN) {
-        let origin = origin.to_str().unwrap_or("");
-        if !routes::same_origin(origin, host) {
-            return ApiError::new(
-                StatusCode::FORBIDDEN,
-                "cross_origin",
-                format!(
-                    "a mutating request from the page at {origin:?} is refused: only this \
+    if !reads {
+        if let Some(origin) = headers.get(header::ORIGIN) {
+            let origin = origin.to_str().unwrap_or("");
+            if !routes::same_origin(origin, host) {
+                return ApiError::new(
+                    StatusCode::FORBIDDEN,
+                    "cross_origin",
+                    format!(
+                        "a mutating request from the page at {origin:?} is refused: only this \
                          server's own page, or a client that sends no Origin, may drive the robot"
-                ),
-            )
-            .on("Origin")
-            .into_response();
+                    ),
+                )
+                .on("Origin")
+                .into_response();
+            }
         }
     }
     if let Some(token) = &auth.token {
         if !routes::authorized(headers, token) {
+            let which = if auth.token_reads {
+                "every /v1 route"
+            } else {
+                "every mutating route"
+            };
             return ApiError::new(
                 StatusCode::UNAUTHORIZED,
                 "unauthorized",
-                "this server wants `Authorization: Bearer <token>` on every mutating route",
+                format!("this server wants `Authorization: Bearer <token>` on {which}"),
             )
             .on("Authorization")
             .into_response();
@@ -164,17 +211,18 @@ pub async fn start(cfg: ServerConfig) -> anyhow::Result<Running> {
         .await
         .map_err(|e| anyhow::anyhow!("binding {}: {e}", cfg.addr))?;
     let addr = listener.local_addr()?;
-    let app = router(manager.clone(), cfg.token.clone(), addr);
+    let app = router(manager.clone(), &cfg, addr);
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     let m = manager.clone();
+    let limits = cfg.limits;
     let task = tokio::spawn(async move {
-        axum::serve(listener, app)
-            .with_graceful_shutdown(async move {
-                let _ = rx.await;
-                // Live episodes end as `stopped` with their reports, rather than `interrupted`.
-                m.stop_all(Duration::from_secs(20)).await;
-            })
-            .await
+        // Connections stay open while the episodes stop, so their event streams see the end.
+        listen::serve(listener, app, limits, async move {
+            let _ = rx.await;
+            // Live episodes end as `stopped` with their reports, rather than `interrupted`.
+            m.stop_all(EPISODE_PATIENCE).await;
+        })
+        .await
     });
     Ok(Running {
         addr,

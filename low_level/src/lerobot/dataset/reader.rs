@@ -439,10 +439,10 @@ impl LeRobotDataset {
         })
     }
 
-    /// Distinct annotations with their frame counts.
+    /// Distinct annotations with their frame counts (frames without one are not counted).
     pub fn annotation_counts(&self) -> BTreeMap<String, usize> {
         let mut m = BTreeMap::new();
-        for a in &self.annotation {
+        for a in self.annotation.iter().filter(|a| !a.is_empty()) {
             *m.entry(a.clone()).or_insert(0) += 1;
         }
         m
