@@ -546,3 +546,99 @@ fn relabelled_frames_train_on_their_expert_chunk() {
     assert_eq!(s.action_mask, vec![true; 4]);
     assert_eq!(s.actions[3][0], 203.0);
 }
+
+/// A 1 KB bit flip inside a data file is named by the checksum check and refused by training;
+/// a file added later is named too.
+#[test]
+fn the_checksum_manifest_names_a_changed_file_and_training_refuses_it() {
+    use low_level::lerobot::dataset::checksums::{self, Verified};
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write_episodes(&root, 2);
+    let listed = match checksums::verify(&root).unwrap() {
+        Verified::Intact(n) => n,
+        other => panic!("{other:?}"),
+    };
+    assert!(listed >= 5, "{listed} files listed");
+    let data = root.join("data/chunk-000/file-000.parquet");
+    let mut bytes = std::fs::read(&data).unwrap();
+    let (mid, end) = (bytes.len() / 2, (bytes.len() / 2 + 1024).min(bytes.len()));
+    for b in &mut bytes[mid..end] {
+        *b ^= 0x10;
+    }
+    std::fs::write(&data, &bytes).unwrap();
+    let err = checksums::verify(&root).unwrap_err().to_string();
+    assert!(
+        err.contains("data/chunk-000/file-000.parquet") && err.contains("changed"),
+        "{err}"
+    );
+    let cfg = low_level::train::TrainConfig::default();
+    let err = low_level::train::data::Mixture::open(&[root.clone()], &cfg, &fixture_model())
+        .err()
+        .expect("training opened a changed dataset")
+        .to_string();
+    assert!(err.contains("file-000.parquet"), "{err}");
+
+    // Rewritten, it verifies again; an extra file is named.
+    checksums::write(&root).unwrap();
+    assert!(matches!(checksums::verify(&root), Ok(Verified::Intact(_))));
+    std::fs::write(root.join("data/chunk-000/extra.parquet"), b"x").unwrap();
+    let err = checksums::verify(&root).unwrap_err().to_string();
+    assert!(
+        err.contains("extra.parquet") && err.contains("not in"),
+        "{err}"
+    );
+    // No manifest at all: nothing to check, and training goes on (lerobot writes none).
+    std::fs::remove_file(root.join(checksums::MANIFEST)).unwrap();
+    std::fs::remove_file(root.join("data/chunk-000/extra.parquet")).unwrap();
+    assert_eq!(checksums::verify(&root).unwrap(), Verified::NoManifest);
+}
+
+/// A dataset as lerobot writes it, with no annotation column: it reads, says it has none, and
+/// counts no annotations (not one empty "annotation" covering every frame).
+#[test]
+fn a_dataset_without_the_annotation_column_says_so() {
+    use arrow_array::RecordBatch;
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write_episodes(&root, 2);
+    let data = root.join("data/chunk-000/file-000.parquet");
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+        std::fs::File::open(&data).unwrap(),
+    )
+    .unwrap()
+    .build()
+    .unwrap();
+    let batches: Vec<RecordBatch> = reader
+        .map(|b| {
+            let b = b.unwrap();
+            let keep: Vec<usize> = (0..b.num_columns())
+                .filter(|&i| b.schema().field(i).name() != "annotation")
+                .collect();
+            b.project(&keep).unwrap()
+        })
+        .collect();
+    let mut w = parquet::arrow::ArrowWriter::try_new(
+        std::fs::File::create(&data).unwrap(),
+        batches[0].schema(),
+        None,
+    )
+    .unwrap();
+    for b in &batches {
+        w.write(b).unwrap();
+    }
+    w.close().unwrap();
+    let info_path = root.join("meta/info.json");
+    let mut info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    info["features"]
+        .as_object_mut()
+        .unwrap()
+        .remove("annotation");
+    std::fs::write(&info_path, info.to_string()).unwrap();
+
+    let ds = LeRobotDataset::open(&root).unwrap();
+    assert!(!ds.has_annotations());
+    assert!(ds.annotation_counts().is_empty());
+    assert_eq!(ds.len(), 18);
+}

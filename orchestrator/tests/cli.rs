@@ -204,6 +204,28 @@ fn collect_writes_a_dataset_that_dataset_info_reads() {
 }
 
 #[test]
+fn dataset_info_verify_names_a_changed_data_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bus");
+    collect_bussing(1, &out);
+    let o = pi0(&["dataset", "info", out.to_str().unwrap(), "--verify"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("files match"));
+    let data = out.join("data/chunk-000/file-000.parquet");
+    let mut bytes = std::fs::read(&data).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x01;
+    std::fs::write(&data, &bytes).unwrap();
+    let o = pi0(&["dataset", "info", out.to_str().unwrap(), "--verify"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("file-000.parquet") && err.contains("changed"),
+        "{err}"
+    );
+}
+
+#[test]
 fn console_starts_an_episode_takes_typed_commands_and_reports_outcomes() {
     use std::io::Write;
     let dir = tempfile::tempdir().unwrap();

@@ -63,6 +63,8 @@ impl Mixture {
         let mut datasets = Vec::new();
         let (mut train, mut val) = (Vec::new(), Vec::new());
         for (d, root) in roots.iter().enumerate() {
+            // A changed file is refused before any step trains on it.
+            crate::lerobot::dataset::checksums::verify(root).map_err(dataset_err)?;
             let ds = LeRobotDataset::open(root).map_err(dataset_err)?;
             // Whole episodes are held out, chosen by a seeded shuffle.
             let n_ep = ds.episodes.len();

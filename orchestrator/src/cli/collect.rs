@@ -111,6 +111,7 @@ pub fn run(a: CollectArgs) -> anyhow::Result<ExitCode> {
     let path = a.out.join("meta/pi0_collect.json");
     std::fs::write(&path, serde_json::to_string_pretty(&manifest)?)
         .with_context(|| format!("writing {}", path.display()))?;
+    low_level::lerobot::dataset::checksums::write(&a.out)?;
     let bytes = dir_size(&a.out);
     println!(
         "wrote {} episodes, {frames} frames ({:.1} MB) to {} in {:.1} s ({:.0} frames/s); skipped seeds {:?}",

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Subcommand;
-use low_level::lerobot::dataset::LeRobotDataset;
+use low_level::lerobot::dataset::{checksums, LeRobotDataset};
 
 #[derive(Debug, Subcommand)]
 pub enum DatasetCommand {
@@ -14,12 +14,31 @@ pub enum DatasetCommand {
         /// Also list every annotation with its frame count.
         #[arg(long)]
         annotations: bool,
+        /// Check every file against the checksum manifest (meta/checksums.sha256).
+        #[arg(long)]
+        verify: bool,
     },
 }
 
 pub fn run(cmd: DatasetCommand) -> anyhow::Result<ExitCode> {
     match cmd {
-        DatasetCommand::Info { dir, annotations } => {
+        DatasetCommand::Info {
+            dir,
+            annotations,
+            verify,
+        } => {
+            if verify {
+                match checksums::verify(&dir)? {
+                    checksums::Verified::Intact(n) => {
+                        println!("verified  {n} files match {}", checksums::MANIFEST)
+                    }
+                    checksums::Verified::NoManifest => anyhow::bail!(
+                        "{} has no {}: nothing to verify against",
+                        dir.display(),
+                        checksums::MANIFEST
+                    ),
+                }
+            }
             let ds = LeRobotDataset::open(&dir)?;
             let info = &ds.info;
             println!("dataset   {}", dir.display());
@@ -45,10 +64,7 @@ pub fn run(cmd: DatasetCommand) -> anyhow::Result<ExitCode> {
                 println!("  {i}: {t:?} ({n} episodes)");
             }
             let counts = ds.annotation_counts();
-            if info
-                .features
-                .contains_key(low_level::lerobot::dataset::ANNOTATION_KEY)
-            {
+            if ds.has_annotations() {
                 println!("annotations: {} distinct", counts.len());
             } else {
                 println!("annotations: no annotation column (the task stands in for it)");

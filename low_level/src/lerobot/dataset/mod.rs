@@ -7,6 +7,7 @@
 //! meta/tasks.parquet                              task string (pandas index) -> task_index
 //! meta/episodes/chunk-000/file-000.parquet        one row per episode: tasks, length, data file, row range
 //! data/chunk-000/file-000.parquet                 one row per frame; camera images as PNG bytes
+//! meta/checksums.sha256                           sha256 of every other file (`sha256sum -c`)
 //! ```
 //!
 //! Besides lerobot's standard columns every frame carries `annotation`: the segment command
@@ -18,6 +19,7 @@
 //! `expert_chunk_length`, and `source`, who moved the arm (`expert` or `policy`). Training reads
 //! a frame's chunk from them instead of from the actions that follow, which the policy chose.
 
+pub mod checksums;
 mod info;
 mod reader;
 mod stats;

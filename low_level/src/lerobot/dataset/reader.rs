@@ -320,6 +320,12 @@ impl LeRobotDataset {
         &self.image_keys
     }
 
+    /// Whether the frames carry segment annotations (lerobot's own datasets have no such
+    /// column: their task stands in for it).
+    pub fn has_annotations(&self) -> bool {
+        self.info.features.contains_key(ANNOTATION_KEY)
+    }
+
     pub fn state_dim(&self) -> usize {
         self.state_dim
     }

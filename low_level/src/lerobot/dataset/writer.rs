@@ -432,7 +432,8 @@ impl DatasetWriter {
             .map_err(|e| DatasetError::Invalid(format!("building a record batch: {e}")))
     }
 
-    /// Closes the data file and writes the meta files; returns the final info.json.
+    /// Closes the data file and writes the meta files, the checksum manifest last; returns the
+    /// final info.json. A meta file added afterwards needs [`super::checksums::write`] again.
     pub fn finish(mut self) -> Result<Info> {
         if !self.pending.is_empty() {
             return Err(DatasetError::Invalid(format!(
@@ -450,6 +451,7 @@ impl DatasetWriter {
         let path = meta.join("info.json");
         let text = serde_json::to_string_pretty(&info).expect("info serializes");
         std::fs::write(&path, text).map_err(|e| DatasetError::io(&path, e))?;
+        super::checksums::write(&self.dir)?;
         Ok(info)
     }
 
