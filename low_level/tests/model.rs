@@ -466,12 +466,25 @@ fn lerobot_config_without_hf_configs_takes_sizes_from_weights() {
         dir.join("model.safetensors"),
     )
     .unwrap();
+    // The vision head count is the one size the weights cannot show: for a tower that is not
+    // So400m the load asks for it rather than guess (the golden tower, 32 wide, has 2 heads;
+    // the old guess took 1).
+    let Err(e) = checkpoint::load_model(&dir, &Device::Cpu) else {
+        panic!("loaded without a vision head count")
+    };
+    let e = e.to_string();
+    assert!(
+        e.contains("paligemma_vision_config.num_attention_heads") && e.contains("32 wide"),
+        "{e}"
+    );
+    std::fs::write(
+        dir.join("hf_configs.json"),
+        r#"{"paligemma_vision_config": {"num_attention_heads": 2}}"#,
+    )
+    .unwrap();
     let m = checkpoint::load_model(&dir, &Device::Cpu).unwrap();
     let g = Golden::load(&golden_dir()).unwrap();
-    // The vision head count is the one size the weights cannot show; everything else matches.
-    let mut want = g.model.cfg.clone();
-    want.vision.num_heads = m.cfg.vision.num_heads;
-    assert_eq!(m.cfg, want);
+    assert_eq!(m.cfg, g.model.cfg);
 }
 
 #[test]
@@ -891,6 +904,12 @@ fn a_lerobot_folder_loads_its_camera_order_stats_and_relative_actions() {
     ]);
     cfg["action_feature_names"] = names.clone();
     std::fs::write(dir.join("config.json"), cfg.to_string()).unwrap();
+    // The golden tower is not So400m: its head count is not in the weights.
+    std::fs::write(
+        dir.join("hf_configs.json"),
+        r#"{"paligemma_vision_config": {"num_attention_heads": 2}}"#,
+    )
+    .unwrap();
     let from_config = checkpoint::load_model(&dir, &Device::Cpu).unwrap().cfg;
     assert_eq!(from_config.cameras, ["left_wrist_0_rgb", "base_0_rgb"]);
     assert_eq!(

@@ -2,14 +2,16 @@
 //! own Python client (`openpi-client` from PyPI, in the venv `scripts/setup.sh` makes), by the Rust
 //! `RemotePolicy`, and by a fuzzer throwing bad frames at it.
 
+use std::io::{Read, Write};
 use std::net::SocketAddr;
+use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use candle_core::Device;
 use low_level::model::weights::RandomSource;
-use low_level::serving::numpy::{self, Item, NdArray};
+use low_level::serving::numpy::{self, Item, NdArray, MAX_ELEMENTS, MAX_FRAME_BYTES};
 use low_level::serving::{RemoteError, RemotePolicy, ServeConfig};
 use low_level::{Image, Observation, Pi0Config, Pi0Model, Policy, WeightDtype};
 use rand::{Rng, SeedableRng};
@@ -49,10 +51,14 @@ struct Served {
 }
 
 fn serve(api_key: Option<&str>) -> Served {
+    serve_on(api_key, 2)
+}
+
+fn serve_on(api_key: Option<&str>, workers: usize) -> Served {
     let dir = tempfile::tempdir().unwrap();
     let policy = Arc::new(tiny_policy(dir.path()));
     let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
+        .worker_threads(workers)
         .enable_all()
         .build()
         .unwrap();
@@ -217,8 +223,7 @@ fn fuzzed_frames_get_a_reason_and_code_1011_and_the_server_stays_up() {
     .collect::<Vec<u8>>();
     let mut frames: Vec<(Message, &str)> = vec![
         (Message::binary(good[..good.len() / 2].to_vec()), "msgpack"),
-        // rmpv reads msgpack's reserved 0xc1 as nil.
-        (Message::binary(vec![0xc1]), "dict"),
+        (Message::binary(vec![0xc1]), "0xc1"),
         (Message::binary(trailing), "after the msgpack message"),
         (Message::text("hello"), "binary"),
         (Message::binary(numpy::encode(&Item::Int(3))), "dict"),
@@ -290,7 +295,6 @@ fn fuzzed_frames_get_a_reason_and_code_1011_and_the_server_stays_up() {
         50
     );
     let health = std::net::TcpStream::connect(s.addr).map(|mut t| {
-        use std::io::{Read, Write};
         t.write_all(b"GET /healthz HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n")
             .unwrap();
         let mut r = String::new();
@@ -301,5 +305,319 @@ fn fuzzed_frames_get_a_reason_and_code_1011_and_the_server_stays_up() {
     assert!(
         health.starts_with("HTTP/1.1 200") && health.ends_with("OK"),
         "{health}"
+    );
+}
+
+/// A connection past the metadata frame.
+fn connect(
+    addr: SocketAddr,
+) -> tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>> {
+    let (mut ws, _) = tungstenite::connect(format!("ws://{addr}")).unwrap();
+    assert!(matches!(ws.read().unwrap(), Message::Binary(_)));
+    ws
+}
+
+/// The header of a client's binary frame of `len` bytes, masked with the zero key so that the
+/// payload goes as it is.
+fn frame_header(len: usize) -> Vec<u8> {
+    let mut h = vec![0x82, 0x80 | 127];
+    h.extend_from_slice(&(len as u64).to_be_bytes());
+    h.extend_from_slice(&[0; 4]);
+    h
+}
+
+fn write_raw(
+    ws: &mut tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>>,
+    bytes: &[u8],
+) -> std::io::Result<()> {
+    match ws.get_mut() {
+        tungstenite::stream::MaybeTlsStream::Plain(t) => t.write_all(bytes),
+        _ => unreachable!("plain ws://"),
+    }
+}
+
+/// What came back before the close: the text frames and the close code.
+fn refusal(
+    ws: &mut tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>>,
+) -> (Vec<String>, Option<u16>) {
+    let mut texts = Vec::new();
+    loop {
+        match ws.read() {
+            Ok(Message::Text(t)) => texts.push(t.to_string()),
+            Ok(Message::Close(f)) => return (texts, f.map(|f| u16::from(f.code))),
+            Ok(other) => panic!("expected a refusal, got {other:?}"),
+            Err(e) => panic!("connection ended without a close frame ({e}) after {texts:?}"),
+        }
+    }
+}
+
+fn still_serving(addr: SocketAddr) {
+    let mut remote = RemotePolicy::connect(&format!("ws://{addr}"), None).unwrap();
+    let chunk = remote.infer(&observation("bus the table")).unwrap();
+    assert_eq!(chunk.actions.len(), 50);
+}
+
+#[test]
+fn frames_over_a_limit_get_a_reason_and_code_1009() {
+    let s = serve(None);
+
+    // Just over the frame cap: read whole, then refused.
+    let mut ws = connect(s.addr);
+    ws.send(Message::binary(vec![0xc0; MAX_FRAME_BYTES + 1]))
+        .unwrap();
+    let (texts, code) = refusal(&mut ws);
+    assert_eq!(code, Some(1009));
+    assert_eq!(
+        texts,
+        [format!(
+            "a frame of {} bytes is over the policy server's limit of {MAX_FRAME_BYTES} bytes",
+            MAX_FRAME_BYTES + 1
+        )]
+    );
+
+    // Far over: the header alone is enough, the client need not send the rest.
+    let mut ws = connect(s.addr);
+    write_raw(&mut ws, &frame_header(1 << 30)).unwrap();
+    write_raw(&mut ws, &[0xc0; 1000]).unwrap();
+    let (texts, code) = refusal(&mut ws);
+    assert_eq!(code, Some(1009));
+    assert!(
+        texts.len() == 1 && texts[0].contains(&format!("a frame of {} bytes", 1u64 << 30)),
+        "{texts:?}"
+    );
+
+    // Issue 30's amplifying frame: 40 MB holding one list of nils, refused at its header.
+    let n: u32 = 40 << 20;
+    let mut frame = vec![0xdd];
+    frame.extend_from_slice(&n.to_be_bytes());
+    frame.resize(5 + n as usize, 0xc0);
+    let mut ws = connect(s.addr);
+    let t = Instant::now();
+    ws.send(Message::binary(frame)).unwrap();
+    let (texts, code) = refusal(&mut ws);
+    assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
+    assert_eq!(code, Some(1009));
+    assert_eq!(
+        texts,
+        [format!(
+            "a list of {n} values is over the limit of {MAX_ELEMENTS} values in a message"
+        )]
+    );
+    still_serving(s.addr);
+}
+
+fn u8_image(h: usize, w: usize) -> Item {
+    Item::Array(NdArray::from_u8(vec![h, w, 3], vec![100; h * w * 3]).unwrap())
+}
+
+fn float_image(h: usize, w: usize, v: f32) -> Item {
+    Item::Array(NdArray::from_f32(vec![h, w, 3], &vec![v; h * w * 3]).unwrap())
+}
+
+fn native(images: Vec<(&str, Item)>, state: &[f32], prompt: &str) -> Message {
+    let images = images
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+    Message::binary(numpy::encode(&Item::map([
+        ("images", Item::Map(images)),
+        (
+            "state",
+            Item::Array(NdArray::from_f32(vec![state.len()], state).unwrap()),
+        ),
+        ("prompt", Item::Str(prompt.into())),
+    ])))
+}
+
+#[test]
+fn observations_taken_silently_before_are_refused_by_name() {
+    let s = serve(None);
+    let ok = || ("wrist_0_rgb", u8_image(40, 48));
+    let mut nan = float_image(40, 48, 0.5);
+    if let Item::Array(a) = &mut nan {
+        a.data[40..44].copy_from_slice(&f32::NAN.to_le_bytes());
+    }
+    let state = [0.1; 7];
+    let mut nan_state = state;
+    nan_state[3] = f32::NAN;
+    let cases = [
+        (
+            native(vec![("base_0_rgb", nan), ok()], &state, "bus the table"),
+            "`images.base_0_rgb` has a NaN pixel; float images must be finite",
+        ),
+        (
+            native(
+                vec![("base_0_rgb", float_image(40, 48, 200.0)), ok()],
+                &state,
+                "bus the table",
+            ),
+            "`images.base_0_rgb` is a float image with values in [200, 200]; float images must be in [0, 1]; send 0-255 pixels as uint8",
+        ),
+        (
+            native(vec![("base_0_rgb", u8_image(1, 1)), ok()], &state, "bus the table"),
+            "`images.base_0_rgb` is 1x1 px; images are 16 to 4096 px a side",
+        ),
+        (
+            native(
+                vec![("base_0_rgb", u8_image(40, 48)), ok()],
+                &state,
+                "",
+            ),
+            "`prompt` is empty",
+        ),
+        (
+            native(
+                vec![("base_0_rgb", u8_image(40, 48)), ok()],
+                &nan_state,
+                "bus the table",
+            ),
+            "`state` has NaN or infinite values",
+        ),
+    ];
+    for (frame, why) in cases {
+        let (got, code) = send_raw(s.addr, frame);
+        match got.as_slice() {
+            [Message::Text(t)] => {
+                assert!(t.starts_with(why), "{t:?} should say {why:?}");
+                assert_eq!(code, Some(1011));
+            }
+            other => panic!("{why:?}: unexpected reply {other:?}"),
+        }
+    }
+    // A float image in [0, 1] is taken.
+    let (got, _) = send_raw(
+        s.addr,
+        native(
+            vec![("base_0_rgb", float_image(40, 48, 0.25)), ok()],
+            &state,
+            "bus the table",
+        ),
+    );
+    assert!(matches!(got.as_slice(), [Message::Binary(_)]), "{got:?}");
+}
+
+fn reply(got: &[Message]) -> std::collections::BTreeMap<String, Item> {
+    match got {
+        [Message::Binary(b)] => match numpy::decode(b).unwrap() {
+            Item::Map(m) => m,
+            other => panic!("reply {other:?}"),
+        },
+        other => panic!("expected a reply, got {other:?}"),
+    }
+}
+
+#[test]
+fn a_missing_camera_is_reported_in_the_reply() {
+    let s = serve(None);
+    let state = [0.1; 7];
+    let (got, _) = send_raw(
+        s.addr,
+        native(
+            vec![("base_0_rgb", u8_image(40, 48))],
+            &state,
+            "bus the table",
+        ),
+    );
+    let r = reply(&got);
+    assert!(matches!(&r["actions"], Item::Array(a) if a.shape == [50, 7]));
+    assert_eq!(
+        r["warnings"],
+        Item::List(vec![Item::Str(
+            "camera `wrist_0_rgb` has no image in this observation; the policy masks it".into()
+        )])
+    );
+    // With every camera the reply has openpi's keys and no others.
+    let (got, _) = send_raw(
+        s.addr,
+        native(
+            vec![
+                ("base_0_rgb", u8_image(40, 48)),
+                ("wrist_0_rgb", u8_image(40, 48)),
+            ],
+            &state,
+            "bus the table",
+        ),
+    );
+    assert_eq!(
+        reply(&got).keys().collect::<Vec<_>>(),
+        ["actions", "policy_timing", "server_timing"]
+    );
+}
+
+fn healthz_ms(addr: SocketAddr) -> f64 {
+    let t = Instant::now();
+    let mut c = TcpStream::connect(addr).unwrap();
+    c.write_all(b"GET /healthz HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n")
+        .unwrap();
+    let mut r = String::new();
+    c.read_to_string(&mut r).unwrap();
+    assert!(r.starts_with("HTTP/1.1 200"), "{r}");
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Issue 30: decoding ran on the runtime's threads, so big frames stalled `/healthz`. Here the
+/// server has one async worker; each big frame takes `work` to decode and transform (measured
+/// here, in this process, the same way) before its state is refused, and a health check during
+/// it must not wait for that.
+#[test]
+fn decoding_does_not_stall_the_health_check() {
+    let s = serve_on(None, 1);
+    let (h, w) = (2048, 2048);
+    let frame = {
+        let Message::Binary(b) = native(
+            vec![("base_0_rgb", float_image(h, w, 0.5))],
+            &[f32::NAN; 7],
+            "bus the table",
+        ) else {
+            unreachable!()
+        };
+        b.to_vec()
+    };
+    let cameras: Vec<String> = CAMERAS.iter().map(|c| c.to_string()).collect();
+    let work = (0..3)
+        .map(|_| {
+            let t = Instant::now();
+            let Item::Map(m) = numpy::decode(&frame).unwrap() else {
+                unreachable!()
+            };
+            let e = low_level::serving::Robot::Native
+                .to_observation(&m, &cameras)
+                .unwrap_err();
+            assert!(e.contains("NaN"), "{e}");
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .fold(f64::INFINITY, f64::min);
+    let done = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let sender = {
+        let (addr, done) = (s.addr, done.clone());
+        let mut raw = frame_header(frame.len());
+        raw.extend_from_slice(&frame);
+        std::thread::spawn(move || {
+            for _ in 0..6 {
+                let mut ws = connect(addr);
+                write_raw(&mut ws, &raw).unwrap();
+                let (texts, code) = refusal(&mut ws);
+                assert_eq!(code, Some(1011), "{texts:?}");
+            }
+            done.store(true, std::sync::atomic::Ordering::SeqCst);
+        })
+    };
+    let mut polls = Vec::new();
+    while !done.load(std::sync::atomic::Ordering::SeqCst) {
+        polls.push(healthz_ms(s.addr));
+    }
+    sender.join().unwrap();
+    polls.sort_by(f64::total_cmp);
+    let at = |q: f64| polls[((polls.len() - 1) as f64 * q) as usize];
+    let (p90, worst) = (at(0.9), at(1.0));
+    eprintln!(
+        "decode+transform {work:.1} ms; /healthz over {} polls: p90 {p90:.1} ms, worst {worst:.1} ms",
+        polls.len()
+    );
+    // Stalled, most polls wait for a decode; a scheduler hiccup on a busy machine can delay
+    // one poll, not one in ten.
+    assert!(
+        p90 < work / 4.0 && worst < work * 2.0,
+        "/healthz waited {p90:.1} ms (p90), {worst:.1} ms (worst) while frames taking {work:.1} ms were decoded"
     );
 }

@@ -8,10 +8,29 @@ use crate::model::config::{
     gemma_2b, gemma_300m, GemmaConfig, Pi0Config, VisionConfig, WeightDtype,
 };
 
+/// Where a lerobot checkpoint's vision head count is given when its weights do not imply it.
+pub const VISION_HEADS_FIELD: &str = "paligemma_vision_config.num_attention_heads";
+
+struct VisionTower {
+    width: usize,
+    mlp: usize,
+    heads: usize,
+}
+
+/// Towers whose head count their shapes name: lerobot's π0 builds PaliGemma's SigLIP So400m
+/// (transformers' `PaliGemmaConfig` defaults), so a tower of its width and MLP has its 16
+/// heads whatever its depth.
+const KNOWN_VISION_TOWERS: [VisionTower; 1] = [VisionTower {
+    width: 1152,
+    mlp: 4304,
+    heads: 16,
+}];
+
 impl Pi0Config {
     /// Builds the config of a lerobot `PI0Policy` folder: the scalar fields from its
     /// `config.json`, the sizes from `hf_configs.json` when given, else from the variant names
-    /// corrected by the weight shapes (`shapes`, keys without the `model.` prefix).
+    /// corrected by the weight shapes (`shapes`, keys without the `model.` prefix); an
+    /// `hf_configs.json` with only [`VISION_HEADS_FIELD`] completes what the shapes cannot show.
     pub fn from_lerobot(
         config: &serde_json::Value,
         hf_configs: Option<&serde_json::Value>,
@@ -150,8 +169,30 @@ impl Pi0Config {
         cfg.expert = variant("action_expert_variant", "gemma_300m")?;
 
         match hf_configs {
+            // A file with only the vision section gives what the shapes cannot show (the
+            // tower's head count); the rest still comes from the weights.
+            Some(hf)
+                if hf.get("paligemma_text_config").is_none()
+                    && hf.get("gemma_expert_config").is_none() =>
+            {
+                let heads = hf
+                    .get("paligemma_vision_config")
+                    .and_then(|v| v.get("num_attention_heads"))
+                    .ok_or_else(|| {
+                        Error::Config(format!(
+                            "hf_configs.json has neither the text and expert sections nor \
+                             `{VISION_HEADS_FIELD}`"
+                        ))
+                    })?;
+                let heads = heads.as_u64().filter(|&h| h > 0).ok_or_else(|| {
+                    Error::Config(format!(
+                        "hf_configs.json `{VISION_HEADS_FIELD}` must be a positive integer, not {heads}"
+                    ))
+                })?;
+                cfg.apply_weight_shapes(shapes, Some(heads as usize))?
+            }
             Some(hf) => cfg.apply_hf_configs(hf)?,
-            None => cfg.apply_weight_shapes(shapes)?,
+            None => cfg.apply_weight_shapes(shapes, None)?,
         }
         cfg.validate()?;
         Ok(cfg)
@@ -257,8 +298,15 @@ impl Pi0Config {
 
     /// Reads every size the weights determine. Head counts are not visible in the shapes:
     /// lerobot's joint forward hard-codes 8 query heads, so head_dim = q_out / 8 (256 for the
-    /// real checkpoints); the SigLIP head count keeps So400m's head_dim of 72 when it divides.
-    fn apply_weight_shapes(&mut self, shapes: &HashMap<String, Vec<usize>>) -> Result<()> {
+    /// real checkpoints); the SigLIP tower's count is `vision_heads`, else that of the one
+    /// tower lerobot builds for π0 (So400m) when the shapes are its own, else an error that
+    /// asks for it: a tower of another size could have any count that divides its width, and
+    /// a wrong one runs without a word but gives other actions.
+    fn apply_weight_shapes(
+        &mut self,
+        shapes: &HashMap<String, Vec<usize>>,
+        vision_heads: Option<usize>,
+    ) -> Result<()> {
         let shape = |key: &str| -> Result<&Vec<usize>> {
             shapes.get(key).ok_or_else(|| {
                 Error::Config(format!(
@@ -284,13 +332,28 @@ impl Pi0Config {
             return Err(Error::Config("vision weights have unexpected ranks".into()));
         }
         let width = pe[0];
-        let head_dim = if width % 72 == 0 {
-            72
-        } else if width % 64 == 0 {
-            64
-        } else {
-            width
+        let layers = count_layers(&format!("{v}encoder.layers."));
+        let known = KNOWN_VISION_TOWERS
+            .iter()
+            .find(|t| (t.width, t.mlp) == (width, fc1[0]))
+            .map(|t| t.heads);
+        let num_heads = match vision_heads.or(known) {
+            Some(h) => h,
+            None => {
+                return Err(Error::Config(format!(
+                    "the vision tower's head count is not implied by its weights ({width} wide, \
+                     MLP {}; only SigLIP So400m's 1152 wide, MLP 4304 is known, with 16 heads): \
+                     set `{VISION_HEADS_FIELD}` in an hf_configs.json beside config.json, e.g. \
+                     {{\"paligemma_vision_config\": {{\"num_attention_heads\": N}}}}",
+                    fc1[0]
+                )))
+            }
         };
+        if width % num_heads != 0 {
+            return Err(Error::Config(format!(
+                "`{VISION_HEADS_FIELD}` = {num_heads} does not divide the vision tower's width {width}"
+            )));
+        }
         let side = (pos[0] as f64).sqrt().round() as usize;
         if side * side != pos[0] {
             return Err(Error::Config(format!(
@@ -310,8 +373,8 @@ impl Pi0Config {
         }
         self.vision = VisionConfig {
             hidden_size: width,
-            num_layers: count_layers(&format!("{v}encoder.layers.")),
-            num_heads: width / head_dim,
+            num_layers: layers,
+            num_heads,
             intermediate_size: fc1[0],
             patch_size: pe[2],
             layer_norm_eps: 1e-6,
@@ -360,5 +423,100 @@ impl Pi0Config {
             })?;
         self.vocab_size = emb[0];
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::weights::keys;
+
+    /// The weight shapes of a lerobot π0 whose vision tower is `width` wide with MLP `mlp`
+    /// (the Gemma pair as in the hub checkpoints, one layer each).
+    fn shapes(width: usize, mlp: usize) -> HashMap<String, Vec<usize>> {
+        let v = keys::VISION;
+        let mut s = HashMap::from([
+            (
+                format!("{v}embeddings.patch_embedding.weight"),
+                vec![width, 3, 14, 14],
+            ),
+            (
+                format!("{v}embeddings.position_embedding.weight"),
+                vec![256, width],
+            ),
+            (
+                format!("{v}encoder.layers.0.mlp.fc1.weight"),
+                vec![mlp, width],
+            ),
+            (
+                format!("{}embed_tokens.weight", keys::LM),
+                vec![257152, 2048],
+            ),
+        ]);
+        for (prefix, w, gate) in [(keys::LM, 2048, 16384), (keys::EXPERT, 1024, 4096)] {
+            s.insert(
+                format!("{prefix}layers.0.self_attn.q_proj.weight"),
+                vec![2048, w],
+            );
+            s.insert(
+                format!("{prefix}layers.0.self_attn.k_proj.weight"),
+                vec![256, w],
+            );
+            s.insert(
+                format!("{prefix}layers.0.mlp.gate_proj.weight"),
+                vec![gate, w],
+            );
+        }
+        s
+    }
+
+    fn config() -> serde_json::Value {
+        serde_json::json!({"type": "pi0"})
+    }
+
+    #[test]
+    fn so400m_shapes_imply_16_heads() {
+        let cfg = Pi0Config::from_lerobot(&config(), None, &shapes(1152, 4304)).unwrap();
+        assert_eq!(cfg.vision.num_heads, 16);
+        assert_eq!(cfg.vision.hidden_size, 1152);
+    }
+
+    #[test]
+    fn another_tower_asks_for_its_head_count() {
+        // Issue 30: a 64-wide tower with 2 heads was loaded with 1 and said nothing.
+        let e = Pi0Config::from_lerobot(&config(), None, &shapes(64, 128))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("not implied by its weights (64 wide, MLP 128")
+                && e.contains(VISION_HEADS_FIELD)
+                && e.contains("hf_configs.json"),
+            "{e}"
+        );
+        let hf = serde_json::json!({"paligemma_vision_config": {"num_attention_heads": 2}});
+        let cfg = Pi0Config::from_lerobot(&config(), Some(&hf), &shapes(64, 128)).unwrap();
+        assert_eq!(cfg.vision.num_heads, 2);
+        // The given count wins over the known tower's.
+        let hf = serde_json::json!({"paligemma_vision_config": {"num_attention_heads": 8}});
+        let cfg = Pi0Config::from_lerobot(&config(), Some(&hf), &shapes(1152, 4304)).unwrap();
+        assert_eq!(cfg.vision.num_heads, 8);
+        for (heads, why) in [
+            (
+                serde_json::json!(3),
+                "does not divide the vision tower's width 64",
+            ),
+            (serde_json::json!(0), "must be a positive integer"),
+            (serde_json::json!("2"), "must be a positive integer"),
+        ] {
+            let hf = serde_json::json!({"paligemma_vision_config": {"num_attention_heads": heads}});
+            let e = Pi0Config::from_lerobot(&config(), Some(&hf), &shapes(64, 128))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(why), "{e}");
+        }
+        let e = Pi0Config::from_lerobot(&config(), Some(&serde_json::json!({})), &shapes(64, 128))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(VISION_HEADS_FIELD), "{e}");
     }
 }

@@ -1,18 +1,23 @@
 //! The policy server of openpi's protocol (`serving/websocket_policy_server.py`): on connect one
 //! binary frame with the policy's metadata, then one action frame per observation frame. A bad
 //! request is answered with a text frame saying what was wrong and a close with code 1011, as
-//! openpi does; the server keeps serving other connections. `GET /healthz` answers `OK`. With an
-//! API key, a client without `Authorization: Api-Key <key>` is refused before the upgrade.
+//! openpi does, or 1009 when the frame is over [`MAX_FRAME_BYTES`] or decodes past the
+//! [`numpy::Limits`]; the server keeps serving other connections. `GET /healthz` answers `OK`.
+//! With an API key, a client without `Authorization: Api-Key <key>` is refused before the
+//! upgrade. A reply has openpi's `actions`, `policy_timing` and `server_timing`, and a
+//! `warnings` list when there is something to say (a model camera with no image).
 //!
-//! Inference runs on blocking threads (at most `parallel` at once, since each one already uses
-//! every core through the matmul kernels), never on the async workers.
+//! Decoding and the observation transforms run on blocking threads (a few at once), inference
+//! too (at most `parallel` at once, since each one already uses every core through the matmul
+//! kernels), never on the async workers.
 
 use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
-use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
+use axum::body::Bytes;
+use axum::extract::ws::{close_code, CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -21,8 +26,25 @@ use axum::Router;
 use tokio::sync::Semaphore;
 
 use super::numpy::{self, Item, NdArray, MAX_FRAME_BYTES};
-use super::transforms::Robot;
-use crate::policy::Policy;
+use super::transforms::{self, Robot};
+use crate::policy::{Observation, Policy};
+
+/// How far past [`MAX_FRAME_BYTES`] the transport reads a frame whole. tungstenite drops a
+/// frame over its own cap at the header with no close frame; one up to this far over is read
+/// to its end and answered with the reason and 1009 while the client is listening.
+pub const TRANSPORT_SLACK_BYTES: usize = 1 << 20;
+/// How long a connection refused at a frame header over the transport cap stays open, so
+/// that a client still sending that frame can read the close before the socket is reset.
+const LINGER: Duration = Duration::from_millis(500);
+
+/// How many frames are decoded and transformed at once. That work runs on blocking threads so
+/// that a big frame never holds an async worker (and the health check and other connections
+/// behind it); the cap bounds the memory frames being decoded hold together.
+fn decode_workers() -> usize {
+    std::thread::available_parallelism()
+        .map_or(2, |n| n.get())
+        .clamp(2, 4)
+}
 
 #[derive(Debug, Clone)]
 pub struct ServeConfig {
@@ -50,6 +72,7 @@ struct Shared {
     cfg: ServeConfig,
     metadata: Item,
     slots: Semaphore,
+    decoders: Semaphore,
 }
 
 /// The metadata frame: what a client needs to know of the policy.
@@ -73,6 +96,7 @@ pub fn router(policy: Arc<Policy>, cfg: ServeConfig) -> Router {
     let metadata = Item::from_json(&metadata(&policy, cfg.robot));
     let shared = Arc::new(Shared {
         slots: Semaphore::new(cfg.parallel.max(1)),
+        decoders: Semaphore::new(decode_workers()),
         policy,
         cfg,
         metadata,
@@ -131,9 +155,58 @@ async fn upgrade(
                 .into_response();
         }
     }
-    ws.max_message_size(MAX_FRAME_BYTES)
-        .max_frame_size(MAX_FRAME_BYTES)
+    ws.max_message_size(MAX_FRAME_BYTES + TRANSPORT_SLACK_BYTES)
+        .max_frame_size(MAX_FRAME_BYTES + TRANSPORT_SLACK_BYTES)
         .on_upgrade(move |socket| connection(s, socket))
+}
+
+/// A refusal: what the client is told, and the close code.
+struct Refusal {
+    code: u16,
+    why: String,
+}
+
+impl Refusal {
+    fn bad(why: impl Into<String>) -> Refusal {
+        Refusal {
+            code: close_code::ERROR,
+            why: why.into(),
+        }
+    }
+
+    fn too_big(why: impl Into<String>) -> Refusal {
+        Refusal {
+            code: close_code::SIZE,
+            why: why.into(),
+        }
+    }
+}
+
+impl From<numpy::WireError> for Refusal {
+    fn from(e: numpy::WireError) -> Refusal {
+        if e.too_big {
+            Refusal::too_big(e.message)
+        } else {
+            Refusal::bad(e.message)
+        }
+    }
+}
+
+/// The size tungstenite refused a frame or message at, if that is what `e` is.
+fn too_long(e: &axum::Error) -> Option<usize> {
+    match std::error::Error::source(e)?.downcast_ref::<tungstenite::Error>()? {
+        tungstenite::Error::Capacity(tungstenite::error::CapacityError::MessageTooLong {
+            size,
+            ..
+        }) => Some(*size),
+        _ => None,
+    }
+}
+
+fn over_the_cap(size: usize) -> Refusal {
+    Refusal::too_big(format!(
+        "a frame of {size} bytes is over the policy server's limit of {MAX_FRAME_BYTES} bytes"
+    ))
 }
 
 async fn connection(s: Arc<Shared>, mut socket: WebSocket) {
@@ -145,22 +218,42 @@ async fn connection(s: Arc<Shared>, mut socket: WebSocket) {
         return;
     }
     let mut prev_total_ms: Option<f64> = None;
+    let mut warned = false;
     while let Some(msg) = socket.recv().await {
         let start = Instant::now();
         let frame = match msg {
+            Ok(Message::Binary(b)) if b.len() > MAX_FRAME_BYTES => {
+                let r = over_the_cap(b.len());
+                drop(b);
+                tracing::warn!("bad request: {}", r.why);
+                refuse(&mut socket, r).await;
+                return;
+            }
             Ok(Message::Binary(b)) => b,
-            Ok(Message::Close(_)) | Err(_) => return,
+            Ok(Message::Close(_)) => return,
+            Err(e) => {
+                if let Some(size) = too_long(&e) {
+                    // Past the transport's cap tungstenite stopped at the frame's header and the
+                    // client may still be sending: it can only read the reason if the socket
+                    // stays open a moment instead of being reset under it.
+                    let r = over_the_cap(size);
+                    tracing::warn!("bad request: {}", r.why);
+                    refuse(&mut socket, r).await;
+                    tokio::time::sleep(LINGER).await;
+                }
+                return;
+            }
             Ok(Message::Ping(_) | Message::Pong(_)) => continue,
             Ok(Message::Text(_)) => {
                 refuse(
                     &mut socket,
-                    "expected a binary msgpack frame, got a text frame".into(),
+                    Refusal::bad("expected a binary msgpack frame, got a text frame"),
                 )
                 .await;
                 return;
             }
         };
-        match handle(&s, &frame, prev_total_ms).await {
+        match handle(&s, frame, prev_total_ms, &mut warned).await {
             Ok(reply) => {
                 if socket.send(Message::binary(reply)).await.is_err() {
                     return;
@@ -169,57 +262,89 @@ async fn connection(s: Arc<Shared>, mut socket: WebSocket) {
                 tracing::info!(total_ms = total, "served an action chunk");
                 prev_total_ms = Some(total);
             }
-            Err(why) => {
-                tracing::warn!("bad request: {why}");
-                refuse(&mut socket, why).await;
+            Err(r) => {
+                tracing::warn!("bad request: {}", r.why);
+                refuse(&mut socket, r).await;
                 return;
             }
         }
     }
 }
 
-/// A text frame with the reason, then close with 1011 (internal error), as openpi does.
-async fn refuse(socket: &mut WebSocket, why: String) {
-    let _ = socket.send(Message::text(why.clone())).await;
+/// A text frame with the reason, then a close with its code: 1009 (message too big) for a
+/// frame or message over a limit, 1011 (internal error) for anything else, as openpi does.
+async fn refuse(socket: &mut WebSocket, r: Refusal) {
+    let _ = socket.send(Message::text(r.why.clone())).await;
     // A close reason is at most 123 bytes.
-    let mut reason = why;
+    let mut reason = r.why;
     while reason.len() > 120 {
         reason.pop();
     }
     let _ = socket
         .send(Message::Close(Some(CloseFrame {
-            code: 1011,
+            code: r.code,
             reason: reason.into(),
         })))
         .await;
 }
 
-async fn handle(
-    s: &Arc<Shared>,
-    frame: &[u8],
-    prev_total_ms: Option<f64>,
-) -> Result<Vec<u8>, String> {
-    let t0 = Instant::now();
-    let obs = match numpy::decode(frame).map_err(|e| e.to_string())? {
+/// Decodes a frame into the model's observation, with the model cameras it lacks: what runs on
+/// the decode workers.
+fn prepare(s: &Shared, frame: &[u8]) -> Result<(Observation, Vec<String>), Refusal> {
+    let obs = match numpy::decode(frame)? {
         Item::Map(m) => m,
         other => {
-            return Err(format!(
+            return Err(Refusal::bad(format!(
                 "the observation must be a dict, not {}",
                 other.kind()
-            ))
+            )))
         }
     };
     let robot = match s.cfg.robot {
         Some(r) => r,
-        None => Robot::detect(&obs)?,
+        None => Robot::detect(&obs).map_err(Refusal::bad)?,
     };
-    let obs = robot.to_observation(&obs, &s.policy.model.cfg.cameras)?;
+    let cameras = &s.policy.model.cfg.cameras;
+    let obs = robot.to_observation(&obs, cameras).map_err(Refusal::bad)?;
     s.policy
         .check_prompt(&obs.prompt)
-        .map_err(|e| e.to_string())?;
+        .map_err(|e| Refusal::bad(e.to_string()))?;
+    let missing = transforms::missing_cameras(&obs, cameras)
+        .into_iter()
+        .map(|c| format!("camera `{c}` has no image in this observation; the policy masks it"))
+        .collect();
+    Ok((obs, missing))
+}
+
+async fn handle(
+    s: &Arc<Shared>,
+    frame: Bytes,
+    prev_total_ms: Option<f64>,
+    warned: &mut bool,
+) -> Result<Vec<u8>, Refusal> {
+    let t0 = Instant::now();
+    let decoder = s
+        .decoders
+        .acquire()
+        .await
+        .map_err(|e| Refusal::bad(e.to_string()))?;
+    let mut queue_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let shared = s.clone();
+    let (obs, warnings) = tokio::task::spawn_blocking(move || prepare(&shared, &frame))
+        .await
+        .map_err(|e| Refusal::bad(format!("decoding thread failed: {e}")))??;
+    drop(decoder);
+    if !warnings.is_empty() && !*warned {
+        tracing::warn!("{}", warnings.join("; "));
+        *warned = true;
+    }
     let queued = Instant::now();
-    let _slot = s.slots.acquire().await.map_err(|e| e.to_string())?;
-    let queue_ms = queued.elapsed().as_secs_f64() * 1e3;
+    let _slot = s
+        .slots
+        .acquire()
+        .await
+        .map_err(|e| Refusal::bad(e.to_string()))?;
+    queue_ms += queued.elapsed().as_secs_f64() * 1e3;
     let policy = s.policy.clone();
     let (chunk, infer_ms) = tokio::task::spawn_blocking(move || {
         let t = Instant::now();
@@ -227,16 +352,16 @@ async fn handle(
         (chunk, t.elapsed().as_secs_f64() * 1e3)
     })
     .await
-    .map_err(|e| format!("inference thread failed: {e}"))?;
-    let chunk = chunk.map_err(|e| e.to_string())?;
+    .map_err(|e| Refusal::bad(format!("inference thread failed: {e}")))?;
+    let chunk = chunk.map_err(|e| Refusal::bad(e.to_string()))?;
     let (h, d) = (
         chunk.actions.len(),
         chunk.actions.first().map_or(0, Vec::len),
     );
     let flat: Vec<f32> = chunk.actions.into_iter().flatten().collect();
-    let actions = NdArray::from_f32(vec![h, d], &flat).map_err(|e| e.to_string())?;
-    // As openpi's: the request's own work (decode, transform, infer, encode), not the wait for
-    // a free inference slot, which is reported beside it.
+    let actions = NdArray::from_f32(vec![h, d], &flat).map_err(|e| Refusal::bad(e.to_string()))?;
+    // As openpi's: the request's own work (decode, transform, infer, encode), not the waits
+    // for a free decode worker and inference slot, which are reported beside it.
     let mut server_timing = BTreeMap::from([
         (
             "infer_ms".to_string(),
@@ -247,12 +372,21 @@ async fn handle(
     if let Some(p) = prev_total_ms {
         server_timing.insert("prev_total_ms".into(), Item::Float(p));
     }
-    Ok(numpy::encode(&Item::map([
-        ("actions", Item::Array(actions)),
+    let mut reply = BTreeMap::from([
+        ("actions".to_string(), Item::Array(actions)),
         (
-            "policy_timing",
+            "policy_timing".to_string(),
             Item::map([("infer_ms", Item::Float(infer_ms))]),
         ),
-        ("server_timing", Item::Map(server_timing)),
-    ])))
+        ("server_timing".to_string(), Item::Map(server_timing)),
+    ]);
+    // Only when there is something to say, so that a complete observation's reply has exactly
+    // openpi's keys.
+    if !warnings.is_empty() {
+        reply.insert(
+            "warnings".into(),
+            Item::List(warnings.into_iter().map(Item::Str).collect()),
+        );
+    }
+    Ok(numpy::encode(&Item::Map(reply)))
 }

@@ -9,7 +9,16 @@
 //! | `aloha` | `images` = {`cam_high`, `cam_left_wrist`, `cam_right_wrist`}: 3xHxW uint8 | `state` | `prompt` |
 //! | `native` | `images` = {model camera name: HxWx3 uint8} | `state` | `prompt` |
 //!
-//! Float images in [0, 1] are taken too and converted as openpi does (x255 to uint8).
+//! What each value may hold, checked before the policy sees it:
+//! - images: uint8 (any value), or float16/32/64 in [0, 1], converted as openpi does (x255 to
+//!   uint8); a float image with a value outside [0, 1] (a 0-255 image sent as floats, or
+//!   [-1, 1] model inputs) or a NaN/infinite one is refused with its key. Each side is
+//!   [`MIN_SIDE`] to [`MAX_SIDE`] pixels.
+//! - state: finite numbers.
+//! - prompt: a non-empty string (π0 conditions every chunk on it).
+//!
+//! A model camera the observation has no image for is masked by the policy; the server
+//! reports it in its reply ([`missing_cameras`]).
 //! ALOHA's joint-sign and gripper conversions (openpi's `adapt_to_pi`) are not applied: a
 //! checkpoint served for ALOHA must have been trained on the raw ALOHA convention.
 
@@ -176,6 +185,12 @@ impl Robot {
             Some(other) => return Err(format!("`prompt` must be a string, not {}", other.kind())),
             None => return Err("missing key `prompt`".into()),
         };
+        if prompt.trim().is_empty() {
+            return Err(
+                "`prompt` is empty: π0 needs the task or command to act on, e.g. \"pick up the red cup\""
+                    .into(),
+            );
+        }
         Ok(Observation {
             images,
             state,
@@ -201,7 +216,23 @@ enum Layout {
     Chw,
 }
 
-const MAX_SIDE: usize = 4096;
+/// The largest image side taken: past it a frame is not a camera image (and the resize to the
+/// model's size would cost more than the inference).
+pub const MAX_SIDE: usize = 4096;
+/// The smallest image side taken: a frame smaller than 16 px carries less than one SigLIP
+/// patch (8 to 14 px in every model here) of picture once scaled to the model's size, so it is
+/// a mistaken shape (a 1x1 or 2x2 array), not a camera.
+pub const MIN_SIDE: usize = 16;
+
+/// The model cameras `obs` has no image for, which the policy masks: a reply reports them, as
+/// a robot losing a camera otherwise goes on being served without a word.
+pub fn missing_cameras<'a>(obs: &Observation, cameras: &'a [String]) -> Vec<&'a str> {
+    cameras
+        .iter()
+        .filter(|c| !obs.images.contains_key(c.as_str()))
+        .map(String::as_str)
+        .collect()
+}
 
 fn image(item: &Item, key: &str, layout: Layout) -> Result<Image, String> {
     let Item::Array(a) = item else {
@@ -224,19 +255,43 @@ fn image(item: &Item, key: &str, layout: Layout) -> Result<Image, String> {
             ));
         }
     };
-    if c != 3 || h == 0 || w == 0 || h > MAX_SIDE || w > MAX_SIDE {
+    if c != 3 {
         return Err(format!(
-            "`{key}` of shape {:?} is not a 3-channel image up to {MAX_SIDE} px",
+            "`{key}` of shape {:?} is not a 3-channel image",
             a.shape
+        ));
+    }
+    if h < MIN_SIDE || w < MIN_SIDE || h > MAX_SIDE || w > MAX_SIDE {
+        return Err(format!(
+            "`{key}` is {h}x{w} px; images are {MIN_SIDE} to {MAX_SIDE} px a side"
         ));
     }
     let values: Vec<u8> = match a.dtype {
         Dtype::U8 => a.data.clone(),
-        Dtype::F32 | Dtype::F64 | Dtype::F16 => a
-            .to_f32()
-            .into_iter()
-            .map(|v| (v * 255.0).round().clamp(0.0, 255.0) as u8)
-            .collect(),
+        Dtype::F32 | Dtype::F64 | Dtype::F16 => {
+            let f = a.to_f32();
+            if let Some(v) = f.iter().find(|v| !v.is_finite()) {
+                return Err(format!(
+                    "`{key}` has a {v} pixel; float images must be finite"
+                ));
+            }
+            let (lo, hi) = f
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+                    (lo.min(v), hi.max(v))
+                });
+            if lo < 0.0 || hi > 1.0 {
+                let hint = if hi > 1.0 {
+                    "; send 0-255 pixels as uint8"
+                } else {
+                    ""
+                };
+                return Err(format!(
+                    "`{key}` is a float image with values in [{lo}, {hi}]; float images must be in [0, 1]{hint}"
+                ));
+            }
+            f.into_iter().map(|v| (v * 255.0).round() as u8).collect()
+        }
         other => {
             return Err(format!(
                 "`{key}` has dtype {}; images are uint8 (or float in [0, 1])",
@@ -372,7 +427,7 @@ mod tests {
 
     #[test]
     fn libero_maps_image_and_wrist_to_the_first_two_cameras() {
-        let img = Item::Array(NdArray::from_u8(vec![2, 2, 3], vec![7; 12]).unwrap());
+        let img = Item::Array(NdArray::from_u8(vec![16, 16, 3], vec![7; 16 * 16 * 3]).unwrap());
         let obs = dict(vec![
             ("observation/image", img.clone()),
             ("observation/wrist_image", img),
@@ -393,13 +448,13 @@ mod tests {
 
     #[test]
     fn aloha_images_are_chw_and_become_hwc() {
-        // Channel c of pixel i holds 10c + i.
+        // Channel c of pixel i holds 10c + i % 10.
         let chw: Vec<u8> = (0..3)
-            .flat_map(|c| (0..4).map(move |i| 10 * c + i))
+            .flat_map(|c| (0..256).map(move |i| (10 * c + i % 10) as u8))
             .collect();
         let images = Item::map([(
             "cam_high",
-            Item::Array(NdArray::from_u8(vec![3, 2, 2], chw).unwrap()),
+            Item::Array(NdArray::from_u8(vec![3, 16, 16], chw).unwrap()),
         )]);
         let obs = dict(vec![
             ("images", images),
@@ -462,21 +517,21 @@ mod tests {
             ),
             (
                 dict(vec![
-                    ("observation/image", img(vec![2, 2, 3])),
+                    ("observation/image", img(vec![16, 16, 3])),
                     ("prompt", Item::Str("x".into())),
                 ]),
                 "observation/state",
             ),
             (
                 dict(vec![
-                    ("observation/image", img(vec![2, 2, 3])),
+                    ("observation/image", img(vec![16, 16, 3])),
                     ("observation/state", state.clone()),
                 ]),
                 "prompt",
             ),
             (
                 dict(vec![
-                    ("observation/image", img(vec![2, 2, 3])),
+                    ("observation/image", img(vec![16, 16, 3])),
                     ("observation/state", state.clone()),
                     ("prompt", Item::Int(3)),
                 ]),
@@ -491,12 +546,59 @@ mod tests {
                 "image ndarray",
             ),
         ];
-        for (obs, why) in cases {
+        let float_img =
+            |values: Vec<f32>| Item::Array(NdArray::from_f32(vec![16, 16, 3], &values).unwrap());
+        let mut nan = vec![0.5; 16 * 16 * 3];
+        nan[100] = f32::NAN;
+        let cases_more: Vec<(BTreeMap<String, Item>, &str)> = vec![
+            (img(vec![1, 1, 3]), "`observation/image` is 1x1 px; images are 16 to 4096"),
+            (img(vec![16, 8, 3]), "16x8 px"),
+            (
+                float_img(vec![200.0; 16 * 16 * 3]),
+                "`observation/image` is a float image with values in [200, 200]; float images must be in [0, 1]; send 0-255 pixels as uint8",
+            ),
+            (float_img(vec![-0.5; 16 * 16 * 3]), "must be in [0, 1]"),
+            (float_img(nan), "`observation/image` has a NaN pixel"),
+        ]
+        .into_iter()
+        .map(|(image, why)| {
+            (
+                dict(vec![
+                    ("observation/image", image),
+                    ("observation/state", state.clone()),
+                    ("prompt", Item::Str("x".into())),
+                ]),
+                why,
+            )
+        })
+        .chain([
+            (
+                dict(vec![
+                    ("observation/image", img(vec![16, 16, 3])),
+                    ("observation/state", state.clone()),
+                    ("prompt", Item::Str(" ".into())),
+                ]),
+                "`prompt` is empty",
+            ),
+            (
+                dict(vec![
+                    ("observation/image", img(vec![16, 16, 3])),
+                    (
+                        "observation/state",
+                        Item::Array(NdArray::from_f32(vec![2], &[0.0, f32::NAN]).unwrap()),
+                    ),
+                    ("prompt", Item::Str("x".into())),
+                ]),
+                "`observation/state` has NaN",
+            ),
+        ])
+        .collect();
+        for (obs, why) in cases.into_iter().chain(cases_more) {
             let e = Robot::Libero.to_observation(&obs, &cams()).unwrap_err();
             assert!(e.contains(why), "{e:?} should mention {why}");
         }
         let native = dict(vec![
-            ("images", Item::map([("head", img(vec![2, 2, 3]))])),
+            ("images", Item::map([("head", img(vec![16, 16, 3]))])),
             ("state", state),
             ("prompt", Item::Str("x".into())),
         ]);
@@ -508,11 +610,35 @@ mod tests {
     }
 
     #[test]
+    fn float_images_in_0_1_become_uint8_and_missing_cameras_are_named() {
+        let obs = dict(vec![
+            (
+                "observation/image",
+                Item::Array(NdArray::from_f32(vec![16, 16, 3], &[1.0; 16 * 16 * 3]).unwrap()),
+            ),
+            (
+                "observation/state",
+                Item::Array(NdArray::from_f32(vec![1], &[0.0]).unwrap()),
+            ),
+            ("prompt", Item::Str("pick".into())),
+        ]);
+        let o = Robot::Libero.to_observation(&obs, &cams()).unwrap();
+        let Image::U8 { data, .. } = &o.images["base_0_rgb"] else {
+            panic!()
+        };
+        assert!(data.iter().all(|&v| v == 255));
+        assert_eq!(
+            missing_cameras(&o, &cams()),
+            ["left_wrist_0_rgb", "right_wrist_0_rgb"]
+        );
+    }
+
+    #[test]
     fn robot_dicts_invert_the_transforms() {
         let img = |v: u8| Image::U8 {
-            height: 2,
-            width: 3,
-            data: (0..18).map(|i| i as u8 ^ v).collect(),
+            height: 16,
+            width: 24,
+            data: (0..16 * 24 * 3).map(|i| i as u8 ^ v).collect(),
         };
         let obs = Observation {
             images: [
