@@ -573,10 +573,11 @@ fn the_checksum_manifest_names_a_changed_file_and_training_refuses_it() {
         "{err}"
     );
     let cfg = low_level::train::TrainConfig::default();
-    let err = low_level::train::data::Mixture::open(&[root.clone()], &cfg, &fixture_model())
-        .err()
-        .expect("training opened a changed dataset")
-        .to_string();
+    let err =
+        low_level::train::data::Mixture::open(std::slice::from_ref(&root), &cfg, &fixture_model())
+            .err()
+            .expect("training opened a changed dataset")
+            .to_string();
     assert!(err.contains("file-000.parquet"), "{err}");
 
     // Rewritten, it verifies again; an extra file is named.

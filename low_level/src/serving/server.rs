@@ -107,7 +107,7 @@ pub fn router(policy: Arc<Policy>, cfg: ServeConfig) -> Router {
         .with_state(shared)
 }
 
-/// Binds and serves until the process ends; returns the bound address through `bound`.
+/// Binds and serves, under the connection limits of [`super::listen`], until the process ends; returns the bound address through `bound`.
 pub async fn serve(
     policy: Arc<Policy>,
     cfg: ServeConfig,
@@ -117,7 +117,15 @@ pub async fn serve(
         .await
         .map_err(|e| anyhow::anyhow!("binding {}: {e}", cfg.addr))?;
     bound(listener.local_addr()?);
-    axum::serve(listener, router(policy, cfg)).await?;
+    // A websocket session leaves hyper's connection once upgraded, so the header timeout
+    // bounds only the handshake, not a client's session.
+    super::listen::serve(
+        listener,
+        router(policy, cfg),
+        super::listen::Limits::default(),
+        std::future::pending(),
+    )
+    .await?;
     Ok(())
 }
 
