@@ -224,6 +224,86 @@ fn sigterm_with_a_stalled_client_exits_within_20_s() {
     drop(stalled);
 }
 
+/// Issue 30's first reproduction: with the descriptor limit lowered, stalled clients made the
+/// server refuse connections and a running episode lose its frames. Now the connection cap
+/// leaves the store its descriptors, and the header timeout frees the stalled clients' slots.
+#[test]
+fn stalled_clients_under_a_low_descriptor_limit_cost_no_frames() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = Command::new("sh")
+        .arg("-c")
+        .arg(r#"ulimit -n 96 && exec "$0" serve --addr 127.0.0.1:0 --header-timeout 2 --data-dir "$1""#)
+        .arg(env!("CARGO_BIN_EXE_pi0"))
+        .arg(dir.path())
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let base = line
+        .split_whitespace()
+        .find(|w| w.starts_with("http://"))
+        .unwrap_or_else(|| panic!("no address in {line:?}"))
+        .to_string();
+    let s = Server {
+        child,
+        client: Client::new(&base, None),
+        base,
+    };
+    let c = &s.client;
+    let id = c
+        .submit(&json!({"task": "bussing", "condition": "hl", "planner": "oracle", "seed": 0}))
+        .unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let addr = s.base.strip_prefix("http://").unwrap().to_string();
+    let stalled: Vec<std::net::TcpStream> = (0..70)
+        .filter_map(|_| {
+            let mut t = std::net::TcpStream::connect(&addr).ok()?;
+            t.write_all(b"GET /healthz HTTP/1.1\r\nHo").ok()?;
+            Some(t)
+        })
+        .collect();
+    assert!(
+        stalled.len() >= 60,
+        "{} stalled clients connected",
+        stalled.len()
+    );
+    let end = until(c, &id, 180, "the hl episode", finished);
+    assert_eq!(end["status"], "finished", "{end:#}");
+    let frames = c
+        .call("GET", &format!("/v1/episodes/{id}/frames"), None)
+        .unwrap();
+    let ticks: Vec<u64> = frames["ticks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t.as_u64().unwrap())
+        .collect();
+    let every = frames["frame_every"].as_u64().unwrap();
+    assert!(ticks.len() > 3, "{ticks:?}");
+    let want: Vec<u64> = (0..ticks.len() as u64).map(|k| k * every).collect();
+    assert_eq!(ticks, want, "frames were lost");
+    for t in &ticks {
+        for cam in frames["cameras"].as_array().unwrap() {
+            let png = c
+                .raw(
+                    "GET",
+                    &format!("/v1/episodes/{id}/frames/{t}/{}.png", cam.as_str().unwrap()),
+                    None,
+                )
+                .unwrap();
+            assert_eq!(png.status, 200, "tick {t} {cam}");
+        }
+    }
+    drop(stalled);
+}
+
 /// A page open in headless Chromium, read through the DevTools protocol while it stays open, so
 /// that the test sees the page update itself from the live event stream.
 struct Browser {
