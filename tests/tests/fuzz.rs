@@ -168,11 +168,6 @@ fn mutate_json(seeds: &[Vec<u8>], input: &[u8]) -> (usize, Vec<u8>) {
     (which, serde_json::to_vec(&doc).unwrap())
 }
 
-/// A refusal that starts with this is an input that hits a known, reported bug (one that aborts
-/// the process, which no test can catch, or a dependency's panic), shown by an ignored test of
-/// its own; it is counted apart.
-const SKIPPED: &str = "skipped: ";
-
 /// Runs `target` on [`iterations`]`(default)` fuzzer inputs of up to 65 bytes (one seed pick and
 /// up to 16 edits) and prints the counts. `target` says `Ok` (accepted) or why it refused the
 /// input; a panic in it fails the test with the input that caused it. Each input is first kept
@@ -181,11 +176,7 @@ const SKIPPED: &str = "skipped: ";
 /// before the random inputs.
 fn fuzz(name: &str, default: usize, target: impl FnMut(&[u8]) -> Result<(), String>) {
     let n = iterations(default);
-    let (inputs, accepted, skipped) = (
-        AtomicUsize::new(0),
-        AtomicUsize::new(0),
-        AtomicUsize::new(0),
-    );
+    let (inputs, accepted) = (AtomicUsize::new(0), AtomicUsize::new(0));
     let reasons: Mutex<BTreeMap<String, usize>> = Mutex::default();
     let target = Mutex::new(target);
     let last = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("fuzz-{name}.last"));
@@ -203,7 +194,6 @@ fn fuzz(name: &str, default: usize, target: impl FnMut(&[u8]) -> Result<(), Stri
             let mut target = target.lock().unwrap_or_else(|e| e.into_inner());
             match (*target)(input) {
                 Ok(()) => drop(accepted.fetch_add(1, Relaxed)),
-                Err(why) if why.starts_with(SKIPPED) => drop(skipped.fetch_add(1, Relaxed)),
                 Err(why) => {
                     // Refusals grouped by their wording, without paths and numbers.
                     let words: Vec<&str> = why.split(' ').filter(|w| !w.contains('/')).collect();
@@ -213,18 +203,10 @@ fn fuzz(name: &str, default: usize, target: impl FnMut(&[u8]) -> Result<(), Stri
                 }
             }
         });
-    let (inputs, accepted, skipped) = (
-        inputs.into_inner(),
-        accepted.into_inner(),
-        skipped.into_inner(),
-    );
+    let (inputs, accepted) = (inputs.into_inner(), accepted.into_inner());
     let reasons = reasons.into_inner().unwrap();
-    let skipped = match skipped {
-        0 => String::new(),
-        k => format!("{k} skipped (a known bug), "),
-    };
     println!(
-        "fuzz {name}: {inputs} inputs, {accepted} accepted, {} refused, {skipped}0 panics ({:.1} s, {} kinds of refusal)",
+        "fuzz {name}: {inputs} inputs, {accepted} accepted, {} refused, 0 panics ({:.1} s, {} kinds of refusal)",
         reasons.values().sum::<usize>(),
         t0.elapsed().as_secs_f64(),
         reasons.len()
@@ -564,13 +546,7 @@ fn fuzz_parquet_rows() {
                 },
             );
         }
-        let frames = match std::panic::catch_unwind(|| read_dataset(work.path())) {
-            Ok(read) => read?,
-            Err(p) if panic_message(&p).contains(PARQUET_PANIC) => {
-                return Err(format!("{SKIPPED}{PARQUET_PANIC}"));
-            }
-            Err(p) => std::panic::resume_unwind(p),
-        };
+        let frames = read_dataset(work.path())?;
         if frames != DATASET_FRAMES {
             lost.fetch_add(1, Relaxed);
             eprintln!(
@@ -585,23 +561,11 @@ fn fuzz_parquet_rows() {
     assert_eq!(lost.into_inner(), 0, "datasets accepted with rows lost");
 }
 
-/// What the parquet crate (60.2) panics with, inside `LeRobotDataset::open`, on a column chunk
-/// whose footer gives a negative start or length (see the test below).
-const PARQUET_PANIC: &str = "column start and length should not be negative";
-
-fn panic_message(p: &Box<dyn std::any::Any + Send>) -> String {
-    p.downcast_ref::<&str>()
-        .map(|s| s.to_string())
-        .or_else(|| p.downcast_ref::<String>().cloned())
-        .unwrap_or_default()
-}
-
 /// Found by `fuzz_parquet_rows` (input `00 00 c4 95 29`: one byte of the frames' parquet
-/// footer overwritten): the parquet crate panics in `ColumnChunkMetaData::byte_range`, under
-/// `LeRobotDataset::open` (`read_batches`), where an error naming the file is wanted; a corrupt
-/// dataset panics `pi0 dataset info` and training.
+/// footer overwritten): the parquet crate (60.2) panics in `ColumnChunkMetaData::byte_range`
+/// ("column start and length should not be negative") under `LeRobotDataset::open`, which now
+/// turns that into an error naming the file.
 #[test]
-#[ignore = "panics: a negative column chunk offset in a parquet footer panics the parquet crate under LeRobotDataset::open (reader.rs read_batches)"]
 fn a_negative_column_chunk_offset_is_an_error() {
     let dir = tmp("parquet-offset");
     write_dataset(dir.path());
@@ -701,9 +665,6 @@ fn fuzz_config_json() {
     }
     fuzz("config_json", 2000, |input| {
         let (which, bytes) = mutate_json(&seeds, input);
-        if let Some(why) = known_abort(&bytes) {
-            return Err(format!("{SKIPPED}{why}"));
-        }
         for (i, f) in files.iter().enumerate() {
             write(f, if i == which { &bytes } else { &seeds[i] });
         }
@@ -711,35 +672,12 @@ fn fuzz_config_json() {
     });
 }
 
-/// Sizes a config may name that the loader acts on before checking them, and that end the
-/// process rather than in an error (see the two tests below): a layer count over 65536, or over
-/// 1024 empty cameras.
-fn known_abort(config: &[u8]) -> Option<String> {
-    fn find(v: &Value) -> Option<String> {
-        let over = |key: &str, n: u64| match key {
-            "num_layers" | "depth" | "num_hidden_layers" => n > 1 << 16,
-            "empty_cameras" => n > 1 << 10,
-            _ => false,
-        };
-        match v {
-            Value::Object(m) => m.iter().find_map(|(k, v)| match v.as_u64() {
-                Some(n) if over(k, n) => Some(format!("`{k}` of {n}")),
-                _ => find(v),
-            }),
-            Value::Array(a) => a.iter().find_map(find),
-            _ => None,
-        }
-    }
-    find(&serde_json::from_slice(config).ok()?)
-}
-
 /// Found by `fuzz_config_json`: a layer count the config names (ours: `vision.num_layers`,
 /// `backbone.depth`/`expert.depth`; lerobot's `hf_configs.json`: `num_hidden_layers`) is
-/// reserved with `Vec::with_capacity` (`VisionTower::new`, `GemmaStack::new`) before any weight
-/// is read, and 2^32 layers abort the process ("memory allocation of 1168231104512 bytes
-/// failed"), where a config error naming the field is wanted.
+/// was reserved with `Vec::with_capacity` (`VisionTower::new`, `GemmaStack::new`) before any
+/// weight was read, and 2^32 layers aborted the process ("memory allocation of 1168231104512
+/// bytes failed"); now the config is refused naming the field.
 #[test]
-#[ignore = "aborts the process: VisionTower::new and GemmaStack::new reserve a config's layer count before reading any weight (low_level/src/model/siglip.rs:90, gemma.rs:51)"]
 fn a_huge_layer_count_is_refused_not_reserved() {
     for (section, key) in [("vision", "num_layers"), ("backbone", "depth")] {
         let dir = tmp("layers");
@@ -756,12 +694,11 @@ fn a_huge_layer_count_is_refused_not_reserved() {
     }
 }
 
-/// Found by `fuzz_config_json`: lerobot's `empty_cameras` is taken as it comes, one camera name
-/// pushed per count (`Pi0Config::from_lerobot`), so `18446744073709551615` grows the process
-/// until the OOM killer ends it (24 GB resident on a 24 GB machine). Shown here with 2^22,
-/// which is taken without a word.
+/// Found by `fuzz_config_json`: lerobot's `empty_cameras` was taken as it came, one camera name
+/// pushed per count (`Pi0Config::from_lerobot`), so `18446744073709551615` grew the process
+/// until the OOM killer ended it (24 GB resident on a 24 GB machine); 2^22 was taken without a
+/// word. Now it is refused naming the field.
 #[test]
-#[ignore = "an unbounded `empty_cameras` in a lerobot config.json is taken (one name pushed per count, low_level/src/lerobot/config.rs:136); 2^64-1 runs the process out of memory"]
 fn a_huge_empty_camera_count_is_refused() {
     let dir = tmp("empty-cameras");
     let reference = reference_policy();

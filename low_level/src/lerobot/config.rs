@@ -133,7 +133,14 @@ impl Pi0Config {
                 }
             }
         }
-        for i in 0..as_usize("empty_cameras")?.unwrap_or(0) {
+        let empty = as_usize("empty_cameras")?.unwrap_or(0);
+        if empty > crate::model::config::MAX_CAMERAS {
+            return Err(Error::Config(format!(
+                "`empty_cameras` is {empty}: at most {} cameras are supported",
+                crate::model::config::MAX_CAMERAS
+            )));
+        }
+        for i in 0..empty {
             cameras.push(format!("empty_camera_{i}"));
         }
         if !cameras.is_empty() {

@@ -6,6 +6,12 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 
 /// SigLIP vision tower (no pooling head).
+
+/// Layers a config may name for any stack (see [`Pi0Config::validate`]).
+pub const MAX_LAYERS: usize = 1024;
+/// Cameras a config may name, empty ones included.
+pub const MAX_CAMERAS: usize = 64;
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct VisionConfig {
     pub hidden_size: usize,
@@ -344,6 +350,18 @@ impl Pi0Config {
         ] {
             if n == 0 {
                 return err(format!("{name} must be at least 1"));
+            }
+        }
+        // Far above any π0 (PaliGemma 3B has 27 + 18 layers), so a corrupt or hostile config
+        // fails here rather than as an allocation of what it claims.
+        for (name, n, max) in [
+            ("backbone.depth", b.depth, MAX_LAYERS),
+            ("expert.depth", e.depth, MAX_LAYERS),
+            ("vision.num_layers", v.num_layers, MAX_LAYERS),
+            ("cameras", self.cameras.len(), MAX_CAMERAS),
+        ] {
+            if n > max {
+                return err(format!("{name} is {n}: at most {max} are supported"));
             }
         }
         Ok(())

@@ -48,7 +48,7 @@ impl GemmaStack {
             cfg.num_heads * cfg.head_dim,
             cfg.num_kv_heads * cfg.head_dim,
         );
-        let mut layers = Vec::with_capacity(cfg.depth);
+        let mut layers = Vec::new();
         for i in 0..cfg.depth {
             let p = format!("{prefix}layers.{i}.");
             let mut lin = |name: &str, out: usize, inp: usize| -> Result<Linear> {

@@ -87,7 +87,7 @@ impl VisionTower {
             &format!("{v}embeddings.patch_embedding.weight"),
             &[w, 3, p, p],
         )?;
-        let mut layers = Vec::with_capacity(cfg.num_layers);
+        let mut layers = Vec::new();
         for i in 0..cfg.num_layers {
             let l = format!("{v}encoder.layers.{i}.");
             layers.push(EncoderLayer {

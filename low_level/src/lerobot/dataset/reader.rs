@@ -490,13 +490,29 @@ fn float_list<'a>(path: &Path, b: &'a RecordBatch, key: &str, dim: usize) -> Res
 
 fn read_batches(path: &Path) -> Result<Vec<RecordBatch>> {
     let f = File::open(path).map_err(|e| DatasetError::io(path, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-        .map_err(|e| DatasetError::parquet(path, e))?
-        .build()
-        .map_err(|e| DatasetError::parquet(path, e))?;
-    reader
-        .collect::<std::result::Result<Vec<_>, _>>()
-        .map_err(|e| DatasetError::parquet(path, e))
+    // parquet 60 panics on some corrupt footers (a negative column chunk offset, found by
+    // `tests/fuzz.rs`) instead of returning an error; a corrupt file must be named, not abort
+    // training or `dataset info`.
+    std::panic::catch_unwind(move || {
+        let reader = ParquetRecordBatchReaderBuilder::try_new(f)
+            .map_err(|e| DatasetError::parquet(path, e))?
+            .build()
+            .map_err(|e| DatasetError::parquet(path, e))?;
+        reader
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(|e| DatasetError::parquet(path, e))
+    })
+    .unwrap_or_else(|p| {
+        let why = p
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| p.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "the parquet reader panicked".into());
+        Err(DatasetError::Parquet {
+            path: path.to_path_buf(),
+            message: format!("corrupt file: {why}"),
+        })
+    })
 }
 
 fn read_tasks(path: &Path) -> Result<Vec<String>> {
