@@ -5,13 +5,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
-/// SigLIP vision tower (no pooling head).
-
 /// Layers a config may name for any stack (see [`Pi0Config::validate`]).
 pub const MAX_LAYERS: usize = 1024;
 /// Cameras a config may name, empty ones included.
 pub const MAX_CAMERAS: usize = 64;
 
+/// SigLIP vision tower (no pooling head).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct VisionConfig {
     pub hidden_size: usize,
