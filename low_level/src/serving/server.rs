@@ -107,7 +107,8 @@ pub fn router(policy: Arc<Policy>, cfg: ServeConfig) -> Router {
         .with_state(shared)
 }
 
-/// Binds and serves, under the connection limits of [`super::listen`], until the process ends; returns the bound address through `bound`.
+/// Binds and serves, under the connection limits of [`super::listen`], until the process ends;
+/// returns the bound address through `bound`.
 pub async fn serve(
     policy: Arc<Policy>,
     cfg: ServeConfig,
