@@ -28,10 +28,16 @@ fn serve(data: &Path) -> Server {
 }
 
 fn serve_with(data: &Path, flags: &[&str]) -> Server {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_pi0"))
-        .args(["serve", "--addr", "127.0.0.1:0", "--data-dir"])
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_pi0"));
+    cmd.args(["serve", "--addr", "127.0.0.1:0", "--data-dir"])
         .arg(data)
-        .args(flags)
+        .args(flags);
+    started(cmd)
+}
+
+/// Runs `cmd`, a `pi0 serve` however it is launched, and reads its address off stdout.
+fn started(mut cmd: Command) -> Server {
+    let mut child = cmd
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .spawn()
@@ -231,29 +237,12 @@ fn sigterm_with_a_stalled_client_exits_within_20_s() {
 fn stalled_clients_under_a_low_descriptor_limit_cost_no_frames() {
     use std::io::Write;
     let dir = tempfile::tempdir().unwrap();
-    let mut child = Command::new("sh")
-        .arg("-c")
+    let mut sh = Command::new("sh");
+    sh.arg("-c")
         .arg(r#"ulimit -n 96 && exec "$0" serve --addr 127.0.0.1:0 --header-timeout 2 --data-dir "$1""#)
         .arg(env!("CARGO_BIN_EXE_pi0"))
-        .arg(dir.path())
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let base = line
-        .split_whitespace()
-        .find(|w| w.starts_with("http://"))
-        .unwrap_or_else(|| panic!("no address in {line:?}"))
-        .to_string();
-    let s = Server {
-        child,
-        client: Client::new(&base, None),
-        base,
-    };
+        .arg(dir.path());
+    let s = started(sh);
     let c = &s.client;
     let id = c
         .submit(&json!({"task": "bussing", "condition": "hl", "planner": "oracle", "seed": 0}))

@@ -643,9 +643,7 @@ fn browser_like(
     headers: &[(&str, &str)],
     body: &str,
 ) -> (u16, Value) {
-    use std::io::{Read, Write};
     let addr = base.strip_prefix("http://").unwrap();
-    let mut tcp = std::net::TcpStream::connect(addr).unwrap();
     let mut req = format!(
         "{method} {path} HTTP/1.1\r\nConnection: close\r\nContent-Length: {}\r\n",
         body.len()
@@ -658,15 +656,7 @@ fn browser_like(
     }
     req.push_str("\r\n");
     req.push_str(body);
-    tcp.write_all(req.as_bytes()).unwrap();
-    let mut reply = String::new();
-    tcp.read_to_string(&mut reply).unwrap();
-    let status = reply[9..12].parse().unwrap();
-    let json = reply
-        .split_once("\r\n\r\n")
-        .and_then(|(_, b)| serde_json::from_str(b).ok())
-        .unwrap_or(Value::Null);
-    (status, json)
+    raw_request(base, req.as_bytes())
 }
 
 #[test]
