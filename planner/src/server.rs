@@ -6,6 +6,7 @@
 //! `GET /v1/models`, `GET /healthz`. Loopback by default; an API key, when set, is wanted as
 //! `Authorization: Bearer KEY`.
 
+use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::sync::Arc;
 
@@ -137,6 +138,57 @@ pub fn parse_request(body: &Value) -> Result<PlannerQuery, String> {
     })
 }
 
+/// The request's images under the planner's camera names, decoded and checked as the policy
+/// server checks its frames, and the cameras left without one. An image is named by the
+/// `camera: NAME` part before it, or else takes the next camera in the planner's order.
+fn camera_images(
+    cameras: &[String],
+    given: &[(String, Vec<u8>)],
+) -> Result<(BTreeMap<String, low_level::Image>, Vec<String>), String> {
+    use low_level::serving::transforms::{MAX_SIDE, MIN_SIDE};
+    let mut images = BTreeMap::new();
+    for (i, (name, png)) in given.iter().enumerate() {
+        let name = if name.is_empty() {
+            cameras.get(i).cloned().ok_or_else(|| {
+                format!(
+                    "image {i} is unnamed and the planner has only {} cameras ({}); name each image with a `camera: NAME` text part before it",
+                    cameras.len(),
+                    cameras.join(", ")
+                )
+            })?
+        } else if cameras.contains(name) {
+            name.clone()
+        } else {
+            return Err(format!(
+                "image {i} is for camera `{name}`, which is not one of the planner's cameras ({})",
+                cameras.join(", ")
+            ));
+        };
+        let (data, (height, width)) = low_level::lerobot::dataset::decode_png(png)
+            .map_err(|e| format!("image {i} (`{name}`): {e}"))?;
+        let (height, width) = (height as usize, width as usize);
+        if !(MIN_SIDE..=MAX_SIDE).contains(&height) || !(MIN_SIDE..=MAX_SIDE).contains(&width) {
+            return Err(format!(
+                "image {i} (`{name}`) is {width}x{height}: each side must be {MIN_SIDE} to {MAX_SIDE} px"
+            ));
+        }
+        let image = low_level::Image::U8 {
+            height,
+            width,
+            data,
+        };
+        if images.insert(name.clone(), image).is_some() {
+            return Err(format!("two images for camera `{name}`"));
+        }
+    }
+    let missing = cameras
+        .iter()
+        .filter(|c| !images.contains_key(c.as_str()))
+        .cloned()
+        .collect();
+    Ok((images, missing))
+}
+
 async fn completions(
     State(app): State<App>,
     headers: HeaderMap,
@@ -165,27 +217,8 @@ async fn completions(
     };
     let planner = app.planner.clone();
     let t0 = std::time::Instant::now();
-    let answer = tokio::task::spawn_blocking(move || -> Result<String, String> {
-        let cams = &planner.config().cameras;
-        let mut images = std::collections::BTreeMap::new();
-        for (i, (name, png)) in query.images.iter().enumerate() {
-            let (data, (height, width)) = low_level::lerobot::dataset::decode_png(png)
-                .map_err(|e| format!("image {i}: {e}"))?;
-            let name = if name.is_empty() {
-                cams.get(i).cloned().unwrap_or_default()
-            } else {
-                name.clone()
-            };
-            let (height, width) = (height as usize, width as usize);
-            images.insert(
-                name,
-                low_level::Image::U8 {
-                    height,
-                    width,
-                    data,
-                },
-            );
-        }
+    let answer = tokio::task::spawn_blocking(move || -> Result<(String, Vec<String>), String> {
+        let (images, missing) = camera_images(&planner.config().cameras, &query.images)?;
         // With the scene's commands listed, the answer is one of them or done; without, free.
         let answers: Vec<String> = query
             .commands
@@ -202,10 +235,11 @@ async fn completions(
                 &images,
                 within,
             )
+            .map(|text| (text, missing))
             .map_err(|e| e.to_string())
     })
     .await;
-    let text = match answer {
+    let (text, missing) = match answer {
         Ok(Ok(t)) => t,
         Ok(Err(e)) => return bad(e),
         Err(e) => {
@@ -235,6 +269,12 @@ async fn completions(
             "finish_reason": "stop",
         }],
         "usage": {"prompt_tokens": 0, "completion_tokens": 0, "total_tokens": 0},
+        // Not in OpenAI's shape (clients ignore it): a robot that lost a camera is otherwise
+        // planned for without a word, as on the policy server.
+        "warnings": missing
+            .iter()
+            .map(|c| format!("no image for camera `{c}`: planned without it"))
+            .collect::<Vec<_>>(),
     }))
     .into_response()
 }

@@ -1,6 +1,6 @@
 //! Fuzz targets, one per decoder of outside input: the policy server's msgpack observations,
-//! the episode API's JSON bodies, LeRobot parquet files, safetensors headers and checkpoint
-//! configs. Each runs under bolero's test engine (stable Rust, plain `cargo test`) and mutates a
+//! the episode API's and the planner server's JSON bodies, LeRobot parquet files, safetensors
+//! headers and checkpoint configs. Each runs under bolero's test engine (stable Rust, plain `cargo test`) and mutates a
 //! valid seed, since random bytes rarely get past a structured format's first byte.
 //!
 //! Every input must end as accepted or refused with an error: a panic, a 5xx, an error body that
@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 
 use axum::body::Body;
 use axum::http::{header, Method, Request, StatusCode};
+use base64::Engine;
 use candle_core::Device;
 use low_level::lerobot::checkpoint;
 use low_level::lerobot::dataset::{
@@ -307,7 +308,7 @@ fn fuzz_msgpack_observations() {
 }
 
 // ---------------------------------------------------------------------------------------------
-// 2. HTTP bodies (the episode API)
+// 2. HTTP bodies (the episode API, then the planner server's chat completions)
 
 /// Bodies for `POST /v1/episodes` (seed 0 is the human episode the commands go to) and, last,
 /// for `POST /v1/episodes/{id}/commands`.
@@ -440,6 +441,78 @@ fn fuzz_http_bodies() {
         episodes.len()
     );
     rt.block_on(manager.stop_all(Duration::from_secs(10)));
+}
+
+/// Chat-completions bodies for `pi0 serve-planner`, as the project's `openai` backend and other
+/// OpenAI clients send them: text only, and text with a named camera's PNG.
+fn chat_seeds() -> Vec<Vec<u8>> {
+    let text = "Task: bus the table\nObjects on the table: red cup; blue bowl\n\
+                Finished so far: none\nCommands you may give, in order:\n\
+                pick up the red cup\nput the red cup in the dish bin\n";
+    let rgb: Vec<u8> = (0..16 * 16 * 3).map(|i| (i * 37 % 256) as u8).collect();
+    let png = low_level::lerobot::dataset::encode_png(&rgb, 16, 16).unwrap();
+    let url = format!(
+        "data:image/png;base64,{}",
+        base64::engine::general_purpose::STANDARD.encode(png)
+    );
+    [
+        json!({"model": "pi0-planner", "messages": [
+            {"role": "system", "content": "rules"},
+            {"role": "user", "content": text},
+        ]}),
+        json!({"model": "pi0-planner", "messages": [{"role": "user", "content": [
+            {"type": "text", "text": text},
+            {"type": "text", "text": "camera: base_0_rgb"},
+            {"type": "image_url", "image_url": {"url": url}},
+        ]}]}),
+    ]
+    .iter()
+    .map(|v| serde_json::to_vec(v).unwrap())
+    .collect()
+}
+
+#[test]
+fn fuzz_planner_chat_bodies() {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/planner");
+    let planner = planner::vlm::VlmPlanner::load(&shipped).unwrap();
+    let app = planner::server::router(planner, "pi0-planner", None);
+    let seeds = chat_seeds();
+    for s in &seeds {
+        let (status, reply) =
+            rt.block_on(call(&app, Method::POST, "/v1/chat/completions", s.clone()));
+        assert_eq!(status, StatusCode::OK, "a seed is refused: {reply}");
+    }
+    fuzz("planner_chat_bodies", 3000, |input| {
+        let (_, body) = mutate_json(&seeds, input);
+        let (status, reply) = rt.block_on(call(
+            &app,
+            Method::POST,
+            "/v1/chat/completions",
+            body.clone(),
+        ));
+        let body = String::from_utf8_lossy(&body);
+        assert!(!status.is_server_error(), "{status} for {body:?}: {reply}");
+        if status.is_client_error() {
+            let why = reply["error"]["message"].as_str();
+            assert!(
+                why.is_some_and(|w| !w.is_empty()),
+                "{status} for {body:?} names no error: {reply}"
+            );
+            return Err(format!("{status} {}", why.unwrap()));
+        }
+        assert_eq!(status, StatusCode::OK, "{body:?}: {reply}");
+        let answer = reply["choices"][0]["message"]["content"].as_str();
+        assert!(
+            answer.is_some_and(|a| !a.is_empty()),
+            "200 without an answer for {body:?}: {reply}"
+        );
+        Ok(())
+    });
 }
 
 // ---------------------------------------------------------------------------------------------

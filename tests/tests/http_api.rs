@@ -892,3 +892,126 @@ fn a_body_sent_too_slowly_gets_408() {
     assert_eq!(status, 408);
     assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
 }
+
+/// Issue 30's hostile campaign, re-run as a test on a live loopback server: 1 008 raw requests,
+/// each a seeded draw of an odd method, a traversal or malformed path, hostile headers and a
+/// hostile body. None may get
+/// a 5xx or go unanswered, none may read a file outside the episode frames, and afterwards the
+/// server still serves and its one real episode reads back.
+#[test]
+fn a_hostile_request_campaign_gets_no_5xx_and_reads_no_file_outside() {
+    use std::io::{Read, Write};
+    let s = start(|cfg| cfg.manager.max_queued = 4);
+    let id = s
+        .client
+        .submit(&json!({"task": "bussing", "condition": "human", "seed": 1000}))
+        .unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let methods = [
+        "GET", "POST", "PUT", "DELETE", "PATCH", "OPTIONS", "HEAD", "TRACE", "get", "G\tET",
+    ];
+    let long = "a".repeat(9000);
+    let paths = [
+        "/".to_string(),
+        "/healthz".into(),
+        "/openapi.json".into(),
+        "/v1/episodes".into(),
+        format!("/v1/episodes/{id}"),
+        format!("/v1/episodes/{id}/commands"),
+        format!("/v1/episodes/{id}/frames/0/../../../../../etc/passwd"),
+        format!("/v1/episodes/{id}/frames/0/..%2f..%2f..%2fpi0.sqlite"),
+        format!("/v1/episodes/{id}/frames/0/%2e%2e%2f%2e%2e%2fCargo.toml"),
+        format!("/v1/episodes/{id}/frames/99999999999999999999/base_0_rgb.png"),
+        format!("/v1/episodes/{id}/frames/-1/base_0_rgb.png"),
+        format!("/v1/episodes/{id}/events?after=abc"),
+        "/v1/episodes/..%2f..%2fetc%2fpasswd".into(),
+        "/v1/episodes/%00".into(),
+        "/v1/episodes?limit=-1&status=%ff".into(),
+        "/v1/episodes?limit=99999999999999999999".into(),
+        "//etc/passwd".into(),
+        "/%ff%fe%00".into(),
+        format!("/{long}"),
+        "http://evil.com/v1/episodes".into(),
+        "*".into(),
+    ];
+    let headers = [
+        "Host: localhost\r\n".to_string(),
+        "Host: localhost\r\nContent-Type: application/json\r\n".into(),
+        "Host: localhost\r\nContent-Type: text/plain\r\n".into(),
+        "Host: evil.com\r\nContent-Type: application/json\r\n".into(),
+        "Content-Type: application/json\r\n".into(),
+        "Host: localhost\r\nOrigin: http://evil.com\r\nContent-Type: application/json\r\n".into(),
+        format!("Host: localhost\r\nX-Big: {}\r\n", "b".repeat(200_000)),
+        "Host: localhost\r\nTransfer-Encoding: chunked\r\nContent-Type: application/json\r\n"
+            .into(),
+    ];
+    let bodies = [
+        "".to_string(),
+        "{".into(),
+        "null".into(),
+        r#"{"task": "bussing", "condition": "flat", "seed": 18446744073709551616}"#.into(),
+        r#"{"task": "../../etc/passwd", "condition": "flat"}"#.into(),
+        r#"{"text": "pick up the red cup\u0000"}"#.into(),
+        format!(r#"{{"text": "{}"}}"#, "x".repeat(70_000)),
+    ];
+    let (mut statuses, mut n) = (std::collections::BTreeMap::<u16, usize>::new(), 0);
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(30);
+    let mut slowest = (Duration::ZERO, String::new());
+    for _ in 0..1008usize {
+        use rand::seq::SliceRandom;
+        let method = *methods.choose(&mut rng).unwrap();
+        let path = paths.choose(&mut rng).unwrap();
+        let head = headers.choose(&mut rng).unwrap();
+        let body = bodies.choose(&mut rng).unwrap();
+        let body = if head.contains("chunked") {
+            // A chunk size that is not hex, then the body.
+            format!("zz\r\n{body}\r\n0\r\n\r\n")
+        } else {
+            body.clone()
+        };
+        let request = format!(
+            "{method} {path} HTTP/1.1\r\n{head}Content-Length: {}\r\nConnection: close\r\n\r\n{body}",
+            if head.contains("chunked") { 0 } else { body.len() }
+        );
+        let request = request.replace("Content-Length: 0\r\nConnection", "Connection");
+        let t0 = std::time::Instant::now();
+        let mut tcp =
+            std::net::TcpStream::connect(s.base.strip_prefix("http://").unwrap()).unwrap();
+        tcp.set_read_timeout(Some(Duration::from_secs(40))).unwrap();
+        // The server may answer and close before a big request is all sent.
+        let _ = tcp.write_all(request.as_bytes());
+        let mut reply = Vec::new();
+        let _ = tcp.read_to_end(&mut reply);
+        let reply = String::from_utf8_lossy(&reply);
+        let what = format!(
+            "{method} {} with {:.60?}",
+            &path[..path.len().min(80)],
+            head
+        );
+        let status: u16 = reply
+            .get(9..12)
+            .and_then(|s| s.parse().ok())
+            .unwrap_or_else(|| panic!("{what}: no HTTP reply, got {:.200?}", reply));
+        assert!(status < 500, "{what}: {status}\n{reply:.600}");
+        for secret in ["root:x:", "[workspace]", "SQLite format"] {
+            assert!(!reply.contains(secret), "{what} read a file: {reply:.600}");
+        }
+        *statuses.entry(status).or_default() += 1;
+        n += 1;
+        if t0.elapsed() > slowest.0 {
+            slowest = (t0.elapsed(), format!("{what}: {status}"));
+        }
+    }
+    println!("{n} hostile requests, by status: {statuses:?}; slowest {slowest:?}");
+    assert_eq!(n, 1008);
+    let (status, _) = raw_request(
+        &s.base,
+        b"GET /healthz HTTP/1.1\r\nConnection: close\r\nHost: localhost\r\n\r\n",
+    );
+    assert_eq!(status, 200);
+    assert_eq!(s.client.episode(&id).unwrap()["id"], id.as_str());
+    s.client.stop(&id).unwrap();
+    until(&s.client, &id, 30, "stopped", finished);
+}

@@ -130,3 +130,104 @@ fn the_vlm_planner_starts_each_task_with_the_oracles_first_command() {
         );
     }
 }
+
+/// One chat-completions request through `pi0 serve-planner`'s router: its status and body.
+fn chat(app: &axum::Router, body: &serde_json::Value) -> (u16, serde_json::Value) {
+    use tower::ServiceExt;
+    let req = axum::http::Request::post("/v1/chat/completions")
+        .header("content-type", "application/json")
+        .body(axum::body::Body::from(body.to_string()))
+        .unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let res = app.clone().oneshot(req).await.unwrap();
+        let status = res.status().as_u16();
+        let bytes = axum::body::to_bytes(res.into_body(), usize::MAX)
+            .await
+            .unwrap();
+        (status, serde_json::from_slice(&bytes).unwrap())
+    })
+}
+
+fn png_url(side: u32) -> String {
+    use base64::Engine;
+    let rgb = vec![128u8; (side * side * 3) as usize];
+    let png = low_level::lerobot::dataset::encode_png(&rgb, side, side).unwrap();
+    let b64 = base64::engine::general_purpose::STANDARD.encode(png);
+    format!("data:image/png;base64,{b64}")
+}
+
+#[test]
+fn the_planner_server_names_every_bad_input() {
+    use serde_json::json;
+    let app = planner::server::router(VlmPlanner::load(&shipped()).unwrap(), "pi0-planner", None);
+    let text = json!({"type": "text", "text": "Task: bus the table\nFinished so far: none"});
+    let camera = |name: &str| json!({"type": "text", "text": format!("camera: {name}")});
+    let image = |url: String| json!({"type": "image_url", "image_url": {"url": url}});
+    let body = |parts: Vec<serde_json::Value>| json!({"model": "pi0-planner", "messages": [{"role": "user", "content": parts}]});
+    let garbage = format!("data:image/png;base64,{}", "QUJD".repeat(8));
+    let cases = [
+        (
+            body(vec![text.clone(), camera("top_cam"), image(png_url(32))]),
+            "`top_cam`, which is not one of the planner's cameras",
+        ),
+        (
+            body(vec![text.clone(), image(png_url(8))]),
+            "is 8x8: each side must be 16 to 4096 px",
+        ),
+        (
+            body(vec![text.clone(), image(garbage)]),
+            "image 0 (`base_0_rgb`): not a PNG image",
+        ),
+        (
+            body(vec![
+                text.clone(),
+                image(png_url(32)),
+                image(png_url(32)),
+                image(png_url(32)),
+            ]),
+            "image 2 is unnamed and the planner has only 2 cameras",
+        ),
+        (
+            body(vec![
+                text.clone(),
+                camera("wrist_0_rgb"),
+                image(png_url(32)),
+                camera("wrist_0_rgb"),
+                image(png_url(32)),
+            ]),
+            "two images for camera `wrist_0_rgb`",
+        ),
+        (
+            body(vec![
+                text.clone(),
+                image("data:image/jpeg;base64,AAAA".into()),
+            ]),
+            "images must be PNG data URLs",
+        ),
+        (
+            body(vec![json!({"type": "text", "text": "Task: "})]),
+            "the `Task:` line is empty",
+        ),
+        (json!({"messages": "hello"}), "`messages` must be an array"),
+    ];
+    for (request, want) in cases {
+        let (status, reply) = chat(&app, &request);
+        let message = reply["error"]["message"].as_str().unwrap_or_default();
+        assert_eq!(status, 400, "{reply}");
+        assert!(message.contains(want), "wanted {want:?} in {message:?}");
+    }
+    // One camera given: planned for without the other, and the reply says so.
+    let (status, reply) = chat(
+        &app,
+        &body(vec![text, camera("base_0_rgb"), image(png_url(32))]),
+    );
+    assert_eq!(status, 200, "{reply}");
+    assert_eq!(
+        reply["warnings"],
+        json!(["no image for camera `wrist_0_rgb`: planned without it"])
+    );
+}
