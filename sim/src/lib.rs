@@ -3,6 +3,7 @@
 //! This crate knows no ML: it speaks joint positions, images and privileged task state.
 
 pub mod bench;
+pub mod camera;
 pub mod error;
 pub mod expert;
 pub mod objects;
@@ -10,6 +11,7 @@ pub mod scene;
 pub mod task;
 pub mod world;
 
+pub use camera::{Pinhole, PixelBox};
 pub use error::SimError;
 pub use objects::{Colour, ObjectKind, ReceptacleKind};
 pub use task::{Command, Destination, Layout, Outcome, Spot, TaskKind, TaskState};

@@ -9,6 +9,7 @@ use std::sync::Arc;
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 
+use crate::camera::{Pinhole, PixelBox};
 use crate::error::SimError;
 use crate::scene::{self, ARM_JOINTS, CAMERAS, FINGER_TRAVEL, HOME, MAX_IMAGE_SIZE};
 use crate::task::{Command, Layout, ObjectState, Outcome, TaskKind, TaskState};
@@ -382,6 +383,107 @@ impl World {
         self.data.qvel_mut()[dof..dof + 6].fill(0.0);
         self.data.forward();
         Ok(())
+    }
+
+    /// A camera's pose now, as it renders (the wrist camera moves with the arm).
+    pub fn camera(&self, name: &str) -> Result<Pinhole, SimError> {
+        let i = CAMERAS
+            .iter()
+            .position(|c| *c == name)
+            .ok_or_else(|| SimError::UnknownCamera(name.to_string()))?;
+        let id = self.ids.cameras[i];
+        Ok(Pinhole {
+            pos: self.data.cam_xpos()[id],
+            xmat: self.data.cam_xmat()[id],
+            fovy: self.data.model().cam_fovy()[id],
+        })
+    }
+
+    /// Points on an object's surface, in world coordinates, that bound its silhouette from
+    /// any viewpoint: a box's corners, a cylinder's rims, and a sphere or capsule sampled
+    /// every 15 degrees (its outline is then found to a fraction of a pixel).
+    pub fn object_surface(&self, name: &str) -> Option<Vec<[f64; 3]>> {
+        let index = self.layout.objects.iter().position(|o| o.name == name)?;
+        let geom = self.ids.objects[index].1;
+        let model = self.data.model();
+        let size = model.geom_size()[geom];
+        let (pos, m) = (self.data.geom_xpos()[geom], self.data.geom_xmat()[geom]);
+        let ring = |r: f64, z: f64| {
+            (0..24).map(move |k| {
+                let a = k as f64 * std::f64::consts::PI / 12.0;
+                [r * a.cos(), r * a.sin(), z]
+            })
+        };
+        // Sphere samples: rings at every 15 degrees of latitude, and the poles.
+        let ball = |r: f64, z: f64| {
+            (1..12)
+                .flat_map(move |i| {
+                    let lat = -std::f64::consts::FRAC_PI_2 + i as f64 * std::f64::consts::PI / 12.0;
+                    ring(r * lat.cos(), z + r * lat.sin())
+                })
+                .chain([[0.0, 0.0, z + r], [0.0, 0.0, z - r]])
+        };
+        let local: Vec<[f64; 3]> = match model.geom_type()[geom] {
+            MjtGeomBase::mjGEOM_BOX => (0..8)
+                .map(|k| std::array::from_fn(|a| if k >> a & 1 == 1 { size[a] } else { -size[a] }))
+                .collect(),
+            MjtGeomBase::mjGEOM_CYLINDER => ring(size[0], size[1])
+                .chain(ring(size[0], -size[1]))
+                .collect(),
+            MjtGeomBase::mjGEOM_CAPSULE => ball(size[0], size[1])
+                .chain(ball(size[0], -size[1]))
+                .collect(),
+            MjtGeomBase::mjGEOM_SPHERE => ball(size[0], 0.0).collect(),
+            // Anything else: the corners of MuJoCo's bounding box in the geom's frame.
+            _ => {
+                let aabb = model.geom_aabb()[geom];
+                (0..8)
+                    .map(|k| {
+                        std::array::from_fn(|a| {
+                            let sign = if k >> a & 1 == 1 { 1.0 } else { -1.0 };
+                            aabb[a] + sign * aabb[3 + a]
+                        })
+                    })
+                    .collect()
+            }
+        };
+        Some(
+            local
+                .iter()
+                .map(|l| {
+                    std::array::from_fn(|r| {
+                        pos[r] + m[3 * r] * l[0] + m[3 * r + 1] * l[1] + m[3 * r + 2] * l[2]
+                    })
+                })
+                .collect(),
+        )
+    }
+
+    /// An object's box in a camera's `width` x `height` image, clipped to it; `None` when it is
+    /// out of view (behind the camera or wholly outside the image). Occlusion is not judged.
+    pub fn object_box(
+        &self,
+        camera: &str,
+        object: &str,
+        width: u32,
+        height: u32,
+    ) -> Result<Option<PixelBox>, SimError> {
+        let cam = self.camera(camera)?;
+        let surface = self
+            .object_surface(object)
+            .ok_or_else(|| SimError::UnknownObject {
+                name: object.to_string(),
+                known: self
+                    .layout
+                    .objects
+                    .iter()
+                    .map(|o| o.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            })?;
+        Ok(cam
+            .bound(&surface, width, height)
+            .and_then(|b| b.clipped(width, height)))
     }
 
     /// The compiled model, for kinematics on a scratch copy (the expert's IK).

@@ -430,3 +430,90 @@ fn control_tick_is_twenty_hertz_of_two_millisecond_steps() {
     w.step(&hold).unwrap();
     assert!((w.time() - t0 - 0.05).abs() < 1e-9);
 }
+
+/// The label projection against the renderer: take an object out of the scene and the pixels
+/// that change are its own. Their box must match the projected box of its bounding corners
+/// (which can only be larger: the corners bound a cylinder, a sphere or a turned box), and the
+/// projected centre must fall on a changed pixel, in both cameras.
+#[test]
+fn projected_object_boxes_and_centres_match_the_rendered_pixels() {
+    const S: u32 = 224;
+    let mut checked = std::collections::BTreeMap::new();
+    for (task, seed) in [
+        (TaskKind::Bussing, 3),
+        (TaskKind::TableSetting, 4),
+        (TaskKind::GroceryBagging, 5),
+    ] {
+        let names: Vec<String> = Layout::generate(task, seed)
+            .objects
+            .iter()
+            .map(|o| o.name.clone())
+            .collect();
+        for name in &names {
+            for camera in sim::scene::CAMERAS {
+                let mut w = world(task, seed);
+                let with = w.render(camera, S, S).unwrap();
+                let projected = w.object_box(camera, name, S, S).unwrap();
+                let cam = w.camera(camera).unwrap();
+                let centre = w.task_state().object(name).unwrap().pos;
+                let centre = cam.project(centre, S, S);
+                w.set_object_pose(name, [3.0, 3.0, -0.7]).unwrap();
+                let without = w.render(camera, S, S).unwrap();
+                let changed: Vec<(u32, u32)> = (0..S * S)
+                    .filter(|&i| {
+                        let i = 3 * i as usize;
+                        (0..3).any(|c| with.data[i + c].abs_diff(without.data[i + c]) > 8)
+                    })
+                    .map(|i| (i % S, i / S))
+                    .collect();
+                let Some(b) = projected else {
+                    assert!(
+                        changed.len() < 4,
+                        "{task:?} {seed} {name} in {camera}: projected out of view, yet {} pixels change",
+                        changed.len()
+                    );
+                    continue;
+                };
+                if changed.len() < 4 {
+                    continue; // hidden behind the arm or another object
+                }
+                let x_min = changed.iter().map(|p| p.0).min().unwrap() as f64;
+                let x_max = changed.iter().map(|p| p.0).max().unwrap() as f64 + 1.0;
+                let y_min = changed.iter().map(|p| p.1).min().unwrap() as f64;
+                let y_max = changed.iter().map(|p| p.1).max().unwrap() as f64 + 1.0;
+                let what = format!(
+                    "{task:?} {seed} {name} in {camera}: rendered [{x_min}, {y_min}, {x_max}, {y_max}], projected {b:?}"
+                );
+                // Rendered pixels inside the projected box, to a pixel of rounding.
+                assert!(
+                    x_min >= b.x_min - 1.5
+                        && y_min >= b.y_min - 1.5
+                        && x_max <= b.x_max + 1.5
+                        && y_max <= b.y_max + 1.5,
+                    "{what}"
+                );
+                // Where what renders fills most of the projected box (nothing in front of the
+                // object: the wrist camera's fingers hide some), the box is tight.
+                let area = (x_max - x_min) * (y_max - y_min);
+                if area < 0.45 * b.width() * b.height() {
+                    continue;
+                }
+                // The centre is checked in the base camera, which nothing stands in front of at
+                // the home pose (the fingers at the wrist camera's edges can hide it there).
+                let [u, v] = centre.expect("a visible object's centre is in front of the camera");
+                let near = changed.iter().any(|&(x, y)| {
+                    (x as f64 + 0.5 - u).abs() <= 1.5 && (y as f64 + 0.5 - v).abs() <= 1.5
+                });
+                assert!(
+                    near || camera != "base_0_rgb",
+                    "{what}: centre ({u:.1}, {v:.1}) on no changed pixel"
+                );
+                *checked.entry(camera).or_insert(0) += 1;
+            }
+        }
+    }
+    // At the home pose the arm hides 5 of these 13 objects from the base camera, and the
+    // wrist camera sees some whole.
+    assert!(checked["base_0_rgb"] >= 8, "{checked:?}");
+    assert!(checked["wrist_0_rgb"] >= 3, "{checked:?}");
+}
