@@ -6,6 +6,7 @@ pub mod client;
 pub mod dagger;
 pub mod episode;
 pub mod eval;
+pub mod mixture;
 pub mod models;
 pub mod planners;
 pub mod policies;

@@ -180,7 +180,7 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
     let mut run = PlannerRun::new(
         cfg.clone(),
         VlmConfig::tiny(),
-        std::slice::from_ref(&ds),
+        planner::vlm::train::DataSpec::Planner(vec![ds.clone()]),
         &out,
         None,
     )
@@ -296,4 +296,213 @@ fn paligemma_folders_load_in_both_key_layouts() {
         let n = a.len().min(b.len());
         assert_eq!(a[..n], b[..n]);
     }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Pre-training on the simulator's mixture, and π0 starting from the result (issue 28).
+
+use planner::vlm::mixture::{FrameFacts, ObjectFacts, FACTS};
+
+/// A mixture of 12 frames: the scene's colour says which object is where, and the facts agree.
+fn mixture_fixture(dir: &Path, name: &str) -> PathBuf {
+    let root = dir.join(name);
+    let spec = DatasetSpec {
+        robot_type: "test".into(),
+        fps: 20,
+        cameras: vec!["base_0_rgb".into()],
+        image_size: (SIZE, SIZE),
+        state_names: vec!["j".into()],
+        action_names: vec!["j".into()],
+        expert_horizon: 0,
+    };
+    let mut w = DatasetWriter::create(&root, spec).unwrap();
+    let mut facts = String::new();
+    for i in 0..12usize {
+        let (cmd, rgb) = SEGMENTS[i % 3];
+        w.add_frame(Frame {
+            images: vec![image(rgb)],
+            state: vec![0.0],
+            action: vec![0.0],
+            annotation: cmd.into(),
+            relabel: None,
+        })
+        .unwrap();
+        let y = 0.1 + 0.25 * (i % 3) as f64;
+        let cup = ObjectFacts {
+            name: "red cup".into(),
+            boxes: [("base_0_rgb".to_string(), Some([y, 0.2, y + 0.2, 0.4]))].into(),
+            centres: [("base_0_rgb".to_string(), Some([y + 0.1, 0.3]))].into(),
+            at: (i % 3 == 2).then(|| "dish bin".to_string()),
+        };
+        let f = FrameFacts {
+            frame: i,
+            task: "bus the table".into(),
+            seed: i as u64,
+            tick: 0,
+            objects: vec![cup],
+            absent: vec!["blue cup".into()],
+            gripper: [("base_0_rgb".to_string(), Some([0.5, 0.5]))].into(),
+            held: (i % 3 == 1).then(|| "red cup".to_string()),
+            nearest: Some("red cup".into()),
+            last: None,
+            next: cmd.into(),
+            destinations: vec!["dish bin".into()],
+        };
+        facts.push_str(&serde_json::to_string(&f).unwrap());
+        facts.push('\n');
+        if i % 6 == 5 {
+            w.save_episode("bus the table").unwrap();
+        }
+    }
+    w.finish().unwrap();
+    std::fs::write(root.join(FACTS), facts).unwrap();
+    root
+}
+
+fn pretrain_config() -> PlannerTrainConfig {
+    PlannerTrainConfig {
+        steps: 120,
+        batch: 8,
+        peak_lr: 3e-3,
+        end_lr: 3e-4,
+        warmup: 10,
+        save_every: 60,
+        val_every: 0,
+        augment: false,
+        ..Default::default()
+    }
+}
+
+/// The VLM at the tiny π0's shapes, on the fixture's one camera.
+fn pi0_shaped() -> (low_level::Pi0Config, VlmConfig) {
+    let mut pi0 = low_level::Pi0Config::tiny();
+    pi0.cameras = vec!["base_0_rgb".into()];
+    let vlm = VlmConfig::for_pi0(&pi0);
+    (pi0, vlm)
+}
+
+#[test]
+fn a_tiny_pretraining_run_lowers_its_loss_and_resumes_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = planner::vlm::train::DataSpec::Mixture {
+        train: mixture_fixture(dir.path(), "train"),
+        val: Some(mixture_fixture(dir.path(), "val")),
+        bins: 16,
+    };
+    let out = dir.path().join("run");
+    let (_, shape) = pi0_shaped();
+    let mut run = PlannerRun::new(pretrain_config(), shape, spec, &out, None).unwrap();
+    // The location tokens are whole tokens of the run's tokenizer.
+    assert!(run.tokenizer().vocab_size() > 16);
+    let mut losses = Vec::new();
+    run.run_until(60, |l| losses.push(l.loss)).unwrap();
+    let mut resumed = PlannerRun::resume(&out).unwrap();
+    assert_eq!(resumed.step, 60);
+    let a = run.step_once().unwrap();
+    let b = resumed.step_once().unwrap();
+    assert_eq!(a.loss.to_bits(), b.loss.to_bits(), "resumed step differs");
+    run.run_until(120, |l| losses.push(l.loss)).unwrap();
+    let first: f64 = losses[..10].iter().sum::<f64>() / 10.0;
+    let last: f64 = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+    assert!(last < first * 0.5, "loss {first} -> {last}");
+    assert!(run.validate().unwrap().is_some());
+}
+
+/// Saves a VLM of random weights at the tiny π0's shapes, with a tokenizer, into `dir`.
+fn saved_vlm(dir: &Path) -> Vlm {
+    let corpus = vec![
+        "pick up the red cup".to_string(),
+        "bus the table".to_string(),
+    ];
+    let tok = PlannerTokenizer::train(&corpus, &dir.join("tok.json")).unwrap();
+    let (_, mut shape) = pi0_shaped();
+    shape.vocab_size = tok.vocab_size();
+    let vlm = Vlm::new(
+        &shape,
+        &mut RandomSource::new(11, low_level::WeightDtype::F32, &Device::Cpu),
+        LM,
+    )
+    .unwrap();
+    planner::vlm::checkpoint::save(&dir.join("vlm"), &vlm, tok.path()).unwrap();
+    vlm
+}
+
+#[test]
+fn init_vlm_takes_exactly_the_vlms_tensors_and_leaves_the_expert_fresh() {
+    use low_level::model::weights::{paligemma_names, VlmInitSource};
+    let dir = tempfile::tempdir().unwrap();
+    let vlm = saved_vlm(dir.path());
+    let vlm_params: std::collections::HashMap<String, Tensor> =
+        vlm.params().unwrap().into_iter().collect();
+    let (mut pi0_cfg, _) = pi0_shaped();
+    pi0_cfg.vocab_size = vlm.cfg.vocab_size;
+    let fresh = RandomSource::new(12, low_level::WeightDtype::F32, &Device::Cpu);
+    let mut src = VlmInitSource::open(
+        &dir.path().join("vlm/model.safetensors"),
+        fresh,
+        &Device::Cpu,
+    )
+    .unwrap();
+    assert_eq!(src.vocab_size().unwrap(), vlm.cfg.vocab_size);
+    let pi0 = low_level::Pi0Model::new(&pi0_cfg, &mut src).unwrap();
+    // Every VLM tensor is taken once, under its π0 name, with its values.
+    assert_eq!(src.from_vlm.len(), vlm_params.len(), "{:?}", src.from_vlm);
+    let params: std::collections::HashMap<String, Tensor> =
+        pi0.params().unwrap().into_iter().collect();
+    for key in &src.from_vlm {
+        let name = &paligemma_names(key).unwrap()[0];
+        let (a, b) = (&params[key], &vlm_params[name]);
+        let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+        assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0, "{key}");
+    }
+    // Everything else is fresh: the expert, the action and state projections, the time MLP.
+    assert!(src.fresh_keys.iter().all(|k| paligemma_names(k).is_none()));
+    assert!(src
+        .fresh_keys
+        .iter()
+        .any(|k| k.starts_with(low_level::model::weights::keys::EXPERT)));
+    assert_eq!(src.from_vlm.len() + src.fresh_keys.len(), params.len());
+}
+
+#[test]
+fn a_train_run_with_init_vlm_starts_from_the_vlm_and_its_tokenizer() {
+    let dir = tempfile::tempdir().unwrap();
+    let vlm = saved_vlm(dir.path());
+    let ds = fixture(dir.path());
+    let (mut pi0_cfg, _) = pi0_shaped();
+    pi0_cfg.state_dim = 1;
+    pi0_cfg.action_dim = 1;
+    let cfg = low_level::train::TrainConfig {
+        steps: 2,
+        batch: 2,
+        val_every: 0,
+        init_vlm: Some(dir.path().join("vlm")),
+        ..Default::default()
+    };
+    let out = dir.path().join("pi0");
+    let run = low_level::train::Run::new(cfg, pi0_cfg, &[ds], &out, None, None).unwrap();
+    assert_eq!(run.model_cfg.vocab_size, vlm.cfg.vocab_size);
+    assert_eq!(
+        std::fs::read(out.join("tokenizer.json")).unwrap(),
+        std::fs::read(dir.path().join("vlm/tokenizer.json")).unwrap()
+    );
+    let saved = run.save().unwrap();
+    let model = low_level::lerobot::checkpoint::load_model(&saved, &Device::Cpu).unwrap();
+    let params: std::collections::HashMap<String, Tensor> =
+        model.params().unwrap().into_iter().collect();
+    let key = format!("{}embed_tokens.weight", low_level::model::weights::keys::LM);
+    let vlm_embed = vlm
+        .params()
+        .unwrap()
+        .into_iter()
+        .find(|(k, _)| k == "language_model.model.embed_tokens.weight")
+        .unwrap()
+        .1;
+    let diff = (&params[&key] - &vlm_embed)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap();
+    assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0);
 }

@@ -191,6 +191,87 @@ impl WeightSource for SafetensorsSource {
     }
 }
 
+/// π0 initialised as the paper does from PaliGemma: the vision tower, projector, token
+/// embedding and backbone from a VLM checkpoint under PaliGemma's Hugging Face names (the
+/// project's `pi0 pretrain-vlm` output, or a `google/paligemma-*` `model.safetensors`), and the
+/// action expert and the action and state projections fresh from `fresh`.
+pub struct VlmInitSource<S> {
+    vlm: SafetensorsSource,
+    fresh: S,
+    /// The π0 keys served from the VLM, in the order asked.
+    pub from_vlm: Vec<String>,
+    /// The π0 keys drawn fresh.
+    pub fresh_keys: Vec<String>,
+}
+
+/// A π0 key's name in a PaliGemma checkpoint (older and newer transformers layouts), or `None`
+/// for the parts PaliGemma does not have.
+pub fn paligemma_names(key: &str) -> Option<Vec<String>> {
+    let (rest, older, newer) = if let Some(r) = key.strip_prefix(keys::VISION) {
+        (
+            r,
+            "vision_tower.vision_model.",
+            "model.vision_tower.vision_model.",
+        )
+    } else if let Some(r) = key.strip_prefix(keys::PROJECTOR) {
+        (
+            r,
+            "multi_modal_projector.linear",
+            "model.multi_modal_projector.linear",
+        )
+    } else if let Some(r) = key.strip_prefix(keys::LM) {
+        (r, "language_model.model.", "model.language_model.")
+    } else {
+        return None;
+    };
+    Some(vec![format!("{older}{rest}"), format!("{newer}{rest}")])
+}
+
+impl<S: WeightSource> VlmInitSource<S> {
+    pub fn open(vlm: &Path, fresh: S, device: &Device) -> Result<Self> {
+        Ok(VlmInitSource {
+            vlm: SafetensorsSource::open(vlm, device)?,
+            fresh,
+            from_vlm: Vec::new(),
+            fresh_keys: Vec::new(),
+        })
+    }
+
+    /// The VLM's vocabulary: the rows of its token embedding.
+    pub fn vocab_size(&self) -> Result<usize> {
+        let key = format!("{}embed_tokens.weight", keys::LM);
+        let names = paligemma_names(&key).expect("an LM key");
+        names
+            .iter()
+            .find_map(|n| self.vlm.index.get(n).map(|(_, shape, _)| shape[0]))
+            .ok_or_else(|| Error::MissingKey {
+                key,
+                path: self.vlm.path.clone(),
+                also_tried: names.join(", "),
+            })
+    }
+}
+
+impl<S: WeightSource> WeightSource for VlmInitSource<S> {
+    fn get(&mut self, key: &str, shape: &[usize]) -> Result<Tensor> {
+        let Some(names) = paligemma_names(key) else {
+            self.fresh_keys.push(key.to_string());
+            return self.fresh.get(key, shape);
+        };
+        let name = names
+            .iter()
+            .find(|n| self.vlm.index.contains_key(*n))
+            .ok_or_else(|| Error::MissingKey {
+                key: key.to_string(),
+                path: self.vlm.path.clone(),
+                also_tried: names.join(", "),
+            })?;
+        let t = self.vlm.get(name, shape)?;
+        self.from_vlm.push(key.to_string());
+        Ok(t)
+    }
+}
+
 /// Seeded random initialisation (for training from scratch and benchmarks): uniform with the
 /// std of PyTorch's defaults (1/sqrt(fan_in) for matrices), zero-centred Gemma norms, unit
 /// LayerNorms, zero biases. Uniform draws keep the 3.3B preset quick to build.

@@ -91,6 +91,11 @@ pub struct TrainConfig {
     /// (`flow::loss_draws`); 1 is the joint forward over [prefix ; suffix] lerobot runs.
     #[serde(default = "one")]
     pub draws: usize,
+    /// A fresh run's VLM part (vision tower, projector, embedding, backbone) and tokenizer from
+    /// this pre-trained VLM folder (`pi0 pretrain-vlm`, or a PaliGemma one), the action expert
+    /// fresh, as π0 starts from PaliGemma. Unused when fine-tuning or resuming a checkpoint.
+    #[serde(default)]
+    pub init_vlm: Option<PathBuf>,
 }
 
 fn one() -> usize {
@@ -121,6 +126,7 @@ impl Default for TrainConfig {
             seed: 0,
             val_seed: None,
             draws: 1,
+            init_vlm: None,
         }
     }
 }
@@ -207,7 +213,12 @@ impl Run {
         )?;
         let tok = out.join("tokenizer.json");
         let prompts = data.prompts();
-        match tokenizer {
+        // A VLM start brings its tokenizer, as π0 takes PaliGemma's.
+        let vlm_tokenizer = match (&init_model, &cfg.init_vlm) {
+            (None, Some(dir)) if tokenizer.is_none() => Some(dir.join("tokenizer.json")),
+            _ => None,
+        };
+        match tokenizer.or(vlm_tokenizer.as_deref()) {
             Some(t) if t != tok => {
                 std::fs::copy(t, &tok).map_err(|e| io(t, e))?;
             }
@@ -236,14 +247,32 @@ impl Run {
                     );
                     model_cfg.max_token_len = longest;
                 }
-                Pi0Model::new(
-                    &model_cfg,
-                    &mut crate::model::weights::RandomSource::new(
-                        cfg.seed,
-                        crate::WeightDtype::F32,
-                        &dev,
-                    ),
-                )?
+                let fresh = crate::model::weights::RandomSource::new(
+                    cfg.seed,
+                    crate::WeightDtype::F32,
+                    &dev,
+                );
+                match &cfg.init_vlm {
+                    None => {
+                        let mut fresh = fresh;
+                        Pi0Model::new(&model_cfg, &mut fresh)?
+                    }
+                    Some(dir) => {
+                        let weights = dir.join("model.safetensors");
+                        let mut src =
+                            crate::model::weights::VlmInitSource::open(&weights, fresh, &dev)?;
+                        model_cfg.vocab_size = src.vocab_size()?;
+                        let model = Pi0Model::new(&model_cfg, &mut src)?;
+                        tracing::info!(
+                            "{} tensors from the VLM in {}, {} fresh (the action expert and \
+                             projections)",
+                            src.from_vlm.len(),
+                            dir.display(),
+                            src.fresh_keys.len()
+                        );
+                        model
+                    }
+                }
             }
         };
         let model_cfg = base.cfg.clone();

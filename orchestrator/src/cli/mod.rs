@@ -12,6 +12,8 @@ mod demo;
 mod eval;
 mod eval_actions;
 mod eval_planner;
+mod mixture;
+mod pretrain_vlm;
 mod reference_check;
 mod run;
 mod serve;
@@ -79,6 +81,11 @@ enum Command {
     /// DAgger rounds from a π0 checkpoint: β-mixed rollouts under `human`, every visited step
     /// labelled by the scripted expert, aggregated with the demonstrations, fine-tuned, evaluated.
     Dagger(dagger::DaggerArgs),
+    /// The VLM pre-training mixture from the simulator: frames of random layouts as the expert
+    /// works through them, each with its facts (boxes, points, what is held, the next command).
+    Mixture(mixture::MixtureArgs),
+    /// Pre-train the VLM (π0's vision tower and backbone) on a mixture from `pi0 mixture`.
+    PretrainVlm(pretrain_vlm::PretrainVlmArgs),
     /// Inspect LeRobot datasets.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
@@ -122,5 +129,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Dagger(a) => dagger::run(a),
         Command::ReferenceCheck(a) => reference_check::run(a),
         Command::Dataset(c) => dataset::run(c),
+        Command::Mixture(a) => mixture::run(a),
+        Command::PretrainVlm(a) => pretrain_vlm::run(a),
     }
 }

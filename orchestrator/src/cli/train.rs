@@ -26,6 +26,11 @@ pub struct TrainArgs {
     /// Fine-tune from this checkpoint folder instead of random weights.
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Start a fresh model's vision tower, projector, embedding and backbone (and take the
+    /// tokenizer) from a pre-trained VLM (`pi0 pretrain-vlm`'s output, e.g. its `latest/ema`,
+    /// or a PaliGemma folder at this preset's shapes); the action expert starts fresh.
+    #[arg(long, conflicts_with_all = ["init", "tokenizer"])]
+    init_vlm: Option<PathBuf>,
     #[command(flatten)]
     run: RunArgs,
     /// A tokenizer.json to use unchanged (PaliGemma's, say); by default one is trained on the
@@ -115,6 +120,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             },
             seed: r.seed,
             val_seed: a.val_seed,
+            init_vlm: a.init_vlm.clone(),
             ..TrainConfig::default()
         };
         let mut model_cfg = Pi0Config::preset(&a.preset)?;

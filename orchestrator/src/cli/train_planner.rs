@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Args;
-use planner::vlm::train::{PlannerRun, PlannerTrainConfig};
+use planner::vlm::train::{DataSpec, PlannerRun, PlannerTrainConfig};
 use planner::vlm::VlmConfig;
 
 #[derive(Debug, Args)]
@@ -55,7 +55,7 @@ pub fn run(a: TrainPlannerArgs) -> anyhow::Result<ExitCode> {
         PlannerRun::new(
             cfg,
             VlmConfig::preset(&a.preset)?,
-            &a.data,
+            DataSpec::Planner(a.data.clone()),
             &r.out,
             a.init.as_deref(),
         )?
@@ -66,8 +66,8 @@ pub fn run(a: TrainPlannerArgs) -> anyhow::Result<ExitCode> {
         run.cfg.steps,
         run.step,
         run.cfg.batch,
-        run.data.train.len(),
-        run.data.val.len(),
+        run.data.train_len(),
+        run.data.val_len(),
         run.model().num_params()?,
         run.out.display()
     );

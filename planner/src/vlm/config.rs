@@ -36,6 +36,21 @@ impl VlmConfig {
         }
     }
 
+    /// The VLM inside a π0 of config `p`: its vision tower, projector and backbone, its image
+    /// size and cameras, so that `pi0 train --init-vlm` takes the weights as they are. Prompts
+    /// and answers get room for the pre-training mixture's longest (a list of five objects).
+    pub fn for_pi0(p: &Pi0Config) -> VlmConfig {
+        VlmConfig {
+            vision: p.vision.clone(),
+            decoder: p.backbone.clone(),
+            vocab_size: 0,
+            image_size: p.image_size,
+            cameras: p.cameras.clone(),
+            max_prompt_len: 32,
+            max_target_len: 20,
+        }
+    }
+
     /// About 1.5M parameters: trains on a CPU in minutes. Patches of 16 at 96 px give 36 tokens
     /// per camera, enough to tell which objects are still on the table.
     pub fn small() -> VlmConfig {

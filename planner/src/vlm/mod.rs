@@ -15,6 +15,8 @@ pub mod accuracy;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod locations;
+pub mod mixture;
 pub mod model;
 pub mod text;
 pub mod train;

@@ -77,6 +77,29 @@ impl PlannerTokenizer {
         Self::from_file(out)
     }
 
+    /// [`train`](Self::train), with `added` as whole tokens that the words around them never
+    /// split (PaliGemma's `<locNNNN>`).
+    pub fn train_with_added(
+        corpus: &[String],
+        added: &[String],
+        out: &Path,
+    ) -> Result<PlannerTokenizer> {
+        Self::train(corpus, out)?;
+        let mut inner = tokenizers::Tokenizer::from_file(out)
+            .map_err(|e| VlmError::Tokenizer(format!("{}: {e}", out.display())))?;
+        let tokens: Vec<tokenizers::AddedToken> = added
+            .iter()
+            .map(|t| tokenizers::AddedToken::from(t.clone(), false))
+            .collect();
+        inner
+            .add_tokens(tokens)
+            .map_err(|e| VlmError::Tokenizer(format!("{}: {e}", out.display())))?;
+        inner
+            .save(out, false)
+            .map_err(|e| VlmError::Tokenizer(format!("{}: {e}", out.display())))?;
+        Self::from_file(out)
+    }
+
     pub fn path(&self) -> &Path {
         &self.path
     }
@@ -206,5 +229,31 @@ mod tests {
         assert!(tok
             .row("bus the table", "pick up the red cup", 10, 3)
             .is_err());
+    }
+
+    #[test]
+    fn location_tokens_are_one_token_each_and_decode_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let corpus = vec!["base : detect red cup".to_string()];
+        let added = crate::vlm::locations::tokens(64);
+        let path = dir.path().join("tokenizer.json");
+        let tok = PlannerTokenizer::train_with_added(&corpus, &added, &path).unwrap();
+        let answer = "<loc0006><loc0016><loc0026><loc0039> red cup";
+        let row = tok.row("base : detect red cup", answer, 12, 8).unwrap();
+        // 4 locations, 2 words, <eos>.
+        assert_eq!(row.is_target.iter().filter(|&&t| t).count(), 7);
+        let ids: Vec<u32> = row
+            .ids
+            .iter()
+            .zip(&row.is_target)
+            .filter(|(_, &t)| t)
+            .map(|(&i, _)| i)
+            .collect();
+        let text = tok.decode(&ids[..6]).unwrap();
+        assert_eq!(
+            crate::vlm::locations::decode_boxes(&text, 64),
+            crate::vlm::locations::decode_boxes(answer, 64),
+            "{text}"
+        );
     }
 }

@@ -1,6 +1,8 @@
-//! Training the planner VLM with π0's machinery (`low_level::train::optim`: AdamW, warmup +
-//! cosine, clipping, EMA; the same `metrics.jsonl` lines): next-token cross-entropy on the
-//! command, checkpoints every K steps that resume exactly (weights, EMA, moments, step, RNG).
+//! Training the VLM with π0's machinery (`low_level::train::optim`: AdamW, warmup + cosine,
+//! clipping, EMA; the same `metrics.jsonl` lines): next-token cross-entropy on the answer,
+//! checkpoints every K steps that resume exactly (weights, EMA, moments, step, RNG). Two kinds
+//! of data: the planner's (demonstrations, the answer the segment's command) and the
+//! pre-training mixture from the simulator (`mixture`: detection, pointing, VQA, next command).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -19,6 +21,7 @@ use serde::{Deserialize, Serialize};
 use super::checkpoint;
 use super::config::VlmConfig;
 use super::data::PlannerData;
+use super::mixture::MixtureData;
 use super::model::Vlm;
 use super::text::PlannerTokenizer;
 use super::{Result, VlmError};
@@ -67,19 +70,156 @@ impl Default for PlannerTrainConfig {
     }
 }
 
+/// What a run trains on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum DataSpec {
+    /// Demonstration datasets with per-frame annotations: the planner's next command.
+    Planner(Vec<PathBuf>),
+    /// The pre-training mixture (`pi0 mixture`), validated on a held-out one.
+    Mixture {
+        train: PathBuf,
+        val: Option<PathBuf>,
+        /// PaliGemma location bins.
+        bins: usize,
+    },
+}
+
+/// The examples of a run, opened from its [`DataSpec`].
+pub enum RunData {
+    Planner(PlannerData),
+    Mixture {
+        train: Box<MixtureData>,
+        val: Option<Box<MixtureData>>,
+    },
+}
+
+impl RunData {
+    fn open(spec: &DataSpec, val_fraction: f64, seed: u64) -> Result<RunData> {
+        Ok(match spec {
+            DataSpec::Planner(roots) => {
+                RunData::Planner(PlannerData::open(roots, val_fraction, seed)?)
+            }
+            DataSpec::Mixture { train, val, bins } => RunData::Mixture {
+                train: Box::new(MixtureData::open(train, *bins, seed)?),
+                val: val
+                    .as_deref()
+                    .map(|v| MixtureData::open(v, *bins, seed ^ 0x7a1).map(Box::new))
+                    .transpose()?,
+            },
+        })
+    }
+
+    pub fn train_len(&self) -> usize {
+        match self {
+            RunData::Planner(d) => d.train.len(),
+            RunData::Mixture { train, .. } => train.examples.len(),
+        }
+    }
+
+    pub fn val_len(&self) -> usize {
+        match self {
+            RunData::Planner(d) => d.val.len(),
+            RunData::Mixture { val, .. } => val.as_ref().map_or(0, |v| v.examples.len()),
+        }
+    }
+
+    fn cameras(&self) -> Vec<String> {
+        match self {
+            RunData::Planner(d) => d.datasets[0]
+                .image_keys()
+                .iter()
+                .map(|k| {
+                    k.strip_prefix(low_level::lerobot::dataset::IMAGE_PREFIX)
+                        .unwrap_or(k)
+                        .to_string()
+                })
+                .collect(),
+            RunData::Mixture { train, .. } => train.cameras(),
+        }
+    }
+
+    fn tokenizer(&self, out: &Path) -> Result<PlannerTokenizer> {
+        match self {
+            RunData::Planner(d) => PlannerTokenizer::train(&d.corpus(), out),
+            RunData::Mixture { train, val } => {
+                let mut corpus = train.corpus();
+                corpus.extend(val.iter().flat_map(|v| v.corpus()));
+                let added = super::locations::tokens(train.bins);
+                PlannerTokenizer::train_with_added(&corpus, &added, out)
+            }
+        }
+    }
+
+    /// A training batch of `n` examples.
+    fn train_batch(
+        &self,
+        n: usize,
+        cfg: &VlmConfig,
+        tok: &PlannerTokenizer,
+        train: &PlannerTrainConfig,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<super::model::VlmInputs> {
+        match self {
+            RunData::Planner(d) => {
+                let picks = d.draw(n, rng);
+                let examples: Vec<_> = picks.iter().map(|&i| &d.train[i]).collect();
+                d.batch(&examples, cfg, tok, train.augment, train.image_dropout, rng)
+            }
+            RunData::Mixture { train: m, .. } => {
+                let examples: Vec<_> = (0..n)
+                    .map(|_| &m.examples[rand::Rng::gen_range(rng, 0..m.examples.len())])
+                    .collect();
+                m.batch(&examples, cfg, tok)
+            }
+        }
+    }
+
+    /// A held-out batch, drawn from `rng`.
+    fn val_batch(
+        &self,
+        n: usize,
+        cfg: &VlmConfig,
+        tok: &PlannerTokenizer,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<super::model::VlmInputs> {
+        match self {
+            RunData::Planner(d) => {
+                let examples: Vec<_> = (0..n)
+                    .map(|_| &d.val[rand::Rng::gen_range(rng, 0..d.val.len())])
+                    .collect();
+                d.batch(&examples, cfg, tok, false, 0.0, rng)
+            }
+            RunData::Mixture { val, .. } => {
+                let v = val
+                    .as_ref()
+                    .ok_or_else(|| VlmError::Input("no held-out mixture".into()))?;
+                let examples: Vec<_> = (0..n)
+                    .map(|_| &v.examples[rand::Rng::gen_range(rng, 0..v.examples.len())])
+                    .collect();
+                v.batch(&examples, cfg, tok)
+            }
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct TrainState {
     step: u64,
     rng_seed: u64,
     rng_word_pos: u128,
     config: PlannerTrainConfig,
+    /// The planner's datasets (runs from before `data`).
+    #[serde(default)]
     datasets: Vec<PathBuf>,
+    #[serde(default)]
+    data: Option<DataSpec>,
 }
 
 pub struct PlannerRun {
     pub cfg: PlannerTrainConfig,
     pub model_cfg: VlmConfig,
-    pub data: PlannerData,
+    pub data: RunData,
+    spec: DataSpec,
     pub out: PathBuf,
     model: Vlm,
     vars: Vec<(String, Var)>,
@@ -96,37 +236,30 @@ fn io(path: &Path, e: std::io::Error) -> VlmError {
 
 impl PlannerRun {
     /// A new run: random weights of `model_cfg` (its vocabulary sized to a tokenizer trained on
-    /// the data, its cameras the first dataset's) or `init`, a planner checkpoint to fine-tune.
+    /// the data, its cameras the data's) or `init`, a VLM checkpoint to fine-tune.
     pub fn new(
         cfg: PlannerTrainConfig,
         mut model_cfg: VlmConfig,
-        datasets: &[PathBuf],
+        spec: DataSpec,
         out: &Path,
         init: Option<&Path>,
     ) -> Result<PlannerRun> {
         std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
-        let data = PlannerData::open(datasets, cfg.val_fraction, cfg.seed)?;
+        let data = RunData::open(&spec, cfg.val_fraction, cfg.seed)?;
         let tok_path = out.join("tokenizer.json");
         let base = match init {
             Some(dir) => {
-                std::fs::copy(dir.join("tokenizer.json"), &tok_path)
-                    .map_err(|e| io(&dir.join("tokenizer.json"), e))?;
+                let from = dir.join("tokenizer.json");
+                if from != tok_path {
+                    std::fs::copy(&from, &tok_path).map_err(|e| io(&from, e))?;
+                }
                 checkpoint::load(dir, &low_level::device::default())?.0
             }
             None => {
-                // The planner looks at the cameras the data has (the preset's names are
+                // The VLM looks at the cameras the data has (the preset's names are
                 // PaliGemma-era defaults).
-                model_cfg.cameras = data.datasets[0]
-                    .image_keys()
-                    .iter()
-                    .map(|k| {
-                        k.strip_prefix(low_level::lerobot::dataset::IMAGE_PREFIX)
-                            .unwrap_or(k)
-                            .to_string()
-                    })
-                    .collect();
-                let corpus = data.corpus();
-                let tok = PlannerTokenizer::train(&corpus, &tok_path)?;
+                model_cfg.cameras = data.cameras();
+                let tok = data.tokenizer(&tok_path)?;
                 model_cfg.vocab_size = tok.vocab_size();
                 Vlm::new(
                     &model_cfg,
@@ -148,6 +281,7 @@ impl PlannerRun {
             model_cfg: model.cfg.clone(),
             cfg,
             data,
+            spec,
             out: out.to_path_buf(),
             model,
             vars,
@@ -166,13 +300,11 @@ impl PlannerRun {
         let st: TrainState = serde_json::from_str(&text)
             .map_err(|e| VlmError::Input(format!("{}: {e}", state_path.display())))?;
         let (model, _) = checkpoint::load(&dir, &Device::Cpu)?;
-        let mut run = PlannerRun::new(
-            st.config.clone(),
-            model.cfg.clone(),
-            &st.datasets,
-            out,
-            Some(&dir),
-        )?;
+        let spec = st
+            .data
+            .clone()
+            .unwrap_or(DataSpec::Planner(st.datasets.clone()));
+        let mut run = PlannerRun::new(st.config.clone(), model.cfg.clone(), spec, out, Some(&dir))?;
         let dev = run.model.device().clone();
         let (ema, _) = checkpoint::load(&dir.join("ema"), &dev)?;
         let ema: HashMap<String, Tensor> = ema.params()?.into_iter().collect();
@@ -202,16 +334,13 @@ impl PlannerRun {
     pub fn step_once(&mut self) -> Result<StepLog> {
         let t0 = Instant::now();
         let mut rng = self.rng.clone();
-        let picks = self.data.draw(self.cfg.batch, &mut rng);
-        let examples: Vec<_> = picks.iter().map(|&i| &self.data.train[i]).collect();
         let inputs = self
             .data
-            .batch(
-                &examples,
+            .train_batch(
+                self.cfg.batch,
                 &self.model_cfg,
                 &self.tok,
-                self.cfg.augment,
-                self.cfg.image_dropout,
+                &self.cfg,
                 &mut rng,
             )?
             .to_device(self.model.device())?;
@@ -241,18 +370,15 @@ impl PlannerRun {
 
     /// Mean loss over held-out examples, the same ones every time.
     pub fn validate(&self) -> Result<Option<f64>> {
-        if self.data.val.is_empty() || self.cfg.val_batches == 0 {
+        if self.data.val_len() == 0 || self.cfg.val_batches == 0 {
             return Ok(None);
         }
         let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0x5eed_0fa1);
         let mut total = 0.0;
         for _ in 0..self.cfg.val_batches {
-            let examples: Vec<_> = (0..self.cfg.batch)
-                .map(|_| &self.data.val[rand::Rng::gen_range(&mut rng, 0..self.data.val.len())])
-                .collect();
             let inputs = self
                 .data
-                .batch(&examples, &self.model_cfg, &self.tok, false, 0.0, &mut rng)?
+                .val_batch(self.cfg.batch, &self.model_cfg, &self.tok, &mut rng)?
                 .to_device(self.model.device())?;
             total += self.model.loss(&inputs, Mode::Infer)?.to_scalar::<f32>()? as f64;
         }
@@ -288,7 +414,11 @@ impl PlannerRun {
             rng_seed: self.cfg.seed,
             rng_word_pos: self.rng.get_word_pos(),
             config: self.cfg.clone(),
-            datasets: self.data.roots.clone(),
+            datasets: match &self.spec {
+                DataSpec::Planner(roots) => roots.clone(),
+                DataSpec::Mixture { .. } => Vec::new(),
+            },
+            data: Some(self.spec.clone()),
         };
         let p = dir.join("train_state.json");
         std::fs::write(&p, serde_json::to_string_pretty(&st).expect("serializes"))

@@ -157,6 +157,11 @@ impl DatasetWriter {
         })
     }
 
+    /// Frames added to the episode being written, not yet saved.
+    pub fn pending_frames(&self) -> usize {
+        self.pending.len()
+    }
+
     pub fn frames_written(&self) -> usize {
         self.total_frames
     }

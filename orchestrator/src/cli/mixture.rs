@@ -1,0 +1,162 @@
+//! `pi0 mixture`: the VLM pre-training mixture (issue 28) from the simulator. Random layouts of
+//! the tasks, run by the scripted expert in the house order or a random one, a frame every few
+//! ticks (approaches, grasps, carries, places, the start and the end), each with its facts
+//! (`meta/vlm_facts.jsonl`): a LeRobot dataset of the frames that `pi0 pretrain-vlm` reads.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use low_level::lerobot::dataset::{DatasetWriter, Frame};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use sim::expert::{run_episode, Order};
+use sim::{TaskKind, World};
+
+#[derive(Debug, Args)]
+pub struct MixtureArgs {
+    /// Tasks, comma-separated; episodes go round them.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "bussing,table_setting,grocery_bagging"
+    )]
+    tasks: Vec<String>,
+    /// Episodes (layouts) in all.
+    #[arg(long, default_value_t = 60)]
+    episodes: usize,
+    /// First layout seed; each episode takes the next one. Keep training and held-out ranges
+    /// apart (and apart from the seeds evaluations use, 1000 and up).
+    #[arg(long, default_value_t = 100_000)]
+    seed: u64,
+    /// Camera image width and height.
+    #[arg(long, default_value_t = 96)]
+    image_size: u32,
+    /// A frame every this many control ticks on average (the phase is drawn per frame).
+    #[arg(long, default_value_t = 20)]
+    every: u64,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
+    let tasks: Vec<TaskKind> = a
+        .tasks
+        .iter()
+        .map(|t| t.parse())
+        .collect::<Result<_, _>>()?;
+    anyhow::ensure!(!tasks.is_empty(), "--tasks names no task");
+    anyhow::ensure!(a.every >= 1, "--every must be at least 1");
+    let spec = orchestrator::recording::dataset_spec(a.image_size, 0);
+    let mut writer = DatasetWriter::create(&a.out, spec)?;
+    let facts_path = a.out.join(planner::vlm::mixture::FACTS);
+    if let Some(meta) = facts_path.parent() {
+        std::fs::create_dir_all(meta).with_context(|| format!("creating {}", meta.display()))?;
+    }
+    let mut facts = std::io::BufWriter::new(
+        std::fs::File::create(&facts_path)
+            .with_context(|| format!("creating {}", facts_path.display()))?,
+    );
+    let bar = ProgressBar::new(a.episodes as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} episodes  {msg}  [{elapsed_precise} < {eta}]",
+        )
+        .expect("valid template"),
+    );
+    let start = std::time::Instant::now();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
+    let size = a.image_size;
+    for e in 0..a.episodes {
+        let task = tasks[e % tasks.len()];
+        let seed = a.seed + e as u64;
+        let mut world = World::new(task.name(), seed)?;
+        // Half the episodes in the house order, half in a random one: what is left, and so
+        // the next command, is then a question about the images, not the history.
+        let order = if rng.gen_bool(0.5) {
+            Order::Oracle
+        } else {
+            let mut idx: Vec<usize> = (0..world.layout().objects.len()).collect();
+            idx.shuffle(&mut rng);
+            Order::Objects(idx)
+        };
+        let (mut current, mut last): (Option<String>, Option<String>) = (None, None);
+        let mut due = rng.gen_range(0..a.every);
+        run_episode(&mut world, &order, |w, cmd, action| -> anyhow::Result<()> {
+            let cmd = cmd.to_string();
+            if current.as_deref() != Some(cmd.as_str()) {
+                last = current.replace(cmd.clone());
+            }
+            if w.tick() == due {
+                record(
+                    &mut writer,
+                    &mut facts,
+                    w,
+                    size,
+                    last.as_deref(),
+                    cmd,
+                    action,
+                )?;
+                due += rng.gen_range(1..=2 * a.every - 1);
+            }
+            Ok(())
+        })?;
+        // The end of the episode: everything put away (or not), and the last command done.
+        let hold = world.commanded();
+        last = current.take();
+        let cmd = last.clone().unwrap_or_default();
+        record(
+            &mut writer,
+            &mut facts,
+            &mut world,
+            size,
+            last.as_deref(),
+            cmd,
+            &hold,
+        )?;
+        writer.save_episode(task.prompt())?;
+        bar.inc(1);
+        bar.set_message(format!("{} frames", writer.frames_written()));
+    }
+    bar.finish();
+    facts.flush()?;
+    drop(facts);
+    let frames = writer.frames_written();
+    writer.finish()?;
+    low_level::lerobot::dataset::checksums::write(&a.out)?;
+    println!(
+        "wrote {frames} frames of {} episodes with their facts to {} in {:.1} s",
+        a.episodes,
+        a.out.display(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// One frame: the observation into the dataset, its facts as the next line of the facts file.
+fn record(
+    writer: &mut DatasetWriter,
+    facts: &mut impl Write,
+    w: &mut World,
+    size: u32,
+    last: Option<&str>,
+    command: String,
+    action: &[f32],
+) -> anyhow::Result<()> {
+    let frame = writer.frames_written() + writer.pending_frames();
+    let f = orchestrator::mixture::frame_facts(w, frame, size, last)?;
+    let obs = w.observe(size, size)?;
+    writer.add_frame(Frame {
+        images: obs.images.into_iter().map(|(_, i)| i.data).collect(),
+        state: obs.state.to_vec(),
+        action: action.to_vec(),
+        annotation: command,
+        relabel: None,
+    })?;
+    serde_json::to_writer(&mut *facts, &f)?;
+    facts.write_all(b"\n")?;
+    Ok(())
+}

@@ -1,0 +1,108 @@
+//! `pi0 pretrain-vlm`: the VLM (SigLIP tower, projector, Gemma backbone at π0's shapes) trained
+//! on the simulator's pre-training mixture (`pi0 mixture`) with π0's machinery, then scored per
+//! skill on a held-out mixture: detection, pointing error in pixels per camera, VQA, next
+//! command. The result is the shared start of π0 (`pi0 train --init-vlm`) and the planner
+//! (`pi0 train-planner --init`).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Args;
+use planner::vlm::mixture::{self, MixtureData};
+use planner::vlm::train::{DataSpec, PlannerRun, PlannerTrainConfig};
+use planner::vlm::VlmConfig;
+
+#[derive(Debug, Args)]
+pub struct PretrainVlmArgs {
+    /// The training mixture (written by `pi0 mixture`).
+    #[arg(long, required_unless_present = "resume")]
+    data: Option<PathBuf>,
+    /// A held-out mixture (other layout seeds): validation loss and the final scores.
+    #[arg(long)]
+    val: Option<PathBuf>,
+    /// π0 preset whose vision tower and backbone the VLM has (`small`, `tiny`, `pi0`).
+    #[arg(long, default_value = "small")]
+    pi0_preset: String,
+    /// PaliGemma location bins per image side.
+    #[arg(long, default_value_t = planner::vlm::locations::DEFAULT_BINS)]
+    bins: usize,
+    #[arg(long, default_value_t = 4000)]
+    steps: u64,
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Held-out questions scored per skill at the end (0: none).
+    #[arg(long, default_value_t = 100)]
+    score_per_skill: usize,
+    #[command(flatten)]
+    run: super::train::RunArgs,
+}
+
+pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
+    let r = &a.run;
+    let mut run = if r.resume {
+        let mut run = PlannerRun::resume(&r.out)?;
+        run.cfg.steps = run.cfg.steps.max(a.steps);
+        run
+    } else {
+        let data = a.data.clone().context("--data names no mixture")?;
+        let cfg = PlannerTrainConfig {
+            steps: a.steps,
+            batch: a.batch,
+            peak_lr: r.lr,
+            end_lr: r.lr * 0.1,
+            warmup: r.warmup,
+            save_every: r.save_every,
+            val_every: if a.val.is_some() { r.val_every } else { 0 },
+            // Answers are positions in the images as rendered: no crop or rotation.
+            augment: false,
+            seed: r.seed,
+            ..PlannerTrainConfig::default()
+        };
+        let shape = VlmConfig::for_pi0(&low_level::Pi0Config::preset(&a.pi0_preset)?);
+        let spec = DataSpec::Mixture {
+            train: data,
+            val: a.val.clone(),
+            bins: a.bins,
+        };
+        PlannerRun::new(cfg, shape, spec, &r.out, None)?
+    };
+    println!(
+        "pre-training the VLM to step {} from step {} (batch {}, {} questions, {} held out, {} \
+         parameters) into {}",
+        run.cfg.steps,
+        run.step,
+        run.cfg.batch,
+        run.data.train_len(),
+        run.data.val_len(),
+        run.model().num_params()?,
+        run.out.display()
+    );
+    super::train::drive(&mut run, r, " (EMA weights in ema/)")?;
+    let (Some(val), true) = (&a.val, a.score_per_skill > 0) else {
+        return Ok(ExitCode::SUCCESS);
+    };
+    let ema = run.out.join("latest/ema");
+    let (vlm, _) = planner::vlm::checkpoint::load(&ema, &low_level::device::default())?;
+    let tok = planner::vlm::PlannerTokenizer::from_file(&ema.join("tokenizer.json"))?;
+    let bins = match &run.data {
+        planner::vlm::train::RunData::Mixture { train, .. } => train.bins,
+        planner::vlm::train::RunData::Planner(_) => {
+            anyhow::bail!("{} is a planner run", r.out.display())
+        }
+    };
+    let held_out = MixtureData::open(val, bins, r.seed ^ 0x5c0e)?;
+    let t0 = std::time::Instant::now();
+    let scores = mixture::score(&vlm, &tok, &held_out, a.score_per_skill)?;
+    let path = run.out.join("mixture_scores.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&scores)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    println!(
+        "held-out scores (EMA, step {}, {:.0} s): {}\nwritten to {}",
+        run.step,
+        t0.elapsed().as_secs_f64(),
+        scores.summary(),
+        path.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,574 @@
+//! The VLM's pre-training mixture (issue 28), generated from the simulator: camera frames of
+//! random layouts at the poses the scripted expert passes through, each with the facts the
+//! world's privileged state gives (where every object is in each camera, what is held, where
+//! things are, what the next command is), and the questions and answers PaliGemma's format makes
+//! of them:
+//!
+//! | skill | prompt | answer |
+//! | --- | --- | --- |
+//! | detect | `base : detect blue cup` | `<loc..>x4 blue cup`, or `none` for an object not in the scene |
+//! | point | `wrist : point blue cup` | `<loc y><loc x>` of its centre |
+//! | list | `base : list` | the objects in view, left to right, ` ; ` between |
+//! | holding | `holding ?` | the held object, or `nothing` |
+//! | where | `where blue cup ?` | the destination it is at (`dish bin`, `left of the plate`), or `table` |
+//! | nearest | `nearest gripper ?` | the object nearest the grasp point |
+//! | next | `next : bus the table \| last : pick up the blue cup` | the oracle's next command from this state, or `done` |
+//!
+//! The facts are written by `pi0 mixture` (the orchestrator owns the simulator) beside a LeRobot
+//! dataset of the frames, in `meta/vlm_facts.jsonl`, one line per frame; the questions are made
+//! here, so the bins and the mix can change without re-rendering.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use low_level::lerobot::dataset::{LeRobotDataset, IMAGE_PREFIX};
+use low_level::transforms::preprocess::{image_to_model, missing_image, Image};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use super::config::VlmConfig;
+use super::locations::{self, FracBox};
+use super::model::VlmInputs;
+use super::text::{PlannerTokenizer, DONE};
+use super::{Result, VlmError};
+
+/// The facts file inside a mixture dataset.
+pub const FACTS: &str = "meta/vlm_facts.jsonl";
+
+/// What the world's state says about one frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameFacts {
+    /// Index of the frame in the dataset.
+    pub frame: usize,
+    /// The task's prompt ("bus the table").
+    pub task: String,
+    pub seed: u64,
+    pub tick: u64,
+    pub objects: Vec<ObjectFacts>,
+    /// Objects of the task's kinds and colours that this scene does not have.
+    pub absent: Vec<String>,
+    /// Per camera, the grasp point as `[y, x]` fractions (`None` out of view).
+    pub gripper: BTreeMap<String, Option<[f64; 2]>>,
+    pub held: Option<String>,
+    pub nearest: Option<String>,
+    /// The last command finished before this frame (`None` at the start).
+    pub last: Option<String>,
+    /// The oracle's next command from this state, or `done`.
+    pub next: String,
+    /// The scene's destinations, as commands name them (`dish bin`, `left of the plate`).
+    pub destinations: Vec<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObjectFacts {
+    pub name: String,
+    /// Per camera, its box as `[y_min, x_min, y_max, x_max]` fractions, clipped to the image
+    /// (`None` out of view). Boxes are amodal: an object behind the arm keeps its box.
+    pub boxes: BTreeMap<String, Option<FracBox>>,
+    /// Per camera, its centre as `[y, x]` fractions.
+    pub centres: BTreeMap<String, Option<[f64; 2]>>,
+    /// The destination it is at, or `None` on the table.
+    pub at: Option<String>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Skill {
+    Detect,
+    Point,
+    List,
+    Holding,
+    Where,
+    Nearest,
+    Next,
+}
+
+impl Skill {
+    pub const ALL: [Skill; 7] = [
+        Skill::Detect,
+        Skill::Point,
+        Skill::List,
+        Skill::Holding,
+        Skill::Where,
+        Skill::Nearest,
+        Skill::Next,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Skill::Detect => "detect",
+            Skill::Point => "point",
+            Skill::List => "list",
+            Skill::Holding => "holding",
+            Skill::Where => "where",
+            Skill::Nearest => "nearest",
+            Skill::Next => "next",
+        }
+    }
+}
+
+/// One question about one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MixtureExample {
+    pub frame: usize,
+    pub skill: Skill,
+    /// The camera a detect, point or list question is about.
+    pub camera: Option<String>,
+    pub prompt: String,
+    pub answer: String,
+}
+
+/// The word a prompt uses for a camera: `base_0_rgb` -> `base`.
+pub fn camera_word(camera: &str) -> &str {
+    camera.split('_').next().unwrap_or(camera)
+}
+
+/// The prompt of the `next` skill: what the planner is asked in an episode, from the task and
+/// what it last saw finished, nothing of the world's state.
+pub fn next_prompt(task: &str, last: Option<&str>) -> String {
+    format!("next : {task} | last : {}", last.unwrap_or("start"))
+}
+
+/// The questions one frame's facts give: per camera one detect of an object in view, one of an
+/// absent object (answer `none`), one point and one list; then holding, where, nearest and next.
+pub fn examples<R: Rng>(f: &FrameFacts, bins: usize, rng: &mut R) -> Vec<MixtureExample> {
+    let mut out = Vec::new();
+    let mut push = |skill, camera: Option<&str>, prompt: String, answer: String| {
+        out.push(MixtureExample {
+            frame: f.frame,
+            skill,
+            camera: camera.map(str::to_string),
+            prompt,
+            answer,
+        })
+    };
+    for camera in f.gripper.keys() {
+        let cam = camera_word(camera);
+        let seen: Vec<(&ObjectFacts, FracBox)> = f
+            .objects
+            .iter()
+            .filter_map(|o| Some((o, o.boxes.get(camera).copied().flatten()?)))
+            .collect();
+        if let Some((o, b)) = seen.choose(rng) {
+            let answer = locations::encode_box(b, &o.name, bins);
+            push(
+                Skill::Detect,
+                Some(camera),
+                format!("{cam} : detect {}", o.name),
+                answer,
+            );
+            if let Some(c) = o.centres.get(camera).copied().flatten() {
+                let answer = locations::encode_point(c, bins);
+                push(
+                    Skill::Point,
+                    Some(camera),
+                    format!("{cam} : point {}", o.name),
+                    answer,
+                );
+            }
+        }
+        if let Some(name) = f.absent.choose(rng) {
+            push(
+                Skill::Detect,
+                Some(camera),
+                format!("{cam} : detect {name}"),
+                "none".into(),
+            );
+        }
+        let mut left_to_right = seen.clone();
+        left_to_right.sort_by(|a, b| a.1[1].total_cmp(&b.1[1]));
+        let names: Vec<&str> = left_to_right.iter().map(|(o, _)| o.name.as_str()).collect();
+        let list = if names.is_empty() {
+            "none".to_string()
+        } else {
+            names.join(" ; ")
+        };
+        push(Skill::List, Some(camera), format!("{cam} : list"), list);
+    }
+    let held = f.held.clone().unwrap_or_else(|| "nothing".into());
+    push(Skill::Holding, None, "holding ?".into(), held);
+    if let Some(o) = f.objects.choose(rng) {
+        let at = o.at.clone().unwrap_or_else(|| "table".into());
+        push(Skill::Where, None, format!("where {} ?", o.name), at);
+    }
+    if let Some(n) = &f.nearest {
+        push(Skill::Nearest, None, "nearest gripper ?".into(), n.clone());
+    }
+    push(
+        Skill::Next,
+        None,
+        next_prompt(&f.task, f.last.as_deref()),
+        f.next.clone(),
+    );
+    out
+}
+
+/// Reads a mixture dataset's facts, one frame a line.
+pub fn read_facts(root: &Path) -> Result<Vec<FrameFacts>> {
+    let path = root.join(FACTS);
+    let text = std::fs::read_to_string(&path).map_err(|e| VlmError::Io(path.clone(), e))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .map_err(|e| VlmError::Input(format!("{} line {}: {e}", path.display(), i + 1)))
+        })
+        .collect()
+}
+
+/// A mixture for training: the frames and every question made of them.
+pub struct MixtureData {
+    pub root: PathBuf,
+    pub dataset: LeRobotDataset,
+    pub facts: Vec<FrameFacts>,
+    pub examples: Vec<MixtureExample>,
+    pub bins: usize,
+}
+
+impl MixtureData {
+    /// Opens a mixture written by `pi0 mixture`; the questions are drawn once, from `seed`.
+    pub fn open(root: &Path, bins: usize, seed: u64) -> Result<MixtureData> {
+        if !(2..=1024).contains(&bins) {
+            return Err(VlmError::Config(format!(
+                "{bins} location bins: PaliGemma's format has 2 to 1024"
+            )));
+        }
+        let dataset = LeRobotDataset::open(root)
+            .map_err(|e| VlmError::Input(format!("{}: {e}", root.display())))?;
+        let facts = read_facts(root)?;
+        if facts.is_empty() {
+            return Err(VlmError::Input(format!(
+                "{}: no frames in {FACTS}",
+                root.display()
+            )));
+        }
+        if let Some(f) = facts.iter().find(|f| f.frame >= dataset.len()) {
+            return Err(VlmError::Input(format!(
+                "{}: facts for frame {} of a dataset of {} frames",
+                root.display(),
+                f.frame,
+                dataset.len()
+            )));
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let examples = facts
+            .iter()
+            .flat_map(|f| examples(f, bins, &mut rng))
+            .collect();
+        Ok(MixtureData {
+            root: root.to_path_buf(),
+            dataset,
+            facts,
+            examples,
+            bins,
+        })
+    }
+
+    /// Every prompt and answer, and the location tokens, for training a tokenizer.
+    pub fn corpus(&self) -> Vec<String> {
+        let mut c: Vec<String> = self
+            .examples
+            .iter()
+            .flat_map(|e| [e.prompt.clone(), e.answer.clone()])
+            .chain(self.facts.iter().flat_map(|f| f.destinations.clone()))
+            .chain([DONE.to_string()])
+            .collect();
+        c.sort();
+        c.dedup();
+        c
+    }
+
+    /// The cameras the frames have, by name.
+    pub fn cameras(&self) -> Vec<String> {
+        self.dataset
+            .image_keys()
+            .iter()
+            .map(|k| k.strip_prefix(IMAGE_PREFIX).unwrap_or(k).to_string())
+            .collect()
+    }
+
+    /// A frame's image from `camera`, if the dataset has it.
+    pub fn image(&self, camera: &str, frame: usize) -> Result<Option<Image>> {
+        let Some(c) = self.cameras().iter().position(|k| k == camera) else {
+            return Ok(None);
+        };
+        let (data, (h, w)) = self
+            .dataset
+            .image(c, frame)
+            .map_err(|e| VlmError::Input(e.to_string()))?;
+        Ok(Some(Image::U8 {
+            height: h as usize,
+            width: w as usize,
+            data,
+        }))
+    }
+
+    /// The model's image tensors for one frame, `(1, 3, S, S)` per camera of `cfg`.
+    pub fn frame_images(&self, frame: usize, cfg: &VlmConfig, dev: &Device) -> Result<Vec<Tensor>> {
+        let s = cfg.image_size;
+        cfg.cameras
+            .iter()
+            .map(|cam| {
+                let chw = match self.image(cam, frame)? {
+                    Some(img) => image_to_model(&img, cam, s)?,
+                    None => missing_image(s),
+                };
+                Ok(Tensor::from_vec(chw, (1, 3, s, s), dev)?)
+            })
+            .collect()
+    }
+
+    /// A batch of questions as model inputs. No geometric augmentation: the answers are
+    /// positions in the images as rendered.
+    pub fn batch(
+        &self,
+        examples: &[&MixtureExample],
+        cfg: &VlmConfig,
+        tok: &PlannerTokenizer,
+    ) -> Result<VlmInputs> {
+        let (b, s) = (examples.len(), cfg.image_size);
+        let mut images = vec![Vec::with_capacity(b * 3 * s * s); cfg.cameras.len()];
+        let (mut ids, mut valid, mut is_target) = (Vec::new(), Vec::new(), Vec::new());
+        for ex in examples {
+            for (c, cam) in cfg.cameras.iter().enumerate() {
+                match self.image(cam, ex.frame)? {
+                    Some(img) => images[c].extend(image_to_model(&img, cam, s)?),
+                    None => images[c].extend(missing_image(s)),
+                }
+            }
+            let row = tok.row(
+                &ex.prompt,
+                &ex.answer,
+                cfg.max_prompt_len,
+                cfg.max_target_len,
+            )?;
+            ids.extend(row.ids);
+            valid.push(row.valid);
+            is_target.push(row.is_target);
+        }
+        let dev = Device::Cpu;
+        let l = cfg.max_prompt_len + cfg.max_target_len;
+        Ok(VlmInputs {
+            images: images
+                .into_iter()
+                .map(|v| Tensor::from_vec(v, (b, 3, s, s), &dev))
+                .collect::<candle_core::Result<_>>()?,
+            tokens: Tensor::from_vec(ids, (b, l), &dev)?,
+            valid,
+            is_target,
+        })
+    }
+}
+
+/// How a model's answers to held-out questions score, per skill.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct MixtureScores {
+    /// Correct answers / questions per skill (detect: the right label with IoU >= 0.5, or
+    /// `none` for an absent object; point: within 2 bins; the rest: exact).
+    pub accuracy: BTreeMap<String, (usize, usize)>,
+    /// Pointing error in pixels of the model's image, per camera: (sum, count) of answers that
+    /// decode to a point, and the count that do not.
+    pub point_px: BTreeMap<String, (f64, usize, usize)>,
+}
+
+impl MixtureScores {
+    /// Scores one answer to `ex` at image side `side` px.
+    pub fn add(&mut self, ex: &MixtureExample, got: &str, bins: usize, side: usize) {
+        let correct = match ex.skill {
+            Skill::Detect if ex.answer == "none" => got.trim() == "none",
+            Skill::Detect => {
+                let want = locations::decode_boxes(&ex.answer, bins);
+                let gotb = locations::decode_boxes(got, bins);
+                match (want.first(), gotb.first()) {
+                    (Some((w, wl)), Some((g, gl))) => wl == gl && locations::iou(w, g) >= 0.5,
+                    _ => false,
+                }
+            }
+            Skill::Point => {
+                let want = locations::decode_point(&ex.answer, bins);
+                let cam = ex.camera.clone().unwrap_or_default();
+                let e = self.point_px.entry(cam).or_default();
+                match (want, locations::decode_point(got, bins)) {
+                    (Some(w), Some(g)) => {
+                        let px =
+                            ((w[0] - g[0]).powi(2) + (w[1] - g[1]).powi(2)).sqrt() * side as f64;
+                        e.0 += px;
+                        e.1 += 1;
+                        px <= 2.0 * side as f64 / bins as f64
+                    }
+                    _ => {
+                        e.2 += 1;
+                        false
+                    }
+                }
+            }
+            _ => got.trim() == ex.answer,
+        };
+        let t = self
+            .accuracy
+            .entry(ex.skill.name().to_string())
+            .or_default();
+        t.0 += correct as usize;
+        t.1 += 1;
+    }
+
+    /// One line per skill, and the pointing error per camera.
+    pub fn summary(&self) -> String {
+        let mut s: Vec<String> = self
+            .accuracy
+            .iter()
+            .map(|(k, (c, n))| {
+                format!(
+                    "{k} {:.1}% ({c}/{n})",
+                    100.0 * *c as f64 / (*n).max(1) as f64
+                )
+            })
+            .collect();
+        for (cam, (sum, n, bad)) in &self.point_px {
+            s.push(format!(
+                "point error {} {:.2} px ({n} points, {bad} unreadable)",
+                camera_word(cam),
+                sum / (*n).max(1) as f64
+            ));
+        }
+        s.join("; ")
+    }
+}
+
+/// Scores `vlm` on up to `per_skill` held-out questions of each skill of `data` (greedy
+/// decoding, free: the answer is whatever the model writes).
+pub fn score(
+    vlm: &super::Vlm,
+    tok: &PlannerTokenizer,
+    data: &MixtureData,
+    per_skill: usize,
+) -> Result<MixtureScores> {
+    let mut scores = MixtureScores::default();
+    let mut taken: BTreeMap<Skill, usize> = BTreeMap::new();
+    for ex in &data.examples {
+        let n = taken.entry(ex.skill).or_default();
+        if *n >= per_skill {
+            continue;
+        }
+        *n += 1;
+        let images = data.frame_images(ex.frame, &vlm.cfg, vlm.device())?;
+        let ids = tok.prompt_ids(&ex.prompt, vlm.cfg.max_prompt_len)?;
+        let got = tok.decode(&vlm.generate(&images, &ids, tok.eos)?)?;
+        scores.add(ex, &got, data.bins, vlm.cfg.image_size);
+    }
+    Ok(scores)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn facts() -> FrameFacts {
+        let cams = ["base_0_rgb", "wrist_0_rgb"];
+        let obj = |name: &str, b: Option<FracBox>, at: Option<&str>| ObjectFacts {
+            name: name.into(),
+            boxes: cams.iter().map(|c| (c.to_string(), b)).collect(),
+            centres: cams
+                .iter()
+                .map(|c| {
+                    (
+                        c.to_string(),
+                        b.map(|b| [(b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0]),
+                    )
+                })
+                .collect(),
+            at: at.map(str::to_string),
+        };
+        FrameFacts {
+            frame: 3,
+            task: "bus the table".into(),
+            seed: 1,
+            tick: 40,
+            objects: vec![
+                obj("blue cup", Some([0.5, 0.6, 0.6, 0.7]), None),
+                obj("red bowl", Some([0.2, 0.1, 0.3, 0.2]), Some("dish bin")),
+                obj("green cup", None, None),
+            ],
+            absent: vec!["white cup".into()],
+            gripper: cams
+                .iter()
+                .map(|c| (c.to_string(), Some([0.5, 0.5])))
+                .collect(),
+            held: Some("blue cup".into()),
+            nearest: Some("blue cup".into()),
+            last: Some("pick up the blue cup".into()),
+            next: "put the blue cup in the dish bin".into(),
+            destinations: vec!["dish bin".into(), "trash can".into()],
+        }
+    }
+
+    #[test]
+    fn a_frame_gives_every_skill_with_answers_from_its_facts() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let ex = examples(&facts(), 64, &mut rng);
+        for skill in Skill::ALL {
+            assert!(
+                ex.iter().any(|e| e.skill == skill),
+                "{skill:?} missing: {ex:#?}"
+            );
+        }
+        let get = |prompt: &str| {
+            ex.iter()
+                .find(|e| e.prompt == prompt)
+                .map(|e| e.answer.as_str())
+        };
+        assert_eq!(
+            get("base : list"),
+            Some("red bowl ; blue cup"),
+            "left to right"
+        );
+        assert_eq!(get("base : detect white cup"), Some("none"));
+        assert_eq!(get("holding ?"), Some("blue cup"));
+        assert_eq!(
+            get("next : bus the table | last : pick up the blue cup"),
+            Some("put the blue cup in the dish bin")
+        );
+        // The one detect of an object in view decodes back to its box.
+        let d = ex
+            .iter()
+            .find(|e| e.skill == Skill::Detect && e.answer != "none")
+            .unwrap();
+        let (b, label) = &locations::decode_boxes(&d.answer, 64)[0];
+        let want = facts()
+            .objects
+            .iter()
+            .find(|o| &o.name == label)
+            .unwrap()
+            .boxes["base_0_rgb"];
+        assert!(locations::iou(b, &want.unwrap()) > 0.8, "{d:?}");
+        assert!(!ex
+            .iter()
+            .any(|e| e.prompt.contains("green cup") && e.skill == Skill::Detect));
+    }
+
+    #[test]
+    fn scores_count_a_right_box_a_near_point_and_exact_answers() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let ex = examples(&facts(), 64, &mut rng);
+        let mut s = MixtureScores::default();
+        for e in &ex {
+            s.add(e, &e.answer, 64, 96);
+        }
+        assert!(s.accuracy.values().all(|(c, n)| c == n), "{}", s.summary());
+        let mut wrong = MixtureScores::default();
+        for e in &ex {
+            wrong.add(e, "<loc0000><loc0000>", 64, 96);
+        }
+        assert!(
+            wrong.accuracy.values().all(|(c, _)| *c == 0),
+            "{}",
+            wrong.summary()
+        );
+        let (sum, n, _) = wrong.point_px["base_0_rgb"];
+        // Every object is over 0.2 of the side from the corner: 19 px at 96.
+        assert!(n == 1 && sum > 19.0, "{sum} px");
+    }
+}
