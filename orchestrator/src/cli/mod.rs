@@ -12,6 +12,7 @@ mod demo;
 mod eval;
 mod eval_actions;
 mod eval_planner;
+mod eval_vlm;
 mod mixture;
 mod pretrain_vlm;
 mod reference_check;
@@ -86,6 +87,8 @@ enum Command {
     Mixture(mixture::MixtureArgs),
     /// Pre-train the VLM (π0's vision tower and backbone) on a mixture from `pi0 mixture`.
     PretrainVlm(pretrain_vlm::PretrainVlmArgs),
+    /// Score a pre-trained VLM per skill on a held-out mixture.
+    EvalVlm(eval_vlm::EvalVlmArgs),
     /// Inspect LeRobot datasets.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
@@ -131,5 +134,6 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Dataset(c) => dataset::run(c),
         Command::Mixture(a) => mixture::run(a),
         Command::PretrainVlm(a) => pretrain_vlm::run(a),
+        Command::EvalVlm(a) => eval_vlm::run(a),
     }
 }

@@ -9,7 +9,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Args;
-use planner::vlm::mixture::{self, MixtureData};
+use planner::vlm::mixture;
 use planner::vlm::train::{DataSpec, PlannerRun, PlannerTrainConfig};
 use planner::vlm::VlmConfig;
 
@@ -18,7 +18,8 @@ pub struct PretrainVlmArgs {
     /// The training mixture (written by `pi0 mixture`).
     #[arg(long, required_unless_present = "resume")]
     data: Option<PathBuf>,
-    /// A held-out mixture (other layout seeds): validation loss and the final scores.
+    /// A held-out mixture (other layout seeds): validation loss and the final scores (a resumed
+    /// run keeps its own).
     #[arg(long)]
     val: Option<PathBuf>,
     /// π0 preset whose vision tower and backbone the VLM has (`small`, `tiny`, `pi0`).
@@ -27,8 +28,9 @@ pub struct PretrainVlmArgs {
     /// PaliGemma location bins per image side.
     #[arg(long, default_value_t = planner::vlm::locations::DEFAULT_BINS)]
     bins: usize,
-    #[arg(long, default_value_t = 4000)]
-    steps: u64,
+    /// Steps of the schedule (default 4000); with --resume, a larger value extends it.
+    #[arg(long)]
+    steps: Option<u64>,
     #[arg(long, default_value_t = 16)]
     batch: usize,
     /// Held-out questions scored per skill at the end (0: none).
@@ -42,12 +44,12 @@ pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
     let r = &a.run;
     let mut run = if r.resume {
         let mut run = PlannerRun::resume(&r.out)?;
-        run.cfg.steps = run.cfg.steps.max(a.steps);
+        run.cfg.steps = run.cfg.steps.max(a.steps.unwrap_or(0));
         run
     } else {
         let data = a.data.clone().context("--data names no mixture")?;
         let cfg = PlannerTrainConfig {
-            steps: a.steps,
+            steps: a.steps.unwrap_or(4000),
             batch: a.batch,
             peak_lr: r.lr,
             end_lr: r.lr * 0.1,
@@ -79,21 +81,21 @@ pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
         run.out.display()
     );
     super::train::drive(&mut run, r, " (EMA weights in ema/)")?;
-    let (Some(val), true) = (&a.val, a.score_per_skill > 0) else {
+    let planner::vlm::train::RunData::Mixture {
+        val: Some(held_out),
+        ..
+    } = &run.data
+    else {
         return Ok(ExitCode::SUCCESS);
     };
+    if a.score_per_skill == 0 {
+        return Ok(ExitCode::SUCCESS);
+    }
     let ema = run.out.join("latest/ema");
     let (vlm, _) = planner::vlm::checkpoint::load(&ema, &low_level::device::default())?;
     let tok = planner::vlm::PlannerTokenizer::from_file(&ema.join("tokenizer.json"))?;
-    let bins = match &run.data {
-        planner::vlm::train::RunData::Mixture { train, .. } => train.bins,
-        planner::vlm::train::RunData::Planner(_) => {
-            anyhow::bail!("{} is a planner run", r.out.display())
-        }
-    };
-    let held_out = MixtureData::open(val, bins, r.seed ^ 0x5c0e)?;
     let t0 = std::time::Instant::now();
-    let scores = mixture::score(&vlm, &tok, &held_out, a.score_per_skill)?;
+    let scores = mixture::score(&vlm, &tok, held_out, a.score_per_skill)?;
     let path = run.out.join("mixture_scores.json");
     std::fs::write(&path, serde_json::to_string_pretty(&scores)?)
         .with_context(|| format!("writing {}", path.display()))?;

@@ -28,7 +28,8 @@ pub struct TrainArgs {
     init: Option<PathBuf>,
     /// Start a fresh model's vision tower, projector, embedding and backbone (and take the
     /// tokenizer) from a pre-trained VLM (`pi0 pretrain-vlm`'s output, e.g. its `latest/ema`,
-    /// or a PaliGemma folder at this preset's shapes); the action expert starts fresh.
+    /// or a PaliGemma single-file `model.safetensors` folder at this preset's shapes); the
+    /// action expert starts fresh.
     #[arg(long, conflicts_with_all = ["init", "tokenizer"])]
     init_vlm: Option<PathBuf>,
     #[command(flatten)]

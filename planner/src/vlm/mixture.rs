@@ -61,6 +61,13 @@ pub struct FrameFacts {
     pub destinations: Vec<String>,
 }
 
+impl FrameFacts {
+    /// The cameras the facts cover (every per-camera map has these keys).
+    pub fn cameras(&self) -> impl Iterator<Item = &String> {
+        self.gripper.keys()
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ObjectFacts {
     pub name: String,
@@ -144,7 +151,7 @@ pub fn examples<R: Rng>(f: &FrameFacts, bins: usize, rng: &mut R) -> Vec<Mixture
             answer,
         })
     };
-    for camera in f.gripper.keys() {
+    for camera in f.cameras() {
         let cam = camera_word(camera);
         let seen: Vec<(&ObjectFacts, FracBox)> = f
             .objects
@@ -274,7 +281,8 @@ impl MixtureData {
             .iter()
             .flat_map(|e| [e.prompt.clone(), e.answer.clone()])
             .chain(self.facts.iter().flat_map(|f| f.destinations.clone()))
-            .chain([DONE.to_string()])
+            // The planner's prompt words, for the planner that fine-tunes from this VLM.
+            .chain([super::text::prompt(DONE, &[], &[]), ",".into()])
             .collect();
         c.sort();
         c.dedup();
@@ -438,26 +446,29 @@ impl MixtureScores {
     }
 }
 
-/// Scores `vlm` on up to `per_skill` held-out questions of each skill of `data` (greedy
-/// decoding, free: the answer is whatever the model writes).
+/// Scores `vlm` on `per_skill` held-out questions of each skill of `data`, spread evenly over
+/// the whole set (so over all its layouts), by greedy decoding, free: the answer is whatever
+/// the model writes.
 pub fn score(
     vlm: &super::Vlm,
     tok: &PlannerTokenizer,
     data: &MixtureData,
     per_skill: usize,
 ) -> Result<MixtureScores> {
-    let mut scores = MixtureScores::default();
-    let mut taken: BTreeMap<Skill, usize> = BTreeMap::new();
+    let mut by_skill: BTreeMap<Skill, Vec<&MixtureExample>> = BTreeMap::new();
     for ex in &data.examples {
-        let n = taken.entry(ex.skill).or_default();
-        if *n >= per_skill {
-            continue;
+        by_skill.entry(ex.skill).or_default().push(ex);
+    }
+    let mut scores = MixtureScores::default();
+    for all in by_skill.values() {
+        let n = per_skill.min(all.len());
+        for k in 0..n {
+            let ex = all[k * all.len() / n];
+            let images = data.frame_images(ex.frame, &vlm.cfg, vlm.device())?;
+            let ids = tok.prompt_ids(&ex.prompt, vlm.cfg.max_prompt_len)?;
+            let got = tok.decode(&vlm.generate(&images, &ids, tok.eos)?)?;
+            scores.add(ex, &got, data.bins, vlm.cfg.image_size);
         }
-        *n += 1;
-        let images = data.frame_images(ex.frame, &vlm.cfg, vlm.device())?;
-        let ids = tok.prompt_ids(&ex.prompt, vlm.cfg.max_prompt_len)?;
-        let got = tok.decode(&vlm.generate(&images, &ids, tok.eos)?)?;
-        scores.add(ex, &got, data.bins, vlm.cfg.image_size);
     }
     Ok(scores)
 }

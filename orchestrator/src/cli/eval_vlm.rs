@@ -1,0 +1,48 @@
+//! `pi0 eval-vlm`: a pre-trained VLM's per-skill scores on a held-out mixture (`pi0 mixture` on
+//! other seeds): detection, pointing error in pixels per camera, listing, VQA, next command.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Args;
+use planner::vlm::mixture::{self, MixtureData};
+
+#[derive(Debug, Args)]
+pub struct EvalVlmArgs {
+    /// A VLM checkpoint folder (`pi0 pretrain-vlm`'s `latest/ema`, or a `step_N/ema`).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// A held-out mixture.
+    #[arg(long)]
+    data: PathBuf,
+    /// The location bins the VLM was trained with.
+    #[arg(long, default_value_t = planner::vlm::locations::DEFAULT_BINS)]
+    bins: usize,
+    /// Questions scored per skill, spread over the whole mixture.
+    #[arg(long, default_value_t = 100)]
+    per_skill: usize,
+    /// Where to write the scores as JSON.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+pub fn run(a: EvalVlmArgs) -> anyhow::Result<ExitCode> {
+    let (vlm, _) = planner::vlm::checkpoint::load(&a.checkpoint, &low_level::device::default())?;
+    let tok = planner::vlm::PlannerTokenizer::from_file(&a.checkpoint.join("tokenizer.json"))?;
+    let data = MixtureData::open(&a.data, a.bins, 0)?;
+    let t0 = std::time::Instant::now();
+    let scores = mixture::score(&vlm, &tok, &data, a.per_skill)?;
+    println!(
+        "{} on {} ({:.0} s): {}",
+        a.checkpoint.display(),
+        a.data.display(),
+        t0.elapsed().as_secs_f64(),
+        scores.summary()
+    );
+    if let Some(out) = &a.out {
+        std::fs::write(out, serde_json::to_string_pretty(&scores)?)
+            .with_context(|| format!("writing {}", out.display()))?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
