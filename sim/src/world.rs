@@ -356,23 +356,25 @@ impl World {
         self.layout.outcome(cmd, start, &self.task_state())
     }
 
-    /// Moves an object to a pose, at rest (for tests and hand-placed configurations).
-    pub fn set_object_pose(&mut self, name: &str, pos: [f64; 3]) -> Result<(), SimError> {
-        let index = self
-            .layout
-            .objects
+    /// The index of a layout object, or an error naming the scene's objects.
+    fn object_index(&self, name: &str) -> Result<usize, SimError> {
+        let objects = &self.layout.objects;
+        objects
             .iter()
             .position(|o| o.name == name)
             .ok_or_else(|| SimError::UnknownObject {
                 name: name.to_string(),
-                known: self
-                    .layout
-                    .objects
+                known: objects
                     .iter()
                     .map(|o| o.name.as_str())
                     .collect::<Vec<_>>()
                     .join(", "),
-            })?;
+            })
+    }
+
+    /// Moves an object to a pose, at rest (for tests and hand-placed configurations).
+    pub fn set_object_pose(&mut self, name: &str, pos: [f64; 3]) -> Result<(), SimError> {
+        let index = self.object_index(name)?;
         let adr = self.ids.objects[index].0;
         let model = self.data.model_clone();
         let dof = model.jnt_dofadr()[model
@@ -402,8 +404,8 @@ impl World {
     /// Points on an object's surface, in world coordinates, that bound its silhouette from
     /// any viewpoint: a box's corners, a cylinder's rims, and a sphere or capsule sampled
     /// every 15 degrees (its outline is then found to a fraction of a pixel).
-    pub fn object_surface(&self, name: &str) -> Option<Vec<[f64; 3]>> {
-        let index = self.layout.objects.iter().position(|o| o.name == name)?;
+    pub fn object_surface(&self, name: &str) -> Result<Vec<[f64; 3]>, SimError> {
+        let index = self.object_index(name)?;
         let geom = self.ids.objects[index].1;
         let model = self.data.model();
         let size = model.geom_size()[geom];
@@ -447,16 +449,14 @@ impl World {
                     .collect()
             }
         };
-        Some(
-            local
-                .iter()
-                .map(|l| {
-                    std::array::from_fn(|r| {
-                        pos[r] + m[3 * r] * l[0] + m[3 * r + 1] * l[1] + m[3 * r + 2] * l[2]
-                    })
+        Ok(local
+            .iter()
+            .map(|l| {
+                std::array::from_fn(|r| {
+                    pos[r] + m[3 * r] * l[0] + m[3 * r + 1] * l[1] + m[3 * r + 2] * l[2]
                 })
-                .collect(),
-        )
+            })
+            .collect())
     }
 
     /// An object's box in a camera's `width` x `height` image, clipped to it; `None` when it is
@@ -469,18 +469,7 @@ impl World {
         height: u32,
     ) -> Result<Option<PixelBox>, SimError> {
         let cam = self.camera(camera)?;
-        let surface = self
-            .object_surface(object)
-            .ok_or_else(|| SimError::UnknownObject {
-                name: object.to_string(),
-                known: self
-                    .layout
-                    .objects
-                    .iter()
-                    .map(|o| o.name.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", "),
-            })?;
+        let surface = self.object_surface(object)?;
         Ok(cam
             .bound(&surface, width, height)
             .and_then(|b| b.clipped(width, height)))

@@ -47,13 +47,7 @@ pub fn run(a: CollectArgs) -> anyhow::Result<ExitCode> {
     let task: sim::TaskKind = a.task.parse()?;
     let spec = orchestrator::recording::dataset_spec(a.image_size, 0);
     let mut writer = DatasetWriter::create(&a.out, spec)?;
-    let bar = ProgressBar::new(a.episodes as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{bar:30} {pos}/{len} episodes  {msg}  [{elapsed_precise} < {eta}]",
-        )
-        .expect("valid template"),
-    );
+    let bar = episodes_bar(a.episodes);
     let start = std::time::Instant::now();
     let mut seeds = Vec::new();
     let mut skipped = Vec::new();
@@ -123,6 +117,18 @@ pub fn run(a: CollectArgs) -> anyhow::Result<ExitCode> {
         skipped
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// A bar over episodes, for the commands that write them.
+pub(super) fn episodes_bar(episodes: usize) -> ProgressBar {
+    let bar = ProgressBar::new(episodes as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} episodes  {msg}  [{elapsed_precise} < {eta}]",
+        )
+        .expect("valid template"),
+    );
+    bar
 }
 
 pub(super) fn dir_size(dir: &std::path::Path) -> u64 {

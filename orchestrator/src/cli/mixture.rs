@@ -9,7 +9,6 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use low_level::lerobot::dataset::{DatasetWriter, Frame};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -60,13 +59,7 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
         std::fs::File::create(&facts_path)
             .with_context(|| format!("creating {}", facts_path.display()))?,
     );
-    let bar = ProgressBar::new(a.episodes as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{bar:30} {pos}/{len} episodes  {msg}  [{elapsed_precise} < {eta}]",
-        )
-        .expect("valid template"),
-    );
+    let bar = super::collect::episodes_bar(a.episodes);
     let start = std::time::Instant::now();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
     let size = a.image_size;

@@ -6,7 +6,6 @@
 
 use std::path::PathBuf;
 
-use candle_core::{Device, Tensor};
 use low_level::lerobot::dataset::{LeRobotDataset, IMAGE_PREFIX};
 use low_level::transforms::preprocess::{image_to_model, Image};
 use rand::Rng;
@@ -204,7 +203,7 @@ impl PlannerData {
     ) -> Result<VlmInputs> {
         let (b, s) = (examples.len(), cfg.image_size);
         let mut images = vec![Vec::with_capacity(b * 3 * s * s); cfg.cameras.len()];
-        let (mut ids, mut valid, mut is_target) = (Vec::new(), Vec::new(), Vec::new());
+        let mut rows = Vec::with_capacity(b);
         for ex in examples {
             let blank = image_dropout > 0.0 && rng.gen_bool(image_dropout.min(1.0));
             for (c, img) in self.images(ex, cfg)?.into_iter().enumerate() {
@@ -231,20 +230,8 @@ impl PlannerData {
             }
             let prompt = text::prompt(&ex.task, &ex.objects, &ex.finished);
             let row = tok.row(&prompt, &ex.target, cfg.max_prompt_len, cfg.max_target_len)?;
-            ids.extend(row.ids);
-            valid.push(row.valid);
-            is_target.push(row.is_target);
+            rows.push(row);
         }
-        let dev = Device::Cpu;
-        let l = cfg.max_prompt_len + cfg.max_target_len;
-        Ok(VlmInputs {
-            images: images
-                .into_iter()
-                .map(|v| Tensor::from_vec(v, (b, 3, s, s), &dev))
-                .collect::<candle_core::Result<_>>()?,
-            tokens: Tensor::from_vec(ids, (b, l), &dev)?,
-            valid,
-            is_target,
-        })
+        VlmInputs::assemble(images, rows, s)
     }
 }

@@ -339,7 +339,7 @@ impl MixtureData {
     ) -> Result<VlmInputs> {
         let (b, s) = (examples.len(), cfg.image_size);
         let mut images = vec![Vec::with_capacity(b * 3 * s * s); cfg.cameras.len()];
-        let (mut ids, mut valid, mut is_target) = (Vec::new(), Vec::new(), Vec::new());
+        let mut rows = Vec::with_capacity(b);
         for ex in examples {
             for (c, cam) in cfg.cameras.iter().enumerate() {
                 match self.image(cam, ex.frame)? {
@@ -353,21 +353,9 @@ impl MixtureData {
                 cfg.max_prompt_len,
                 cfg.max_target_len,
             )?;
-            ids.extend(row.ids);
-            valid.push(row.valid);
-            is_target.push(row.is_target);
+            rows.push(row);
         }
-        let dev = Device::Cpu;
-        let l = cfg.max_prompt_len + cfg.max_target_len;
-        Ok(VlmInputs {
-            images: images
-                .into_iter()
-                .map(|v| Tensor::from_vec(v, (b, 3, s, s), &dev))
-                .collect::<candle_core::Result<_>>()?,
-            tokens: Tensor::from_vec(ids, (b, l), &dev)?,
-            valid,
-            is_target,
-        })
+        VlmInputs::assemble(images, rows, s)
     }
 }
 

@@ -66,6 +66,33 @@ pub struct VlmInputs {
 }
 
 impl VlmInputs {
+    /// A CPU batch from each camera's images, concatenated CHW `S` x `S` per example, and each
+    /// example's text row laid out by `PlannerTokenizer::row`.
+    pub fn assemble(
+        images: Vec<Vec<f32>>,
+        rows: Vec<super::text::TextRow>,
+        image_size: usize,
+    ) -> Result<VlmInputs> {
+        let (b, s) = (rows.len(), image_size);
+        let l = rows.first().map_or(0, |r| r.ids.len());
+        let dev = Device::Cpu;
+        let (mut ids, mut valid, mut is_target) = (Vec::new(), Vec::new(), Vec::new());
+        for row in rows {
+            ids.extend(row.ids);
+            valid.push(row.valid);
+            is_target.push(row.is_target);
+        }
+        Ok(VlmInputs {
+            images: images
+                .into_iter()
+                .map(|v| Tensor::from_vec(v, (b, 3, s, s), &dev))
+                .collect::<candle_core::Result<_>>()?,
+            tokens: Tensor::from_vec(ids, (b, l), &dev)?,
+            valid,
+            is_target,
+        })
+    }
+
     pub fn to_device(&self, dev: &Device) -> Result<VlmInputs> {
         Ok(VlmInputs {
             images: low_level::device::moved(&self.images, dev)?,
