@@ -11,7 +11,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 
-use planner::{CommandSource, Ended, Flat, Human, HumanQueue, Oracle, PlanContext, Proposal};
+use planner::vlm::progress::ProgressJudge;
+use planner::{Flat, Human, HumanQueue, Issued, Oracle, PlanContext, Privileged, Proposal, Source};
 use serde::{Deserialize, Serialize};
 use sim::{Command, Observation, Outcome, TaskState, World};
 
@@ -49,11 +50,11 @@ impl Condition {
         person: Option<HumanQueue>,
         planner: &PlannerSpec,
         models: &Models,
-    ) -> anyhow::Result<Box<dyn CommandSource>> {
+    ) -> anyhow::Result<Source> {
         Ok(match (self, person) {
-            (Condition::Flat, _) => Box::new(Flat),
-            (Condition::Human, Some(queue)) => Box::new(Human::new(queue)),
-            (Condition::Human, None) => Box::new(Oracle::as_human()),
+            (Condition::Flat, _) => Flat.into(),
+            (Condition::Human, Some(queue)) => Human::new(queue).into(),
+            (Condition::Human, None) => Oracle::as_human().into(),
             (Condition::Hl, _) => planner.source(models)?,
         })
     }
@@ -86,6 +87,59 @@ pub struct EpisodeConfig {
     /// Pace the simulation at the robot's 20 Hz instead of as fast as it goes, so that a person
     /// typing commands watches the robot at its real speed.
     pub realtime: bool,
+    /// What decides that the command in force is finished.
+    pub progress: Progress,
+}
+
+/// What decides that the command in force is finished: the task's predicates on the world's
+/// state, or a VLM's answers from the cameras (`--progress vlm`, the default under `hl`: the
+/// planner then decides from observations alone). Under `vlm` the predicates are still
+/// evaluated beside it, for the report's disagreement count and for scoring.
+#[derive(Clone, Default)]
+pub enum Progress {
+    #[default]
+    Privileged,
+    Vlm(Arc<ProgressJudge>),
+}
+
+impl Progress {
+    pub fn name(&self) -> String {
+        match self {
+            Progress::Privileged => "privileged".into(),
+            Progress::Vlm(j) => j.name(),
+        }
+    }
+}
+
+impl std::fmt::Debug for Progress {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.name())
+    }
+}
+
+impl Serialize for Progress {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&self.name())
+    }
+}
+
+/// How the progress judge did: its checks and how often the privileged predicates disagreed.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct ProgressCounts {
+    /// `privileged` or the VLM that judged.
+    pub judge: String,
+    /// Decision points at which the command in force was judged.
+    pub checks: usize,
+    /// The judge said finished, the predicate not.
+    pub early: usize,
+    /// The predicate said finished, the judge not.
+    pub late: usize,
+}
+
+impl ProgressCounts {
+    pub fn disagreements(&self) -> usize {
+        self.early + self.late
+    }
 }
 
 impl EpisodeConfig {
@@ -100,6 +154,7 @@ impl EpisodeConfig {
             stall_ticks: 200,
             replan_chunks: 0,
             realtime: false,
+            progress: Progress::Privileged,
         }
     }
 }
@@ -205,6 +260,9 @@ pub struct EpisodeReport {
     pub policy_ms_mean: f64,
     /// What the commanded segments did: approaches, grasps, lifts, drops, places, time-outs.
     pub segments: SegmentCounts,
+    /// Whether the source reads the world's state (the oracle) or decides from observations.
+    pub source_privileged: bool,
+    pub progress: ProgressCounts,
 }
 
 /// Live events, in order, for stores and subscribers.
@@ -308,7 +366,7 @@ struct Active {
 pub fn run(
     cfg: &EpisodeConfig,
     policy: &mut LowLevel,
-    source: &mut dyn CommandSource,
+    source: &mut Source,
     stop: &AtomicBool,
     on_event: impl FnMut(&Event),
 ) -> anyhow::Result<EpisodeReport> {
@@ -319,7 +377,7 @@ pub fn run(
 pub fn run_observed(
     cfg: &EpisodeConfig,
     policy: &mut LowLevel,
-    source: &mut dyn CommandSource,
+    source: &mut Source,
     stop: &AtomicBool,
     mut observer: impl EpisodeObserver,
 ) -> anyhow::Result<EpisodeReport> {
@@ -334,14 +392,11 @@ pub struct Episode<'a> {
     cfg: &'a EpisodeConfig,
     world: World,
     policy: &'a mut LowLevel,
-    source: &'a mut dyn CommandSource,
+    source: &'a mut Source,
     started: Instant,
     prompt: String,
     /// The size observations are rendered at for the low level.
     image_size: u32,
-    /// The layout's objects and commands, as the command source is told them.
-    objects: Vec<String>,
-    vocabulary: Vec<String>,
     replan_chunks: usize,
     log: Vec<CommandLog>,
     active: Option<Active>,
@@ -353,6 +408,7 @@ pub struct Episode<'a> {
     /// A `waiting` event has been sent since the last command.
     waiting: bool,
     segments: SegmentCounts,
+    progress: ProgressCounts,
 }
 
 impl<'a> Episode<'a> {
@@ -360,7 +416,7 @@ impl<'a> Episode<'a> {
     pub fn start(
         cfg: &'a EpisodeConfig,
         policy: &'a mut LowLevel,
-        source: &'a mut dyn CommandSource,
+        source: &'a mut Source,
         observer: &mut impl EpisodeObserver,
     ) -> anyhow::Result<Episode<'a>> {
         let started = Instant::now();
@@ -372,18 +428,6 @@ impl<'a> Episode<'a> {
             seed: cfg.seed,
             prompt: prompt.clone(),
         });
-        let objects = world
-            .layout()
-            .objects
-            .iter()
-            .map(|o| o.name.clone())
-            .collect();
-        let vocabulary = world
-            .layout()
-            .vocabulary()
-            .iter()
-            .map(|c| c.to_string())
-            .collect();
         let replan_chunks = if cfg.replan_chunks > 0 {
             cfg.replan_chunks
         } else {
@@ -398,8 +442,6 @@ impl<'a> Episode<'a> {
             source,
             started,
             prompt,
-            objects,
-            vocabulary,
             replan_chunks,
             log: Vec::new(),
             active: None,
@@ -408,6 +450,10 @@ impl<'a> Episode<'a> {
             policy_ms: 0.0,
             waiting: false,
             segments: SegmentCounts::default(),
+            progress: ProgressCounts {
+                judge: cfg.progress.name(),
+                ..Default::default()
+            },
         })
     }
 
@@ -472,10 +518,11 @@ impl<'a> Episode<'a> {
         &mut self,
         observer: &mut impl EpisodeObserver,
     ) -> anyhow::Result<Option<EndReason>> {
-        let (done, stalled, replan) = match &self.active {
-            None => (false, false, false),
+        let policy_finished = self.active.as_ref().is_some_and(|a| a.policy_finished);
+        let done = policy_finished || self.judge_finished()?;
+        let (stalled, replan) = match &self.active {
+            None => (false, false),
             Some(a) => (
-                a.policy_finished || predicate(&self.world, a) == Some(Outcome::Done),
                 self.world.tick() - a.progress_tick >= self.cfg.stall_ticks,
                 self.replan_chunks > 0 && a.chunks >= self.replan_chunks,
             ),
@@ -483,11 +530,23 @@ impl<'a> Episode<'a> {
         if !(self.active.is_none() || done || stalled || replan) {
             return Ok(None);
         }
-        let ctx = self.plan_context(done)?;
-        let proposal = self
-            .source
-            .propose(&ctx)
-            .with_context(|| format!("the {} command source", self.source.name()))?;
+        let proposal = match &mut *self.source {
+            Source::Oracle(o) => o.propose(&Privileged {
+                next: self.world.oracle_next().map(|c| c.to_string()),
+            }),
+            Source::Observing(s) => {
+                let ctx = plan_context(
+                    &mut self.world,
+                    &self.prompt,
+                    &self.log,
+                    self.active.as_ref(),
+                    s.image_size(),
+                    done,
+                )?;
+                s.propose(&ctx)
+                    .with_context(|| format!("the {} command source", s.name()))?
+            }
+        };
         match proposal {
             Proposal::Command(text) => {
                 let same = self.active.as_ref().is_some_and(|a| a.text == text);
@@ -528,29 +587,31 @@ impl<'a> Episode<'a> {
         Ok(None)
     }
 
-    /// What the command source is shown at a decision point.
-    fn plan_context(&mut self, current_done: bool) -> anyhow::Result<PlanContext> {
-        let images = match self.source.image_size() {
-            Some(s) => crate::policies::model_images(self.world.observe(s, s)?),
-            None => Default::default(),
+    /// Whether the command in force is finished, by the episode's progress judge; under a VLM
+    /// judge the predicate's verdict is counted beside it.
+    fn judge_finished(&mut self) -> anyhow::Result<bool> {
+        let Some(a) = &self.active else {
+            return Ok(false);
         };
-        Ok(PlanContext {
-            task_prompt: self.prompt.clone(),
-            history: self
-                .log
-                .iter()
-                .map(|c| Ended {
-                    text: c.text.clone(),
-                    done: c.outcome == Some(Outcome::Done),
-                })
-                .collect(),
-            current: self.active.as_ref().map(|a| a.text.clone()),
-            current_done,
-            objects: self.objects.clone(),
-            vocabulary: self.vocabulary.clone(),
-            oracle_next: self.world.oracle_next().map(|c| c.to_string()),
-            images,
-        })
+        let predicate_done = predicate(&self.world, a) == Some(Outcome::Done);
+        let judge = match &self.cfg.progress {
+            Progress::Privileged => return Ok(predicate_done),
+            Progress::Vlm(j) => j.clone(),
+        };
+        let s = judge.image_size();
+        let images = crate::policies::model_images(self.world.observe(s, s)?);
+        let Some(done) = judge
+            .finished(&a.text, &images)
+            .context("the progress judge")?
+        else {
+            // Not a command the judge can check (the task prompt under `flat`).
+            return Ok(predicate_done);
+        };
+        let p = &mut self.progress;
+        p.checks += 1;
+        p.early += (done && !predicate_done) as usize;
+        p.late += (!done && predicate_done) as usize;
+        Ok(done)
     }
 
     /// Puts `text` in force.
@@ -722,6 +783,8 @@ impl<'a> Episode<'a> {
                 0.0
             },
             segments: self.segments,
+            source_privileged: self.source.is_privileged(),
+            progress: self.progress,
         };
         match error {
             None => Ok(report),
@@ -731,6 +794,43 @@ impl<'a> Episode<'a> {
             })),
         }
     }
+}
+
+/// What an observing command source is shown at a decision point: the task, the commands
+/// issued with how long each ran, the cameras at `image_size` (if it looks), the judge's verdict.
+/// Nothing of the world's state.
+fn plan_context(
+    world: &mut World,
+    prompt: &str,
+    log: &[CommandLog],
+    active: Option<&Active>,
+    image_size: Option<u32>,
+    current_finished: bool,
+) -> anyhow::Result<PlanContext> {
+    let images = match image_size {
+        Some(s) => crate::policies::model_images(world.observe(s, s)?),
+        None => Default::default(),
+    };
+    let seconds = |from: u64, to: u64| to.saturating_sub(from) as f64 / sim::CONTROL_HZ;
+    let mut issued: Vec<Issued> = log
+        .iter()
+        .map(|c| Issued {
+            text: c.text.clone(),
+            seconds: seconds(c.start_tick, c.end_tick),
+        })
+        .collect();
+    if let Some(a) = active {
+        issued.push(Issued {
+            text: a.text.clone(),
+            seconds: seconds(a.start_tick, world.tick()),
+        });
+    }
+    Ok(PlanContext {
+        task_prompt: prompt.to_string(),
+        issued,
+        current_finished,
+        images,
+    })
 }
 
 /// The predicate's outcome of the active command, if its text is a command of the task.

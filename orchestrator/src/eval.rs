@@ -2,7 +2,8 @@
 //! the same seeded layouts, the task progress (mean score) and the language-following accuracy
 //! (commands whose outcome matched their object and destination / commands with a predicate) per
 //! episode, then means with 95% intervals over episodes. Automated runs: under `human` the oracle
-//! plays the expert human; under `hl` the oracle stands in for the planner until the VLM lands.
+//! plays the expert human; under `hl` the planner decides, and by default a VLM judges from the
+//! cameras when a command is finished (`progress`), its verdicts counted against the predicates.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -15,7 +16,7 @@ use sim::TaskKind;
 
 use crate::episode::{self, Condition, EndReason, EpisodeConfig, EpisodeReport};
 use crate::models::Models;
-use crate::planners::PlannerSpec;
+use crate::planners::{PlannerSpec, ProgressSpec};
 use crate::policies::PolicySpec;
 use crate::segment::SegmentCounts;
 
@@ -30,6 +31,9 @@ pub struct EvalSpec {
     pub policy: String,
     /// The `hl` condition's planner spec (`crate::planners`).
     pub planner: String,
+    /// The progress judge (`crate::planners::ProgressSpec`) for every condition; `None`: each
+    /// condition's default (`ProgressSpec::default_for`).
+    pub progress: Option<String>,
     pub max_steps: u64,
     /// Actions executed from each chunk before the policy is asked again.
     pub n_exec: usize,
@@ -52,6 +56,7 @@ pub struct EpisodeResult {
     pub ticks: u64,
     pub wall_s: f64,
     pub error: Option<String>,
+    pub progress: episode::ProgressCounts,
 }
 
 /// A mean over episodes with its 95% interval (Student t; clipped to [0, 1]).
@@ -118,6 +123,8 @@ pub struct Cell {
     pub language_following: Option<Stat>,
     /// What the commanded segments of every episode did, summed.
     pub segments: SegmentCounts,
+    /// Who judged commands finished, and how often the predicates disagreed, summed.
+    pub judged: episode::ProgressCounts,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -154,6 +161,21 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
         .iter()
         .map(|&c| Ok((c, c.source(None, &planner, &models)?.name().to_string())))
         .collect::<anyhow::Result<Vec<_>>>()?;
+    let given: Option<ProgressSpec> = spec
+        .progress
+        .as_deref()
+        .map(|p| p.parse().map_err(|e| anyhow::anyhow!("--progress: {e}")))
+        .transpose()?;
+    let judges: Vec<(Condition, episode::Progress)> = spec
+        .conditions
+        .iter()
+        .map(|&c| {
+            let p = given
+                .clone()
+                .unwrap_or_else(|| ProgressSpec::default_for(c, &planner));
+            Ok((c, p.progress(&planner, &models)?))
+        })
+        .collect::<anyhow::Result<_>>()?;
     let started = Instant::now();
     let mut work = Vec::new();
     for &task in &spec.tasks {
@@ -174,7 +196,12 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
                 let Some(&(task, condition, seed)) = work.get(i) else {
                     break;
                 };
-                let r = one(spec, &policy, &planner, &models, task, condition, seed);
+                let judge = judges
+                    .iter()
+                    .find(|(c, _)| *c == condition)
+                    .map(|(_, j)| j.clone())
+                    .unwrap_or_default();
+                let r = one(spec, &policy, &planner, judge, &models, task, condition, seed);
                 results.lock().unwrap_or_else(|p| p.into_inner())[i] = Some(r);
                 tick(done.fetch_add(1, Ordering::Relaxed) + 1, total);
             });
@@ -210,6 +237,21 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
                     s.merge(&e.segments);
                     s
                 }),
+                judged: mine.iter().fold(
+                    episode::ProgressCounts {
+                        judge: judges
+                            .iter()
+                            .find(|(c, _)| *c == condition)
+                            .map_or_else(String::new, |(_, j)| j.name()),
+                        ..Default::default()
+                    },
+                    |mut p, e| {
+                        p.checks += e.progress.checks;
+                        p.early += e.progress.early;
+                        p.late += e.progress.late;
+                        p
+                    },
+                ),
             });
         }
     }
@@ -222,10 +264,12 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
     })
 }
 
+#[allow(clippy::too_many_arguments)]
 fn one(
     spec: &EvalSpec,
     policy: &PolicySpec,
     planner: &PlannerSpec,
+    progress: episode::Progress,
     models: &Models,
     task: TaskKind,
     condition: Condition,
@@ -234,11 +278,12 @@ fn one(
     let mut cfg = EpisodeConfig::new(task.name(), condition, seed);
     cfg.max_steps = spec.max_steps;
     cfg.n_exec = spec.n_exec;
+    cfg.progress = progress;
     let stop = episode::stop_flag();
     let report: anyhow::Result<EpisodeReport> = (|| {
         let mut policy = policy.low_level(models)?;
         let mut source = condition.source(None, planner, models)?;
-        episode::run(&cfg, &mut policy, source.as_mut(), &stop, |_| {})
+        episode::run(&cfg, &mut policy, &mut source, &stop, |_| {})
     })();
     match report {
         Ok(r) => EpisodeResult {
@@ -253,6 +298,7 @@ fn one(
             ticks: r.ticks,
             wall_s: r.wall_s,
             error: None,
+            progress: r.progress,
         },
         // A failed episode counts as failed, not scored; its partial report still says how far
         // it got.
@@ -272,6 +318,7 @@ fn one(
                 ticks: partial.map_or(0, |r| r.ticks),
                 wall_s: partial.map_or(0.0, |r| r.wall_s),
                 error: Some(format!("{e:#}")),
+                progress: partial.map_or_else(Default::default, |r| r.progress.clone()),
             }
         }
     }
@@ -351,6 +398,28 @@ pub fn markdown(r: &EvalResults) -> String {
         crate::segment::APPROACH_M * 100.0,
         crate::segment::LIFT_M * 100.0
     ));
+    out.push_str(
+        "\nWho judged a command finished, and how often the task's predicates disagreed at the \
+         decision points it judged (early: the judge said finished, the predicate not; late: the \
+         reverse):\n\n| task | condition | judge | checks | agree | early | late |\n\
+         | --- | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for c in &r.cells {
+        let p = &c.judged;
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} |\n",
+            c.task,
+            c.condition.name(),
+            p.judge,
+            p.checks,
+            match p.checks {
+                0 => "n/a".to_string(),
+                n => format!("{:.1}%", 100.0 * (n - p.disagreements()) as f64 / n as f64),
+            },
+            p.early,
+            p.late
+        ));
+    }
     out.push_str("\nCommand sources:\n");
     for (c, s) in &r.sources {
         out.push_str(&format!("- `{}`: {s}\n", c.name()));

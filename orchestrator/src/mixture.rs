@@ -21,13 +21,14 @@ fn frac_point(cam: &sim::Pinhole, p: [f64; 3], size: u32) -> Option<[f64; 2]> {
     ((0.0..s).contains(&x) && (0.0..s).contains(&y)).then(|| [y / s, x / s])
 }
 
-/// The facts of `world` now, for frame `frame` of the mixture rendered at `size` px, `last` the
-/// command finished most recently.
+/// The facts of `world` now, for frame `frame` of the mixture rendered at `size` px, with the
+/// commands `issued` so far; `decision`: the last of them has just ended.
 pub fn frame_facts(
     world: &World,
     frame: usize,
     size: u32,
-    last: Option<&str>,
+    issued: &[planner::Issued],
+    decision: bool,
 ) -> Result<FrameFacts, sim::SimError> {
     let layout = world.layout();
     let state = world.task_state();
@@ -85,7 +86,9 @@ pub fn frame_facts(
             .collect(),
         held: state.held().map(|o| o.name.clone()),
         nearest,
-        last: last.map(str::to_string),
+        issued: issued.to_vec(),
+        decision,
+        last: None,
         next: world
             .oracle_next()
             .map_or_else(|| planner::vlm::text::DONE.to_string(), |c| c.to_string()),
@@ -97,10 +100,9 @@ pub fn frame_facts(
     })
 }
 
-/// A destination as an answer names it: `dish bin`, `left of the plate`.
+/// A destination as an answer names it: `dish bin`, `to the left of the mat`.
 fn destination_words(d: sim::Destination) -> String {
-    let p = d.phrase();
-    p.strip_prefix("in the ").unwrap_or(&p).to_string()
+    planner::vlm::progress::destination_words(&d.phrase()).to_string()
 }
 
 fn dist2(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -114,7 +116,7 @@ mod tests {
     #[test]
     fn a_fresh_scene_has_every_object_on_the_table_and_the_first_pick_next() {
         let world = World::new("bussing", 7).unwrap();
-        let f = frame_facts(&world, 0, 96, None).unwrap();
+        let f = frame_facts(&world, 0, 96, &[], true).unwrap();
         assert_eq!(f.objects.len(), world.layout().objects.len());
         assert!(f.objects.iter().all(|o| o.at.is_none()), "{f:?}");
         assert_eq!(f.held, None);

@@ -9,6 +9,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 use anyhow::Context;
+use planner::vlm::progress::ProgressJudge;
 use planner::vlm::VlmPlanner;
 
 /// One folder's model, loaded at most once: its own lock, so that episodes starting together
@@ -20,6 +21,7 @@ type Slot<T> = Arc<Mutex<Option<Arc<T>>>>;
 pub struct Models {
     policies: Mutex<HashMap<PathBuf, Slot<low_level::Policy>>>,
     planners: Mutex<HashMap<PathBuf, Slot<VlmPlanner>>>,
+    judges: Mutex<HashMap<PathBuf, Slot<ProgressJudge>>>,
     loads: AtomicUsize,
 }
 
@@ -30,17 +32,28 @@ impl Models {
 
     /// The π0 policy in `dir`, loaded on first use.
     pub fn policy(&self, dir: &Path) -> anyhow::Result<Arc<low_level::Policy>> {
-        self.cached(&self.policies, dir, || {
+        self.cached(&self.policies, dir, true, || {
             low_level::Policy::load(dir, &low_level::device::default())
                 .with_context(|| format!("loading the π0 checkpoint in {}", dir.display()))
         })
     }
 
-    /// The VLM planner in `dir`, loaded on first use.
+    /// The VLM planner in `dir`, loaded on first use, its answers held to the world's grammar.
     pub fn planner(&self, dir: &Path) -> anyhow::Result<Arc<VlmPlanner>> {
-        self.cached(&self.planners, dir, || {
+        self.cached(&self.planners, dir, true, || {
             VlmPlanner::load(dir)
+                .and_then(|p| p.with_grammar(&crate::planners::grammar()))
                 .with_context(|| format!("loading the planner checkpoint {}", dir.display()))
+        })
+    }
+
+    /// A progress judge on the VLM in `dir` (the same load as [`planner`](Self::planner)).
+    pub fn progress_judge(&self, dir: &Path) -> anyhow::Result<Arc<ProgressJudge>> {
+        let vlm = self.planner(dir)?;
+        // Built from a planner already loaded: no second read.
+        self.cached(&self.judges, dir, false, || {
+            ProgressJudge::new(vlm, &crate::planners::grammar())
+                .with_context(|| format!("the progress questions of {}", dir.display()))
         })
     }
 
@@ -53,6 +66,7 @@ impl Models {
         &self,
         all: &Mutex<HashMap<PathBuf, Slot<T>>>,
         dir: &Path,
+        reads_disk: bool,
         load: impl FnOnce() -> anyhow::Result<T>,
     ) -> anyhow::Result<Arc<T>> {
         // Two spellings of one folder share a slot.
@@ -64,7 +78,7 @@ impl Models {
         }
         // A failed load leaves the slot empty: the next episode tries again.
         let m = Arc::new(load()?);
-        self.loads.fetch_add(1, Ordering::Relaxed);
+        self.loads.fetch_add(reads_disk as usize, Ordering::Relaxed);
         tracing::info!("loaded {} (kept for later episodes)", dir.display());
         *slot = Some(m.clone());
         Ok(m)

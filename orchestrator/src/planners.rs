@@ -5,13 +5,29 @@
 //! from `PI0_PLANNER_API_KEY`; prompt templates from the folder `PI0_PLANNER_PROMPTS` names,
 //! else those compiled in from `prompts/`), or `oracle` (the privileged oracle standing in, for
 //! checks of the pipeline; labelled as such in every report).
+//!
+//! Every planner but the oracle is given the world's command grammar ([`grammar`]), never the
+//! scene's commands, and [`ProgressSpec`] names what judges a command finished: the task's
+//! predicates (`privileged`) or a VLM looking at the cameras (`vlm`, `vlm:DIR`).
 
 use std::path::{Path, PathBuf};
 
 use planner::openai::{OpenAiConfig, OpenAiPlanner, Templates};
-use planner::{CommandSource, Oracle};
+use planner::{Grammar, Oracle, Source};
 
+use crate::episode::{Condition, Progress};
 use crate::models::Models;
+
+/// The world's command grammar from the simulator: every object name and destination phrase.
+pub fn grammar() -> Grammar {
+    Grammar {
+        objects: sim::task::grammar_objects(),
+        destinations: sim::Destination::all()
+            .into_iter()
+            .map(|d| d.phrase())
+            .collect(),
+    }
+}
 
 /// The shipped planner checkpoint.
 pub const DEFAULT_PLANNER: &str = "vlm:checkpoints/planner";
@@ -103,10 +119,10 @@ impl std::fmt::Display for PlannerSpec {
 
 impl PlannerSpec {
     /// The planner for one episode; a VLM checkpoint comes from `models`, loaded once.
-    pub fn source(&self, models: &Models) -> anyhow::Result<Box<dyn CommandSource>> {
+    pub fn source(&self, models: &Models) -> anyhow::Result<Source> {
         Ok(match self {
-            PlannerSpec::Oracle => Box::new(Oracle::as_planner_standin()),
-            PlannerSpec::Vlm(dir) => Box::new(models.planner(dir)?),
+            PlannerSpec::Oracle => Oracle::as_planner_standin().into(),
+            PlannerSpec::Vlm(dir) => models.planner(dir)?.into(),
             PlannerSpec::OpenAi {
                 url,
                 model,
@@ -123,8 +139,79 @@ impl PlannerSpec {
                     Some(dir) => Templates::from_dir(Path::new(&dir))?,
                     None => Templates::default(),
                 };
-                Box::new(OpenAiPlanner::new(cfg, templates))
+                OpenAiPlanner::new(cfg, templates, grammar()).into()
             }
         })
+    }
+}
+
+/// What judges that a command is finished, as a user names it (`--progress`, the API's
+/// `progress`): `privileged` (the task's predicates on the world's state), `vlm` (the planner's
+/// VLM checkpoint under a `vlm:` planner, else the shipped planner) or `vlm:DIR`.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub enum ProgressSpec {
+    Privileged,
+    Vlm(Option<PathBuf>),
+}
+
+impl ProgressSpec {
+    /// `vlm` under `hl` with a planner that looks, which then decides from observations
+    /// alone; `privileged` under `flat` and `human`, whose commands come from no planner, and
+    /// with the oracle standing in for the planner (a check of the pipeline on privileged
+    /// state).
+    pub fn default_for(condition: Condition, planner: &PlannerSpec) -> ProgressSpec {
+        match (condition, planner) {
+            (Condition::Hl, PlannerSpec::Oracle) => ProgressSpec::Privileged,
+            (Condition::Hl, _) => ProgressSpec::Vlm(None),
+            (Condition::Flat | Condition::Human, _) => ProgressSpec::Privileged,
+        }
+    }
+
+    /// The judge for episodes whose planner is `planner`; a VLM comes from `models`, loaded
+    /// once.
+    pub fn progress(&self, planner: &PlannerSpec, models: &Models) -> anyhow::Result<Progress> {
+        let dir = match (self, planner) {
+            (ProgressSpec::Privileged, _) => return Ok(Progress::Privileged),
+            (ProgressSpec::Vlm(Some(dir)), _) => dir.clone(),
+            (ProgressSpec::Vlm(None), PlannerSpec::Vlm(dir)) => dir.clone(),
+            (ProgressSpec::Vlm(None), _) => PathBuf::from(
+                DEFAULT_PLANNER
+                    .strip_prefix("vlm:")
+                    .expect("the default planner is a vlm: spec"),
+            ),
+        };
+        Ok(Progress::Vlm(models.progress_judge(&dir)?))
+    }
+}
+
+impl std::str::FromStr for ProgressSpec {
+    type Err = String;
+
+    fn from_str(spec: &str) -> Result<ProgressSpec, String> {
+        match spec {
+            "privileged" => Ok(ProgressSpec::Privileged),
+            "vlm" => Ok(ProgressSpec::Vlm(None)),
+            _ => match spec.strip_prefix("vlm:") {
+                Some(dir) if !dir.is_empty() && Path::new(dir).is_dir() => {
+                    Ok(ProgressSpec::Vlm(Some(PathBuf::from(dir))))
+                }
+                Some(dir) => Err(format!(
+                    "progress judge checkpoint folder {dir:?} does not exist"
+                )),
+                None => Err(format!(
+                    "unknown progress judge {spec:?}: use privileged, vlm or vlm:DIR"
+                )),
+            },
+        }
+    }
+}
+
+impl std::fmt::Display for ProgressSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ProgressSpec::Privileged => write!(f, "privileged"),
+            ProgressSpec::Vlm(None) => write!(f, "vlm"),
+            ProgressSpec::Vlm(Some(d)) => write!(f, "vlm:{}", d.display()),
+        }
     }
 }

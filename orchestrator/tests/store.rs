@@ -14,7 +14,7 @@ fn short_episode(seed: u64) -> (EpisodeConfig, Vec<Event>, EpisodeReport) {
     let report = episode::run(
         &cfg,
         &mut LowLevel::expert(),
-        &mut Oracle::as_human(),
+        &mut Oracle::as_human().into(),
         &episode::stop_flag(),
         |e| events.push(e.clone()),
     )

@@ -8,9 +8,9 @@
 //!   ([`openai`]), or, for checks of the pipeline, the oracle standing in (and saying so in its
 //!   name; it is never presented as a VLM).
 //!
-//! The planner knows nothing of the simulator: the episode loop hands it the task, the images,
-//! the command history, the scene's objects and the commands it understands, and (for the
-//! oracle only) the privileged next command. `server` puts the VLM planner behind OpenAI's
+//! The planner knows nothing of the simulator: the episode loop hands a source the task, the
+//! images and the commands issued so far ([`PlanContext`]); only the oracle is handed the
+//! privileged next command ([`Privileged`]), and [`Source`] keeps the two apart by type. `server` puts the VLM planner behind OpenAI's
 //! chat-completions shape.
 
 pub mod openai;
@@ -32,49 +32,64 @@ pub enum Error {
 
 pub type Result<T> = std::result::Result<T, Error>;
 
-/// A command that has ended, and whether it was carried out (its predicate said done).
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Ended {
+/// A command issued in this episode, and how long it ran (the one in force: so far).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Issued {
     pub text: String,
-    pub done: bool,
+    pub seconds: f64,
 }
 
-/// What the source sees when it is asked for a command.
+/// What a command source is shown at a decision point: what a robot observes, and nothing of
+/// the world's state. There is no object list, no scene vocabulary and no predicate verdict
+/// here; the oracle, the one source that reads the world, is shown [`Privileged`] instead and
+/// never this (see [`Source`]).
 #[derive(Debug, Clone, Default)]
 pub struct PlanContext {
     /// The whole-task prompt ("bus the table").
     pub task_prompt: String,
-    /// Commands that have ended in this episode, oldest first (the one in force is `current`).
-    pub history: Vec<Ended>,
-    /// The command in force, if any, and whether it has just been carried out (its predicate
-    /// says done). Sources are asked then, when it stalls, and on a period while it runs.
-    pub current: Option<String>,
-    pub current_done: bool,
-    /// The scene's objects by name ("red cup"), in the layout's order, and every command it
-    /// understands (for backends that must answer one of them).
-    pub objects: Vec<String>,
-    pub vocabulary: Vec<String>,
-    /// The command the privileged oracle would give now; `None` when the task is done. Only
-    /// oracle sources read it.
-    pub oracle_next: Option<String>,
+    /// The commands issued so far, oldest first; the last is the one in force, if any.
+    pub issued: Vec<Issued>,
+    /// The episode's progress judge says the command in force is finished (from the cameras
+    /// under `--progress vlm`). Sources are asked then, when it stalls, and on a period.
+    pub current_finished: bool,
     /// Camera images by name, for sources that look (the policy's image type).
     pub images: BTreeMap<String, Image>,
 }
 
 impl PlanContext {
-    /// The commands carried out so far, the current one included once it is done (a stalled or
-    /// replaced command is not: what it asked for has not happened).
-    pub fn finished(&self) -> Vec<String> {
-        let mut f: Vec<String> = self
-            .history
-            .iter()
-            .filter(|e| e.done)
-            .map(|e| e.text.clone())
-            .collect();
-        if let (Some(c), true) = (&self.current, self.current_done) {
-            f.push(c.clone());
+    /// The command in force.
+    pub fn current(&self) -> Option<&str> {
+        self.issued.last().map(|c| c.text.as_str())
+    }
+}
+
+/// What the privileged oracle reads: the next correct command from the world's state, `None`
+/// once the task is done.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Privileged {
+    pub next: Option<String>,
+}
+
+/// The world's command grammar, as the orchestrator gives it from the simulator: every object
+/// name and every destination phrase. A source that looks answers within it, never within a
+/// scene's commands, which would tell it what the scene holds.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct Grammar {
+    /// `red cup`, ...
+    pub objects: Vec<String>,
+    /// `in the dish bin`, `to the left of the mat`, ...
+    pub destinations: Vec<String>,
+}
+
+impl Grammar {
+    /// Every command: a pick of each object and a place of it at each destination.
+    pub fn commands(&self) -> Vec<String> {
+        let mut v = Vec::with_capacity(self.objects.len() * (1 + self.destinations.len()));
+        for o in &self.objects {
+            v.push(format!("pick up the {o}"));
+            v.extend(self.destinations.iter().map(|d| format!("put the {o} {d}")));
         }
-        f
+        v
     }
 }
 
@@ -89,7 +104,8 @@ pub enum Proposal {
     Done,
 }
 
-/// A source of low-level commands, asked when the current command ends, stalls, or on a period.
+/// A source of low-level commands that decides from observations, asked when the current
+/// command ends, stalls, or on a period.
 pub trait CommandSource: Send {
     /// Recorded as each command's source ("flat", "human", "oracle", ...).
     fn name(&self) -> &str;
@@ -144,15 +160,69 @@ impl Oracle {
     }
 }
 
-impl CommandSource for Oracle {
-    fn name(&self) -> &str {
+impl Oracle {
+    pub fn name(&self) -> &str {
         &self.label
     }
-    fn propose(&mut self, ctx: &PlanContext) -> Result<Proposal> {
-        Ok(match &ctx.oracle_next {
+
+    pub fn propose(&mut self, world: &Privileged) -> Proposal {
+        match &world.next {
             Some(c) => Proposal::Command(c.clone()),
             None => Proposal::Done,
-        })
+        }
+    }
+}
+
+/// The command source of an episode. The split is the guarantee that nothing which looks is
+/// handed the world's state: only the `Oracle` arm is ever given [`Privileged`].
+pub enum Source {
+    Observing(Box<dyn CommandSource>),
+    Oracle(Oracle),
+}
+
+impl Source {
+    pub fn name(&self) -> &str {
+        match self {
+            Source::Observing(s) => s.name(),
+            Source::Oracle(o) => o.name(),
+        }
+    }
+
+    pub fn image_size(&self) -> Option<u32> {
+        match self {
+            Source::Observing(s) => s.image_size(),
+            Source::Oracle(_) => None,
+        }
+    }
+
+    pub fn replan_chunks(&self) -> usize {
+        match self {
+            Source::Observing(s) => s.replan_chunks(),
+            Source::Oracle(_) => 0,
+        }
+    }
+
+    /// Whether this source reads the world's state (reports say so).
+    pub fn is_privileged(&self) -> bool {
+        matches!(self, Source::Oracle(_))
+    }
+}
+
+impl From<Oracle> for Source {
+    fn from(o: Oracle) -> Source {
+        Source::Oracle(o)
+    }
+}
+
+impl From<Box<dyn CommandSource>> for Source {
+    fn from(s: Box<dyn CommandSource>) -> Source {
+        Source::Observing(s)
+    }
+}
+
+impl<S: CommandSource + 'static> From<S> for Source {
+    fn from(s: S) -> Source {
+        Source::Observing(Box::new(s))
     }
 }
 
@@ -210,10 +280,9 @@ impl CommandSource for Human {
 mod tests {
     use super::*;
 
-    fn ctx(next: Option<&str>) -> PlanContext {
+    fn ctx() -> PlanContext {
         PlanContext {
             task_prompt: "bus the table".into(),
-            oracle_next: next.map(str::to_string),
             ..Default::default()
         }
     }
@@ -222,11 +291,7 @@ mod tests {
     fn flat_always_gives_the_task_prompt() {
         let mut f = Flat;
         assert_eq!(
-            f.propose(&ctx(Some("pick up the red cup"))).unwrap(),
-            Proposal::Command("bus the table".into())
-        );
-        assert_eq!(
-            f.propose(&ctx(None)).unwrap(),
+            f.propose(&ctx()).unwrap(),
             Proposal::Command("bus the table".into())
         );
     }
@@ -235,29 +300,34 @@ mod tests {
     fn oracle_relays_the_privileged_command_and_says_what_it_is() {
         let mut o = Oracle::as_planner_standin();
         assert!(o.name().contains("not a VLM"));
+        let next = |c: Option<&str>| Privileged {
+            next: c.map(str::to_string),
+        };
         assert_eq!(
-            o.propose(&ctx(Some("pick up the red cup"))).unwrap(),
+            o.propose(&next(Some("pick up the red cup"))),
             Proposal::Command("pick up the red cup".into())
         );
-        assert_eq!(o.propose(&ctx(None)).unwrap(), Proposal::Done);
+        assert_eq!(o.propose(&next(None)), Proposal::Done);
+        assert!(Source::from(o).is_privileged());
+        assert!(!Source::from(Flat).is_privileged());
     }
 
     #[test]
     fn human_serves_queued_commands_in_order_then_waits() {
         let q = HumanQueue::new();
         let mut h = Human::new(q.clone());
-        assert_eq!(h.propose(&ctx(None)).unwrap(), Proposal::Wait);
+        assert_eq!(h.propose(&ctx()).unwrap(), Proposal::Wait);
         q.push("pick up the red cup");
         q.push("put the red cup in the dish bin");
         assert_eq!(q.pending(), 2);
         assert_eq!(
-            h.propose(&ctx(None)).unwrap(),
+            h.propose(&ctx()).unwrap(),
             Proposal::Command("pick up the red cup".into())
         );
         assert_eq!(
-            h.propose(&ctx(None)).unwrap(),
+            h.propose(&ctx()).unwrap(),
             Proposal::Command("put the red cup in the dish bin".into())
         );
-        assert_eq!(h.propose(&ctx(None)).unwrap(), Proposal::Wait);
+        assert_eq!(h.propose(&ctx()).unwrap(), Proposal::Wait);
     }
 }

@@ -1,7 +1,8 @@
 //! `openai`: any OpenAI-compatible chat-completions endpoint with image input (a served VLM) as
 //! the planner. Each turn sends the system and user prompts of `prompts/` with the cameras as
-//! base64 PNG data URLs, and reads the reply back into one command of the scene's vocabulary
-//! (or `done`). Transport failures, 5xx answers and replies that are not a command are retried;
+//! base64 PNG data URLs, and reads the reply back into one command of the world's grammar (or
+//! `done`). Like every source that looks, it is told nothing of the scene: the prompts hold the
+//! task, the commands issued so far and the grammar. Transport failures, 5xx answers and replies that are not a command are retried;
 //! past the retries the error names what came back.
 
 use std::path::Path;
@@ -10,7 +11,7 @@ use std::time::Duration;
 use base64::Engine;
 use serde_json::{json, Value};
 
-use crate::{CommandSource, Error, PlanContext, Proposal, Result};
+use crate::{CommandSource, Error, Grammar, PlanContext, Proposal, Result};
 
 /// The templates compiled in, from the repository's `prompts/`.
 const SYSTEM: &str = include_str!("../../prompts/planner_system.txt");
@@ -45,27 +46,33 @@ impl Templates {
         })
     }
 
+    /// The system message: the rules, with the world's objects and destinations.
+    pub fn system_message(&self, grammar: &Grammar) -> String {
+        self.system
+            .replace("{objects}", &grammar.objects.join(", "))
+            .replace("{destinations}", &grammar.destinations.join("; "))
+    }
+
     /// The user message for a context.
     pub fn user_message(&self, ctx: &PlanContext) -> String {
-        let finished = ctx.finished();
-        let list = |v: &[String]| {
-            if v.is_empty() {
-                "none".to_string()
-            } else {
-                v.join("; ")
-            }
+        let issued = if ctx.issued.is_empty() {
+            "none".to_string()
+        } else {
+            ctx.issued
+                .iter()
+                .map(|c| format!("{} ({:.0} s)", c.text, c.seconds))
+                .collect::<Vec<_>>()
+                .join("; ")
         };
-        let current = match (&ctx.current, ctx.current_done) {
-            (Some(c), false) => c.clone(),
+        let current = match (ctx.current(), ctx.current_finished) {
+            (Some(c), false) => c.to_string(),
             _ => "none".into(),
         };
         let cameras: Vec<&str> = ctx.images.keys().map(String::as_str).collect();
         self.user
             .replace("{task}", &ctx.task_prompt)
-            .replace("{objects}", &list(&ctx.objects))
-            .replace("{finished}", &list(&finished))
+            .replace("{issued}", &issued)
             .replace("{current}", &current)
-            .replace("{vocabulary}", &ctx.vocabulary.join("\n"))
             .replace("{cameras}", &cameras.join(", "))
     }
 }
@@ -99,13 +106,15 @@ impl OpenAiConfig {
 pub struct OpenAiPlanner {
     cfg: OpenAiConfig,
     templates: Templates,
+    grammar: Grammar,
+    commands: Vec<String>,
     agent: ureq::Agent,
     label: String,
 }
 
-/// The command a reply names: the vocabulary entry it equals after dropping case, quotes,
-/// trailing punctuation and a leading "command:"; or `done`.
-pub fn parse_reply(reply: &str, vocabulary: &[String]) -> Option<Proposal> {
+/// The command a reply names: the command of `commands` (the grammar's) it equals after dropping
+/// case, quotes, trailing punctuation and a leading "command:"; or `done`.
+pub fn parse_reply(reply: &str, commands: &[String]) -> Option<Proposal> {
     let norm = |s: &str| {
         s.trim()
             .trim_matches(|c: char| c == '"' || c == '\'' || c == '`' || c == '.' || c == '*')
@@ -125,14 +134,14 @@ pub fn parse_reply(reply: &str, vocabulary: &[String]) -> Option<Proposal> {
     if text == crate::vlm::text::DONE {
         return Some(Proposal::Done);
     }
-    vocabulary
+    commands
         .iter()
         .find(|v| norm(v) == text)
         .map(|v| Proposal::Command(v.clone()))
 }
 
 impl OpenAiPlanner {
-    pub fn new(cfg: OpenAiConfig, templates: Templates) -> OpenAiPlanner {
+    pub fn new(cfg: OpenAiConfig, templates: Templates, grammar: Grammar) -> OpenAiPlanner {
         let agent = ureq::Agent::config_builder()
             .http_status_as_error(false)
             .timeout_global(Some(cfg.timeout))
@@ -142,6 +151,8 @@ impl OpenAiPlanner {
             label: format!("openai ({} at {})", cfg.model, cfg.base_url),
             cfg,
             templates,
+            commands: grammar.commands(),
+            grammar,
             agent,
         }
     }
@@ -166,7 +177,7 @@ impl OpenAiPlanner {
             "temperature": 0,
             "max_tokens": 32,
             "messages": [
-                {"role": "system", "content": self.templates.system},
+                {"role": "system", "content": self.templates.system_message(&self.grammar)},
                 {"role": "user", "content": content},
             ],
         }))
@@ -266,14 +277,14 @@ impl CommandSource for OpenAiPlanner {
                 std::thread::sleep(Duration::from_millis(200 * attempt as u64));
             }
             match self.ask(&body) {
-                Ok(reply) => match parse_reply(&reply, &ctx.vocabulary) {
+                Ok(reply) => match parse_reply(&reply, &self.commands) {
                     Some(p) => return Ok(p),
                     None => {
                         last = format!(
-                            "the planner's reply {:?} is not `done` nor one of the scene's {} \
+                            "the planner's reply {:?} is not `done` nor one of the world's {} \
                              commands",
                             clip(&reply),
-                            ctx.vocabulary.len()
+                            self.commands.len()
                         )
                     }
                 },
@@ -322,23 +333,20 @@ mod tests {
     }
 
     #[test]
-    fn the_user_message_fills_the_template() {
+    fn the_messages_fill_the_templates_with_nothing_of_the_scene() {
         let ctx = PlanContext {
             task_prompt: "bus the table".into(),
-            history: vec![
-                crate::Ended {
-                    text: "pick up the blue cup".into(),
-                    done: false,
-                },
-                crate::Ended {
+            issued: vec![
+                crate::Issued {
                     text: "pick up the red cup".into(),
-                    done: true,
+                    seconds: 4.2,
+                },
+                crate::Issued {
+                    text: "put the red cup in the dish bin".into(),
+                    seconds: 6.0,
                 },
             ],
-            current: Some("put the red cup in the dish bin".into()),
-            current_done: true,
-            objects: vec!["red cup".into()],
-            vocabulary: vec!["pick up the red cup".into()],
+            current_finished: true,
             images: [(
                 "base_0_rgb".to_string(),
                 low_level::Image::U8 {
@@ -348,17 +356,24 @@ mod tests {
                 },
             )]
             .into(),
-            ..Default::default()
         };
         let m = Templates::default().user_message(&ctx);
         assert!(m.contains("Task: bus the table"));
-        assert!(m.contains("Objects on the table: red cup"));
-        assert!(m.contains("Finished so far: pick up the red cup; put the red cup in the dish bin"));
+        assert!(m.contains(
+            "Issued so far: pick up the red cup (4 s); put the red cup in the dish bin (6 s)"
+        ));
         assert!(m.contains("Current command: none"));
         assert!(m.contains("(base_0_rgb)"));
+        let grammar = Grammar {
+            objects: vec!["red cup".into(), "blue bowl".into()],
+            destinations: vec!["in the dish bin".into()],
+        };
+        let sys = Templates::default().system_message(&grammar);
+        assert!(sys.contains("red cup, blue bowl") && sys.contains("in the dish bin"), "{sys}");
         let p = OpenAiPlanner::new(
             OpenAiConfig::new("http://127.0.0.1:9/v1", "m"),
             Templates::default(),
+            grammar,
         );
         let body = p.request(&ctx).unwrap();
         let url = body["messages"][1]["content"][2]["image_url"]["url"]

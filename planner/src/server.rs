@@ -1,8 +1,8 @@
 //! A planner checkpoint behind the OpenAI chat-completions shape (`pi0 serve-planner`), so that
 //! any OpenAI-compatible client, and the project's own `openai` backend, can use the in-house
-//! VLM: `POST /v1/chat/completions` (the user message's `Task:`, `Objects on the table:` and
-//! `Finished so far:` lines and the listed commands of `prompts/planner_user.txt`, images as PNG
-//! data URLs, each after a `camera: NAME` text part or in the planner's camera order),
+//! VLM: `POST /v1/chat/completions` (the user message's `Task:` and `Issued so far:` lines of
+//! `prompts/planner_user.txt`, images as PNG data URLs, each after a `camera: NAME` text part
+//! or in the planner's camera order; answers held to the grammar the planner was loaded with),
 //! `GET /v1/models`, `GET /healthz`. Loopback by default; an API key, when set, is wanted as
 //! `Authorization: Bearer KEY`.
 
@@ -42,13 +42,33 @@ fn bad(message: impl Into<String>) -> Response {
 #[derive(Debug, PartialEq)]
 pub struct PlannerQuery {
     pub task: String,
-    /// The scene's objects, from the `Objects on the table:` line.
-    pub objects: Vec<String>,
-    /// The listed commands (pick and put lines): the answer is held to them and `done`.
-    pub commands: Vec<String>,
-    pub finished: Vec<String>,
+    /// From the `Issued so far:` line (`COMMAND (N s); ...`; a command without a duration
+    /// ran 0 s).
+    pub issued: Vec<crate::Issued>,
     /// (camera or "" when unnamed, PNG bytes)
     pub images: Vec<(String, Vec<u8>)>,
+}
+
+/// `pick up the red cup (4 s)` as a command and its duration.
+fn issued_item(item: &str) -> Result<crate::Issued, String> {
+    let Some((text, rest)) = item.rsplit_once(" (") else {
+        return Ok(crate::Issued {
+            text: item.to_string(),
+            seconds: 0.0,
+        });
+    };
+    let seconds = rest
+        .strip_suffix(')')
+        .and_then(|r| r.trim().strip_suffix('s'))
+        .and_then(|n| n.trim().parse::<f64>().ok())
+        .filter(|s| s.is_finite() && *s >= 0.0)
+        .ok_or_else(|| {
+            format!("`Issued so far:` item {item:?}: write a duration as `(N s)`, N seconds")
+        })?;
+    Ok(crate::Issued {
+        text: text.trim().to_string(),
+        seconds,
+    })
 }
 
 /// Images one request may carry: each is decoded in full (up to the PNG decoder's 64 MiB), so
@@ -122,18 +142,13 @@ pub fn parse_request(body: &Value) -> Result<PlannerQuery, String> {
                 .collect(),
         }
     };
-    let finished = items(line("Finished so far:"));
-    let objects = items(line("Objects on the table:"));
-    let commands: Vec<String> = text
-        .lines()
-        .map(|l| l.trim().to_string())
-        .filter(|l| l.starts_with("pick up the ") || l.starts_with("put the "))
-        .collect();
+    let issued = items(line("Issued so far:"))
+        .into_iter()
+        .map(|c| issued_item(&c))
+        .collect::<Result<_, String>>()?;
     Ok(PlannerQuery {
         task,
-        objects,
-        commands,
-        finished,
+        issued,
         images,
     })
 }
@@ -219,22 +234,8 @@ async fn completions(
     let t0 = std::time::Instant::now();
     let answer = tokio::task::spawn_blocking(move || -> Result<(String, Vec<String>), String> {
         let (images, missing) = camera_images(&planner.config().cameras, &query.images)?;
-        // With the scene's commands listed, the answer is one of them or done; without, free.
-        let answers: Vec<String> = query
-            .commands
-            .iter()
-            .cloned()
-            .chain([crate::vlm::text::DONE.to_string()])
-            .collect();
-        let within = (!query.commands.is_empty()).then_some(answers.as_slice());
         planner
-            .next_command_within(
-                &query.task,
-                &query.objects,
-                &query.finished,
-                &images,
-                within,
-            )
+            .next_command(&query.task, &query.issued, &images)
             .map(|text| (text, missing))
             .map_err(|e| e.to_string())
     })
@@ -330,26 +331,34 @@ mod tests {
         let body = json!({"model": "m", "messages": [
             {"role": "system", "content": "rules"},
             {"role": "user", "content": [
-                {"type": "text", "text": "Task: bus the table\nObjects on the table: red cup; blue bowl\nFinished so far: pick up the red cup; put the red cup in the dish bin\nCommands you may give, in order:\npick up the red cup\npick up the blue bowl\nput the red cup in the dish bin\n"},
+                {"type": "text", "text": "Task: bus the table\nIssued so far: pick up the red cup (4 s); put the red cup in the dish bin (6.5 s)\nCurrent command: none\n"},
                 {"type": "text", "text": "camera: base_0_rgb"},
                 {"type": "image_url", "image_url": {"url": "data:image/png;base64,AAAA"}},
             ]},
         ]});
         let q = parse_request(&body).unwrap();
         assert_eq!(q.task, "bus the table");
-        assert_eq!(q.finished.len(), 2);
         assert_eq!(
-            q.objects,
-            vec!["red cup".to_string(), "blue bowl".to_string()]
+            q.issued,
+            vec![
+                crate::Issued {
+                    text: "pick up the red cup".into(),
+                    seconds: 4.0
+                },
+                crate::Issued {
+                    text: "put the red cup in the dish bin".into(),
+                    seconds: 6.5
+                }
+            ]
         );
-        assert_eq!(q.commands.len(), 3);
         assert_eq!(q.images, vec![("base_0_rgb".to_string(), vec![0, 0, 0])]);
-        let none = json!({"messages": [{"role": "user", "content": "Task: set the table\nFinished so far: none"}]});
-        assert!(parse_request(&none).unwrap().finished.is_empty());
+        let none = json!({"messages": [{"role": "user", "content": "Task: set the table\nIssued so far: none"}]});
+        assert!(parse_request(&none).unwrap().issued.is_empty());
         for bad in [
             json!({}),
             json!({"messages": [{"role": "system", "content": "x"}]}),
             json!({"messages": [{"role": "user", "content": "no task here"}]}),
+            json!({"messages": [{"role": "user", "content": "Task: x\nIssued so far: pick up the red cup (soon)"}]}),
             json!({"messages": [{"role": "user", "content": [{"type": "image_url", "image_url": {"url": "http://x/y.png"}}]}]}),
             json!({"messages": [{"role": "user", "content": [{"type": "audio"}]}]}),
         ] {

@@ -156,12 +156,17 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
     assert_eq!(data.train.iter().filter(|e| e.decision).count(), 16);
     let done = data.train.iter().filter(|e| e.target == "done").count();
     assert_eq!(done, 4);
+    // The first frame of the second segment: the pick before it, 4 frames at 20 fps.
     let ex = &data.train[4];
-    assert_eq!(ex.finished, vec!["pick up the red cup".to_string()]);
+    assert!(ex.decision);
     assert_eq!(
-        ex.objects,
-        vec!["red cup".to_string(), "blue bowl".to_string()]
+        ex.issued,
+        vec![planner::Issued {
+            text: "pick up the red cup".into(),
+            seconds: 0.2
+        }]
     );
+    assert_eq!(data.train[5].issued.len(), 2, "the one in force, so far");
 
     let cfg = PlannerTrainConfig {
         steps: 120,
@@ -200,8 +205,7 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
 
     // The checkpoint plans: each scene's command, then done.
     let planner = VlmPlanner::load(&out.join("latest")).unwrap();
-    let objects: Vec<String> = ["red cup", "blue bowl"].map(String::from).to_vec();
-    let mut finished: Vec<String> = Vec::new();
+    let mut issued: Vec<planner::Issued> = Vec::new();
     let camera = |rgb| {
         let image = low_level::Image::U8 {
             height: SIZE as usize,
@@ -213,15 +217,18 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
     for (text, rgb) in SEGMENTS {
         let images = camera(rgb);
         let got = planner
-            .next_command("bus the table", &objects, &finished, &images)
+            .next_command("bus the table", &issued, &images)
             .unwrap();
         assert_eq!(got, text);
-        finished.push(text.to_string());
+        issued.push(planner::Issued {
+            text: text.to_string(),
+            seconds: 0.2,
+        });
     }
     let images = camera(SEGMENTS[2].1);
     assert_eq!(
         planner
-            .next_command("bus the table", &objects, &finished, &images)
+            .next_command("bus the table", &issued, &images)
             .unwrap(),
         "done"
     );
@@ -344,6 +351,11 @@ fn mixture_fixture(dir: &Path, name: &str) -> PathBuf {
             gripper: [("base_0_rgb".to_string(), Some([0.5, 0.5]))].into(),
             held: (i % 3 == 1).then(|| "red cup".to_string()),
             nearest: Some("red cup".into()),
+            issued: vec![planner::Issued {
+                text: SEGMENTS[(i + 2) % 3].0.into(),
+                seconds: 1.0,
+            }],
+            decision: i % 2 == 0,
             last: None,
             next: cmd.into(),
             destinations: vec!["dish bin".into()],
@@ -388,6 +400,7 @@ fn a_tiny_pretraining_run_lowers_its_loss_and_resumes_exactly() {
         train: mixture_fixture(dir.path(), "train"),
         val: Some(mixture_fixture(dir.path(), "val")),
         bins: 16,
+        skills: Vec::new(),
     };
     let out = dir.path().join("run");
     let (_, shape) = pi0_shaped();
@@ -505,4 +518,68 @@ fn a_train_run_with_init_vlm_starts_from_the_vlm_and_its_tokenizer() {
         .max_all()
         .unwrap();
     assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0);
+}
+
+/// The planner fine-tunes from a pre-trained VLM on the mixture's `next` and progress
+/// questions: the words of its prompts the VLM's tokenizer lacks (the durations) are added with
+/// new embedding rows, the pre-trained rows and every other weight start as they were, and only
+/// the asked skills are drawn.
+#[test]
+fn a_fine_tune_adds_the_words_its_data_needs_and_keeps_the_pretrained_weights() {
+    use planner::vlm::mixture::Skill;
+    let dir = tempfile::tempdir().unwrap();
+    let base = saved_vlm(dir.path());
+    let base_dir = dir.path().join("vlm");
+    let base_tok = PlannerTokenizer::from_file(&base_dir.join("tokenizer.json")).unwrap();
+    let spec = planner::vlm::train::DataSpec::Mixture {
+        train: mixture_fixture(dir.path(), "train"),
+        val: None,
+        bins: 16,
+        skills: vec![Skill::Next, Skill::Holding, Skill::Where],
+    };
+    let (_, shape) = pi0_shaped();
+    let out = dir.path().join("planner");
+    let mut run = PlannerRun::new(pretrain_config(), shape, spec, &out, Some(&base_dir)).unwrap();
+    let planner::vlm::train::RunData::Mixture { train, .. } = &run.data else {
+        panic!("a mixture run")
+    };
+    assert!(train
+        .examples
+        .iter()
+        .all(|e| matches!(e.skill, Skill::Next | Skill::Holding | Skill::Where)));
+    assert!(train.examples.iter().any(|e| e.skill == Skill::Next
+        && e.prompt.starts_with("next : bus the table | ")
+        && e.prompt.ends_with(" 1 s")));
+    let tok = run.tokenizer();
+    assert!(tok.vocab_size() > base_tok.vocab_size());
+    // The words the base knew keep their ids.
+    let row = base_tok.row("bus the table", "pick up the red cup", 8, 8).unwrap();
+    assert_eq!(tok.row("bus the table", "pick up the red cup", 8, 8).unwrap(), row);
+    let m = run.model();
+    assert_eq!(m.cfg.vocab_size, tok.vocab_size());
+    let old = base.embed_tokens.dims2().unwrap().0;
+    let kept = m.embed_tokens.narrow(0, 0, old).unwrap();
+    let diff = (kept - &base.embed_tokens)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert_eq!(diff, 0.0);
+    let base_params: std::collections::HashMap<String, Tensor> =
+        base.params().unwrap().into_iter().collect();
+    for (k, t) in m.params().unwrap() {
+        if k.ends_with("embed_tokens.weight") {
+            continue;
+        }
+        let d = (t - &base_params[&k]).unwrap().abs().unwrap().max_all().unwrap();
+        assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "{k}");
+    }
+    // It trains, and saves a checkpoint whose planner reads the new words.
+    run.run_until(2, |_| {}).unwrap();
+    run.save().unwrap();
+    let p = VlmPlanner::load(&out.join("latest/ema")).unwrap();
+    assert!(p.config().max_prompt_len >= 64);
 }

@@ -161,6 +161,20 @@ impl Shape {
 }
 
 impl ObjectKind {
+    pub const ALL: [ObjectKind; 11] = [
+        ObjectKind::Cup,
+        ObjectKind::Bowl,
+        ObjectKind::Plate,
+        ObjectKind::Fork,
+        ObjectKind::Spoon,
+        ObjectKind::Can,
+        ObjectKind::ChipBag,
+        ObjectKind::Wrapper,
+        ObjectKind::CerealBox,
+        ObjectKind::Bottle,
+        ObjectKind::Apple,
+    ];
+
     pub fn name(self) -> &'static str {
         match self {
             ObjectKind::Cup => "cup",

@@ -113,6 +113,19 @@ pub enum Destination {
 }
 
 impl Destination {
+    /// Every destination a task can name: the receptacles objects go into, and the spots.
+    pub fn all() -> Vec<Destination> {
+        [
+            ReceptacleKind::DishBin,
+            ReceptacleKind::TrashBin,
+            ReceptacleKind::GroceryBag,
+        ]
+        .map(Destination::Receptacle)
+        .into_iter()
+        .chain(Spot::ALL.map(Destination::Spot))
+        .collect()
+    }
+
     pub fn phrase(self) -> String {
         match self {
             Destination::Receptacle(r) => format!("in the {}", r.name()),
@@ -167,6 +180,35 @@ impl Command {
             Command::Pick { object } | Command::Place { object, .. } => object,
         }
     }
+}
+
+impl Command {
+    /// The world's whole command grammar: a pick of every colour of every kind, and a place of
+    /// it at every destination a task can name, whatever the scene holds. What a planner that
+    /// is not told the scene may answer; `parse_command` still judges a command against one.
+    pub fn grammar() -> Vec<Command> {
+        let mut g = Vec::new();
+        for object in grammar_objects() {
+            g.push(Command::Pick {
+                object: object.clone(),
+            });
+            for destination in Destination::all() {
+                g.push(Command::Place {
+                    object: object.clone(),
+                    destination,
+                });
+            }
+        }
+        g
+    }
+}
+
+/// Every object name the world can produce (`red cup`): each colour of each kind.
+pub fn grammar_objects() -> Vec<String> {
+    crate::objects::ObjectKind::ALL
+        .iter()
+        .flat_map(|k| Colour::ALL.map(|c| format!("{} {}", c.name(), k.name())))
+        .collect()
 }
 
 impl fmt::Display for Command {

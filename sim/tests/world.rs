@@ -284,6 +284,22 @@ fn oracle_follows_the_plan_and_puts_a_held_object_away() {
 }
 
 #[test]
+fn the_grammar_holds_every_command_any_layout_understands_once() {
+    let grammar: Vec<String> = Command::grammar().iter().map(|c| c.to_string()).collect();
+    let unique: std::collections::BTreeSet<&String> = grammar.iter().collect();
+    assert_eq!(unique.len(), grammar.len());
+    // 11 kinds x 10 colours, a pick and 7 places each.
+    assert_eq!(grammar.len(), 11 * 10 * 8);
+    for task in TaskKind::ALL {
+        for seed in 0..40 {
+            for c in Layout::generate(task, seed).vocabulary() {
+                assert!(unique.contains(&c.to_string()), "{task} seed {seed}: {c}");
+            }
+        }
+    }
+}
+
+#[test]
 fn commands_parse_and_print() {
     let l = Layout::generate(TaskKind::TableSetting, 0);
     for c in l.vocabulary() {

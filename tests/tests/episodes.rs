@@ -9,7 +9,7 @@ use sim::Outcome;
 fn flat_and_oracle_episodes_complete_with_the_expert() {
     let stop = episode::stop_flag();
     let cfg = EpisodeConfig::new("bussing", Condition::Flat, 2);
-    let flat = episode::run(&cfg, &mut LowLevel::expert(), &mut Flat, &stop, |_| {}).unwrap();
+    let flat = episode::run(&cfg, &mut LowLevel::expert(), &mut Flat.into(), &stop, |_| {}).unwrap();
     assert_eq!(flat.score, 1.0, "{:#?}", flat.commands);
     assert_eq!(flat.end, EndReason::Completed);
     assert!(flat
@@ -23,7 +23,7 @@ fn flat_and_oracle_episodes_complete_with_the_expert() {
     let hl = episode::run(
         &cfg,
         &mut LowLevel::expert(),
-        &mut Oracle::as_planner_standin(),
+        &mut Oracle::as_planner_standin().into(),
         &stop,
         |e| events.push(e.clone()),
     )
@@ -54,7 +54,7 @@ fn flat_and_oracle_episodes_complete_with_the_expert() {
 fn human_commands_typed_mid_run_drive_the_episode() {
     let stop = episode::stop_flag();
     let queue = HumanQueue::new();
-    let mut source = Human::new(queue.clone());
+    let mut source = Human::new(queue.clone()).into();
     let layout = sim::Layout::generate(sim::TaskKind::GroceryBagging, 1);
     let first = &layout.objects[0];
     let plan = [
@@ -101,7 +101,7 @@ fn a_stop_request_ends_the_episode() {
     let report = episode::run(
         &cfg,
         &mut LowLevel::expert(),
-        &mut Oracle::as_human(),
+        &mut Oracle::as_human().into(),
         &stop,
         |e| {
             if matches!(e, Event::Chunk { tick, .. } if *tick >= 32) {
@@ -151,7 +151,7 @@ fn an_episode_that_fails_part_way_keeps_its_report() {
         n: 3,
     }));
     let mut events = Vec::new();
-    let err = episode::run(&cfg, &mut policy, &mut Oracle::as_human(), &stop, |e| {
+    let err = episode::run(&cfg, &mut policy, &mut Oracle::as_human().into(), &stop, |e| {
         events.push(e.clone())
     })
     .unwrap_err();
@@ -211,7 +211,7 @@ fn segments_say_what_the_arm_did() {
     let r = episode::run(
         &cfg,
         &mut LowLevel::expert(),
-        &mut Oracle::as_human(),
+        &mut Oracle::as_human().into(),
         &stop,
         |_| {},
     )
@@ -240,7 +240,7 @@ fn segments_say_what_the_arm_did() {
     let r = episode::run(
         &cfg,
         &mut LowLevel::Privileged(Box::new(HoldsStill)),
-        &mut Oracle::as_human(),
+        &mut Oracle::as_human().into(),
         &stop,
         |_| {},
     )
@@ -258,7 +258,7 @@ fn segments_say_what_the_arm_did() {
     // The flat condition's whole-task prompt names no object: no motion, no segments.
     let mut cfg = EpisodeConfig::new("bussing", Condition::Flat, 3);
     cfg.max_steps = 40;
-    let r = episode::run(&cfg, &mut LowLevel::expert(), &mut Flat, &stop, |_| {}).unwrap();
+    let r = episode::run(&cfg, &mut LowLevel::expert(), &mut Flat.into(), &stop, |_| {}).unwrap();
     assert!(r.commands.iter().all(|c| c.motion.is_none()));
     assert_eq!(r.segments.segments, 0);
 }

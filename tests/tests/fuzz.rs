@@ -446,9 +446,8 @@ fn fuzz_http_bodies() {
 /// Chat-completions bodies for `pi0 serve-planner`, as the project's `openai` backend and other
 /// OpenAI clients send them: text only, and text with a named camera's PNG.
 fn chat_seeds() -> Vec<Vec<u8>> {
-    let text = "Task: bus the table\nObjects on the table: red cup; blue bowl\n\
-                Finished so far: none\nCommands you may give, in order:\n\
-                pick up the red cup\nput the red cup in the dish bin\n";
+    let text = "Task: bus the table\nIssued so far: pick up the red cup (4 s)\n\
+                Current command: pick up the red cup\n";
     let rgb: Vec<u8> = (0..16 * 16 * 3).map(|i| (i * 37 % 256) as u8).collect();
     let png = low_level::lerobot::dataset::encode_png(&rgb, 16, 16).unwrap();
     let url = format!(

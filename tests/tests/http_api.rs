@@ -766,6 +766,7 @@ fn once_shutdown_begins_no_episode_is_taken_and_the_live_ones_are_stored() {
             policy: orchestrator::policies::PolicySpec::Expert,
             planner: None,
             person: true,
+            progress: orchestrator::planners::ProgressSpec::Privileged,
         };
         // Driven by nobody, it waits for a command until it is stopped.
         let id = m.submit(sub()).await.unwrap();

@@ -65,7 +65,7 @@ fn a_pi0_checkpoint_drives_an_episode() {
     cfg.max_steps = 40;
     let stop = episode::stop_flag();
     let mut chunk_sizes = Vec::new();
-    let report = episode::run(&cfg, &mut policy, &mut Oracle::as_human(), &stop, |e| {
+    let report = episode::run(&cfg, &mut policy, &mut Oracle::as_human().into(), &stop, |e| {
         if let Event::Chunk { actions, .. } = e {
             chunk_sizes.push(*actions);
         }
@@ -108,7 +108,7 @@ fn episodes_of_one_checkpoint_share_one_load() {
         let r = episode::run(
             &cfg,
             &mut policy,
-            &mut Oracle::as_human(),
+            &mut Oracle::as_human().into(),
             &episode::stop_flag(),
             |_| {},
         )
@@ -151,7 +151,7 @@ fn an_episode_runs_on_a_policy_server_by_configuration() {
     let report = episode::run(
         &cfg,
         &mut policy,
-        &mut Oracle::as_planner_standin(),
+        &mut Oracle::as_planner_standin().into(),
         &episode::stop_flag(),
         |e| chunks += matches!(e, Event::Chunk { actions: 8, .. }) as usize,
     )

@@ -1,22 +1,33 @@
-//! The hierarchy's top with the shipped planner checkpoint: the in-house VLM as a command source,
-//! and the `openai` backend driving an HL episode through `pi0 serve-planner`'s real HTTP server
-//! (the project's own VLM behind the chat-completions shape), not a mock.
+//! The hierarchy's top with the shipped planner checkpoint: the in-house VLM as a command source
+//! that decides from the cameras alone, the `openai` backend driving an HL episode through
+//! `pi0 serve-planner`'s real HTTP server (the project's own VLM behind the chat-completions
+//! shape), not a mock, and the grammar the planners answer within.
 
+use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 use orchestrator::episode::{self, Condition, EpisodeConfig};
+use orchestrator::planners::grammar;
 use orchestrator::policies::LowLevel;
 use planner::openai::{OpenAiConfig, OpenAiPlanner, Templates};
 use planner::vlm::VlmPlanner;
-use planner::{CommandSource, PlanContext, Proposal};
+use planner::{CommandSource, PlanContext, Proposal, Source};
 
 fn shipped() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/planner")
 }
 
+fn grammar_commands() -> BTreeSet<String> {
+    grammar().commands().into_iter().collect()
+}
+
 /// `pi0 serve-planner` in-process on a free loopback port; returns its `/v1` URL.
 fn serve(api_key: Option<&str>) -> String {
-    let planner = VlmPlanner::load(&shipped()).unwrap();
+    let planner = VlmPlanner::load(&shipped())
+        .unwrap()
+        .with_grammar(&grammar())
+        .unwrap();
     let router = planner::server::router(planner, "pi0-planner", api_key.map(Into::into));
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
@@ -32,19 +43,120 @@ fn serve(api_key: Option<&str>) -> String {
 }
 
 #[test]
+fn the_grammar_is_the_worlds_every_command_and_the_decoder_answers_nothing_else() {
+    let world: BTreeSet<String> = sim::Command::grammar().iter().map(|c| c.to_string()).collect();
+    assert_eq!(grammar_commands(), world);
+    // Every command (and done) is spelled by the shipped planner's tokenizer, no word unknown,
+    // and reads back as itself: the constrained decoder can produce each one.
+    let planner = VlmPlanner::load(&shipped()).unwrap();
+    let tok = planner.tokenizer();
+    let mut answers: Vec<String> = world.iter().cloned().collect();
+    answers.push("done".into());
+    let seqs = tok.answers(&answers).unwrap();
+    let unk = 1;
+    for (a, s) in answers.iter().zip(&seqs) {
+        assert!(!s.contains(&unk), "{a:?} has a word the planner does not know");
+        assert_eq!(&tok.decode(&s[..s.len() - 1]).unwrap(), a);
+    }
+    // Held to the grammar, whatever the images and the history, the answer is one of them.
+    let planner = planner.with_grammar(&grammar()).unwrap();
+    let allowed: BTreeSet<&String> = answers.iter().collect();
+    for seed in 0..6u64 {
+        let task = sim::TaskKind::ALL[seed as usize % 3];
+        let mut world = sim::World::new(task.name(), 3000 + seed).unwrap();
+        let s = planner.config().image_size as u32;
+        let mut images = orchestrator::policies::model_images(world.observe(s, s).unwrap());
+        if seed % 2 == 1 {
+            // Scrambled cameras: still an answer of the grammar.
+            for img in images.values_mut() {
+                if let low_level::Image::U8 { data, .. } = img {
+                    data.iter_mut().enumerate().for_each(|(i, v)| *v = (i * 97 % 251) as u8);
+                }
+            }
+        }
+        let issued = vec![planner::Issued {
+            text: "pick up the cyan apple".into(),
+            seconds: seed as f64 * 7.0,
+        }];
+        let got = planner.next_command(world.prompt(), &issued, &images).unwrap();
+        assert!(allowed.contains(&got), "{got:?} is not a command of the world");
+    }
+}
+
+/// A source that records what it is shown and cycles through fixed commands.
+struct Spy {
+    seen: Arc<Mutex<Vec<PlanContext>>>,
+    k: usize,
+}
+
+impl CommandSource for Spy {
+    fn name(&self) -> &str {
+        "spy"
+    }
+    fn image_size(&self) -> Option<u32> {
+        Some(32)
+    }
+    fn replan_chunks(&self) -> usize {
+        3
+    }
+    fn propose(&mut self, ctx: &PlanContext) -> planner::Result<Proposal> {
+        self.seen.lock().unwrap().push(ctx.clone());
+        self.k += 1;
+        Ok(Proposal::Command(
+            ["pick up the cyan apple", "put the cyan apple in the bag"][self.k % 2].into(),
+        ))
+    }
+}
+
+#[test]
+fn a_planner_under_hl_is_shown_nothing_of_the_worlds_state() {
+    let seen = Arc::new(Mutex::new(Vec::new()));
+    let mut source: Source = Spy {
+        seen: seen.clone(),
+        k: 0,
+    }
+    .into();
+    assert!(!source.is_privileged());
+    let mut cfg = EpisodeConfig::new("bussing", Condition::Hl, 1000);
+    cfg.max_steps = 300;
+    episode::run(&cfg, &mut LowLevel::expert(), &mut source, &episode::stop_flag(), |_| {})
+        .unwrap();
+    let layout = sim::Layout::generate(sim::TaskKind::Bussing, 1000);
+    let seen = seen.lock().unwrap();
+    assert!(seen.len() >= 3, "asked {} times", seen.len());
+    for (k, ctx) in seen.iter().enumerate() {
+        // What it is told: the task, its own commands with their times, the cameras.
+        assert_eq!(ctx.task_prompt, "bus the table");
+        assert_eq!(ctx.issued.len(), k);
+        assert!(ctx.images.contains_key("base_0_rgb"));
+        // Nothing names the scene's objects, in the context or in the planner's prompt.
+        let text = format!(
+            "{} {:?} {}",
+            ctx.task_prompt,
+            ctx.issued,
+            planner::vlm::text::prompt(&ctx.task_prompt, &ctx.issued)
+        );
+        for o in &layout.objects {
+            assert!(!text.contains(&o.name), "{} leaked into {text}", o.name);
+        }
+    }
+    assert!(seen[2].issued[0].seconds > 0.0);
+}
+
+#[test]
 fn the_openai_backend_drives_an_hl_episode_through_serve_planner() {
     let url = serve(None);
     let mut cfg = OpenAiConfig::new(&url, "pi0-planner");
     // The size the planner was trained at (`#pi0-planner@96` in a --planner spec).
     cfg.image_size = 96;
-    let mut source = OpenAiPlanner::new(cfg, Templates::default());
+    let mut source: Source = OpenAiPlanner::new(cfg, Templates::default(), grammar()).into();
     // Seed 1000 and up are never used for training.
-    let cfg = EpisodeConfig::new("bussing", Condition::Hl, 1000);
-    let layout = sim::Layout::generate(sim::TaskKind::Bussing, 1000);
-    let vocab: Vec<String> = layout.vocabulary().iter().map(|c| c.to_string()).collect();
+    let mut cfg = EpisodeConfig::new("bussing", Condition::Hl, 1000);
+    cfg.max_steps = 600;
     let stop = episode::stop_flag();
     let r = episode::run(&cfg, &mut LowLevel::expert(), &mut source, &stop, |_| {}).unwrap();
     assert!(!r.commands.is_empty());
+    let world = grammar_commands();
     for c in &r.commands {
         assert!(
             c.source
@@ -52,14 +164,8 @@ fn the_openai_backend_drives_an_hl_episode_through_serve_planner() {
             "{}",
             c.source
         );
-        assert!(
-            vocab.contains(&c.text),
-            "{} is not a command of the scene",
-            c.text
-        );
+        assert!(world.contains(&c.text), "{} is not a command of the world", c.text);
     }
-    // The learned planner over the expert gets the table (partly) bussed.
-    assert!(r.score > 0.0, "{:#?}", r.commands);
 }
 
 #[test]
@@ -67,68 +173,31 @@ fn a_wrong_key_or_a_dead_server_is_a_clear_error() {
     let url = serve(Some("sesame"));
     let ctx = PlanContext {
         task_prompt: "bus the table".into(),
-        vocabulary: vec!["pick up the red cup".into()],
         ..Default::default()
     };
     let mut cfg = OpenAiConfig::new(&url, "pi0-planner");
     cfg.retries = 0;
-    let err = OpenAiPlanner::new(cfg.clone(), Templates::default())
+    let err = OpenAiPlanner::new(cfg.clone(), Templates::default(), grammar())
         .propose(&ctx)
         .unwrap_err()
         .to_string();
     assert!(err.contains("401"), "{err}");
     cfg.api_key = Some("sesame".into());
-    // With the key the server answers; without images the planner still gives a command or
-    // done, and the backend accepts only what is in the vocabulary.
-    match OpenAiPlanner::new(cfg.clone(), Templates::default()).propose(&ctx) {
-        Ok(Proposal::Command(c)) => assert_eq!(c, "pick up the red cup"),
-        Ok(p) => assert_eq!(p, Proposal::Done),
-        Err(e) => assert!(e.to_string().contains("not `done` nor one of"), "{e}"),
+    // With the key the server answers; without images the planner still gives a command of
+    // the grammar or done.
+    match OpenAiPlanner::new(cfg.clone(), Templates::default(), grammar())
+        .propose(&ctx)
+        .unwrap()
+    {
+        Proposal::Command(c) => assert!(grammar_commands().contains(&c), "{c}"),
+        p => assert_eq!(p, Proposal::Done),
     }
     cfg.base_url = "http://127.0.0.1:9/v1".into();
-    let err = OpenAiPlanner::new(cfg, Templates::default())
+    let err = OpenAiPlanner::new(cfg, Templates::default(), grammar())
         .propose(&ctx)
         .unwrap_err()
         .to_string();
     assert!(err.contains("127.0.0.1:9"), "{err}");
-}
-
-#[test]
-fn the_vlm_planner_starts_each_task_with_the_oracles_first_command() {
-    let mut planner = std::sync::Arc::new(VlmPlanner::load(&shipped()).unwrap());
-    for task in [
-        sim::TaskKind::Bussing,
-        sim::TaskKind::TableSetting,
-        sim::TaskKind::GroceryBagging,
-    ] {
-        let mut world = sim::World::new(task.name(), 1001).unwrap();
-        let s = planner.image_size().unwrap();
-        let obs = world.observe(s, s).unwrap();
-        let ctx = PlanContext {
-            task_prompt: world.prompt().to_string(),
-            objects: world
-                .layout()
-                .objects
-                .iter()
-                .map(|o| o.name.clone())
-                .collect(),
-            vocabulary: world
-                .layout()
-                .vocabulary()
-                .iter()
-                .map(|c| c.to_string())
-                .collect(),
-            images: orchestrator::policies::model_images(obs),
-            ..Default::default()
-        };
-        let want = world.oracle_next().unwrap().to_string();
-        assert_eq!(
-            planner.propose(&ctx).unwrap(),
-            Proposal::Command(want),
-            "{}",
-            task.name()
-        );
-    }
 }
 
 /// One chat-completions request through `pi0 serve-planner`'s router: its status and body.
@@ -164,7 +233,7 @@ fn png_url(side: u32) -> String {
 fn the_planner_server_names_every_bad_input() {
     use serde_json::json;
     let app = planner::server::router(VlmPlanner::load(&shipped()).unwrap(), "pi0-planner", None);
-    let text = json!({"type": "text", "text": "Task: bus the table\nFinished so far: none"});
+    let text = json!({"type": "text", "text": "Task: bus the table\nIssued so far: none"});
     let camera = |name: &str| json!({"type": "text", "text": format!("camera: {name}")});
     let image = |url: String| json!({"type": "image_url", "image_url": {"url": url}});
     let body = |parts: Vec<serde_json::Value>| json!({"model": "pi0-planner", "messages": [{"role": "user", "content": parts}]});

@@ -510,6 +510,7 @@ fn evaluate(
             seed: cfg.eval_seed,
             policy: format!("pi0:{}", checkpoint.display()),
             planner: orchestrator::planners::DEFAULT_PLANNER.into(),
+            progress: None,
             max_steps: cfg.max_steps,
             n_exec: cfg.execute,
             jobs,

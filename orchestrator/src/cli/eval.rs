@@ -57,6 +57,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<ExitCode> {
         seed: a.seed,
         policy: a.low_level.policy.clone(),
         planner: a.low_level.planner.clone(),
+        progress: a.low_level.progress.clone(),
         max_steps: a.low_level.max_steps,
         n_exec: a.low_level.execute,
         jobs: a

@@ -1,5 +1,8 @@
-//! `pi0 eval-planner`: the planner's offline accuracy on held-out datasets, per task, with the
-//! misses summarised; writes `results.json` and `results.md`.
+//! `pi0 eval-planner`: the planner's offline accuracy on held-out frames, per task, with the
+//! misses summarised, decoding held to the world's grammar and free, with the cameras and (with
+//! `--mask-cameras`) with every camera blanked; writes `results.json` and `results.md`. The
+//! frames are a held-out mixture's (`pi0 mixture`: the oracle's command from each frame's
+//! state) or demonstration datasets' (the segment's command).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -7,8 +10,9 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use planner::vlm::accuracy;
+use planner::vlm::accuracy::{self, Asking, Case};
 use planner::vlm::data::PlannerData;
+use planner::vlm::mixture::{MixtureData, Skill, FACTS};
 use planner::vlm::VlmPlanner;
 
 #[derive(Debug, Args)]
@@ -16,9 +20,14 @@ pub struct EvalPlannerArgs {
     /// The planner checkpoint folder.
     #[arg(long, default_value = "checkpoints/planner")]
     checkpoint: PathBuf,
-    /// Comma-separated datasets of held-out seeds (never trained on).
+    /// Comma-separated held-out mixtures or demonstration datasets (layout seeds never trained
+    /// on).
     #[arg(long, value_delimiter = ',', required = true)]
     data: Vec<PathBuf>,
+    /// Also score the same frames with every camera blank: how much of the answer the images
+    /// carry.
+    #[arg(long)]
+    mask_cameras: bool,
     /// Also score every k-th frame between decision points.
     #[arg(long, default_value_t = 10)]
     every: usize,
@@ -26,10 +35,10 @@ pub struct EvalPlannerArgs {
     out: PathBuf,
 }
 
-fn table(results: &[accuracy::DatasetAccuracy]) -> String {
+fn table(results: &[accuracy::TaskAccuracy]) -> String {
     let mut md = String::from(
-        "| task | episodes | decision points | accuracy | frames | accuracy | misses by kind |\n\
-         | --- | --- | --- | --- | --- | --- | --- |\n",
+        "| task | decision points | accuracy | frames | accuracy | misses by kind |\n\
+         | --- | --- | --- | --- | --- | --- |\n",
     );
     for r in results {
         let kinds: Vec<String> = r
@@ -38,9 +47,8 @@ fn table(results: &[accuracy::DatasetAccuracy]) -> String {
             .map(|(k, n)| format!("{k} {n}"))
             .collect();
         md += &format!(
-            "| {} | {} | {} | {:.1}% | {} | {:.1}% | {} |\n",
+            "| {} | {} | {:.1}% | {} | {:.1}% | {} |\n",
             r.task,
-            r.episodes,
             r.decisions.n,
             100.0 * r.decisions.rate(),
             r.frames.n,
@@ -61,22 +69,83 @@ fn table(results: &[accuracy::DatasetAccuracy]) -> String {
     md
 }
 
+/// The frames of one `--data` folder.
+enum Frames {
+    Mixture(Box<MixtureData>),
+    Demonstrations(PlannerData),
+}
+
 pub fn run(a: EvalPlannerArgs) -> anyhow::Result<ExitCode> {
     let planner = VlmPlanner::load(&a.checkpoint)
+        .and_then(|p| p.with_grammar(&orchestrator::planners::grammar()))
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
-    let data = PlannerData::open(&a.data, 0.0, 0)?;
+    let mut sets = Vec::new();
+    let mut cases: Vec<Case> = Vec::new();
+    for root in &a.data {
+        if root.join(FACTS).exists() {
+            let m = MixtureData::open(root, planner::vlm::locations::DEFAULT_BINS, &[Skill::Next], 0)?;
+            cases.extend(accuracy::mixture_cases(&m, sets.len()));
+            sets.push(Frames::Mixture(Box::new(m)));
+        } else {
+            let d = PlannerData::open(std::slice::from_ref(root), 0.0, 0)?;
+            cases.extend(accuracy::demonstration_cases(&d, sets.len()));
+            sets.push(Frames::Demonstrations(d));
+        }
+    }
+    let cfg = planner.config().clone();
+    let images = |c: &Case| -> planner::vlm::Result<std::collections::BTreeMap<String, low_level::Image>> {
+        let mut out = std::collections::BTreeMap::new();
+        match &sets[c.set] {
+            Frames::Mixture(m) => {
+                for cam in &cfg.cameras {
+                    if let Some(img) = m.image(cam, c.frame)? {
+                        out.insert(cam.clone(), img);
+                    }
+                }
+            }
+            Frames::Demonstrations(d) => {
+                let ex = d
+                    .train
+                    .iter()
+                    .find(|e| e.frame == c.frame)
+                    .expect("a case is one of the dataset's examples");
+                for (img, cam) in d.images(ex, &cfg)?.into_iter().zip(&cfg.cameras) {
+                    if let Some(img) = img {
+                        out.insert(cam.clone(), img);
+                    }
+                }
+            }
+        }
+        Ok(out)
+    };
     let bar = ProgressBar::new(0).with_style(
         ProgressStyle::with_template("{bar:30} {pos}/{len} frames [{elapsed} < {eta}]")
             .expect("a valid template"),
     );
     let t0 = std::time::Instant::now();
+    let mut askings = vec![
+        Asking {
+            constrained: true,
+            masked: false,
+        },
+        Asking {
+            constrained: false,
+            masked: false,
+        },
+    ];
+    if a.mask_cameras {
+        askings.push(Asking {
+            constrained: true,
+            masked: true,
+        });
+    }
     let mut runs = Vec::new();
-    for constrained in [true, false] {
-        let results = accuracy::evaluate(&planner, &data, a.every, constrained, |done, total| {
+    for asking in askings {
+        let results = accuracy::evaluate(&planner, &cases, a.every, asking, images, |done, total| {
             bar.set_length(total as u64);
             bar.set_position(done as u64);
         })?;
-        runs.push((constrained, results));
+        runs.push((asking, results));
     }
     bar.finish_and_clear();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -85,21 +154,26 @@ pub fn run(a: EvalPlannerArgs) -> anyhow::Result<ExitCode> {
         "data": a.data,
         "every": a.every,
         "wall_s": t0.elapsed().as_secs_f64(),
-        "constrained": runs[0].1,
-        "free": runs[1].1,
+        "runs": runs
+            .iter()
+            .map(|(asking, r)| serde_json::json!({"asking": asking, "results": r}))
+            .collect::<Vec<_>>(),
     });
     std::fs::write(
         a.out.join("results.json"),
         serde_json::to_string_pretty(&json)?,
     )?;
-    let md = format!(
-        "Decoding held to the scene's commands and `done` (as in an episode):\n\n{}\n\
-         Free greedy decoding:\n\n{}",
-        table(&runs[0].1),
-        table(&runs[1].1)
-    );
+    let mut md = String::new();
+    for (asking, r) in &runs {
+        let how = match (asking.constrained, asking.masked) {
+            (true, false) => "Decoding held to the world's command grammar and `done` (as in an episode), with the cameras:",
+            (false, false) => "Free greedy decoding, with the cameras:",
+            (_, true) => "Decoding held to the grammar, every camera blank (`--mask-cameras`):",
+        };
+        md += &format!("{how}\n\n{}\n", table(r));
+    }
     std::fs::write(a.out.join("results.md"), &md)?;
     print!("{md}");
-    println!("\nwritten to {}", a.out.display());
+    println!("written to {} ({:.0} s)", a.out.display(), t0.elapsed().as_secs_f64());
     Ok(ExitCode::SUCCESS)
 }

@@ -30,7 +30,7 @@ pub struct EvalVlmArgs {
 pub fn run(a: EvalVlmArgs) -> anyhow::Result<ExitCode> {
     let (vlm, _) = planner::vlm::checkpoint::load(&a.checkpoint, &low_level::device::default())?;
     let tok = planner::vlm::PlannerTokenizer::from_file(&a.checkpoint.join("tokenizer.json"))?;
-    let data = MixtureData::open(&a.data, a.bins, 0)?;
+    let data = MixtureData::open(&a.data, a.bins, &[], 0)?;
     let t0 = std::time::Instant::now();
     let scores = mixture::score(&vlm, &tok, &data, a.per_skill)?;
     println!(

@@ -1,7 +1,9 @@
 //! `pi0 mixture`: the VLM pre-training mixture (issue 28) from the simulator. Random layouts of
 //! the tasks, run by the scripted expert in the house order or a random one, a frame every few
-//! ticks (approaches, grasps, carries, places, the start and the end), each with its facts
-//! (`meta/vlm_facts.jsonl`): a LeRobot dataset of the frames that `pi0 pretrain-vlm` reads.
+//! ticks (approaches, grasps, carries, places, the start and the end) and one at every command
+//! switch (the planner's decision points), each with its facts (`meta/vlm_facts.jsonl`, the
+//! commands issued so far among them): a LeRobot dataset of the frames that `pi0 pretrain-vlm`
+//! and `pi0 train-planner --mixture` read.
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -76,40 +78,29 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
             idx.shuffle(&mut rng);
             Order::Objects(idx)
         };
-        let (mut current, mut last): (Option<String>, Option<String>) = (None, None);
+        // The commands issued so far with their first tick; each switch is a decision point,
+        // recorded as the planner meets it: the command just ended last, the next not issued.
+        let mut issued: Vec<(String, u64)> = Vec::new();
         let mut due = rng.gen_range(0..a.every);
         run_episode(&mut world, &order, |w, cmd, action| -> anyhow::Result<()> {
             let cmd = cmd.to_string();
-            if current.as_deref() != Some(cmd.as_str()) {
-                last = current.replace(cmd.clone());
+            if issued.last().map(|c| c.0.as_str()) != Some(cmd.as_str()) {
+                let before = issued_at(&issued, w.tick());
+                record(&mut writer, &mut facts, w, size, &before, true, cmd.clone(), action)?;
+                issued.push((cmd.clone(), w.tick()));
             }
             if w.tick() == due {
-                record(
-                    &mut writer,
-                    &mut facts,
-                    w,
-                    size,
-                    last.as_deref(),
-                    cmd,
-                    action,
-                )?;
+                let now = issued_at(&issued, w.tick());
+                record(&mut writer, &mut facts, w, size, &now, false, cmd, action)?;
                 due += rng.gen_range(1..=2 * a.every - 1);
             }
             Ok(())
         })?;
         // The end of the episode: everything put away (or not), and the last command done.
         let hold = world.commanded();
-        last = current.take();
-        let cmd = last.clone().unwrap_or_default();
-        record(
-            &mut writer,
-            &mut facts,
-            &mut world,
-            size,
-            last.as_deref(),
-            cmd,
-            &hold,
-        )?;
+        let all = issued_at(&issued, world.tick());
+        let cmd = issued.last().map(|c| c.0.clone()).unwrap_or_default();
+        record(&mut writer, &mut facts, &mut world, size, &all, true, cmd, &hold)?;
         writer.save_episode(task.prompt())?;
         bar.inc(1);
         bar.set_message(format!("{} frames", writer.frames_written()));
@@ -129,18 +120,35 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// The issued commands with how long each ran up to `tick`.
+fn issued_at(issued: &[(String, u64)], tick: u64) -> Vec<planner::Issued> {
+    issued
+        .iter()
+        .enumerate()
+        .map(|(k, (text, start))| {
+            let end = issued.get(k + 1).map_or(tick, |c| c.1);
+            planner::Issued {
+                text: text.clone(),
+                seconds: end.saturating_sub(*start) as f64 / sim::CONTROL_HZ,
+            }
+        })
+        .collect()
+}
+
 /// One frame: the observation into the dataset, its facts as the next line of the facts file.
+#[allow(clippy::too_many_arguments)]
 fn record(
     writer: &mut DatasetWriter,
     facts: &mut impl Write,
     w: &mut World,
     size: u32,
-    last: Option<&str>,
+    issued: &[planner::Issued],
+    decision: bool,
     command: String,
     action: &[f32],
 ) -> anyhow::Result<()> {
     let frame = writer.frames_written() + writer.pending_frames();
-    let f = orchestrator::mixture::frame_facts(w, frame, size, last)?;
+    let f = orchestrator::mixture::frame_facts(w, frame, size, issued, decision)?;
     let obs = w.observe(size, size)?;
     writer.add_frame(Frame {
         images: obs.images.into_iter().map(|(_, i)| i.data).collect(),

@@ -66,6 +66,7 @@ pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
             train: data,
             val: a.val.clone(),
             bins: a.bins,
+            skills: Vec::new(),
         };
         PlannerRun::new(cfg, shape, spec, &r.out, None)?
     };

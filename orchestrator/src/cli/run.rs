@@ -7,7 +7,7 @@ use anyhow::Context;
 use clap::Args;
 use orchestrator::episode::{self, Condition, EpisodeConfig, Event};
 use orchestrator::models::Models;
-use orchestrator::planners::PlannerSpec;
+use orchestrator::planners::{PlannerSpec, ProgressSpec};
 use orchestrator::policies::PolicySpec;
 
 /// The low-level policy and the episode length, as `run` and `eval` take them.
@@ -20,6 +20,11 @@ pub struct PolicyArgs {
     /// OpenAI-compatible server; key from PI0_PLANNER_API_KEY) or `oracle`.
     #[arg(long, default_value = orchestrator::planners::DEFAULT_PLANNER)]
     pub planner: String,
+    /// What judges a command finished: `privileged` (the task's predicates), `vlm` (the
+    /// planner's VLM, from the cameras) or `vlm:CHECKPOINT_DIR`. Default: `vlm` under `hl`,
+    /// `privileged` elsewhere and under the oracle stand-in.
+    #[arg(long)]
+    pub progress: Option<String>,
     /// Control ticks (20 Hz) before an episode ends unfinished.
     #[arg(long, default_value_t = 3000)]
     pub max_steps: u64,
@@ -48,6 +53,18 @@ impl PolicyArgs {
         self.policy
             .parse()
             .map_err(|e| anyhow::anyhow!("--policy: {e}"))
+    }
+
+    /// The progress judge under `condition` with `planner`.
+    pub fn progress_for(
+        &self,
+        condition: Condition,
+        planner: &PlannerSpec,
+    ) -> anyhow::Result<ProgressSpec> {
+        match &self.progress {
+            Some(p) => p.parse().map_err(|e| anyhow::anyhow!("--progress: {e}")),
+            None => Ok(ProgressSpec::default_for(condition, planner)),
+        }
     }
 
     /// The planner, read only under `hl` (elsewhere the default need not exist).
@@ -84,11 +101,14 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
     let models = Models::new();
     let mut policy = a.low_level.policy()?.low_level(&models)?;
     // Automated runs: the oracle plays the expert human.
-    let mut source = a
-        .condition
-        .source(None, &a.low_level.planner_for(a.condition)?, &models)?;
+    let planner = a.low_level.planner_for(a.condition)?;
+    let mut source = a.condition.source(None, &planner, &models)?;
+    cfg.progress = a
+        .low_level
+        .progress_for(a.condition, &planner)?
+        .progress(&planner, &models)?;
     let stop = episode::stop_flag();
-    let report = episode::run(&cfg, &mut policy, source.as_mut(), &stop, |ev| match ev {
+    let report = episode::run(&cfg, &mut policy, &mut source, &stop, |ev| match ev {
         Event::Command { tick, text, source } => println!("[{tick:>5}] {source}: {text}"),
         Event::CommandEnded { command: c, .. } => {
             println!(
@@ -120,6 +140,17 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
         report.ticks as f64 / sim::CONTROL_HZ,
         report.wall_s
     );
+    let p = &report.progress;
+    if p.checks > 0 {
+        println!(
+            "progress judged by {}: {} checks, the predicates disagreed at {} ({} early, {} late)",
+            p.judge,
+            p.checks,
+            p.disagreements(),
+            p.early,
+            p.late
+        );
+    }
     println!("report: {}", path.display());
     Ok(ExitCode::SUCCESS)
 }

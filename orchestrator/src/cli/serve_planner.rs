@@ -27,6 +27,7 @@ pub struct ServePlannerArgs {
 pub fn run(a: ServePlannerArgs) -> anyhow::Result<ExitCode> {
     let key = super::secret("--api-key/PI0_PLANNER_API_KEY", a.api_key)?;
     let planner = VlmPlanner::load(&a.checkpoint)
+        .and_then(|p| p.with_grammar(&orchestrator::planners::grammar()))
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     if !a.addr.ip().is_loopback() && key.is_none() {
         tracing::warn!("serving on {} with no API key", a.addr);

@@ -1,6 +1,9 @@
-//! `pi0 train-planner`: the in-house VLM planner on the demonstration datasets (each frame's
-//! target is its segment command, `done` after the last), with π0's training machinery: progress
-//! bar, `metrics.jsonl`, loss curve, EMA and exactly-resuming checkpoints.
+//! `pi0 train-planner`: the in-house VLM planner, with π0's training machinery (progress bar,
+//! `metrics.jsonl`, loss curve, EMA and exactly-resuming checkpoints), on a pre-training
+//! mixture's `next` and progress questions (`--mixture`: the oracle's command from each frame's
+//! state, and what is held and where things are, as the progress judge asks), usually
+//! fine-tuning the pre-trained VLM (`--init`), or on demonstration datasets (`--data`: each
+//! frame's segment command, `done` after the last).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -15,8 +18,17 @@ pub struct TrainPlannerArgs {
     #[arg(long, default_value = "small")]
     preset: String,
     /// Comma-separated LeRobot dataset folders with per-frame `annotation`s.
-    #[arg(long, value_delimiter = ',', required_unless_present = "resume")]
+    #[arg(long, value_delimiter = ',', required_unless_present_any = ["resume", "mixture"], conflicts_with = "mixture")]
     data: Vec<PathBuf>,
+    /// A pre-training mixture (`pi0 mixture`) to train on instead.
+    #[arg(long)]
+    mixture: Option<PathBuf>,
+    /// With --mixture: a held-out mixture for the validation loss.
+    #[arg(long, requires = "mixture")]
+    val: Option<PathBuf>,
+    /// With --mixture: the skills asked, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "next,holding,where", requires = "mixture")]
+    skills: Vec<String>,
     #[arg(long, default_value_t = 2000)]
     steps: u64,
     #[arg(long, default_value_t = 16)]
@@ -51,11 +63,36 @@ pub fn run(a: TrainPlannerArgs) -> anyhow::Result<ExitCode> {
             seed: r.seed,
             ..PlannerTrainConfig::default()
         };
-        anyhow::ensure!(!a.data.is_empty(), "--data names no dataset");
+        let spec = match &a.mixture {
+            Some(train) => DataSpec::Mixture {
+                train: train.clone(),
+                val: a.val.clone(),
+                bins: planner::vlm::locations::DEFAULT_BINS,
+                skills: a
+                    .skills
+                    .iter()
+                    .map(|s| s.parse())
+                    .collect::<Result<_, _>>()?,
+            },
+            None => {
+                anyhow::ensure!(!a.data.is_empty(), "--data names no dataset");
+                DataSpec::Planner(a.data.clone())
+            }
+        };
+        let cfg = PlannerTrainConfig {
+            // Mixture answers are positions in the images as rendered: no crop or rotation.
+            augment: cfg.augment && a.mixture.is_none(),
+            val_every: if a.mixture.is_some() && a.val.is_none() {
+                0
+            } else {
+                cfg.val_every
+            },
+            ..cfg
+        };
         PlannerRun::new(
             cfg,
             VlmConfig::preset(&a.preset)?,
-            DataSpec::Planner(a.data.clone()),
+            spec,
             &r.out,
             a.init.as_deref(),
         )?

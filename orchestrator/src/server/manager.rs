@@ -75,6 +75,8 @@ pub struct Submission {
     pub planner: Option<PlannerSpec>,
     /// Under `human`: a person posts the commands (true) or the oracle plays the expert human.
     pub person: bool,
+    /// What judges a command finished.
+    pub progress: crate::planners::ProgressSpec,
 }
 
 /// What a running episode shows besides its stored events.
@@ -350,10 +352,12 @@ impl Manager {
                 sub.config
                     .condition
                     .source(sim_live.person.clone(), &planner, &models)?;
+            let mut config = sub.config;
+            config.progress = sub.progress.progress(&planner, &models)?;
             episode::run_observed(
-                &sub.config,
+                &config,
                 &mut policy,
-                source.as_mut(),
+                &mut source,
                 &sim_live.stop,
                 recorder,
             )

@@ -13,6 +13,7 @@ use serde_json::{json, Value};
 use super::error::{ApiError, ApiJson};
 use super::manager::{plausible_id, Manager, Submission, SubmitError};
 use crate::episode::{Condition, EpisodeConfig};
+use crate::planners::ProgressSpec;
 use crate::store::{EpisodeFilter, EpisodeStatus};
 
 pub type AppState = Arc<Manager>;
@@ -36,6 +37,10 @@ pub struct EpisodeRequest {
     human: Option<HumanDriver>,
     /// Pace the episode at the robot's 20 Hz; default: on when a person gives the commands.
     realtime: Option<bool>,
+    /// What judges a command finished: "privileged" (the task's predicates) or "vlm" (the
+    /// planner's VLM, else the default planner's, from the cameras); default: "vlm" under
+    /// `hl` with a planner that looks, "privileged" elsewhere. A folder cannot be named here.
+    progress: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
@@ -119,11 +124,26 @@ pub async fn submit(
         }
     };
     config.realtime = req.realtime.unwrap_or(person);
+    let progress = match req.progress.as_deref() {
+        None => ProgressSpec::default_for(
+            req.condition,
+            planner.as_ref().unwrap_or(&crate::planners::PlannerSpec::Oracle),
+        ),
+        Some("privileged") => ProgressSpec::Privileged,
+        Some("vlm") => ProgressSpec::Vlm(None),
+        Some(other) => {
+            return Err(ApiError::field(
+                "progress",
+                format!("progress must be \"privileged\" or \"vlm\", not {other:?}"),
+            ))
+        }
+    };
     let sub = Submission {
         config,
         policy,
         planner,
         person,
+        progress,
     };
     let id = m.submit(sub).await.map_err(|e| match e {
         SubmitError::Full { .. } => {

@@ -1,15 +1,67 @@
-//! The planner's offline accuracy: on the frames of held-out episodes, how often its command
-//! equals the oracle's (the frame's segment annotation, or `done` after the last segment), at the
-//! decision points (where a new command starts, which is when an episode asks) and on every k-th
-//! frame, with a summary of the misses.
+//! The planner's offline accuracy: on held-out frames, how often its command equals the
+//! oracle's, at the decision points (where a command has just ended, which is when an episode
+//! asks) and on every k-th frame, per task, with a summary of the misses. The frames come from
+//! a held-out mixture (`pi0 mixture`: the oracle's command from each frame's state, layouts in
+//! the house order and in random ones) or from demonstration datasets (the segment's command).
+//! With the cameras blanked the same frames tell how much of the answer the images carry.
 
 use std::collections::BTreeMap;
 
 use serde::Serialize;
 
-use super::data::{Example, PlannerData};
+use super::data::PlannerData;
+use super::mixture::MixtureData;
 use super::text::DONE;
 use super::{Result, VlmPlanner};
+use crate::Issued;
+
+/// One question: a frame, the prompt's parts and the oracle's answer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Case {
+    /// Which of the evaluated data sets the frame is in.
+    pub set: usize,
+    pub frame: usize,
+    pub task: String,
+    pub issued: Vec<Issued>,
+    pub target: String,
+    pub decision: bool,
+    /// The scene's objects, where the data knows them (a mixture's facts): an answer naming
+    /// another object is counted as such.
+    pub scene: Vec<String>,
+}
+
+/// The cases of a mixture: every frame's `next` question.
+pub fn mixture_cases(data: &MixtureData, set: usize) -> Vec<Case> {
+    data.facts
+        .iter()
+        .map(|f| Case {
+            set,
+            frame: f.frame,
+            task: f.task.clone(),
+            issued: f.issued.clone(),
+            target: f.next.clone(),
+            decision: f.decision,
+            scene: f.objects.iter().map(|o| o.name.clone()).collect(),
+        })
+        .collect()
+}
+
+/// The cases of demonstration datasets (open them with no validation split), the `k`-th
+/// dataset as set `first + k`.
+pub fn demonstration_cases(data: &PlannerData, first: usize) -> Vec<Case> {
+    data.train
+        .iter()
+        .map(|e| Case {
+            set: first + e.dataset,
+            frame: e.frame,
+            task: e.task.clone(),
+            issued: e.issued.clone(),
+            target: e.target.clone(),
+            decision: e.decision,
+            scene: Vec::new(),
+        })
+        .collect()
+}
 
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Tally {
@@ -28,17 +80,24 @@ impl Tally {
 }
 
 #[derive(Debug, Clone, Serialize)]
-pub struct DatasetAccuracy {
-    pub dataset: String,
+pub struct TaskAccuracy {
     pub task: String,
-    pub episodes: usize,
     pub decisions: Tally,
     pub frames: Tally,
-    /// Misses by kind (wrong object, wrong destination, pick/place confusion, early done,
-    /// missed done, not a command).
+    /// Misses by kind (wrong object, object not in the scene, wrong destination, pick/place
+    /// confusion, early done, missed done, not a command).
     pub miss_kinds: BTreeMap<String, usize>,
     /// The most frequent (expected, answered) pairs.
     pub top_misses: Vec<(String, String, usize)>,
+}
+
+/// How the planner is asked in an evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Asking {
+    /// Decoding held to the planner's grammar (as in an episode); otherwise free.
+    pub constrained: bool,
+    /// Every camera blank.
+    pub masked: bool,
 }
 
 /// What kind of miss answering `got` for `want` is.
@@ -62,6 +121,7 @@ pub fn miss_kind(want: &str, got: &str) -> &'static str {
         None
     };
     match (want, got) {
+        (DONE, DONE) => "none",
         (_, DONE) => "early done",
         (DONE, _) => "missed done",
         _ => match (split(want), split(got)) {
@@ -74,127 +134,92 @@ pub fn miss_kind(want: &str, got: &str) -> &'static str {
     }
 }
 
-/// The commands an episode's scene understands, as far as a dataset shows them: a pick of each of
-/// its objects, a place of each into every destination the dataset's places name, and `done`.
-fn scene_answers(ex: &Example, destinations: &[String]) -> Vec<String> {
-    let mut v: Vec<String> = ex
-        .objects
-        .iter()
-        .map(|o| format!("pick up the {o}"))
-        .collect();
-    for o in &ex.objects {
-        for d in destinations {
-            v.push(format!("put the {o} {d}"));
-        }
+/// The object a command names.
+fn named_object(command: &str) -> Option<&str> {
+    if let Some(o) = command.strip_prefix("pick up the ") {
+        return Some(o);
     }
-    v.push(DONE.to_string());
-    v
+    let rest = command.strip_prefix("put the ")?;
+    [" in the ", " on the ", " to the ", " behind the "]
+        .iter()
+        .filter_map(|sep| rest.split_once(sep).map(|(o, _)| o))
+        .min_by_key(|o| o.len())
 }
 
-/// Scores `planner` on every dataset of `data` (all of whose examples are read: open it with
-/// no validation split); frames are sampled every `every` (decision points always count).
-/// `constrained`: decoding held to the scene's commands, as in an episode; otherwise free.
+/// Scores `planner` on `cases`, sampled every `every` frames (decision points always count);
+/// `images` gives a case's camera images by name.
 pub fn evaluate(
     planner: &VlmPlanner,
-    data: &PlannerData,
+    cases: &[Case],
     every: usize,
-    constrained: bool,
+    asking: Asking,
+    images: impl Fn(&Case) -> Result<BTreeMap<String, low_level::Image>>,
     mut progress: impl FnMut(usize, usize),
-) -> Result<Vec<DatasetAccuracy>> {
-    // Destination phrases per dataset ("in the dish bin", "left of the place mat", ...).
-    let destinations: Vec<Vec<String>> = data
-        .datasets
-        .iter()
-        .enumerate()
-        .map(|(d, _)| {
-            let mut v: Vec<String> = data
-                .train
-                .iter()
-                .filter(|e| e.dataset == d)
-                .filter_map(|e| {
-                    let rest = e.target.strip_prefix("put the ")?;
-                    let o = e
-                        .objects
-                        .iter()
-                        .find(|o| rest.starts_with(&format!("{o} ")))?;
-                    Some(rest[o.len() + 1..].to_string())
-                })
-                .collect();
-            v.sort();
-            v.dedup();
-            v
-        })
-        .collect();
+) -> Result<Vec<TaskAccuracy>> {
     let every = every.max(1);
-    let picked: Vec<&Example> = data
-        .train
+    let picked: Vec<&Case> = cases
         .iter()
         .enumerate()
-        .filter(|(i, e)| e.decision || i % every == 0)
-        .map(|(_, e)| e)
+        .filter(|(i, c)| c.decision || i % every == 0)
+        .map(|(_, c)| c)
         .collect();
-    let mut out: Vec<DatasetAccuracy> = data
-        .roots
-        .iter()
-        .zip(&data.datasets)
-        .map(|(root, ds)| DatasetAccuracy {
-            dataset: root.display().to_string(),
-            task: ds.tasks.first().cloned().unwrap_or_default(),
-            episodes: ds.episodes.len(),
-            decisions: Tally::default(),
-            frames: Tally::default(),
-            miss_kinds: BTreeMap::new(),
-            top_misses: Vec::new(),
-        })
-        .collect();
-    let mut pairs: Vec<BTreeMap<(String, String), usize>> = vec![BTreeMap::new(); out.len()];
-    for (k, ex) in picked.iter().enumerate() {
-        let images: BTreeMap<String, low_level::Image> = data
-            .images(ex, planner.config())?
-            .into_iter()
-            .zip(&planner.config().cameras)
-            .filter_map(|(img, cam)| Some((cam.clone(), img?)))
-            .collect();
-        let answers = constrained.then(|| scene_answers(ex, &destinations[ex.dataset]));
-        let got = planner.next_command_within(
-            &ex.task,
-            &ex.objects,
-            &ex.finished,
-            &images,
-            answers.as_deref(),
-        )?;
-        let ok = got == ex.target;
-        let acc = &mut out[ex.dataset];
-        let tally = if ex.decision {
-            &mut acc.decisions
+    let mut by_task: BTreeMap<String, (TaskAccuracy, BTreeMap<(String, String), usize>)> =
+        BTreeMap::new();
+    for (k, case) in picked.iter().enumerate() {
+        let imgs = if asking.masked {
+            BTreeMap::new()
         } else {
-            &mut acc.frames
+            images(case)?
         };
-        tally.n += 1;
-        tally.correct += ok as usize;
-        if ex.decision {
-            // Decision points are frames too.
-            acc.frames.n += 1;
-            acc.frames.correct += ok as usize;
+        let got = if asking.constrained {
+            planner.next_command(&case.task, &case.issued, &imgs)?
+        } else {
+            planner.next_command_free(&case.task, &case.issued, &imgs)?
+        };
+        let ok = got == case.target;
+        let (acc, pairs) = by_task.entry(case.task.clone()).or_insert_with(|| {
+            (
+                TaskAccuracy {
+                    task: case.task.clone(),
+                    decisions: Tally::default(),
+                    frames: Tally::default(),
+                    miss_kinds: BTreeMap::new(),
+                    top_misses: Vec::new(),
+                },
+                BTreeMap::new(),
+            )
+        });
+        for tally in [Some(&mut acc.frames), case.decision.then_some(&mut acc.decisions)]
+            .into_iter()
+            .flatten()
+        {
+            tally.n += 1;
+            tally.correct += ok as usize;
         }
         if !ok {
-            *acc.miss_kinds
-                .entry(miss_kind(&ex.target, &got).to_string())
-                .or_default() += 1;
-            *pairs[ex.dataset]
-                .entry((ex.target.clone(), got))
-                .or_default() += 1;
+            let foreign = named_object(&got)
+                .is_some_and(|o| !case.scene.is_empty() && !case.scene.iter().any(|s| s == o));
+            let kind = if foreign {
+                "object not in the scene"
+            } else {
+                miss_kind(&case.target, &got)
+            };
+            *acc.miss_kinds.entry(kind.to_string()).or_default() += 1;
+            *pairs.entry((case.target.clone(), got)).or_default() += 1;
         }
         progress(k + 1, picked.len());
     }
-    for (acc, p) in out.iter_mut().zip(pairs) {
-        let mut v: Vec<(String, String, usize)> =
-            p.into_iter().map(|((w, g), n)| (w, g, n)).collect();
-        v.sort_by_key(|m| std::cmp::Reverse(m.2));
-        v.truncate(8);
-        acc.top_misses = v;
-    }
-    Ok(out)
+    Ok(by_task
+        .into_values()
+        .map(|(mut acc, pairs)| {
+            let mut v: Vec<(String, String, usize)> =
+                pairs.into_iter().map(|((w, g), n)| (w, g, n)).collect();
+            v.sort_by_key(|m| std::cmp::Reverse(m.2));
+            v.truncate(8);
+            acc.top_misses = v;
+            acc
+        })
+        .collect())
 }
 
 #[cfg(test)]
@@ -222,5 +247,11 @@ mod tests {
             "pick/place confusion"
         );
         assert_eq!(k("pick up the red cup", "the the"), "not a command");
+        assert_eq!(
+            named_object("put the red cup to the left of the mat"),
+            Some("red cup")
+        );
+        assert_eq!(named_object("pick up the blue chip bag"), Some("blue chip bag"));
+        assert_eq!(named_object("done"), None);
     }
 }

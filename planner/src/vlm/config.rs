@@ -38,7 +38,8 @@ impl VlmConfig {
 
     /// The VLM inside a π0 of config `p`: its vision tower, projector and backbone, its image
     /// size and cameras, so that `pi0 train --init-vlm` takes the weights as they are. Prompts
-    /// and answers get room for the pre-training mixture's longest (a list of five objects).
+    /// get room for the planner's (four commands with their durations), answers for the
+    /// mixture's longest (a list of five objects).
     pub fn for_pi0(p: &Pi0Config) -> VlmConfig {
         VlmConfig {
             vision: p.vision.clone(),
@@ -46,7 +47,7 @@ impl VlmConfig {
             vocab_size: 0,
             image_size: p.image_size,
             cameras: p.cameras.clone(),
-            max_prompt_len: 32,
+            max_prompt_len: 64,
             max_target_len: 20,
         }
     }

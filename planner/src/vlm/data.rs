@@ -1,8 +1,10 @@
 //! Planner examples from the demonstration datasets: at every frame the target is the segment
-//! command being carried out (its `annotation`), the prompt built from the task, the episode's
-//! objects and the commands finished before it; after an episode's last segment the target is
-//! `done`. Frames where a new command
-//! starts are where the planner is asked in an episode, so half of each batch is drawn from them.
+//! command being carried out (its `annotation`), the prompt built from the task and the commands
+//! issued before it with their durations (the one in force with its time so far); at the first
+//! frame of a segment the prompt holds only the ones before it, and after an episode's last
+//! segment the target is `done`. Those frames are where the planner is asked in an episode, so
+//! half of each batch is drawn from them. The targets are the demonstrations' own order: train
+//! on datasets collected in the house order for a planner that follows it.
 
 use std::path::PathBuf;
 
@@ -14,6 +16,7 @@ use super::config::VlmConfig;
 use super::model::VlmInputs;
 use super::text::{self, PlannerTokenizer, DONE};
 use super::{Result, VlmError};
+use crate::Issued;
 
 /// One example: a frame of a dataset, what was finished before it, and the answer.
 #[derive(Debug, Clone, PartialEq)]
@@ -21,9 +24,7 @@ pub struct Example {
     pub dataset: usize,
     pub frame: usize,
     pub task: String,
-    /// The scene's objects (every object an episode picks up).
-    pub objects: Vec<String>,
-    pub finished: Vec<String>,
+    pub issued: Vec<Issued>,
     pub target: String,
     /// The first frame of a segment (or the `done` frame): a decision point.
     pub decision: bool,
@@ -40,43 +41,53 @@ pub struct PlannerData {
 
 /// Every example of one episode (frames `from..to` of `ds`).
 fn episode_examples(ds: &LeRobotDataset, d: usize, from: usize, to: usize) -> Vec<Example> {
+    let fps = ds.info.fps.max(1) as f64;
     let mut out = Vec::with_capacity(to - from + 1);
-    let mut objects: Vec<String> = Vec::new();
-    for i in from..to {
-        if let Some(o) = ds.annotation(i).strip_prefix("pick up the ") {
-            if !objects.iter().any(|x| x == o) {
-                objects.push(o.to_string());
-            }
-        }
-    }
-    let mut finished: Vec<String> = Vec::new();
-    let mut current: Option<String> = None;
+    // (command, its first frame)
+    let mut segments: Vec<(String, usize)> = Vec::new();
+    let issued_until = |segments: &[(String, usize)], i: usize| -> Vec<Issued> {
+        segments
+            .iter()
+            .enumerate()
+            .map(|(k, (text, start))| {
+                let end = segments.get(k + 1).map_or(i, |s| s.1);
+                Issued {
+                    text: text.clone(),
+                    seconds: (end - start) as f64 / fps,
+                }
+            })
+            .collect()
+    };
     for i in from..to {
         let a = ds.annotation(i).to_string();
-        let decision = current.as_deref() != Some(a.as_str());
+        let decision = segments.last().map(|s| s.0.as_str()) != Some(a.as_str());
         if decision {
-            if let Some(prev) = current.replace(a.clone()) {
-                finished.push(prev);
-            }
+            out.push(Example {
+                dataset: d,
+                frame: i,
+                task: ds.task(i).to_string(),
+                issued: issued_until(&segments, i),
+                target: a.clone(),
+                decision: true,
+            });
+            segments.push((a, i));
+        } else {
+            out.push(Example {
+                dataset: d,
+                frame: i,
+                task: ds.task(i).to_string(),
+                issued: issued_until(&segments, i),
+                target: a,
+                decision: false,
+            });
         }
-        out.push(Example {
-            dataset: d,
-            frame: i,
-            task: ds.task(i).to_string(),
-            objects: objects.clone(),
-            finished: finished.clone(),
-            target: a,
-            decision,
-        });
     }
-    if let (Some(last), true) = (current, to > from) {
-        finished.push(last);
+    if to > from && !segments.is_empty() {
         out.push(Example {
             dataset: d,
             frame: to - 1,
             task: ds.task(to - 1).to_string(),
-            objects,
-            finished,
+            issued: issued_until(&segments, to),
             target: DONE.to_string(),
             decision: true,
         });
@@ -138,12 +149,8 @@ impl PlannerData {
             .train
             .iter()
             .chain(&self.val)
-            .flat_map(|e| {
-                [
-                    text::prompt(&e.task, &e.objects, &e.finished),
-                    e.target.clone(),
-                ]
-            })
+            .flat_map(|e| [text::prompt(&e.task, &e.issued), e.target.clone()])
+            .chain(text::prompt_words())
             .collect();
         c.sort();
         c.dedup();
@@ -228,7 +235,7 @@ impl PlannerData {
                     _ => images[c].extend(low_level::transforms::preprocess::missing_image(s)),
                 }
             }
-            let prompt = text::prompt(&ex.task, &ex.objects, &ex.finished);
+            let prompt = text::prompt(&ex.task, &ex.issued);
             let row = tok.row(&prompt, &ex.target, cfg.max_prompt_len, cfg.max_target_len)?;
             rows.push(row);
         }

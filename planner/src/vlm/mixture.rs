@@ -12,7 +12,7 @@
 //! | holding | `holding ?` | the held object, or `nothing` |
 //! | where | `where blue cup ?` | the destination it is at (`dish bin`, `left of the plate`), or `table` |
 //! | nearest | `nearest gripper ?` | the object nearest the grasp point |
-//! | next | `next : bus the table \| last : pick up the blue cup` | the oracle's next command from this state, or `done` |
+//! | next | `next : bus the table \| pick up the blue cup 3 s` (the planner's prompt, [`text::prompt`](super::text::prompt)) | the oracle's next command from this state, or `done` |
 //!
 //! The facts are written by `pi0 mixture` (the orchestrator owns the simulator) beside a LeRobot
 //! dataset of the frames, in `meta/vlm_facts.jsonl`, one line per frame; the questions are made
@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 use super::config::VlmConfig;
 use super::locations::{self, FracBox};
 use super::model::VlmInputs;
-use super::text::{PlannerTokenizer, DONE};
+use super::text::PlannerTokenizer;
 use super::{Result, VlmError};
 
 /// The facts file inside a mixture dataset.
@@ -53,7 +53,16 @@ pub struct FrameFacts {
     pub gripper: BTreeMap<String, Option<[f64; 2]>>,
     pub held: Option<String>,
     pub nearest: Option<String>,
-    /// The last command finished before this frame (`None` at the start).
+    /// The commands the expert issued up to this frame, oldest first, with how long each ran;
+    /// the one in force last (at a decision point, the one that has just ended).
+    #[serde(default)]
+    pub issued: Vec<crate::Issued>,
+    /// The last issued command has just ended here: where an episode asks the planner.
+    #[serde(default)]
+    pub decision: bool,
+    /// Written by mixtures from before `issued`; such a mixture cannot teach the planner's
+    /// prompt and is refused.
+    #[serde(default, skip_serializing)]
     pub last: Option<String>,
     /// The oracle's next command from this state, or `done`.
     pub next: String,
@@ -90,6 +99,19 @@ pub enum Skill {
     Where,
     Nearest,
     Next,
+}
+
+impl std::str::FromStr for Skill {
+    type Err = VlmError;
+    fn from_str(s: &str) -> Result<Skill> {
+        Skill::ALL
+            .into_iter()
+            .find(|k| k.name() == s.trim())
+            .ok_or_else(|| {
+                let names: Vec<&str> = Skill::ALL.iter().map(|k| k.name()).collect();
+                VlmError::Input(format!("unknown skill {s:?}: use {}", names.join(", ")))
+            })
+    }
 }
 
 impl Skill {
@@ -130,12 +152,6 @@ pub struct MixtureExample {
 /// The word a prompt uses for a camera: `base_0_rgb` -> `base`.
 pub fn camera_word(camera: &str) -> &str {
     camera.split('_').next().unwrap_or(camera)
-}
-
-/// The prompt of the `next` skill: what the planner is asked in an episode, from the task and
-/// what it last saw finished, nothing of the world's state.
-pub fn next_prompt(task: &str, last: Option<&str>) -> String {
-    format!("next : {task} | last : {}", last.unwrap_or("start"))
 }
 
 /// The questions one frame's facts give: per camera one detect of an object in view, one of an
@@ -206,7 +222,7 @@ pub fn examples<R: Rng>(f: &FrameFacts, bins: usize, rng: &mut R) -> Vec<Mixture
     push(
         Skill::Next,
         None,
-        next_prompt(&f.task, f.last.as_deref()),
+        super::text::prompt(&f.task, &f.issued),
         f.next.clone(),
     );
     out
@@ -236,8 +252,9 @@ pub struct MixtureData {
 }
 
 impl MixtureData {
-    /// Opens a mixture written by `pi0 mixture`; the questions are drawn once, from `seed`.
-    pub fn open(root: &Path, bins: usize, seed: u64) -> Result<MixtureData> {
+    /// Opens a mixture written by `pi0 mixture`; the questions of `skills` (all when empty) are
+    /// drawn once, from `seed`.
+    pub fn open(root: &Path, bins: usize, skills: &[Skill], seed: u64) -> Result<MixtureData> {
         if !(2..=1024).contains(&bins) {
             return Err(VlmError::Config(format!(
                 "{bins} location bins: PaliGemma's format has 2 to 1024"
@@ -260,11 +277,26 @@ impl MixtureData {
                 dataset.len()
             )));
         }
+        if let Some(f) = facts.iter().find(|f| f.last.is_some() && f.issued.is_empty()) {
+            return Err(VlmError::Input(format!(
+                "{}: frame {} has no issued commands (a mixture from before the planner's \
+                 history); write it again with `pi0 mixture`",
+                root.display(),
+                f.frame
+            )));
+        }
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let examples = facts
+        let examples: Vec<MixtureExample> = facts
             .iter()
             .flat_map(|f| examples(f, bins, &mut rng))
+            .filter(|e| skills.is_empty() || skills.contains(&e.skill))
             .collect();
+        if examples.is_empty() {
+            return Err(VlmError::Input(format!(
+                "{}: no questions of the skills asked for",
+                root.display()
+            )));
+        }
         Ok(MixtureData {
             root: root.to_path_buf(),
             dataset,
@@ -281,8 +313,8 @@ impl MixtureData {
             .iter()
             .flat_map(|e| [e.prompt.clone(), e.answer.clone()])
             .chain(self.facts.iter().flat_map(|f| f.destinations.clone()))
-            // The planner's prompt words, for the planner that fine-tunes from this VLM.
-            .chain([super::text::prompt(DONE, &[], &[]), ",".into()])
+            // The planner's prompt words, whatever durations this mixture happens to hold.
+            .chain(super::text::prompt_words())
             .collect();
         c.sort();
         c.dedup();
@@ -498,7 +530,12 @@ mod tests {
                 .collect(),
             held: Some("blue cup".into()),
             nearest: Some("blue cup".into()),
-            last: Some("pick up the blue cup".into()),
+            issued: vec![crate::Issued {
+                text: "pick up the blue cup".into(),
+                seconds: 3.2,
+            }],
+            decision: true,
+            last: None,
             next: "put the blue cup in the dish bin".into(),
             destinations: vec!["dish bin".into(), "trash can".into()],
         }
@@ -527,7 +564,7 @@ mod tests {
         assert_eq!(get("base : detect white cup"), Some("none"));
         assert_eq!(get("holding ?"), Some("blue cup"));
         assert_eq!(
-            get("next : bus the table | last : pick up the blue cup"),
+            get("next : bus the table | pick up the blue cup 3 s"),
             Some("put the blue cup in the dish bin")
         );
         // The one detect of an object in view decodes back to its box.

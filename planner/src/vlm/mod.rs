@@ -1,11 +1,14 @@
 //! The in-house high-level planner: a PaliGemma-style VLM (SigLIP tower, projector, Gemma decoder
-//! with its token embedding as the language-model head) that looks at the cameras, reads the task,
-//! the scene's objects still to put away and the last finished command, and writes the next
-//! command, or `done`.
+//! with its token embedding as the language-model head) that looks at the cameras, reads the task
+//! and the commands it has issued with how long each ran, and writes the next command, or
+//! `done`. What is on the table and what is put away it reads from the images. The same model
+//! answers the progress questions of the pre-training mixture ("holding ?", "where blue cup ?"),
+//! which the episode loop asks to judge a command finished from observations.
 //!
 //! - [`config`]: sizes and presets (`paligemma` is the real 3B shape; `small` trains on a CPU);
 //! - [`model`]: the network, its loss and greedy decoding with a KV cache;
 //! - [`text`]: the prompt and the token layout;
+//! - [`progress`]: a command judged finished from the cameras, by the mixture's questions;
 //! - [`data`]: examples from the demonstration datasets (targets are segment annotations);
 //! - [`train`]: the training run, on π0's optimizer machinery;
 //! - [`checkpoint`]: the project's checkpoints and Hugging Face PaliGemma folders;
@@ -18,6 +21,7 @@ pub mod data;
 pub mod locations;
 pub mod mixture;
 pub mod model;
+pub mod progress;
 pub mod text;
 pub mod train;
 
@@ -56,6 +60,8 @@ pub struct VlmPlanner {
     model: Vlm,
     tok: PlannerTokenizer,
     label: String,
+    /// What answers may be, as tokens: the world's command grammar and `done`.
+    grammar: Option<Vec<Vec<u32>>>,
 }
 
 impl VlmPlanner {
@@ -74,79 +80,89 @@ impl VlmPlanner {
             label: format!("vlm ({})", dir.display()),
             model,
             tok,
+            grammar: None,
         })
+    }
+
+    /// Holds the planner's answers to the world's whole command grammar and `done`: the
+    /// world's commands, never a scene's; which of them a scene can carry out is for the
+    /// planner to see.
+    pub fn with_grammar(mut self, grammar: &crate::Grammar) -> Result<VlmPlanner> {
+        let mut answers = grammar.commands();
+        answers.push(text::DONE.to_string());
+        self.grammar = Some(self.tok.answers(&answers)?);
+        Ok(self)
     }
 
     pub fn config(&self) -> &VlmConfig {
         &self.model.cfg
     }
 
-    /// The next command (or [`text::DONE`]) for a task, the scene's objects, the commands
-    /// finished so far and the camera images by name; missing cameras are blank. Free greedy
-    /// decoding.
+    /// `vlm (DIR)`, as reports name it.
+    pub fn label(&self) -> &str {
+        &self.label
+    }
+
+    pub fn tokenizer(&self) -> &PlannerTokenizer {
+        &self.tok
+    }
+
+    /// The camera images as the model takes them; missing cameras are blank.
+    fn image_tensors(&self, images: &BTreeMap<String, Image>) -> Result<Vec<Tensor>> {
+        let s = self.model.cfg.image_size;
+        self.model
+            .cfg
+            .cameras
+            .iter()
+            .map(|cam| {
+                let chw = match images.get(cam) {
+                    Some(img) => image_to_model(img, cam, s)?,
+                    None => missing_image(s),
+                };
+                Ok(Tensor::from_vec(chw, (1, 3, s, s), self.model.device())?)
+            })
+            .collect()
+    }
+
+    /// The model's answer to `prompt` about `images`, by greedy decoding held to `answers`
+    /// (token sequences ending in `<eos>`, from [`PlannerTokenizer::answers`]) when given.
+    pub fn ask(
+        &self,
+        prompt: &str,
+        images: &BTreeMap<String, Image>,
+        answers: Option<&[Vec<u32>]>,
+    ) -> Result<String> {
+        let tensors = self.image_tensors(images)?;
+        let ids = self.tok.prompt_ids(prompt, self.model.cfg.max_prompt_len)?;
+        let out = self
+            .model
+            .generate_within(&tensors, &ids, self.tok.eos, answers)?;
+        self.tok.decode(&out)
+    }
+
+    /// The next command (or [`text::DONE`]) for a task, the commands issued so far and the
+    /// camera images by name, held to the grammar when one is set (else free).
     pub fn next_command(
         &self,
         task: &str,
-        objects: &[String],
-        finished: &[String],
+        issued: &[crate::Issued],
         images: &BTreeMap<String, Image>,
     ) -> Result<String> {
-        self.next_command_within(task, objects, finished, images, None)
+        self.ask(
+            &text::prompt(task, issued),
+            images,
+            self.grammar.as_deref(),
+        )
     }
 
-    /// [`next_command`](Self::next_command) with decoding held to `answers` (the scene's
-    /// commands and `done`) when given.
-    pub fn next_command_within(
+    /// [`next_command`](Self::next_command) by free greedy decoding.
+    pub fn next_command_free(
         &self,
         task: &str,
-        objects: &[String],
-        finished: &[String],
+        issued: &[crate::Issued],
         images: &BTreeMap<String, Image>,
-        answers: Option<&[String]>,
     ) -> Result<String> {
-        let cfg = &self.model.cfg;
-        let s = cfg.image_size;
-        let mut tensors = Vec::with_capacity(cfg.cameras.len());
-        for cam in &cfg.cameras {
-            let chw = match images.get(cam) {
-                Some(img) => image_to_model(img, cam, s)?,
-                None => missing_image(s),
-            };
-            tensors.push(Tensor::from_vec(chw, (1, 3, s, s), self.model.device())?);
-        }
-        let prompt = text::prompt(task, objects, finished);
-        let ids = self.tok.prompt_ids(&prompt, cfg.max_prompt_len)?;
-        let allowed = answers.map(|a| self.tok.answers(a)).transpose()?;
-        let out = self
-            .model
-            .generate_within(&tensors, &ids, self.tok.eos, allowed.as_deref())?;
-        self.tok.decode(&out)
-    }
-}
-
-impl VlmPlanner {
-    /// The answer to a decision point of an episode.
-    fn answer(&self, ctx: &PlanContext) -> crate::Result<Proposal> {
-        // In an episode the scene's commands are known: the answer is held to them (or done).
-        let answers: Vec<String> = ctx
-            .vocabulary
-            .iter()
-            .cloned()
-            .chain([text::DONE.to_string()])
-            .collect();
-        let within = (!ctx.vocabulary.is_empty()).then_some(answers.as_slice());
-        let text = self.next_command_within(
-            &ctx.task_prompt,
-            &ctx.objects,
-            &ctx.finished(),
-            &ctx.images,
-            within,
-        )?;
-        Ok(if text == text::DONE {
-            Proposal::Done
-        } else {
-            Proposal::Command(text)
-        })
+        self.ask(&text::prompt(task, issued), images, None)
     }
 }
 
@@ -166,6 +182,11 @@ impl CommandSource for std::sync::Arc<VlmPlanner> {
     }
 
     fn propose(&mut self, ctx: &PlanContext) -> crate::Result<Proposal> {
-        self.answer(ctx)
+        let text = self.next_command(&ctx.task_prompt, &ctx.issued, &ctx.images)?;
+        Ok(if text == text::DONE {
+            Proposal::Done
+        } else {
+            Proposal::Command(text)
+        })
     }
 }

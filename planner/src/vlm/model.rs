@@ -159,6 +159,42 @@ impl Vlm {
         Ok(self.params()?.iter().map(|(_, t)| t.elem_count()).sum())
     }
 
+    /// A copy with a vocabulary of `size` tokens: rows past the current ones start at the mean
+    /// of the current embedding plus noise of a tenth of its spread (seeded), so that a
+    /// fine-tune can add words (durations, say) to a pre-trained model.
+    pub fn with_vocab(&self, size: usize, seed: u64) -> Result<Vlm> {
+        let (n, w) = self.embed_tokens.dims2()?;
+        if size < n {
+            return Err(super::VlmError::Config(format!(
+                "cannot shrink the vocabulary from {n} to {size} tokens"
+            )));
+        }
+        let e = self.embed_tokens.to_dtype(DType::F32)?;
+        let mean = e.mean_keepdim(0)?;
+        let spread = e.broadcast_sub(&mean)?.sqr()?.mean_all()?.sqrt()?;
+        let spread = spread.to_scalar::<f32>()? as f64;
+        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed);
+        let noise: Vec<f32> = (0..(size - n) * w)
+            .map(|_| {
+                // Box-Muller: one normal draw per pair of uniforms.
+                let (u, v): (f64, f64) = (rand::Rng::gen(&mut rng), rand::Rng::gen(&mut rng));
+                ((-2.0 * (1.0 - u).ln()).sqrt() * (std::f64::consts::TAU * v).cos() * 0.1 * spread)
+                    as f32
+            })
+            .collect();
+        let new = Tensor::from_vec(noise, (size - n, w), &self.device)?.broadcast_add(&mean)?;
+        let embed = Tensor::cat(&[&e, &new], 0)?.to_dtype(self.embed_tokens.dtype())?;
+        let mut tensors: HashMap<String, Tensor> = self.params()?.into_iter().collect();
+        tensors.insert(format!("{LM}embed_tokens.weight"), embed);
+        let mut cfg = self.cfg.clone();
+        cfg.vocab_size = size;
+        Vlm::new(
+            &cfg,
+            &mut low_level::model::weights::MapSource { tensors },
+            LM,
+        )
+    }
+
     /// A copy whose weights are training variables, with them by key.
     pub fn to_trainable(&self) -> Result<(Vlm, Vec<(String, candle_core::Var)>)> {
         let mut vars = Vec::new();

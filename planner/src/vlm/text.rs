@@ -1,38 +1,54 @@
-//! What the planner reads and writes as text: the prompt (the task and the most recent finished
-//! commands), the command it answers (or `done`), and their tokens as PaliGemma lays them out:
-//! `<bos> prompt "\n"` then `command <eos>`, right-padded.
+//! What the planner reads and writes as text: the prompt (the task and the commands issued so
+//! far, with how long each ran), the command it answers (or `done`), and their tokens as
+//! PaliGemma lays them out: `<bos> prompt "\n"` then `command <eos>`, right-padded.
 
 use std::path::{Path, PathBuf};
 
 use super::{Result, VlmError};
+use crate::Issued;
 
 /// The answer that ends the task.
 pub const DONE: &str = "done";
 
-/// The prompt: the task, the scene's objects not yet put away, in the order given (the house
-/// order of kinds then colours, which the oracle follows), and the last finished command. The
-/// planner decides the step: put away what was just picked (and where), pick the next object,
-/// or done; a task's order is a convention it is told, not something to guess from the scene.
-pub fn prompt(task: &str, objects: &[String], finished: &[String]) -> String {
-    let left: Vec<&String> = objects
-        .iter()
-        .filter(|o| {
-            !finished.iter().any(|c| {
-                c.strip_prefix("put the ")
-                    .is_some_and(|r| r.starts_with(&format!("{o} ")))
-            })
-        })
-        .collect();
-    let left = if left.is_empty() {
-        "nothing".to_string()
+/// The most recent issued commands the prompt shows; what was done before them is for the
+/// cameras to show.
+pub const PROMPT_HISTORY: usize = 4;
+
+/// Durations are whole seconds up to this; longer ones read as this many.
+pub const MAX_SECONDS: u64 = 30;
+
+/// The planner's prompt: `next : TASK | COMMAND N s ; COMMAND N s` with the most recent issued
+/// commands, oldest first, the one in force last (`| start` before the first). Nothing of the
+/// world's state: which objects there are and which are put away is read from the cameras.
+pub fn prompt(task: &str, issued: &[Issued]) -> String {
+    let recent = &issued[issued.len().saturating_sub(PROMPT_HISTORY)..];
+    let history = if recent.is_empty() {
+        "start".to_string()
     } else {
-        left.iter()
-            .map(|s| s.as_str())
+        recent
+            .iter()
+            .map(|c| format!("{} {} s", c.text, seconds_word(c.seconds)))
             .collect::<Vec<_>>()
-            .join(" , ")
+            .join(" ; ")
     };
-    let last = finished.last().map_or("start", |s| s.as_str());
-    format!("{task} | left : {left} | last : {last}")
+    format!("next : {task} | {history}")
+}
+
+/// A duration as the prompt writes it: whole seconds, at most [`MAX_SECONDS`].
+pub fn seconds_word(seconds: f64) -> u64 {
+    if seconds.is_finite() && seconds > 0.0 {
+        (seconds.round() as u64).min(MAX_SECONDS)
+    } else {
+        0
+    }
+}
+
+/// Every word a prompt can hold whatever the data: the duration words and the separators, for
+/// the tokenizer's corpus.
+pub fn prompt_words() -> Vec<String> {
+    let mut w: Vec<String> = (0..=MAX_SECONDS).map(|s| s.to_string()).collect();
+    w.extend(["next : s ; | start", DONE].map(String::from));
+    w
 }
 
 pub struct PlannerTokenizer {
@@ -72,7 +88,7 @@ impl PlannerTokenizer {
     pub fn train(corpus: &[String], out: &Path) -> Result<PlannerTokenizer> {
         let mut corpus = corpus.to_vec();
         // Words that appear in prompts and answers whatever the data holds.
-        corpus.push(format!("{DONE} | left : nothing , last : start"));
+        corpus.extend(prompt_words());
         low_level::transforms::tokenize::train_word_level_with(&corpus, &["<eos>"], out)?;
         Self::from_file(out)
     }
@@ -97,6 +113,46 @@ impl PlannerTokenizer {
         inner
             .save(out, false)
             .map_err(|e| VlmError::Tokenizer(format!("{}: {e}", out.display())))?;
+        Self::from_file(out)
+    }
+
+    /// The tokenizer at `from`, written to `out`; a word-level one with the words of `words` it
+    /// lacks appended as new ids. The ids it had stay the same, so a model trained with it
+    /// keeps its embedding rows. (A subword tokenizer, PaliGemma's, spells any word already.)
+    pub fn extended(from: &Path, words: &[String], out: &Path) -> Result<PlannerTokenizer> {
+        let base = Self::from_file(from)?;
+        let fail = |e: String| VlmError::Tokenizer(format!("{}: {e}", from.display()));
+        let text =
+            std::fs::read_to_string(from).map_err(|e| VlmError::Io(from.to_path_buf(), e))?;
+        let mut json: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| fail(e.to_string()))?;
+        if json["model"]["type"] == "WordLevel" {
+            let unk = base.inner.token_to_id("<unk>");
+            // The pieces the tokenizer's own pre-tokenizer makes that it has no id for.
+            let mut missing: Vec<String> = Vec::new();
+            for text in words {
+                let enc = base
+                    .inner
+                    .encode(text.as_str(), false)
+                    .map_err(|e| fail(format!("cannot encode {text:?}: {e}")))?;
+                for (&id, &(a, b)) in enc.get_ids().iter().zip(enc.get_offsets()) {
+                    let piece = &text[a..b];
+                    if Some(id) == unk && !missing.iter().any(|m| m == piece) {
+                        missing.push(piece.to_string());
+                    }
+                }
+            }
+            let vocab = json["model"]["vocab"]
+                .as_object_mut()
+                .ok_or_else(|| fail("no model.vocab".into()))?;
+            let mut next = base.vocab_size() as u64;
+            for w in missing {
+                vocab.insert(w, serde_json::Value::from(next));
+                next += 1;
+            }
+        }
+        std::fs::write(out, serde_json::to_string(&json).map_err(|e| fail(e.to_string()))?)
+            .map_err(|e| VlmError::Io(out.to_path_buf(), e))?;
         Self::from_file(out)
     }
 
@@ -185,23 +241,24 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_prompt_names_what_is_left_and_the_last_command() {
-        let objects: Vec<String> = ["red cup", "blue bowl"].map(String::from).to_vec();
+    fn the_prompt_holds_the_task_and_the_recent_commands_with_their_durations() {
+        let issued = |n: usize| -> Vec<Issued> {
+            (0..n)
+                .map(|i| Issued {
+                    text: format!("pick up the red cup{i}"),
+                    seconds: 2.4 + i as f64 * 20.0,
+                })
+                .collect()
+        };
+        assert_eq!(prompt("bus the table", &[]), "next : bus the table | start");
         assert_eq!(
-            prompt("bus the table", &objects, &[]),
-            "bus the table | left : red cup , blue bowl | last : start"
+            prompt("bus the table", &issued(2)),
+            "next : bus the table | pick up the red cup0 2 s ; pick up the red cup1 22 s"
         );
-        let done: Vec<String> = ["pick up the red cup", "put the red cup in the dish bin"]
-            .map(String::from)
-            .to_vec();
-        assert_eq!(
-            prompt("bus the table", &objects, &done[..1]),
-            "bus the table | left : red cup , blue bowl | last : pick up the red cup"
-        );
-        assert_eq!(
-            prompt("bus the table", &objects, &done),
-            "bus the table | left : blue bowl | last : put the red cup in the dish bin"
-        );
+        let long = prompt("bus the table", &issued(6));
+        assert!(long.starts_with("next : bus the table | pick up the red cup2 30 s ;"), "{long}");
+        assert_eq!(long.matches(" ; ").count(), PROMPT_HISTORY - 1);
+        assert_eq!(seconds_word(f64::NAN), 0);
     }
 
     #[test]

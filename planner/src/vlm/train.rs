@@ -81,6 +81,10 @@ pub enum DataSpec {
         val: Option<PathBuf>,
         /// PaliGemma location bins.
         bins: usize,
+        /// The skills asked (all when empty): the planner fine-tunes on `next` and the
+        /// progress questions of the same frames.
+        #[serde(default)]
+        skills: Vec<super::mixture::Skill>,
     },
 }
 
@@ -99,11 +103,16 @@ impl RunData {
             DataSpec::Planner(roots) => {
                 RunData::Planner(PlannerData::open(roots, val_fraction, seed)?)
             }
-            DataSpec::Mixture { train, val, bins } => RunData::Mixture {
-                train: Box::new(MixtureData::open(train, *bins, seed)?),
+            DataSpec::Mixture {
+                train,
+                val,
+                bins,
+                skills,
+            } => RunData::Mixture {
+                train: Box::new(MixtureData::open(train, *bins, skills, seed)?),
                 val: val
                     .as_deref()
-                    .map(|v| MixtureData::open(v, *bins, seed ^ 0x7a1).map(Box::new))
+                    .map(|v| MixtureData::open(v, *bins, skills, seed ^ 0x7a1).map(Box::new))
                     .transpose()?,
             },
         })
@@ -138,14 +147,23 @@ impl RunData {
         }
     }
 
-    fn tokenizer(&self, out: &Path) -> Result<PlannerTokenizer> {
+    fn corpus(&self) -> Vec<String> {
         match self {
-            RunData::Planner(d) => PlannerTokenizer::train(&d.corpus(), out),
+            RunData::Planner(d) => d.corpus(),
             RunData::Mixture { train, val } => {
                 let mut corpus = train.corpus();
                 corpus.extend(val.iter().flat_map(|v| v.corpus()));
+                corpus
+            }
+        }
+    }
+
+    fn tokenizer(&self, out: &Path) -> Result<PlannerTokenizer> {
+        match self {
+            RunData::Planner(_) => PlannerTokenizer::train(&self.corpus(), out),
+            RunData::Mixture { train, .. } => {
                 let added = super::locations::tokens(train.bins);
-                PlannerTokenizer::train_with_added(&corpus, &added, out)
+                PlannerTokenizer::train_with_added(&self.corpus(), &added, out)
             }
         }
     }
@@ -236,7 +254,9 @@ fn io(path: &Path, e: std::io::Error) -> VlmError {
 
 impl PlannerRun {
     /// A new run: random weights of `model_cfg` (its vocabulary sized to a tokenizer trained on
-    /// the data, its cameras the data's) or `init`, a VLM checkpoint to fine-tune.
+    /// the data, its cameras the data's) or `init`, a VLM checkpoint to fine-tune: its
+    /// tokenizer, with the words of the data it lacks added (their embedding rows new), and
+    /// the larger of its and `model_cfg`'s prompt and answer budgets.
     pub fn new(
         cfg: PlannerTrainConfig,
         mut model_cfg: VlmConfig,
@@ -250,10 +270,14 @@ impl PlannerRun {
         let base = match init {
             Some(dir) => {
                 let from = dir.join("tokenizer.json");
-                if from != tok_path {
-                    std::fs::copy(&from, &tok_path).map_err(|e| io(&from, e))?;
+                let tok = PlannerTokenizer::extended(&from, &data.corpus(), &tok_path)?;
+                let mut base = checkpoint::load(dir, &low_level::device::default())?.0;
+                if tok.vocab_size() > base.cfg.vocab_size {
+                    base = base.with_vocab(tok.vocab_size(), cfg.seed)?;
                 }
-                checkpoint::load(dir, &low_level::device::default())?.0
+                base.cfg.max_prompt_len = base.cfg.max_prompt_len.max(model_cfg.max_prompt_len);
+                base.cfg.max_target_len = base.cfg.max_target_len.max(model_cfg.max_target_len);
+                base
             }
             None => {
                 // The VLM looks at the cameras the data has (the preset's names are
