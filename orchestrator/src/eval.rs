@@ -201,7 +201,9 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
                     .find(|(c, _)| *c == condition)
                     .map(|(_, j)| j.clone())
                     .unwrap_or_default();
-                let r = one(spec, &policy, &planner, judge, &models, task, condition, seed);
+                let r = one(
+                    spec, &policy, &planner, judge, &models, task, condition, seed,
+                );
                 results.lock().unwrap_or_else(|p| p.into_inner())[i] = Some(r);
                 tick(done.fetch_add(1, Ordering::Relaxed) + 1, total);
             });

@@ -616,3 +616,127 @@ fn dagger_rolls_out_relabels_writes_and_fine_tunes() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("beta_decay"));
 }
+
+/// The looking planner's whole pipeline on a tiny scale: a mixture, a VLM pre-trained on it, the
+/// planner fine-tuned from it on the `next` and progress questions, scored with and without the
+/// cameras, then an `hl` run whose commands come from it and are judged finished by it.
+#[test]
+fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let ok = |o: std::process::Output| {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).to_string()
+    };
+    ok(pi0(&[
+        "mixture",
+        "--episodes",
+        "3",
+        "--image-size",
+        "32",
+        "--every",
+        "60",
+        "--out",
+        &p("mix"),
+    ]));
+    let facts = std::fs::read_to_string(dir.path().join("mix/meta/vlm_facts.jsonl")).unwrap();
+    let decisions = facts
+        .lines()
+        .filter(|l| l.contains("\"decision\":true"))
+        .count();
+    assert!(decisions >= 3 * 4, "{decisions} decision frames");
+    ok(pi0(&[
+        "pretrain-vlm",
+        "--data",
+        &p("mix"),
+        "--pi0-preset",
+        "tiny",
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--save-every",
+        "2",
+        "--score-per-skill",
+        "0",
+        "--out",
+        &p("vlm"),
+    ]));
+    ok(pi0(&[
+        "train-planner",
+        "--mixture",
+        &p("mix"),
+        "--val",
+        &p("mix"),
+        "--init",
+        &p("vlm/latest/ema"),
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--save-every",
+        "2",
+        "--val-every",
+        "2",
+        "--out",
+        &p("planner"),
+    ]));
+    let out = ok(pi0(&[
+        "eval-planner",
+        "--checkpoint",
+        &p("planner/latest/ema"),
+        "--data",
+        &p("mix"),
+        "--every",
+        "50",
+        "--mask-cameras",
+        "--out",
+        &p("report"),
+    ]));
+    assert!(out.contains("every camera blank"), "{out}");
+    let results: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("report/results.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(results["runs"].as_array().unwrap().len(), 3);
+    ok(pi0(&[
+        "run",
+        "--task",
+        "grocery_bagging",
+        "--condition",
+        "hl",
+        "--policy",
+        "expert",
+        "--planner",
+        &format!("vlm:{}", p("planner/latest/ema")),
+        "--max-steps",
+        "48",
+        "--out",
+        &p("run"),
+    ]));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("run/report.json")).unwrap())
+            .unwrap();
+    assert!(
+        report["progress"]["judge"]
+            .as_str()
+            .unwrap()
+            .starts_with("vlm ("),
+        "{}",
+        report["progress"]
+    );
+    assert_eq!(report["source_privileged"], false);
+    let bad = pi0(&[
+        "run",
+        "--condition",
+        "hl",
+        "--planner",
+        "oracle",
+        "--progress",
+        "psychic",
+        "--out",
+        &p("x"),
+    ]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("use privileged, vlm or vlm:DIR"));
+}

@@ -369,7 +369,10 @@ mod tests {
             destinations: vec!["in the dish bin".into()],
         };
         let sys = Templates::default().system_message(&grammar);
-        assert!(sys.contains("red cup, blue bowl") && sys.contains("in the dish bin"), "{sys}");
+        assert!(
+            sys.contains("red cup, blue bowl") && sys.contains("in the dish bin"),
+            "{sys}"
+        );
         let p = OpenAiPlanner::new(
             OpenAiConfig::new("http://127.0.0.1:9/v1", "m"),
             Templates::default(),

@@ -553,8 +553,14 @@ fn a_fine_tune_adds_the_words_its_data_needs_and_keeps_the_pretrained_weights() 
     let tok = run.tokenizer();
     assert!(tok.vocab_size() > base_tok.vocab_size());
     // The words the base knew keep their ids.
-    let row = base_tok.row("bus the table", "pick up the red cup", 8, 8).unwrap();
-    assert_eq!(tok.row("bus the table", "pick up the red cup", 8, 8).unwrap(), row);
+    let row = base_tok
+        .row("bus the table", "pick up the red cup", 8, 8)
+        .unwrap();
+    assert_eq!(
+        tok.row("bus the table", "pick up the red cup", 8, 8)
+            .unwrap(),
+        row
+    );
     let m = run.model();
     assert_eq!(m.cfg.vocab_size, tok.vocab_size());
     let old = base.embed_tokens.dims2().unwrap().0;
@@ -574,7 +580,12 @@ fn a_fine_tune_adds_the_words_its_data_needs_and_keeps_the_pretrained_weights() 
         if k.ends_with("embed_tokens.weight") {
             continue;
         }
-        let d = (t - &base_params[&k]).unwrap().abs().unwrap().max_all().unwrap();
+        let d = (t - &base_params[&k])
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap();
         assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "{k}");
     }
     // It trains, and saves a checkpoint whose planner reads the new words.

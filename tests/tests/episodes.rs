@@ -9,7 +9,14 @@ use sim::Outcome;
 fn flat_and_oracle_episodes_complete_with_the_expert() {
     let stop = episode::stop_flag();
     let cfg = EpisodeConfig::new("bussing", Condition::Flat, 2);
-    let flat = episode::run(&cfg, &mut LowLevel::expert(), &mut Flat.into(), &stop, |_| {}).unwrap();
+    let flat = episode::run(
+        &cfg,
+        &mut LowLevel::expert(),
+        &mut Flat.into(),
+        &stop,
+        |_| {},
+    )
+    .unwrap();
     assert_eq!(flat.score, 1.0, "{:#?}", flat.commands);
     assert_eq!(flat.end, EndReason::Completed);
     assert!(flat
@@ -151,9 +158,13 @@ fn an_episode_that_fails_part_way_keeps_its_report() {
         n: 3,
     }));
     let mut events = Vec::new();
-    let err = episode::run(&cfg, &mut policy, &mut Oracle::as_human().into(), &stop, |e| {
-        events.push(e.clone())
-    })
+    let err = episode::run(
+        &cfg,
+        &mut policy,
+        &mut Oracle::as_human().into(),
+        &stop,
+        |e| events.push(e.clone()),
+    )
     .unwrap_err();
     let text = format!("{err:#}");
     assert!(
@@ -258,7 +269,14 @@ fn segments_say_what_the_arm_did() {
     // The flat condition's whole-task prompt names no object: no motion, no segments.
     let mut cfg = EpisodeConfig::new("bussing", Condition::Flat, 3);
     cfg.max_steps = 40;
-    let r = episode::run(&cfg, &mut LowLevel::expert(), &mut Flat.into(), &stop, |_| {}).unwrap();
+    let r = episode::run(
+        &cfg,
+        &mut LowLevel::expert(),
+        &mut Flat.into(),
+        &stop,
+        |_| {},
+    )
+    .unwrap();
     assert!(r.commands.iter().all(|c| c.motion.is_none()));
     assert_eq!(r.segments.segments, 0);
 }

@@ -65,11 +65,17 @@ fn a_pi0_checkpoint_drives_an_episode() {
     cfg.max_steps = 40;
     let stop = episode::stop_flag();
     let mut chunk_sizes = Vec::new();
-    let report = episode::run(&cfg, &mut policy, &mut Oracle::as_human().into(), &stop, |e| {
-        if let Event::Chunk { actions, .. } = e {
-            chunk_sizes.push(*actions);
-        }
-    })
+    let report = episode::run(
+        &cfg,
+        &mut policy,
+        &mut Oracle::as_human().into(),
+        &stop,
+        |e| {
+            if let Event::Chunk { actions, .. } = e {
+                chunk_sizes.push(*actions);
+            }
+        },
+    )
     .unwrap();
     assert_eq!(report.end, EndReason::StepLimit);
     assert_eq!(report.ticks, 40);

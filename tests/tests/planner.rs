@@ -44,7 +44,10 @@ fn serve(api_key: Option<&str>) -> String {
 
 #[test]
 fn the_grammar_is_the_worlds_every_command_and_the_decoder_answers_nothing_else() {
-    let world: BTreeSet<String> = sim::Command::grammar().iter().map(|c| c.to_string()).collect();
+    let world: BTreeSet<String> = sim::Command::grammar()
+        .iter()
+        .map(|c| c.to_string())
+        .collect();
     assert_eq!(grammar_commands(), world);
     // Every command (and done) is spelled by the shipped planner's tokenizer, no word unknown,
     // and reads back as itself: the constrained decoder can produce each one.
@@ -55,7 +58,10 @@ fn the_grammar_is_the_worlds_every_command_and_the_decoder_answers_nothing_else(
     let seqs = tok.answers(&answers).unwrap();
     let unk = 1;
     for (a, s) in answers.iter().zip(&seqs) {
-        assert!(!s.contains(&unk), "{a:?} has a word the planner does not know");
+        assert!(
+            !s.contains(&unk),
+            "{a:?} has a word the planner does not know"
+        );
         assert_eq!(&tok.decode(&s[..s.len() - 1]).unwrap(), a);
     }
     // Held to the grammar, whatever the images and the history, the answer is one of them.
@@ -70,7 +76,9 @@ fn the_grammar_is_the_worlds_every_command_and_the_decoder_answers_nothing_else(
             // Scrambled cameras: still an answer of the grammar.
             for img in images.values_mut() {
                 if let low_level::Image::U8 { data, .. } = img {
-                    data.iter_mut().enumerate().for_each(|(i, v)| *v = (i * 97 % 251) as u8);
+                    data.iter_mut()
+                        .enumerate()
+                        .for_each(|(i, v)| *v = (i * 97 % 251) as u8);
                 }
             }
         }
@@ -78,8 +86,13 @@ fn the_grammar_is_the_worlds_every_command_and_the_decoder_answers_nothing_else(
             text: "pick up the cyan apple".into(),
             seconds: seed as f64 * 7.0,
         }];
-        let got = planner.next_command(world.prompt(), &issued, &images).unwrap();
-        assert!(allowed.contains(&got), "{got:?} is not a command of the world");
+        let got = planner
+            .next_command(world.prompt(), &issued, &images)
+            .unwrap();
+        assert!(
+            allowed.contains(&got),
+            "{got:?} is not a command of the world"
+        );
     }
 }
 
@@ -119,8 +132,14 @@ fn a_planner_under_hl_is_shown_nothing_of_the_worlds_state() {
     assert!(!source.is_privileged());
     let mut cfg = EpisodeConfig::new("bussing", Condition::Hl, 1000);
     cfg.max_steps = 300;
-    episode::run(&cfg, &mut LowLevel::expert(), &mut source, &episode::stop_flag(), |_| {})
-        .unwrap();
+    episode::run(
+        &cfg,
+        &mut LowLevel::expert(),
+        &mut source,
+        &episode::stop_flag(),
+        |_| {},
+    )
+    .unwrap();
     let layout = sim::Layout::generate(sim::TaskKind::Bussing, 1000);
     let seen = seen.lock().unwrap();
     assert!(seen.len() >= 3, "asked {} times", seen.len());
@@ -164,7 +183,11 @@ fn the_openai_backend_drives_an_hl_episode_through_serve_planner() {
             "{}",
             c.source
         );
-        assert!(world.contains(&c.text), "{} is not a command of the world", c.text);
+        assert!(
+            world.contains(&c.text),
+            "{} is not a command of the world",
+            c.text
+        );
     }
 }
 
@@ -298,5 +321,58 @@ fn the_planner_server_names_every_bad_input() {
     assert_eq!(
         reply["warnings"],
         json!(["no image for camera `wrist_0_rgb`: planned without it"])
+    );
+}
+
+/// A held-out scene (fixtures/planner-frame: `pi0 sim render` of a layout seed never trained
+/// on, its cameras at 96 px, and the oracle's first command, which names the first object of
+/// the house order) is answered from the images alone: the planner is told the task and that
+/// nothing has been issued, never which objects there are.
+#[test]
+fn a_scene_the_planner_is_not_told_about_is_named_from_its_cameras() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/planner-frame");
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("frame.json")).unwrap()).unwrap();
+    let mut images = std::collections::BTreeMap::new();
+    for cam in ["base_0_rgb", "wrist_0_rgb"] {
+        let png = std::fs::read(dir.join(format!("{cam}.png"))).unwrap();
+        let (data, (h, w)) = low_level::lerobot::dataset::decode_png(&png).unwrap();
+        images.insert(
+            cam.to_string(),
+            low_level::Image::U8 {
+                height: h as usize,
+                width: w as usize,
+                data,
+            },
+        );
+    }
+    let mut planner: Source = Arc::new(
+        VlmPlanner::load(&shipped())
+            .unwrap()
+            .with_grammar(&grammar())
+            .unwrap(),
+    )
+    .into();
+    let ctx = PlanContext {
+        task_prompt: meta["task"].as_str().unwrap().into(),
+        images,
+        ..Default::default()
+    };
+    let Source::Observing(planner) = &mut planner else {
+        panic!("the VLM planner observes")
+    };
+    let want = meta["oracle"].as_str().unwrap();
+    assert_eq!(
+        planner.propose(&ctx).unwrap(),
+        Proposal::Command(want.into())
+    );
+    // The same question with the cameras blank does not get that answer.
+    let blank = PlanContext {
+        images: Default::default(),
+        ..ctx
+    };
+    assert_ne!(
+        planner.propose(&blank).unwrap(),
+        Proposal::Command(want.into())
     );
 }

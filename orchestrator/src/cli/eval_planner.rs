@@ -83,7 +83,12 @@ pub fn run(a: EvalPlannerArgs) -> anyhow::Result<ExitCode> {
     let mut cases: Vec<Case> = Vec::new();
     for root in &a.data {
         if root.join(FACTS).exists() {
-            let m = MixtureData::open(root, planner::vlm::locations::DEFAULT_BINS, &[Skill::Next], 0)?;
+            let m = MixtureData::open(
+                root,
+                planner::vlm::locations::DEFAULT_BINS,
+                &[Skill::Next],
+                0,
+            )?;
             cases.extend(accuracy::mixture_cases(&m, sets.len()));
             sets.push(Frames::Mixture(Box::new(m)));
         } else {
@@ -93,31 +98,32 @@ pub fn run(a: EvalPlannerArgs) -> anyhow::Result<ExitCode> {
         }
     }
     let cfg = planner.config().clone();
-    let images = |c: &Case| -> planner::vlm::Result<std::collections::BTreeMap<String, low_level::Image>> {
-        let mut out = std::collections::BTreeMap::new();
-        match &sets[c.set] {
-            Frames::Mixture(m) => {
-                for cam in &cfg.cameras {
-                    if let Some(img) = m.image(cam, c.frame)? {
-                        out.insert(cam.clone(), img);
+    let images =
+        |c: &Case| -> planner::vlm::Result<std::collections::BTreeMap<String, low_level::Image>> {
+            let mut out = std::collections::BTreeMap::new();
+            match &sets[c.set] {
+                Frames::Mixture(m) => {
+                    for cam in &cfg.cameras {
+                        if let Some(img) = m.image(cam, c.frame)? {
+                            out.insert(cam.clone(), img);
+                        }
+                    }
+                }
+                Frames::Demonstrations(d) => {
+                    // Each --data folder is its own PlannerData: its dataset 0.
+                    for (img, cam) in d
+                        .frame_images(0, c.frame, &cfg)?
+                        .into_iter()
+                        .zip(&cfg.cameras)
+                    {
+                        if let Some(img) = img {
+                            out.insert(cam.clone(), img);
+                        }
                     }
                 }
             }
-            Frames::Demonstrations(d) => {
-                let ex = d
-                    .train
-                    .iter()
-                    .find(|e| e.frame == c.frame)
-                    .expect("a case is one of the dataset's examples");
-                for (img, cam) in d.images(ex, &cfg)?.into_iter().zip(&cfg.cameras) {
-                    if let Some(img) = img {
-                        out.insert(cam.clone(), img);
-                    }
-                }
-            }
-        }
-        Ok(out)
-    };
+            Ok(out)
+        };
     let bar = ProgressBar::new(0).with_style(
         ProgressStyle::with_template("{bar:30} {pos}/{len} frames [{elapsed} < {eta}]")
             .expect("a valid template"),
@@ -141,10 +147,11 @@ pub fn run(a: EvalPlannerArgs) -> anyhow::Result<ExitCode> {
     }
     let mut runs = Vec::new();
     for asking in askings {
-        let results = accuracy::evaluate(&planner, &cases, a.every, asking, images, |done, total| {
-            bar.set_length(total as u64);
-            bar.set_position(done as u64);
-        })?;
+        let results =
+            accuracy::evaluate(&planner, &cases, a.every, asking, images, |done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+            })?;
         runs.push((asking, results));
     }
     bar.finish_and_clear();
@@ -174,6 +181,10 @@ pub fn run(a: EvalPlannerArgs) -> anyhow::Result<ExitCode> {
     }
     std::fs::write(a.out.join("results.md"), &md)?;
     print!("{md}");
-    println!("written to {} ({:.0} s)", a.out.display(), t0.elapsed().as_secs_f64());
+    println!(
+        "written to {} ({:.0} s)",
+        a.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
     Ok(ExitCode::SUCCESS)
 }

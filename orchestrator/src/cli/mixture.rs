@@ -86,7 +86,16 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
             let cmd = cmd.to_string();
             if issued.last().map(|c| c.0.as_str()) != Some(cmd.as_str()) {
                 let before = issued_at(&issued, w.tick());
-                record(&mut writer, &mut facts, w, size, &before, true, cmd.clone(), action)?;
+                record(
+                    &mut writer,
+                    &mut facts,
+                    w,
+                    size,
+                    &before,
+                    true,
+                    cmd.clone(),
+                    action,
+                )?;
                 issued.push((cmd.clone(), w.tick()));
             }
             if w.tick() == due {
@@ -100,7 +109,16 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
         let hold = world.commanded();
         let all = issued_at(&issued, world.tick());
         let cmd = issued.last().map(|c| c.0.clone()).unwrap_or_default();
-        record(&mut writer, &mut facts, &mut world, size, &all, true, cmd, &hold)?;
+        record(
+            &mut writer,
+            &mut facts,
+            &mut world,
+            size,
+            &all,
+            true,
+            cmd,
+            &hold,
+        )?;
         writer.save_episode(task.prompt())?;
         bar.inc(1);
         bar.set_message(format!("{} frames", writer.frames_written()));

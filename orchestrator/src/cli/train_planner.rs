@@ -27,7 +27,12 @@ pub struct TrainPlannerArgs {
     #[arg(long, requires = "mixture")]
     val: Option<PathBuf>,
     /// With --mixture: the skills asked, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "next,holding,where", requires = "mixture")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "next,holding,where",
+        requires = "mixture"
+    )]
     skills: Vec<String>,
     #[arg(long, default_value_t = 2000)]
     steps: u64,

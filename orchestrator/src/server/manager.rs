@@ -354,13 +354,7 @@ impl Manager {
                     .source(sim_live.person.clone(), &planner, &models)?;
             let mut config = sub.config;
             config.progress = sub.progress.progress(&planner, &models)?;
-            episode::run_observed(
-                &config,
-                &mut policy,
-                &mut source,
-                &sim_live.stop,
-                recorder,
-            )
+            episode::run_observed(&config, &mut policy, &mut source, &sim_live.stop, recorder)
         })
         .await;
         // The recorder (and its sender) is gone with the thread: the writer drains and ends.

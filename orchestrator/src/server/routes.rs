@@ -127,7 +127,9 @@ pub async fn submit(
     let progress = match req.progress.as_deref() {
         None => ProgressSpec::default_for(
             req.condition,
-            planner.as_ref().unwrap_or(&crate::planners::PlannerSpec::Oracle),
+            planner
+                .as_ref()
+                .unwrap_or(&crate::planners::PlannerSpec::Oracle),
         ),
         Some("privileged") => ProgressSpec::Privileged,
         Some("vlm") => ProgressSpec::Vlm(None),

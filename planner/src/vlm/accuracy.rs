@@ -163,8 +163,9 @@ pub fn evaluate(
         .filter(|(i, c)| c.decision || i % every == 0)
         .map(|(_, c)| c)
         .collect();
-    let mut by_task: BTreeMap<String, (TaskAccuracy, BTreeMap<(String, String), usize>)> =
-        BTreeMap::new();
+    // Per task: the tallies, and how often each (expected, answered) miss came.
+    type Misses = BTreeMap<(String, String), usize>;
+    let mut by_task: BTreeMap<String, (TaskAccuracy, Misses)> = BTreeMap::new();
     for (k, case) in picked.iter().enumerate() {
         let imgs = if asking.masked {
             BTreeMap::new()
@@ -189,9 +190,12 @@ pub fn evaluate(
                 BTreeMap::new(),
             )
         });
-        for tally in [Some(&mut acc.frames), case.decision.then_some(&mut acc.decisions)]
-            .into_iter()
-            .flatten()
+        for tally in [
+            Some(&mut acc.frames),
+            case.decision.then_some(&mut acc.decisions),
+        ]
+        .into_iter()
+        .flatten()
         {
             tally.n += 1;
             tally.correct += ok as usize;
@@ -251,7 +255,10 @@ mod tests {
             named_object("put the red cup to the left of the mat"),
             Some("red cup")
         );
-        assert_eq!(named_object("pick up the blue chip bag"), Some("blue chip bag"));
+        assert_eq!(
+            named_object("pick up the blue chip bag"),
+            Some("blue chip bag")
+        );
         assert_eq!(named_object("done"), None);
     }
 }

@@ -15,7 +15,8 @@ pub struct VlmConfig {
     pub image_size: usize,
     /// Cameras the planner looks at, in prefix order.
     pub cameras: Vec<String>,
-    /// Token slots of the prompt (task, objects left, last command), BOS and "\n" included.
+    /// Token slots of the prompt (the task and the recent commands with their durations), BOS
+    /// included.
     pub max_prompt_len: usize,
     /// Most tokens a generated command may have, the stop token included.
     pub max_target_len: usize,
@@ -77,7 +78,7 @@ impl VlmConfig {
             vocab_size: 0,
             image_size: 96,
             cameras: vec!["base_0_rgb".into(), "wrist_0_rgb".into()],
-            max_prompt_len: 48,
+            max_prompt_len: 64,
             max_target_len: 14,
         }
     }
@@ -106,7 +107,7 @@ impl VlmConfig {
             vocab_size: 0,
             image_size: 32,
             cameras: vec!["base_0_rgb".into()],
-            max_prompt_len: 48,
+            max_prompt_len: 64,
             max_target_len: 14,
         }
     }

@@ -174,7 +174,17 @@ impl PlannerData {
     /// The camera images of an example, HWC RGB with their size, in the planner's camera order
     /// (`None` where the dataset has no such camera).
     pub fn images(&self, ex: &Example, cfg: &VlmConfig) -> Result<Vec<Option<Image>>> {
-        let ds = &self.datasets[ex.dataset];
+        self.frame_images(ex.dataset, ex.frame, cfg)
+    }
+
+    /// [`images`](Self::images) of frame `frame` of dataset `dataset`.
+    pub fn frame_images(
+        &self,
+        dataset: usize,
+        frame: usize,
+        cfg: &VlmConfig,
+    ) -> Result<Vec<Option<Image>>> {
+        let ds = &self.datasets[dataset];
         cfg.cameras
             .iter()
             .map(|cam| {
@@ -186,7 +196,7 @@ impl PlannerData {
                     return Ok(None);
                 };
                 let (rgb, (h, w)) = ds
-                    .image(c, ex.frame)
+                    .image(c, frame)
                     .map_err(|e| VlmError::Input(e.to_string()))?;
                 Ok(Some(Image::U8 {
                     height: h as usize,

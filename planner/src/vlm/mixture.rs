@@ -277,7 +277,10 @@ impl MixtureData {
                 dataset.len()
             )));
         }
-        if let Some(f) = facts.iter().find(|f| f.last.is_some() && f.issued.is_empty()) {
+        if let Some(f) = facts
+            .iter()
+            .find(|f| f.last.is_some() && f.issued.is_empty())
+        {
             return Err(VlmError::Input(format!(
                 "{}: frame {} has no issued commands (a mixture from before the planner's \
                  history); write it again with `pi0 mixture`",

@@ -148,11 +148,7 @@ impl VlmPlanner {
         issued: &[crate::Issued],
         images: &BTreeMap<String, Image>,
     ) -> Result<String> {
-        self.ask(
-            &text::prompt(task, issued),
-            images,
-            self.grammar.as_deref(),
-        )
+        self.ask(&text::prompt(task, issued), images, self.grammar.as_deref())
     }
 
     /// [`next_command`](Self::next_command) by free greedy decoding.

@@ -145,14 +145,15 @@ impl PlannerTokenizer {
             let vocab = json["model"]["vocab"]
                 .as_object_mut()
                 .ok_or_else(|| fail("no model.vocab".into()))?;
-            let mut next = base.vocab_size() as u64;
-            for w in missing {
-                vocab.insert(w, serde_json::Value::from(next));
-                next += 1;
+            for (id, w) in (base.vocab_size() as u64..).zip(missing) {
+                vocab.insert(w, serde_json::Value::from(id));
             }
         }
-        std::fs::write(out, serde_json::to_string(&json).map_err(|e| fail(e.to_string()))?)
-            .map_err(|e| VlmError::Io(out.to_path_buf(), e))?;
+        std::fs::write(
+            out,
+            serde_json::to_string(&json).map_err(|e| fail(e.to_string()))?,
+        )
+        .map_err(|e| VlmError::Io(out.to_path_buf(), e))?;
         Self::from_file(out)
     }
 
@@ -256,9 +257,24 @@ mod tests {
             "next : bus the table | pick up the red cup0 2 s ; pick up the red cup1 22 s"
         );
         let long = prompt("bus the table", &issued(6));
-        assert!(long.starts_with("next : bus the table | pick up the red cup2 30 s ;"), "{long}");
+        assert!(
+            long.starts_with("next : bus the table | pick up the red cup2 30 s ;"),
+            "{long}"
+        );
         assert_eq!(long.matches(" ; ").count(), PROMPT_HISTORY - 1);
         assert_eq!(seconds_word(f64::NAN), 0);
+        // The longest prompt the world can give fits the presets' 64 slots with <bos>.
+        let longest = vec![
+            Issued {
+                text: "put the yellow cereal box to the right of the mat".into(),
+                seconds: 99.0,
+            };
+            6
+        ];
+        let words = prompt("bag the groceries", &longest)
+            .split_whitespace()
+            .count();
+        assert!(words < 64, "{words} words");
     }
 
     #[test]
