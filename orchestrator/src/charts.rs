@@ -120,7 +120,10 @@ pub fn loss_curve(metrics: &Path, path: &Path) -> anyhow::Result<()> {
         let hi = all.fold(0.0, f64::max) * 1.25;
         let last = train.last().map_or(1.0, |p| p.0).max(1.0);
         let mut chart = ChartBuilder::on(&root)
-            .caption("Flow-matching loss", ("sans-serif", 22))
+            .caption(
+                "Training loss (flow matching for π0, answer tokens for the VLM)",
+                ("sans-serif", 18),
+            )
             .margin(14)
             .x_label_area_size(36)
             .y_label_area_size(64)

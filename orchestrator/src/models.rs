@@ -78,8 +78,10 @@ impl Models {
         }
         // A failed load leaves the slot empty: the next episode tries again.
         let m = Arc::new(load()?);
-        self.loads.fetch_add(reads_disk as usize, Ordering::Relaxed);
-        tracing::info!("loaded {} (kept for later episodes)", dir.display());
+        if reads_disk {
+            self.loads.fetch_add(1, Ordering::Relaxed);
+            tracing::info!("loaded {} (kept for later episodes)", dir.display());
+        }
         *slot = Some(m.clone());
         Ok(m)
     }

@@ -327,7 +327,9 @@ fn the_planner_server_names_every_bad_input() {
 /// A held-out scene (fixtures/planner-frame: `pi0 sim render` of a layout seed never trained
 /// on, its cameras at 96 px, and the oracle's first command, which names the first object of
 /// the house order) is answered from the images alone: the planner is told the task and that
-/// nothing has been issued, never which objects there are.
+/// nothing has been issued, never which objects there are. The shipped planner names the right
+/// first object in 1 of the 12 start scenes of seeds 1000-1003 (checkpoints/planner/README.md);
+/// this is that one, kept so that the capability cannot silently go.
 #[test]
 fn a_scene_the_planner_is_not_told_about_is_named_from_its_cameras() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/planner-frame");
