@@ -10,8 +10,8 @@
 //!
 //! The planner knows nothing of the simulator: the episode loop hands a source the task, the
 //! images and the commands issued so far ([`PlanContext`]); only the oracle is handed the
-//! privileged next command ([`Privileged`]), and [`Source`] keeps the two apart by type. `server` puts the VLM planner behind OpenAI's
-//! chat-completions shape.
+//! privileged next command ([`Privileged`]), and [`Source`] keeps the two apart by type.
+//! `server` puts the VLM planner behind OpenAI's chat-completions shape.
 
 pub mod openai;
 pub mod server;
@@ -158,9 +158,7 @@ impl Oracle {
             label: "oracle (planner stand-in, not a VLM)".into(),
         }
     }
-}
 
-impl Oracle {
     pub fn name(&self) -> &str {
         &self.label
     }
