@@ -478,7 +478,11 @@ fn fuzz_planner_chat_bodies() {
         .build()
         .unwrap();
     let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/planner");
-    let planner = planner::vlm::VlmPlanner::load(&shipped).unwrap();
+    // As `pi0 serve-planner` loads it: answers held to the world's grammar.
+    let planner = planner::vlm::VlmPlanner::load(&shipped)
+        .unwrap()
+        .with_grammar(&orchestrator::planners::grammar())
+        .unwrap();
     let app = planner::server::router(planner, "pi0-planner", None);
     let seeds = chat_seeds();
     for s in &seeds {
