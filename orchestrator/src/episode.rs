@@ -5,6 +5,7 @@
 //! `n_exec` actions run open loop, one per tick ([`Episode::tick`]: 16 of 50 at 20 Hz, as the
 //! paper). Each command records its source, its ticks and the task predicate's outcome.
 
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
@@ -409,6 +410,8 @@ pub struct Episode<'a> {
     waiting: bool,
     segments: SegmentCounts,
     progress: ProgressCounts,
+    /// This tick's cameras for the VLMs: (tick, size, images).
+    rendered: Option<(u64, u32, BTreeMap<String, low_level::Image>)>,
 }
 
 impl<'a> Episode<'a> {
@@ -454,6 +457,7 @@ impl<'a> Episode<'a> {
                 judge: cfg.progress.name(),
                 ..Default::default()
             },
+            rendered: None,
         })
     }
 
@@ -534,15 +538,22 @@ impl<'a> Episode<'a> {
             Source::Oracle(o) => o.propose(&Privileged {
                 next: self.world.oracle_next().map(|c| c.to_string()),
             }),
-            Source::Observing(s) => {
+            Source::Observing(_) => {
+                let images = match self.source.image_size() {
+                    Some(size) => self.cameras(size)?,
+                    None => BTreeMap::new(),
+                };
                 let ctx = plan_context(
-                    &mut self.world,
+                    &self.world,
                     &self.prompt,
                     &self.log,
                     self.active.as_ref(),
-                    s.image_size(),
+                    images,
                     done,
-                )?;
+                );
+                let Source::Observing(s) = &mut *self.source else {
+                    unreachable!("matched as observing above")
+                };
                 s.propose(&ctx)
                     .with_context(|| format!("the {} command source", s.name()))?
             }
@@ -598,20 +609,35 @@ impl<'a> Episode<'a> {
             Progress::Privileged => return Ok(predicate_done),
             Progress::Vlm(j) => j.clone(),
         };
-        let s = judge.image_size();
-        let images = crate::policies::model_images(self.world.observe(s, s)?);
-        let Some(done) = judge
-            .finished(&a.text, &images)
-            .context("the progress judge")?
-        else {
+        if judge.check(&a.text).is_none() {
             // Not a command the judge can check (the task prompt under `flat`).
             return Ok(predicate_done);
-        };
+        }
+        let text = a.text.clone();
+        let images = self.cameras(judge.image_size())?;
+        let done = judge
+            .finished(&text, &images)
+            .context("the progress judge")?
+            .unwrap_or(predicate_done);
         let p = &mut self.progress;
         p.checks += 1;
         p.early += (done && !predicate_done) as usize;
         p.late += (!done && predicate_done) as usize;
         Ok(done)
+    }
+
+    /// The cameras now at `size` px as the VLMs take them, rendered once per tick and size
+    /// (the judge and the planner ask at the same decision point).
+    fn cameras(&mut self, size: u32) -> anyhow::Result<BTreeMap<String, low_level::Image>> {
+        let tick = self.world.tick();
+        if let Some((t, s, images)) = &self.rendered {
+            if (*t, *s) == (tick, size) {
+                return Ok(images.clone());
+            }
+        }
+        let images = crate::policies::model_images(self.world.observe(size, size)?);
+        self.rendered = Some((tick, size, images.clone()));
+        Ok(images)
     }
 
     /// Puts `text` in force.
@@ -797,20 +823,16 @@ impl<'a> Episode<'a> {
 }
 
 /// What an observing command source is shown at a decision point: the task, the commands
-/// issued with how long each ran, the cameras at `image_size` (if it looks), the judge's verdict.
-/// Nothing of the world's state.
+/// issued with how long each ran, the cameras (if it looks), the judge's verdict. Nothing of the
+/// world's state.
 fn plan_context(
-    world: &mut World,
+    world: &World,
     prompt: &str,
     log: &[CommandLog],
     active: Option<&Active>,
-    image_size: Option<u32>,
+    images: BTreeMap<String, low_level::Image>,
     current_finished: bool,
-) -> anyhow::Result<PlanContext> {
-    let images = match image_size {
-        Some(s) => crate::policies::model_images(world.observe(s, s)?),
-        None => Default::default(),
-    };
+) -> PlanContext {
     let seconds = |from: u64, to: u64| to.saturating_sub(from) as f64 / sim::CONTROL_HZ;
     let mut issued: Vec<Issued> = log
         .iter()
@@ -825,12 +847,12 @@ fn plan_context(
             seconds: seconds(a.start_tick, world.tick()),
         });
     }
-    Ok(PlanContext {
+    PlanContext {
         task_prompt: prompt.to_string(),
         issued,
         current_finished,
         images,
-    })
+    }
 }
 
 /// The predicate's outcome of the active command, if its text is a command of the task.
