@@ -1,6 +1,6 @@
 """Drives a running `pi0 serve-policy` with openpi's own client (`openpi-client` from PyPI).
 
-Checks the metadata, action shapes for the native and LIBERO-style dicts, the error path
+Checks the metadata, action shapes for the native and LIBERO-style dicts, a fixed noise, the error path
 (missing key, wrong dtype, prompt over the token limit: a clear message, and the server goes on
 serving new connections) and the API key. Prints one JSON object with what it saw; exits 1 on a
 failed check. Used by `low_level/tests/serving.rs`.
@@ -82,6 +82,18 @@ def main():
     assert "prev_total_ms" in r["server_timing"], r["server_timing"]
     out["libero_shape"] = list(r["actions"].shape)
 
+    # A fixed noise, as lerobot's predict_action_chunk(batch, noise=...) takes it: the same
+    # noise gives the same chunk, another noise another chunk.
+    obs = native_obs(meta, rng)
+    noise = np.random.default_rng(7).standard_normal(meta["noise_shape"]).astype(np.float32)
+    first = client.infer({**obs, "noise": noise})["actions"]
+    again = client.infer({**obs, "noise": noise[None]})["actions"]
+    other = client.infer({**obs, "noise": -noise})["actions"]
+    assert np.array_equal(first, again), "the same noise gave different chunks"
+    assert not np.array_equal(first, other), "another noise gave the same chunk"
+    out["noise_shape"] = meta["noise_shape"]
+    out["fixed_noise_repeats"] = True
+
     # Each bad request ends its connection with a message; a new connection is served.
     errors = {}
     bad = native_obs(meta, rng)
@@ -97,6 +109,9 @@ def main():
     errors["wrong_shape"] = expect_error(client, bad, "3-channel")
     client = wcp.WebsocketClientPolicy(a.host, a.port, api_key=a.api_key)
     errors["long_prompt"] = expect_error(client, native_obs(meta, rng, "pick up the red cup " * 20), "tokens")
+    client = wcp.WebsocketClientPolicy(a.host, a.port, api_key=a.api_key)
+    bad = {**native_obs(meta, rng), "noise": np.zeros((3, 3), dtype=np.float32)}
+    errors["noise_shape"] = expect_error(client, bad, "noise")
     out["errors"] = errors
 
     client = wcp.WebsocketClientPolicy(a.host, a.port, api_key=a.api_key)

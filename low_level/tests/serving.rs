@@ -141,6 +141,64 @@ fn openpis_own_client_gets_metadata_actions_and_clear_errors() {
         .unwrap()
         .contains("tokens"));
     assert_eq!(r["served_after_errors"], true);
+    assert_eq!(r["noise_shape"], serde_json::json!([50, 32]));
+    assert_eq!(r["fixed_noise_repeats"], true);
+    assert!(
+        r["errors"]["noise_shape"]
+            .as_str()
+            .unwrap()
+            .contains("this policy takes [50, 32]"),
+        "{}",
+        r["errors"]["noise_shape"]
+    );
+}
+
+/// A chunk from a fixed noise over the wire is the local policy's from the same noise: what
+/// makes exact parity with lerobot or openpi checkable through the server.
+#[test]
+fn a_fixed_noise_gives_the_local_policys_chunk_over_the_wire() {
+    let s = serve(None);
+    let dir = tempfile::tempdir().unwrap();
+    let local = tiny_policy(dir.path());
+    let mut remote = RemotePolicy::connect(&format!("ws://{}", s.addr), None).unwrap();
+    assert_eq!(remote.noise_shape(), Some((50, 32)));
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let noise: Vec<f32> = (0..50 * 32).map(|_| rng.gen_range(-2.0..2.0)).collect();
+    let obs = observation("pick up the red cup");
+    let want = local.infer(&obs, Some(&noise)).unwrap();
+    let got = remote.infer_with_noise(&obs, Some(&noise)).unwrap();
+    let worst = want
+        .actions
+        .iter()
+        .flatten()
+        .zip(got.actions.iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(worst <= 1e-6, "served and local chunks differ by {worst}");
+    let other: Vec<f32> = noise.iter().map(|v| -v).collect();
+    let moved = remote.infer_with_noise(&obs, Some(&other)).unwrap();
+    assert_ne!(moved, got, "another noise gave the same chunk");
+
+    match remote.infer_with_noise(&obs, Some(&noise[..10])) {
+        Err(RemoteError::Protocol { message, .. }) => {
+            assert!(message.contains("noise"), "{message}")
+        }
+        other => panic!("a short noise was sent: {:?}", other.map(|_| ())),
+    }
+    let mut dict = low_level::serving::transforms::native_dict(&obs).unwrap();
+    if let Item::Map(m) = &mut dict {
+        let nan = vec![f32::NAN; 50 * 32];
+        m.insert(
+            "noise".into(),
+            Item::Array(NdArray::from_f32(vec![50, 32], &nan).unwrap()),
+        );
+    }
+    match remote.infer_dict(&dict) {
+        Err(RemoteError::Server { message, .. }) => {
+            assert!(message.contains("not finite"), "{message}")
+        }
+        other => panic!("a NaN noise was served: {:?}", other.map(|_| ())),
+    }
 }
 
 #[test]

@@ -740,3 +740,85 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("use privileged, vlm or vlm:DIR"));
 }
+
+/// `pi0 infer` from a fixed noise: the noise it drew, written out and read back, gives the same
+/// chunk to the last bit; a noise of the wrong shape is refused with the shape it wants.
+#[test]
+fn infer_from_a_fixed_noise_repeats_its_chunk_and_names_a_wrong_shape() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("bus");
+    collect_bussing(1, &data);
+    let ckpt = dir.path().join("ckpt");
+    let o = pi0(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--data",
+        data.to_str().unwrap(),
+        "--steps",
+        "1",
+        "--batch",
+        "2",
+        "--warmup",
+        "1",
+        "--out",
+        ckpt.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let policy = ckpt.join("latest/ema");
+    let infer = |extra: &[&str]| {
+        let mut args = vec![
+            "infer",
+            "--checkpoint",
+            policy.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--frame",
+            "7",
+        ];
+        args.extend_from_slice(extra);
+        pi0(&args)
+    };
+    let actions = |o: &std::process::Output| -> serde_json::Value {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        r["actions"].clone()
+    };
+    let noise = dir.path().join("noise.npy");
+    let out = dir.path().join("actions.npy");
+    let drawn = actions(&infer(&[
+        "--seed",
+        "5",
+        "--write-noise",
+        noise.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let replayed = actions(&infer(&["--noise", noise.to_str().unwrap()]));
+    assert_eq!(drawn, replayed, "the same noise gave another chunk");
+    assert_ne!(drawn, actions(&infer(&["--seed", "6"])));
+    let written = candle_core::Tensor::read_npy(&out).unwrap();
+    let rows = drawn.as_array().unwrap();
+    assert_eq!(
+        written.dims(),
+        &[rows.len(), rows[0].as_array().unwrap().len()]
+    );
+    let n = candle_core::Tensor::read_npy(&noise).unwrap();
+    let (h, d) = n.dims2().unwrap();
+    let bad = dir.path().join("bad.npy");
+    candle_core::Tensor::zeros(
+        (h, d - 1),
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )
+    .unwrap()
+    .write_npy(&bad)
+    .unwrap();
+    let o = infer(&["--noise", bad.to_str().unwrap()]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(&format!("this checkpoint takes [{h}, {d}]")),
+        "{err}"
+    );
+}

@@ -10,7 +10,7 @@ use tungstenite::client::IntoClientRequest;
 use tungstenite::{Message, WebSocket};
 
 use super::numpy::{self, Item};
-use super::transforms::{robot_dict, Robot};
+use super::transforms::{robot_dict, with_noise, Robot};
 use crate::policy::{ActionChunk, ChunkPolicy, Observation};
 
 #[derive(Debug, thiserror::Error)]
@@ -121,12 +121,46 @@ impl RemotePolicy {
     }
 
     pub fn infer(&mut self, obs: &Observation) -> Result<ActionChunk, RemoteError> {
+        self.infer_with_noise(obs, None)
+    }
+
+    /// As [`RemotePolicy::infer`], from a fixed `noise` (the server's `noise_shape`, row-major)
+    /// when one is given: the same noise gives the same chunk.
+    pub fn infer_with_noise(
+        &mut self,
+        obs: &Observation,
+        noise: Option<&[f32]>,
+    ) -> Result<ActionChunk, RemoteError> {
         let protocol = |message: String| RemoteError::Protocol {
             url: self.url.clone(),
             message,
         };
-        let dict = robot_dict(self.robot, obs, &self.cameras).map_err(protocol)?;
+        let mut dict = robot_dict(self.robot, obs, &self.cameras).map_err(protocol)?;
+        if let Some(noise) = noise {
+            let (h, d) = self.noise_shape().ok_or_else(|| {
+                protocol(
+                    "the server's metadata has no `noise_shape`: it takes no fixed noise".into(),
+                )
+            })?;
+            dict = with_noise(dict, noise, h, d).map_err(protocol)?;
+        }
         self.infer_dict(&dict)
+    }
+
+    /// `[action_horizon, max_action_dim]`, the shape of the noise the server takes.
+    pub fn noise_shape(&self) -> Option<(usize, usize)> {
+        let Item::Map(m) = &self.metadata else {
+            return None;
+        };
+        match m.get("noise_shape") {
+            Some(Item::List(l)) => match l.as_slice() {
+                [Item::Int(h), Item::Int(d)] => {
+                    Some((usize::try_from(*h).ok()?, usize::try_from(*d).ok()?))
+                }
+                _ => None,
+            },
+            _ => None,
+        }
     }
 
     /// Sends any observation dict (another robot's layout) and returns the chunk.

@@ -5,7 +5,9 @@
 //! [`numpy::Limits`]; the server keeps serving other connections. `GET /healthz` answers `OK`.
 //! With an API key, a client without `Authorization: Api-Key <key>` is refused before the
 //! upgrade. A reply has openpi's `actions`, `policy_timing` and `server_timing`, and a
-//! `warnings` list when there is something to say (a model camera with no image).
+//! `warnings` list when there is something to say (a model camera with no image). An observation
+//! may carry a fixed `noise` (the metadata's `noise_shape`), as lerobot's and openpi's policies
+//! take one, so that a chunk can be compared exactly with theirs.
 //!
 //! Decoding and the observation transforms run on blocking threads (a few at once), inference
 //! too (at most `parallel` at once, since each one already uses every core through the matmul
@@ -86,6 +88,9 @@ pub fn metadata(policy: &Policy, robot: Option<Robot>) -> serde_json::Value {
         "state_dim": c.state_dim,
         "action_dim": c.action_dim,
         "action_horizon": c.chunk_size,
+        // The shape of the optional `noise` an observation may carry (the model's padded
+        // action space, as lerobot's and openpi's fixed noise).
+        "noise_shape": [c.chunk_size, c.max_action_dim],
         "max_token_len": c.max_token_len,
         "num_steps": c.num_steps,
         "robot": robot.map_or("auto", Robot::name),
@@ -299,8 +304,8 @@ async fn refuse(socket: &mut WebSocket, r: Refusal) {
 
 /// Decodes a frame into the model's observation, with the model cameras it lacks: what runs on
 /// the decode workers.
-fn prepare(s: &Shared, frame: &[u8]) -> Result<(Observation, Vec<String>), Refusal> {
-    let obs = match numpy::decode(frame)? {
+fn prepare(s: &Shared, frame: &[u8]) -> Result<Prepared, Refusal> {
+    let mut obs = match numpy::decode(frame)? {
         Item::Map(m) => m,
         other => {
             return Err(Refusal::bad(format!(
@@ -313,7 +318,10 @@ fn prepare(s: &Shared, frame: &[u8]) -> Result<(Observation, Vec<String>), Refus
         Some(r) => r,
         None => Robot::detect(&obs).map_err(Refusal::bad)?,
     };
-    let cameras = &s.policy.model.cfg.cameras;
+    let cfg = &s.policy.model.cfg;
+    let noise = transforms::take_noise(&mut obs, cfg.chunk_size, cfg.max_action_dim)
+        .map_err(Refusal::bad)?;
+    let cameras = &cfg.cameras;
     let obs = robot.to_observation(&obs, cameras).map_err(Refusal::bad)?;
     s.policy
         .check_prompt(&obs.prompt)
@@ -322,7 +330,19 @@ fn prepare(s: &Shared, frame: &[u8]) -> Result<(Observation, Vec<String>), Refus
         .into_iter()
         .map(|c| format!("camera `{c}` has no image in this observation; the policy masks it"))
         .collect();
-    Ok((obs, missing))
+    Ok(Prepared {
+        obs,
+        noise,
+        missing,
+    })
+}
+
+/// A decoded request: the observation, its fixed noise if it sent one, and the model cameras
+/// it has no image for.
+struct Prepared {
+    obs: Observation,
+    noise: Option<Vec<f32>>,
+    missing: Vec<String>,
 }
 
 async fn handle(
@@ -339,7 +359,11 @@ async fn handle(
         .map_err(|e| Refusal::bad(e.to_string()))?;
     let mut queue_ms = t0.elapsed().as_secs_f64() * 1e3;
     let shared = s.clone();
-    let (obs, warnings) = tokio::task::spawn_blocking(move || prepare(&shared, &frame))
+    let Prepared {
+        obs,
+        noise,
+        missing: warnings,
+    } = tokio::task::spawn_blocking(move || prepare(&shared, &frame))
         .await
         .map_err(|e| Refusal::bad(format!("decoding thread failed: {e}")))??;
     drop(decoder);
@@ -357,7 +381,7 @@ async fn handle(
     let policy = s.policy.clone();
     let (chunk, infer_ms) = tokio::task::spawn_blocking(move || {
         let t = Instant::now();
-        let chunk = policy.infer(&obs, None);
+        let chunk = policy.infer(&obs, noise.as_deref());
         (chunk, t.elapsed().as_secs_f64() * 1e3)
     })
     .await

@@ -16,6 +16,11 @@
 //!   [`MIN_SIDE`] to [`MAX_SIDE`] pixels.
 //! - state: finite numbers.
 //! - prompt: a non-empty string (π0 conditions every chunk on it).
+//! - noise (optional, any layout): the flow's starting point, as lerobot's
+//!   `predict_action_chunk(batch, noise=...)` and openpi's `Policy.infer(obs, noise=...)` take
+//!   it: float16/32/64, shape `[action_horizon, max_action_dim]` (or with a leading 1), finite,
+//!   in the model's normalised action space. The same noise gives the same chunk, so parity with
+//!   another implementation can be checked exactly ([`take_noise`]).
 //!
 //! A model camera the observation has no image for is masked by the policy; the server
 //! reports it in its reply ([`missing_cameras`]).
@@ -341,6 +346,56 @@ fn chw_array(cam: &str, img: &Image) -> Result<NdArray, String> {
         }
     }
     NdArray::from_u8(vec![3, h, w], chw).map_err(|e| format!("camera {cam}: {e}"))
+}
+
+/// Removes the optional `noise` entry from an observation dict and checks it: `horizon` x
+/// `dim` floats (a leading batch dimension of 1 is allowed), every value finite.
+pub fn take_noise(
+    obs: &mut BTreeMap<String, Item>,
+    horizon: usize,
+    dim: usize,
+) -> Result<Option<Vec<f32>>, String> {
+    let Some(item) = obs.remove("noise") else {
+        return Ok(None);
+    };
+    let Item::Array(a) = item else {
+        return Err(format!(
+            "`noise` must be a float ndarray of shape [{horizon}, {dim}], not {}",
+            item.kind()
+        ));
+    };
+    if !matches!(a.dtype, Dtype::F16 | Dtype::F32 | Dtype::F64) {
+        return Err(format!(
+            "`noise` has dtype {}; send float16, float32 or float64",
+            a.dtype.as_str()
+        ));
+    }
+    let shape_ok = match a.shape.as_slice() {
+        [h, d] => (*h, *d) == (horizon, dim),
+        [1, h, d] => (*h, *d) == (horizon, dim),
+        _ => false,
+    };
+    if !shape_ok {
+        return Err(format!(
+            "`noise` has shape {:?}; this policy takes [{horizon}, {dim}] (action_horizon x max_action_dim)",
+            a.shape
+        ));
+    }
+    let values = a.to_f32();
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        return Err(format!("`noise` value {i} is {} (not finite)", values[i]));
+    }
+    Ok(Some(values))
+}
+
+/// Adds `noise` (`horizon` x `dim`, row-major) to a dict made by [`robot_dict`].
+pub fn with_noise(dict: Item, noise: &[f32], horizon: usize, dim: usize) -> Result<Item, String> {
+    let Item::Map(mut m) = dict else {
+        return Err("an observation dict is a map".into());
+    };
+    let a = NdArray::from_f32(vec![horizon, dim], noise).map_err(|e| format!("`noise`: {e}"))?;
+    m.insert("noise".into(), Item::Array(a));
+    Ok(Item::Map(m))
 }
 
 /// The observation as `robot`'s dict, the inverse of [`Robot::to_observation`]: what a client

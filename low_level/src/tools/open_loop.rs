@@ -10,7 +10,7 @@ use rand::SeedableRng;
 
 use crate::error::{Error, Result};
 use crate::lerobot::dataset::LeRobotDataset;
-use crate::{model::flow, Image, Observation, Policy};
+use crate::{model::flow, Observation, Policy};
 
 /// Mean absolute differences per action dim, over the first `executes` actions of each chunk.
 #[derive(Debug, Clone, PartialEq)]
@@ -65,33 +65,13 @@ pub fn open_loop(
         if i + executes > ds.episode_of(i).to {
             continue;
         }
-        let mut images = BTreeMap::new();
-        for (c, key) in ds.image_keys().iter().enumerate() {
-            let (data, (h, w)) = ds.image(c, i).map_err(|e| Error::Input(e.to_string()))?;
-            images.insert(
-                key.clone(),
-                Image::U8 {
-                    height: h as usize,
-                    width: w as usize,
-                    data,
-                },
-            );
-        }
-        let state = ds.state(i).to_vec();
+        let mut obs = ds.observation(i).map_err(|e| Error::Input(e.to_string()))?;
+        let state = obs.state.clone();
         let task = ds.task(i).to_string();
-        let annotation = match ds.annotation(i) {
-            "" => task.clone(),
-            a => a.to_string(),
-        };
+        let annotation_prompt = obs.prompt.clone();
         let noise = flow::sample_noise(cfg, 1, &mut rng, policy.model.device())?
             .flatten_all()?
             .to_vec1::<f32>()?;
-        let annotation_prompt = annotation.clone();
-        let mut obs = Observation {
-            images,
-            state: state.clone(),
-            prompt: annotation,
-        };
         let by_annotation = policy.infer(&obs, Some(&noise))?;
         obs.prompt = task;
         let by_task = policy.infer(&obs, Some(&noise))?;

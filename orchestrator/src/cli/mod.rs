@@ -13,6 +13,7 @@ mod eval;
 mod eval_actions;
 mod eval_planner;
 mod eval_vlm;
+mod infer;
 mod mixture;
 mod pretrain_vlm;
 mod reference_check;
@@ -61,6 +62,9 @@ enum Command {
     TrainPlanner(train_planner::TrainPlannerArgs),
     /// A π0 checkpoint's open-loop action error on recorded episodes, beside holding still.
     EvalActions(eval_actions::EvalActionsArgs),
+    /// One action chunk for one recorded frame, from a fixed noise (`.npy`) when given: the
+    /// number-for-number check against lerobot's `predict_action_chunk(batch, noise=...)`.
+    Infer(infer::InferArgs),
     /// The planner's offline accuracy: its command against the oracle's on dataset frames.
     EvalPlanner(eval_planner::EvalPlannerArgs),
     /// A planner checkpoint served as an OpenAI-compatible chat-completions endpoint.
@@ -122,6 +126,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Train(a) => train::run(a),
         Command::TrainPlanner(a) => train_planner::run(a),
         Command::EvalActions(a) => eval_actions::run(a),
+        Command::Infer(a) => infer::run(a),
         Command::EvalPlanner(a) => eval_planner::run(a),
         Command::ServePlanner(a) => serve_planner::run(a),
         Command::Console(a) => console::run(a),

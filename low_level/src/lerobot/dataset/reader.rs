@@ -17,6 +17,8 @@ use super::{
     chunk_path, DatasetError, Result, ACTION_KEY, ANNOTATION_KEY, EXPERT_CHUNK_KEY,
     EXPERT_CHUNK_LENGTH_KEY, SOURCE_KEY, STATE_KEY,
 };
+use crate::policy::Observation;
+use crate::transforms::preprocess::Image;
 
 /// Where a sample's prompt comes from.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -396,6 +398,38 @@ impl LeRobotDataset {
     pub fn image(&self, c: usize, i: usize) -> Result<(Vec<u8>, (u32, u32))> {
         decode_png(&self.images[c][i])
             .map_err(|m| DatasetError::Invalid(format!("frame {i}, {}: {m}", self.image_keys[c])))
+    }
+
+    /// Frame `i` as the robot saw it: every camera decoded, the state, and the segment's
+    /// annotation as the prompt (the episode's task where it has none).
+    pub fn observation(&self, i: usize) -> Result<Observation> {
+        if i >= self.len() {
+            return Err(DatasetError::Invalid(format!(
+                "frame {i} is past the dataset's {} frames",
+                self.len()
+            )));
+        }
+        let mut images = BTreeMap::new();
+        for (c, key) in self.image_keys.iter().enumerate() {
+            let (data, (h, w)) = self.image(c, i)?;
+            images.insert(
+                key.clone(),
+                Image::U8 {
+                    height: h as usize,
+                    width: w as usize,
+                    data,
+                },
+            );
+        }
+        let prompt = match self.annotation(i) {
+            "" => self.task(i),
+            a => a,
+        };
+        Ok(Observation {
+            images,
+            state: self.state(i).to_vec(),
+            prompt: prompt.to_string(),
+        })
     }
 
     /// Frame `i` with an action chunk of `horizon` and a prompt drawn by `source`.
