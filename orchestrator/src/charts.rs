@@ -88,76 +88,237 @@ fn write_png(rgb: &[u8], (w, h): (u32, u32), path: &Path) -> anyhow::Result<()> 
     std::fs::write(path, png_bytes).with_context(|| format!("writing {}", path.display()))
 }
 
-/// Training and validation loss over steps (log scale) from a run's `metrics.jsonl`.
+/// One run's `metrics.jsonl`: the training loss, the held-out loss and the learning rate
+/// against the step.
+#[derive(Debug, Default)]
+struct Metrics {
+    train: Vec<(f64, f64)>,
+    val: Vec<(f64, f64)>,
+    lr: Vec<(f64, f64)>,
+}
+
+impl Metrics {
+    fn read(path: &Path) -> anyhow::Result<Metrics> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let mut m = Metrics::default();
+        for (n, line) in text.lines().enumerate() {
+            let v: serde_json::Value = serde_json::from_str(line)
+                .with_context(|| format!("{} line {}", path.display(), n + 1))?;
+            let step = v["step"].as_f64().unwrap_or(0.0);
+            let positive = |key: &str| v[key].as_f64().filter(|x| x.is_finite() && *x > 0.0);
+            if let Some(l) = positive("loss") {
+                m.train.push((step, l));
+            }
+            if let Some(l) = positive("val_loss") {
+                m.val.push((step, l));
+            }
+            if let Some(l) = v["lr"].as_f64().filter(|x| x.is_finite()) {
+                m.lr.push((step, l));
+            }
+        }
+        anyhow::ensure!(!m.train.is_empty(), "{} has no loss values", path.display());
+        Ok(m)
+    }
+}
+
+/// The training loss's running mean over `window` steps: the trend the raw, noisy flow-matching
+/// loss hides.
+fn running_mean(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
+    let mut sum = 0.0;
+    let mut out = Vec::with_capacity(points.len());
+    for (i, &(x, y)) in points.iter().enumerate() {
+        sum += y;
+        if i >= window {
+            sum -= points[i - window].1;
+        }
+        out.push((x, sum / (i + 1).min(window) as f64));
+    }
+    out
+}
+
+/// A number as a reader writes it: at most three significant figures, no float noise.
+pub fn tick_label(v: f64) -> String {
+    if v == 0.0 || !v.is_finite() {
+        return format!("{v}");
+    }
+    let a = v.abs();
+    if !(1e-2..1e5).contains(&a) {
+        let e = a.log10().floor();
+        let m = (v / 10f64.powf(e) * 100.0).round() / 100.0;
+        return format!("{m}e{e}");
+    }
+    let decimals = (2.0 - a.log10().floor()).max(0.0) as usize;
+    let s = format!("{v:.decimals$}");
+    if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    }
+}
+
+/// Ticks at 1, 2 and 5 of each decade within `[lo, hi]` (every digit where that is too few).
+pub fn log_ticks(lo: f64, hi: f64) -> Vec<f64> {
+    let decades = lo.log10().floor() as i32..=hi.log10().ceil() as i32;
+    let within = |mantissas: &[f64]| -> Vec<f64> {
+        decades
+            .clone()
+            // Divided by a power of ten rather than multiplied by its inverse, so that a tick is
+            // the float nearest 0.7, not 0.7000000000000001.
+            .flat_map(|e| {
+                mantissas.iter().map(move |m| {
+                    if e >= 0 {
+                        m * 10f64.powi(e)
+                    } else {
+                        m / 10f64.powi(-e)
+                    }
+                })
+            })
+            .filter(|v| (lo..=hi).contains(v))
+            .collect()
+    };
+    let ticks = within(&[1.0, 2.0, 5.0]);
+    if ticks.len() >= 3 {
+        ticks
+    } else {
+        within(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0])
+    }
+}
+
+/// The loss series and their legend, on either loss axis.
+fn draw_losses<'a, 'b: 'a, Y>(
+    chart: &mut ChartContext<
+        'a,
+        BitMapBackend<'b>,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, Y>,
+    >,
+    m: &Metrics,
+    smooth: &[(f64, f64)],
+    window: usize,
+) -> anyhow::Result<()>
+where
+    Y: plotters::coord::ranged1d::Ranged<ValueType = f64>,
+{
+    let raw = RGBColor(170, 190, 225);
+    chart
+        .draw_series(LineSeries::new(m.train.clone(), raw.stroke_width(1)))
+        .map_err(plot_err)?
+        .label("train (each step)")
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], raw));
+    let mean = colour(Condition::Human);
+    chart
+        .draw_series(LineSeries::new(smooth.to_vec(), mean.stroke_width(2)))
+        .map_err(plot_err)?
+        .label(format!("train (mean of {window} steps)"))
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], mean));
+    if !m.val.is_empty() {
+        let held = colour(Condition::Hl);
+        chart
+            .draw_series(LineSeries::new(m.val.clone(), held.stroke_width(2)))
+            .map_err(plot_err)?
+            .label("held-out")
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], held));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE)
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()
+        .map_err(plot_err)?;
+    Ok(())
+}
+
+/// Training and held-out loss over steps, and the learning rate beneath, from a run's
+/// `metrics.jsonl`. The loss axis is logarithmic where the losses span a decade or more.
 pub fn loss_curve(metrics: &Path, path: &Path) -> anyhow::Result<()> {
     register_font()?;
-    let text = std::fs::read_to_string(metrics)
-        .with_context(|| format!("reading {}", metrics.display()))?;
-    let (mut train, mut val) = (Vec::new(), Vec::new());
-    for (n, line) in text.lines().enumerate() {
-        let v: serde_json::Value = serde_json::from_str(line)
-            .with_context(|| format!("{} line {}", metrics.display(), n + 1))?;
-        let step = v["step"].as_f64().unwrap_or(0.0);
-        if let Some(l) = v["loss"].as_f64().filter(|l| *l > 0.0) {
-            train.push((step, l));
-        }
-        if let Some(l) = v["val_loss"].as_f64().filter(|l| *l > 0.0) {
-            val.push((step, l));
-        }
-    }
-    anyhow::ensure!(
-        !train.is_empty(),
-        "{} has no loss values",
-        metrics.display()
-    );
-    let size = (900u32, 480u32);
+    let m = Metrics::read(metrics)?;
+    // The run folder and its parent (`runs/planner-look`), however the path was given.
+    let run = metrics
+        .parent()
+        .map(|p| {
+            let names: Vec<_> = p
+                .components()
+                .filter(|c| matches!(c, std::path::Component::Normal(_)))
+                .map(|c| c.as_os_str().to_string_lossy().into_owned())
+                .collect();
+            names[names.len().saturating_sub(2)..].join("/")
+        })
+        .unwrap_or_default();
+    let size = (900u32, 620u32);
     let mut rgb = vec![255u8; (size.0 * size.1 * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
         root.fill(&WHITE).map_err(plot_err)?;
-        let all = train.iter().chain(&val).map(|p| p.1);
-        let lo = all.clone().fold(f64::INFINITY, f64::min) * 0.8;
-        let hi = all.fold(0.0, f64::max) * 1.25;
-        let last = train.last().map_or(1.0, |p| p.0).max(1.0);
-        let mut chart = ChartBuilder::on(&root)
-            .caption(
-                "Training loss (flow matching for π0, answer tokens for the VLM)",
-                ("sans-serif", 18),
-            )
+        let (top, bottom) = root.split_vertically(440);
+        let last = m.train.last().map_or(1.0, |p| p.0).max(1.0);
+        let window = (m.train.len() / 40).clamp(1, 200);
+        let smooth = running_mean(&m.train, window);
+        let all = m.train.iter().chain(&m.val).map(|p| p.1);
+        let lo = all.clone().fold(f64::INFINITY, f64::min);
+        let hi = all.fold(0.0, f64::max);
+        let caption = format!("Training loss: {run}");
+        let step_label = |x: &f64| format!("{x:.0}");
+        if hi / lo >= 10.0 {
+            let (lo, hi) = (lo * 0.9, hi * 1.1);
+            let mut chart = ChartBuilder::on(&top)
+                .caption(&caption, ("sans-serif", 18))
+                .margin(14)
+                .x_label_area_size(30)
+                .y_label_area_size(64)
+                .build_cartesian_2d(
+                    0f64..last,
+                    (lo..hi).log_scale().with_key_points(log_ticks(lo, hi)),
+                )
+                .map_err(plot_err)?;
+            chart
+                .configure_mesh()
+                .y_desc("loss (log scale)")
+                .x_label_formatter(&step_label)
+                .y_label_formatter(&|y| tick_label(*y))
+                .label_style(("sans-serif", 14))
+                .draw()
+                .map_err(plot_err)?;
+            draw_losses(&mut chart, &m, &smooth, window)?;
+        } else {
+            let pad = (hi - lo).max(hi * 0.05) * 0.1;
+            let mut chart = ChartBuilder::on(&top)
+                .caption(&caption, ("sans-serif", 18))
+                .margin(14)
+                .x_label_area_size(30)
+                .y_label_area_size(64)
+                .build_cartesian_2d(0f64..last, (lo - pad).max(0.0)..hi + pad)
+                .map_err(plot_err)?;
+            chart
+                .configure_mesh()
+                .y_desc("loss")
+                .x_label_formatter(&step_label)
+                .y_label_formatter(&|y| tick_label(*y))
+                .label_style(("sans-serif", 14))
+                .draw()
+                .map_err(plot_err)?;
+            draw_losses(&mut chart, &m, &smooth, window)?;
+        }
+        let lr_hi = m.lr.iter().map(|p| p.1).fold(0.0, f64::max);
+        let mut chart = ChartBuilder::on(&bottom)
             .margin(14)
             .x_label_area_size(36)
             .y_label_area_size(64)
-            .build_cartesian_2d(0f64..last, (lo..hi).log_scale())
+            .build_cartesian_2d(0f64..last, 0f64..(lr_hi * 1.1).max(1e-12))
             .map_err(plot_err)?;
         chart
             .configure_mesh()
             .x_desc("step")
+            .y_desc("learning rate")
+            .y_labels(4)
+            .x_label_formatter(&step_label)
+            .y_label_formatter(&|y| tick_label(*y))
             .label_style(("sans-serif", 14))
             .draw()
             .map_err(plot_err)?;
         chart
-            .draw_series(LineSeries::new(
-                train,
-                colour(Condition::Human).stroke_width(1),
-            ))
-            .map_err(plot_err)?
-            .label("train")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour(Condition::Human)));
-        if !val.is_empty() {
-            chart
-                .draw_series(LineSeries::new(val, colour(Condition::Hl).stroke_width(2)))
-                .map_err(plot_err)?
-                .label("held-out")
-                .legend(|(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], colour(Condition::Hl))
-                });
-        }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE)
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()
+            .draw_series(LineSeries::new(m.lr.clone(), BLACK.stroke_width(2)))
             .map_err(plot_err)?;
         root.present().map_err(plot_err)?;
     }
@@ -333,4 +494,50 @@ fn panel(
 
 fn plot_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow::anyhow!("drawing the chart: {e:?}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tick_labels_read_as_numbers_and_log_ticks_fall_on_round_values() {
+        let labels: Vec<String> = [1.0, 0.5, 0.2, 0.05, 1200.0, 5e-4, 2.5e-5, 0.125, 0.0]
+            .iter()
+            .map(|v| tick_label(*v))
+            .collect();
+        assert_eq!(
+            labels,
+            ["1", "0.5", "0.2", "0.05", "1200", "5e-4", "2.5e-5", "0.125", "0"]
+        );
+        assert_eq!(log_ticks(0.04, 1.3), vec![0.05, 0.1, 0.2, 0.5, 1.0]);
+        // Less than a decade: every digit, so that the axis still has several labels.
+        assert_eq!(log_ticks(0.65, 1.3), vec![0.7, 0.8, 0.9, 1.0]);
+    }
+
+    #[test]
+    fn the_loss_chart_reads_a_runs_metrics_and_has_a_learning_rate_panel() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("runs/tiny");
+        std::fs::create_dir_all(&run).unwrap();
+        let mut lines = String::new();
+        for step in 1..=300 {
+            let loss = 3.0 * (-(step as f64) / 60.0).exp() + 0.01;
+            let lr = 1e-4 * (step as f64 / 30.0).min(1.0);
+            lines += &format!("{{\"step\":{step},\"loss\":{loss},\"lr\":{lr}}}\n");
+            if step % 50 == 0 {
+                lines += &format!("{{\"step\":{step},\"val_loss\":{}}}\n", loss * 1.2);
+            }
+        }
+        std::fs::write(run.join("metrics.jsonl"), lines).unwrap();
+        let png = run.join("loss.png");
+        loss_curve(&run.join("metrics.jsonl"), &png).unwrap();
+        let decoder = png::Decoder::new(std::fs::File::open(&png).unwrap());
+        let info = decoder.read_info().unwrap().info().clone();
+        assert_eq!((info.width, info.height), (900, 620));
+
+        std::fs::write(run.join("metrics.jsonl"), "{\"step\":1,\"lr\":1e-4}\n").unwrap();
+        let err = loss_curve(&run.join("metrics.jsonl"), &png).unwrap_err();
+        assert!(err.to_string().contains("has no loss values"), "{err}");
+    }
 }
