@@ -187,8 +187,15 @@ fn stats_match_a_direct_computation() {
         assert!(close(&st["std"][d], std));
         assert!(close(&st["min"][d], v[0]));
         assert!(close(&st["max"][d], v[v.len() - 1]));
-        assert!(close(&st["q01"][d], q(0.01)));
-        assert!(close(&st["q99"][d], q(0.99)));
+        for (key, at) in [
+            ("q01", 0.01),
+            ("q10", 0.1),
+            ("q50", 0.5),
+            ("q90", 0.9),
+            ("q99", 0.99),
+        ] {
+            assert!(close(&st[key][d], q(at)), "{key}");
+        }
         assert_eq!(st["count"][0], 9);
     }
     let img = &ds.stats["observation.images.wrist_0_rgb"];
@@ -198,6 +205,128 @@ fn stats_match_a_direct_computation() {
         .collect();
     let mean = px.iter().sum::<f64>() / px.len() as f64;
     assert!((img["mean"][2][0][0].as_f64().unwrap() - mean).abs() < 1e-9);
+}
+
+/// `meta/episodes/*.parquet` has lerobot's columns: the episode's place and, for every numeric
+/// feature, `stats/{feature}/{min,max,mean,std,count,q01,q10,q50,q90,q99}` of that episode alone,
+/// nested as lerobot nests them (images `[3, 1, 1]`).
+#[test]
+fn episode_rows_carry_lerobots_per_episode_stats() {
+    use arrow_array::cast::AsArray;
+    use arrow_array::types::{Float64Type, Int64Type};
+    use arrow_array::Array;
+    let dir = tempfile::tempdir().unwrap();
+    let frames = write(dir.path());
+    let file =
+        std::fs::File::open(dir.path().join("meta/episodes/chunk-000/file-000.parquet")).unwrap();
+    let batch = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .unwrap()
+        .build()
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap();
+    let features = [
+        "observation.images.base_0_rgb",
+        "observation.images.wrist_0_rgb",
+        "observation.state",
+        "action",
+        "episode_index",
+        "frame_index",
+        "index",
+        "task_index",
+        "timestamp",
+    ];
+    let stats = [
+        "min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99",
+    ];
+    let mut want: Vec<String> = [
+        "episode_index",
+        "tasks",
+        "length",
+        "data/chunk_index",
+        "data/file_index",
+        "dataset_from_index",
+        "dataset_to_index",
+        "meta/episodes/chunk_index",
+        "meta/episodes/file_index",
+    ]
+    .map(String::from)
+    .to_vec();
+    for f in features {
+        for st in stats {
+            want.push(format!("stats/{f}/{st}"));
+        }
+    }
+    let schema = batch.schema();
+    let mut got: Vec<String> = schema.fields().iter().map(|f| f.name().clone()).collect();
+    assert_eq!(got.len(), 99, "{got:?}");
+    got.sort();
+    want.sort();
+    assert_eq!(got, want);
+
+    // Episode 1 alone (4 frames), state dim 3: the median and the 10th percentile as numpy's.
+    let col = |name: &str| {
+        batch
+            .column_by_name(name)
+            .unwrap()
+            .as_list::<i32>()
+            .value(1)
+    };
+    let mut v: Vec<f64> = frames[1].iter().map(|f| f.state[3] as f64).collect();
+    v.sort_by(f64::total_cmp);
+    let q = |q: f64| {
+        let pos = q * (v.len() - 1) as f64;
+        let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+        v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
+    };
+    for (name, want) in [
+        ("stats/observation.state/q50", q(0.5)),
+        ("stats/observation.state/q10", q(0.1)),
+        ("stats/observation.state/min", v[0]),
+        ("stats/observation.state/max", v[3]),
+    ] {
+        let got = col(name).as_primitive::<Float64Type>().value(3);
+        assert!((got - want).abs() < 1e-5, "{name}: {got} vs {want}");
+    }
+    assert_eq!(
+        col("stats/action/count")
+            .as_primitive::<Int64Type>()
+            .values(),
+        &[4]
+    );
+    assert_eq!(
+        col("stats/frame_index/max")
+            .as_primitive::<Float64Type>()
+            .values(),
+        &[3.0]
+    );
+    // Images: channel-first [3, 1, 1] in [0, 1], this episode's pixels only.
+    let img = col("stats/observation.images.wrist_0_rgb/mean");
+    let img = img.as_list::<i32>();
+    assert_eq!(img.len(), 3);
+    let blue = img.value(2);
+    let blue = blue.as_list::<i32>().value(0);
+    let px: Vec<f64> = frames[1]
+        .iter()
+        .flat_map(|f| f.images[1].chunks(3).map(|p| p[2] as f64 / 255.0))
+        .collect();
+    let mean = px.iter().sum::<f64>() / px.len() as f64;
+    let got = blue.as_primitive::<Float64Type>().value(0);
+    assert!((got - mean).abs() < 1e-9, "{got} vs {mean}");
+    assert_eq!(
+        col("stats/observation.images.wrist_0_rgb/count")
+            .as_primitive::<Int64Type>()
+            .values(),
+        &[4]
+    );
+    assert!(
+        batch
+            .column_by_name("stats/observation.state/q90")
+            .unwrap()
+            .null_count()
+            == 0
+    );
 }
 
 #[test]

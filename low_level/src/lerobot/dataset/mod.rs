@@ -29,7 +29,7 @@ use std::path::{Path, PathBuf};
 
 pub use info::{Feature, Info};
 pub use reader::{decode_png, EpisodeMeta, LeRobotDataset, PromptSource, Sample};
-pub use stats::{FeatureStats, RunningStats};
+pub use stats::{FeatureStats, RunningStats, QUANTILES, STAT_KEYS};
 pub use writer::{encode_png, DatasetSpec, DatasetWriter, Frame, Relabel, Source};
 
 pub const CODEBASE_VERSION: &str = "v3.0";

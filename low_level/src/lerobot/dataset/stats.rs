@@ -1,5 +1,7 @@
-//! Per-feature statistics for `meta/stats.json`: mean, std (population), min, max, count and the
-//! 1st/99th percentiles (numpy's linear interpolation), exact rather than sketched.
+//! Per-feature statistics for `meta/stats.json` and each episode's `stats/*` columns, as lerobot
+//! writes them: min, max, mean, std (population), count and the 1st/10th/50th/90th/99th
+//! percentiles. The percentiles are exact (numpy's linear interpolation) where lerobot estimates
+//! them from a 5000-bin histogram.
 
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -13,7 +15,72 @@ pub struct FeatureStats {
     pub max: Value,
     pub count: Value,
     pub q01: Value,
+    pub q10: Value,
+    pub q50: Value,
+    pub q90: Value,
     pub q99: Value,
+}
+
+/// lerobot's quantiles (`DEFAULT_QUANTILES` in its `compute_stats.py`) and their keys.
+pub const QUANTILES: [(&str, f64); 5] = [
+    ("q01", 0.01),
+    ("q10", 0.10),
+    ("q50", 0.50),
+    ("q90", 0.90),
+    ("q99", 0.99),
+];
+
+/// The statistics in the order lerobot's episode columns list them.
+pub const STAT_KEYS: [&str; 10] = [
+    "min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99",
+];
+
+/// One dimension's (or channel's) summary.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Summary {
+    mean: f64,
+    std: f64,
+    min: f64,
+    max: f64,
+    /// At [`QUANTILES`].
+    q: [f64; 5],
+}
+
+impl FeatureStats {
+    /// One statistic by its key (`mean`, `q50`, ...).
+    pub fn get(&self, key: &str) -> Option<&Value> {
+        Some(match key {
+            "mean" => &self.mean,
+            "std" => &self.std,
+            "min" => &self.min,
+            "max" => &self.max,
+            "count" => &self.count,
+            "q01" => &self.q01,
+            "q10" => &self.q10,
+            "q50" => &self.q50,
+            "q90" => &self.q90,
+            "q99" => &self.q99,
+            _ => return None,
+        })
+    }
+
+    fn from_summaries(per: &[Summary], count: u64, wrap: impl Fn(f64) -> Value) -> FeatureStats {
+        let col = |f: &dyn Fn(&Summary) -> f64| {
+            Value::from(per.iter().map(|s| wrap(f(s))).collect::<Vec<_>>())
+        };
+        FeatureStats {
+            mean: col(&|s| s.mean),
+            std: col(&|s| s.std),
+            min: col(&|s| s.min),
+            max: col(&|s| s.max),
+            count: Value::from(vec![count]),
+            q01: col(&|s| s.q[0]),
+            q10: col(&|s| s.q[1]),
+            q50: col(&|s| s.q[2]),
+            q90: col(&|s| s.q[3]),
+            q99: col(&|s| s.q[4]),
+        }
+    }
 }
 
 /// Accumulates a feature's values: every value of a vector feature (for exact quantiles), or a
@@ -93,62 +160,37 @@ impl RunningStats {
     pub fn finish(&self) -> FeatureStats {
         match self {
             RunningStats::Vector { values, .. } => {
-                let per_dim: Vec<[f64; 6]> = values.iter().map(|v| summarize(v)).collect();
-                let col = |k: usize| Value::from(per_dim.iter().map(|s| s[k]).collect::<Vec<_>>());
+                let per_dim: Vec<Summary> = values.iter().map(|v| summarize(v)).collect();
                 let n = values.first().map_or(0, |v| v.len());
-                FeatureStats {
-                    mean: col(0),
-                    std: col(1),
-                    min: col(2),
-                    max: col(3),
-                    count: Value::from(vec![n as u64]),
-                    q01: col(4),
-                    q99: col(5),
-                }
+                FeatureStats::from_summaries(&per_dim, n as u64, Value::from)
             }
             RunningStats::Image { hist, frames } => {
-                let per_c: Vec<[f64; 6]> = hist.iter().map(|h| summarize_hist(h)).collect();
+                let per_c: Vec<Summary> = hist.iter().map(|h| summarize_hist(h)).collect();
                 // Channel-first [3, 1, 1], values scaled to [0, 1] as lerobot does.
-                let col = |k: usize| {
-                    Value::from(
-                        per_c
-                            .iter()
-                            .map(|s| Value::from(vec![Value::from(vec![s[k]])]))
-                            .collect::<Vec<_>>(),
-                    )
-                };
-                FeatureStats {
-                    mean: col(0),
-                    std: col(1),
-                    min: col(2),
-                    max: col(3),
-                    count: Value::from(vec![*frames]),
-                    q01: col(4),
-                    q99: col(5),
-                }
+                FeatureStats::from_summaries(&per_c, *frames, |x| {
+                    Value::from(vec![Value::from(vec![x])])
+                })
             }
         }
     }
 }
 
-/// [mean, std, min, max, q01, q99] of a sample.
-fn summarize(v: &[f32]) -> [f64; 6] {
+fn summarize(v: &[f32]) -> Summary {
     if v.is_empty() {
-        return [0.0; 6];
+        return Summary::default();
     }
     let n = v.len() as f64;
     let mean = v.iter().map(|&x| x as f64).sum::<f64>() / n;
     let var = v.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / n;
     let mut sorted: Vec<f64> = v.iter().map(|&x| x as f64).collect();
     sorted.sort_by(f64::total_cmp);
-    [
+    Summary {
         mean,
-        var.sqrt(),
-        sorted[0],
-        sorted[sorted.len() - 1],
-        quantile_sorted(&sorted, 0.01),
-        quantile_sorted(&sorted, 0.99),
-    ]
+        std: var.sqrt(),
+        min: sorted[0],
+        max: sorted[sorted.len() - 1],
+        q: QUANTILES.map(|(_, q)| quantile_sorted(&sorted, q)),
+    }
 }
 
 /// numpy.quantile's default (linear) on sorted data.
@@ -160,10 +202,10 @@ pub(crate) fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
 }
 
 /// The same summary from a histogram of 8-bit values, in units of value / 255.
-fn summarize_hist(h: &[u64; 256]) -> [f64; 6] {
+fn summarize_hist(h: &[u64; 256]) -> Summary {
     let n: u64 = h.iter().sum();
     if n == 0 {
-        return [0.0; 6];
+        return Summary::default();
     }
     let nf = n as f64;
     let mean = h
@@ -198,14 +240,13 @@ fn summarize_hist(h: &[u64; 256]) -> [f64; 6] {
         a + (b - a) * (pos - lo as f64)
     };
     let s = 255.0;
-    [
-        mean / s,
-        var.sqrt() / s,
-        min / s,
-        max / s,
-        q(0.01) / s,
-        q(0.99) / s,
-    ]
+    Summary {
+        mean: mean / s,
+        std: var.sqrt() / s,
+        min: min / s,
+        max: max / s,
+        q: QUANTILES.map(|(_, x)| q(x) / s),
+    }
 }
 
 #[cfg(test)]
@@ -222,10 +263,16 @@ mod tests {
         let direct = summarize(&red);
         let got = |v: &Value| v[0][0][0].as_f64().unwrap();
         // The direct side rounds each value to f32 first.
-        assert!((got(&st.mean) - direct[0]).abs() < 1e-6);
-        assert!((got(&st.std) - direct[1]).abs() < 1e-6);
-        assert!((got(&st.q01) - direct[4]).abs() < 1e-6);
-        assert!((got(&st.q99) - direct[5]).abs() < 1e-6);
+        assert!((got(&st.mean) - direct.mean).abs() < 1e-6);
+        assert!((got(&st.std) - direct.std).abs() < 1e-6);
+        for (k, (key, _)) in QUANTILES.iter().enumerate() {
+            let q = got(st.get(key).unwrap());
+            assert!(
+                (q - direct.q[k]).abs() < 1e-6,
+                "{key}: {q} vs {}",
+                direct.q[k]
+            );
+        }
         assert_eq!(st.count[0], 1);
     }
 }

@@ -20,7 +20,7 @@ use parquet::file::properties::WriterProperties;
 use serde_json::json;
 
 use super::info::{Feature, Info};
-use super::stats::RunningStats;
+use super::stats::{FeatureStats, RunningStats, STAT_KEYS};
 use super::{
     chunk_path, DatasetError, Result, ACTION_KEY, ANNOTATION_KEY, CODEBASE_VERSION,
     EXPERT_CHUNK_KEY, EXPERT_CHUNK_LENGTH_KEY, IMAGE_PREFIX, SOURCE_KEY, STATE_KEY,
@@ -93,8 +93,8 @@ struct EpisodeRow {
     file: usize,
     from: usize,
     to: usize,
-    state: RunningStats,
-    action: RunningStats,
+    /// The episode's statistics per feature, in `meta/stats.json`'s order.
+    stats: Vec<(String, FeatureStats)>,
 }
 
 pub struct DatasetWriter {
@@ -136,16 +136,10 @@ impl DatasetWriter {
             image_stats: spec.cameras.iter().map(|_| RunningStats::image()).collect(),
             state_stats: RunningStats::vector(spec.state_names.len()),
             action_stats: RunningStats::vector(spec.action_names.len()),
-            scalar_stats: [
-                "timestamp",
-                "frame_index",
-                "episode_index",
-                "index",
-                "task_index",
-            ]
-            .into_iter()
-            .map(|k| (k, RunningStats::vector(1)))
-            .collect(),
+            scalar_stats: SCALAR_FEATURES
+                .into_iter()
+                .map(|k| (k, RunningStats::vector(1)))
+                .collect(),
             spec,
             schema,
             pending: Vec::new(),
@@ -275,15 +269,25 @@ impl DatasetWriter {
             .map_err(|e| DatasetError::parquet(path, e))?;
         writer.flush().map_err(|e| DatasetError::parquet(path, e))?;
 
+        let mut images: Vec<RunningStats> = self
+            .spec
+            .cameras
+            .iter()
+            .map(|_| RunningStats::image())
+            .collect();
         let mut state = RunningStats::vector(self.spec.state_names.len());
         let mut action = RunningStats::vector(self.spec.action_names.len());
+        let mut scalars: BTreeMap<&'static str, RunningStats> = SCALAR_FEATURES
+            .into_iter()
+            .map(|k| (k, RunningStats::vector(1)))
+            .collect();
+        let fps = self.spec.fps as f32;
         for (k, (_, f)) in frames.iter().enumerate() {
             state.push_vector(&f.state);
             action.push_vector(&f.action);
             for (c, img) in f.images.iter().enumerate() {
-                self.image_stats[c].push_image(img);
+                images[c].push_image(img);
             }
-            let fps = self.spec.fps as f32;
             for (key, v) in [
                 ("timestamp", k as f32 / fps),
                 ("frame_index", k as f32),
@@ -291,13 +295,27 @@ impl DatasetWriter {
                 ("index", (from + k) as f32),
                 ("task_index", task_index as f32),
             ] {
-                if let Some(s) = self.scalar_stats.get_mut(key) {
+                if let Some(s) = scalars.get_mut(key) {
                     s.push_vector(&[v]);
                 }
             }
         }
+        let mut stats = Vec::new();
+        for (c, (cam, s)) in self.spec.cameras.iter().zip(&images).enumerate() {
+            self.image_stats[c].merge(s);
+            stats.push((format!("{IMAGE_PREFIX}{cam}"), s.finish()));
+        }
         self.state_stats.merge(&state);
         self.action_stats.merge(&action);
+        stats.push((STATE_KEY.to_string(), state.finish()));
+        stats.push((ACTION_KEY.to_string(), action.finish()));
+        for (key, s) in &scalars {
+            self.scalar_stats
+                .get_mut(key)
+                .expect("the same scalar features")
+                .merge(s);
+            stats.push((key.to_string(), s.finish()));
+        }
         self.episodes.push(EpisodeRow {
             index: episode_index,
             task: task.to_string(),
@@ -306,8 +324,7 @@ impl DatasetWriter {
             file,
             from,
             to: from + n,
-            state,
-            action,
+            stats,
         });
         self.total_frames += n;
         Ok(())
@@ -624,37 +641,24 @@ impl DatasetWriter {
             i64col(&|_| 0),
             i64col(&|_| 0),
         ];
-        // Per-episode stats of the vector features, as lists of doubles.
-        for (key, get) in [
-            (
-                STATE_KEY,
-                (|e: &EpisodeRow| &e.state) as fn(&EpisodeRow) -> &RunningStats,
-            ),
-            (ACTION_KEY, |e: &EpisodeRow| &e.action),
-        ] {
-            let finished: Vec<_> = eps.iter().map(|e| get(e).finish()).collect();
-            for stat in ["mean", "std", "min", "max", "count", "q01", "q99"] {
-                let rows: Vec<Vec<f64>> = finished
-                    .iter()
-                    .map(|s| {
-                        let v = serde_json::to_value(s).expect("stats serialize");
-                        v[stat]
-                            .as_array()
-                            .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
-                            .unwrap_or_default()
-                    })
-                    .collect();
-                fields.push(Field::new(
-                    format!("stats/{key}/{stat}"),
-                    DataType::List(Arc::new(Field::new("item", DataType::Float64, true))),
-                    false,
-                ));
-                cols.push(Arc::new(ListArray::new(
-                    Arc::new(Field::new("item", DataType::Float64, true)),
-                    OffsetBuffer::from_lengths(rows.iter().map(|r| r.len())),
-                    Arc::new(Float64Array::from(rows.concat())),
-                    None,
-                )));
+        // Per-episode stats of every numeric feature, as lerobot writes them: one
+        // `stats/{feature}/{stat}` column each, lists nested as the statistic is.
+        if let Some(first) = eps.first() {
+            for (f, (key, _)) in first.stats.iter().enumerate() {
+                for stat in STAT_KEYS {
+                    let rows: Vec<&serde_json::Value> = eps
+                        .iter()
+                        .map(|e| e.stats[f].1.get(stat).expect("a known statistic"))
+                        .collect();
+                    let col = stat_column(&rows, stat == "count")
+                        .map_err(|m| DatasetError::Invalid(format!("stats/{key}/{stat}: {m}")))?;
+                    fields.push(Field::new(
+                        format!("stats/{key}/{stat}"),
+                        col.data_type().clone(),
+                        false,
+                    ));
+                    cols.push(col);
+                }
             }
         }
         let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols)
@@ -745,4 +749,43 @@ pub fn encode_png(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>> {
             .map_err(|e| DatasetError::Invalid(format!("PNG encoding: {e}")))?;
     }
     Ok(out)
+}
+
+/// The numeric features whose statistics are kept besides the cameras, the state and the action.
+const SCALAR_FEATURES: [&str; 5] = [
+    "timestamp",
+    "frame_index",
+    "episode_index",
+    "index",
+    "task_index",
+];
+
+/// One statistic across episodes as an arrow column: a list per episode, nested as deep as the
+/// statistic's JSON array (vectors `[D]`, images `[3, 1, 1]`), of doubles, or of integers for
+/// `count`.
+fn stat_column(
+    rows: &[&serde_json::Value],
+    integer: bool,
+) -> std::result::Result<ArrayRef, String> {
+    let lists: Vec<&Vec<serde_json::Value>> = rows
+        .iter()
+        .map(|v| v.as_array().ok_or_else(|| format!("{v} is not a list")))
+        .collect::<std::result::Result<_, _>>()?;
+    let children: Vec<&serde_json::Value> = lists.iter().flat_map(|l| l.iter()).collect();
+    let values: ArrayRef = if children.iter().all(|c| c.is_array()) && !children.is_empty() {
+        stat_column(&children, integer)?
+    } else if integer {
+        let v: Option<Vec<i64>> = children.iter().map(|c| c.as_i64()).collect();
+        Arc::new(Int64Array::from(v.ok_or("a count is not an integer")?))
+    } else {
+        let v: Option<Vec<f64>> = children.iter().map(|c| c.as_f64()).collect();
+        Arc::new(Float64Array::from(v.ok_or("a statistic is not a number")?))
+    };
+    let item = Arc::new(Field::new("item", values.data_type().clone(), true));
+    Ok(Arc::new(ListArray::new(
+        item,
+        OffsetBuffer::from_lengths(lists.iter().map(|l| l.len())),
+        values,
+        None,
+    )))
 }
