@@ -119,7 +119,14 @@ impl PrivilegedPolicy for ExpertPolicy {
                     self.current = Some(command.to_string());
                 }
             }
-            // Whole-task prompt: keep taking the oracle's next command.
+            // A command this scene cannot carry out (an object it does not hold): the expert
+            // stands in for a low level that does what it is told, so it does nothing, and the
+            // command ends at once for the command source to decide again.
+            None if !is_task_prompt(command, world) => {
+                self.current = Some(command.to_string());
+                return Ok(Vec::new());
+            }
+            // The whole-task prompt (the flat condition): keep taking the oracle's next command.
             None => {
                 if new_text || idle {
                     match world.oracle_next() {
@@ -133,6 +140,19 @@ impl PrivilegedPolicy for ExpertPolicy {
         // The expert's plan is open loop between stage boundaries: hand out only what will run.
         Ok(expert.next_chunk(world, executes.min(horizon)))
     }
+}
+
+/// Whether `text` is the world's whole-task prompt ("bus the table"), however it is cased.
+fn is_task_prompt(text: &str, world: &World) -> bool {
+    let norm = |s: &str| {
+        s.trim()
+            .trim_end_matches('.')
+            .split_whitespace()
+            .collect::<Vec<_>>()
+            .join(" ")
+            .to_lowercase()
+    };
+    norm(text) == norm(world.prompt())
 }
 
 /// π0 as the low-level policy: a checkpoint run in-process on the CPU, or a policy server

@@ -280,3 +280,34 @@ fn segments_say_what_the_arm_did() {
     assert!(r.commands.iter().all(|c| c.motion.is_none()));
     assert_eq!(r.segments.segments, 0);
 }
+
+/// The expert stands in for a low level that does what it is told: a command naming an object
+/// the scene does not hold gets no actions (the command ends and the source decides again),
+/// where only the whole-task prompt makes it follow the oracle's plan.
+#[test]
+fn the_expert_does_nothing_for_an_object_the_scene_does_not_hold() {
+    let world = sim::World::new("bussing", 1001).unwrap();
+    let held: Vec<String> = world
+        .layout()
+        .vocabulary()
+        .iter()
+        .map(|c| c.to_string())
+        .collect();
+    let absent = sim::Command::grammar()
+        .into_iter()
+        .map(|c| c.to_string())
+        .find(|c| c.starts_with("pick up") && !held.contains(c))
+        .expect("a pick the scene cannot carry out");
+    let mut expert = ExpertPolicy::new();
+    assert!(
+        expert.chunk(&world, &absent, 50, 16).unwrap().is_empty(),
+        "{absent}"
+    );
+    let mut expert = ExpertPolicy::new();
+    assert!(!expert
+        .chunk(&world, "Bus the table.", 50, 16)
+        .unwrap()
+        .is_empty());
+    let mut expert = ExpertPolicy::new();
+    assert!(!expert.chunk(&world, &held[0], 50, 16).unwrap().is_empty());
+}
