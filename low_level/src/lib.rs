@@ -29,6 +29,7 @@ pub mod serving;
 pub mod tools;
 pub mod train;
 pub mod transforms;
+pub mod video;
 
 pub use error::{Error, Result};
 pub use model::config::{GemmaConfig, Pi0Config, VisionConfig, WeightDtype};

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use anyhow::Context;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::FontStyle;
 
 use crate::episode::Condition;
@@ -23,7 +24,7 @@ fn colour(c: Condition) -> RGBColor {
     }
 }
 
-fn register_font() -> anyhow::Result<()> {
+pub(crate) fn register_font() -> anyhow::Result<()> {
     static ONCE: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
     ONCE.get_or_init(|| {
         let bytes = std::fs::read(FONT)
@@ -320,6 +321,83 @@ pub fn loss_curve(metrics: &Path, path: &Path) -> anyhow::Result<()> {
         chart
             .draw_series(LineSeries::new(m.lr.clone(), BLACK.stroke_width(2)))
             .map_err(plot_err)?;
+        root.present().map_err(plot_err)?;
+    }
+    write_png(&rgb, size, path)
+}
+
+/// An episode's commands along time: one bar per command from its start to its end, green where
+/// its outcome was right, red where wrong, grey where no predicate judged it.
+pub fn timeline(report: &crate::episode::EpisodeReport, path: &Path) -> anyhow::Result<()> {
+    register_font()?;
+    let n = report.commands.len().max(1);
+    let size = (900u32, (90 + 26 * n as u32).max(160));
+    let mut rgb = vec![255u8; (size.0 * size.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let end = (report.ticks as f64 / sim::CONTROL_HZ).max(1.0);
+        let mut chart = ChartBuilder::on(&root)
+            .caption(
+                format!(
+                    "{} ({}): score {:.2}, {:?}",
+                    report.prompt,
+                    report.config.condition.name(),
+                    report.score,
+                    report.end
+                ),
+                ("sans-serif", 16),
+            )
+            .margin(12)
+            .x_label_area_size(32)
+            .build_cartesian_2d(0f64..end, 0f64..n as f64)
+            .map_err(plot_err)?;
+        chart
+            .configure_mesh()
+            .disable_y_mesh()
+            .disable_y_axis()
+            .x_desc("seconds")
+            .x_label_formatter(&|x| tick_label(*x))
+            .label_style(("sans-serif", 13))
+            .draw()
+            .map_err(plot_err)?;
+        for (i, c) in report.commands.iter().enumerate() {
+            let (what, ok) = crate::episode_video::outcome_text(c);
+            let colour = match (&c.outcome, ok) {
+                (None, _) => RGBColor(170, 170, 170),
+                (Some(_), true) => RGBColor(110, 190, 110),
+                (Some(_), false) => RGBColor(225, 110, 100),
+            };
+            let (x0, x1) = (
+                c.start_tick as f64 / sim::CONTROL_HZ,
+                (c.end_tick as f64 / sim::CONTROL_HZ)
+                    .max(c.start_tick as f64 / sim::CONTROL_HZ + 0.05),
+            );
+            let y = (n - 1 - i) as f64;
+            chart
+                .draw_series(std::iter::once(Rectangle::new(
+                    [(x0, y + 0.12), (x1, y + 0.88)],
+                    colour.filled(),
+                )))
+                .map_err(plot_err)?;
+            // After the bar while it fits, before it otherwise.
+            let (at, anchor) = if x1 < end * 0.55 {
+                (x1 + end * 0.005, HPos::Left)
+            } else {
+                (x0 - end * 0.005, HPos::Right)
+            };
+            let style = ("sans-serif", 13)
+                .into_font()
+                .into_text_style(&root)
+                .pos(Pos::new(anchor, VPos::Center));
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    format!("{}: {} ({what})", c.source, c.text),
+                    (at, y + 0.5),
+                    style,
+                )))
+                .map_err(plot_err)?;
+        }
         root.present().map_err(plot_err)?;
     }
     write_png(&rgb, size, path)

@@ -5,6 +5,7 @@ pub mod charts;
 pub mod client;
 pub mod dagger;
 pub mod episode;
+pub mod episode_video;
 pub mod eval;
 pub mod mixture;
 pub mod models;

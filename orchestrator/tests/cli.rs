@@ -822,3 +822,118 @@ fn infer_from_a_fixed_noise_repeats_its_chunk_and_names_a_wrong_shape() {
         "{err}"
     );
 }
+
+/// `pi0 run` leaves an episode a person can watch: `episode.mp4` (both cameras, a frame every
+/// `--video-every` ticks, the end held for a second) and `timeline.png`; `--video-every 0`
+/// writes no video.
+#[test]
+fn run_writes_an_episode_video_and_a_timeline() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let o = pi0(&[
+        "run",
+        "--task",
+        "bussing",
+        "--condition",
+        "human",
+        "--policy",
+        "expert",
+        "--seed",
+        "3",
+        "--max-steps",
+        "120",
+        "--video-every",
+        "4",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let ticks = report["ticks"].as_u64().unwrap();
+    let (frames, (w, h)) = low_level::video::decode(&out.join("episode.mp4")).unwrap();
+    // One frame per 4 ticks (5 per second), then the last one held for a second.
+    let taken = ticks / 4;
+    assert!(
+        (taken..=taken + 2).contains(&(frames.len() as u64 - 5)),
+        "{} frames for {ticks} ticks",
+        frames.len()
+    );
+    assert!(
+        (frames[1].seconds - 0.2).abs() < 1e-6,
+        "{}",
+        frames[1].seconds
+    );
+    // Two square cameras side by side over a caption band.
+    assert!(w > h && w % 2 == 0 && h % 2 == 0, "{w}x{h}");
+    let png = std::fs::read(out.join("timeline.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+
+    let quiet = dir.path().join("quiet");
+    let o = pi0(&[
+        "run",
+        "--task",
+        "bussing",
+        "--max-steps",
+        "20",
+        "--video-every",
+        "0",
+        "--out",
+        quiet.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!quiet.join("episode.mp4").exists());
+    assert!(quiet.join("report.json").exists());
+}
+
+/// `pi0 collect --video av1` writes lerobot's video layout, which `dataset info` reads and
+/// `train` trains on, decoding the cameras at their timestamps.
+#[test]
+fn collect_writes_a_video_dataset_that_trains() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("bus-video");
+    let o = pi0(&[
+        "collect",
+        "--task",
+        "bussing",
+        "--episodes",
+        "1",
+        "--seed",
+        "1",
+        "--image-size",
+        "64",
+        "--video",
+        "av1",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(data
+        .join("videos/observation.images.base_0_rgb/chunk-000/file-000.mp4")
+        .is_file());
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("meta/info.json")).unwrap())
+            .unwrap();
+    let cam = &info["features"]["observation.images.wrist_0_rgb"];
+    assert_eq!(cam["dtype"], "video");
+    assert_eq!(cam["info"]["video.codec"], "av1");
+    let o = pi0(&["dataset", "info", data.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("episodes  1"));
+    let o = pi0(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--data",
+        data.to_str().unwrap(),
+        "--steps",
+        "1",
+        "--batch",
+        "2",
+        "--warmup",
+        "1",
+        "--out",
+        dir.path().join("ckpt").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}

@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Args;
 use orchestrator::episode::{self, Condition, EpisodeConfig, Event};
+use orchestrator::episode_video::EpisodeVideo;
 use orchestrator::models::Models;
 use orchestrator::planners::{PlannerSpec, ProgressSpec};
 use orchestrator::policies::PolicySpec;
@@ -89,9 +90,12 @@ pub struct RunArgs {
     seed: u64,
     #[command(flatten)]
     low_level: PolicyArgs,
-    /// Folder for report.json.
+    /// Folder for report.json, episode.mp4 and timeline.png.
     #[arg(long, default_value = "reports/run")]
     out: PathBuf,
+    /// Control ticks between the video's frames (2: 10 frames per second); 0 writes no video.
+    #[arg(long, default_value_t = 2)]
+    video_every: u64,
 }
 
 pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
@@ -108,7 +112,9 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
         .progress_for(a.condition, &planner)?
         .progress(&planner, &models)?;
     let stop = episode::stop_flag();
-    let report = episode::run(&cfg, &mut policy, &mut source, &stop, |ev| match ev {
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let mut video = EpisodeVideo::new(&a.out.join("episode.mp4"), a.video_every);
+    let print = |ev: &Event| match ev {
         Event::Command { tick, text, source } => println!("[{tick:>5}] {source}: {text}"),
         Event::CommandEnded { command: c, .. } => {
             println!(
@@ -124,8 +130,12 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
             println!("[{tick:>5}] finished: {end:?}, score {score:.2}")
         }
         _ => {}
-    })?;
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    };
+    let report = if a.video_every > 0 {
+        episode::run_observed(&cfg, &mut policy, &mut source, &stop, video.beside(print))?
+    } else {
+        episode::run(&cfg, &mut policy, &mut source, &stop, print)?
+    };
     let path = a.out.join("report.json");
     std::fs::write(&path, serde_json::to_string_pretty(&report)?)
         .with_context(|| format!("writing {}", path.display()))?;
@@ -152,5 +162,15 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
         );
     }
     println!("report: {}", path.display());
+    let timeline = a.out.join("timeline.png");
+    orchestrator::charts::timeline(&report, &timeline)
+        .with_context(|| format!("drawing {}", timeline.display()))?;
+    println!("timeline: {}", timeline.display());
+    // The report is written first: a video that fails loses nothing else.
+    match video.finish() {
+        Ok(Some(p)) => println!("video: {}", p.display()),
+        Ok(None) => {}
+        Err(e) => eprintln!("warning: no episode video: {e:#}"),
+    }
     Ok(ExitCode::SUCCESS)
 }
