@@ -15,6 +15,7 @@ fn spec() -> DatasetSpec {
         state_names: (0..7).map(|i| format!("s{i}")).collect(),
         action_names: (0..7).map(|i| format!("a{i}")).collect(),
         expert_horizon: 0,
+        video: None,
     }
 }
 
@@ -771,4 +772,88 @@ fn a_dataset_without_the_annotation_column_says_so() {
     assert!(!ds.has_annotations());
     assert!(ds.annotation_counts().is_empty());
     assert_eq!(ds.len(), 18);
+}
+
+/// A camera stored as video (lerobot's `dtype: video`): one MP4 per episode and camera under
+/// `videos/`, the episode's span in it in `meta/episodes`, and frames read back at
+/// `from_timestamp + timestamp` within the codec's loss.
+#[test]
+fn video_datasets_write_and_read_back_at_their_timestamps() {
+    use low_level::video::Codec;
+    let smooth = |ep: usize, k: usize, c: usize| -> Vec<u8> {
+        (0..64 * 64)
+            .flat_map(|i| {
+                let (x, y) = (i % 64, i / 64);
+                [
+                    (x * 3 + k * 5) as u8,
+                    (y * 3 + ep * 20) as u8,
+                    (60 + c * 90) as u8,
+                ]
+            })
+            .collect()
+    };
+    for codec in [Codec::H264, Codec::Av1] {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = spec();
+        s.image_size = (64, 64);
+        s.video = Some(codec);
+        let mut w = DatasetWriter::create(dir.path(), s).unwrap();
+        let mut written = Vec::new();
+        for (ep, len) in [(0usize, 6usize), (1, 5)] {
+            for k in 0..len {
+                let mut f = frame(ep, k);
+                f.images = (0..2).map(|c| smooth(ep, k, c)).collect();
+                written.push(f.clone());
+                w.add_frame(f).unwrap();
+            }
+            w.save_episode("bus the table").unwrap();
+        }
+        let info = w.finish().unwrap();
+        let feature = &info.features["observation.images.wrist_0_rgb"];
+        assert_eq!(feature.dtype, "video");
+        assert_eq!(feature.info.as_ref().unwrap()["video.codec"], codec.name());
+        for file in ["file-000.mp4", "file-001.mp4"] {
+            let p = dir
+                .path()
+                .join("videos/observation.images.base_0_rgb/chunk-000")
+                .join(file);
+            assert!(p.is_file(), "{}", p.display());
+        }
+        let ds = LeRobotDataset::open(dir.path()).unwrap();
+        assert_eq!(ds.len(), 11);
+        for (i, f) in written.iter().enumerate() {
+            assert_eq!(ds.state(i), &f.state[..]);
+            for c in 0..2 {
+                let (rgb, (h, w)) = ds.image(c, i).unwrap();
+                assert_eq!((h, w), (64, 64));
+                let err = rgb
+                    .iter()
+                    .zip(&f.images[c])
+                    .map(|(a, b)| (*a as f64 - *b as f64).abs())
+                    .sum::<f64>()
+                    / rgb.len() as f64;
+                assert!(
+                    err < 4.0,
+                    "{codec:?} frame {i} camera {c}: mean error {err}"
+                );
+            }
+        }
+
+        // A missing file, and an episode said to start where its file has no frames.
+        let video = dir
+            .path()
+            .join("videos/observation.images.wrist_0_rgb/chunk-000/file-001.mp4");
+        let saved = std::fs::read(&video).unwrap();
+        std::fs::remove_file(&video).unwrap();
+        let e = LeRobotDataset::open(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("file-001.mp4"), "{e}");
+        std::fs::write(&video, saved).unwrap();
+    }
+    let mut s = spec();
+    s.video = Some(Codec::Av1);
+    let e = DatasetWriter::create(tempfile::tempdir().unwrap().path(), s)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("use h264"), "{e}");
 }

@@ -18,5 +18,6 @@ pub fn dataset_spec(image_size: u32, expert_horizon: usize) -> DatasetSpec {
         state_names: joints.clone(),
         action_names: joints,
         expert_horizon,
+        video: None,
     }
 }

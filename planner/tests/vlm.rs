@@ -40,6 +40,7 @@ fn fixture(dir: &Path) -> PathBuf {
         state_names: vec!["j".into()],
         action_names: vec!["j".into()],
         expert_horizon: 0,
+        video: None,
     };
     let mut w = DatasetWriter::create(&root, spec).unwrap();
     for _ in 0..4 {
@@ -321,6 +322,7 @@ fn mixture_fixture(dir: &Path, name: &str) -> PathBuf {
         state_names: vec!["j".into()],
         action_names: vec!["j".into()],
         expert_horizon: 0,
+        video: None,
     };
     let mut w = DatasetWriter::create(&root, spec).unwrap();
     let mut facts = String::new();

@@ -530,6 +530,7 @@ fn dataset_spec() -> DatasetSpec {
         state_names: (0..7).map(|i| format!("s{i}")).collect(),
         action_names: (0..7).map(|i| format!("a{i}")).collect(),
         expert_horizon: 0,
+        video: None,
     }
 }
 

@@ -39,13 +39,18 @@ pub struct CollectArgs {
     /// Keep episodes where a command failed after the expert's retry.
     #[arg(long)]
     keep_failed: bool,
+    /// Store the cameras as MP4 (lerobot's video features), `av1` (lerobot's default; 64 px
+    /// and up) or `h264`, instead of PNG images in the parquet.
+    #[arg(long)]
+    video: Option<low_level::video::Codec>,
     #[arg(long)]
     out: PathBuf,
 }
 
 pub fn run(a: CollectArgs) -> anyhow::Result<ExitCode> {
     let task: sim::TaskKind = a.task.parse()?;
-    let spec = orchestrator::recording::dataset_spec(a.image_size, 0);
+    let mut spec = orchestrator::recording::dataset_spec(a.image_size, 0);
+    spec.video = a.video;
     let mut writer = DatasetWriter::create(&a.out, spec)?;
     let bar = episodes_bar(a.episodes);
     let start = std::time::Instant::now();

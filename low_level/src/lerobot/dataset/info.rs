@@ -13,6 +13,9 @@ pub struct Feature {
     pub dtype: String,
     pub shape: Vec<usize>,
     pub names: Option<serde_json::Value>,
+    /// A video feature's encoding (`video.codec`, `video.fps`, ...), as lerobot records it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub info: Option<serde_json::Value>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -98,6 +98,11 @@ impl DatasetError {
 pub type Result<T> = std::result::Result<T, DatasetError>;
 
 /// `data/chunk-000/file-000.parquet` style paths, from info.json's templates.
+/// A video file's path from `info.json`'s `video_path` template.
+pub(crate) fn video_path(template: &str, key: &str, chunk: usize, file: usize) -> String {
+    chunk_path(&template.replace("{video_key}", key), chunk, file)
+}
+
 pub(crate) fn chunk_path(template: &str, chunk: usize, file: usize) -> String {
     template
         .replace("{chunk_index:03d}", &format!("{chunk:03}"))

@@ -7,7 +7,7 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use arrow_array::cast::AsArray;
-use arrow_array::types::{Float32Type, Int64Type};
+use arrow_array::types::{Float32Type, Float64Type, Int64Type};
 use arrow_array::{Array, RecordBatch};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use rand::Rng;
@@ -19,6 +19,9 @@ use super::{
 };
 use crate::policy::Observation;
 use crate::transforms::preprocess::Image;
+
+/// How far a video frame's time may be from the time a row asks for (lerobot's `tolerance_s`).
+const VIDEO_TOLERANCE_S: f64 = 1e-4;
 
 /// Where a sample's prompt comes from.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -111,14 +114,16 @@ impl LeRobotDataset {
             DatasetError::field(&info_path, ACTION_KEY, "missing or not a float32 vector")
         })?;
         let image_keys = info.image_keys();
-        if let Some(k) = image_keys
+        let video_keys: Vec<String> = image_keys
             .iter()
-            .find(|k| info.features[*k].dtype == "video")
-        {
+            .filter(|k| info.features[*k].dtype == "video")
+            .cloned()
+            .collect();
+        if !video_keys.is_empty() && info.video_path.is_none() {
             return Err(DatasetError::field(
                 &info_path,
-                k,
-                "video features are not supported; store images in the parquet (dtype image)",
+                "video_path",
+                format!("missing, but {} is a video feature", video_keys[0]),
             ));
         }
 
@@ -171,6 +176,9 @@ impl LeRobotDataset {
             }
         }
         ds.validate()?;
+        for key in &video_keys {
+            ds.decode_videos(key)?;
+        }
         let stats_path = root.join("meta/stats.json");
         let text =
             std::fs::read_to_string(&stats_path).map_err(|e| DatasetError::io(&stats_path, e))?;
@@ -181,8 +189,78 @@ impl LeRobotDataset {
         Ok(ds)
     }
 
+    /// Fills a video feature's frames: each episode's rows at `from_timestamp + timestamp` in
+    /// its file, the nearest decoded frame within lerobot's tolerance (1e-4 s), kept as PNG like
+    /// an image feature's. Each file is decoded once, streaming.
+    fn decode_videos(&mut self, key: &str) -> Result<()> {
+        let c = self
+            .image_keys
+            .iter()
+            .position(|k| k == key)
+            .expect("a video key is an image key");
+        let template = self.info.video_path.clone().expect("checked at open");
+        let n = self.len();
+        self.images[c] = vec![Vec::new(); n];
+        // (chunk, file) -> the rows it holds, with the time each is at in the file.
+        let mut files: BTreeMap<(usize, usize), Vec<(f64, usize)>> = BTreeMap::new();
+        for (ep, chunk, file, from_ts) in read_episode_videos(&self.root, key)? {
+            let Some(e) = self.episodes.iter().find(|e| e.episode_index == ep) else {
+                continue;
+            };
+            let rows = files.entry((chunk, file)).or_default();
+            for i in e.from..e.to {
+                rows.push((from_ts + self.timestamp[i] as f64, i));
+            }
+        }
+        for ((chunk, file), mut rows) in files {
+            let path = self
+                .root
+                .join(super::video_path(&template, key, chunk, file));
+            rows.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let mut next = 0;
+            let images = &mut self.images[c];
+            let mut decode_err = None;
+            crate::video::decode_each(&path, |frame| {
+                // Rows before this frame that it is not close to were missed by every frame.
+                while next < rows.len() && rows[next].0 < frame.seconds - VIDEO_TOLERANCE_S {
+                    next += 1;
+                }
+                let mut k = next;
+                while k < rows.len() && (rows[k].0 - frame.seconds).abs() <= VIDEO_TOLERANCE_S {
+                    k += 1;
+                }
+                if k > next {
+                    match super::encode_png(&frame.rgb, frame.width, frame.height) {
+                        Ok(png) => {
+                            for row in &rows[next..k] {
+                                images[row.1] = png.clone();
+                            }
+                        }
+                        Err(e) => decode_err = Some(e),
+                    }
+                    next = k;
+                }
+                Ok(())
+            })
+            .map_err(|e| DatasetError::Invalid(e.to_string()))?;
+            if let Some(e) = decode_err {
+                return Err(e);
+            }
+            if let Some(&(t, i)) = rows.iter().find(|(_, i)| images[*i].is_empty()) {
+                return Err(DatasetError::Invalid(format!(
+                    "{}: no frame within {VIDEO_TOLERANCE_S} s of {t:.4} s (frame {i}, {key})",
+                    path.display()
+                )));
+            }
+        }
+        Ok(())
+    }
+
     fn append(&mut self, path: &Path, b: &RecordBatch) -> Result<()> {
         for (c, key) in self.image_keys.clone().iter().enumerate() {
+            if self.info.features[key].dtype == "video" {
+                continue;
+            }
             let col = column(path, b, key)?;
             let s = col.as_struct_opt().ok_or_else(|| {
                 DatasetError::field(path, key, "expected a struct of {bytes, path}")
@@ -640,6 +718,36 @@ fn read_episodes(root: &Path) -> Result<Vec<EpisodeMeta>> {
         }
     }
     out.sort_by_key(|e| e.episode_index);
+    Ok(out)
+}
+
+/// Each episode's file for video feature `key` and where in it the episode starts:
+/// (episode, chunk, file, from_timestamp).
+fn read_episode_videos(root: &Path, key: &str) -> Result<Vec<(usize, usize, usize, f64)>> {
+    let mut out = Vec::new();
+    for path in episode_files(root)? {
+        for b in read_batches(&path)? {
+            let ep = int_col(&path, &b, "episode_index")?;
+            let chunk = int_col(&path, &b, &format!("videos/{key}/chunk_index"))?;
+            let file = int_col(&path, &b, &format!("videos/{key}/file_index"))?;
+            let name = format!("videos/{key}/from_timestamp");
+            let col = column(&path, &b, &name)?;
+            let from: Vec<f64> = if let Some(a) = col.as_primitive_opt::<Float64Type>() {
+                a.values().to_vec()
+            } else if let Some(a) = col.as_primitive_opt::<Float32Type>() {
+                a.values().iter().map(|&x| x as f64).collect()
+            } else {
+                return Err(DatasetError::field(
+                    &path,
+                    &name,
+                    "expected float64 seconds",
+                ));
+            };
+            for i in 0..b.num_rows() {
+                out.push((ep[i], chunk[i], file[i], from[i]));
+            }
+        }
+    }
     Ok(out)
 }
 

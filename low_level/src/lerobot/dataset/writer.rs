@@ -22,9 +22,10 @@ use serde_json::json;
 use super::info::{Feature, Info};
 use super::stats::{FeatureStats, RunningStats, STAT_KEYS};
 use super::{
-    chunk_path, DatasetError, Result, ACTION_KEY, ANNOTATION_KEY, CODEBASE_VERSION,
+    chunk_path, video_path, DatasetError, Result, ACTION_KEY, ANNOTATION_KEY, CODEBASE_VERSION,
     EXPERT_CHUNK_KEY, EXPERT_CHUNK_LENGTH_KEY, IMAGE_PREFIX, SOURCE_KEY, STATE_KEY,
 };
+use crate::video::{Codec, VideoWriter, AV1_MIN_SIDE};
 
 const DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
 const EPISODES_PATH: &str = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
@@ -46,6 +47,9 @@ pub struct DatasetSpec {
     /// Relabelled datasets (DAgger's): the length of the expert chunk every frame carries, 0 for
     /// demonstrations, whose chunk is the actions that follow.
     pub expert_horizon: usize,
+    /// Cameras as MP4 files under `videos/` (lerobot's `dtype: video`, one file per episode and
+    /// camera) instead of PNG images in the parquet.
+    pub video: Option<Codec>,
 }
 
 /// One time step: an RGB image (HWC, row-major) per camera in the spec's order, the state, the
@@ -95,6 +99,8 @@ struct EpisodeRow {
     to: usize,
     /// The episode's statistics per feature, in `meta/stats.json`'s order.
     stats: Vec<(String, FeatureStats)>,
+    /// Video datasets: each camera's file (chunk, file) and the episode's span in it, seconds.
+    videos: Vec<(usize, usize, f64, f64)>,
 }
 
 pub struct DatasetWriter {
@@ -128,6 +134,14 @@ impl DatasetWriter {
             return Err(DatasetError::Invalid(
                 "a dataset needs at least one camera, one state and one action dimension".into(),
             ));
+        }
+        if spec.video == Some(Codec::Av1) {
+            let (h, w) = spec.image_size;
+            if h.min(w) < AV1_MIN_SIDE {
+                return Err(DatasetError::Invalid(format!(
+                    "AV1 video needs images of at least {AV1_MIN_SIDE}x{AV1_MIN_SIDE}, not {h}x{w}: use h264"
+                )));
+            }
         }
         std::fs::create_dir_all(dir).map_err(|e| DatasetError::io(dir, e))?;
         let schema = Arc::new(data_schema(&spec));
@@ -197,11 +211,15 @@ impl DatasetWriter {
             }
         }
         self.check_relabel(&frame)?;
-        let pngs = frame
-            .images
-            .iter()
-            .map(|rgb| encode_png(rgb, w, h))
-            .collect::<Result<Vec<_>>>()?;
+        // A video dataset encodes its cameras per episode, at save_episode.
+        let pngs = match self.spec.video {
+            Some(_) => Vec::new(),
+            None => frame
+                .images
+                .iter()
+                .map(|rgb| encode_png(rgb, w, h))
+                .collect::<Result<Vec<_>>>()?,
+        };
         self.pending.push((pngs, frame));
         Ok(())
     }
@@ -269,6 +287,10 @@ impl DatasetWriter {
             .map_err(|e| DatasetError::parquet(path, e))?;
         writer.flush().map_err(|e| DatasetError::parquet(path, e))?;
 
+        let videos = match self.spec.video {
+            Some(codec) => self.write_videos(&frames, episode_index, codec)?,
+            None => Vec::new(),
+        };
         let mut images: Vec<RunningStats> = self
             .spec
             .cameras
@@ -325,9 +347,41 @@ impl DatasetWriter {
             from,
             to: from + n,
             stats,
+            videos,
         });
         self.total_frames += n;
         Ok(())
+    }
+
+    /// One MP4 per camera for this episode; returns each one's (chunk, file, from, to seconds).
+    fn write_videos(
+        &self,
+        frames: &[(Vec<Vec<u8>>, Frame)],
+        episode_index: usize,
+        codec: Codec,
+    ) -> Result<Vec<(usize, usize, f64, f64)>> {
+        let (h, w) = self.spec.image_size;
+        let (chunk, file) = (episode_index / CHUNKS_SIZE, episode_index % CHUNKS_SIZE);
+        let mut out = Vec::new();
+        for (c, cam) in self.spec.cameras.iter().enumerate() {
+            let path = self.dir.join(video_path(
+                VIDEO_PATH,
+                &format!("{IMAGE_PREFIX}{cam}"),
+                chunk,
+                file,
+            ));
+            if let Some(parent) = path.parent() {
+                std::fs::create_dir_all(parent).map_err(|e| DatasetError::io(parent, e))?;
+            }
+            let video = |e: crate::video::VideoError| DatasetError::Invalid(e.to_string());
+            let mut v = VideoWriter::create(&path, w, h, self.spec.fps, codec).map_err(video)?;
+            for (_, f) in frames {
+                v.push(&f.images[c]).map_err(video)?;
+            }
+            v.finish().map_err(video)?;
+            out.push((chunk, file, 0.0, frames.len() as f64 / self.spec.fps as f64));
+        }
+        Ok(out)
     }
 
     /// Opens the data file to append to, rolling over past the size limit.
@@ -371,7 +425,11 @@ impl DatasetWriter {
     ) -> Result<RecordBatch> {
         let n = frames.len();
         let mut cols: Vec<ArrayRef> = Vec::new();
-        for c in 0..self.spec.cameras.len() {
+        let parquet_cameras = match self.spec.video {
+            Some(_) => 0,
+            None => self.spec.cameras.len(),
+        };
+        for c in 0..parquet_cameras {
             let mut bytes = BinaryBuilder::new();
             let mut paths = StringBuilder::new();
             for (pngs, _) in frames {
@@ -481,12 +539,30 @@ impl DatasetWriter {
         let (h, w) = self.spec.image_size;
         let mut features = BTreeMap::new();
         for cam in &self.spec.cameras {
+            let (dtype, info) = match self.spec.video {
+                None => ("image", None),
+                // lerobot's video feature info.
+                Some(codec) => (
+                    "video",
+                    Some(json!({
+                        "video.height": h,
+                        "video.width": w,
+                        "video.codec": codec.name(),
+                        "video.pix_fmt": "yuv420p",
+                        "video.is_depth_map": false,
+                        "video.fps": self.spec.fps,
+                        "video.channels": 3,
+                        "has_audio": false
+                    })),
+                ),
+            };
             features.insert(
                 format!("{IMAGE_PREFIX}{cam}"),
                 Feature {
-                    dtype: "image".into(),
+                    dtype: dtype.into(),
                     shape: vec![h as usize, w as usize, 3],
                     names: Some(json!(["height", "width", "channels"])),
+                    info,
                 },
             );
         }
@@ -496,6 +572,7 @@ impl DatasetWriter {
                 dtype: "float32".into(),
                 shape: vec![self.spec.state_names.len()],
                 names: Some(json!(self.spec.state_names)),
+                info: None,
             },
         );
         features.insert(
@@ -504,6 +581,7 @@ impl DatasetWriter {
                 dtype: "float32".into(),
                 shape: vec![self.spec.action_names.len()],
                 names: Some(json!(self.spec.action_names)),
+                info: None,
             },
         );
         for (k, dtype) in [
@@ -520,6 +598,7 @@ impl DatasetWriter {
                     dtype: dtype.into(),
                     shape: vec![1],
                     names: None,
+                    info: None,
                 },
             );
         }
@@ -532,6 +611,7 @@ impl DatasetWriter {
                     dtype: "float32".into(),
                     shape: vec![h * a],
                     names: None,
+                    info: None,
                 },
             );
             for (k, dtype) in [(EXPERT_CHUNK_LENGTH_KEY, "int64"), (SOURCE_KEY, "string")] {
@@ -541,6 +621,7 @@ impl DatasetWriter {
                         dtype: dtype.into(),
                         shape: vec![1],
                         names: None,
+                        info: None,
                     },
                 );
             }
@@ -641,6 +722,39 @@ impl DatasetWriter {
             i64col(&|_| 0),
             i64col(&|_| 0),
         ];
+        if self.spec.video.is_some() {
+            for (c, cam) in self.spec.cameras.iter().enumerate() {
+                let key = format!("videos/{IMAGE_PREFIX}{cam}");
+                fields.push(Field::new(
+                    format!("{key}/chunk_index"),
+                    DataType::Int64,
+                    false,
+                ));
+                cols.push(i64col(&|e| e.videos[c].0));
+                fields.push(Field::new(
+                    format!("{key}/file_index"),
+                    DataType::Int64,
+                    false,
+                ));
+                cols.push(i64col(&|e| e.videos[c].1));
+                for (name, get) in [
+                    (
+                        "from_timestamp",
+                        (|v| v.2) as fn(&(usize, usize, f64, f64)) -> f64,
+                    ),
+                    ("to_timestamp", |v| v.3),
+                ] {
+                    fields.push(Field::new(
+                        format!("{key}/{name}"),
+                        DataType::Float64,
+                        false,
+                    ));
+                    cols.push(Arc::new(Float64Array::from(
+                        eps.iter().map(|e| get(&e.videos[c])).collect::<Vec<_>>(),
+                    )));
+                }
+            }
+        }
         // Per-episode stats of every numeric feature, as lerobot writes them: one
         // `stats/{feature}/{stat}` column each, lists nested as the statistic is.
         if let Some(first) = eps.first() {
@@ -690,8 +804,12 @@ fn image_fields() -> Fields {
 }
 
 fn data_schema(spec: &DatasetSpec) -> Schema {
-    let mut fields: Vec<Field> = spec
-        .cameras
+    let parquet_cameras = if spec.video.is_some() {
+        &[][..]
+    } else {
+        &spec.cameras[..]
+    };
+    let mut fields: Vec<Field> = parquet_cameras
         .iter()
         .map(|c| {
             Field::new(
