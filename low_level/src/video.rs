@@ -86,18 +86,50 @@ pub struct VideoWriter {
     width: u32,
     height: u32,
     frames: i64,
+    /// Ticks of `time_base` a frame lasts.
+    duration: i64,
+    /// The next frame's time when it is pushed without one.
+    next_pts: i64,
 }
+
+// SAFETY: a writer owns its FFmpeg muxer, encoder, scaler and frame exclusively, and every use
+// goes through `&mut self`. FFmpeg's contexts have no thread affinity; they only must not be
+// used from two threads at once, which that exclusivity rules out. So a writer can move to the
+// thread an episode runs on.
+unsafe impl Send for VideoWriter {}
 
 impl VideoWriter {
     /// Opens `path` for `width` x `height` RGB frames at `fps`; both sides must be even
     /// (yuv420p halves them).
     pub fn create(path: &Path, width: u32, height: u32, fps: u32, codec: Codec) -> Result<Self> {
+        VideoWriter::with_clock(path, width, height, fps, 1, codec)
+    }
+
+    /// As [`VideoWriter::create`], on a clock of `ticks_per_second` with a frame every
+    /// `ticks_per_frame` ticks at the most: frames are then placed by [`VideoWriter::push_at`]
+    /// at the tick they were taken, so a video of an episode keeps the episode's time whatever
+    /// its frame rate.
+    pub fn with_clock(
+        path: &Path,
+        width: u32,
+        height: u32,
+        ticks_per_second: u32,
+        ticks_per_frame: u32,
+        codec: Codec,
+    ) -> Result<Self> {
+        let fps = ticks_per_second;
         init();
         let fail = |message: String| VideoError::Ffmpeg {
             path: path.to_path_buf(),
             message,
         };
-        if width == 0 || height == 0 || width % 2 == 1 || height % 2 == 1 || fps == 0 {
+        if width == 0
+            || height == 0
+            || width % 2 == 1
+            || height % 2 == 1
+            || fps == 0
+            || ticks_per_frame == 0
+        {
             return Err(VideoError::Input {
                 path: path.to_path_buf(),
                 message: format!(
@@ -133,7 +165,7 @@ impl VideoWriter {
         enc.set_height(height);
         enc.set_format(ff::format::Pixel::YUV420P);
         enc.set_time_base(time_base);
-        enc.set_frame_rate(Some(ff::Rational(fps as i32, 1)));
+        enc.set_frame_rate(Some(ff::Rational(fps as i32, ticks_per_frame as i32)));
         if global_header {
             enc.set_flags(ff::codec::Flags::GLOBAL_HEADER);
         }
@@ -183,6 +215,8 @@ impl VideoWriter {
             width,
             height,
             frames: 0,
+            duration: ticks_per_frame as i64,
+            next_pts: 0,
         })
     }
 
@@ -193,8 +227,22 @@ impl VideoWriter {
         }
     }
 
-    /// Appends one HWC RGB frame of the video's size.
+    /// Appends one HWC RGB frame of the video's size, a frame's duration after the last.
     pub fn push(&mut self, rgb: &[u8]) -> Result<()> {
+        self.push_at(rgb, self.next_pts)
+    }
+
+    /// Appends a frame shown from `pts` (in the clock's ticks; later than the last frame's).
+    pub fn push_at(&mut self, rgb: &[u8], pts: i64) -> Result<()> {
+        if pts < self.next_pts {
+            return Err(VideoError::Input {
+                path: self.path.clone(),
+                message: format!(
+                    "frame {} at tick {pts}, before the last frame ended (tick {})",
+                    self.frames, self.next_pts
+                ),
+            });
+        }
         let (w, h) = (self.width as usize, self.height as usize);
         if rgb.len() != w * h * 3 {
             return Err(VideoError::Input {
@@ -216,7 +264,8 @@ impl VideoWriter {
         self.scaler
             .run(&self.rgb, &mut yuv)
             .map_err(|e| self.fail(e.to_string()))?;
-        yuv.set_pts(Some(self.frames));
+        yuv.set_pts(Some(pts));
+        self.next_pts = pts + self.duration;
         self.frames += 1;
         self.encoder
             .send_frame(&yuv)
@@ -235,7 +284,7 @@ impl VideoWriter {
             packet.set_stream(0);
             // Without a duration the MP4 muxer's edit list ends where the last frame starts,
             // and players drop that frame.
-            packet.set_duration(1);
+            packet.set_duration(self.duration);
             packet.rescale_ts(self.time_base, out_tb);
             packet
                 .write_interleaved(&mut self.output)
@@ -394,6 +443,22 @@ mod tests {
                 assert!(err < 6.0, "{codec:?} frame {k}: mean error {err}");
             }
         }
+    }
+
+    #[test]
+    fn frames_placed_on_a_clock_keep_their_times() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("clock.mp4");
+        let mut v = VideoWriter::with_clock(&path, 64, 64, 20, 16, Codec::H264).unwrap();
+        for tick in [0, 16, 32, 80] {
+            v.push_at(&pattern(tick as usize, 64, 64), tick).unwrap();
+        }
+        let e = v.push_at(&pattern(0, 64, 64), 90).unwrap_err();
+        assert!(e.to_string().contains("before the last frame ended"), "{e}");
+        v.finish().unwrap();
+        let (frames, _) = decode(&path).unwrap();
+        let times: Vec<f64> = frames.iter().map(|f| f.seconds).collect();
+        assert_eq!(times, vec![0.0, 0.8, 1.6, 4.0]);
     }
 
     #[test]

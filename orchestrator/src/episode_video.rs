@@ -67,8 +67,13 @@ impl EpisodeVideo {
         }
     }
 
-    fn fps(&self) -> u32 {
-        ((sim::CONTROL_HZ / self.every as f64).round() as u32).max(1)
+    /// Ticks between frames, 0 once the video has failed.
+    pub fn every(&self) -> u64 {
+        if self.error.is_some() {
+            0
+        } else {
+            self.every
+        }
     }
 
     /// Watches the episode beside `inner`, which sees every event.
@@ -76,7 +81,8 @@ impl EpisodeVideo {
         Filmed { video: self, inner }
     }
 
-    fn on_event(&mut self, ev: &Event) {
+    /// Follows the episode's commands and its end for the caption.
+    pub fn event(&mut self, ev: &Event) {
         match ev {
             Event::Command { text, source, .. } => {
                 self.command = Some((source.clone(), text.clone()))
@@ -93,19 +99,40 @@ impl EpisodeVideo {
         }
     }
 
-    fn on_frame(&mut self, tick: u64, obs: &Observation) -> anyhow::Result<()> {
+    /// Adds the cameras of `tick`; a failure is kept for [`EpisodeVideo::finish`] to report
+    /// and stops the video, never the episode.
+    pub fn frame(&mut self, tick: u64, obs: &Observation) {
+        if self.error.is_some() {
+            return;
+        }
+        if let Err(e) = self.add(tick, obs) {
+            tracing::warn!("episode video {}: {e:#}", self.path.display());
+            self.error = Some(format!("{e:#}"));
+        }
+    }
+
+    fn add(&mut self, tick: u64, obs: &Observation) -> anyhow::Result<()> {
         let frame = self.compose(tick, obs)?;
         if self.writer.is_none() {
             let (w, h) = self.size;
-            self.writer = Some(VideoWriter::create(
+            if let Some(dir) = self.path.parent() {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating {}", dir.display()))?;
+            }
+            // The control clock: each frame at the tick it was taken.
+            self.writer = Some(VideoWriter::with_clock(
                 &self.path,
                 w,
                 h,
-                self.fps(),
+                sim::CONTROL_HZ as u32,
+                self.every as u32,
                 Codec::H264,
             )?);
         }
-        self.writer.as_mut().expect("opened above").push(&frame)?;
+        self.writer
+            .as_mut()
+            .expect("opened above")
+            .push_at(&frame, tick as i64)?;
         self.last = Some(frame);
         self.last_tick = tick;
         Ok(())
@@ -206,8 +233,9 @@ impl EpisodeVideo {
             self.outcome = None;
             self.caption(&mut frame, (w, h), top, self.last_tick)
                 .with_context(|| format!("{}", self.path.display()))?;
-            for _ in 0..self.fps() {
-                writer.push(&frame)?;
+            let hold = (sim::CONTROL_HZ as u64).div_ceil(self.every);
+            for k in 1..=hold {
+                writer.push_at(&frame, (self.last_tick + k * self.every) as i64)?;
             }
         }
         writer.finish()?;
@@ -223,22 +251,15 @@ pub struct Filmed<'a, F> {
 
 impl<F: FnMut(&Event)> EpisodeObserver for Filmed<'_, F> {
     fn event(&mut self, ev: &Event) {
-        self.video.on_event(ev);
+        self.video.event(ev);
         (self.inner)(ev);
     }
 
     fn frame_every(&self) -> u64 {
-        if self.video.error.is_some() {
-            0
-        } else {
-            self.video.every
-        }
+        self.video.every()
     }
 
     fn frame(&mut self, tick: u64, obs: &Observation) {
-        if let Err(e) = self.video.on_frame(tick, obs) {
-            tracing::warn!("episode video: {e:#}");
-            self.video.error = Some(format!("{e:#}"));
-        }
+        self.video.frame(tick, obs);
     }
 }

@@ -468,6 +468,11 @@ impl Store {
             .join(format!("{tick:06}_{camera}.png"))
     }
 
+    /// Where an episode's video is written when it finishes.
+    pub fn video_path(&self, id: &str) -> PathBuf {
+        self.frames_dir.join(id).join("episode.mp4")
+    }
+
     pub fn save_frame(&self, id: &str, tick: u64, camera: &str, png: &[u8]) -> Result<PathBuf> {
         let path = self.frame_path(id, tick, camera);
         let io = |source| StoreError::Io {

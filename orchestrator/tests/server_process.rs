@@ -464,4 +464,16 @@ fn the_web_page_shows_a_submitted_episode_and_follows_it_in_chromium() {
     page.dom_when(30, "the stopped episode with both commands done", |d| {
         d.contains(&stopped) && d.contains(&done(&place)) && d.contains(&score)
     });
+    // The ended episode's video, on the page and served with byte ranges.
+    let video = format!(
+        "<video id=\"video\" controls=\"\" width=\"576\" src=\"/v1/episodes/{id}/video.mp4\""
+    );
+    page.dom_when(30, "the episode's video on the page", |d| {
+        d.contains(&video)
+    });
+    let mp4 = c
+        .raw("GET", &format!("/v1/episodes/{id}/video.mp4"), None)
+        .unwrap();
+    assert_eq!(mp4.content_type, "video/mp4");
+    assert_eq!(&mp4.body[4..8], b"ftyp");
 }

@@ -624,6 +624,7 @@ fn the_openapi_document_covers_every_route_and_the_page_is_served() {
         ("/v1/episodes/{id}/stop", "post"),
         ("/v1/episodes/{id}/frames", "get"),
         ("/v1/episodes/{id}/frames/{tick}/{camera}.png", "get"),
+        ("/v1/episodes/{id}/video.mp4", "get"),
     ] {
         assert!(
             paths[path][method].is_object(),

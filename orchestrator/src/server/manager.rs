@@ -13,6 +13,7 @@ use sim::Observation;
 use tokio::sync::{mpsc, watch, OwnedSemaphorePermit, Semaphore};
 
 use crate::episode::{self, Condition, EndReason, EpisodeConfig, EpisodeObserver, Event};
+use crate::episode_video::EpisodeVideo;
 use crate::models::Models;
 use crate::planners::PlannerSpec;
 use crate::policies::PolicySpec;
@@ -342,6 +343,8 @@ impl Manager {
             id: id.to_string(),
             frame_every: self.cfg.frame_every,
             live: live.clone(),
+            video: (self.cfg.frame_every > 0)
+                .then(|| EpisodeVideo::new(&self.store.video_path(id), self.cfg.frame_every)),
         };
         let sim_live = live.clone();
         let models = self.models.clone();
@@ -374,10 +377,22 @@ struct Recorder {
     id: String,
     frame_every: u64,
     live: Arc<Live>,
+    /// `episode.mp4` beside the frames, closed when the episode finishes.
+    video: Option<EpisodeVideo>,
 }
 
 impl EpisodeObserver for Recorder {
     fn event(&mut self, ev: &Event) {
+        if let Some(v) = &mut self.video {
+            v.event(ev);
+        }
+        if matches!(ev, Event::Finished { .. }) {
+            if let Some(v) = self.video.take() {
+                if let Err(e) = v.finish() {
+                    tracing::warn!(episode = %self.id, "no episode video: {e:#}");
+                }
+            }
+        }
         {
             let mut s = lock(&self.live.state);
             s.tick = ev.tick();
@@ -403,6 +418,9 @@ impl EpisodeObserver for Recorder {
     }
 
     fn frame(&mut self, tick: u64, obs: &Observation) {
+        if let Some(v) = &mut self.video {
+            v.frame(tick, obs);
+        }
         for (camera, image) in &obs.images {
             if let Err(e) = self
                 .store

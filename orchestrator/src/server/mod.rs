@@ -104,6 +104,7 @@ pub fn router(manager: Arc<Manager>, cfg: &ServerConfig, bound: SocketAddr) -> R
         .route("/v1/episodes/{id}/stop", post(routes::stop))
         .route("/v1/episodes/{id}/frames", get(routes::frames))
         .route("/v1/episodes/{id}/frames/{tick}/{file}", get(routes::frame))
+        .route("/v1/episodes/{id}/video.mp4", get(routes::video))
         .fallback(routes::no_route)
         .method_not_allowed_fallback(routes::wrong_method)
         .layer(axum::middleware::from_fn_with_state(auth, guard))

@@ -427,6 +427,34 @@ pub async fn frame(
     }
 }
 
+/// The episode's `episode.mp4`, written when it finishes; served with byte ranges, so that a
+/// browser's player can seek.
+pub async fn video(
+    State(m): State<AppState>,
+    Path(id): Path<String>,
+    req: axum::extract::Request,
+) -> Result<Response, ApiError> {
+    check_id(&id)?;
+    let row = m.store.episode(&id).await?;
+    let path = m.store.video_path(&id);
+    if !path.is_file() {
+        return Err(ApiError::not_found(format!(
+            "episode {id} has no video{}",
+            if matches!(row.status.as_str(), "queued" | "running") {
+                " yet: it is written when the episode ends"
+            } else {
+                " (the server keeps none when --frame-every is 0)"
+            }
+        )));
+    }
+    use tower::ServiceExt;
+    let served = tower_http::services::ServeFile::new(&path)
+        .oneshot(req)
+        .await
+        .map_err(|e| ApiError::internal(format!("reading {}: {e}", path.display())))?;
+    Ok(served.into_response())
+}
+
 pub async fn healthz(State(m): State<AppState>) -> Json<Value> {
     Json(json!({
         "status": "ok",
