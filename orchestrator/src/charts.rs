@@ -326,11 +326,36 @@ pub fn loss_curve(metrics: &Path, path: &Path) -> anyhow::Result<()> {
     write_png(&rgb, size, path)
 }
 
+/// The most command bars a timeline draws.
+const TIMELINE_ROWS: usize = 80;
+
 /// An episode's commands along time: one bar per command from its start to its end, green where
 /// its outcome was right, red where wrong, grey where no predicate judged it.
 pub fn timeline(report: &crate::episode::EpisodeReport, path: &Path) -> anyhow::Result<()> {
     register_font()?;
-    let n = report.commands.len().max(1);
+    // A command issued again and again (a source re-deciding every tick) is one bar.
+    // (the first, the last, how many)
+    let mut rows: Vec<(
+        &crate::episode::CommandLog,
+        &crate::episode::CommandLog,
+        usize,
+    )> = Vec::new();
+    for c in &report.commands {
+        match rows.last_mut() {
+            Some((_, last, times))
+                if last.text == c.text
+                    && last.source == c.source
+                    && last.end_tick == c.start_tick =>
+            {
+                *last = c;
+                *times += 1;
+            }
+            _ => rows.push((c, c, 1)),
+        }
+    }
+    let left_out = rows.len().saturating_sub(TIMELINE_ROWS);
+    rows.truncate(TIMELINE_ROWS);
+    let n = rows.len().max(1);
     let size = (900u32, (90 + 26 * n as u32).max(160));
     let mut rgb = vec![255u8; (size.0 * size.1 * 3) as usize];
     {
@@ -340,11 +365,16 @@ pub fn timeline(report: &crate::episode::EpisodeReport, path: &Path) -> anyhow::
         let mut chart = ChartBuilder::on(&root)
             .caption(
                 format!(
-                    "{} ({}): score {:.2}, {:?}",
+                    "{} ({}): score {:.2}, {:?}{}",
                     report.prompt,
                     report.config.condition.name(),
                     report.score,
-                    report.end
+                    report.end,
+                    if left_out > 0 {
+                        format!(" (the first {TIMELINE_ROWS} commands; {left_out} more)")
+                    } else {
+                        String::new()
+                    }
                 ),
                 ("sans-serif", 16),
             )
@@ -361,16 +391,21 @@ pub fn timeline(report: &crate::episode::EpisodeReport, path: &Path) -> anyhow::
             .label_style(("sans-serif", 13))
             .draw()
             .map_err(plot_err)?;
-        for (i, c) in report.commands.iter().enumerate() {
-            let (what, ok) = crate::episode_video::outcome_text(c);
-            let colour = match (&c.outcome, ok) {
+        for (i, &(c, last, times)) in rows.iter().enumerate() {
+            let (what, ok) = crate::episode_video::outcome_text(last);
+            let times = if times > 1 {
+                format!(", issued {times} times")
+            } else {
+                String::new()
+            };
+            let colour = match (&last.outcome, ok) {
                 (None, _) => RGBColor(170, 170, 170),
                 (Some(_), true) => RGBColor(110, 190, 110),
                 (Some(_), false) => RGBColor(225, 110, 100),
             };
             let (x0, x1) = (
                 c.start_tick as f64 / sim::CONTROL_HZ,
-                (c.end_tick as f64 / sim::CONTROL_HZ)
+                (last.end_tick as f64 / sim::CONTROL_HZ)
                     .max(c.start_tick as f64 / sim::CONTROL_HZ + 0.05),
             );
             let y = (n - 1 - i) as f64;
@@ -380,11 +415,13 @@ pub fn timeline(report: &crate::episode::EpisodeReport, path: &Path) -> anyhow::
                     colour.filled(),
                 )))
                 .map_err(plot_err)?;
-            // After the bar while it fits, before it otherwise.
+            // After the bar while it fits, before it otherwise, inside a bar that spans both.
             let (at, anchor) = if x1 < end * 0.55 {
                 (x1 + end * 0.005, HPos::Left)
-            } else {
+            } else if x0 > end * 0.45 {
                 (x0 - end * 0.005, HPos::Right)
+            } else {
+                (x0 + end * 0.005, HPos::Left)
             };
             let style = ("sans-serif", 13)
                 .into_font()
@@ -392,7 +429,7 @@ pub fn timeline(report: &crate::episode::EpisodeReport, path: &Path) -> anyhow::
                 .pos(Pos::new(anchor, VPos::Center));
             chart
                 .draw_series(std::iter::once(Text::new(
-                    format!("{}: {} ({what})", c.source, c.text),
+                    format!("{}: {} ({what}{times})", c.source, c.text),
                     (at, y + 0.5),
                     style,
                 )))
