@@ -326,6 +326,105 @@ pub fn loss_curve(metrics: &Path, path: &Path) -> anyhow::Result<()> {
     write_png(&rgb, size, path)
 }
 
+/// The most episodes a contact sheet shows.
+const SHEET_TILES: usize = 24;
+
+/// One cell's failed episodes, each as its cameras at its last kept frame with the layout seed,
+/// the score, how it ended and the command then in force.
+pub fn contact_sheet(failed: &[&crate::eval::EpisodeResult], path: &Path) -> anyhow::Result<()> {
+    register_font()?;
+    let shown: Vec<_> = failed
+        .iter()
+        .filter_map(|e| e.last_frame.as_ref().map(|f| (*e, f)))
+        .take(SHEET_TILES)
+        .collect();
+    anyhow::ensure!(
+        !shown.is_empty(),
+        "{}: none of {} failed episodes kept a frame",
+        path.display(),
+        failed.len()
+    );
+    // Each camera at 144 px, the two side by side over three caption lines.
+    let (cam, caption) = (144u32, 52u32);
+    let (tile_w, tile_h) = (2 * cam + 8, cam + caption + 8);
+    let cols = shown.len().min(4) as u32;
+    let rows = (shown.len() as u32).div_ceil(cols);
+    let size = (cols * tile_w, rows * tile_h + 30);
+    let mut rgb = vec![255u8; (size.0 * size.1 * 3) as usize];
+    for (k, (_, f)) in shown.iter().enumerate() {
+        let (x0, y0) = (
+            (k as u32 % cols) * tile_w + 4,
+            (k as u32 / cols) * tile_h + 34,
+        );
+        for (c, (_, img)) in f.obs.images.iter().take(2).enumerate() {
+            // Nearest-neighbour to the tile's size.
+            for y in 0..cam {
+                for x in 0..cam {
+                    let sx = (x * img.width / cam).min(img.width - 1);
+                    let sy = (y * img.height / cam).min(img.height - 1);
+                    let s = ((sy * img.width + sx) * 3) as usize;
+                    let d = (((y0 + y) * size.0 + x0 + c as u32 * cam + x) * 3) as usize;
+                    rgb[d..d + 3].copy_from_slice(&img.data[s..s + 3]);
+                }
+            }
+        }
+    }
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+        let first = shown[0].0;
+        let title = format!(
+            "{} under {}: {} episodes not completed{}",
+            first.task,
+            first.condition.name(),
+            failed.len(),
+            if failed.len() > shown.len() {
+                format!(" (the first {})", shown.len())
+            } else {
+                String::new()
+            }
+        );
+        root.draw(&Text::new(title, (6, 6), ("sans-serif", 16).into_font()))
+            .map_err(plot_err)?;
+        for (k, (e, f)) in shown.iter().enumerate() {
+            let (x0, y0) = (
+                (k as u32 % cols) * tile_w + 4,
+                (k as u32 / cols) * tile_h + 34 + cam + 2,
+            );
+            let score = e
+                .score
+                .map_or("failed".to_string(), |s| format!("score {s:.2}"));
+            let end = e
+                .end
+                .as_ref()
+                .map_or("error".to_string(), |r| format!("{r:?}"));
+            let lines = [
+                format!(
+                    "seed {} · {score} · {end} · frame at {:.0} s",
+                    e.seed,
+                    f.tick as f64 / sim::CONTROL_HZ
+                ),
+                f.command.clone().unwrap_or_else(|| "(no command)".into()),
+                e.error.clone().unwrap_or_default(),
+            ];
+            for (i, line) in lines.iter().enumerate() {
+                let mut line = line.clone();
+                // A tile's width of text.
+                if line.chars().count() > 44 {
+                    line = line.chars().take(43).collect::<String>() + "…";
+                }
+                root.draw(&Text::new(
+                    line,
+                    (x0 as i32, (y0 + 16 * i as u32) as i32),
+                    ("sans-serif", 12).into_font(),
+                ))
+                .map_err(plot_err)?;
+            }
+        }
+        root.present().map_err(plot_err)?;
+    }
+    write_png(&rgb, size, path)
+}
+
 /// The most command bars a timeline draws.
 const TIMELINE_ROWS: usize = 80;
 

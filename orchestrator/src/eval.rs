@@ -57,6 +57,49 @@ pub struct EpisodeResult {
     pub wall_s: f64,
     pub error: Option<String>,
     pub progress: episode::ProgressCounts,
+    /// The cameras at the episode's last kept frame (for the failures' contact sheet), and the
+    /// command then in force.
+    #[serde(skip)]
+    pub last_frame: Option<LastFrame>,
+}
+
+/// What an episode looked like at its end.
+#[derive(Debug, Clone)]
+pub struct LastFrame {
+    pub tick: u64,
+    pub obs: sim::Observation,
+    pub command: Option<String>,
+}
+
+/// Keeps an episode's latest frame, one every [`LAST_FRAME_EVERY`] ticks.
+#[derive(Default)]
+struct KeepLast {
+    frame: Option<LastFrame>,
+    command: Option<String>,
+}
+
+/// Ticks between the frames an evaluation keeps of each episode (one second).
+const LAST_FRAME_EVERY: u64 = 20;
+
+/// [`KeepLast`] lent to an episode.
+struct Keeping<'a>(&'a mut KeepLast);
+
+impl episode::EpisodeObserver for Keeping<'_> {
+    fn event(&mut self, ev: &episode::Event) {
+        if let episode::Event::Command { text, .. } = ev {
+            self.0.command = Some(text.clone());
+        }
+    }
+    fn frame_every(&self) -> u64 {
+        LAST_FRAME_EVERY
+    }
+    fn frame(&mut self, tick: u64, obs: &sim::Observation) {
+        self.0.frame = Some(LastFrame {
+            tick,
+            obs: obs.clone(),
+            command: self.0.command.clone(),
+        });
+    }
 }
 
 /// A mean over episodes with its 95% interval (Student t; clipped to [0, 1]).
@@ -282,11 +325,13 @@ fn one(
     cfg.n_exec = spec.n_exec;
     cfg.progress = progress;
     let stop = episode::stop_flag();
+    let mut keep = KeepLast::default();
     let report: anyhow::Result<EpisodeReport> = (|| {
         let mut policy = policy.low_level(models)?;
         let mut source = condition.source(None, planner, models)?;
-        episode::run(&cfg, &mut policy, &mut source, &stop, |_| {})
+        episode::run_observed(&cfg, &mut policy, &mut source, &stop, Keeping(&mut keep))
     })();
+    let last_frame = keep.frame;
     match report {
         Ok(r) => EpisodeResult {
             task: task.name().to_string(),
@@ -301,6 +346,7 @@ fn one(
             wall_s: r.wall_s,
             error: None,
             progress: r.progress,
+            last_frame,
         },
         // A failed episode counts as failed, not scored; its partial report still says how far
         // it got.
@@ -321,6 +367,7 @@ fn one(
                 wall_s: partial.map_or(0.0, |r| r.wall_s),
                 error: Some(format!("{e:#}")),
                 progress: partial.map_or_else(Default::default, |r| r.progress.clone()),
+                last_frame,
             }
         }
     }
@@ -452,7 +499,22 @@ pub fn write(r: &EvalResults, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     std::fs::write(&md, markdown(r)).with_context(|| format!("writing {}", md.display()))?;
     let png = out.join("results.png");
     crate::charts::eval_bars(r, &png)?;
-    Ok(vec![json, md, png])
+    let mut written = vec![json, md, png];
+    for c in &r.cells {
+        let failed: Vec<&EpisodeResult> = r
+            .episodes
+            .iter()
+            .filter(|e| e.task == c.task && e.condition == c.condition)
+            .filter(|e| e.end != Some(EndReason::Completed))
+            .collect();
+        if failed.is_empty() {
+            continue;
+        }
+        let sheet = out.join(format!("failures-{}-{}.png", c.task, c.condition.name()));
+        crate::charts::contact_sheet(&failed, &sheet)?;
+        written.push(sheet);
+    }
+    Ok(written)
 }
 
 #[cfg(test)]

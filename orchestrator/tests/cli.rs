@@ -349,6 +349,34 @@ fn eval_writes_results_a_table_and_a_chart() {
     let png = std::fs::read(out.join("results.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
     assert_eq!(u32::from_be_bytes(png[16..20].try_into().unwrap()), 1200);
+    // Every scene completed: no failures to show.
+    assert!(!out.join("failures-grocery_bagging-human.png").exists());
+
+    // Cut short, no scene completes: the cell's contact sheet shows each one's last frame.
+    let short = dir.path().join("short");
+    let o = pi0(&[
+        "eval",
+        "--tasks",
+        "grocery_bagging",
+        "--conditions",
+        "human",
+        "--episodes",
+        "2",
+        "--seed",
+        "5",
+        "--max-steps",
+        "45",
+        "--out",
+        short.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sheet = std::fs::read(short.join("failures-grocery_bagging-human.png")).unwrap();
+    assert_eq!(&sheet[1..4], b"PNG");
+    // Two tiles side by side.
+    assert_eq!(
+        u32::from_be_bytes(sheet[16..20].try_into().unwrap()),
+        2 * (2 * 144 + 8)
+    );
 }
 
 #[test]
