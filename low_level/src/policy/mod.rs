@@ -8,6 +8,7 @@ use candle_core::{Device, Tensor};
 
 use crate::error::{Error, Result};
 use crate::lerobot::checkpoint;
+use crate::lerobot::dataset::LeRobotDataset;
 use crate::model::flow;
 use crate::model::{ModelInputs, Pi0Model};
 use crate::transforms::normalize::{NormMode, NormStats};
@@ -23,6 +24,40 @@ pub struct Observation {
     /// The raw (unnormalized) proprio state, `state_dim` long.
     pub state: Vec<f32>,
     pub prompt: String,
+}
+
+impl Observation {
+    /// Frame `i` of a recorded dataset as the robot saw it: every camera decoded, the state,
+    /// and the segment's annotation as the prompt (the episode's task where it has none).
+    pub fn from_frame(ds: &LeRobotDataset, i: usize) -> Result<Observation> {
+        if i >= ds.len() {
+            return Err(Error::Input(format!(
+                "frame {i} is past the dataset's {} frames",
+                ds.len()
+            )));
+        }
+        let mut images = BTreeMap::new();
+        for (c, key) in ds.image_keys().iter().enumerate() {
+            let (data, (h, w)) = ds.image(c, i).map_err(|e| Error::Input(e.to_string()))?;
+            images.insert(
+                key.clone(),
+                Image::U8 {
+                    height: h as usize,
+                    width: w as usize,
+                    data,
+                },
+            );
+        }
+        let prompt = match ds.annotation(i) {
+            "" => ds.task(i),
+            a => a,
+        };
+        Ok(Observation {
+            images,
+            state: ds.state(i).to_vec(),
+            prompt: prompt.to_string(),
+        })
+    }
 }
 
 /// H actions of `action_dim` each, in the robot's units.

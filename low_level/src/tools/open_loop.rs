@@ -65,7 +65,7 @@ pub fn open_loop(
         if i + executes > ds.episode_of(i).to {
             continue;
         }
-        let mut obs = ds.observation(i).map_err(|e| Error::Input(e.to_string()))?;
+        let mut obs = Observation::from_frame(ds, i)?;
         let state = obs.state.clone();
         let task = ds.task(i).to_string();
         let annotation_prompt = obs.prompt.clone();

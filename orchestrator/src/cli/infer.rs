@@ -80,9 +80,8 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     let ds =
         LeRobotDataset::open(&a.data).map_err(|e| anyhow::anyhow!("{}: {e}", a.data.display()))?;
-    let mut obs = ds
-        .observation(a.frame)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", a.data.display()))?;
+    let mut obs = low_level::Observation::from_frame(&ds, a.frame)
+        .with_context(|| a.data.display().to_string())?;
     if let Some(p) = &a.prompt {
         obs.prompt = p.clone();
     }

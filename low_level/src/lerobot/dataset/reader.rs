@@ -1,6 +1,7 @@
 //! Reads a LeRobot v3.0 dataset for training: every column in memory (images as their PNG bytes,
-//! decoded on access), random access to frames, action chunks of H future actions padded at the
-//! episode end with a validity mask, and a prompt per sample from the task or the segment.
+//! decoded on access; video cameras decoded once at open and kept the same way), random access
+//! to frames, action chunks of H future actions padded at the episode end with a validity mask,
+//! and a prompt per sample from the task or the segment.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -17,8 +18,6 @@ use super::{
     chunk_path, DatasetError, Result, ACTION_KEY, ANNOTATION_KEY, EXPERT_CHUNK_KEY,
     EXPERT_CHUNK_LENGTH_KEY, SOURCE_KEY, STATE_KEY,
 };
-use crate::policy::Observation;
-use crate::transforms::preprocess::Image;
 
 /// How far a video frame's time may be from the time a row asks for (lerobot's `tolerance_s`).
 const VIDEO_TOLERANCE_S: f64 = 1e-4;
@@ -253,6 +252,12 @@ impl LeRobotDataset {
                 )));
             }
         }
+        if let Some(i) = self.images[c].iter().position(|png| png.is_empty()) {
+            return Err(DatasetError::Invalid(format!(
+                "frame {i} (episode {}) has no video file for {key} in meta/episodes",
+                self.episode_index[i]
+            )));
+        }
         Ok(())
     }
 
@@ -476,38 +481,6 @@ impl LeRobotDataset {
     pub fn image(&self, c: usize, i: usize) -> Result<(Vec<u8>, (u32, u32))> {
         decode_png(&self.images[c][i])
             .map_err(|m| DatasetError::Invalid(format!("frame {i}, {}: {m}", self.image_keys[c])))
-    }
-
-    /// Frame `i` as the robot saw it: every camera decoded, the state, and the segment's
-    /// annotation as the prompt (the episode's task where it has none).
-    pub fn observation(&self, i: usize) -> Result<Observation> {
-        if i >= self.len() {
-            return Err(DatasetError::Invalid(format!(
-                "frame {i} is past the dataset's {} frames",
-                self.len()
-            )));
-        }
-        let mut images = BTreeMap::new();
-        for (c, key) in self.image_keys.iter().enumerate() {
-            let (data, (h, w)) = self.image(c, i)?;
-            images.insert(
-                key.clone(),
-                Image::U8 {
-                    height: h as usize,
-                    width: w as usize,
-                    data,
-                },
-            );
-        }
-        let prompt = match self.annotation(i) {
-            "" => self.task(i),
-            a => a,
-        };
-        Ok(Observation {
-            images,
-            state: self.state(i).to_vec(),
-            prompt: prompt.to_string(),
-        })
     }
 
     /// Frame `i` with an action chunk of `horizon` and a prompt drawn by `source`.
