@@ -261,6 +261,8 @@ pub fn loss_curve(metrics: &Path, path: &Path) -> anyhow::Result<()> {
         let hi = all.fold(0.0, f64::max);
         let caption = format!("Training loss: {run}");
         let step_label = |x: &f64| format!("{x:.0}");
+        // Two branches, not one: the log and linear axes are different plotters types, and
+        // configure_mesh needs the concrete one; what they share is in draw_losses.
         if hi / lo >= 10.0 {
             let (lo, hi) = (lo * 0.9, hi * 1.1);
             let mut chart = ChartBuilder::on(&top)

@@ -29,6 +29,27 @@ fn collect_bussing(episodes: usize, out: &std::path::Path) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
+/// A tiny π0 trained `steps` steps (batch 2) on `data` into `out`; returns its EMA weights.
+fn train_tiny(data: &std::path::Path, out: &std::path::Path, steps: &str) -> std::path::PathBuf {
+    let o = pi0(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--data",
+        data.to_str().unwrap(),
+        "--steps",
+        steps,
+        "--batch",
+        "2",
+        "--warmup",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    out.join("latest/ema")
+}
+
 #[test]
 fn sim_render_writes_one_png_per_camera() {
     let dir = tempfile::tempdir().unwrap();
@@ -529,24 +550,8 @@ fn dagger_rolls_out_relabels_writes_and_fine_tunes() {
     let demos = dir.path().join("bus");
     collect_bussing(2, &demos);
     let start = dir.path().join("start");
-    let o = pi0(&[
-        "train",
-        "--preset",
-        "tiny",
-        "--data",
-        demos.to_str().unwrap(),
-        "--steps",
-        "2",
-        "--batch",
-        "2",
-        "--warmup",
-        "1",
-        "--out",
-        start.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let policy = train_tiny(&demos, &start, "2");
     let out = dir.path().join("dagger");
-    let policy = start.join("latest/ema");
     let dagger = |extra: &[&str]| {
         let mut args = vec![
             "dagger",
@@ -777,23 +782,7 @@ fn infer_from_a_fixed_noise_repeats_its_chunk_and_names_a_wrong_shape() {
     let data = dir.path().join("bus");
     collect_bussing(1, &data);
     let ckpt = dir.path().join("ckpt");
-    let o = pi0(&[
-        "train",
-        "--preset",
-        "tiny",
-        "--data",
-        data.to_str().unwrap(),
-        "--steps",
-        "1",
-        "--batch",
-        "2",
-        "--warmup",
-        "1",
-        "--out",
-        ckpt.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let policy = ckpt.join("latest/ema");
+    let policy = train_tiny(&data, &ckpt, "1");
     let infer = |extra: &[&str]| {
         let mut args = vec![
             "infer",
@@ -948,20 +937,5 @@ fn collect_writes_a_video_dataset_that_trains() {
     let o = pi0(&["dataset", "info", data.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stdout).contains("episodes  1"));
-    let o = pi0(&[
-        "train",
-        "--preset",
-        "tiny",
-        "--data",
-        data.to_str().unwrap(),
-        "--steps",
-        "1",
-        "--batch",
-        "2",
-        "--warmup",
-        "1",
-        "--out",
-        dir.path().join("ckpt").to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    train_tiny(&data, &dir.path().join("ckpt"), "1");
 }
