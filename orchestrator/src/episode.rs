@@ -69,7 +69,7 @@ impl std::str::FromStr for Condition {
     }
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EpisodeConfig {
     pub task: String,
     pub condition: Condition,
@@ -88,7 +88,9 @@ pub struct EpisodeConfig {
     /// Pace the simulation at the robot's 20 Hz instead of as fast as it goes, so that a person
     /// typing commands watches the robot at its real speed.
     pub realtime: bool,
-    /// What decides that the command in force is finished.
+    /// What decides that the command in force is finished. Stored by name only: a worker
+    /// rebuilds the judge from the spec it is queued with.
+    #[serde(skip_deserializing)]
     pub progress: Progress,
 }
 
@@ -125,7 +127,7 @@ impl Serialize for Progress {
 }
 
 /// How the progress judge did: its checks and how often the privileged predicates disagreed.
-#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 pub struct ProgressCounts {
     /// `privileged` or the VLM that judged.
     pub judge: String,
@@ -160,7 +162,7 @@ impl EpisodeConfig {
     }
 }
 
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(rename_all = "snake_case")]
 pub enum EndReason {
     Completed,

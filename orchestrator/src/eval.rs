@@ -50,6 +50,9 @@ pub struct EpisodeResult {
     pub score: Option<f64>,
     pub language_following: Option<f64>,
     pub commands: usize,
+    /// Who gave its first command.
+    #[serde(skip)]
+    pub source: Option<String>,
     /// What its commanded segments did (of a failed episode, those before the failure).
     pub segments: SegmentCounts,
     pub end: Option<EndReason>,
@@ -220,14 +223,7 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
         })
         .collect::<anyhow::Result<_>>()?;
     let started = Instant::now();
-    let mut work = Vec::new();
-    for &task in &spec.tasks {
-        for &condition in &spec.conditions {
-            for i in 0..spec.episodes {
-                work.push((task, condition, spec.seed + i as u64));
-            }
-        }
-    }
+    let work = configs(spec);
     let total = work.len();
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
@@ -236,17 +232,15 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
         for _ in 0..spec.jobs.clamp(1, total.max(1)) {
             s.spawn(|| loop {
                 let i = next.fetch_add(1, Ordering::Relaxed);
-                let Some(&(task, condition, seed)) = work.get(i) else {
+                let Some(cfg) = work.get(i) else {
                     break;
                 };
                 let judge = judges
                     .iter()
-                    .find(|(c, _)| *c == condition)
+                    .find(|(c, _)| *c == cfg.condition)
                     .map(|(_, j)| j.clone())
                     .unwrap_or_default();
-                let r = one(
-                    spec, &policy, &planner, judge, &models, task, condition, seed,
-                );
+                let r = one(cfg.clone(), &policy, &planner, judge, &models);
                 results.lock().unwrap_or_else(|p| p.into_inner())[i] = Some(r);
                 tick(done.fetch_add(1, Ordering::Relaxed) + 1, total);
             });
@@ -258,6 +252,28 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
         .into_iter()
         .flatten()
         .collect();
+    let cells = cells(spec, &episodes, |condition| {
+        judges
+            .iter()
+            .find(|(c, _)| *c == condition)
+            .map_or_else(String::new, |(_, j)| j.name())
+    });
+    Ok(EvalResults {
+        spec: spec.clone(),
+        sources,
+        cells,
+        episodes,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Each (task, condition)'s means and counts over its episodes; `judge` names the condition's
+/// progress judge.
+fn cells(
+    spec: &EvalSpec,
+    episodes: &[EpisodeResult],
+    judge: impl Fn(Condition) -> String,
+) -> Vec<Cell> {
     let mut cells = Vec::new();
     for &task in &spec.tasks {
         for &condition in &spec.conditions {
@@ -284,10 +300,7 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
                 }),
                 judged: mine.iter().fold(
                     episode::ProgressCounts {
-                        judge: judges
-                            .iter()
-                            .find(|(c, _)| *c == condition)
-                            .map_or_else(String::new, |(_, j)| j.name()),
+                        judge: judge(condition),
                         ..Default::default()
                     },
                     |mut p, e| {
@@ -300,6 +313,126 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
             });
         }
     }
+    cells
+}
+
+/// The episodes of the spec, one per (task, condition, seed), as [`run`] simulates them.
+fn configs(spec: &EvalSpec) -> Vec<EpisodeConfig> {
+    let mut all = Vec::new();
+    for &task in &spec.tasks {
+        for &condition in &spec.conditions {
+            for i in 0..spec.episodes {
+                let mut cfg = EpisodeConfig::new(task.name(), condition, spec.seed + i as u64);
+                cfg.max_steps = spec.max_steps;
+                cfg.n_exec = spec.n_exec;
+                all.push(cfg);
+            }
+        }
+    }
+    all
+}
+
+/// What an evaluation reads back from a stored report.
+#[derive(serde::Deserialize)]
+struct StoredReport {
+    score: f64,
+    language_following: Option<f64>,
+    commands: Vec<StoredCommand>,
+    segments: SegmentCounts,
+    end: EndReason,
+    ticks: u64,
+    wall_s: f64,
+    progress: episode::ProgressCounts,
+}
+
+#[derive(serde::Deserialize)]
+struct StoredCommand {
+    source: String,
+}
+
+/// Runs the spec on a shared store's workers instead of here: every episode is queued, and the
+/// results are read back from the store as they end. `tick` is called with (episodes done,
+/// total) and the number of workers attached.
+pub async fn run_queued(
+    spec: &EvalSpec,
+    store: &crate::store::Store,
+    tick: impl Fn(usize, usize, usize),
+) -> anyhow::Result<EvalResults> {
+    let policy: PolicySpec = spec
+        .policy
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
+    let planner: Option<PlannerSpec> = spec
+        .conditions
+        .contains(&Condition::Hl)
+        .then(|| spec.planner.parse())
+        .transpose()
+        .map_err(|e| anyhow::anyhow!("--planner: {e}"))?;
+    let given: Option<ProgressSpec> = spec
+        .progress
+        .as_deref()
+        .map(|p| p.parse().map_err(|e| anyhow::anyhow!("--progress: {e}")))
+        .transpose()?;
+    let judge = |c: Condition| {
+        given.clone().unwrap_or_else(|| {
+            ProgressSpec::default_for(c, planner.as_ref().unwrap_or(&PlannerSpec::Oracle))
+        })
+    };
+    let started = Instant::now();
+    let configs = configs(spec);
+    let mut ids = Vec::with_capacity(configs.len());
+    for cfg in &configs {
+        let id = crate::server::manager::new_id();
+        store
+            .enqueue(
+                &id,
+                &crate::store::QueuedEpisode {
+                    config: cfg,
+                    policy: policy.to_string(),
+                    planner: (cfg.condition == Condition::Hl)
+                        .then(|| planner.as_ref().map(ToString::to_string))
+                        .flatten(),
+                    progress: Some(judge(cfg.condition).to_string()),
+                    pinned_to: None,
+                },
+            )
+            .await?;
+        ids.push(id);
+    }
+    let total = ids.len();
+    let mut results: Vec<Option<EpisodeResult>> = vec![None; total];
+    let mut done = 0;
+    while done < total {
+        let workers = store.workers(crate::server::DEAD_AFTER_S).await?.len();
+        for (i, id) in ids.iter().enumerate() {
+            if results[i].is_some() {
+                continue;
+            }
+            let row = store.episode(id).await?;
+            if matches!(row.status.as_str(), "queued" | "running") {
+                continue;
+            }
+            let report = store.report(id).await?;
+            results[i] = Some(stored_result(&configs[i], &row, report)?);
+            done += 1;
+        }
+        tick(done, total, workers);
+        if done < total {
+            tokio::time::sleep(std::time::Duration::from_millis(250)).await;
+        }
+    }
+    let episodes: Vec<EpisodeResult> = results.into_iter().flatten().collect();
+    let mut sources: Vec<(Condition, String)> = Vec::new();
+    for &c in &spec.conditions {
+        if let Some(src) = episodes
+            .iter()
+            .filter(|e| e.condition == c)
+            .find_map(|e| e.source.clone())
+        {
+            sources.push((c, src));
+        }
+    }
+    let cells = cells(spec, &episodes, |c| judge(c).to_string());
     Ok(EvalResults {
         spec: spec.clone(),
         sources,
@@ -309,21 +442,55 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
     })
 }
 
-#[allow(clippy::too_many_arguments)]
+/// An episode's result from its stored row and report.
+fn stored_result(
+    cfg: &EpisodeConfig,
+    row: &crate::store::EpisodeRow,
+    report: Option<serde_json::Value>,
+) -> anyhow::Result<EpisodeResult> {
+    let report: Option<StoredReport> = report
+        .map(serde_json::from_value)
+        .transpose()
+        .with_context(|| format!("reading the report of episode {}", row.id))?;
+    let scored = row.status == "finished";
+    let error = (!scored).then(|| {
+        let why = row.error.clone().unwrap_or_default();
+        format!("{}: {why}", row.status)
+    });
+    Ok(EpisodeResult {
+        task: cfg.task.clone(),
+        condition: cfg.condition,
+        seed: cfg.seed,
+        score: report.as_ref().filter(|_| scored).map(|r| r.score),
+        language_following: report
+            .as_ref()
+            .filter(|_| scored)
+            .and_then(|r| r.language_following),
+        commands: report.as_ref().map_or(0, |r| r.commands.len()),
+        source: report
+            .as_ref()
+            .and_then(|r| r.commands.first().map(|c| c.source.clone())),
+        segments: report
+            .as_ref()
+            .map_or_else(SegmentCounts::default, |r| r.segments.clone()),
+        end: report.as_ref().map(|r| r.end.clone()),
+        ticks: report.as_ref().map_or(0, |r| r.ticks),
+        wall_s: report.as_ref().map_or(0.0, |r| r.wall_s),
+        error,
+        progress: report.map(|r| r.progress).unwrap_or_default(),
+        last_frame: None,
+    })
+}
+
 fn one(
-    spec: &EvalSpec,
+    mut cfg: EpisodeConfig,
     policy: &PolicySpec,
     planner: &PlannerSpec,
     progress: episode::Progress,
     models: &Models,
-    task: TaskKind,
-    condition: Condition,
-    seed: u64,
 ) -> EpisodeResult {
-    let mut cfg = EpisodeConfig::new(task.name(), condition, seed);
-    cfg.max_steps = spec.max_steps;
-    cfg.n_exec = spec.n_exec;
     cfg.progress = progress;
+    let (task, condition, seed) = (cfg.task.clone(), cfg.condition, cfg.seed);
     let stop = episode::stop_flag();
     let mut keep = KeepLast::default();
     let report: anyhow::Result<EpisodeReport> = (|| {
@@ -334,12 +501,13 @@ fn one(
     let last_frame = keep.frame;
     match report {
         Ok(r) => EpisodeResult {
-            task: task.name().to_string(),
+            task: task.clone(),
             condition,
             seed,
             score: Some(r.score),
             language_following: r.language_following,
             commands: r.commands.len(),
+            source: r.commands.first().map(|c| c.source.clone()),
             segments: r.segments,
             end: Some(r.end),
             ticks: r.ticks,
@@ -355,12 +523,13 @@ fn one(
                 .downcast_ref::<episode::EpisodeFailed>()
                 .map(|f| &f.report);
             EpisodeResult {
-                task: task.name().to_string(),
+                task: task.clone(),
                 condition,
                 seed,
                 score: None,
                 language_following: None,
                 commands: partial.map_or(0, |r| r.commands.len()),
+                source: partial.and_then(|r| r.commands.first().map(|c| c.source.clone())),
                 segments: partial.map_or_else(SegmentCounts::default, |r| r.segments.clone()),
                 end: partial.map(|r| r.end.clone()),
                 ticks: partial.map_or(0, |r| r.ticks),

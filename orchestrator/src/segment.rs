@@ -93,7 +93,7 @@ impl MotionTracker {
 }
 
 /// Counts over commanded segments, summed over episodes: the rates `pi0 eval` reports.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, serde::Deserialize)]
 pub struct SegmentCounts {
     /// Segments whose command names an object (all but the flat condition's).
     pub segments: usize,

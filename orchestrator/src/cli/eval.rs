@@ -29,8 +29,12 @@ pub struct EvalArgs {
     #[command(flatten)]
     low_level: super::run::PolicyArgs,
     /// Episodes simulated at once (default: the CPU count).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "database")]
     jobs: Option<usize>,
+    /// Queue the episodes on a shared PostgreSQL store (`postgres://…`) for the `pi0 worker`s
+    /// attached to it, here or on other machines, instead of simulating them in this process.
+    #[arg(long, env = "PI0_DATABASE_URL", hide_env_values = true)]
+    database: Option<String>,
     /// Folder for results.json, results.md and results.png.
     #[arg(long, default_value = "reports/eval")]
     out: PathBuf,
@@ -69,7 +73,31 @@ pub fn run(a: EvalArgs) -> anyhow::Result<ExitCode> {
         ProgressStyle::with_template("{bar:40} {pos}/{len} episodes, {elapsed} elapsed, eta {eta}")
             .expect("a valid template"),
     );
-    let results = eval::run(&spec, |done, _| bar.set_position(done as u64))?;
+    let results = match &a.database {
+        None => eval::run(&spec, |done, _| bar.set_position(done as u64))?,
+        Some(url) => {
+            let rt = tokio::runtime::Runtime::new()?;
+            rt.block_on(async {
+                // Frames stay with the workers that run the episodes.
+                let scratch = std::env::temp_dir().join("pi0-eval-queue");
+                let store = orchestrator::store::Store::connect(url, &scratch).await?;
+                bar.set_style(
+                    ProgressStyle::with_template(
+                        "{bar:40} {pos}/{len} episodes, {msg}, {elapsed} elapsed, eta {eta}",
+                    )
+                    .expect("a valid template"),
+                );
+                eval::run_queued(&spec, &store, |done, _, workers| {
+                    bar.set_position(done as u64);
+                    bar.set_message(match workers {
+                        0 => "no worker attached (start `pi0 worker --database URL`)".to_string(),
+                        n => format!("{n} worker(s)"),
+                    });
+                })
+                .await
+            })?
+        }
+    };
     bar.finish_and_clear();
     let files = eval::write(&results, &a.out)?;
     print!("{}", eval::markdown(&results));

@@ -24,6 +24,7 @@ mod serve_policy;
 mod sim;
 mod train;
 mod train_planner;
+mod worker;
 
 use std::process::ExitCode;
 
@@ -54,6 +55,8 @@ enum Command {
     Run(run::RunArgs),
     /// The HTTP API and web page: submit, follow, command and stop episodes.
     Serve(serve::ServeArgs),
+    /// Take episodes from a shared `--database` queue and run them, beside other workers.
+    Worker(worker::WorkerArgs),
     /// A π0 checkpoint served over openpi's websocket policy protocol.
     ServePolicy(serve_policy::ServePolicyArgs),
     /// Train π0 on LeRobot datasets (fresh, fine-tuning, or resuming).
@@ -121,6 +124,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Sim(c) => sim::run(c),
         Command::Run(a) => run::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::Worker(a) => worker::run(a),
         Command::ServePolicy(a) => serve_policy::run(a),
         Command::Checkpoint(c) => checkpoint::run(c),
         Command::Train(a) => train::run(a),

@@ -15,9 +15,19 @@ pub struct ServeArgs {
     /// network, so pair it with --token.
     #[arg(long, default_value = "127.0.0.1:8080")]
     pub addr: SocketAddr,
-    /// Folder of the episode store (pi0.sqlite and frames/).
+    /// Folder of the episode store (pi0.sqlite and frames/; with --database, frames/ only).
     #[arg(long, default_value = "data/server")]
     pub data_dir: PathBuf,
+    /// A PostgreSQL store and queue shared with other servers and `pi0 worker`s
+    /// (`postgres://USER[:PASSWORD]@HOST[:PORT]/DB`), instead of the embedded SQLite one. Its
+    /// episodes run on whichever attached process is free, this one's --max-running runners
+    /// among them (0: none here).
+    #[arg(long, env = "PI0_DATABASE_URL", hide_env_values = true)]
+    pub database: Option<String>,
+    /// With --database: seconds without a heartbeat after which a worker counts as dead and
+    /// its episodes go back to the queue.
+    #[arg(long, default_value_t = server::DEAD_AFTER_S)]
+    pub dead_after: f64,
     /// Episodes simulated at once.
     #[arg(long, default_value_t = 2)]
     pub max_running: usize,
@@ -89,10 +99,15 @@ impl ServeArgs {
                 }
             },
         };
-        if self.max_running == 0 {
-            anyhow::bail!("--max-running must be at least 1");
+        if self.max_running == 0 && self.database.is_none() {
+            anyhow::bail!(
+                "--max-running must be at least 1 (0 is for a server in front of a --database \
+                 queue that workers run)"
+            );
         }
         let mut cfg = ServerConfig::new(self.data_dir.clone());
+        cfg.database = self.database.clone();
+        cfg.dead_after_s = super::worker::dead_after(self.dead_after)?;
         cfg.addr = self.addr;
         cfg.token = super::secret("--token/PI0_API_TOKEN", self.token.clone())?;
         cfg.token_reads = self.token_reads;
@@ -130,9 +145,9 @@ pub fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
             );
         }
         println!(
-            "pi0 server on http://{} (store in {})",
+            "pi0 server on http://{} (store {})",
             running.addr,
-            cfg.data_dir.display()
+            running.manager.store.name()
         );
         shutdown_signal().await;
         // Not println: a closed stdout (a supervisor gone, a pipe read once) must not turn the
@@ -148,7 +163,7 @@ pub fn run(a: ServeArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-async fn shutdown_signal() {
+pub(super) async fn shutdown_signal() {
     let ctrl_c = tokio::signal::ctrl_c();
     #[cfg(unix)]
     match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {

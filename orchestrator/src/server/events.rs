@@ -86,7 +86,15 @@ pub async fn events(
                 return None;
             }
             // Read the end flag before the store, so an end seen means all events are readable.
-            let ended = s.progress.as_ref().is_none_or(|p| p.borrow().1);
+            let ended = match &s.progress {
+                Some(p) => p.borrow().1,
+                // Another process of a shared store runs it: its row says when it has ended.
+                None if s.m.store.shared() => match s.m.store.episode(&s.id).await {
+                    Ok(row) => !matches!(row.status.as_str(), "queued" | "running"),
+                    Err(_) => true,
+                },
+                None => true,
+            };
             match s.m.store.events(&s.id, s.after).await {
                 Ok(evs) if !evs.is_empty() => {
                     s.buffer.extend(evs);
@@ -102,9 +110,12 @@ pub async fn events(
                 s.done = true;
                 continue;
             }
-            if let Some(p) = s.progress.as_mut() {
+            match s.progress.as_mut() {
                 // Woken by the writer; the timeout only guards against a lost wake-up.
-                let _ = tokio::time::timeout(Duration::from_secs(1), p.changed()).await;
+                Some(p) => {
+                    let _ = tokio::time::timeout(Duration::from_secs(1), p.changed()).await;
+                }
+                None => tokio::time::sleep(Duration::from_millis(250)).await,
             }
         }
     });

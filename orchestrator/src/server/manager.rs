@@ -2,6 +2,11 @@
 //! `max_running` of them simulated at once (each on a blocking thread, since an episode is CPU
 //! work), their events written to the store in order as they happen, and the live state a
 //! running episode exposes (tick, current command, a person's command queue, the stop flag).
+//!
+//! On a shared store (PostgreSQL) the queue is the database's: a submission is a `queued` row,
+//! and [`Manager::work`] takes rows for this process's runners, as `pi0 worker` does, while
+//! other processes take theirs. An episode a person drives is pinned to the server it was
+//! submitted to, where its commands are typed.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -17,7 +22,12 @@ use crate::episode_video::EpisodeVideo;
 use crate::models::Models;
 use crate::planners::PlannerSpec;
 use crate::policies::PolicySpec;
-use crate::store::{EpisodeStatus, Store};
+use crate::store::{Claimed, EpisodeStatus, QueuedEpisode, Store};
+
+/// How often a worker tells the store it is alive, and its episodes' heartbeats.
+pub const HEARTBEAT: std::time::Duration = std::time::Duration::from_secs(2);
+/// How long a queue waits between looks when it found nothing to take.
+const IDLE_POLL: std::time::Duration = std::time::Duration::from_millis(250);
 
 /// How many episodes may wait and run, and how they are recorded.
 #[derive(Debug, Clone)]
@@ -108,6 +118,17 @@ pub struct Live {
 }
 
 impl Live {
+    fn new(condition: Condition, person: Option<HumanQueue>) -> Live {
+        Live {
+            condition,
+            stop: episode::stop_flag(),
+            stopped: tokio::sync::Notify::new(),
+            person,
+            state: Mutex::new(LiveState::default()),
+            progress: watch::Sender::new((0, false)),
+        }
+    }
+
     pub fn state(&self) -> LiveState {
         let mut s = lock(&self.state).clone();
         s.pending_commands = self.person.as_ref().map_or(0, HumanQueue::pending);
@@ -156,6 +177,11 @@ pub enum SubmitError {
     Full { queued: usize },
     #[error("the server is shutting down and takes no more episodes")]
     ShuttingDown,
+    #[error(
+        "an episode a person drives runs on the server its commands are typed to, and this one \
+         runs no episodes (--max-running 0)"
+    )]
+    NoRunner,
     #[error(transparent)]
     Store(#[from] crate::store::StoreError),
 }
@@ -187,6 +213,9 @@ impl Manager {
         if self.draining.load(Ordering::SeqCst) {
             return Err(SubmitError::ShuttingDown);
         }
+        if self.store.shared() {
+            return self.enqueue(sub).await;
+        }
         let permit = self
             .slots
             .clone()
@@ -199,14 +228,7 @@ impl Manager {
             .create_episode(&id, &sub.config, &sub.policy.to_string())
             .await?;
         let person = (sub.config.condition == Condition::Human && sub.person).then(HumanQueue::new);
-        let live = Arc::new(Live {
-            condition: sub.config.condition,
-            stop: episode::stop_flag(),
-            stopped: tokio::sync::Notify::new(),
-            person,
-            state: Mutex::new(LiveState::default()),
-            progress: watch::Sender::new((0, false)),
-        });
+        let live = Arc::new(Live::new(sub.config.condition, person));
         // Checked again under the lock `stop_all` takes, so an episode is either in the list it
         // stops or refused here.
         let refused = {
@@ -224,8 +246,140 @@ impl Manager {
                 .await?;
             return Err(SubmitError::ShuttingDown);
         }
-        tokio::spawn(self.clone().drive(id.clone(), sub, live, permit));
+        tokio::spawn(self.clone().drive(id.clone(), sub, live, permit, false));
         Ok(id)
+    }
+
+    /// A submission to a shared store: a queued row for the first free worker (this server's
+    /// runners among them), or for this server's alone when a person drives it.
+    async fn enqueue(self: &Arc<Self>, sub: Submission) -> Result<String, SubmitError> {
+        let queued = self.store.queued().await?;
+        if queued >= self.cfg.max_queued as i64 {
+            return Err(SubmitError::Full {
+                queued: queued as usize,
+            });
+        }
+        let person = (sub.config.condition == Condition::Human && sub.person).then(HumanQueue::new);
+        if person.is_some() && self.cfg.max_running == 0 {
+            return Err(SubmitError::NoRunner);
+        }
+        let id = new_id();
+        let pinned = person.is_some().then(|| self.store.owner().to_string());
+        if let Some(person) = person {
+            // Registered before the row exists, so the claim finds it and a person's first
+            // commands, typed while it is queued, are kept.
+            let live = Arc::new(Live::new(sub.config.condition, Some(person)));
+            lock(&self.live).insert(id.clone(), live);
+        }
+        let stored = self
+            .store
+            .enqueue(
+                &id,
+                &QueuedEpisode {
+                    config: &sub.config,
+                    policy: sub.policy.to_string(),
+                    planner: sub.planner.as_ref().map(ToString::to_string),
+                    progress: Some(sub.progress.to_string()),
+                    pinned_to: pinned,
+                },
+            )
+            .await;
+        if let Err(e) = stored {
+            lock(&self.live).remove(&id);
+            return Err(e.into());
+        }
+        Ok(id)
+    }
+
+    /// Takes episodes from a shared store's queue, `slots` at a time, until `quit` turns true;
+    /// meanwhile tells the store every [`HEARTBEAT`] that this process is attached, and sweeps
+    /// for workers that died (silent for `dead_after_s`). Returns once nothing of it runs.
+    pub async fn work(
+        self: Arc<Self>,
+        slots: usize,
+        dead_after_s: f64,
+        mut quit: watch::Receiver<bool>,
+    ) -> anyhow::Result<()> {
+        self.store.attach(slots).await?;
+        let beat = {
+            let store = self.store.clone();
+            tokio::spawn(async move {
+                loop {
+                    tokio::time::sleep(HEARTBEAT).await;
+                    if let Err(e) = store.attach(slots).await {
+                        tracing::warn!("queue heartbeat: {e}");
+                    }
+                    match store.sweep(dead_after_s).await {
+                        Ok(s) => {
+                            for id in &s.requeued {
+                                tracing::warn!(episode = %id, "its worker stopped sending heartbeats: requeued");
+                            }
+                            for id in &s.interrupted {
+                                tracing::warn!(episode = %id, "its workers died with it too often: interrupted");
+                            }
+                        }
+                        Err(e) => tracing::warn!("sweeping for dead workers: {e}"),
+                    }
+                }
+            })
+        };
+        let runners = Arc::new(Semaphore::new(slots));
+        loop {
+            if *quit.borrow() || self.draining.load(Ordering::SeqCst) {
+                break;
+            }
+            let permit = tokio::select! {
+                p = runners.clone().acquire_owned() => p?,
+                _ = quit.changed() => break,
+            };
+            match self.store.claim().await {
+                Ok(Some(c)) => {
+                    tokio::spawn(self.clone().run_claimed(c, permit));
+                    continue;
+                }
+                Ok(None) => {}
+                Err(e) => tracing::warn!("taking an episode from the queue: {e}"),
+            }
+            drop(permit);
+            tokio::select! {
+                _ = tokio::time::sleep(IDLE_POLL) => {}
+                _ = quit.changed() => break,
+            }
+        }
+        // The running ones end in their own time (or by `stop_all`); then this process leaves.
+        while self.active() > 0 {
+            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+        }
+        beat.abort();
+        self.store.detach().await?;
+        Ok(())
+    }
+
+    /// Runs an episode taken from the queue; one that cannot even be read is stored `failed`.
+    async fn run_claimed(self: Arc<Self>, c: Claimed, permit: OwnedSemaphorePermit) {
+        let sub = match submission(&c) {
+            Ok(sub) => sub,
+            Err(e) => {
+                let why = format!("the queued episode cannot be run here: {e:#}");
+                tracing::warn!(episode = %c.id, "{why}");
+                if let Err(e) = self
+                    .store
+                    .finish_episode(&c.id, EpisodeStatus::Failed, None, Some(&why))
+                    .await
+                {
+                    tracing::error!(episode = %c.id, "storing the end of the episode: {e}");
+                }
+                return;
+            }
+        };
+        let live = {
+            let mut all = lock(&self.live);
+            all.entry(c.id.clone())
+                .or_insert_with(|| Arc::new(Live::new(sub.config.condition, None)))
+                .clone()
+        };
+        tracing::info!(episode = %c.id, attempt = c.attempts, "taken from the queue");
+        self.drive(c.id, sub, live, permit, true).await;
     }
 
     /// Refuses new episodes, asks every live one to stop and waits (up to `patience`) for them
@@ -269,8 +423,9 @@ impl Manager {
         sub: Submission,
         live: Arc<Live>,
         _slot: OwnedSemaphorePermit,
+        claimed: bool,
     ) {
-        let result = self.run_one(&id, sub, &live).await;
+        let result = self.run_one(&id, sub, &live, claimed).await;
         let (status, report, error) = match result {
             Ok(None) => (EpisodeStatus::Stopped, None, None),
             Ok(Some(report)) => {
@@ -305,20 +460,43 @@ impl Manager {
     }
 
     /// Waits for a runner, then simulates the episode; `None` if it was stopped while queued.
+    /// A `claimed` one has its runner already, and is `running` in the store.
     async fn run_one(
         &self,
         id: &str,
         sub: Submission,
         live: &Arc<Live>,
+        claimed: bool,
     ) -> anyhow::Result<Option<episode::EpisodeReport>> {
-        let _runner = tokio::select! {
-            permit = self.running.clone().acquire_owned() => permit?,
-            _ = live.stopped.notified() => return Ok(None),
+        let _runner = if claimed {
+            None
+        } else {
+            let permit = tokio::select! {
+                permit = self.running.clone().acquire_owned() => permit?,
+                _ = live.stopped.notified() => return Ok(None),
+            };
+            if live.stop.load(Ordering::Relaxed) {
+                return Ok(None);
+            }
+            self.store.set_running(id).await?;
+            Some(permit)
         };
-        if live.stop.load(Ordering::Relaxed) {
-            return Ok(None);
-        }
-        self.store.set_running(id).await?;
+        // On a shared store the episode's heartbeat says this process still runs it; its
+        // answer carries a stop asked of another server, or a sweep that gave it to another.
+        let heartbeat = self.store.shared().then(|| {
+            let (store, id, live) = (self.store.clone(), id.to_string(), live.clone());
+            tokio::spawn(async move {
+                loop {
+                    tokio::time::sleep(HEARTBEAT).await;
+                    match store.heartbeat(&id).await {
+                        Ok(true) => live.stop(),
+                        Ok(false) => {}
+                        Err(e) => tracing::warn!(episode = %id, "heartbeat: {e}"),
+                    }
+                }
+            })
+        });
+        let _heartbeat = AbortOnDrop(heartbeat);
 
         // Events go from the simulation thread to one writer, which stores them in order and
         // then tells the subscribers.
@@ -367,6 +545,49 @@ impl Manager {
             Err(join) => anyhow::bail!("the episode thread panicked: {join}"),
         }
     }
+}
+
+/// Ends a background task with the scope that started it.
+struct AbortOnDrop(Option<tokio::task::JoinHandle<()>>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        if let Some(t) = &self.0 {
+            t.abort();
+        }
+    }
+}
+
+/// A queued row as the submission it was made from.
+fn submission(c: &Claimed) -> anyhow::Result<Submission> {
+    let config: EpisodeConfig =
+        serde_json::from_str(&c.config_json).map_err(|e| anyhow::anyhow!("its config: {e}"))?;
+    let policy: PolicySpec = c
+        .policy
+        .parse()
+        .map_err(|e| anyhow::anyhow!("its policy: {e}"))?;
+    let planner: Option<PlannerSpec> = c
+        .planner
+        .as_deref()
+        .map(|p| p.parse().map_err(|e| anyhow::anyhow!("its planner: {e}")))
+        .transpose()?;
+    let progress = match c.progress.as_deref() {
+        Some(p) => p
+            .parse()
+            .map_err(|e| anyhow::anyhow!("its progress judge: {e}"))?,
+        None => crate::planners::ProgressSpec::default_for(
+            config.condition,
+            planner.as_ref().unwrap_or(&PlannerSpec::Oracle),
+        ),
+    };
+    Ok(Submission {
+        // Only the server it is pinned to takes a person's episode, with that person's queue.
+        person: false,
+        config,
+        policy,
+        planner,
+        progress,
+    })
 }
 
 /// The observer of a server-run episode: events to the writer and the live state, frames to PNG
@@ -433,7 +654,7 @@ impl EpisodeObserver for Recorder {
 }
 
 /// Episode ids: time-ordered and unguessable enough for a lab server ("ep_18c2f3a1b_7f3a9c").
-fn new_id() -> String {
+pub fn new_id() -> String {
     use rand::Rng;
     let ms = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)

@@ -23,6 +23,7 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Router;
 use low_level::serving::listen;
+use tokio::sync::watch;
 use tower_http::timeout::TimeoutLayer;
 
 pub use error::ApiError;
@@ -42,10 +43,19 @@ pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
 /// connections get [`listen::Limits::drain`]; together they stay within the documented 20 s.
 pub const EPISODE_PATIENCE: Duration = Duration::from_secs(15);
 
+/// Seconds without a heartbeat (sent every [`manager::HEARTBEAT`]) after which a worker of a
+/// shared store counts as dead and its episodes are requeued.
+pub const DEAD_AFTER_S: f64 = 15.0;
+
 #[derive(Debug, Clone)]
 pub struct ServerConfig {
     pub addr: SocketAddr,
+    /// The embedded store's folder, and the camera frames' under any store.
     pub data_dir: PathBuf,
+    /// A shared PostgreSQL store and queue (`postgres://…`) instead of the embedded SQLite one.
+    pub database: Option<String>,
+    /// On a shared store, seconds without a heartbeat after which a worker counts as dead.
+    pub dead_after_s: f64,
     pub manager: ManagerConfig,
     /// Guards the mutating routes when set.
     pub token: Option<String>,
@@ -61,6 +71,8 @@ impl ServerConfig {
         ServerConfig {
             addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
             data_dir,
+            database: None,
+            dead_after_s: DEAD_AFTER_S,
             manager: ManagerConfig {
                 max_running: 2,
                 max_queued: 16,
@@ -206,8 +218,19 @@ impl Running {
 
 /// Opens the store, binds and serves until `shutdown` is called (or the returned task ends).
 pub async fn start(cfg: ServerConfig) -> anyhow::Result<Running> {
-    let store = Store::open(&cfg.data_dir).await?;
+    let store = Store::open_either(cfg.database.as_deref(), &cfg.data_dir).await?;
     let manager = Manager::new(store, cfg.manager.clone());
+    // On a shared store this server's runners take episodes from the queue like any worker's.
+    let (quit, quit_rx) = watch::channel(false);
+    let worker = (manager.store.shared() && cfg.manager.max_running > 0).then(|| {
+        let m = manager.clone();
+        let (slots, dead_after) = (cfg.manager.max_running, cfg.dead_after_s);
+        tokio::spawn(async move {
+            if let Err(e) = m.work(slots, dead_after, quit_rx).await {
+                tracing::error!("the queue's runners stopped: {e:#}");
+            }
+        })
+    });
     let listener = tokio::net::TcpListener::bind(cfg.addr)
         .await
         .map_err(|e| anyhow::anyhow!("binding {}: {e}", cfg.addr))?;
@@ -220,8 +243,12 @@ pub async fn start(cfg: ServerConfig) -> anyhow::Result<Running> {
         // Connections stay open while the episodes stop, so their event streams see the end.
         listen::serve(listener, app, limits, async move {
             let _ = rx.await;
+            let _ = quit.send(true);
             // Live episodes end as `stopped` with their reports, rather than `interrupted`.
             m.stop_all(EPISODE_PATIENCE).await;
+            if let Some(w) = worker {
+                let _ = w.await;
+            }
         })
         .await
     });

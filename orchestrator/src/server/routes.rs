@@ -156,6 +156,7 @@ pub async fn submit(
             "shutting_down",
             e.to_string(),
         ),
+        SubmitError::NoRunner => ApiError::conflict(e.to_string()),
         SubmitError::Store(s) => s.into(),
     })?;
     let body = json!({
@@ -354,6 +355,27 @@ pub async fn stop(State(m): State<AppState>, Path(id): Path<String>) -> Result<R
             Ok((
                 StatusCode::ACCEPTED,
                 Json(json!({"id": id, "status": "stopping"})),
+            )
+                .into_response())
+        }
+        // Run by another process of a shared store: queued ones stop at once, running ones at
+        // their worker's next heartbeat.
+        None if m.store.shared() => {
+            let before = m.store.episode(&id).await?.status;
+            if !matches!(before.as_str(), "queued" | "running") {
+                return Err(ApiError::conflict(format!(
+                    "episode {id} is already {before}"
+                )));
+            }
+            let status = m.store.request_stop(&id).await?;
+            let status = if status == "running" {
+                "stopping"
+            } else {
+                status.as_str()
+            };
+            Ok((
+                StatusCode::ACCEPTED,
+                Json(json!({"id": id, "status": status})),
             )
                 .into_response())
         }
