@@ -16,10 +16,12 @@ log() { printf '[setup] %s\n' "$*" >&2; }
 # Mesa's software EGL for the offscreen renderer; DejaVu for the text in `pi0 eval`'s chart;
 # Chromium for the test that loads the server's web page headless; FFmpeg's libraries (with
 # libx264, SVT-AV1 and dav1d) for episode videos and lerobot's video datasets, and libclang for
-# the bindings the ffmpeg crate generates against them.
+# the bindings the ffmpeg crate generates against them; PostgreSQL's server for the tests of the
+# shared store and work queue (they start their own on loopback; none is left running).
 need_pkgs=()
 for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core chromium \
-  libavcodec-dev libavformat-dev libavutil-dev libswscale-dev libclang-dev pkg-config; do
+  libavcodec-dev libavformat-dev libavutil-dev libswscale-dev libclang-dev pkg-config \
+  postgresql; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need_pkgs+=("$pkg")
 done
 if [ ${#need_pkgs[@]} -gt 0 ]; then

@@ -675,6 +675,8 @@ pub fn write(r: &EvalResults, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
             .iter()
             .filter(|e| e.task == c.task && e.condition == c.condition)
             .filter(|e| e.end != Some(EndReason::Completed))
+            // Episodes run by a queue's workers keep their frames there.
+            .filter(|e| e.last_frame.is_some())
             .collect();
         if failed.is_empty() {
             continue;

@@ -33,6 +33,7 @@ pub struct EvalArgs {
     jobs: Option<usize>,
     /// Queue the episodes on a shared PostgreSQL store (`postgres://…`) for the `pi0 worker`s
     /// attached to it, here or on other machines, instead of simulating them in this process.
+    /// The camera frames stay with the workers, so it writes no failures contact sheet.
     #[arg(long, env = "PI0_DATABASE_URL", hide_env_values = true)]
     database: Option<String>,
     /// Folder for results.json, results.md and results.png.
