@@ -186,15 +186,19 @@ impl Policy {
             }
             lerobot
         };
-        let tok = dir.join("tokenizer.json");
-        if !tok.is_file() {
-            tracing::warn!(
-                "{} has no tokenizer.json: the policy will refuse prompts (put PaliGemma's \
-                 tokenizer.json there for a lerobot checkpoint)",
+        let tok = crate::transforms::tokenize::for_checkpoint(dir, model.cfg.vocab_size);
+        match &tok {
+            None => tracing::warn!(
+                "{} has no tokenizer.json: the policy will refuse prompts (a model with \
+                 PaliGemma's vocabulary uses the one scripts/setup.sh installs)",
                 dir.display()
-            );
+            ),
+            Some(t) if !t.starts_with(dir) => {
+                tracing::info!("{}: prompts tokenized with {}", dir.display(), t.display())
+            }
+            Some(_) => {}
         }
-        Policy::with_norm(model, norm, tok.is_file().then_some(tok.as_path()))
+        Policy::with_norm(model, norm, tok.as_deref())
     }
 
     /// Writes the project's checkpoint layout, whose `norm_stats.json` (openpi's) holds z-score
