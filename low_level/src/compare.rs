@@ -14,6 +14,8 @@ pub fn max_abs_diff(name: &str, got: &Tensor, want: &Tensor) -> Result<f32> {
             want.dims()
         )));
     }
+    // Host-side preprocessing is compared with goldens that may live on a GPU.
+    let got = got.to_device(want.device())?;
     let d: Vec<f64> = (got.to_dtype(DType::F64)? - want.to_dtype(DType::F64)?)?
         .abs()?
         .flatten_all()?

@@ -34,7 +34,8 @@ fn load_st(path: &Path) -> Result<HashMap<String, Tensor>> {
             path.display()
         )));
     }
-    Ok(candle_core::safetensors::load(path, &Device::Cpu)?)
+    // On the device the check runs on (`--device`), so a GPU's kernels are what is compared.
+    Ok(candle_core::safetensors::load(path, &crate::device::default())?)
 }
 
 impl Golden {
@@ -43,7 +44,7 @@ impl Golden {
         let model = checkpoint::load_model_with_sizes(
             &dir.join("policy"),
             hf.is_file().then_some(hf.as_path()),
-            &Device::Cpu,
+            &crate::device::default(),
         )?;
         let mut model = match std::env::var("PI0_REFERENCE_F64") {
             Ok(_) => model.with_compute_dtype(DType::F64)?,
@@ -122,7 +123,7 @@ impl Golden {
             images.push(Tensor::from_vec(
                 batch,
                 (b, 3, cfg.image_size, cfg.image_size),
-                &Device::Cpu,
+                &crate::device::default(),
             )?);
         }
         let raw: Vec<Vec<f32>> = self.input("state_raw")?.to_vec2()?;
@@ -135,7 +136,7 @@ impl Golden {
             image_masks: vec![vec![true; b]; n_cam],
             tokens: self.input("lang_tokens")?.to_dtype(DType::U32)?,
             token_masks: self.flags("lang_masks")?,
-            state: Tensor::from_vec(state, (b, cfg.max_state_dim), &Device::Cpu)?,
+            state: Tensor::from_vec(state, (b, cfg.max_state_dim), &crate::device::default())?,
         })
     }
 

@@ -315,7 +315,7 @@ impl Manager {
                                 tracing::warn!(episode = %id, "its worker stopped sending heartbeats: requeued");
                             }
                             for id in &s.interrupted {
-                                tracing::warn!(episode = %id, "its workers died with it too often: interrupted");
+                                tracing::warn!(episode = %id, "given up by the sweep (its error says why): interrupted");
                             }
                         }
                         Err(e) => tracing::warn!("sweeping for dead workers: {e}"),
@@ -346,10 +346,9 @@ impl Manager {
                 _ = quit.changed() => break,
             }
         }
-        // The running ones end in their own time (or by `stop_all`); then this process leaves.
-        while self.active() > 0 {
-            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
-        }
+        // The running ones end in their own time (or by `stop_all`), each giving back its
+        // runner; then this process leaves.
+        let _all = runners.acquire_many(slots as u32).await?;
         beat.abort();
         self.store.detach().await?;
         Ok(())
@@ -413,6 +412,8 @@ impl Manager {
                 Ok(false) => {} // it ended, and was stored, just now
                 Err(e) => tracing::error!(episode = %id, "storing the end of the episode: {e}"),
             }
+            // A person's episode still in a shared queue has no task that would remove it.
+            lock(&self.live).remove(&id);
             live.progress.send_modify(|p| p.1 = true);
         }
     }

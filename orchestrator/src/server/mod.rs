@@ -222,7 +222,13 @@ pub async fn start(cfg: ServerConfig) -> anyhow::Result<Running> {
     let manager = Manager::new(store, cfg.manager.clone());
     // On a shared store this server's runners take episodes from the queue like any worker's.
     let (quit, quit_rx) = watch::channel(false);
-    let worker = (manager.store.shared() && cfg.manager.max_running > 0).then(|| {
+    let runs_queue = manager.store.shared() && cfg.manager.max_running > 0;
+    if runs_queue {
+        // Attached before the first request, so a person's episode pinned here is never
+        // taken for an orphan by another process's sweep.
+        manager.store.attach(cfg.manager.max_running).await?;
+    }
+    let worker = runs_queue.then(|| {
         let m = manager.clone();
         let (slots, dead_after) = (cfg.manager.max_running, cfg.dead_after_s);
         tokio::spawn(async move {
