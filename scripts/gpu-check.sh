@@ -17,7 +17,13 @@ mkdir -p "$out"
 log() { printf '[gpu-check] %s\n' "$*" >&2; }
 
 if [ -z "${PI0_BIN:-}" ]; then
-  command -v nvcc >/dev/null || log "no nvcc on PATH: the cuda build will fail"
+  # Kernels for this machine's GPU generation (9.0 -> 90), unless told.
+  if [ -z "${CUDA_COMPUTE_CAP:-}" ]; then
+    cap="$(nvidia-smi --query-gpu=compute_cap --format=csv,noheader 2>/dev/null | head -1 | tr -d .)"
+    [ -z "$cap" ] || export CUDA_COMPUTE_CAP="$cap"
+  fi
+  # nvcc from PyPI when the machine has none (scripts/cuda-toolkit.sh).
+  command -v nvcc >/dev/null || eval "$(scripts/cuda-toolkit.sh)"
   log "building pi0 with --features cuda"
   cargo build --release --features cuda -p orchestrator 2>"$out/build.log" || {
     log "the cuda build failed (see $out/build.log)"; }
