@@ -22,7 +22,10 @@ fn ids(t: &tokenizers::Tokenizer, text: &str) -> Vec<u32> {
 fn paligemma_is_gemma_plus_its_location_and_segmentation_tokens() {
     let pali = tokenizers::Tokenizer::from_file(installed()).unwrap();
     let gemma = tokenizers::Tokenizer::from_file(
-        installed().parent().unwrap().join("../gemma/tokenizer.json"),
+        installed()
+            .parent()
+            .unwrap()
+            .join("../gemma/tokenizer.json"),
     )
     .unwrap();
     assert_eq!(pali.get_vocab_size(true), PALIGEMMA_VOCAB);
@@ -41,12 +44,19 @@ fn paligemma_is_gemma_plus_its_location_and_segmentation_tokens() {
     }
     // Text is tokenized as Gemma does it, "\n" is Gemma's 108, and a prompt that spells a
     // location token gets its one id.
-    for prompt in ["pick up the blue cup\n", "bus the table\n", "Put the yellow bowl in the dish bin!\n"] {
+    for prompt in [
+        "pick up the blue cup\n",
+        "bus the table\n",
+        "Put the yellow bowl in the dish bin!\n",
+    ] {
         assert_eq!(ids(&pali, prompt), ids(&gemma, prompt), "{prompt:?}");
         assert_eq!(ids(&pali, prompt)[0], 2, "<bos> first");
         assert_eq!(*ids(&pali, prompt).last().unwrap(), 108, "\\n last");
     }
-    let located = ids(&pali, "detect blue cup\n<loc0100><loc0200><loc0300><loc0400> blue cup");
+    let located = ids(
+        &pali,
+        "detect blue cup\n<loc0100><loc0200><loc0300><loc0400> blue cup",
+    );
     let locs: Vec<u32> = located.iter().copied().filter(|&i| i >= 256_000).collect();
     assert_eq!(locs, [256_100, 256_200, 256_300, 256_400]);
     let text = pali.decode(&located, true).unwrap();

@@ -35,7 +35,10 @@ fn load_st(path: &Path) -> Result<HashMap<String, Tensor>> {
         )));
     }
     // On the device the check runs on (`--device`), so a GPU's kernels are what is compared.
-    Ok(candle_core::safetensors::load(path, &crate::device::default())?)
+    Ok(candle_core::safetensors::load(
+        path,
+        &crate::device::default(),
+    )?)
 }
 
 impl Golden {
