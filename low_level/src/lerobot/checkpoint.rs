@@ -70,9 +70,8 @@ pub fn load_model_with_sizes(
     Ok(model)
 }
 
-/// Writes a checkpoint folder: `model.safetensors` in lerobot's key names (with the `model.`
-/// prefix, and `paligemma.lm_head.weight` as a copy of the token embedding so lerobot's loader
-/// finds what it copies from), `config.json`, and the optional norm stats and tokenizer.
+/// Writes a checkpoint folder: `model.safetensors` ([`save_weights`]), `config.json`, and the
+/// optional norm stats and tokenizer.
 pub fn save(
     dir: &Path,
     model: &Pi0Model,
@@ -80,18 +79,7 @@ pub fn save(
     tokenizer_json: Option<&Path>,
 ) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let mut tensors: HashMap<String, Tensor> = HashMap::new();
-    for (k, t) in model.params()? {
-        if k == format!("{}embed_tokens.weight", keys::LM) {
-            tensors.insert(
-                format!("{}{}", keys::MODEL_PREFIX, keys::LM_HEAD),
-                t.contiguous()?,
-            );
-        }
-        tensors.insert(format!("{}{k}", keys::MODEL_PREFIX), t.contiguous()?);
-    }
-    let st = dir.join("model.safetensors");
-    candle_core::safetensors::save(&tensors, &st)?;
+    save_weights(&dir.join("model.safetensors"), model)?;
     let cfg_path = dir.join("config.json");
     let text = serde_json::to_string_pretty(&model.cfg).map_err(|e| Error::json(&cfg_path, e))?;
     std::fs::write(&cfg_path, text).map_err(|e| Error::io(&cfg_path, e))?;
@@ -105,4 +93,27 @@ pub fn save(
         }
     }
     Ok(())
+}
+
+/// Writes the weights in lerobot's key names, with the `model.` prefix, and
+/// `paligemma.lm_head.weight` as a copy of the token embedding so lerobot's loader finds what it
+/// copies from.
+pub fn save_weights(path: &Path, model: &Pi0Model) -> Result<()> {
+    candle_core::safetensors::save(&lerobot_tensors(model)?, path)?;
+    Ok(())
+}
+
+/// The tensors [`save_weights`] writes, by their lerobot key names.
+pub fn lerobot_tensors(model: &Pi0Model) -> Result<HashMap<String, Tensor>> {
+    let mut tensors: HashMap<String, Tensor> = HashMap::new();
+    for (k, t) in model.params()? {
+        if k == format!("{}embed_tokens.weight", keys::LM) {
+            tensors.insert(
+                format!("{}{}", keys::MODEL_PREFIX, keys::LM_HEAD),
+                t.contiguous()?,
+            );
+        }
+        tensors.insert(format!("{}{k}", keys::MODEL_PREFIX), t.contiguous()?);
+    }
+    Ok(tensors)
 }

@@ -60,6 +60,52 @@ impl Observation {
     }
 }
 
+impl Observation {
+    /// An observation kept as files, the form `tools/check_lerobot_export.py` reads too: one
+    /// `<camera>.png` per camera present (any size) and `observation.json` holding
+    /// `{"state": [...], "prompt": "..."}`. `cameras` are the names to look for.
+    pub fn from_folder(dir: &Path, cameras: &[String]) -> Result<Observation> {
+        let path = dir.join("observation.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        #[derive(serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Fields {
+            state: Vec<f32>,
+            prompt: String,
+        }
+        let f: Fields = serde_json::from_str(&text).map_err(|e| Error::json(&path, e))?;
+        let mut images = BTreeMap::new();
+        for cam in cameras {
+            let png = dir.join(format!("{cam}.png"));
+            if !png.is_file() {
+                continue;
+            }
+            let bytes = std::fs::read(&png).map_err(|e| Error::io(&png, e))?;
+            let (data, (h, w)) = crate::lerobot::dataset::decode_png(&bytes)
+                .map_err(|e| Error::Input(format!("{}: {e}", png.display())))?;
+            images.insert(
+                cam.clone(),
+                Image::U8 {
+                    height: h as usize,
+                    width: w as usize,
+                    data,
+                },
+            );
+        }
+        if images.is_empty() {
+            return Err(Error::Input(format!(
+                "{} holds no image of the cameras {cameras:?} (`<camera>.png`)",
+                dir.display()
+            )));
+        }
+        Ok(Observation {
+            images,
+            state: f.state,
+            prompt: f.prompt,
+        })
+    }
+}
+
 /// H actions of `action_dim` each, in the robot's units.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ActionChunk {
@@ -219,6 +265,11 @@ impl Policy {
             self.norm_stats.as_ref(),
             self.tokenizer_path.as_deref(),
         )
+    }
+
+    /// The `tokenizer.json` the prompts are tokenized with.
+    pub fn tokenizer_path(&self) -> Option<&Path> {
+        self.tokenizer_path.as_deref()
     }
 
     /// Refuses a prompt longer than the model's token budget (which `infer` would truncate).

@@ -78,12 +78,20 @@ pub fn init_random(
         WeightDtype::F32
     };
     let device = candle_core::Device::Cpu;
-    let model = Pi0Model::new(&cfg, &mut RandomSource::new(seed, dtype, &device))?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     // Trained beside the folder, then copied in by `save` with the rest.
     let tok = out.join(".tokenizer.trained.json");
     let corpus = command_corpus();
     low_level::transforms::tokenize::train_word_level(&corpus, &tok)?;
+    // The tiny preset's 8 token slots are a unit-test size; a checkpoint for this robot takes
+    // its longest command (token slots hold no weights, so this changes no parameter).
+    if preset == "tiny" {
+        let counter = low_level::transforms::tokenize::PromptTokenizer::from_file(&tok, usize::MAX)?;
+        for c in &corpus {
+            cfg.max_token_len = cfg.max_token_len.max(counter.count(c)?);
+        }
+    }
+    let model = Pi0Model::new(&cfg, &mut RandomSource::new(seed, dtype, &device))?;
     let policy = Policy::new(model, None, Some(&tok))?;
     if let Some(Err(e)) = corpus
         .iter()

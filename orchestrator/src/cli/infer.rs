@@ -1,5 +1,5 @@
 //! `pi0 infer`: one action chunk from a checkpoint (ours or a lerobot `PI0Policy` folder) for
-//! one recorded frame, from a fixed noise when one is given. The noise is an `.npy` of shape
+//! one recorded frame or an observation kept as files, from a fixed noise when one is given. The noise is an `.npy` of shape
 //! `[chunk_size, max_action_dim]` (a leading 1 allowed), in the model's normalised action space:
 //! the array lerobot's `predict_action_chunk(batch, noise=...)` takes, so the same frame and
 //! noise can be run through both and compared number for number.
@@ -20,11 +20,16 @@ pub struct InferArgs {
     #[arg(long, default_value = "checkpoints/pi0")]
     checkpoint: PathBuf,
     /// The LeRobot dataset holding the frame.
-    #[arg(long)]
-    data: PathBuf,
+    #[arg(long, required_unless_present = "observation", conflicts_with = "observation")]
+    data: Option<PathBuf>,
     /// The frame's global index in the dataset.
     #[arg(long, default_value_t = 0)]
     frame: usize,
+    /// An observation kept as files instead of a dataset frame: `<camera>.png` per camera
+    /// and `observation.json` (`{"state": [...], "prompt": "..."}`), as
+    /// `tools/check_lerobot_export.py` reads it.
+    #[arg(long)]
+    observation: Option<PathBuf>,
     /// The command; by default the frame's segment annotation (its task where it has none).
     #[arg(long)]
     prompt: Option<String>,
@@ -78,10 +83,20 @@ fn read_noise(path: &std::path::Path, h: usize, d: usize) -> anyhow::Result<Vec<
 pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
     let policy = low_level::Policy::load(&a.checkpoint, &low_level::device::default())
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
-    let ds =
-        LeRobotDataset::open(&a.data).map_err(|e| anyhow::anyhow!("{}: {e}", a.data.display()))?;
-    let mut obs = low_level::Observation::from_frame(&ds, a.frame)
-        .with_context(|| a.data.display().to_string())?;
+    let (mut obs, source) = match (&a.data, &a.observation) {
+        (Some(data), _) => {
+            let ds = LeRobotDataset::open(data)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", data.display()))?;
+            let obs = low_level::Observation::from_frame(&ds, a.frame)
+                .with_context(|| data.display().to_string())?;
+            (obs, format!("frame {} of {}", a.frame, data.display()))
+        }
+        (None, Some(dir)) => {
+            let obs = low_level::Observation::from_folder(dir, &policy.model.cfg.cameras)?;
+            (obs, dir.display().to_string())
+        }
+        (None, None) => anyhow::bail!("give --data (with --frame) or --observation"),
+    };
     if let Some(p) = &a.prompt {
         obs.prompt = p.clone();
     }
@@ -104,7 +119,7 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
     }
     let chunk = policy
         .infer(&obs, Some(&noise))
-        .with_context(|| format!("frame {} of {}", a.frame, a.data.display()))?;
+        .with_context(|| source.clone())?;
     if let Some(p) = &a.out {
         let rows = chunk.actions.len();
         let flat: Vec<f32> = chunk.actions.iter().flatten().copied().collect();
@@ -115,8 +130,7 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
     }
     let report = serde_json::json!({
         "checkpoint": a.checkpoint,
-        "data": a.data,
-        "frame": a.frame,
+        "observation": source,
         "prompt": obs.prompt,
         "noise": noise_from,
         "actions": chunk.actions,

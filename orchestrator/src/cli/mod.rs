@@ -13,6 +13,7 @@ mod eval;
 mod eval_actions;
 mod eval_planner;
 mod eval_vlm;
+mod export;
 mod infer;
 mod mixture;
 mod pretrain_vlm;
@@ -96,6 +97,9 @@ enum Command {
     PretrainVlm(pretrain_vlm::PretrainVlmArgs),
     /// Score a pre-trained VLM per skill on a held-out mixture.
     EvalVlm(eval_vlm::EvalVlmArgs),
+    /// Write a checkpoint in another project's layout (lerobot's `PI0Policy`).
+    #[command(subcommand)]
+    Export(export::ExportCommand),
     /// Inspect LeRobot datasets.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
@@ -144,5 +148,6 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Mixture(a) => mixture::run(a),
         Command::PretrainVlm(a) => pretrain_vlm::run(a),
         Command::EvalVlm(a) => eval_vlm::run(a),
+        Command::Export(c) => export::run(c),
     }
 }
