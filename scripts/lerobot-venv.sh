@@ -41,10 +41,10 @@ if [ ! -x "$prefix/bin/python3.13" ]; then
     tail -40 "$tmp/build.log" >&2; log "the CPython build failed"; exit 1; }
 fi
 
-if ! "$venv/bin/python" -c "import lerobot.policies.pi0, torch" 2>/dev/null; then
-  log "installing lerobot[pi]==0.6.1 and torch==2.11.0 into $venv"
+if ! "$venv/bin/python" -c "import lerobot.policies.pi0, lerobot.datasets.lerobot_dataset, datasets, torch" 2>/dev/null; then
+  log "installing lerobot[pi,dataset]==0.6.1 and torch==2.11.0 into $venv"
   "$prefix/bin/python3.13" -m venv "$venv"
   "$venv/bin/pip" install --quiet --upgrade pip
-  "$venv/bin/pip" install --quiet "lerobot[pi]==0.6.1" torch==2.11.0
+  "$venv/bin/pip" install --quiet "lerobot[pi,dataset]==0.6.1" torch==2.11.0
 fi
 log "ready: $venv/bin/python ($("$venv/bin/python" -c 'import lerobot, torch; print("lerobot", lerobot.__version__, "torch", torch.__version__)'))"

@@ -857,3 +857,57 @@ fn video_datasets_write_and_read_back_at_their_timestamps() {
         .to_string();
     assert!(e.contains("use h264"), "{e}");
 }
+
+/// A dataset lerobot 0.6.1 wrote itself with `LeRobotDataset.create(use_videos=True)` (its
+/// default AV1, both episodes in one MP4 per camera, so the second starts at its
+/// `from_timestamp`), and frames as lerobot's own reader decoded them
+/// (`tools/make_lerobot_video_dataset.py`, the fixtures `tests/data/lerobot_video{,-expected}`).
+#[test]
+fn a_video_dataset_lerobot_wrote_reads_as_lerobot_reads_it() {
+    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
+    let ds = LeRobotDataset::open(&data.join("lerobot_video")).unwrap();
+    let expected: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(data.join("lerobot_video-expected/rows.json")).unwrap(),
+    )
+    .unwrap();
+    let rows = expected["rows"].as_array().unwrap();
+    assert_eq!(ds.len(), rows.len());
+    assert_eq!(ds.episodes.len(), 2);
+    for (i, row) in rows.iter().enumerate() {
+        assert_eq!(ds.episode_of(i).episode_index as u64, row["episode_index"]);
+        assert_eq!(ds.task(i), row["task"]);
+        assert!((ds.timestamp(i) as f64 - row["timestamp"].as_f64().unwrap()).abs() < 1e-6);
+        let state: Vec<f32> = serde_json::from_value(row["state"].clone()).unwrap();
+        assert_eq!(ds.state(i), &state[..], "row {i}");
+    }
+    let mut compared = 0;
+    for (c, key) in ds.image_keys().to_vec().iter().enumerate() {
+        let cam = key.strip_prefix("observation.images.").unwrap();
+        for i in 0..ds.len() {
+            let png = data.join(format!("lerobot_video-expected/frame{i:02}_{cam}.png"));
+            if !png.is_file() {
+                continue;
+            }
+            let (want, _) =
+                low_level::lerobot::dataset::decode_png(&std::fs::read(&png).unwrap()).unwrap();
+            let (got, (h, w)) = ds.image(c, i).unwrap();
+            assert_eq!((h, w), (64, 64));
+            // Both decode the same AV1 frames (seen here: identical); FFmpeg builds may round the
+            // YUV-to-RGB step differently by a level or two.
+            let diff = |a: &[u8], b: &[u8]| {
+                a.iter()
+                    .zip(b)
+                    .map(|(x, y)| (*x as i32 - *y as i32).abs())
+                    .max()
+                    .unwrap()
+            };
+            let worst = diff(&got, &want);
+            assert!(worst <= 2, "frame {i} {cam}: off by up to {worst}");
+            // The square moves 4 px a frame: a neighbouring frame is far off.
+            let (next, _) = ds.image(c, (i + 1) % ds.len()).unwrap();
+            assert!(diff(&next, &want) > 100, "frame {i} {cam} looks like its neighbour");
+            compared += 1;
+        }
+    }
+    assert_eq!(compared, 10);
+}

@@ -86,3 +86,36 @@ fn a_real_vocabulary_checkpoint_without_a_tokenizer_gets_paligemmas() {
     assert_eq!(tokens.ids[n - 1], 108);
     assert!(tokens.ids[n..].iter().all(|&i| i == 0));
 }
+
+/// The ids and masks lerobot 0.6.1's π0 preprocessing (`Pi0NewLineProcessor`, then its
+/// `TokenizerProcessorStep`: right padding, truncation) gave for the same tokenizer file and
+/// prompts (`tools/make_tokenizer_fixture.py`, fixture `tests/data/paligemma_tokens.json`).
+#[test]
+fn prompts_tokenize_as_lerobots_preprocessing_tokenizes_them() {
+    let fixture: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/paligemma_tokens.json"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    let max_len = fixture["max_length"].as_u64().unwrap() as usize;
+    let tok = PromptTokenizer::from_file(&installed(), max_len).unwrap();
+    let cases = fixture["cases"].as_array().unwrap();
+    assert!(cases.len() >= 10);
+    let mut truncated = 0;
+    for case in cases {
+        let prompt = case["prompt"].as_str().unwrap();
+        let want_ids: Vec<u32> = serde_json::from_value(case["ids"].clone()).unwrap();
+        let want_mask: Vec<u8> = serde_json::from_value(case["mask"].clone()).unwrap();
+        let got = tok.encode(prompt).unwrap();
+        assert_eq!(got.ids, want_ids, "{prompt:?}");
+        assert_eq!(
+            got.mask,
+            want_mask.iter().map(|&m| m == 1).collect::<Vec<_>>(),
+            "{prompt:?}"
+        );
+        truncated += usize::from(tok.count(prompt).unwrap() > max_len);
+    }
+    assert_eq!(truncated, 1, "one prompt is longer than the budget");
+}

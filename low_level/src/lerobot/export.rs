@@ -30,7 +30,7 @@ use crate::transforms::tokenize::PALIGEMMA_VOCAB;
 pub const LEROBOT_POSTPROCESSOR: &str = "policy_postprocessor.json";
 /// The action expert's unused output head in lerobot's model (without the `model.` prefix).
 const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
-/// The tokenizer lerobot's π0 names when the vocabulary is PaliGemma's.
+/// The tokenizer lerobot's π0 names (from the hub), for a policy without a tokenizer file.
 pub const PALIGEMMA_TOKENIZER_NAME: &str = "google/paligemma-3b-pt-224";
 
 /// What [`export`] wrote.
@@ -73,12 +73,16 @@ pub fn export(policy: &Policy, out: &Path, action_names: Option<&[String]>) -> R
     };
 
     let lerobot_sizes = has_lerobot_sizes(cfg);
-    let tokenizer_name = if cfg.vocab_size == PALIGEMMA_VOCAB {
-        PALIGEMMA_TOKENIZER_NAME.to_string()
-    } else {
-        // A vocabulary of the project's own: the tokenizer is this folder's.
-        let abs = std::fs::canonicalize(out).map_err(|e| Error::io(out, e))?;
-        abs.to_string_lossy().into_owned()
+    // The tokenizer step loads the folder's own copy of the policy's tokenizer (offline, and
+    // right for a vocabulary of the project's own); lerobot's hub name only when there is none.
+    // transformers takes a folder by its path, so the step names it absolutely; a folder moved
+    // later loads with `preprocessor_overrides={"tokenizer_processor": {"tokenizer_name": DIR}}`.
+    let tokenizer_name = match policy.tokenizer_path() {
+        Some(_) => {
+            let abs = std::fs::canonicalize(out).map_err(|e| Error::io(out, e))?;
+            abs.to_string_lossy().into_owned()
+        }
+        None => PALIGEMMA_TOKENIZER_NAME.to_string(),
     };
     write_json(
         &mut files,

@@ -41,16 +41,18 @@ impl NormStats {
     /// `<feature>.<stat>` tensors of its `state_file`.
     pub fn from_lerobot_processor(dir: &Path) -> Result<Option<(NormStats, NormMode, NormMode)>> {
         let steps = crate::lerobot::processor::lerobot_processor_steps(dir)?;
-        crate::lerobot::processor::lerobot_step(&steps, "normalizer_processor")
-            .map(|step| Self::from_lerobot_normalizer(dir, step))
-            .transpose()
+        match crate::lerobot::processor::lerobot_step(&steps, "normalizer_processor") {
+            Some(step) => Self::from_lerobot_normalizer(dir, step),
+            None => Ok(None),
+        }
     }
 
-    /// [`NormStats::from_lerobot_processor`] for its `normalizer_processor` step, already read.
+    /// [`NormStats::from_lerobot_processor`] for its `normalizer_processor` step, already read:
+    /// none when the step normalizes neither the state nor the actions and so keeps no state.
     pub fn from_lerobot_normalizer(
         dir: &Path,
         step: &serde_json::Value,
-    ) -> Result<(NormStats, NormMode, NormMode)> {
+    ) -> Result<Option<(NormStats, NormMode, NormMode)>> {
         let path = dir.join(crate::lerobot::processor::LEROBOT_PREPROCESSOR);
         let bad = |what: String| Error::Config(format!("{}: {what}", path.display()));
         let config = &step["config"];
@@ -85,9 +87,17 @@ impl NormStats {
             feature("STATE", "observation.state"),
             feature("ACTION", "action"),
         );
-        let file = step["state_file"]
-            .as_str()
-            .ok_or_else(|| bad("the normalizer step names no `state_file`".into()))?;
+        let identity = NormMode::Identity;
+        let file = match step["state_file"].as_str() {
+            Some(f) => f,
+            None if (state_mode, action_mode) == (identity, identity) => return Ok(None),
+            None => {
+                return Err(bad(format!(
+                    "the normalizer step names no `state_file`, but normalizes the state as \
+                     {state_mode:?} and the actions as {action_mode:?}"
+                )))
+            }
+        };
         let st_path = dir.join(file);
         if !st_path.is_file() {
             return Err(bad(format!(
@@ -135,6 +145,6 @@ impl NormStats {
             state: stats(&state_key, state_mode)?,
             actions: stats(&action_key, action_mode)?,
         };
-        Ok((ns, state_mode, action_mode))
+        Ok(Some((ns, state_mode, action_mode)))
     }
 }

@@ -220,9 +220,10 @@ impl Policy {
                 NormMode::MeanStd,
             ))
         } else {
-            let lerobot = step("normalizer_processor")
-                .map(|s| NormStats::from_lerobot_normalizer(dir, s))
-                .transpose()?;
+            let lerobot = match step("normalizer_processor") {
+                Some(s) => NormStats::from_lerobot_normalizer(dir, s)?,
+                None => None,
+            };
             if lerobot.is_none() {
                 tracing::warn!(
                     "{} has no norm_stats.json, nor a lerobot policy_preprocessor.json with a \
