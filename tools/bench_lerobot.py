@@ -3,7 +3,7 @@
 (`pi0 bench policy`, or `cargo bench -p low_level`): one observation, every camera
 present, a full prompt, random weights.
 
-Setup (Python 3.12):  python -m venv .venv-lerobot && .venv-lerobot/bin/pip install "lerobot[pi]==0.6.1" torch==2.11.0
+Setup:  scripts/lerobot-venv.sh (lerobot[pi,dataset] 0.6.1, torch 2.11.0, Python 3.13)
 Usage:  .venv-lerobot/bin/python tools/bench_lerobot.py --preset small|pi0 --dtype float32|bfloat16 [--iters N] [--threads T]
         .venv-lerobot/bin/python tools/bench_lerobot.py --mode train --preset small --batch 8 [--iters N] [--autocast]
             (one training step: PI0's flow-matching forward, backward, torch AdamW, as `pi0 bench train`)

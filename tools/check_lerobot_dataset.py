@@ -2,7 +2,7 @@
 """Opens a dataset written by `pi0 collect` with lerobot's own LeRobotDataset and prints its
 length, features and one frame. Proves the files are LeRobot v3.0 as lerobot reads them.
 
-Setup (Python 3.12):  python3.12 -m venv .venv-lerobot && .venv-lerobot/bin/pip install "lerobot[dataset]==0.6.1"
+Setup:  scripts/lerobot-venv.sh (lerobot[pi,dataset] 0.6.1, Python 3.13)
 Usage:  .venv-lerobot/bin/python tools/check_lerobot_dataset.py DATASET_DIR [--frame I]
 
 Offline: HF_HUB_OFFLINE is set, so nothing is fetched from a hub. Not part of CI.

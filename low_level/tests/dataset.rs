@@ -905,7 +905,10 @@ fn a_video_dataset_lerobot_wrote_reads_as_lerobot_reads_it() {
             assert!(worst <= 2, "frame {i} {cam}: off by up to {worst}");
             // The square moves 4 px a frame: a neighbouring frame is far off.
             let (next, _) = ds.image(c, (i + 1) % ds.len()).unwrap();
-            assert!(diff(&next, &want) > 100, "frame {i} {cam} looks like its neighbour");
+            assert!(
+                diff(&next, &want) > 100,
+                "frame {i} {cam} looks like its neighbour"
+            );
             compared += 1;
         }
     }

@@ -9,7 +9,6 @@
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
-use low_level::lerobot::export::export;
 use low_level::{NormMode, Observation, Policy};
 
 fn fixture() -> PathBuf {
@@ -48,7 +47,9 @@ fn an_exported_checkpoint_gives_the_chunk_lerobot_gave_for_it() {
     let f = fixture();
     let original = Policy::load(&f.join("checkpoint"), &Device::Cpu).unwrap();
     let out = tempfile::tempdir().unwrap();
-    let done = export(&original, out.path(), Some(&joints())).unwrap();
+    let done = original
+        .export_lerobot(out.path(), Some(&joints()))
+        .unwrap();
     assert!(!done.lerobot_sizes);
     assert_eq!(done.warnings.len(), 1, "{:?}", done.warnings); // 4 query heads
 
@@ -82,7 +83,10 @@ fn an_exported_checkpoint_gives_the_chunk_lerobot_gave_for_it() {
     let noise: Vec<f32> = npy(&f.join("noise.npy")).into_iter().flatten().collect();
     let ours = exported.infer(&obs, Some(&noise)).unwrap().actions;
     let lerobot = npy(&f.join("lerobot_actions.npy"));
-    assert_eq!((ours.len(), ours[0].len()), (lerobot.len(), lerobot[0].len()));
+    assert_eq!(
+        (ours.len(), ours[0].len()),
+        (lerobot.len(), lerobot[0].len())
+    );
     let worst = ours
         .iter()
         .flatten()
@@ -115,12 +119,11 @@ fn an_exported_checkpoint_gives_the_chunk_lerobot_gave_for_it() {
 fn the_exported_config_has_every_field_lerobot_writes_in_its_order() {
     // lerobot's own `save_pretrained` output (the golden fixture's policy folder).
     let lerobot = json(
-        &Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("tests/data/pi0_reference/policy/config.json"),
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/pi0_reference/policy/config.json"),
     );
     let policy = Policy::load(&fixture().join("checkpoint"), &Device::Cpu).unwrap();
     let out = tempfile::tempdir().unwrap();
-    export(&policy, out.path(), Some(&joints())).unwrap();
+    policy.export_lerobot(out.path(), Some(&joints())).unwrap();
     let ours = json(&out.path().join("config.json"));
     let keys = |v: &serde_json::Value| v.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
     assert_eq!(keys(&ours), keys(&lerobot));
@@ -143,15 +146,20 @@ fn what_lerobot_cannot_express_is_refused_by_name() {
     let out = tempfile::tempdir().unwrap();
     let policy = Policy::load(&dir, &Device::Cpu).unwrap();
     // Delta actions need the joints' names, one per action dim, agreeing with the mask.
-    let e = export(&policy, out.path(), None).unwrap_err().to_string();
+    let e = policy
+        .export_lerobot(out.path(), None)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("names, so they must be given"), "{e}");
-    let e = export(&policy, out.path(), Some(&joints()[..6]))
+    let e = policy
+        .export_lerobot(out.path(), Some(&joints()[..6]))
         .unwrap_err()
         .to_string();
     assert!(e.contains("6 action names for 7 action dims"), "{e}");
     let mut names = joints();
     names.swap(0, 6);
-    let e = export(&policy, out.path(), Some(&names))
+    let e = policy
+        .export_lerobot(out.path(), Some(&names))
         .unwrap_err()
         .to_string();
     assert!(e.contains("action 0 (`gripper`) is relative here"), "{e}");
@@ -169,7 +177,8 @@ fn what_lerobot_cannot_express_is_refused_by_name() {
         Some(&dir.join("tokenizer.json")),
     )
     .unwrap();
-    let e = export(&policy, out.path(), Some(&joints()))
+    let e = policy
+        .export_lerobot(out.path(), Some(&joints()))
         .unwrap_err()
         .to_string();
     assert!(e.contains("openpi's quantile rule"), "{e}");

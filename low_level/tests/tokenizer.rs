@@ -94,7 +94,8 @@ fn a_real_vocabulary_checkpoint_without_a_tokenizer_gets_paligemmas() {
 fn prompts_tokenize_as_lerobots_preprocessing_tokenizes_them() {
     let fixture: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/paligemma_tokens.json"),
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("tests/data/paligemma_tokens.json"),
         )
         .unwrap(),
     )

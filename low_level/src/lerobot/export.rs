@@ -1,5 +1,6 @@
-//! A policy as a lerobot `PI0Policy` folder (`pi0 export lerobot`): what `PI0Policy.from_pretrained`
-//! and `PolicyProcessorPipeline.from_pretrained` of lerobot 0.6.1 read.
+//! A policy as a lerobot `PI0Policy` folder (`pi0 export lerobot`, through
+//! `Policy::export_lerobot`): what `PI0Policy.from_pretrained` and
+//! `PolicyProcessorPipeline.from_pretrained` of lerobot 0.6.1 read.
 //!
 //! - `config.json`: lerobot's `PI0Config`, with its `type`, every field lerobot writes, the
 //!   cameras as `observation.images.*` features in prefix order, and the delta actions as
@@ -20,9 +21,9 @@ use serde_json::{json, Value};
 use crate::error::{Error, Result};
 use crate::lerobot::checkpoint;
 use crate::lerobot::processor::LEROBOT_PREPROCESSOR;
-use crate::model::weights::keys;
 use crate::model::config::{gemma_2b, gemma_300m, so400m, GemmaConfig, Pi0Config, WeightDtype};
-use crate::policy::Policy;
+use crate::model::weights::keys;
+use crate::model::Pi0Model;
 use crate::transforms::normalize::{NormMode, NormStats, Stats};
 use crate::transforms::tokenize::PALIGEMMA_VOCAB;
 
@@ -47,18 +48,26 @@ pub struct Exported {
     pub warnings: Vec<String>,
 }
 
-/// Writes `policy` into `out` as a lerobot `PI0Policy` folder. `action_names` are the robot's
+/// What a policy is made of, as [`export`] writes it.
+pub struct Parts<'a> {
+    pub model: &'a Pi0Model,
+    /// The stats with the state's and the actions' modes.
+    pub norm: Option<(&'a NormStats, NormMode, NormMode)>,
+    pub tokenizer_json: Option<&'a Path>,
+}
+
+/// Writes a policy into `out` as a lerobot `PI0Policy` folder. `action_names` are the robot's
 /// action features (lerobot's `action_feature_names`); with a delta-action mask they say which
 /// joints stay absolute, so they are required then, one per action dim, and the joints the mask
 /// keeps absolute must be the ones whose names contain "gripper" (lerobot's default exclusion).
-pub fn export(policy: &Policy, out: &Path, action_names: Option<&[String]>) -> Result<Exported> {
+pub fn export(policy: Parts<'_>, out: &Path, action_names: Option<&[String]>) -> Result<Exported> {
     let cfg = &policy.model.cfg;
     let warnings = lerobot_limits(cfg)?;
     let relative = relative_actions(cfg, action_names)?;
-    let (state_mode, action_mode) = match &policy.norm_stats {
-        Some(_) => (
-            lerobot_mode(policy.state_norm, "state")?,
-            lerobot_mode(policy.action_norm, "actions")?,
+    let (state_mode, action_mode) = match policy.norm {
+        Some((_, state, actions)) => (
+            lerobot_mode(state, "state")?,
+            lerobot_mode(actions, "actions")?,
         ),
         None => ("IDENTITY", "IDENTITY"),
     };
@@ -77,7 +86,7 @@ pub fn export(policy: &Policy, out: &Path, action_names: Option<&[String]>) -> R
     // right for a vocabulary of the project's own); lerobot's hub name only when there is none.
     // transformers takes a folder by its path, so the step names it absolutely; a folder moved
     // later loads with `preprocessor_overrides={"tokenizer_processor": {"tokenizer_name": DIR}}`.
-    let tokenizer_name = match policy.tokenizer_path() {
+    let tokenizer_name = match policy.tokenizer_json {
         Some(_) => {
             let abs = std::fs::canonicalize(out).map_err(|e| Error::io(out, e))?;
             abs.to_string_lossy().into_owned()
@@ -112,7 +121,7 @@ pub fn export(policy: &Policy, out: &Path, action_names: Option<&[String]>) -> R
     // postprocessor; lerobot names their state files after their positions.
     let pre_state = "policy_preprocessor_step_6_normalizer_processor.safetensors";
     let post_state = "policy_postprocessor_step_0_unnormalizer_processor.safetensors";
-    let stats = policy.norm_stats.as_ref();
+    let stats = policy.norm.map(|(ns, _, _)| ns);
     if let Some(ns) = stats {
         let tensors = normalizer_state(ns, cfg)?;
         for name in [pre_state, post_state] {
@@ -161,15 +170,19 @@ pub fn export(policy: &Policy, out: &Path, action_names: Option<&[String]>) -> R
         }),
     )?;
 
-    save_weights(&out.join("model.safetensors"), &policy.model)?;
+    save_weights(&out.join("model.safetensors"), policy.model)?;
     files.push("model.safetensors".into());
-    if let Some(tok) = policy.tokenizer_path() {
+    if let Some(tok) = policy.tokenizer_json {
         let dst = out.join("tokenizer.json");
         if tok != dst {
             std::fs::copy(tok, &dst).map_err(|e| Error::io(tok, e))?;
         }
         files.push("tokenizer.json".into());
-        write_json(&mut files, "tokenizer_config.json", &tokenizer_config(tok, cfg)?)?;
+        write_json(
+            &mut files,
+            "tokenizer_config.json",
+            &tokenizer_config(tok, cfg)?,
+        )?;
     }
     Ok(Exported {
         dir: out.to_path_buf(),
@@ -183,7 +196,7 @@ pub fn export(policy: &Policy, out: &Path, action_names: Option<&[String]>) -> R
 /// The weights as [`checkpoint::save_weights`] writes them, and the action expert's
 /// `lm_head.weight`: lerobot's model has one (never used, as the expert's outputs are projected
 /// to actions) and loads strictly, so a folder without it loads no weights at all. Zeros.
-fn save_weights(path: &Path, model: &crate::model::Pi0Model) -> Result<()> {
+fn save_weights(path: &Path, model: &Pi0Model) -> Result<()> {
     let mut tensors = checkpoint::lerobot_tensors(model)?;
     let cfg = &model.cfg;
     let dtype = cfg.dtype.candle();
@@ -273,7 +286,11 @@ fn relative_actions(cfg: &Pi0Config, names: Option<&[String]>) -> Result<Relativ
                 "action {i} (`{name}`) is {} here but lerobot's relative actions, which exclude \
                  the joints named like `gripper`, would make it {}",
                 if ours { "relative" } else { "absolute" },
-                if lerobot_relative { "relative" } else { "absolute" },
+                if lerobot_relative {
+                    "relative"
+                } else {
+                    "absolute"
+                },
             )));
         }
     }

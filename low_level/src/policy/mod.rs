@@ -268,9 +268,22 @@ impl Policy {
         )
     }
 
-    /// The `tokenizer.json` the prompts are tokenized with.
-    pub fn tokenizer_path(&self) -> Option<&Path> {
-        self.tokenizer_path.as_deref()
+    /// Writes the policy as a lerobot `PI0Policy` folder (`crate::lerobot::export`);
+    /// `action_names` are the robot's action features, needed when some actions are deltas.
+    pub fn export_lerobot(
+        &self,
+        out: &Path,
+        action_names: Option<&[String]>,
+    ) -> Result<crate::lerobot::export::Exported> {
+        let parts = crate::lerobot::export::Parts {
+            model: &self.model,
+            norm: self
+                .norm_stats
+                .as_ref()
+                .map(|ns| (ns, self.state_norm, self.action_norm)),
+            tokenizer_json: self.tokenizer_path.as_deref(),
+        };
+        crate::lerobot::export::export(parts, out, action_names)
     }
 
     /// Refuses a prompt longer than the model's token budget (which `infer` would truncate).

@@ -86,7 +86,8 @@ pub fn init_random(
     // The tiny preset's 8 token slots are a unit-test size; a checkpoint for this robot takes
     // its longest command (token slots hold no weights, so this changes no parameter).
     if preset == "tiny" {
-        let counter = low_level::transforms::tokenize::PromptTokenizer::from_file(&tok, usize::MAX)?;
+        let counter =
+            low_level::transforms::tokenize::PromptTokenizer::from_file(&tok, usize::MAX)?;
         for c in &corpus {
             cfg.max_token_len = cfg.max_token_len.max(counter.count(c)?);
         }

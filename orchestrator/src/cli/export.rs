@@ -26,15 +26,23 @@ pub struct LerobotArgs {
 pub fn run(cmd: ExportCommand) -> anyhow::Result<ExitCode> {
     let ExportCommand::Lerobot(a) = cmd;
     if a.out.exists() && std::fs::canonicalize(&a.out)? == std::fs::canonicalize(&a.checkpoint)? {
-        anyhow::bail!("the export would overwrite its own checkpoint {}", a.checkpoint.display());
+        anyhow::bail!(
+            "the export would overwrite its own checkpoint {}",
+            a.checkpoint.display()
+        );
     }
     let policy = Policy::load(&a.checkpoint, &candle_core::Device::Cpu)
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     // The sim robot's joint names say which actions lerobot keeps absolute (the gripper).
     let names = orchestrator::recording::action_names();
     let names = (policy.model.cfg.action_dim == names.len()).then_some(names.as_slice());
-    let done = low_level::lerobot::export::export(&policy, &a.out, names)
-        .with_context(|| format!("exporting {} to {}", a.checkpoint.display(), a.out.display()))?;
+    let done = policy.export_lerobot(&a.out, names).with_context(|| {
+        format!(
+            "exporting {} to {}",
+            a.checkpoint.display(),
+            a.out.display()
+        )
+    })?;
     println!(
         "lerobot PI0Policy folder in {}: {}",
         done.dir.display(),

@@ -20,7 +20,11 @@ pub struct InferArgs {
     #[arg(long, default_value = "checkpoints/pi0")]
     checkpoint: PathBuf,
     /// The LeRobot dataset holding the frame.
-    #[arg(long, required_unless_present = "observation", conflicts_with = "observation")]
+    #[arg(
+        long,
+        required_unless_present = "observation",
+        conflicts_with = "observation"
+    )]
     data: Option<PathBuf>,
     /// The frame's global index in the dataset.
     #[arg(long, default_value_t = 0)]
