@@ -182,4 +182,12 @@ fn what_lerobot_cannot_express_is_refused_by_name() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("openpi's quantile rule"), "{e}");
+    // Nothing of an earlier export is left to be read with a new one.
+    std::fs::write(out.path().join("hf_configs.json"), "{}").unwrap();
+    let policy = Policy::load(&dir, &Device::Cpu).unwrap();
+    let e = policy
+        .export_lerobot(out.path(), Some(&joints()))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("is not empty"), "{e}");
 }

@@ -939,3 +939,58 @@ fn collect_writes_a_video_dataset_that_trains() {
     assert!(String::from_utf8_lossy(&o.stdout).contains("episodes  1"));
     train_tiny(&data, &dir.path().join("ckpt"), "1");
 }
+
+/// `pi0 export lerobot` names the sim's joints as lerobot's action features (which keeps the
+/// gripper absolute, as the checkpoint's delta mask does), the exported folder serves
+/// `pi0 infer` with the original's chunk, and a folder in use is refused before anything loads.
+#[test]
+fn export_lerobot_writes_a_folder_that_infers_as_its_checkpoint() {
+    let ckpt = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../low_level/tests/data/lerobot_export");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("pi0-lerobot");
+    let o = pi0(&[
+        "export",
+        "lerobot",
+        ckpt.join("checkpoint").to_str().unwrap(),
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("hf_configs.json"), "{stdout}");
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["type"], "pi0");
+    assert_eq!(
+        config["action_feature_names"],
+        serde_json::json!(orchestrator::recording::action_names())
+    );
+    let infer = |checkpoint: &std::path::Path, npy: &std::path::Path| {
+        let o = pi0(&[
+            "infer",
+            "--checkpoint",
+            checkpoint.to_str().unwrap(),
+            "--observation",
+            ckpt.join("observation").to_str().unwrap(),
+            "--noise",
+            ckpt.join("noise.npy").to_str().unwrap(),
+            "--out",
+            npy.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        std::fs::read(npy).unwrap()
+    };
+    assert_eq!(
+        infer(&ckpt.join("checkpoint"), &dir.path().join("a.npy")),
+        infer(&out, &dir.path().join("b.npy"))
+    );
+    let o = pi0(&[
+        "export",
+        "lerobot",
+        ckpt.join("checkpoint").to_str().unwrap(),
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(stderr.contains("is not empty"), "{stderr}");
+}

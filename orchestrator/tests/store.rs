@@ -195,3 +195,20 @@ async fn a_data_dir_has_one_store_at_a_time() {
     drop(clone);
     Store::open(dir.path()).await.unwrap();
 }
+
+/// The two engines take one schema: every migration exists in both folders, under one name.
+#[test]
+fn both_engines_have_the_same_migrations() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("migrations");
+    let names = |engine: &str| -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(dir.join(engine))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    };
+    let (sqlite, postgres) = (names("sqlite"), names("postgres"));
+    assert!(sqlite.len() >= 2, "{sqlite:?}");
+    assert_eq!(sqlite, postgres);
+}

@@ -71,6 +71,16 @@ pub fn export(policy: Parts<'_>, out: &Path, action_names: Option<&[String]>) ->
         ),
         None => ("IDENTITY", "IDENTITY"),
     };
+    // Into an empty folder only: files of an earlier export (an `hf_configs.json`, a normalizer
+    // state) would otherwise outlive it and be read with this one.
+    if let Ok(mut entries) = std::fs::read_dir(out) {
+        if entries.next().is_some() {
+            return Err(Error::Input(format!(
+                "{} is not empty: export into a new or empty folder",
+                out.display()
+            )));
+        }
+    }
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let mut files = Vec::new();
     let write_json = |files: &mut Vec<String>, name: &str, value: &Value| -> Result<()> {

@@ -19,16 +19,17 @@ pub enum ExportCommand {
 pub struct LerobotArgs {
     /// The checkpoint folder to export.
     checkpoint: PathBuf,
-    /// The folder to write (created; files of the same names are replaced).
+    /// The folder to write: new, or empty.
     out: PathBuf,
 }
 
 pub fn run(cmd: ExportCommand) -> anyhow::Result<ExitCode> {
     let ExportCommand::Lerobot(a) = cmd;
-    if a.out.exists() && std::fs::canonicalize(&a.out)? == std::fs::canonicalize(&a.checkpoint)? {
+    // Refused before a possibly long load; the exporter checks again.
+    if std::fs::read_dir(&a.out).is_ok_and(|mut d| d.next().is_some()) {
         anyhow::bail!(
-            "the export would overwrite its own checkpoint {}",
-            a.checkpoint.display()
+            "{} is not empty: export into a new or empty folder",
+            a.out.display()
         );
     }
     let policy = Policy::load(&a.checkpoint, &candle_core::Device::Cpu)

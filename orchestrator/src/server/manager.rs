@@ -301,7 +301,8 @@ impl Manager {
         mut quit: watch::Receiver<bool>,
     ) -> anyhow::Result<()> {
         self.store.attach(slots).await?;
-        let beat = {
+        // Aborted on every way out, an early error's included.
+        let beat = AbortOnDrop(Some({
             let store = self.store.clone();
             tokio::spawn(async move {
                 loop {
@@ -322,7 +323,7 @@ impl Manager {
                     }
                 }
             })
-        };
+        }));
         let runners = Arc::new(Semaphore::new(slots));
         loop {
             if *quit.borrow() || self.draining.load(Ordering::SeqCst) {
@@ -349,7 +350,7 @@ impl Manager {
         // The running ones end in their own time (or by `stop_all`), each giving back its
         // runner; then this process leaves.
         let _all = runners.acquire_many(slots as u32).await?;
-        beat.abort();
+        drop(beat);
         self.store.detach().await?;
         Ok(())
     }
