@@ -58,9 +58,7 @@ impl Observation {
             prompt: prompt.to_string(),
         })
     }
-}
 
-impl Observation {
     /// An observation kept as files, the form `tools/check_lerobot_export.py` reads too: one
     /// `<camera>.png` per camera present (any size) and `observation.json` holding
     /// `{"state": [...], "prompt": "..."}`. `cameras` are the names to look for.

@@ -1,8 +1,8 @@
 //! `pi0 infer`: one action chunk from a checkpoint (ours or a lerobot `PI0Policy` folder) for
-//! one recorded frame or an observation kept as files, from a fixed noise when one is given. The noise is an `.npy` of shape
-//! `[chunk_size, max_action_dim]` (a leading 1 allowed), in the model's normalised action space:
-//! the array lerobot's `predict_action_chunk(batch, noise=...)` takes, so the same frame and
-//! noise can be run through both and compared number for number.
+//! one recorded frame or an observation kept as files, from a fixed noise when one is given.
+//! The noise is an `.npy` of shape `[chunk_size, max_action_dim]` (a leading 1 allowed), in the
+//! model's normalised action space: the array lerobot's `predict_action_chunk(batch, noise=...)`
+//! takes, so the same frame and noise can be run through both and compared number for number.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
