@@ -191,3 +191,53 @@ fn what_lerobot_cannot_express_is_refused_by_name() {
         .to_string();
     assert!(e.contains("is not empty"), "{e}");
 }
+
+/// The same check live, where `scripts/lerobot-venv.sh` has made `.venv-lerobot`: lerobot itself
+/// loads a fresh export (not the fixture's copy) and its chunk is compared with ours. Without
+/// the venv (CI) it says so and checks nothing; the fixture test above stands in for it there.
+#[test]
+fn lerobot_itself_loads_a_fresh_export_where_its_venv_exists() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let python = root.join(".venv-lerobot/bin/python");
+    if !python.is_file() {
+        eprintln!(
+            "skipped: no {} (scripts/lerobot-venv.sh makes it)",
+            python.display()
+        );
+        return;
+    }
+    let f = fixture();
+    let policy = Policy::load(&f.join("checkpoint"), &Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("export");
+    policy.export_lerobot(&out, Some(&joints())).unwrap();
+    let actions = dir.path().join("lerobot.npy");
+    let o = std::process::Command::new(&python)
+        .arg(root.join("tools/check_lerobot_export.py"))
+        .arg(&out)
+        .args(["--observation", f.join("observation").to_str().unwrap()])
+        .args(["--noise", f.join("noise.npy").to_str().unwrap()])
+        .args(["--out", actions.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(stdout.contains("All keys loaded successfully"), "{stdout}");
+    let obs = Observation::from_folder(&f.join("observation"), &policy.model.cfg.cameras).unwrap();
+    let noise: Vec<f32> = npy(&f.join("noise.npy")).into_iter().flatten().collect();
+    let ours = policy.infer(&obs, Some(&noise)).unwrap().actions;
+    let worst = ours
+        .iter()
+        .flatten()
+        .zip(npy(&actions).iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        worst <= 1e-4,
+        "lerobot's chunk differs from ours by {worst}"
+    );
+}
