@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The part of the CUDA toolkit that `cargo build --features cuda` needs, from PyPI: nvcc with
 # its NVVM and CRT, the runtime's headers and library, and CCCL, into third_party/cuda (no GPU
-# and no system toolkit needed to compile). Prints the environment to build with:
+# and no system toolkit needed to compile). Prints the environment to build with (and to run the
+# binary, which links the runtime's libcudart.so.13; the GPU driver's libcuda comes from the system):
 #
 #   eval "$(scripts/cuda-toolkit.sh)" && cargo build --release --features cuda
 #
@@ -43,5 +44,6 @@ cat <<EOF
 export PATH="$dest/bin:\$PATH"
 export CUDA_ROOT="$dest" CUDA_PATH="$dest" CUDA_HOME="$dest"
 export LIBRARY_PATH="$dest/lib\${LIBRARY_PATH:+:\$LIBRARY_PATH}"
+export LD_LIBRARY_PATH="$dest/lib\${LD_LIBRARY_PATH:+:\$LD_LIBRARY_PATH}"
 export CUDA_COMPUTE_CAP="\${CUDA_COMPUTE_CAP:-80}"
 EOF
