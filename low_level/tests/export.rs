@@ -38,6 +38,16 @@ fn npy(path: &Path) -> Vec<Vec<f32>> {
         .unwrap()
 }
 
+/// The largest difference between two chunks of one shape.
+fn max_abs_diff(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {
+    assert_eq!((a.len(), a[0].len()), (b.len(), b[0].len()));
+    a.iter()
+        .flatten()
+        .zip(b.iter().flatten())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max)
+}
+
 fn json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
@@ -87,12 +97,7 @@ fn an_exported_checkpoint_gives_the_chunk_lerobot_gave_for_it() {
         (ours.len(), ours[0].len()),
         (lerobot.len(), lerobot[0].len())
     );
-    let worst = ours
-        .iter()
-        .flatten()
-        .zip(lerobot.iter().flatten())
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
+    let worst = max_abs_diff(&ours, &lerobot);
     assert!(worst <= 1e-4, "the chunk differs from lerobot's by {worst}");
     // Loading the export is loading the checkpoint: the same chunk to the last bit.
     let direct = original.infer(&obs, Some(&noise)).unwrap().actions;
@@ -230,12 +235,7 @@ fn lerobot_itself_loads_a_fresh_export_where_its_venv_exists() {
     let obs = Observation::from_folder(&f.join("observation"), &policy.model.cfg.cameras).unwrap();
     let noise: Vec<f32> = npy(&f.join("noise.npy")).into_iter().flatten().collect();
     let ours = policy.infer(&obs, Some(&noise)).unwrap().actions;
-    let worst = ours
-        .iter()
-        .flatten()
-        .zip(npy(&actions).iter().flatten())
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
+    let worst = max_abs_diff(&ours, &npy(&actions));
     assert!(
         worst <= 1e-4,
         "lerobot's chunk differs from ours by {worst}"

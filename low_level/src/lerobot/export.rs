@@ -252,10 +252,9 @@ fn lerobot_limits(cfg: &Pi0Config) -> Result<Vec<String>> {
 }
 
 fn has_lerobot_sizes(cfg: &Pi0Config) -> bool {
-    let same = |g: &GemmaConfig, want: GemmaConfig| *g == want;
     cfg.vision == so400m()
-        && same(&cfg.backbone, gemma_2b())
-        && same(&cfg.expert, gemma_300m())
+        && cfg.backbone == gemma_2b()
+        && cfg.expert == gemma_300m()
         && cfg.vocab_size == PALIGEMMA_VOCAB
 }
 
