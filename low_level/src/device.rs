@@ -65,8 +65,47 @@ pub fn parse(spec: &str) -> Result<Device> {
              `cargo build --release --features cuda` (needs the CUDA toolkit's nvcc)"
         )));
     }
-    Device::new_cuda(ordinal)
-        .map_err(|e| Error::Input(format!("device {spec:?}: no usable GPU {ordinal}: {e}")))
+    open_cuda(ordinal).map_err(|why| Error::Input(format!("device {spec:?}: {why}")))
+}
+
+/// GPU `ordinal`, or why not.
+fn open_cuda(ordinal: usize) -> std::result::Result<Device, String> {
+    without_panics(|| Device::new_cuda(ordinal))
+        .map_err(|why| format!("cannot open GPU {ordinal}: {why}"))
+}
+
+/// cudarc loads the driver's `libcuda` and CUDA's cuBLAS, cuRAND and NVRTC on first use and
+/// panics when one is missing (its loader has no error path), so the panic is caught and becomes
+/// an error naming the library instead of a crash.
+fn without_panics(
+    open: impl FnOnce() -> candle_core::Result<Device> + std::panic::UnwindSafe,
+) -> std::result::Result<Device, String> {
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let opened = std::panic::catch_unwind(open);
+    std::panic::set_hook(hook);
+    match opened {
+        Ok(Ok(dev)) => Ok(dev),
+        Ok(Err(e)) => Err(e.to_string()),
+        Err(panic) => {
+            let said = panic
+                .downcast_ref::<String>()
+                .map(String::as_str)
+                .or_else(|| panic.downcast_ref::<&str>().copied())
+                .unwrap_or("a panic without a message");
+            // cudarc's message lists every file name it tried; the library's name is what helps.
+            let missing = said
+                .split_once("load the \"")
+                .and_then(|(_, rest)| rest.split_once('"'))
+                .map(|(lib, _)| format!("lib{lib}.so was not found"))
+                .unwrap_or_else(|| said.to_string());
+            Err(format!(
+                "{missing}. A GPU needs its driver's libcuda.so and CUDA 13's cuBLAS, cuRAND and \
+                 NVRTC libraries on the loader's path (LD_LIBRARY_PATH); `nvidia-smi` shows \
+                 whether a driver is installed"
+            ))
+        }
+    }
 }
 
 /// Sets the device [`default`] returns (the CLI's `--device`): once per process, since models
@@ -116,6 +155,26 @@ mod tests {
             let e = parse("cuda:1").unwrap_err().to_string();
             assert!(e.contains("--features cuda"), "{e}");
         }
+    }
+
+    #[test]
+    fn a_missing_cuda_library_is_an_error_naming_it() {
+        // The message cudarc 0.19's loader panics with when the driver is absent.
+        let e = without_panics(|| {
+            panic!(
+                "Unable to dynamically load the \"cuda\" shared library - searched for library \
+                 names: [\"libcuda.so\", \"libcuda64.so\"]. Ensure that `LD_LIBRARY_PATH` has \
+                 the correct path to the installed library."
+            )
+        })
+        .unwrap_err();
+        assert!(e.starts_with("libcuda.so was not found."), "{e}");
+        assert!(e.contains("nvidia-smi"), "{e}");
+        let e = without_panics(|| panic!("{}", "out of luck")).unwrap_err();
+        assert!(e.starts_with("out of luck."), "{e}");
+        assert!(without_panics(|| Ok(Device::Cpu)).unwrap().is_cpu());
+        let e = without_panics(|| Err(candle_core::Error::Msg("no GPU 3".into()))).unwrap_err();
+        assert_eq!(e, "no GPU 3");
     }
 
     #[test]
