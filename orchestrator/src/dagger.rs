@@ -98,7 +98,7 @@ pub fn rollout(policy: &mut Pi0Policy, cfg: &RolloutConfig) -> anyhow::Result<Ro
             queue.clear();
             continue;
         }
-        let obs = world.observe(size, size)?;
+        let obs = world.observe_cameras(policy.cameras(), size, size)?;
         let mut expert = Expert::take_over(&world, cmd.clone());
         let label = expert.plan_ahead(&world, cfg.horizon);
         if queue.is_empty() {

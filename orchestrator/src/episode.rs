@@ -390,6 +390,14 @@ pub fn run_observed(
     episode.finish(end, &mut observer)
 }
 
+/// Camera images rendered for the VLMs at one tick, for the next of them to ask at that tick.
+struct Rendered {
+    tick: u64,
+    size: u32,
+    cameras: Vec<String>,
+    images: BTreeMap<String, low_level::Image>,
+}
+
 /// An episode under way: the world, the two levels, and what has happened so far.
 pub struct Episode<'a> {
     cfg: &'a EpisodeConfig,
@@ -400,6 +408,8 @@ pub struct Episode<'a> {
     prompt: String,
     /// The size observations are rendered at for the low level.
     image_size: u32,
+    /// The cameras rendered for the low level (and the observers' frames), in its order.
+    cameras: Vec<String>,
     replan_chunks: usize,
     log: Vec<CommandLog>,
     active: Option<Active>,
@@ -412,8 +422,8 @@ pub struct Episode<'a> {
     waiting: bool,
     segments: SegmentCounts,
     progress: ProgressCounts,
-    /// This tick's cameras for the VLMs: (tick, size, images).
-    rendered: Option<(u64, u32, BTreeMap<String, low_level::Image>)>,
+    /// This tick's cameras for the VLMs.
+    rendered: Option<Rendered>,
 }
 
 impl<'a> Episode<'a> {
@@ -441,6 +451,7 @@ impl<'a> Episode<'a> {
         Ok(Episode {
             cfg,
             image_size: policy.image_size(),
+            cameras: policy.cameras(),
             last_score: world.score(),
             world,
             policy,
@@ -508,7 +519,9 @@ impl<'a> Episode<'a> {
         if every == 0 || !self.world.tick().is_multiple_of(every) {
             return Ok(None);
         }
-        let obs = self.world.observe(self.image_size, self.image_size)?;
+        let obs = self
+            .world
+            .observe_cameras(&self.cameras, self.image_size, self.image_size)?;
         observer.frame(self.world.tick(), &obs);
         observer.event(&Event::Frame {
             tick: self.world.tick(),
@@ -542,7 +555,10 @@ impl<'a> Episode<'a> {
             }),
             Source::Observing(_) => {
                 let images = match self.source.image_size() {
-                    Some(size) => self.cameras(size)?,
+                    Some(size) => {
+                        let names = crate::policies::scene_cameras(self.source.cameras());
+                        self.cameras(&names, size)?
+                    }
                     None => BTreeMap::new(),
                 };
                 let ctx = plan_context(
@@ -616,7 +632,8 @@ impl<'a> Episode<'a> {
             return Ok(predicate_done);
         }
         let text = a.text.clone();
-        let images = self.cameras(judge.image_size())?;
+        let names = crate::policies::scene_cameras(Some(judge.cameras()));
+        let images = self.cameras(&names, judge.image_size())?;
         let done = judge
             .finished(&text, &images)
             .context("the progress judge")?
@@ -628,17 +645,26 @@ impl<'a> Episode<'a> {
         Ok(done)
     }
 
-    /// The cameras now at `size` px as the VLMs take them, rendered once per tick and size
-    /// (the judge and the planner ask at the same decision point).
-    fn cameras(&mut self, size: u32) -> anyhow::Result<BTreeMap<String, low_level::Image>> {
+    /// `names` now at `size` px as the VLMs take them, rendered once per tick, size and
+    /// cameras (the judge and the planner ask at the same decision point).
+    fn cameras(
+        &mut self,
+        names: &[String],
+        size: u32,
+    ) -> anyhow::Result<BTreeMap<String, low_level::Image>> {
         let tick = self.world.tick();
-        if let Some((t, s, images)) = &self.rendered {
-            if (*t, *s) == (tick, size) {
-                return Ok(images.clone());
+        if let Some(r) = &self.rendered {
+            if (r.tick, r.size, r.cameras.as_slice()) == (tick, size, names) {
+                return Ok(r.images.clone());
             }
         }
-        let images = crate::policies::model_images(self.world.observe(size, size)?);
-        self.rendered = Some((tick, size, images.clone()));
+        let images = crate::policies::model_images(self.world.observe_cameras(names, size, size)?);
+        self.rendered = Some(Rendered {
+            tick,
+            size,
+            cameras: names.to_vec(),
+            images: images.clone(),
+        });
         Ok(images)
     }
 
@@ -677,7 +703,10 @@ impl<'a> Episode<'a> {
         if let Some(a) = self.active.as_mut().filter(|a| !a.policy_finished) {
             let obs = match frame {
                 Some(obs) => obs,
-                None => self.world.observe(self.image_size, self.image_size)?,
+                None => {
+                    self.world
+                        .observe_cameras(&self.cameras, self.image_size, self.image_size)?
+                }
             };
             let t0 = Instant::now();
             let chunk =

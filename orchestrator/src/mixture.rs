@@ -5,7 +5,6 @@
 use std::collections::BTreeMap;
 
 use planner::vlm::mixture::{FrameFacts, ObjectFacts};
-use sim::scene::CAMERAS;
 use sim::{Colour, World};
 
 /// `[y_min, x_min, y_max, x_max]` of a pixel box as fractions of a `size` px image.
@@ -21,10 +20,11 @@ fn frac_point(cam: &sim::Pinhole, p: [f64; 3], size: u32) -> Option<[f64; 2]> {
     ((0.0..s).contains(&x) && (0.0..s).contains(&y)).then(|| [y / s, x / s])
 }
 
-/// The facts of `world` now, for frame `frame` of the mixture rendered at `size` px, with the
-/// commands `issued` so far; `decision`: the last of them has just ended.
+/// The facts of `world` now, for frame `frame` of the mixture rendered from `cameras` at `size`
+/// px, with the commands `issued` so far; `decision`: the last of them has just ended.
 pub fn frame_facts(
     world: &World,
+    cameras: &[String],
     frame: usize,
     size: u32,
     issued: &[planner::Issued],
@@ -32,7 +32,7 @@ pub fn frame_facts(
 ) -> Result<FrameFacts, sim::SimError> {
     let layout = world.layout();
     let state = world.task_state();
-    let cams: Vec<(String, sim::Pinhole)> = CAMERAS
+    let cams: Vec<(String, sim::Pinhole)> = cameras
         .iter()
         .map(|c| Ok((c.to_string(), world.camera(c)?)))
         .collect::<Result<_, sim::SimError>>()?;
@@ -116,7 +116,8 @@ mod tests {
     #[test]
     fn a_fresh_scene_has_every_object_on_the_table_and_the_first_pick_next() {
         let world = World::new("bussing", 7).unwrap();
-        let f = frame_facts(&world, 0, 96, &[], true).unwrap();
+        let cameras: Vec<String> = sim::scene::ALL_CAMERAS.map(String::from).to_vec();
+        let f = frame_facts(&world, &cameras, 0, 96, &[], true).unwrap();
         assert_eq!(f.objects.len(), world.layout().objects.len());
         assert!(f.objects.iter().all(|o| o.at.is_none()), "{f:?}");
         assert_eq!(f.held, None);
@@ -126,15 +127,20 @@ mod tests {
             "{:?}",
             f.destinations
         );
-        // The base camera frames the whole table: every object has a box there, and its centre
-        // is inside it.
+        // Both base cameras frame the whole table: every object has a box there, and its
+        // centre is inside it; the table view shows it larger.
         for o in &f.objects {
-            let b = o.boxes["base_0_rgb"].unwrap_or_else(|| panic!("{} out of view", o.name));
-            let c = o.centres["base_0_rgb"].unwrap();
-            assert!(
-                b[0] <= c[0] && c[0] <= b[2] && b[1] <= c[1] && c[1] <= b[3],
-                "{o:?}"
-            );
+            assert_eq!(o.boxes.len(), 3, "{o:?}");
+            for cam in ["base_0_rgb", "base_1_rgb"] {
+                let b = o.boxes[cam].unwrap_or_else(|| panic!("{} out of view in {cam}", o.name));
+                let c = o.centres[cam].unwrap();
+                assert!(
+                    b[0] <= c[0] && c[0] <= b[2] && b[1] <= c[1] && c[1] <= b[3],
+                    "{o:?}"
+                );
+            }
+            let width = |cam: &str| o.boxes[cam].map(|b| b[3] - b[1]).unwrap();
+            assert!(width("base_1_rgb") > width("base_0_rgb"), "{o:?}");
         }
         assert!(
             !f.absent.is_empty() && f.absent.iter().all(|a| world.layout().object(a).is_none())

@@ -57,6 +57,14 @@ impl LowLevel {
         }
     }
 
+    /// The cameras observations hold: the learned policy's, or the default pair for the record.
+    pub fn cameras(&self) -> Vec<String> {
+        match self {
+            LowLevel::Learned(p) => p.cameras().to_vec(),
+            LowLevel::Privileged(_) => scene_cameras(None),
+        }
+    }
+
     /// The next chunk: a learned policy from `obs`, a privileged one from `world`.
     pub fn chunk(
         &mut self,
@@ -161,6 +169,7 @@ pub struct Pi0Policy {
     policy: Box<dyn low_level::ChunkPolicy>,
     label: String,
     image_size: u32,
+    cameras: Vec<String>,
 }
 
 impl Pi0Policy {
@@ -198,6 +207,7 @@ impl Pi0Policy {
         let size = policy.image_size().unwrap_or(224);
         Pi0Policy {
             image_size: (size as u32).clamp(1, sim::scene::MAX_IMAGE_SIZE),
+            cameras: scene_cameras(policy.cameras()),
             policy,
             label,
         }
@@ -215,6 +225,11 @@ impl Pi0Policy {
         self.image_size
     }
 
+    /// The scene's cameras the policy takes, in its order: only these are rendered for it.
+    pub fn cameras(&self) -> &[String] {
+        &self.cameras
+    }
+
     /// Up to `horizon` actions for `command` from this observation (a chunk of the model's
     /// length, cut to `horizon`); the caller executes the first ones and asks again.
     pub fn chunk(
@@ -226,6 +241,20 @@ impl Pi0Policy {
         let chunk = self.policy.infer_chunk(&model_observation(obs, command))?;
         robot_actions(&chunk, horizon)
     }
+}
+
+/// The scene cameras among those a model names, or the default pair when it names none of them
+/// (a server that does not say; a camera of another robot stays masked as it always was).
+pub fn scene_cameras(named: Option<Vec<String>>) -> Vec<String> {
+    let mut cams: Vec<String> = named
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|c| sim::scene::ALL_CAMERAS.contains(&c.as_str()))
+        .collect();
+    if cams.is_empty() {
+        cams = sim::scene::CAMERAS.iter().map(|c| c.to_string()).collect();
+    }
+    cams
 }
 
 /// The sim's observation as the model's: camera images by name (their pixels moved, not

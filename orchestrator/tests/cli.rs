@@ -994,3 +994,54 @@ fn export_lerobot_writes_a_folder_that_infers_as_its_checkpoint() {
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(stderr.contains("is not empty"), "{stderr}");
 }
+
+/// `--cameras` records the table camera; a π0 trained on that dataset takes it (its config
+/// names it); a camera the scene lacks, or one named twice, is refused by name.
+#[test]
+fn collect_records_the_cameras_asked_for_and_train_takes_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("bus-table");
+    let collect = |cameras: &str, out: &std::path::Path| {
+        pi0(&[
+            "collect",
+            "--task",
+            "bussing",
+            "--episodes",
+            "1",
+            "--seed",
+            "1",
+            "--image-size",
+            "32",
+            "--cameras",
+            cameras,
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    let o = collect("base_1_rgb,wrist_0_rgb", &data);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("meta/info.json")).unwrap())
+            .unwrap();
+    let features = info["features"].as_object().unwrap();
+    assert!(features.contains_key("observation.images.base_1_rgb"));
+    assert!(features.contains_key("observation.images.wrist_0_rgb"));
+    assert!(!features.contains_key("observation.images.base_0_rgb"));
+    let ckpt = train_tiny(&data, &dir.path().join("ckpt"), "1");
+    let config = std::fs::read_to_string(ckpt.join("config.json")).unwrap();
+    assert!(config.contains("base_1_rgb"), "{config}");
+    assert!(!config.contains("base_0_rgb"), "{config}");
+
+    for (bad, says) in [
+        (
+            "top_0_rgb,wrist_0_rgb",
+            "\"top_0_rgb\" is not a camera of the scene",
+        ),
+        ("wrist_0_rgb,wrist_0_rgb", "names \"wrist_0_rgb\" twice"),
+    ] {
+        let o = collect(bad, &dir.path().join("bad"));
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(says), "{err}");
+    }
+}

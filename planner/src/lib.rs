@@ -113,6 +113,10 @@ pub trait CommandSource: Send {
     fn image_size(&self) -> Option<u32> {
         None
     }
+    /// The cameras it looks at, by name; `None`: whichever the episode observes by default.
+    fn cameras(&self) -> Option<Vec<String>> {
+        None
+    }
     /// Chunks after which the source is asked again while a command runs (Hi Robot's fixed
     /// period; 0: only when a command ends).
     fn replan_chunks(&self) -> usize {
@@ -189,6 +193,13 @@ impl Source {
     pub fn image_size(&self) -> Option<u32> {
         match self {
             Source::Observing(s) => s.image_size(),
+            Source::Oracle(_) => None,
+        }
+    }
+
+    pub fn cameras(&self) -> Option<Vec<String>> {
+        match self {
+            Source::Observing(s) => s.cameras(),
             Source::Oracle(_) => None,
         }
     }

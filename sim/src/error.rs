@@ -15,7 +15,7 @@ pub enum SimError {
     ImageTooLarge { width: u32, height: u32, max: u32 },
     #[error("camera image size must be at least 1x1, got {width}x{height}")]
     ImageEmpty { width: u32, height: u32 },
-    #[error("unknown camera {0:?}: the cameras are base_0_rgb and wrist_0_rgb")]
+    #[error("unknown camera {0:?}: the cameras are base_0_rgb, wrist_0_rgb and base_1_rgb")]
     UnknownCamera(String),
     #[error("unknown object {name:?}: this layout has {known}")]
     UnknownObject { name: String, known: String },

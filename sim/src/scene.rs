@@ -27,7 +27,15 @@ pub const FINGER_TRAVEL: f64 = 0.055;
 pub const PHYSICS_DT: f64 = 0.002;
 /// The offscreen buffer is square, sized to the largest camera image we render (π0's 224).
 pub const MAX_IMAGE_SIZE: u32 = 224;
+/// The cameras an observation holds by default: the paper's base and wrist views, as every
+/// dataset and checkpoint made before [`TABLE_CAMERA`] has them.
 pub const CAMERAS: [&str; 2] = ["base_0_rgb", "wrist_0_rgb"];
+/// A second base camera framed on the table's working area (openpi's naming: the next index of
+/// a base view). The first one sees about as much floor, wall and pedestal as table, and the
+/// arm hides its near edge; this one looks back at the arm from across the table.
+pub const TABLE_CAMERA: &str = "base_1_rgb";
+/// Every camera of the scene, by name; observations may hold any subset.
+pub const ALL_CAMERAS: [&str; 3] = [CAMERAS[0], CAMERAS[1], TABLE_CAMERA];
 /// Body and site names the world looks up.
 pub const GRASP_SITE: &str = "grasp";
 pub const FINGER_GEOMS: [&str; 2] = ["finger_left_pad", "finger_right_pad"];
@@ -75,12 +83,18 @@ pub fn mjcf(layout: &Layout) -> String {
     </body>
     <geom name="pedestal" class="fixture" pos="0 0 -0.38" size="0.09 0.09 0.37" rgba="0.25 0.25 0.27 1"/>
     <camera name="base_0_rgb" {base_cam} fovy="62"/>
+    <camera name="{table_name}" {table_cam} fovy="{table_fovy}"/>
 "#,
         task = layout.task.name(),
         dt = PHYSICS_DT,
         buf = MAX_IMAGE_SIZE,
         travel = FINGER_TRAVEL,
         base_cam = look_at([0.16, -0.08, 1.10], [-0.01, 0.47, 0.0]),
+        table_name = TABLE_CAMERA,
+        // Chosen by measurement among framings that keep both receptacles in view
+        // (`sim/examples/object_pixels.rs`, docs/vlm-pretraining.md).
+        table_cam = look_at([0.0, 0.85, 0.70], [0.0, 0.38, 0.0]),
+        table_fovy = 60,
     );
     arm(&mut x);
     for r in &layout.receptacles {

@@ -11,7 +11,7 @@ use mujoco_rs::renderer::MjRenderer;
 
 use crate::camera::{Pinhole, PixelBox};
 use crate::error::SimError;
-use crate::scene::{self, ARM_JOINTS, CAMERAS, FINGER_TRAVEL, HOME, MAX_IMAGE_SIZE};
+use crate::scene::{self, ALL_CAMERAS, ARM_JOINTS, CAMERAS, FINGER_TRAVEL, HOME, MAX_IMAGE_SIZE};
 use crate::task::{Command, Layout, ObjectState, Outcome, TaskKind, TaskState};
 
 pub const STATE_DIM: usize = 7;
@@ -57,7 +57,7 @@ impl Image {
 /// What the robot perceives: one image per camera and the proprioceptive state.
 #[derive(Debug, Clone)]
 pub struct Observation {
-    /// (camera name, image), in the order of `scene::CAMERAS`.
+    /// (camera name, image), in the order they were asked for (`scene::CAMERAS` by default).
     pub images: Vec<(String, Image)>,
     pub state: [f32; STATE_DIM],
 }
@@ -80,7 +80,8 @@ struct Ids {
     finger_geoms: [usize; 2],
     /// (free joint qpos address, geom id) per layout object.
     objects: Vec<(usize, usize)>,
-    cameras: [usize; 2],
+    /// MuJoCo ids of `scene::ALL_CAMERAS`.
+    cameras: [usize; ALL_CAMERAS.len()],
 }
 
 pub struct World {
@@ -165,8 +166,9 @@ impl World {
             ],
             objects,
             cameras: [
-                id(MjtObjBase::mjOBJ_CAMERA, CAMERAS[0])?,
-                id(MjtObjBase::mjOBJ_CAMERA, CAMERAS[1])?,
+                id(MjtObjBase::mjOBJ_CAMERA, ALL_CAMERAS[0])?,
+                id(MjtObjBase::mjOBJ_CAMERA, ALL_CAMERAS[1])?,
+                id(MjtObjBase::mjOBJ_CAMERA, ALL_CAMERAS[2])?,
             ],
         })
     }
@@ -209,10 +211,21 @@ impl World {
         (q[self.ids.finger_qpos[0]] + q[self.ids.finger_qpos[1]]) / (2.0 * FINGER_TRAVEL)
     }
 
-    /// Renders both cameras at `width` x `height` and reads the state.
+    /// Renders the default cameras (`scene::CAMERAS`) at `width` x `height` and reads the state.
     pub fn observe(&mut self, width: u32, height: u32) -> Result<Observation, SimError> {
-        let mut images = Vec::with_capacity(CAMERAS.len());
-        for cam in CAMERAS {
+        self.observe_cameras(&CAMERAS, width, height)
+    }
+
+    /// Renders `cameras` (names of `scene::ALL_CAMERAS`), in that order, and reads the state.
+    pub fn observe_cameras(
+        &mut self,
+        cameras: &[impl AsRef<str>],
+        width: u32,
+        height: u32,
+    ) -> Result<Observation, SimError> {
+        let mut images = Vec::with_capacity(cameras.len());
+        for cam in cameras {
+            let cam = cam.as_ref();
             images.push((cam.to_string(), self.render(cam, width, height)?));
         }
         Ok(Observation {
@@ -223,7 +236,7 @@ impl World {
 
     /// Renders one camera.
     pub fn render(&mut self, camera: &str, width: u32, height: u32) -> Result<Image, SimError> {
-        let cam_index = CAMERAS
+        let cam_index = ALL_CAMERAS
             .iter()
             .position(|c| *c == camera)
             .ok_or_else(|| SimError::UnknownCamera(camera.to_string()))?;
@@ -389,7 +402,7 @@ impl World {
 
     /// A camera's pose now, as it renders (the wrist camera moves with the arm).
     pub fn camera(&self, name: &str) -> Result<Pinhole, SimError> {
-        let i = CAMERAS
+        let i = ALL_CAMERAS
             .iter()
             .position(|c| *c == name)
             .ok_or_else(|| SimError::UnknownCamera(name.to_string()))?;

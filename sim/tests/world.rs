@@ -450,7 +450,7 @@ fn control_tick_is_twenty_hertz_of_two_millisecond_steps() {
 /// The label projection against the renderer: take an object out of the scene and the pixels
 /// that change are its own. Their box must match the projected box of its bounding corners
 /// (which can only be larger: the corners bound a cylinder, a sphere or a turned box), and the
-/// projected centre must fall on a changed pixel, in both cameras.
+/// projected centre must fall on a changed pixel, in every camera.
 #[test]
 fn projected_object_boxes_and_centres_match_the_rendered_pixels() {
     const S: u32 = 224;
@@ -466,7 +466,7 @@ fn projected_object_boxes_and_centres_match_the_rendered_pixels() {
             .map(|o| o.name.clone())
             .collect();
         for name in &names {
-            for camera in sim::scene::CAMERAS {
+            for camera in sim::scene::ALL_CAMERAS {
                 let mut w = world(task, seed);
                 let with = w.render(camera, S, S).unwrap();
                 let projected = w.object_box(camera, name, S, S).unwrap();
@@ -514,22 +514,60 @@ fn projected_object_boxes_and_centres_match_the_rendered_pixels() {
                 if area < 0.45 * b.width() * b.height() {
                     continue;
                 }
-                // The centre is checked in the base camera, which nothing stands in front of at
+                // The centre is checked in the base cameras, which nothing stands in front of at
                 // the home pose (the fingers at the wrist camera's edges can hide it there).
                 let [u, v] = centre.expect("a visible object's centre is in front of the camera");
                 let near = changed.iter().any(|&(x, y)| {
                     (x as f64 + 0.5 - u).abs() <= 1.5 && (y as f64 + 0.5 - v).abs() <= 1.5
                 });
                 assert!(
-                    near || camera != "base_0_rgb",
+                    near || camera == "wrist_0_rgb",
                     "{what}: centre ({u:.1}, {v:.1}) on no changed pixel"
                 );
                 *checked.entry(camera).or_insert(0) += 1;
             }
         }
     }
-    // At the home pose the arm hides 5 of these 13 objects from the base camera, and the
-    // wrist camera sees some whole.
+    // At the home pose the arm hides 5 of these 13 objects from the base camera and none from
+    // the table camera across from it; the wrist camera sees some whole.
     assert!(checked["base_0_rgb"] >= 8, "{checked:?}");
+    assert_eq!(checked["base_1_rgb"], 13, "{checked:?}");
     assert!(checked["wrist_0_rgb"] >= 3, "{checked:?}");
+}
+
+/// The table camera was framed to resolve the objects: at 96 px their median width there is at
+/// least 1.5 times the first base camera's, and nothing of the working area is out of its view.
+#[test]
+fn the_table_camera_shows_the_objects_larger_than_the_base_camera() {
+    let mut widths: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
+    for task in TaskKind::ALL {
+        for seed in 0..10 {
+            let w = world(task, seed);
+            for o in &w.layout().objects {
+                for (i, camera) in ["base_0_rgb", "base_1_rgb"].into_iter().enumerate() {
+                    let b = w.object_box(camera, &o.name, 96, 96).unwrap();
+                    let b =
+                        b.unwrap_or_else(|| panic!("{task:?} {seed} {} out of {camera}", o.name));
+                    widths[i].push(b.width());
+                }
+            }
+            for r in &w.layout().receptacles {
+                let cam = w.camera("base_1_rgb").unwrap();
+                let [x, y] = cam.project([r.pos[0], r.pos[1], 0.0], 96, 96).unwrap();
+                assert!(
+                    (0.0..96.0).contains(&x) && (0.0..96.0).contains(&y),
+                    "{r:?}"
+                );
+            }
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (base, table) = (median(&mut widths[0]), median(&mut widths[1]));
+    assert!(
+        table >= 1.5 * base,
+        "median width {table:.1} px against {base:.1}"
+    );
 }

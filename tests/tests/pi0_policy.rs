@@ -12,8 +12,12 @@ use orchestrator::policies::{LowLevel, Pi0Policy, PolicySpec};
 use planner::Oracle;
 
 fn tiny_checkpoint(dir: &std::path::Path) {
+    tiny_checkpoint_of(dir, &["base_0_rgb", "wrist_0_rgb"]);
+}
+
+fn tiny_checkpoint_of(dir: &std::path::Path, cameras: &[&str]) {
     let mut cfg = Pi0Config::tiny();
-    cfg.cameras = vec!["base_0_rgb".into(), "wrist_0_rgb".into()];
+    cfg.cameras = cameras.iter().map(|c| c.to_string()).collect();
     cfg.state_dim = sim::STATE_DIM;
     cfg.action_dim = sim::ACTION_DIM;
     cfg.max_token_len = 16;
@@ -88,6 +92,58 @@ fn a_pi0_checkpoint_drives_an_episode() {
         report.commands[0].text,
         sim::Layout::generate(sim::TaskKind::Bussing, 0).oracle_plan()[0].to_string()
     );
+}
+
+/// The cameras each frame of an episode held.
+struct FrameCameras {
+    every: u64,
+    seen: std::rc::Rc<std::cell::RefCell<Vec<Vec<String>>>>,
+}
+
+impl episode::EpisodeObserver for FrameCameras {
+    fn event(&mut self, _: &Event) {}
+    fn frame_every(&self) -> u64 {
+        self.every
+    }
+    fn frame(&mut self, _tick: u64, obs: &sim::Observation) {
+        self.seen
+            .borrow_mut()
+            .push(obs.images.iter().map(|(name, _)| name.clone()).collect());
+    }
+}
+
+/// A checkpoint that takes the table camera gets it rendered, in its own order; a camera of
+/// another robot it names stays unrendered (masked, as before); the default pair is not rendered.
+#[test]
+fn an_episode_renders_the_cameras_its_checkpoint_takes() {
+    let dir = tempfile::tempdir().unwrap();
+    tiny_checkpoint_of(
+        dir.path(),
+        &["wrist_0_rgb", "base_1_rgb", "right_wrist_0_rgb"],
+    );
+    let policy = Pi0Policy::load(&dir.path().join("ckpt")).unwrap();
+    assert_eq!(policy.cameras(), ["wrist_0_rgb", "base_1_rgb"]);
+    let mut policy = LowLevel::Learned(policy);
+    let mut cfg = EpisodeConfig::new("bussing", Condition::Human, 0);
+    cfg.max_steps = 12;
+    let seen = std::rc::Rc::default();
+    let observer = FrameCameras {
+        every: 4,
+        seen: std::rc::Rc::clone(&seen),
+    };
+    episode::run_observed(
+        &cfg,
+        &mut policy,
+        &mut Oracle::as_human().into(),
+        &episode::stop_flag(),
+        observer,
+    )
+    .unwrap();
+    let seen = seen.borrow();
+    assert!(seen.len() >= 3, "{seen:?}");
+    for frame in seen.iter() {
+        assert_eq!(frame, &["wrist_0_rgb", "base_1_rgb"]);
+    }
 }
 
 #[test]

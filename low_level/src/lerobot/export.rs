@@ -233,7 +233,7 @@ fn lerobot_limits(cfg: &Pi0Config) -> Result<Vec<String>> {
             b.num_kv_heads, b.head_dim, e.num_kv_heads, e.head_dim
         )));
     }
-    if cfg.image_size % cfg.vision.patch_size != 0 {
+    if !cfg.image_size.is_multiple_of(cfg.vision.patch_size) {
         return Err(Error::Config(format!(
             "image size {} is not a multiple of the patch size {}",
             cfg.image_size, cfg.vision.patch_size

@@ -116,6 +116,8 @@ pub trait ChunkPolicy: Send {
     fn infer_chunk(&mut self, obs: &Observation) -> Result<ActionChunk>;
     /// The square image size the model wants (`None` when the server does not say).
     fn image_size(&self) -> Option<usize>;
+    /// The cameras the model takes, by name (`None` when the server does not say).
+    fn cameras(&self) -> Option<Vec<String>>;
 }
 
 impl ChunkPolicy for Policy {
@@ -124,6 +126,9 @@ impl ChunkPolicy for Policy {
     }
     fn image_size(&self) -> Option<usize> {
         Some(self.model.cfg.image_size)
+    }
+    fn cameras(&self) -> Option<Vec<String>> {
+        Some(self.model.cfg.cameras.clone())
     }
 }
 
@@ -134,6 +139,9 @@ impl ChunkPolicy for std::sync::Arc<Policy> {
     }
     fn image_size(&self) -> Option<usize> {
         Some(self.model.cfg.image_size)
+    }
+    fn cameras(&self) -> Option<Vec<String>> {
+        Some(self.model.cfg.cameras.clone())
     }
 }
 

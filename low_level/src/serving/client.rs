@@ -232,4 +232,19 @@ impl ChunkPolicy for RemotePolicy {
         self.metadata_int("image_size")
             .and_then(|s| usize::try_from(s).ok())
     }
+    fn cameras(&self) -> Option<Vec<String>> {
+        match &self.metadata {
+            Item::Map(m) => match m.get("cameras") {
+                Some(Item::List(names)) => names
+                    .iter()
+                    .map(|n| match n {
+                        Item::Str(s) => Some(s.clone()),
+                        _ => None,
+                    })
+                    .collect(),
+                _ => None,
+            },
+            _ => None,
+        }
+    }
 }

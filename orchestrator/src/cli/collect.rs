@@ -34,6 +34,10 @@ pub struct CollectArgs {
     /// Camera image width and height.
     #[arg(long, default_value_t = 96)]
     image_size: u32,
+    /// The cameras to record, by name: `base_0_rgb`, `wrist_0_rgb`, `base_1_rgb` (the table
+    /// view).
+    #[arg(long, value_delimiter = ',', default_value = orchestrator::recording::DEFAULT_CAMERAS)]
+    cameras: Vec<String>,
     #[arg(long, value_enum, default_value_t = OrderArg::Oracle)]
     order: OrderArg,
     /// Keep episodes where a command failed after the expert's retry.
@@ -49,7 +53,8 @@ pub struct CollectArgs {
 
 pub fn run(a: CollectArgs) -> anyhow::Result<ExitCode> {
     let task: sim::TaskKind = a.task.parse()?;
-    let mut spec = orchestrator::recording::dataset_spec(a.image_size, 0);
+    let cameras = orchestrator::recording::cameras(&a.cameras)?;
+    let mut spec = orchestrator::recording::dataset_spec(a.image_size, 0, &cameras);
     spec.video = a.video;
     let mut writer = DatasetWriter::create(&a.out, spec)?;
     let bar = episodes_bar(a.episodes);
@@ -70,7 +75,7 @@ pub fn run(a: CollectArgs) -> anyhow::Result<ExitCode> {
         };
         let size = a.image_size;
         let ep = run_episode(&mut world, &order, |w, cmd, action| -> anyhow::Result<()> {
-            let obs = w.observe(size, size)?;
+            let obs = w.observe_cameras(&cameras, size, size)?;
             writer.add_frame(Frame {
                 images: obs.images.into_iter().map(|(_, i)| i.data).collect(),
                 state: obs.state.to_vec(),

@@ -327,6 +327,8 @@ fn roll_out(
         loaded.model.cfg.chunk_size,
         loaded.model.cfg.image_size as u32,
     );
+    // The rollouts observe through the policy's cameras; the relabelled data keeps them.
+    let cameras = orchestrator::policies::scene_cameras(Some(loaded.model.cfg.cameras.clone()));
     drop(loaded);
     let mut work = Vec::new();
     for (t, &task) in tasks.iter().enumerate() {
@@ -364,8 +366,10 @@ fn roll_out(
         }
     });
     bar.finish_and_clear();
-    let mut writer =
-        DatasetWriter::create(&data, orchestrator::recording::dataset_spec(size, horizon))?;
+    let mut writer = DatasetWriter::create(
+        &data,
+        orchestrator::recording::dataset_spec(size, horizon, &cameras),
+    )?;
     let mut sum = RolloutSummary::default();
     let (mut commands, mut done) = (0, 0);
     for (w, r) in work

@@ -36,6 +36,10 @@ pub struct MixtureArgs {
     /// Camera image width and height.
     #[arg(long, default_value_t = 96)]
     image_size: u32,
+    /// The cameras to record and label, by name: `base_0_rgb`, `wrist_0_rgb`, `base_1_rgb` (the
+    /// table view).
+    #[arg(long, value_delimiter = ',', default_value = orchestrator::recording::DEFAULT_CAMERAS)]
+    cameras: Vec<String>,
     /// A frame every this many control ticks on average (the phase is drawn per frame).
     #[arg(long, default_value_t = 20)]
     every: u64,
@@ -51,7 +55,8 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
         .collect::<Result<_, _>>()?;
     anyhow::ensure!(!tasks.is_empty(), "--tasks names no task");
     anyhow::ensure!(a.every >= 1, "--every must be at least 1");
-    let spec = orchestrator::recording::dataset_spec(a.image_size, 0);
+    let cameras = orchestrator::recording::cameras(&a.cameras)?;
+    let spec = orchestrator::recording::dataset_spec(a.image_size, 0, &cameras);
     let mut writer = DatasetWriter::create(&a.out, spec)?;
     let facts_path = a.out.join(planner::vlm::mixture::FACTS);
     if let Some(meta) = facts_path.parent() {
@@ -64,7 +69,10 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
     let bar = super::collect::episodes_bar(a.episodes);
     let start = std::time::Instant::now();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
-    let size = a.image_size;
+    let view = View {
+        cameras,
+        size: a.image_size,
+    };
     for e in 0..a.episodes {
         let task = tasks[e % tasks.len()];
         let seed = a.seed + e as u64;
@@ -90,7 +98,7 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
                     &mut writer,
                     &mut facts,
                     w,
-                    size,
+                    &view,
                     &before,
                     true,
                     cmd.clone(),
@@ -100,7 +108,7 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
             }
             if w.tick() == due {
                 let now = issued_at(&issued, w.tick());
-                record(&mut writer, &mut facts, w, size, &now, false, cmd, action)?;
+                record(&mut writer, &mut facts, w, &view, &now, false, cmd, action)?;
                 due += rng.gen_range(1..=2 * a.every - 1);
             }
             Ok(())
@@ -113,7 +121,7 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
             &mut writer,
             &mut facts,
             &mut world,
-            size,
+            &view,
             &all,
             true,
             cmd,
@@ -153,21 +161,28 @@ fn issued_at(issued: &[(String, u64)], tick: u64) -> Vec<planner::Issued> {
         .collect()
 }
 
+/// What each frame is rendered from.
+struct View {
+    cameras: Vec<String>,
+    size: u32,
+}
+
 /// One frame: the observation into the dataset, its facts as the next line of the facts file.
 #[allow(clippy::too_many_arguments)]
 fn record(
     writer: &mut DatasetWriter,
     facts: &mut impl Write,
     w: &mut World,
-    size: u32,
+    view: &View,
     issued: &[planner::Issued],
     decision: bool,
     command: String,
     action: &[f32],
 ) -> anyhow::Result<()> {
     let frame = writer.frames_written() + writer.pending_frames();
-    let f = orchestrator::mixture::frame_facts(w, frame, size, issued, decision)?;
-    let obs = w.observe(size, size)?;
+    let (cameras, size) = (&view.cameras, view.size);
+    let f = orchestrator::mixture::frame_facts(w, cameras, frame, size, issued, decision)?;
+    let obs = w.observe_cameras(cameras, size, size)?;
     writer.add_frame(Frame {
         images: obs.images.into_iter().map(|(_, i)| i.data).collect(),
         state: obs.state.to_vec(),

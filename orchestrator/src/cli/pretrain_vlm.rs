@@ -33,6 +33,10 @@ pub struct PretrainVlmArgs {
     steps: Option<u64>,
     #[arg(long, default_value_t = 16)]
     batch: usize,
+    /// The skills asked, comma-separated (`detect,point,list,holding,where,nearest,next`); all
+    /// by default.
+    #[arg(long, value_delimiter = ',')]
+    skills: Vec<String>,
     /// Held-out questions scored per skill at the end (0: none).
     #[arg(long, default_value_t = 100)]
     score_per_skill: usize,
@@ -66,7 +70,11 @@ pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
             train: data,
             val: a.val.clone(),
             bins: a.bins,
-            skills: Vec::new(),
+            skills: a
+                .skills
+                .iter()
+                .map(|s| s.parse())
+                .collect::<Result<_, _>>()?,
         };
         PlannerRun::new(cfg, shape, spec, &r.out, None)?
     };

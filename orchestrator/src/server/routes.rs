@@ -398,21 +398,32 @@ pub async fn frames(
     let dir = m.store.frame_path(&id, 0, "x");
     let dir = dir.parent().expect("frame paths sit in a folder");
     let mut ticks = std::collections::BTreeSet::new();
+    // The cameras the episode's low level observed through, in the scene's order.
+    let mut seen = std::collections::BTreeSet::new();
     if let Ok(mut rd) = tokio::fs::read_dir(dir).await {
         while let Ok(Some(e)) = rd.next_entry().await {
             let name = e.file_name().to_string_lossy().to_string();
-            if let Some(t) = name
+            if let Some((t, camera)) = name
                 .strip_suffix(".png")
                 .and_then(|n| n.split_once('_'))
-                .and_then(|(t, _)| t.parse::<u64>().ok())
+                .and_then(|(t, c)| Some((t.parse::<u64>().ok()?, c)))
             {
                 ticks.insert(t);
+                seen.insert(camera.to_string());
             }
         }
     }
+    let cameras: Vec<&str> = if seen.is_empty() {
+        sim::scene::CAMERAS.to_vec()
+    } else {
+        sim::scene::ALL_CAMERAS
+            .into_iter()
+            .filter(|c| seen.contains(*c))
+            .collect()
+    };
     Ok(Json(json!({
         "id": id,
-        "cameras": sim::scene::CAMERAS,
+        "cameras": cameras,
         "frame_every": m.cfg.frame_every,
         "ticks": ticks,
     })))
@@ -429,12 +440,12 @@ pub async fn frame(
     let camera = file.strip_suffix(".png").ok_or_else(|| {
         ApiError::not_found(format!("frames are PNG files: {file:?} should end in .png"))
     })?;
-    if !sim::scene::CAMERAS.contains(&camera) {
+    if !sim::scene::ALL_CAMERAS.contains(&camera) {
         return Err(ApiError::field(
             "camera",
             format!(
                 "unknown camera {camera:?}: one of {}",
-                sim::scene::CAMERAS.join(", ")
+                sim::scene::ALL_CAMERAS.join(", ")
             ),
         ));
     }

@@ -149,9 +149,17 @@ pub struct MixtureExample {
     pub answer: String,
 }
 
-/// The word a prompt uses for a camera: `base_0_rgb` -> `base`.
-pub fn camera_word(camera: &str) -> &str {
-    camera.split('_').next().unwrap_or(camera)
+/// The word a prompt uses for a camera: `base_0_rgb` -> `base`, `base_1_rgb` -> `base1` (a
+/// view's first camera keeps the bare word the shipped planner was trained with).
+pub fn camera_word(camera: &str) -> String {
+    let mut parts = camera.split('_');
+    let view = parts.next().unwrap_or(camera);
+    match parts.next() {
+        Some(index) if index != "0" && index.bytes().all(|b| b.is_ascii_digit()) => {
+            format!("{view}{index}")
+        }
+        _ => view.to_string(),
+    }
 }
 
 /// The questions one frame's facts give: per camera one detect of an object in view, one of an
@@ -403,6 +411,9 @@ pub struct MixtureScores {
     /// Pointing error in pixels of the model's image, per camera: (sum, count) of answers that
     /// decode to a point, and the count that do not.
     pub point_px: BTreeMap<String, (f64, usize, usize)>,
+    /// Correct / questions of the per-camera skills (detect, point, list) by camera, keyed
+    /// `"{skill} {camera}"`: the views compared where a skill's total mixes them.
+    pub by_camera: BTreeMap<String, (usize, usize)>,
 }
 
 impl MixtureScores {
@@ -444,6 +455,14 @@ impl MixtureScores {
             .or_default();
         t.0 += correct as usize;
         t.1 += 1;
+        if let Some(cam) = &ex.camera {
+            let t = self
+                .by_camera
+                .entry(format!("{} {cam}", ex.skill.name()))
+                .or_default();
+            t.0 += correct as usize;
+            t.1 += 1;
+        }
     }
 
     /// One line per skill, and the pointing error per camera.
@@ -463,6 +482,12 @@ impl MixtureScores {
                 "point error {} {:.2} px ({n} points, {bad} unreadable)",
                 camera_word(cam),
                 sum / (*n).max(1) as f64
+            ));
+        }
+        for (k, (c, n)) in &self.by_camera {
+            s.push(format!(
+                "{k} {:.1}% ({c}/{n})",
+                100.0 * *c as f64 / (*n).max(1) as f64
             ));
         }
         s.join("; ")
@@ -499,6 +524,14 @@ pub fn score(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_camera_has_its_own_word_and_the_first_ones_keep_theirs() {
+        assert_eq!(camera_word("base_0_rgb"), "base");
+        assert_eq!(camera_word("wrist_0_rgb"), "wrist");
+        assert_eq!(camera_word("base_1_rgb"), "base1");
+        assert_eq!(camera_word("top"), "top");
+    }
 
     fn facts() -> FrameFacts {
         let cams = ["base_0_rgb", "wrist_0_rgb"];
@@ -597,6 +630,14 @@ mod tests {
             s.add(e, &e.answer, 64, 96);
         }
         assert!(s.accuracy.values().all(|(c, n)| c == n), "{}", s.summary());
+        // The per-camera skills are also counted by camera, and only they.
+        let per_camera: usize = s.by_camera.values().map(|(_, n)| n).sum();
+        assert_eq!(per_camera, ex.iter().filter(|e| e.camera.is_some()).count());
+        assert!(
+            s.by_camera.contains_key("point base_0_rgb"),
+            "{:?}",
+            s.by_camera
+        );
         let mut wrong = MixtureScores::default();
         for e in &ex {
             wrong.add(e, "<loc0000><loc0000>", 64, 96);

@@ -177,6 +177,10 @@ impl CommandSource for std::sync::Arc<VlmPlanner> {
         Some(self.model.cfg.image_size as u32)
     }
 
+    fn cameras(&self) -> Option<Vec<String>> {
+        Some(self.model.cfg.cameras.clone())
+    }
+
     fn propose(&mut self, ctx: &PlanContext) -> crate::Result<Proposal> {
         let text = self.next_command(&ctx.task_prompt, &ctx.issued, &ctx.images)?;
         Ok(if text == text::DONE {

@@ -65,6 +65,11 @@ impl ProgressJudge {
         self.vlm.config().image_size as u32
     }
 
+    /// The cameras the judge looks at.
+    pub fn cameras(&self) -> Vec<String> {
+        self.vlm.config().cameras.clone()
+    }
+
     /// What finishing `command` looks like (see [`check`]).
     pub fn check(&self, command: &str) -> Option<Check> {
         check(command, &self.objects, &self.destinations)
