@@ -29,6 +29,22 @@ fn collect_bussing(episodes: usize, out: &std::path::Path) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
+/// One scripted bussing episode (seed 1) collected into `out` with `flags` added.
+fn collect_one(flags: &[&str], out: &std::path::Path) -> std::process::Output {
+    let mut args = vec![
+        "collect",
+        "--task",
+        "bussing",
+        "--episodes",
+        "1",
+        "--seed",
+        "1",
+    ];
+    args.extend_from_slice(flags);
+    args.extend_from_slice(&["--out", out.to_str().unwrap()]);
+    pi0(&args)
+}
+
 /// A tiny π0 trained `steps` steps (batch 2) on `data` into `out`; returns its EMA weights.
 fn train_tiny(data: &std::path::Path, out: &std::path::Path, steps: &str) -> std::path::PathBuf {
     let o = pi0(&[
@@ -909,21 +925,7 @@ fn run_writes_an_episode_video_and_a_timeline() {
 fn collect_writes_a_video_dataset_that_trains() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("bus-video");
-    let o = pi0(&[
-        "collect",
-        "--task",
-        "bussing",
-        "--episodes",
-        "1",
-        "--seed",
-        "1",
-        "--image-size",
-        "64",
-        "--video",
-        "av1",
-        "--out",
-        data.to_str().unwrap(),
-    ]);
+    let o = collect_one(&["--image-size", "64", "--video", "av1"], &data);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(data
         .join("videos/observation.images.base_0_rgb/chunk-000/file-000.mp4")
@@ -1002,21 +1004,7 @@ fn collect_records_the_cameras_asked_for_and_train_takes_them() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("bus-table");
     let collect = |cameras: &str, out: &std::path::Path| {
-        pi0(&[
-            "collect",
-            "--task",
-            "bussing",
-            "--episodes",
-            "1",
-            "--seed",
-            "1",
-            "--image-size",
-            "32",
-            "--cameras",
-            cameras,
-            "--out",
-            out.to_str().unwrap(),
-        ])
+        collect_one(&["--image-size", "32", "--cameras", cameras], out)
     };
     let o = collect("base_1_rgb,wrist_0_rgb", &data);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
