@@ -9,6 +9,8 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 log() { printf '[lerobot-venv] %s\n' "$*" >&2; }
+# shellcheck source=lib/debian.sh
+source "$root/scripts/lib/debian.sh"
 
 PY_VERSION=3.13.5
 PY_ORIG_SHA256=93e583f243454e6e9e4588ca2c2662206ad961659863277afcdb96801647d640
@@ -17,17 +19,8 @@ prefix="$root/third_party/python3.13"
 venv="${LEROBOT_VENV:-$root/.venv-lerobot}"
 
 if [ ! -x "$prefix/bin/python3.13" ]; then
-  need_pkgs=()
-  for pkg in build-essential libssl-dev zlib1g-dev libbz2-dev libffi-dev libsqlite3-dev \
-    liblzma-dev libreadline-dev libncurses-dev uuid-dev xz-utils curl; do
-    dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need_pkgs+=("$pkg")
-  done
-  if [ ${#need_pkgs[@]} -gt 0 ]; then
-    log "installing ${need_pkgs[*]}"
-    SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
-    $SUDO apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_pkgs[@]}"
-  fi
+  ensure_debian_packages build-essential libssl-dev zlib1g-dev libbz2-dev libffi-dev \
+    libsqlite3-dev liblzma-dev libreadline-dev libncurses-dev uuid-dev xz-utils curl
   tmp="$(mktemp -d)"
   trap 'rm -rf "$tmp"' EXIT
   log "fetching CPython $PY_VERSION's source (Debian trixie)"

@@ -11,6 +11,8 @@ MUJOCO_WHEEL_SHA256=d66928d86a2d1b601bbaa4dc11db50214d17d5301bb8afd84721313b67ff
 dest="$root/third_party/mujoco"
 
 log() { printf '[setup] %s\n' "$*" >&2; }
+# shellcheck source=lib/debian.sh
+source "$root/scripts/lib/debian.sh"
 
 # --- Debian packages -------------------------------------------------------------------------
 # Mesa's software EGL for the offscreen renderer; DejaVu for the text in `pi0 eval`'s chart;
@@ -18,18 +20,9 @@ log() { printf '[setup] %s\n' "$*" >&2; }
 # libx264, SVT-AV1 and dav1d) for episode videos and lerobot's video datasets, and libclang for
 # the bindings the ffmpeg crate generates against them; PostgreSQL's server for the tests of the
 # shared store and work queue (they start their own on loopback; none is left running).
-need_pkgs=()
-for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core chromium \
+ensure_debian_packages libegl1 libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core chromium \
   libavcodec-dev libavformat-dev libavutil-dev libswscale-dev libclang-dev pkg-config \
-  postgresql; do
-  dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need_pkgs+=("$pkg")
-done
-if [ ${#need_pkgs[@]} -gt 0 ]; then
-  log "installing ${need_pkgs[*]}"
-  SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
-  $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_pkgs[@]}"
-fi
+  postgresql
 
 # --- MuJoCo C library from the PyPI wheel ---------------------------------------------------
 if [ ! -f "$dest/lib/libmujoco.so.$MUJOCO_VERSION" ] || [ ! -f "$dest/include/mujoco/mujoco.h" ]; then
