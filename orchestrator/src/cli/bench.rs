@@ -61,6 +61,8 @@ pub struct PolicyBenchArgs {
 pub struct TrainBenchArgs {
     #[arg(long, default_value = "small")]
     preset: String,
+    #[command(flatten)]
+    shape: super::train::ShapeArgs,
     #[arg(long, default_value_t = 8)]
     batch: usize,
     /// Timed steps, after one warm-up.
@@ -138,9 +140,17 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<ExitCode> {
         BenchCommand::Policy(a) => policy(a),
         BenchCommand::Api(a) => super::bench_api::run(a),
         BenchCommand::Train(a) => {
-            let cfg = low_level::Pi0Config::preset(&a.preset)?;
+            let mut cfg = low_level::Pi0Config::preset(&a.preset)?;
+            a.shape.apply(&mut cfg)?;
+            let name = match (a.shape.image_size, a.shape.patch_size) {
+                (None, None) => a.preset.clone(),
+                _ => format!(
+                    "{} at {} px, patch {}",
+                    a.preset, cfg.image_size, cfg.vision.patch_size
+                ),
+            };
             let b = low_level::tools::bench::train_step(
-                &a.preset,
+                &name,
                 &cfg,
                 a.batch,
                 a.iters,

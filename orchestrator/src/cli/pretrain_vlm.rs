@@ -42,6 +42,8 @@ pub struct PretrainVlmArgs {
     score_per_skill: usize,
     #[command(flatten)]
     run: super::train::RunArgs,
+    #[command(flatten)]
+    shape: super::train::ShapeArgs,
 }
 
 pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
@@ -65,7 +67,9 @@ pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
             seed: r.seed,
             ..PlannerTrainConfig::default()
         };
-        let shape = VlmConfig::for_pi0(&low_level::Pi0Config::preset(&a.pi0_preset)?);
+        let mut pi0 = low_level::Pi0Config::preset(&a.pi0_preset)?;
+        a.shape.apply(&mut pi0)?;
+        let shape = VlmConfig::for_pi0(&pi0);
         let spec = DataSpec::Mixture {
             train: data,
             val: a.val.clone(),

@@ -34,6 +34,8 @@ pub struct TrainArgs {
     init_vlm: Option<PathBuf>,
     #[command(flatten)]
     run: RunArgs,
+    #[command(flatten)]
+    shape: ShapeArgs,
     /// A tokenizer.json to use unchanged (PaliGemma's, say); by default one is trained on the
     /// datasets' tasks and annotations.
     #[arg(long)]
@@ -65,6 +67,39 @@ pub struct TrainArgs {
     /// (images and prompt through the backbone); 1 is lerobot's joint forward.
     #[arg(long, default_value_t = 1)]
     draws: usize,
+}
+
+/// A preset's image side and patch size changed for a fresh model (`train`, `pretrain-vlm`,
+/// `bench train`): how finely the vision tower sees the objects, against what a step costs.
+#[derive(Debug, Clone, Default, Args)]
+pub struct ShapeArgs {
+    /// The side in pixels images are resized to for the model (default: the preset's).
+    #[arg(long)]
+    pub image_size: Option<usize>,
+    /// The vision tower's patch side in pixels (default: the preset's); image tokens per camera
+    /// are (image side / patch side)².
+    #[arg(long)]
+    pub patch_size: Option<usize>,
+}
+
+impl ShapeArgs {
+    pub fn apply(&self, cfg: &mut Pi0Config) -> anyhow::Result<()> {
+        if let Some(s) = self.image_size {
+            cfg.image_size = s;
+        }
+        if let Some(p) = self.patch_size {
+            cfg.vision.patch_size = p;
+        }
+        if cfg.image_size % cfg.vision.patch_size.max(1) != 0 {
+            anyhow::bail!(
+                "--image-size {} is not a multiple of --patch-size {}: the patches must tile the image",
+                cfg.image_size,
+                cfg.vision.patch_size
+            );
+        }
+        cfg.validate()
+            .map_err(|e| anyhow::anyhow!("--image-size/--patch-size: {e}"))
+    }
 }
 
 /// The flags `train` and `train-planner` share: where the run lives, its schedule and seed.
@@ -125,6 +160,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             ..TrainConfig::default()
         };
         let mut model_cfg = Pi0Config::preset(&a.preset)?;
+        a.shape.apply(&mut model_cfg)?;
         let first = a.data.first().context("--data names no dataset")?;
         let ds = low_level::lerobot::dataset::LeRobotDataset::open(first)
             .map_err(|e| anyhow::anyhow!("{}: {e}", first.display()))?;
@@ -221,4 +257,32 @@ fn show_step(bar: &ProgressBar, log: &StepLog) {
         log.val_loss
             .map_or(String::new(), |v| format!(" val {v:.4}"))
     ));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_shape_override_changes_the_image_tokens_and_a_patch_that_does_not_tile_is_refused() {
+        let mut cfg = Pi0Config::small();
+        assert_eq!(cfg.image_tokens_per_camera(), 64);
+        let finer = ShapeArgs {
+            image_size: None,
+            patch_size: Some(8),
+        };
+        finer.apply(&mut cfg).unwrap();
+        assert_eq!((cfg.image_size, cfg.image_tokens_per_camera()), (96, 144));
+
+        let mut cfg = Pi0Config::small();
+        let bad = ShapeArgs {
+            image_size: Some(100),
+            patch_size: Some(12),
+        };
+        let err = bad.apply(&mut cfg).unwrap_err().to_string();
+        assert!(
+            err.contains("--image-size 100") && err.contains("--patch-size 12"),
+            "{err}"
+        );
+    }
 }
