@@ -414,11 +414,70 @@ pub struct MixtureScores {
     /// Correct / questions of the per-camera skills (detect, point, list) by camera, keyed
     /// `"{skill} {camera}"`: the views compared where a skill's total mixes them.
     pub by_camera: BTreeMap<String, (usize, usize)>,
+    /// Per camera, what the pointing answers land on among the frame's objects in view.
+    pub point_targets: BTreeMap<String, PointTargets>,
+}
+
+/// Where one camera's pointing answers land among the objects in view of their frames: a
+/// model can learn to find objects before it learns which one a name means, and the mean
+/// error hides that.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct PointTargets {
+    /// Answers that decode to a point.
+    pub answers: usize,
+    /// Of those, within 2 bins of some object's centre.
+    pub on_an_object: usize,
+    /// Of those, nearer the named object's centre than any other object's in view.
+    pub nearest_is_named: usize,
+    /// The sum over those answers of 1 / (objects in view): the `nearest_is_named` count of
+    /// answers that picked one of the objects at random.
+    pub chance: f64,
+}
+
+impl PointTargets {
+    fn add(&mut self, point: [f64; 2], named: &str, frame: &FrameFacts, camera: &str, bins: usize) {
+        let in_view: Vec<(&str, [f64; 2])> = frame
+            .objects
+            .iter()
+            .filter_map(|o| Some((o.name.as_str(), o.centres.get(camera).copied().flatten()?)))
+            .collect();
+        if in_view.is_empty() {
+            return;
+        }
+        let dist = |c: [f64; 2]| ((c[0] - point[0]).powi(2) + (c[1] - point[1]).powi(2)).sqrt();
+        let (nearest, d) = in_view
+            .iter()
+            .map(|&(name, c)| (name, dist(c)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .expect("objects in view");
+        self.answers += 1;
+        self.on_an_object += (d <= 2.0 / bins as f64) as usize;
+        self.nearest_is_named += (nearest == named) as usize;
+        self.chance += 1.0 / in_view.len() as f64;
+    }
+
+    pub fn summary(&self, camera: &str) -> String {
+        let pct = |k: f64| 100.0 * k / self.answers.max(1) as f64;
+        format!(
+            "points {}: {:.1}% on an object, {:.1}% nearest the named one (chance {:.1}%)",
+            camera_word(camera),
+            pct(self.on_an_object as f64),
+            pct(self.nearest_is_named as f64),
+            pct(self.chance)
+        )
+    }
 }
 
 impl MixtureScores {
-    /// Scores one answer to `ex` at image side `side` px.
-    pub fn add(&mut self, ex: &MixtureExample, got: &str, bins: usize, side: usize) {
+    /// Scores one answer to `ex` (a question about `frame`) at image side `side` px.
+    pub fn add(
+        &mut self,
+        ex: &MixtureExample,
+        frame: &FrameFacts,
+        got: &str,
+        bins: usize,
+        side: usize,
+    ) {
         let correct = match ex.skill {
             Skill::Detect if ex.answer == "none" => got.trim() == "none",
             Skill::Detect => {
@@ -432,6 +491,13 @@ impl MixtureScores {
             Skill::Point => {
                 let want = locations::decode_point(&ex.answer, bins);
                 let cam = ex.camera.clone().unwrap_or_default();
+                let named = ex.prompt.split_once(" : point ").map(|(_, n)| n.trim());
+                if let (Some(g), Some(named)) = (locations::decode_point(got, bins), named) {
+                    self.point_targets
+                        .entry(cam.clone())
+                        .or_default()
+                        .add(g, named, frame, &cam, bins);
+                }
                 let e = self.point_px.entry(cam).or_default();
                 match (want, locations::decode_point(got, bins)) {
                     (Some(w), Some(g)) => {
@@ -490,6 +556,9 @@ impl MixtureScores {
                 100.0 * *c as f64 / (*n).max(1) as f64
             ));
         }
+        for (cam, t) in &self.point_targets {
+            s.push(t.summary(cam));
+        }
         s.join("; ")
     }
 }
@@ -507,6 +576,7 @@ pub fn score(
     for ex in &data.examples {
         by_skill.entry(ex.skill).or_default().push(ex);
     }
+    let facts: BTreeMap<usize, &FrameFacts> = data.facts.iter().map(|f| (f.frame, f)).collect();
     let mut scores = MixtureScores::default();
     for all in by_skill.values() {
         let n = per_skill.min(all.len());
@@ -515,7 +585,14 @@ pub fn score(
             let images = data.frame_images(ex.frame, &vlm.cfg, vlm.device())?;
             let ids = tok.prompt_ids(&ex.prompt, vlm.cfg.max_prompt_len)?;
             let got = tok.decode(&vlm.generate(&images, &ids, tok.eos)?)?;
-            scores.add(ex, &got, data.bins, vlm.cfg.image_size);
+            let frame = facts.get(&ex.frame).ok_or_else(|| {
+                VlmError::Input(format!(
+                    "{}: no facts for frame {}",
+                    data.root.display(),
+                    ex.frame
+                ))
+            })?;
+            scores.add(ex, frame, &got, data.bins, vlm.cfg.image_size);
         }
     }
     Ok(scores)
@@ -625,11 +702,15 @@ mod tests {
     fn scores_count_a_right_box_a_near_point_and_exact_answers() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         let ex = examples(&facts(), 64, &mut rng);
+        let f = facts();
         let mut s = MixtureScores::default();
         for e in &ex {
-            s.add(e, &e.answer, 64, 96);
+            s.add(e, &f, &e.answer, 64, 96);
         }
         assert!(s.accuracy.values().all(|(c, n)| c == n), "{}", s.summary());
+        assert!(s.point_targets.values().all(|t| t.answers > 0
+            && t.nearest_is_named == t.answers
+            && t.on_an_object == t.answers));
         // The per-camera skills are also counted by camera, and only they.
         let per_camera: usize = s.by_camera.values().map(|(_, n)| n).sum();
         assert_eq!(per_camera, ex.iter().filter(|e| e.camera.is_some()).count());
@@ -640,7 +721,7 @@ mod tests {
         );
         let mut wrong = MixtureScores::default();
         for e in &ex {
-            wrong.add(e, "<loc0000><loc0000>", 64, 96);
+            wrong.add(e, &f, "<loc0000><loc0000>", 64, 96);
         }
         assert!(
             wrong.accuracy.values().all(|(c, _)| *c == 0),
@@ -650,5 +731,41 @@ mod tests {
         let (sum, n, _) = wrong.point_px["base_0_rgb"];
         // Every object is over 0.2 of the side from the corner: 19 px at 96.
         assert!(n == 1 && sum > 19.0, "{sum} px");
+    }
+
+    #[test]
+    fn pointing_at_another_object_is_on_an_object_but_not_the_named_one() {
+        let f = facts();
+        let point = |name: &str| MixtureExample {
+            frame: f.frame,
+            skill: Skill::Point,
+            camera: Some("base_0_rgb".into()),
+            prompt: format!("base : point {name}"),
+            answer: locations::encode_point(
+                f.objects.iter().find(|o| o.name == name).unwrap().centres["base_0_rgb"].unwrap(),
+                64,
+            ),
+        };
+        let (cup, bowl) = (point("blue cup"), point("red bowl"));
+        let mut s = MixtureScores::default();
+        s.add(&cup, &f, &cup.answer, 64, 96); // right
+        s.add(&cup, &f, &bowl.answer, 64, 96); // the other object
+        s.add(&cup, &f, &locations::encode_point([0.55, 0.4], 64), 64, 96); // nearer the cup, on nothing
+        s.add(&cup, &f, "none", 64, 96); // no point: not counted
+        let t = &s.point_targets["base_0_rgb"];
+        // Two objects in view (the green cup is not): chance 1/2 an answer.
+        assert_eq!(
+            (t.answers, t.on_an_object, t.nearest_is_named, t.chance),
+            (3, 2, 2, 1.5),
+            "{t:?}"
+        );
+        assert_eq!(s.accuracy["point"], (1, 4));
+        assert!(
+            s.summary().contains(
+                "points base: 66.7% on an object, 66.7% nearest the named one (chance 50.0%)"
+            ),
+            "{}",
+            s.summary()
+        );
     }
 }
