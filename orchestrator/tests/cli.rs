@@ -711,6 +711,24 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
         "--out",
         &p("vlm"),
     ]));
+    // Scoring only the skills asked.
+    ok(pi0(&[
+        "eval-vlm",
+        "--checkpoint",
+        &p("vlm/latest/ema"),
+        "--data",
+        &p("mix"),
+        "--skills",
+        "point,holding",
+        "--per-skill",
+        "2",
+        "--out",
+        &p("scores.json"),
+    ]));
+    let scores: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p("scores.json")).unwrap()).unwrap();
+    let skills: Vec<&String> = scores["accuracy"].as_object().unwrap().keys().collect();
+    assert_eq!(skills, ["holding", "point"], "{scores}");
     ok(pi0(&[
         "train-planner",
         "--mixture",

@@ -22,6 +22,10 @@ pub struct EvalVlmArgs {
     /// Questions scored per skill, spread over the whole mixture.
     #[arg(long, default_value_t = 100)]
     per_skill: usize,
+    /// The skills scored, comma-separated (those a run trained on, `pretrain-vlm --skills`); all
+    /// by default.
+    #[arg(long, value_delimiter = ',')]
+    skills: Vec<String>,
     /// Where to write the scores as JSON.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -30,7 +34,12 @@ pub struct EvalVlmArgs {
 pub fn run(a: EvalVlmArgs) -> anyhow::Result<ExitCode> {
     let (vlm, _) = planner::vlm::checkpoint::load(&a.checkpoint, &low_level::device::default())?;
     let tok = planner::vlm::PlannerTokenizer::from_file(&a.checkpoint.join("tokenizer.json"))?;
-    let data = MixtureData::open(&a.data, a.bins, &[], 0)?;
+    let skills = a
+        .skills
+        .iter()
+        .map(|s| s.parse())
+        .collect::<Result<Vec<_>, _>>()?;
+    let data = MixtureData::open(&a.data, a.bins, &skills, 0)?;
     let t0 = std::time::Instant::now();
     let scores = mixture::score(&vlm, &tok, &data, a.per_skill)?;
     println!(

@@ -285,9 +285,10 @@ impl MixtureData {
                 dataset.len()
             )));
         }
+        let asks_next = skills.is_empty() || skills.contains(&Skill::Next);
         if let Some(f) = facts
             .iter()
-            .find(|f| f.last.is_some() && f.issued.is_empty())
+            .find(|f| asks_next && f.last.is_some() && f.issued.is_empty())
         {
             return Err(VlmError::Input(format!(
                 "{}: frame {} has no issued commands (a mixture from before the planner's \
