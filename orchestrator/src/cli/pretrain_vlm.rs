@@ -48,6 +48,9 @@ pub struct PretrainVlmArgs {
 
 pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
     let r = &a.run;
+    if r.resume {
+        a.shape.refuse_with("--resume")?;
+    }
     let mut run = if r.resume {
         let mut run = PlannerRun::resume(&r.out)?;
         run.cfg.steps = run.cfg.steps.max(a.steps.unwrap_or(0));

@@ -83,6 +83,17 @@ pub struct ShapeArgs {
 }
 
 impl ShapeArgs {
+    /// Refuses the flags where no fresh model is made (`what`: the flag that keeps a model's
+    /// own shape), rather than ignoring them.
+    pub fn refuse_with(&self, what: &str) -> anyhow::Result<()> {
+        if self.image_size.is_some() || self.patch_size.is_some() {
+            anyhow::bail!(
+                "--image-size/--patch-size shape a fresh model; {what} keeps the shape it has"
+            );
+        }
+        Ok(())
+    }
+
     pub fn apply(&self, cfg: &mut Pi0Config) -> anyhow::Result<()> {
         if let Some(s) = self.image_size {
             cfg.image_size = s;
@@ -130,6 +141,11 @@ pub struct RunArgs {
 
 pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
     let r = &a.run;
+    if r.resume {
+        a.shape.refuse_with("--resume")?;
+    } else if a.init.is_some() {
+        a.shape.refuse_with("--init")?;
+    }
     let mut run = if r.resume {
         let mut r = Run::resume(&r.out)?;
         r.cfg.steps = r.cfg.steps.max(a.steps);
@@ -284,5 +300,8 @@ mod tests {
             err.contains("--image-size 100") && err.contains("--patch-size 12"),
             "{err}"
         );
+        let err = finer.refuse_with("--resume").unwrap_err().to_string();
+        assert!(err.contains("--resume keeps the shape"), "{err}");
+        ShapeArgs::default().refuse_with("--resume").unwrap();
     }
 }
