@@ -101,7 +101,7 @@ impl ShapeArgs {
         if let Some(p) = self.patch_size {
             cfg.vision.patch_size = p;
         }
-        if cfg.image_size % cfg.vision.patch_size.max(1) != 0 {
+        if !cfg.image_size.is_multiple_of(cfg.vision.patch_size) {
             anyhow::bail!(
                 "--image-size {} is not a multiple of --patch-size {}: the patches must tile the image",
                 cfg.image_size,
