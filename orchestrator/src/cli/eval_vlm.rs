@@ -22,8 +22,8 @@ pub struct EvalVlmArgs {
     /// Questions scored per skill, spread over the whole mixture.
     #[arg(long, default_value_t = 100)]
     per_skill: usize,
-    /// The skills scored, comma-separated (those a run trained on, `pretrain-vlm --skills`); all
-    /// by default.
+    /// The skills scored, comma-separated (those a run trained on, `pretrain-vlm --skills`);
+    /// all but `name` by default.
     #[arg(long, value_delimiter = ',')]
     skills: Vec<String>,
     /// Where to write the scores as JSON.

@@ -33,8 +33,8 @@ pub struct PretrainVlmArgs {
     steps: Option<u64>,
     #[arg(long, default_value_t = 16)]
     batch: usize,
-    /// The skills asked, comma-separated (`detect,point,list,holding,where,nearest,next`); all
-    /// by default.
+    /// The skills asked, comma-separated (`detect,point,list,holding,where,nearest,next`, and
+    /// `name`: the object at a point); the first seven by default.
     #[arg(long, value_delimiter = ',')]
     skills: Vec<String>,
     /// Held-out questions scored per skill at the end (0: none).

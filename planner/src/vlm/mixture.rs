@@ -99,6 +99,8 @@ pub enum Skill {
     Where,
     Nearest,
     Next,
+    /// The reverse of pointing: the object at a point.
+    Name,
 }
 
 impl std::str::FromStr for Skill {
@@ -115,7 +117,20 @@ impl std::str::FromStr for Skill {
 }
 
 impl Skill {
-    pub const ALL: [Skill; 7] = [
+    pub const ALL: [Skill; 8] = [
+        Skill::Detect,
+        Skill::Point,
+        Skill::List,
+        Skill::Holding,
+        Skill::Where,
+        Skill::Nearest,
+        Skill::Next,
+        Skill::Name,
+    ];
+
+    /// The skills a mixture asks when none are named. `name` came later and is asked only by
+    /// name: in the default it would change the questions of a run that resumes.
+    pub const DEFAULT: [Skill; 7] = [
         Skill::Detect,
         Skill::Point,
         Skill::List,
@@ -134,6 +149,7 @@ impl Skill {
             Skill::Where => "where",
             Skill::Nearest => "nearest",
             Skill::Next => "next",
+            Skill::Name => "name",
         }
     }
 }
@@ -163,7 +179,8 @@ pub fn camera_word(camera: &str) -> String {
 }
 
 /// The questions one frame's facts give: per camera one detect of an object in view, one of an
-/// absent object (answer `none`), one point and one list; then holding, where, nearest and next.
+/// absent object (answer `none`), one point, the name of the object at that point, and one list;
+/// then holding, where, nearest and next.
 pub fn examples<R: Rng>(f: &FrameFacts, bins: usize, rng: &mut R) -> Vec<MixtureExample> {
     let mut out = Vec::new();
     let mut push = |skill, camera: Option<&str>, prompt: String, answer: String| {
@@ -196,7 +213,13 @@ pub fn examples<R: Rng>(f: &FrameFacts, bins: usize, rng: &mut R) -> Vec<Mixture
                     Skill::Point,
                     Some(camera),
                     format!("{cam} : point {}", o.name),
-                    answer,
+                    answer.clone(),
+                );
+                push(
+                    Skill::Name,
+                    Some(camera),
+                    format!("{cam} : name {answer}"),
+                    o.name.clone(),
                 );
             }
         }
@@ -301,7 +324,10 @@ impl MixtureData {
         let examples: Vec<MixtureExample> = facts
             .iter()
             .flat_map(|f| examples(f, bins, &mut rng))
-            .filter(|e| skills.is_empty() || skills.contains(&e.skill))
+            .filter(|e| {
+                skills.contains(&e.skill)
+                    || (skills.is_empty() && Skill::DEFAULT.contains(&e.skill))
+            })
             .collect();
         if examples.is_empty() {
             return Err(VlmError::Input(format!(
@@ -670,6 +696,14 @@ mod tests {
                 .find(|e| e.prompt == prompt)
                 .map(|e| e.answer.as_str())
         };
+        // The name question asks for the object at the point question's answer.
+        let point = ex.iter().find(|e| e.skill == Skill::Point).unwrap();
+        let name = ex.iter().find(|e| e.skill == Skill::Name).unwrap();
+        assert_eq!(name.prompt, format!("base : name {}", point.answer));
+        assert_eq!(
+            Some(name.answer.as_str()),
+            point.prompt.strip_prefix("base : point ")
+        );
         assert_eq!(
             get("base : list"),
             Some("red bowl ; blue cup"),
