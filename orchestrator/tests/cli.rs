@@ -729,6 +729,19 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
         serde_json::from_str(&std::fs::read_to_string(p("scores.json")).unwrap()).unwrap();
     let skills: Vec<&String> = scores["accuracy"].as_object().unwrap().keys().collect();
     assert_eq!(skills, ["holding", "point"], "{scores}");
+    let blind = ok(pi0(&[
+        "eval-vlm",
+        "--checkpoint",
+        &p("vlm/latest/ema"),
+        "--data",
+        &p("mix"),
+        "--skills",
+        "holding",
+        "--per-skill",
+        "2",
+        "--mask-cameras",
+    ]));
+    assert!(blind.contains("every camera blank"), "{blind}");
     ok(pi0(&[
         "train-planner",
         "--mixture",

@@ -26,6 +26,9 @@ pub struct EvalVlmArgs {
     /// all but `name` by default.
     #[arg(long, value_delimiter = ',')]
     skills: Vec<String>,
+    /// Show the VLM every camera blank (as a missing camera): what it answers without looking.
+    #[arg(long)]
+    mask_cameras: bool,
     /// Where to write the scores as JSON.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -41,11 +44,16 @@ pub fn run(a: EvalVlmArgs) -> anyhow::Result<ExitCode> {
         .collect::<Result<Vec<_>, _>>()?;
     let data = MixtureData::open(&a.data, a.bins, &skills, 0)?;
     let t0 = std::time::Instant::now();
-    let scores = mixture::score(&vlm, &tok, &data, a.per_skill)?;
+    let scores = mixture::score(&vlm, &tok, &data, a.per_skill, a.mask_cameras)?;
     println!(
-        "{} on {} ({:.0} s): {}",
+        "{} on {}{} ({:.0} s): {}",
         a.checkpoint.display(),
         a.data.display(),
+        if a.mask_cameras {
+            ", every camera blank"
+        } else {
+            ""
+        },
         t0.elapsed().as_secs_f64(),
         scores.summary()
     );

@@ -111,7 +111,7 @@ pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
     let (vlm, _) = planner::vlm::checkpoint::load(&ema, &low_level::device::default())?;
     let tok = planner::vlm::PlannerTokenizer::from_file(&ema.join("tokenizer.json"))?;
     let t0 = std::time::Instant::now();
-    let scores = mixture::score(&vlm, &tok, held_out, a.score_per_skill)?;
+    let scores = mixture::score(&vlm, &tok, held_out, a.score_per_skill, false)?;
     let path = run.out.join("mixture_scores.json");
     std::fs::write(&path, serde_json::to_string_pretty(&scores)?)
         .with_context(|| format!("writing {}", path.display()))?;

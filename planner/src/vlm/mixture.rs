@@ -592,13 +592,29 @@ impl MixtureScores {
 
 /// Scores `vlm` on `per_skill` held-out questions of each skill of `data`, spread evenly over
 /// the whole set (so over all its layouts), by greedy decoding, free: the answer is whatever
-/// the model writes.
+/// the model writes. `blank_cameras` shows every camera as a missing one: what a model scores
+/// from the prompt and what layouts usually hold, without looking.
 pub fn score(
     vlm: &super::Vlm,
     tok: &PlannerTokenizer,
     data: &MixtureData,
     per_skill: usize,
+    blank_cameras: bool,
 ) -> Result<MixtureScores> {
+    let s = vlm.cfg.image_size;
+    let blank = || -> Result<Vec<Tensor>> {
+        vlm.cfg
+            .cameras
+            .iter()
+            .map(|_| {
+                Ok(Tensor::from_vec(
+                    missing_image(s),
+                    (1, 3, s, s),
+                    vlm.device(),
+                )?)
+            })
+            .collect()
+    };
     let mut by_skill: BTreeMap<Skill, Vec<&MixtureExample>> = BTreeMap::new();
     for ex in &data.examples {
         by_skill.entry(ex.skill).or_default().push(ex);
@@ -609,7 +625,11 @@ pub fn score(
         let n = per_skill.min(all.len());
         for k in 0..n {
             let ex = all[k * all.len() / n];
-            let images = data.frame_images(ex.frame, &vlm.cfg, vlm.device())?;
+            let images = if blank_cameras {
+                blank()?
+            } else {
+                data.frame_images(ex.frame, &vlm.cfg, vlm.device())?
+            };
             let ids = tok.prompt_ids(&ex.prompt, vlm.cfg.max_prompt_len)?;
             let got = tok.decode(&vlm.generate(&images, &ids, tok.eos)?)?;
             let frame = facts.get(&ex.frame).ok_or_else(|| {
