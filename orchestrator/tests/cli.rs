@@ -712,35 +712,29 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
         &p("vlm"),
     ]));
     // Scoring only the skills asked.
-    ok(pi0(&[
-        "eval-vlm",
-        "--checkpoint",
-        &p("vlm/latest/ema"),
-        "--data",
-        &p("mix"),
-        "--skills",
-        "point,holding",
-        "--per-skill",
-        "2",
-        "--out",
-        &p("scores.json"),
-    ]));
+    let (vlm, mix) = (p("vlm/latest/ema"), p("mix"));
+    let eval_vlm = |skills: &str, more: &[&str]| {
+        let mut args = vec![
+            "eval-vlm",
+            "--checkpoint",
+            &vlm,
+            "--data",
+            &mix,
+            "--skills",
+            skills,
+            "--per-skill",
+            "2",
+        ];
+        args.extend_from_slice(more);
+        ok(pi0(&args))
+    };
+    let scores_path = p("scores.json");
+    eval_vlm("point,holding", &["--out", &scores_path]);
     let scores: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(p("scores.json")).unwrap()).unwrap();
     let skills: Vec<&String> = scores["accuracy"].as_object().unwrap().keys().collect();
     assert_eq!(skills, ["holding", "point"], "{scores}");
-    let blind = ok(pi0(&[
-        "eval-vlm",
-        "--checkpoint",
-        &p("vlm/latest/ema"),
-        "--data",
-        &p("mix"),
-        "--skills",
-        "holding",
-        "--per-skill",
-        "2",
-        "--mask-cameras",
-    ]));
+    let blind = eval_vlm("holding", &["--mask-cameras"]);
     assert!(blind.contains("every camera blank"), "{blind}");
     ok(pi0(&[
         "train-planner",

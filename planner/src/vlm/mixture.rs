@@ -128,17 +128,9 @@ impl Skill {
         Skill::Name,
     ];
 
-    /// The skills a mixture asks when none are named. `name` came later and is asked only by
-    /// name: in the default it would change the questions of a run that resumes.
-    pub const DEFAULT: [Skill; 7] = [
-        Skill::Detect,
-        Skill::Point,
-        Skill::List,
-        Skill::Holding,
-        Skill::Where,
-        Skill::Nearest,
-        Skill::Next,
-    ];
+    /// The skills a mixture asks when none are named: all but the last. `name` came later and
+    /// is asked only by name: in the default it would change the questions of a run that resumes.
+    pub const DEFAULT: &'static [Skill] = Skill::ALL.split_at(7).0;
 
     pub fn name(self) -> &'static str {
         match self {
@@ -602,18 +594,11 @@ pub fn score(
     blank_cameras: bool,
 ) -> Result<MixtureScores> {
     let s = vlm.cfg.image_size;
-    let blank = || -> Result<Vec<Tensor>> {
-        vlm.cfg
-            .cameras
-            .iter()
-            .map(|_| {
-                Ok(Tensor::from_vec(
-                    missing_image(s),
-                    (1, 3, s, s),
-                    vlm.device(),
-                )?)
-            })
-            .collect()
+    let blank: Option<Vec<Tensor>> = if blank_cameras {
+        let one = Tensor::from_vec(missing_image(s), (1, 3, s, s), vlm.device())?;
+        Some(vec![one; vlm.cfg.cameras.len()])
+    } else {
+        None
     };
     let mut by_skill: BTreeMap<Skill, Vec<&MixtureExample>> = BTreeMap::new();
     for ex in &data.examples {
@@ -625,10 +610,9 @@ pub fn score(
         let n = per_skill.min(all.len());
         for k in 0..n {
             let ex = all[k * all.len() / n];
-            let images = if blank_cameras {
-                blank()?
-            } else {
-                data.frame_images(ex.frame, &vlm.cfg, vlm.device())?
+            let images = match &blank {
+                Some(b) => b.clone(),
+                None => data.frame_images(ex.frame, &vlm.cfg, vlm.device())?,
             };
             let ids = tok.prompt_ids(&ex.prompt, vlm.cfg.max_prompt_len)?;
             let got = tok.decode(&vlm.generate(&images, &ids, tok.eos)?)?;
