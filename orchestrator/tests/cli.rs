@@ -736,6 +736,69 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
     assert_eq!(skills, ["holding", "point"], "{scores}");
     let blind = eval_vlm("holding", &["--mask-cameras"]);
     assert!(blind.contains("every camera blank"), "{blind}");
+    // The tower probed, from random weights and frozen from the VLM.
+    let probe_path = p("probe.json");
+    let probe = |more: &[&str]| {
+        let mut args = vec![
+            "probe-vision",
+            "--data",
+            &mix,
+            "--val",
+            &mix,
+            "--camera",
+            "base_0_rgb",
+            "--steps",
+            "2",
+            "--batch",
+            "2",
+            "--eval-every",
+            "1",
+            "--eval-frames",
+            "3",
+            "--out",
+            &probe_path,
+        ];
+        args.extend_from_slice(more);
+        ok(pi0(&args));
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&probe_path).unwrap()).unwrap();
+        v
+    };
+    let tower = p("tower");
+    let random = probe(&["--pi0-preset", "tiny", "--save", &tower]);
+    let scores = random["scores"].as_array().unwrap();
+    assert_eq!(scores.len(), 2, "{random}");
+    assert!(scores[1]["empty_patches"].as_u64().unwrap() > 0, "{random}");
+    let frozen = probe(&["--checkpoint", &vlm, "--freeze"]);
+    assert_eq!(frozen["config"]["freeze"], true, "{frozen}");
+    // The probed tower starts a pre-training run; it cannot restart one that exists.
+    let vlm_tower = p("vlm-tower");
+    let from_tower = |more: &[&str]| {
+        let mut args = vec![
+            "pretrain-vlm",
+            "--pi0-preset",
+            "tiny",
+            "--init-tower",
+            &tower,
+            "--steps",
+            "1",
+            "--batch",
+            "2",
+            "--score-per-skill",
+            "0",
+            "--out",
+            &vlm_tower,
+        ];
+        args.extend_from_slice(more);
+        pi0(&args)
+    };
+    ok(from_tower(&["--data", &mix]));
+    let state =
+        std::fs::read_to_string(dir.path().join("vlm-tower/latest/train_state.json")).unwrap();
+    assert!(state.contains("init_tower"), "{state}");
+    let o = from_tower(&["--resume"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--init-tower"));
     ok(pi0(&[
         "train-planner",
         "--mixture",

@@ -423,6 +423,154 @@ fn a_tiny_pretraining_run_lowers_its_loss_and_resumes_exactly() {
     assert!(run.validate().unwrap().is_some());
 }
 
+/// A probe trains the tower alone and hands it on: a run from random weights that starts its
+/// tower from the probe's has exactly the probe's tower and, everywhere else, exactly the
+/// weights the same run from scratch has; another preset's tower is refused by name.
+#[test]
+fn a_probed_tower_starts_a_pretraining_run_and_nothing_else_changes() {
+    use planner::vlm::mixture::MixtureData;
+    use planner::vlm::patch_names::{probe, ProbeConfig, TOWER};
+    let dir = tempfile::tempdir().unwrap();
+    let train = mixture_fixture(dir.path(), "train");
+    let data = MixtureData::open(&train, 16, &[], 0).unwrap();
+    let (_, mut shape) = pi0_shaped();
+    shape.vocab_size = 2;
+    let random = || RandomSource::new(5, low_level::WeightDtype::F32, &Device::Cpu);
+    let vlm = Vlm::new(&shape, &mut random(), LM).unwrap();
+    let cfg = ProbeConfig {
+        camera: "base_0_rgb".into(),
+        steps: 3,
+        batch: 4,
+        peak_lr: 1e-2,
+        warmup: 0,
+        freeze: false,
+        eval_every: 0,
+        eval_frames: 0,
+        seed: 0,
+    };
+    let probed = probe(&vlm, &data, &data, &cfg, |_| {}).unwrap();
+    assert_eq!(probed.scores.len(), 1);
+    // The fixture's one object is the red cup, its centre in one patch of every frame.
+    assert_eq!(probed.scores[0].named_patches, 12);
+    let tower: std::collections::HashMap<String, Tensor> = probed.tower.into_iter().collect();
+    let before: std::collections::HashMap<String, Tensor> =
+        vlm.params().unwrap().into_iter().collect();
+    assert!(tower.keys().all(|k| k.starts_with(TOWER)));
+    let moved = tower.iter().any(|(k, t)| {
+        let d = (t - &before[k]).unwrap().abs().unwrap().max_all().unwrap();
+        d.to_scalar::<f32>().unwrap() > 0.0
+    });
+    assert!(moved, "the probe left the tower as it was");
+    let tower_dir = dir.path().join("tower");
+    std::fs::create_dir_all(&tower_dir).unwrap();
+    candle_core::safetensors::save(&tower, tower_dir.join("model.safetensors")).unwrap();
+
+    let spec = planner::vlm::train::DataSpec::Mixture {
+        train,
+        val: None,
+        bins: 16,
+        skills: Vec::new(),
+    };
+    let (_, shape) = pi0_shaped();
+    let scratch = PlannerRun::new(
+        pretrain_config(),
+        shape.clone(),
+        spec.clone(),
+        &dir.path().join("scratch"),
+        None,
+    )
+    .unwrap();
+    let cfg = PlannerTrainConfig {
+        init_tower: Some(tower_dir.clone()),
+        ..pretrain_config()
+    };
+    let from_tower = PlannerRun::new(
+        cfg.clone(),
+        shape,
+        spec.clone(),
+        &dir.path().join("t"),
+        None,
+    )
+    .unwrap();
+    let a: std::collections::HashMap<String, Tensor> =
+        scratch.model().params().unwrap().into_iter().collect();
+    let b = from_tower.model().params().unwrap();
+    assert_eq!(a.len(), b.len());
+    for (k, t) in &b {
+        let want = tower.get(k).unwrap_or(&a[k]);
+        let d = (t - want).unwrap().abs().unwrap().max_all().unwrap();
+        assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "{k}");
+    }
+    assert_eq!(
+        b.iter().filter(|(k, _)| tower.contains_key(k)).count(),
+        tower.len()
+    );
+    // The small preset's tower does not fit the tiny one.
+    let small = VlmConfig::for_pi0(&low_level::Pi0Config::small());
+    let err = match PlannerRun::new(cfg, small, spec, &dir.path().join("s"), None) {
+        Ok(_) => panic!("another preset's tower was taken"),
+        Err(e) => e.to_string(),
+    };
+    assert!(err.contains("vision_tower"), "{err}");
+}
+
+/// With the tower frozen, its weights leave a run as they came, in the weights and in the EMA,
+/// while the rest trains, and the run still resumes exactly.
+#[test]
+fn a_frozen_tower_keeps_its_weights_while_the_rest_trains_and_resumes_exactly() {
+    use planner::vlm::patch_names::TOWER;
+    let dir = tempfile::tempdir().unwrap();
+    let spec = planner::vlm::train::DataSpec::Mixture {
+        train: mixture_fixture(dir.path(), "train"),
+        val: None,
+        bins: 16,
+        skills: Vec::new(),
+    };
+    let cfg = PlannerTrainConfig {
+        freeze_tower: true,
+        steps: 6,
+        save_every: 3,
+        ..pretrain_config()
+    };
+    let out = dir.path().join("run");
+    let (_, shape) = pi0_shaped();
+    let mut run = PlannerRun::new(cfg, shape, spec, &out, None).unwrap();
+    let before: std::collections::HashMap<String, Tensor> =
+        run.model().params().unwrap().into_iter().collect();
+    run.run_until(3, |_| {}).unwrap();
+    let mut resumed = PlannerRun::resume(&out).unwrap();
+    let (a, b) = (run.step_once().unwrap(), resumed.step_once().unwrap());
+    assert_eq!(a.loss.to_bits(), b.loss.to_bits(), "resumed step differs");
+    let ema = planner::vlm::checkpoint::load(&out.join("latest/ema"), &Device::Cpu)
+        .unwrap()
+        .0;
+    let max_diff = |x: &Tensor, y: &Tensor| {
+        (x - y)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let (mut tower, mut moved) = (0, 0);
+    for params in [run.model().params().unwrap(), ema.params().unwrap()] {
+        for (k, t) in params {
+            if k.starts_with(TOWER) {
+                tower += 1;
+                assert_eq!(max_diff(&t, &before[&k]), 0.0, "{k} moved");
+            } else if max_diff(&t, &before[&k]) > 0.0 {
+                moved += 1;
+            }
+        }
+    }
+    assert!(
+        tower > 0 && moved > 0,
+        "{tower} tower weights, {moved} others moved"
+    );
+}
+
 /// Saves a VLM of random weights at the tiny π0's shapes, with a tokenizer, into `dir`.
 fn saved_vlm(dir: &Path) -> Vlm {
     let corpus = vec![

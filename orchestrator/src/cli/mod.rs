@@ -17,6 +17,7 @@ mod export;
 mod infer;
 mod mixture;
 mod pretrain_vlm;
+mod probe_vision;
 mod reference_check;
 mod run;
 mod serve;
@@ -97,6 +98,9 @@ enum Command {
     PretrainVlm(pretrain_vlm::PretrainVlmArgs),
     /// Score a pre-trained VLM per skill on a held-out mixture.
     EvalVlm(eval_vlm::EvalVlmArgs),
+    /// Can the vision tower tell which object is where? A head learns to name each patch's
+    /// object on a mixture's frames, scored on held-out ones.
+    ProbeVision(probe_vision::ProbeVisionArgs),
     /// Write a checkpoint in another project's layout (lerobot's `PI0Policy`).
     #[command(subcommand)]
     Export(export::ExportCommand),
@@ -148,6 +152,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Mixture(a) => mixture::run(a),
         Command::PretrainVlm(a) => pretrain_vlm::run(a),
         Command::EvalVlm(a) => eval_vlm::run(a),
+        Command::ProbeVision(a) => probe_vision::run(a),
         Command::Export(c) => export::run(c),
     }
 }

@@ -37,6 +37,14 @@ pub struct PretrainVlmArgs {
     /// `name`: the object at a point); the first seven by default.
     #[arg(long, value_delimiter = ',')]
     skills: Vec<String>,
+    /// Start the vision tower from this folder's (`pi0 probe-vision --save`, or a VLM
+    /// checkpoint), every other weight from random as without it.
+    #[arg(long)]
+    init_tower: Option<PathBuf>,
+    /// Keep the vision tower as it starts (with --init-tower, the probe's); everything else
+    /// trains.
+    #[arg(long)]
+    freeze_tower: bool,
     /// Held-out questions scored per skill at the end (0: none).
     #[arg(long, default_value_t = 100)]
     score_per_skill: usize,
@@ -50,6 +58,11 @@ pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
     let r = &a.run;
     if r.resume {
         a.shape.refuse_with("--resume")?;
+        if a.init_tower.is_some() || a.freeze_tower {
+            anyhow::bail!(
+                "--init-tower and --freeze-tower start a run; --resume continues one as it began"
+            );
+        }
     }
     let mut run = if r.resume {
         let mut run = PlannerRun::resume(&r.out)?;
@@ -68,6 +81,8 @@ pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
             // Answers are positions in the images as rendered: no crop or rotation.
             augment: false,
             seed: r.seed,
+            init_tower: a.init_tower.clone(),
+            freeze_tower: a.freeze_tower,
             ..PlannerTrainConfig::default()
         };
         let mut pi0 = low_level::Pi0Config::preset(&a.pi0_preset)?;

@@ -151,3 +151,79 @@ pub fn load(dir: &Path, dev: &Device) -> Result<(Vlm, PathBuf)> {
     }
     Ok((model, tok))
 }
+
+/// The vision tower of the VLM folder `dir` (`model.safetensors` under PaliGemma's keys: the
+/// project's checkpoints, a tower `pi0 probe-vision --save` wrote, a hub PaliGemma) over
+/// `rest` for every other weight. `rest` is asked for every weight, the tower's too, so that a
+/// seeded random source gives the rest the values it would give a run from scratch.
+pub struct WithTower<S> {
+    tower: SafetensorsSource,
+    dir: PathBuf,
+    keys: HashSet<String>,
+    rest: S,
+    /// The tower's weights taken from the folder, by key.
+    pub taken: Vec<String>,
+}
+
+impl<S: WeightSource> WithTower<S> {
+    pub fn open(dir: &Path, rest: S, dev: &Device) -> Result<WithTower<S>> {
+        let path = dir.join("model.safetensors");
+        if !path.exists() {
+            return Err(VlmError::Input(format!(
+                "{}: no model.safetensors to take the vision tower from",
+                dir.display()
+            )));
+        }
+        let tower = SafetensorsSource::open(&path, dev)?;
+        let keys: HashSet<String> = tower
+            .shapes()
+            .into_keys()
+            .filter(|k| k.starts_with(super::patch_names::TOWER))
+            .collect();
+        if keys.is_empty() {
+            return Err(VlmError::Input(format!(
+                "{}: no `{}…` weights",
+                path.display(),
+                super::patch_names::TOWER
+            )));
+        }
+        Ok(WithTower {
+            tower,
+            dir: dir.to_path_buf(),
+            keys,
+            rest,
+            taken: Vec::new(),
+        })
+    }
+
+    /// Fails naming the tower weights of the folder that the model did not take (another
+    /// preset's tower would leave some).
+    pub fn check_all_taken(&self) -> Result<()> {
+        let mut left: Vec<&String> = self
+            .keys
+            .iter()
+            .filter(|k| !self.taken.contains(k))
+            .collect();
+        left.sort();
+        match left.first() {
+            None => Ok(()),
+            Some(k) => Err(VlmError::Input(format!(
+                "{}: {} tower weights the model has no place for, {k} first",
+                self.dir.display(),
+                left.len()
+            ))),
+        }
+    }
+}
+
+impl<S: WeightSource> WeightSource for WithTower<S> {
+    fn get(&mut self, key: &str, shape: &[usize]) -> low_level::Result<Tensor> {
+        let fresh = self.rest.get(key, shape)?;
+        if !self.keys.contains(key) {
+            return Ok(fresh);
+        }
+        let t = self.tower.get(key, shape)?;
+        self.taken.push(key.to_string());
+        Ok(t.to_dtype(fresh.dtype())?)
+    }
+}

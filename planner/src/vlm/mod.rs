@@ -8,6 +8,7 @@
 //! - [`config`]: sizes and presets (`paligemma` is the real 3B shape; `small` trains on a CPU);
 //! - [`model`]: the network, its loss and greedy decoding with a KV cache;
 //! - [`text`]: the prompt and the token layout;
+//! - [`patch_names`]: each patch named by the object in it, a probe of what the tower resolves;
 //! - [`progress`]: a command judged finished from the cameras, by the mixture's questions;
 //! - [`data`]: examples from the demonstration datasets (targets are segment annotations);
 //! - [`train`]: the training run, on π0's optimizer machinery;
@@ -21,6 +22,7 @@ pub mod data;
 pub mod locations;
 pub mod mixture;
 pub mod model;
+pub mod patch_names;
 pub mod progress;
 pub mod text;
 pub mod train;

@@ -46,6 +46,14 @@ pub struct PlannerTrainConfig {
     #[serde(default)]
     pub image_dropout: f64,
     pub seed: u64,
+    /// A folder whose vision tower a run from random weights starts from (`pi0 probe-vision
+    /// --save`, or any VLM folder), every other weight random as without it. Kept for the
+    /// record: a resumed or fine-tuned run has its own weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_tower: Option<PathBuf>,
+    /// Train everything but the vision tower, which keeps the weights it starts with.
+    #[serde(default)]
+    pub freeze_tower: bool,
 }
 
 impl Default for PlannerTrainConfig {
@@ -66,6 +74,8 @@ impl Default for PlannerTrainConfig {
             augment: true,
             image_dropout: 0.0,
             seed: 0,
+            init_tower: None,
+            freeze_tower: false,
         }
     }
 }
@@ -248,6 +258,24 @@ pub struct PlannerRun {
     pub step: u64,
 }
 
+/// `model` with its vision tower's weights as constants, so that no gradient flows into or
+/// through the tower, and the training variables without them.
+fn without_tower_grads(model: &Vlm, vars: Vec<(String, Var)>) -> Result<(Vlm, Vec<(String, Var)>)> {
+    let is_tower = |k: &str| k.starts_with(super::patch_names::TOWER);
+    let tensors: HashMap<String, Tensor> = vars
+        .iter()
+        .map(|(k, v)| {
+            let t = v.as_tensor();
+            (k.clone(), if is_tower(k) { t.detach() } else { t.clone() })
+        })
+        .collect();
+    let model = Vlm::new(&model.cfg, &mut MapSource { tensors }, super::model::LM)?;
+    Ok((
+        model,
+        vars.into_iter().filter(|(k, _)| !is_tower(k)).collect(),
+    ))
+}
+
 fn io(path: &Path, e: std::io::Error) -> VlmError {
     VlmError::Io(path.to_path_buf(), e)
 }
@@ -285,19 +313,24 @@ impl PlannerRun {
                 model_cfg.cameras = data.cameras();
                 let tok = data.tokenizer(&tok_path)?;
                 model_cfg.vocab_size = tok.vocab_size();
-                Vlm::new(
-                    &model_cfg,
-                    &mut RandomSource::new(
-                        cfg.seed,
-                        WeightDtype::F32,
-                        &low_level::device::default(),
-                    ),
-                    super::model::LM,
-                )?
+                let dev = low_level::device::default();
+                let mut random = RandomSource::new(cfg.seed, WeightDtype::F32, &dev);
+                match &cfg.init_tower {
+                    None => Vlm::new(&model_cfg, &mut random, super::model::LM)?,
+                    Some(dir) => {
+                        let mut src = checkpoint::WithTower::open(dir, random, &dev)?;
+                        let vlm = Vlm::new(&model_cfg, &mut src, super::model::LM)?;
+                        src.check_all_taken()?;
+                        vlm
+                    }
+                }
             }
         };
         let tok = PlannerTokenizer::from_file(&tok_path)?;
-        let (model, vars) = base.to_trainable()?;
+        let (mut model, mut vars) = base.to_trainable()?;
+        if cfg.freeze_tower {
+            (model, vars) = without_tower_grads(&model, vars)?;
+        }
         let opt = AdamW::new(cfg.adamw, &vars)?;
         let ema = Ema::new(cfg.ema_decay, &vars)?;
         Ok(PlannerRun {
@@ -419,12 +452,14 @@ impl PlannerRun {
 
     fn save_into(&self, dir: &Path) -> Result<()> {
         checkpoint::save(dir, &self.model, self.tok.path())?;
-        let ema: HashMap<String, Tensor> = self
-            .vars
-            .iter()
-            .zip(&self.ema.weights)
-            .map(|((k, _), w)| (k.clone(), w.clone()))
-            .collect();
+        // The weights that do not train (a frozen tower) are their own average.
+        let mut ema: HashMap<String, Tensor> = self.model.params()?.into_iter().collect();
+        ema.extend(
+            self.vars
+                .iter()
+                .zip(&self.ema.weights)
+                .map(|((k, _), w)| (k.clone(), w.clone())),
+        );
         let ema = Vlm::new(
             &self.model_cfg,
             &mut MapSource { tensors: ema },
