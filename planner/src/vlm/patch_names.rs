@@ -267,6 +267,11 @@ pub fn probe(
     cfg: &ProbeConfig,
     mut on_scores: impl FnMut(&ProbeScores),
 ) -> Result<Probed> {
+    if cfg.batch == 0 {
+        return Err(VlmError::Config(
+            "a probe needs a batch of at least 1 frame".into(),
+        ));
+    }
     let names = PatchNames::of(&train.facts);
     if names.names.is_empty() {
         return Err(VlmError::Input(format!(
@@ -310,7 +315,7 @@ pub fn probe(
             ..ProbeScores::default()
         };
         let mut counts = vec![0usize; names.classes()];
-        for chunk in held_out.chunks(cfg.batch.max(1)) {
+        for chunk in held_out.chunks(cfg.batch) {
             let facts: Vec<&FrameFacts> = chunk.iter().map(|&i| &val.facts[i]).collect();
             let frames: Vec<usize> = facts.iter().map(|f| f.frame).collect();
             let tokens = encode(&images(val, &cfg.camera, &frames, size)?, Mode::Infer)?;
