@@ -15,6 +15,18 @@ use planner::vlm::{PlannerTokenizer, VlmConfig, VlmPlanner};
 
 const SIZE: u32 = 32;
 
+/// The largest absolute difference between two tensors of one shape.
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 /// A scene whose colour says which command comes next.
 fn image(rgb: [u8; 3]) -> Vec<u8> {
     rgb.iter()
@@ -429,7 +441,8 @@ fn a_tiny_pretraining_run_lowers_its_loss_and_resumes_exactly() {
 #[test]
 fn a_probed_tower_starts_a_pretraining_run_and_nothing_else_changes() {
     use planner::vlm::mixture::MixtureData;
-    use planner::vlm::patch_names::{probe, ProbeConfig, TOWER};
+    use planner::vlm::model::VISION;
+    use planner::vlm::patch_names::{probe, ProbeConfig};
     let dir = tempfile::tempdir().unwrap();
     let train = mixture_fixture(dir.path(), "train");
     let data = MixtureData::open(&train, 16, &[], 0).unwrap();
@@ -455,11 +468,8 @@ fn a_probed_tower_starts_a_pretraining_run_and_nothing_else_changes() {
     let tower: std::collections::HashMap<String, Tensor> = probed.tower.into_iter().collect();
     let before: std::collections::HashMap<String, Tensor> =
         vlm.params().unwrap().into_iter().collect();
-    assert!(tower.keys().all(|k| k.starts_with(TOWER)));
-    let moved = tower.iter().any(|(k, t)| {
-        let d = (t - &before[k]).unwrap().abs().unwrap().max_all().unwrap();
-        d.to_scalar::<f32>().unwrap() > 0.0
-    });
+    assert!(tower.keys().all(|k| k.starts_with(VISION)));
+    let moved = tower.iter().any(|(k, t)| max_abs_diff(t, &before[k]) > 0.0);
     assert!(moved, "the probe left the tower as it was");
     let tower_dir = dir.path().join("tower");
     std::fs::create_dir_all(&tower_dir).unwrap();
@@ -498,8 +508,7 @@ fn a_probed_tower_starts_a_pretraining_run_and_nothing_else_changes() {
     assert_eq!(a.len(), b.len());
     for (k, t) in &b {
         let want = tower.get(k).unwrap_or(&a[k]);
-        let d = (t - want).unwrap().abs().unwrap().max_all().unwrap();
-        assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "{k}");
+        assert_eq!(max_abs_diff(t, want), 0.0, "{k}");
     }
     assert_eq!(
         b.iter().filter(|(k, _)| tower.contains_key(k)).count(),
@@ -518,7 +527,7 @@ fn a_probed_tower_starts_a_pretraining_run_and_nothing_else_changes() {
 /// while the rest trains, and the run still resumes exactly.
 #[test]
 fn a_frozen_tower_keeps_its_weights_while_the_rest_trains_and_resumes_exactly() {
-    use planner::vlm::patch_names::TOWER;
+    use planner::vlm::model::VISION;
     let dir = tempfile::tempdir().unwrap();
     let spec = planner::vlm::train::DataSpec::Mixture {
         train: mixture_fixture(dir.path(), "train"),
@@ -544,23 +553,13 @@ fn a_frozen_tower_keeps_its_weights_while_the_rest_trains_and_resumes_exactly() 
     let ema = planner::vlm::checkpoint::load(&out.join("latest/ema"), &Device::Cpu)
         .unwrap()
         .0;
-    let max_diff = |x: &Tensor, y: &Tensor| {
-        (x - y)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    };
     let (mut tower, mut moved) = (0, 0);
     for params in [run.model().params().unwrap(), ema.params().unwrap()] {
         for (k, t) in params {
-            if k.starts_with(TOWER) {
+            if k.starts_with(VISION) {
                 tower += 1;
-                assert_eq!(max_diff(&t, &before[&k]), 0.0, "{k} moved");
-            } else if max_diff(&t, &before[&k]) > 0.0 {
+                assert_eq!(max_abs_diff(&t, &before[&k]), 0.0, "{k} moved");
+            } else if max_abs_diff(&t, &before[&k]) > 0.0 {
                 moved += 1;
             }
         }
@@ -615,8 +614,7 @@ fn init_vlm_takes_exactly_the_vlms_tensors_and_leaves_the_expert_fresh() {
     for key in &src.from_vlm {
         let name = &paligemma_names(key).unwrap()[0];
         let (a, b) = (&params[key], &vlm_params[name]);
-        let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap();
-        assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0, "{key}");
+        assert_eq!(max_abs_diff(a, b), 0.0, "{key}");
     }
     // Everything else is fresh: the expert, the action and state projections, the time MLP.
     assert!(src.fresh_keys.iter().all(|k| paligemma_names(k).is_none()));
@@ -661,13 +659,7 @@ fn a_train_run_with_init_vlm_starts_from_the_vlm_and_its_tokenizer() {
         .find(|(k, _)| k == "language_model.model.embed_tokens.weight")
         .unwrap()
         .1;
-    let diff = (&params[&key] - &vlm_embed)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap();
-    assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0);
+    assert_eq!(max_abs_diff(&params[&key], &vlm_embed), 0.0);
 }
 
 /// The planner fine-tunes from a pre-trained VLM on the mixture's `next` and progress
@@ -715,28 +707,14 @@ fn a_fine_tune_adds_the_words_its_data_needs_and_keeps_the_pretrained_weights() 
     assert_eq!(m.cfg.vocab_size, tok.vocab_size());
     let old = base.embed_tokens.dims2().unwrap().0;
     let kept = m.embed_tokens.narrow(0, 0, old).unwrap();
-    let diff = (kept - &base.embed_tokens)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
-    assert_eq!(diff, 0.0);
+    assert_eq!(max_abs_diff(&kept, &base.embed_tokens), 0.0);
     let base_params: std::collections::HashMap<String, Tensor> =
         base.params().unwrap().into_iter().collect();
     for (k, t) in m.params().unwrap() {
         if k.ends_with("embed_tokens.weight") {
             continue;
         }
-        let d = (t - &base_params[&k])
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap();
-        assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "{k}");
+        assert_eq!(max_abs_diff(&t, &base_params[&k]), 0.0, "{k}");
     }
     // It trains, and saves a checkpoint whose planner reads the new words.
     run.run_until(2, |_| {}).unwrap();

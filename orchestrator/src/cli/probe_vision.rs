@@ -11,7 +11,7 @@ use anyhow::Context;
 use clap::Args;
 use low_level::model::weights::RandomSource;
 use low_level::WeightDtype;
-use planner::vlm::mixture::MixtureData;
+use planner::vlm::mixture::{MixtureData, Skill};
 use planner::vlm::patch_names::{self, ProbeConfig};
 use planner::vlm::{Vlm, VlmConfig};
 
@@ -82,8 +82,9 @@ pub fn run(a: ProbeVisionArgs) -> anyhow::Result<ExitCode> {
             )?
         }
     };
-    // Only the frames and their facts are read: no questions are drawn.
-    let open = |root: &PathBuf| MixtureData::open(root, 1024, &[], 0);
+    // Only the frames and their facts are read. Asking for one skill keeps the questions drawn
+    // at open few, and lets mixtures from before the planner's history be probed.
+    let open = |root: &PathBuf| MixtureData::open(root, 1024, &[Skill::Detect], 0);
     let train = open(&a.data)?;
     let val = open(&a.val)?;
     let cfg = ProbeConfig {

@@ -178,13 +178,13 @@ impl<S: WeightSource> WithTower<S> {
         let keys: HashSet<String> = tower
             .shapes()
             .into_keys()
-            .filter(|k| k.starts_with(super::patch_names::TOWER))
+            .filter(|k| k.starts_with(super::model::VISION))
             .collect();
         if keys.is_empty() {
             return Err(VlmError::Input(format!(
                 "{}: no `{}…` weights",
                 path.display(),
-                super::patch_names::TOWER
+                super::model::VISION
             )));
         }
         Ok(WithTower {

@@ -23,7 +23,8 @@ use super::Result;
 
 /// The decoder's key prefix; the embedding is `{LM}embed_tokens.weight`.
 pub const LM: &str = "language_model.model.";
-const VISION: &str = "vision_tower.vision_model.";
+/// The vision tower's key prefix (the projector is not the tower's).
+pub const VISION: &str = "vision_tower.vision_model.";
 const PROJECTOR: &str = "multi_modal_projector.linear";
 
 /// π0's tower asks for its weights under lerobot's names; the planner stores PaliGemma's.

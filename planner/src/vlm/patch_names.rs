@@ -17,11 +17,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::mixture::{FrameFacts, MixtureData};
-use super::model::Vlm;
+use super::model::{Vlm, VISION};
 use super::{Result, VlmError};
-
-/// The key prefix of the vision tower's weights (the projector is not the tower's).
-pub const TOWER: &str = "vision_tower.";
 
 /// The class of a patch that no object's box reaches.
 pub const NO_OBJECT: u32 = 0;
@@ -289,7 +286,7 @@ pub fn probe(
         Vec::new()
     } else {
         vars.into_iter()
-            .filter(|(k, _)| k.starts_with(TOWER))
+            .filter(|(k, _)| k.starts_with(VISION))
             .collect()
     };
     trained.push(("probe.weight".into(), head.weight.clone()));
@@ -382,7 +379,7 @@ pub fn probe(
     let tower = model
         .params()?
         .into_iter()
-        .filter(|(k, _)| k.starts_with(TOWER))
+        .filter(|(k, _)| k.starts_with(VISION))
         .collect();
     Ok(Probed { scores: out, tower })
 }

@@ -261,7 +261,7 @@ pub struct PlannerRun {
 /// `model` with its vision tower's weights as constants, so that no gradient flows into or
 /// through the tower, and the training variables without them.
 fn without_tower_grads(model: &Vlm, vars: Vec<(String, Var)>) -> Result<(Vlm, Vec<(String, Var)>)> {
-    let is_tower = |k: &str| k.starts_with(super::patch_names::TOWER);
+    let is_tower = |k: &str| k.starts_with(super::model::VISION);
     let tensors: HashMap<String, Tensor> = vars
         .iter()
         .map(|(k, v)| {
