@@ -734,6 +734,8 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
         serde_json::from_str(&std::fs::read_to_string(p("scores.json")).unwrap()).unwrap();
     let skills: Vec<&String> = scores["accuracy"].as_object().unwrap().keys().collect();
     assert_eq!(skills, ["holding", "point"], "{scores}");
+    // Each point question names an object in view: its grounding is scored too.
+    assert_eq!(scores["grounding"]["point"][1], 2, "{scores}");
     let blind = eval_vlm("holding", &["--mask-cameras"]);
     assert!(blind.contains("every camera blank"), "{blind}");
     // The tower probed, from random weights and frozen from the VLM.
@@ -792,10 +794,14 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
         args.extend_from_slice(more);
         pi0(&args)
     };
-    ok(from_tower(&["--data", &mix]));
+    let o = from_tower(&["--data", &mix, "--grounding-weight=-1"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--grounding-weight -1"));
+    ok(from_tower(&["--data", &mix, "--grounding-weight", "0.5"]));
     let state =
         std::fs::read_to_string(dir.path().join("vlm-tower/latest/train_state.json")).unwrap();
     assert!(state.contains("init_tower"), "{state}");
+    assert!(state.contains("\"grounding_weight\": 0.5"), "{state}");
     let o = from_tower(&["--resume"]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--init-tower"));

@@ -106,6 +106,7 @@ fn cached_greedy_decoding_equals_full_recomputation() {
         tokens: Tensor::from_vec(ids.clone(), (1, l), &Device::Cpu).unwrap(),
         valid: vec![vec![true; l]],
         is_target: vec![(0..l).map(|i| i >= prompt.len()).collect()],
+        referents: vec![None],
     };
     let hidden = m.forward_text(&inputs, Mode::Train).unwrap();
     let logits = m.logits(&hidden).unwrap();
@@ -721,4 +722,135 @@ fn a_fine_tune_adds_the_words_its_data_needs_and_keeps_the_pretrained_weights() 
     run.save().unwrap();
     let p = VlmPlanner::load(&out.join("latest/ema")).unwrap();
     assert!(p.config().max_prompt_len >= 64);
+}
+
+/// The grounding loss is the cross-entropy of the referent among its own camera's image tokens,
+/// scored by the dot product with the prompt's last token's output, over the rows that have a
+/// referent; `grounded` picks within the same camera, and the answer's loss is unchanged.
+#[test]
+fn the_grounding_loss_scores_the_referent_among_its_cameras_tokens() {
+    let tok = PlannerTokenizer::train_with_added(
+        &[
+            "base : point red cup".to_string(),
+            "wrist : list".to_string(),
+        ],
+        &planner::vlm::locations::tokens(16),
+        &tempfile::tempdir().unwrap().path().join("tokenizer.json"),
+    )
+    .unwrap();
+    let cfg = VlmConfig {
+        cameras: vec!["base_0_rgb".into(), "wrist_0_rgb".into()],
+        ..tiny(tok.vocab_size())
+    };
+    let m = Vlm::new(
+        &cfg,
+        &mut RandomSource::new(3, low_level::WeightDtype::F32, &Device::Cpu),
+        LM,
+    )
+    .unwrap();
+    let rows = [
+        "base : point red cup",
+        "base : point red cup",
+        "wrist : list",
+    ]
+    .iter()
+    .map(|p| tok.row(p, "<loc0003><loc0007>", 16, 8).unwrap())
+    .collect();
+    let shades: Vec<Vec<f32>> = (0..2)
+        .map(|c| {
+            (0..3 * 3 * 32 * 32)
+                .map(|i| ((i * (7 + c)) % 13) as f32 / 6.5 - 1.0)
+                .collect()
+        })
+        .collect();
+    let mut inputs = VlmInputs::assemble(shades, rows, 32).unwrap();
+    // Four tokens a camera: the first row names base's patch 1, the second wrist's patch 2.
+    inputs.referents = vec![Some(1), Some(6), None];
+    let losses = m.losses(&inputs, Mode::Infer).unwrap();
+    let answer = m.loss(&inputs, Mode::Infer).unwrap();
+    assert_eq!(max_abs_diff(&losses.answer, &answer), 0.0);
+
+    let (img, text) = m.forward_all(&inputs, Mode::Infer).unwrap();
+    let (img, text) = (
+        img.to_vec3::<f32>().unwrap(),
+        text.to_vec3::<f32>().unwrap(),
+    );
+    let mut nll = 0.0f64;
+    let mut argmax = Vec::new();
+    for (r, (camera, target)) in [(0usize, 1usize), (1, 2)].into_iter().enumerate() {
+        let q = inputs.is_target[r].iter().position(|&t| t).unwrap() - 1;
+        let scores: Vec<f64> = (0..4)
+            .map(|p| {
+                let key = &img[r][camera * 4 + p];
+                let dot: f64 = key
+                    .iter()
+                    .zip(&text[r][q])
+                    .map(|(a, b)| (*a as f64) * (*b as f64))
+                    .sum();
+                dot / (48f64).sqrt()
+            })
+            .collect();
+        let max = scores.iter().cloned().fold(f64::MIN, f64::max);
+        let lse = max + scores.iter().map(|s| (s - max).exp()).sum::<f64>().ln();
+        nll += lse - scores[target];
+        let best = (0..4)
+            .max_by(|&a, &b| scores[a].total_cmp(&scores[b]))
+            .unwrap();
+        argmax.push(Some(camera * 4 + best));
+    }
+    let got = losses.grounding.unwrap().to_scalar::<f32>().unwrap() as f64;
+    assert!((got - nll / 2.0).abs() < 1e-4, "{got} vs {}", nll / 2.0);
+    argmax.push(None);
+    assert_eq!(m.grounded(&inputs).unwrap(), argmax);
+
+    inputs.referents = vec![None; 3];
+    assert!(m.losses(&inputs, Mode::Infer).unwrap().grounding.is_none());
+}
+
+/// With a grounding weight the mixture's detect and point questions train it: the logged
+/// grounding loss falls, the answers' loss still falls, and the run resumes bit-exactly.
+#[test]
+fn a_pretraining_run_with_the_grounding_loss_learns_it_and_resumes_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = planner::vlm::train::DataSpec::Mixture {
+        train: mixture_fixture(dir.path(), "train"),
+        val: None,
+        bins: 16,
+        skills: vec![
+            planner::vlm::mixture::Skill::Detect,
+            planner::vlm::mixture::Skill::Point,
+        ],
+    };
+    let cfg = PlannerTrainConfig {
+        grounding_weight: 1.0,
+        steps: 80,
+        save_every: 40,
+        ..pretrain_config()
+    };
+    let out = dir.path().join("run");
+    let (_, shape) = pi0_shaped();
+    let mut run = PlannerRun::new(cfg, shape, spec, &out, None).unwrap();
+    let mut logs = Vec::new();
+    run.run_until(40, |l| logs.push(l.clone())).unwrap();
+    let mut resumed = PlannerRun::resume(&out).unwrap();
+    assert_eq!(resumed.cfg.grounding_weight, 1.0);
+    let (a, b) = (run.step_once().unwrap(), resumed.step_once().unwrap());
+    assert_eq!(a.loss.to_bits(), b.loss.to_bits(), "resumed step differs");
+    assert_eq!(
+        a.aux_loss.map(f64::to_bits),
+        b.aux_loss.map(f64::to_bits),
+        "resumed grounding loss differs"
+    );
+    logs.push(a);
+    run.run_until(80, |l| logs.push(l.clone())).unwrap();
+    let mean = |v: Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    // Points and detections of the cup name it; detections of the absent cup name nothing.
+    let aux =
+        |ls: &[low_level::train::StepLog]| mean(ls.iter().filter_map(|l| l.aux_loss).collect());
+    assert!(logs.iter().filter(|l| l.aux_loss.is_some()).count() > 70);
+    let (first, last) = (aux(&logs[..10]), aux(&logs[70..]));
+    assert!(last < first * 0.5, "grounding loss {first} -> {last}");
+    let answer = |ls: &[low_level::train::StepLog]| mean(ls.iter().map(|l| l.loss).collect());
+    let (first, last) = (answer(&logs[..10]), answer(&logs[70..]));
+    assert!(last < first * 0.5, "answer loss {first} -> {last}");
 }

@@ -145,6 +145,10 @@ pub struct StepLog {
     pub samples_per_s: f64,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub val_loss: Option<f64>,
+    /// A second objective's training loss beside `loss`, where the run has one (the VLM's
+    /// grounding loss).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub aux_loss: Option<f64>,
 }
 
 /// What is saved beside the weights so that a run resumes exactly.
@@ -420,6 +424,7 @@ impl Run {
             grad_norm: norm,
             samples_per_s: self.cfg.batch as f64 / t0.elapsed().as_secs_f64(),
             val_loss: None,
+            aux_loss: None,
         })
     }
 
@@ -656,6 +661,7 @@ mod tests {
                 grad_norm: 1.0,
                 samples_per_s: 10.0,
                 val_loss: None,
+                aux_loss: None,
             })
             .unwrap()
         };

@@ -45,6 +45,11 @@ pub struct PretrainVlmArgs {
     /// trains.
     #[arg(long)]
     freeze_tower: bool,
+    /// Weight of the grounding loss beside the answers': on every detect, point and name
+    /// question, the prompt's last token picks the named object's image token among its
+    /// camera's (no weights added; the logged losses stay the answers').
+    #[arg(long, default_value_t = 0.0)]
+    grounding_weight: f64,
     /// Held-out questions scored per skill at the end (0: none).
     #[arg(long, default_value_t = 100)]
     score_per_skill: usize,
@@ -58,11 +63,18 @@ pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
     let r = &a.run;
     if r.resume {
         a.shape.refuse_with("--resume")?;
-        if a.init_tower.is_some() || a.freeze_tower {
+        if a.init_tower.is_some() || a.freeze_tower || a.grounding_weight != 0.0 {
             anyhow::bail!(
-                "--init-tower and --freeze-tower start a run; --resume continues one as it began"
+                "--init-tower, --freeze-tower and --grounding-weight start a run; --resume \
+                 continues one as it began"
             );
         }
+    }
+    if !(a.grounding_weight.is_finite() && a.grounding_weight >= 0.0) {
+        anyhow::bail!(
+            "--grounding-weight {}: give a weight of 0 or more",
+            a.grounding_weight
+        );
     }
     let mut run = if r.resume {
         let mut run = PlannerRun::resume(&r.out)?;
@@ -83,6 +95,7 @@ pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
             seed: r.seed,
             init_tower: a.init_tower.clone(),
             freeze_tower: a.freeze_tower,
+            grounding_weight: a.grounding_weight,
             ..PlannerTrainConfig::default()
         };
         let mut pi0 = low_level::Pi0Config::preset(&a.pi0_preset)?;

@@ -155,6 +155,21 @@ pub struct MixtureExample {
     pub camera: Option<String>,
     pub prompt: String,
     pub answer: String,
+    /// The centre `[y, x]` in `camera` of the object a detect, point or name question is about.
+    pub referent: Option<[f64; 2]>,
+}
+
+impl MixtureExample {
+    /// The object a detect, point or name question is about, if it is in the scene.
+    pub fn named(&self) -> Option<&str> {
+        match self.skill {
+            Skill::Detect if self.answer != "none" => self.prompt.split(" : detect ").nth(1),
+            Skill::Point => self.prompt.split(" : point ").nth(1),
+            Skill::Name => Some(self.answer.as_str()),
+            _ => None,
+        }
+        .map(str::trim)
+    }
 }
 
 /// The word a prompt uses for a camera: `base_0_rgb` -> `base`, `base_1_rgb` -> `base1` (a
@@ -175,13 +190,18 @@ pub fn camera_word(camera: &str) -> String {
 /// then holding, where, nearest and next.
 pub fn examples<R: Rng>(f: &FrameFacts, bins: usize, rng: &mut R) -> Vec<MixtureExample> {
     let mut out = Vec::new();
-    let mut push = |skill, camera: Option<&str>, prompt: String, answer: String| {
+    let mut push = |skill,
+                    camera: Option<&str>,
+                    prompt: String,
+                    answer: String,
+                    referent: Option<[f64; 2]>| {
         out.push(MixtureExample {
             frame: f.frame,
             skill,
             camera: camera.map(str::to_string),
             prompt,
             answer,
+            referent,
         })
     };
     for camera in f.cameras() {
@@ -192,26 +212,30 @@ pub fn examples<R: Rng>(f: &FrameFacts, bins: usize, rng: &mut R) -> Vec<Mixture
             .filter_map(|o| Some((o, o.boxes.get(camera).copied().flatten()?)))
             .collect();
         if let Some((o, b)) = seen.choose(rng) {
+            let centre = o.centres.get(camera).copied().flatten();
             let answer = locations::encode_box(b, &o.name, bins);
             push(
                 Skill::Detect,
                 Some(camera),
                 format!("{cam} : detect {}", o.name),
                 answer,
+                centre,
             );
-            if let Some(c) = o.centres.get(camera).copied().flatten() {
+            if let Some(c) = centre {
                 let answer = locations::encode_point(c, bins);
                 push(
                     Skill::Point,
                     Some(camera),
                     format!("{cam} : point {}", o.name),
                     answer.clone(),
+                    centre,
                 );
                 push(
                     Skill::Name,
                     Some(camera),
                     format!("{cam} : name {answer}"),
                     o.name.clone(),
+                    centre,
                 );
             }
         }
@@ -221,6 +245,7 @@ pub fn examples<R: Rng>(f: &FrameFacts, bins: usize, rng: &mut R) -> Vec<Mixture
                 Some(camera),
                 format!("{cam} : detect {name}"),
                 "none".into(),
+                None,
             );
         }
         let mut left_to_right = seen.clone();
@@ -231,22 +256,35 @@ pub fn examples<R: Rng>(f: &FrameFacts, bins: usize, rng: &mut R) -> Vec<Mixture
         } else {
             names.join(" ; ")
         };
-        push(Skill::List, Some(camera), format!("{cam} : list"), list);
+        push(
+            Skill::List,
+            Some(camera),
+            format!("{cam} : list"),
+            list,
+            None,
+        );
     }
     let held = f.held.clone().unwrap_or_else(|| "nothing".into());
-    push(Skill::Holding, None, "holding ?".into(), held);
+    push(Skill::Holding, None, "holding ?".into(), held, None);
     if let Some(o) = f.objects.choose(rng) {
         let at = o.at.clone().unwrap_or_else(|| "table".into());
-        push(Skill::Where, None, format!("where {} ?", o.name), at);
+        push(Skill::Where, None, format!("where {} ?", o.name), at, None);
     }
     if let Some(n) = &f.nearest {
-        push(Skill::Nearest, None, "nearest gripper ?".into(), n.clone());
+        push(
+            Skill::Nearest,
+            None,
+            "nearest gripper ?".into(),
+            n.clone(),
+            None,
+        );
     }
     push(
         Skill::Next,
         None,
         super::text::prompt(&f.task, &f.issued),
         f.next.clone(),
+        None,
     );
     out
 }
@@ -417,8 +455,22 @@ impl MixtureData {
             )?;
             rows.push(row);
         }
-        VlmInputs::assemble(images, rows, s)
+        let mut inputs = VlmInputs::assemble(images, rows, s)?;
+        inputs.referents = examples.iter().map(|ex| referent(ex, cfg)).collect();
+        Ok(inputs)
     }
+}
+
+/// The image token, over all of `cfg`'s cameras in prefix order, whose patch holds the centre
+/// of the object `ex` names; `None` for a question that names none or a camera the model lacks.
+pub fn referent(ex: &MixtureExample, cfg: &VlmConfig) -> Option<usize> {
+    let side = cfg.image_size / cfg.vision.patch_size;
+    let camera = cfg
+        .cameras
+        .iter()
+        .position(|c| Some(c) == ex.camera.as_ref())?;
+    let patch = super::patch_names::patch_index(ex.referent?, side)?;
+    Some(camera * side * side + patch)
 }
 
 /// How a model's answers to held-out questions score, per skill.
@@ -435,6 +487,13 @@ pub struct MixtureScores {
     pub by_camera: BTreeMap<String, (usize, usize)>,
     /// Per camera, what the pointing answers land on among the frame's objects in view.
     pub point_targets: BTreeMap<String, PointTargets>,
+    /// Per skill, the questions naming an object in view whose grounding scores (the prompt's
+    /// last token against the camera's image tokens, [`Vlm::grounded`](super::Vlm::grounded))
+    /// pick the object's centre patch / such questions.
+    pub grounding: BTreeMap<String, (usize, usize)>,
+    /// Per camera, what the grounding scores' picks land on (the picked patch's centre as the
+    /// point), as [`point_targets`](Self::point_targets) for the answers.
+    pub grounding_targets: BTreeMap<String, PointTargets>,
 }
 
 /// Where one camera's pointing answers land among the objects in view of their frames: a
@@ -510,7 +569,7 @@ impl MixtureScores {
             Skill::Point => {
                 let want = locations::decode_point(&ex.answer, bins);
                 let cam = ex.camera.clone().unwrap_or_default();
-                let named = ex.prompt.split_once(" : point ").map(|(_, n)| n.trim());
+                let named = ex.named();
                 if let (Some(g), Some(named)) = (locations::decode_point(got, bins), named) {
                     self.point_targets
                         .entry(cam.clone())
@@ -578,6 +637,21 @@ impl MixtureScores {
         for (cam, t) in &self.point_targets {
             s.push(t.summary(cam));
         }
+        for (k, (c, n)) in &self.grounding {
+            s.push(format!(
+                "{k} grounded on the centre's patch {:.1}% ({c}/{n})",
+                100.0 * *c as f64 / (*n).max(1) as f64
+            ));
+        }
+        for (cam, t) in &self.grounding_targets {
+            let pct = |k: f64| 100.0 * k / t.answers.max(1) as f64;
+            s.push(format!(
+                "grounded {}: {:.1}% nearest the named one (chance {:.1}%)",
+                camera_word(cam),
+                pct(t.nearest_is_named as f64),
+                pct(t.chance)
+            ));
+        }
         s.join("; ")
     }
 }
@@ -624,6 +698,29 @@ pub fn score(
                 ))
             })?;
             scores.add(ex, frame, &got, data.bins, vlm.cfg.image_size);
+            if let Some(want) = referent(ex, &vlm.cfg) {
+                let mut inputs = data.batch(&[ex], &vlm.cfg, tok)?;
+                if let Some(b) = &blank {
+                    inputs.images = b.clone();
+                }
+                let got = vlm.grounded(&inputs.to_device(vlm.device())?)?[0];
+                let t = scores
+                    .grounding
+                    .entry(ex.skill.name().to_string())
+                    .or_default();
+                t.0 += (got == Some(want)) as usize;
+                t.1 += 1;
+                let side = vlm.cfg.image_size / vlm.cfg.vision.patch_size;
+                if let (Some(got), Some(named), Some(cam)) = (got, ex.named(), &ex.camera) {
+                    let p = got % (side * side);
+                    let at = [(p / side) as f64 + 0.5, (p % side) as f64 + 0.5];
+                    scores
+                        .grounding_targets
+                        .entry(cam.clone())
+                        .or_default()
+                        .add(at.map(|v| v / side as f64), named, frame, cam, data.bins);
+                }
+            }
         }
     }
     Ok(scores)
@@ -683,6 +780,48 @@ mod tests {
             next: "put the blue cup in the dish bin".into(),
             destinations: vec!["dish bin".into(), "trash can".into()],
         }
+    }
+
+    #[test]
+    fn questions_naming_an_object_in_view_point_at_its_centres_patch() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let f = facts();
+        let cfg = VlmConfig {
+            cameras: vec!["base_0_rgb".into(), "wrist_0_rgb".into()],
+            ..VlmConfig::small()
+        };
+        // 96 px in patches of 16: six a side, 36 tokens a camera.
+        let side = cfg.image_size / cfg.vision.patch_size;
+        assert_eq!(side, 6);
+        for ex in examples(&f, 64, &mut rng) {
+            let named = match ex.skill {
+                Skill::Detect if ex.answer != "none" => ex.prompt.split(" : detect ").nth(1),
+                Skill::Point => ex.prompt.split(" : point ").nth(1),
+                Skill::Name => Some(ex.answer.as_str()),
+                _ => None,
+            };
+            let Some(named) = named else {
+                assert_eq!((ex.referent, referent(&ex, &cfg)), (None, None), "{ex:?}");
+                continue;
+            };
+            let o = f.objects.iter().find(|o| o.name == named).unwrap();
+            let camera = ex.camera.clone().unwrap();
+            let [y, x] = o.centres[&camera].unwrap();
+            assert_eq!(ex.referent, Some([y, x]));
+            let c = cfg.cameras.iter().position(|k| *k == camera).unwrap();
+            let patch = (y * 6.0) as usize * 6 + (x * 6.0) as usize;
+            assert_eq!(referent(&ex, &cfg), Some(c * 36 + patch), "{ex:?}");
+        }
+        // A camera the model does not look through has no token to point at.
+        let base_only = VlmConfig {
+            cameras: vec!["base_0_rgb".into()],
+            ..cfg
+        };
+        let wrist = examples(&f, 64, &mut rng)
+            .into_iter()
+            .find(|e| e.skill == Skill::Point && e.camera.as_deref() == Some("wrist_0_rgb"))
+            .unwrap();
+        assert_eq!(referent(&wrist, &base_only), None);
     }
 
     #[test]
@@ -784,6 +923,7 @@ mod tests {
                 f.objects.iter().find(|o| o.name == name).unwrap().centres["base_0_rgb"].unwrap(),
                 64,
             ),
+            referent: None,
         };
         let (cup, bowl) = (point("blue cup"), point("red bowl"));
         let mut s = MixtureScores::default();

@@ -19,6 +19,7 @@ pub mod accuracy;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod grounding;
 pub mod locations;
 pub mod mixture;
 pub mod model;

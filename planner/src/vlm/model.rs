@@ -64,6 +64,10 @@ pub struct VlmInputs {
     pub valid: Vec<Vec<bool>>,
     /// `[b][l]`: the token belongs to the generated command (causal) rather than the prompt.
     pub is_target: Vec<Vec<bool>>,
+    /// `[b]`: for a question that names an object in one camera's view (detect, point, name),
+    /// the image token whose patch holds its centre, counted over all cameras in prefix order.
+    /// The grounding loss (`grounding`) asks the prompt's last token to pick it out.
+    pub referents: Vec<Option<usize>>,
 }
 
 impl VlmInputs {
@@ -91,6 +95,7 @@ impl VlmInputs {
             tokens: Tensor::from_vec(ids, (b, l), &dev)?,
             valid,
             is_target,
+            referents: vec![None; b],
         })
     }
 
@@ -100,6 +105,7 @@ impl VlmInputs {
             tokens: self.tokens.to_device(dev)?,
             valid: self.valid.clone(),
             is_target: self.is_target.clone(),
+            referents: self.referents.clone(),
         })
     }
 }
@@ -247,6 +253,12 @@ impl Vlm {
     /// The full sequence at once (training and checks): the decoder's output over the text
     /// positions, (B, L, width).
     pub fn forward_text(&self, inputs: &VlmInputs, mode: Mode) -> Result<Tensor> {
+        Ok(self.forward_all(inputs, mode)?.1)
+    }
+
+    /// The decoder's output over the image positions (B, N, width) and the text ones (B, L,
+    /// width).
+    pub fn forward_all(&self, inputs: &VlmInputs, mode: Mode) -> Result<(Tensor, Tensor)> {
         let img = self.embed_images(&inputs.images, mode)?;
         let (b, n_img, _) = img.dims3()?;
         let text = self.embed_text(&inputs.tokens)?;
@@ -284,12 +296,16 @@ impl Vlm {
         let x = Tensor::cat(&[&img, &text], 1)?;
         let (mut outs, _) =
             forward_shared(&[&self.decoder], &[x], None, &m, &rope, mode, Want::OUTPUTS)?;
-        Ok(outs.remove(0).narrow(1, n_img, l)?)
+        let out = outs.remove(0);
+        Ok((out.narrow(1, 0, n_img)?, out.narrow(1, n_img, l)?))
     }
 
     /// Mean cross-entropy of each next token where the next token is part of the command.
     pub fn loss(&self, inputs: &VlmInputs, mode: Mode) -> Result<Tensor> {
-        let hidden = self.forward_text(inputs, mode)?;
+        self.answer_loss(&self.forward_text(inputs, mode)?, inputs)
+    }
+
+    pub(super) fn answer_loss(&self, hidden: &Tensor, inputs: &VlmInputs) -> Result<Tensor> {
         let (b, l, _) = hidden.dims3()?;
         let ids = inputs.tokens.to_vec2::<u32>()?;
         let (mut labels, mut weights) = (Vec::with_capacity(b * l), Vec::with_capacity(b * l));
@@ -303,7 +319,7 @@ impl Vlm {
         let n: f32 = weights.iter().sum();
         let labels = Tensor::from_vec(labels, (b, l, 1), &self.device)?;
         let weights = Tensor::from_vec(weights, (b, l), &self.device)?;
-        let logp = candle_nn::ops::log_softmax(&self.logits(&hidden)?, D::Minus1)?;
+        let logp = candle_nn::ops::log_softmax(&self.logits(hidden)?, D::Minus1)?;
         let picked = logp.gather(&labels, 2)?.squeeze(2)?;
         Ok(((picked * weights)?.sum_all()? * (-1.0 / n.max(1.0) as f64))?)
     }

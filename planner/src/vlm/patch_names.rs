@@ -27,6 +27,16 @@ pub const NO_OBJECT: u32 = 0;
 /// training frames never show.
 pub const IGNORED: u32 = u32::MAX;
 
+/// The row-major index of the patch of a `side` x `side` grid that holds `[y, x]` (fractions of
+/// the image), `None` outside the image.
+pub fn patch_index([y, x]: [f64; 2], side: usize) -> Option<usize> {
+    if !(0.0..1.0).contains(&y) || !(0.0..1.0).contains(&x) || side == 0 {
+        return None;
+    }
+    let cell = |v: f64| ((v * side as f64) as usize).min(side - 1);
+    Some(cell(y) * side + cell(x))
+}
+
 /// The object names a probe tells apart; class `k + 1` is `names[k]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PatchNames {
@@ -54,7 +64,6 @@ impl PatchNames {
     pub fn labels(&self, f: &FrameFacts, camera: &str, side: usize) -> Vec<u32> {
         let mut out = vec![NO_OBJECT; side * side];
         let n = side as f64;
-        let cell = |v: f64| ((v * n).floor().max(0.0) as usize).min(side - 1);
         // Boxes first: every patch a box overlaps is unsure ...
         for o in &f.objects {
             let Some(Some([y0, x0, y1, x1])) = o.boxes.get(camera) else {
@@ -72,13 +81,12 @@ impl PatchNames {
         // ... except the one its centre falls in, which is named, unless two centres share it.
         let mut centres = vec![0u32; side * side];
         for o in &f.objects {
-            let Some(Some([y, x])) = o.centres.get(camera) else {
+            let Some(Some(centre)) = o.centres.get(camera) else {
                 continue;
             };
-            if !(0.0..1.0).contains(y) || !(0.0..1.0).contains(x) {
+            let Some(i) = patch_index(*centre, side) else {
                 continue;
-            }
-            let i = cell(*y) * side + cell(*x);
+            };
             centres[i] += 1;
             out[i] = match self.names.binary_search(&o.name) {
                 Ok(k) if centres[i] == 1 => k as u32 + 1,
@@ -416,6 +424,15 @@ mod tests {
             next: "done".into(),
             destinations: Vec::new(),
         }
+    }
+
+    #[test]
+    fn a_point_falls_in_the_patch_that_holds_it_and_nowhere_outside_the_image() {
+        assert_eq!(patch_index([0.0, 0.0], 6), Some(0));
+        assert_eq!(patch_index([0.5, 0.99], 6), Some(3 * 6 + 5));
+        assert_eq!(patch_index([0.2, 0.2], 6), Some(6 + 1));
+        assert_eq!(patch_index([1.0, 0.5], 6), None);
+        assert_eq!(patch_index([0.5, -0.01], 6), None);
     }
 
     #[test]

@@ -54,6 +54,11 @@ pub struct PlannerTrainConfig {
     /// Train everything but the vision tower, which keeps the weights it starts with.
     #[serde(default)]
     pub freeze_tower: bool,
+    /// Weight of the grounding loss ([`Vlm::losses`](super::Vlm::losses)) beside the answer's;
+    /// 0 trains on the answers alone. The logged and validated losses stay the answer's, so
+    /// that runs with and without it compare.
+    #[serde(default)]
+    pub grounding_weight: f64,
 }
 
 impl Default for PlannerTrainConfig {
@@ -76,6 +81,7 @@ impl Default for PlannerTrainConfig {
             seed: 0,
             init_tower: None,
             freeze_tower: false,
+            grounding_weight: 0.0,
         }
     }
 }
@@ -402,8 +408,14 @@ impl PlannerRun {
             )?
             .to_device(self.model.device())?;
         self.rng = rng;
-        let loss = self.model.loss(&inputs, Mode::Train)?;
-        let grads = loss.backward()?;
+        let losses = self.model.losses(&inputs, Mode::Train)?;
+        let loss = losses.answer;
+        let grads = match &losses.grounding {
+            Some(g) if self.cfg.grounding_weight > 0.0 => {
+                (&loss + (g * self.cfg.grounding_weight)?)?.backward()?
+            }
+            _ => loss.backward()?,
+        };
         let (norm, scale) = optim::clip_scale(&self.vars, &grads, self.cfg.clip_norm)?;
         let lr = optim::learning_rate(
             self.step,
@@ -422,6 +434,10 @@ impl PlannerRun {
             grad_norm: norm,
             samples_per_s: self.cfg.batch as f64 / t0.elapsed().as_secs_f64(),
             val_loss: None,
+            aux_loss: losses
+                .grounding
+                .map(|g| g.to_scalar::<f32>().map(f64::from))
+                .transpose()?,
         })
     }
 
