@@ -797,6 +797,16 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
     let o = from_tower(&["--data", &mix, "--grounding-weight=-1"]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--grounding-weight -1"));
+    let o = from_tower(&[
+        "--data",
+        &mix,
+        "--grounding-weight",
+        "1",
+        "--skills",
+        "holding",
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--skills asks none"));
     ok(from_tower(&["--data", &mix, "--grounding-weight", "0.5"]));
     let state =
         std::fs::read_to_string(dir.path().join("vlm-tower/latest/train_state.json")).unwrap();

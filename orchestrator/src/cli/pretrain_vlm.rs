@@ -101,15 +101,29 @@ pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
         let mut pi0 = low_level::Pi0Config::preset(&a.pi0_preset)?;
         a.shape.apply(&mut pi0)?;
         let shape = VlmConfig::for_pi0(&pi0);
+        let skills: Vec<mixture::Skill> = a
+            .skills
+            .iter()
+            .map(|s| s.parse())
+            .collect::<Result<_, _>>()?;
+        let grounded = [
+            mixture::Skill::Detect,
+            mixture::Skill::Point,
+            mixture::Skill::Name,
+        ];
+        if a.grounding_weight > 0.0
+            && !skills.is_empty()
+            && !skills.iter().any(|s| grounded.contains(s))
+        {
+            anyhow::bail!(
+                "--grounding-weight trains on detect, point and name questions: --skills asks none"
+            );
+        }
         let spec = DataSpec::Mixture {
             train: data,
             val: a.val.clone(),
             bins: a.bins,
-            skills: a
-                .skills
-                .iter()
-                .map(|s| s.parse())
-                .collect::<Result<_, _>>()?,
+            skills,
         };
         PlannerRun::new(cfg, shape, spec, &r.out, None)?
     };
