@@ -736,6 +736,25 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
     assert_eq!(skills, ["holding", "point"], "{scores}");
     // Each point question names an object in view: its grounding is scored too.
     assert_eq!(scores["grounding"]["point"][1], 2, "{scores}");
+    let depth_path = p("depth.json");
+    eval_vlm("point", &["--grounding-by-depth", "--out", &depth_path]);
+    let depth: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&depth_path).unwrap()).unwrap();
+    let layers = depth["grounding_by_depth"].as_array().unwrap();
+    assert!(
+        !layers.is_empty() && layers.iter().all(|l| l[1] == 2),
+        "{depth}"
+    );
+    let o = pi0(&[
+        "eval-vlm",
+        "--checkpoint",
+        &vlm,
+        "--data",
+        &mix,
+        "--grounding-by-depth",
+        "--mask-cameras",
+    ]);
+    assert!(!o.status.success());
     let blind = eval_vlm("holding", &["--mask-cameras"]);
     assert!(blind.contains("every camera blank"), "{blind}");
     // The tower probed, from random weights and frozen from the VLM.

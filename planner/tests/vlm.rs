@@ -802,6 +802,15 @@ fn the_grounding_loss_scores_the_referent_among_its_cameras_tokens() {
     assert!((got - nll / 2.0).abs() < 1e-4, "{got} vs {}", nll / 2.0);
     argmax.push(None);
     assert_eq!(m.grounded(&inputs).unwrap(), argmax);
+    // The whole depth is the model itself; a shorter stack reads its own outputs; none or more
+    // layers than the decoder has are refused.
+    let depth = cfg.decoder.depth;
+    let full = m.first_layers(depth).unwrap();
+    assert_eq!(full.grounded(&inputs).unwrap(), argmax);
+    let first = m.first_layers(1).unwrap();
+    assert_eq!(first.decoder.layers.len(), 1);
+    assert_eq!(first.grounded(&inputs).unwrap().len(), 3);
+    assert!(m.first_layers(0).is_err() && m.first_layers(depth + 1).is_err());
 
     inputs.referents = vec![None; 3];
     assert!(m.losses(&inputs, Mode::Infer).unwrap().grounding.is_none());

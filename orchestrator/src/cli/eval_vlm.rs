@@ -29,12 +29,19 @@ pub struct EvalVlmArgs {
     /// Show the VLM every camera blank (as a missing camera): what it answers without looking.
     #[arg(long)]
     mask_cameras: bool,
+    /// Also score the grounding picks read after each decoder layer (the first k layers, k = 1
+    /// to the depth): where in the depth the VLM binds a name to the object's image tokens.
+    #[arg(long)]
+    grounding_by_depth: bool,
     /// Where to write the scores as JSON.
     #[arg(long)]
     out: Option<PathBuf>,
 }
 
 pub fn run(a: EvalVlmArgs) -> anyhow::Result<ExitCode> {
+    if a.grounding_by_depth && a.mask_cameras {
+        anyhow::bail!("--grounding-by-depth reads the cameras: drop --mask-cameras");
+    }
     let (vlm, _) = planner::vlm::checkpoint::load(&a.checkpoint, &low_level::device::default())?;
     let tok = planner::vlm::PlannerTokenizer::from_file(&a.checkpoint.join("tokenizer.json"))?;
     let skills = a
@@ -44,7 +51,10 @@ pub fn run(a: EvalVlmArgs) -> anyhow::Result<ExitCode> {
         .collect::<Result<Vec<_>, _>>()?;
     let data = MixtureData::open(&a.data, a.bins, &skills, 0)?;
     let t0 = std::time::Instant::now();
-    let scores = mixture::score(&vlm, &tok, &data, a.per_skill, a.mask_cameras)?;
+    let mut scores = mixture::score(&vlm, &tok, &data, a.per_skill, a.mask_cameras)?;
+    if a.grounding_by_depth {
+        scores.grounding_by_depth = mixture::grounding_by_depth(&vlm, &tok, &data, a.per_skill)?;
+    }
     println!(
         "{} on {}{} ({:.0} s): {}",
         a.checkpoint.display(),

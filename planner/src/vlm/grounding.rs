@@ -52,6 +52,22 @@ impl Vlm {
         })
     }
 
+    /// A copy whose decoder stops after its first `layers` layers, the final norm kept: where in
+    /// the depth a binding is made, read by [`grounded`](Self::grounded) on the shorter stack.
+    /// π0's expert reads the backbone's keys and values at every layer, so a binding made in
+    /// the early layers is one it can attend to. The copy's answers mean nothing.
+    pub fn first_layers(&self, layers: usize) -> Result<Vlm> {
+        let depth = self.decoder.layers.len();
+        if layers == 0 || layers > depth {
+            return Err(super::VlmError::Config(format!(
+                "the decoder has {depth} layers: cannot stop after {layers}"
+            )));
+        }
+        let mut v = self.clone();
+        v.decoder.layers.truncate(layers);
+        Ok(v)
+    }
+
     /// Per example, the image token the grounding scores pick (counted as in
     /// [`VlmInputs::referents`]), for the examples that have a referent.
     pub fn grounded(&self, inputs: &VlmInputs) -> Result<Vec<Option<usize>>> {

@@ -494,6 +494,10 @@ pub struct MixtureScores {
     /// Per camera, what the grounding scores' picks land on (the picked patch's centre as the
     /// point), as [`point_targets`](Self::point_targets) for the answers.
     pub grounding_targets: BTreeMap<String, PointTargets>,
+    /// Where asked ([`grounding_by_depth`]): for the decoder's first k layers, k = 1.., the
+    /// questions whose picks land on the centre's patch / questions.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub grounding_by_depth: Vec<(usize, usize)>,
 }
 
 /// Where one camera's pointing answers land among the objects in view of their frames: a
@@ -643,6 +647,13 @@ impl MixtureScores {
                 100.0 * *c as f64 / (*n).max(1) as f64
             ));
         }
+        for (k, (c, n)) in self.grounding_by_depth.iter().enumerate() {
+            s.push(format!(
+                "grounded from the first {} layers: {:.1}% ({c}/{n})",
+                k + 1,
+                100.0 * *c as f64 / (*n).max(1) as f64
+            ));
+        }
         for (cam, t) in &self.grounding_targets {
             let pct = |k: f64| 100.0 * k / t.answers.max(1) as f64;
             s.push(format!(
@@ -724,6 +735,44 @@ pub fn score(
         }
     }
     Ok(scores)
+}
+
+/// The grounding picks read after each of the decoder's layers: for k = 1 to its depth, the
+/// share of `per_skill` questions of each skill naming an object in view (spread as in
+/// [`score`]) whose pick from the first k layers ([`Vlm::first_layers`](super::Vlm::first_layers))
+/// lands on the object's centre patch.
+pub fn grounding_by_depth(
+    vlm: &super::Vlm,
+    tok: &PlannerTokenizer,
+    data: &MixtureData,
+    per_skill: usize,
+) -> Result<Vec<(usize, usize)>> {
+    let mut by_skill: BTreeMap<Skill, Vec<&MixtureExample>> = BTreeMap::new();
+    for ex in data
+        .examples
+        .iter()
+        .filter(|e| referent(e, &vlm.cfg).is_some())
+    {
+        by_skill.entry(ex.skill).or_default().push(ex);
+    }
+    let asked: Vec<&MixtureExample> = by_skill
+        .values()
+        .flat_map(|all| {
+            let n = per_skill.min(all.len());
+            (0..n).map(move |k| all[k * all.len() / n])
+        })
+        .collect();
+    let mut out = Vec::new();
+    for layers in 1..=vlm.decoder.layers.len() {
+        let v = vlm.first_layers(layers)?;
+        let mut hits = 0;
+        for ex in &asked {
+            let inputs = data.batch(&[ex], &v.cfg, tok)?.to_device(v.device())?;
+            hits += (v.grounded(&inputs)?[0] == referent(ex, &v.cfg)) as usize;
+        }
+        out.push((hits, asked.len()));
+    }
+    Ok(out)
 }
 
 #[cfg(test)]
