@@ -737,7 +737,16 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
     // Each point question names an object in view: its grounding is scored too.
     assert_eq!(scores["grounding"]["point"][1], 2, "{scores}");
     let depth_path = p("depth.json");
-    eval_vlm("point", &["--grounding-by-depth", "--out", &depth_path]);
+    eval_vlm(
+        "point",
+        &[
+            "--grounding-by-depth",
+            "--grounding-prompt",
+            "pick up the {object}",
+            "--out",
+            &depth_path,
+        ],
+    );
     let depth: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&depth_path).unwrap()).unwrap();
     let layers = depth["grounding_by_depth"].as_array().unwrap();
@@ -745,6 +754,20 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
         !layers.is_empty() && layers.iter().all(|l| l[1] == 2),
         "{depth}"
     );
+    let rephrased = &depth["grounding_with_prompt"];
+    assert_eq!(rephrased[0], "pick up the {object}", "{depth}");
+    assert_eq!(rephrased[2], 2, "{depth}");
+    let o = pi0(&[
+        "eval-vlm",
+        "--checkpoint",
+        &vlm,
+        "--data",
+        &mix,
+        "--grounding-prompt",
+        "pick up the cup",
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("names no {object}"));
     let o = pi0(&[
         "eval-vlm",
         "--checkpoint",

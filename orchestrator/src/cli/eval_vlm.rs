@@ -33,14 +33,27 @@ pub struct EvalVlmArgs {
     /// to the depth): where in the depth the VLM binds a name to the object's image tokens.
     #[arg(long)]
     grounding_by_depth: bool,
+    /// Also score the grounding picks with each question's prompt rephrased, `{object}` the
+    /// named object and `{camera}` the camera's word (`"pick up the {object}"`: π0's command).
+    #[arg(long)]
+    grounding_prompt: Option<String>,
     /// Where to write the scores as JSON.
     #[arg(long)]
     out: Option<PathBuf>,
 }
 
 pub fn run(a: EvalVlmArgs) -> anyhow::Result<ExitCode> {
-    if a.grounding_by_depth && a.mask_cameras {
-        anyhow::bail!("--grounding-by-depth reads the cameras: drop --mask-cameras");
+    if (a.grounding_by_depth || a.grounding_prompt.is_some()) && a.mask_cameras {
+        anyhow::bail!(
+            "--grounding-by-depth and --grounding-prompt read the cameras: drop --mask-cameras"
+        );
+    }
+    if let Some(t) = a
+        .grounding_prompt
+        .as_ref()
+        .filter(|t| !t.contains("{object}"))
+    {
+        anyhow::bail!("--grounding-prompt {t:?} names no {{object}}");
     }
     let (vlm, _) = planner::vlm::checkpoint::load(&a.checkpoint, &low_level::device::default())?;
     let tok = planner::vlm::PlannerTokenizer::from_file(&a.checkpoint.join("tokenizer.json"))?;
@@ -54,6 +67,10 @@ pub fn run(a: EvalVlmArgs) -> anyhow::Result<ExitCode> {
     let mut scores = mixture::score(&vlm, &tok, &data, a.per_skill, a.mask_cameras)?;
     if a.grounding_by_depth {
         scores.grounding_by_depth = mixture::grounding_by_depth(&vlm, &tok, &data, a.per_skill)?;
+    }
+    if let Some(template) = &a.grounding_prompt {
+        let (hits, n) = mixture::grounding_with_prompt(&vlm, &tok, &data, a.per_skill, template)?;
+        scores.grounding_with_prompt = Some((template.clone(), hits, n));
     }
     println!(
         "{} on {}{} ({:.0} s): {}",

@@ -498,6 +498,10 @@ pub struct MixtureScores {
     /// questions whose picks land on the centre's patch / questions.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub grounding_by_depth: Vec<(usize, usize)>,
+    /// Where asked ([`grounding_with_prompt`]): the template, and the picks on the centre's
+    /// patch / questions with the prompts rephrased by it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub grounding_with_prompt: Option<(String, usize, usize)>,
 }
 
 /// Where one camera's pointing answers land among the objects in view of their frames: a
@@ -654,6 +658,12 @@ impl MixtureScores {
                 100.0 * *c as f64 / (*n).max(1) as f64
             ));
         }
+        if let Some((template, c, n)) = &self.grounding_with_prompt {
+            s.push(format!(
+                "grounded with the prompt {template:?}: {:.1}% ({c}/{n})",
+                100.0 * *c as f64 / (*n).max(1) as f64
+            ));
+        }
         for (cam, t) in &self.grounding_targets {
             let pct = |k: f64| 100.0 * k / t.answers.max(1) as f64;
             s.push(format!(
@@ -747,21 +757,7 @@ pub fn grounding_by_depth(
     data: &MixtureData,
     per_skill: usize,
 ) -> Result<Vec<(usize, usize)>> {
-    let mut by_skill: BTreeMap<Skill, Vec<&MixtureExample>> = BTreeMap::new();
-    for ex in data
-        .examples
-        .iter()
-        .filter(|e| referent(e, &vlm.cfg).is_some())
-    {
-        by_skill.entry(ex.skill).or_default().push(ex);
-    }
-    let asked: Vec<&MixtureExample> = by_skill
-        .values()
-        .flat_map(|all| {
-            let n = per_skill.min(all.len());
-            (0..n).map(move |k| all[k * all.len() / n])
-        })
-        .collect();
+    let asked = naming_questions(vlm, data, per_skill);
     let mut out = Vec::new();
     for layers in 1..=vlm.decoder.layers.len() {
         let v = vlm.first_layers(layers)?;
@@ -773,6 +769,61 @@ pub fn grounding_by_depth(
         out.push((hits, asked.len()));
     }
     Ok(out)
+}
+
+/// `per_skill` questions of each skill that name an object in view of one of `vlm`'s cameras,
+/// spread over the whole mixture as in [`score`].
+fn naming_questions<'a>(
+    vlm: &super::Vlm,
+    data: &'a MixtureData,
+    per_skill: usize,
+) -> Vec<&'a MixtureExample> {
+    let mut by_skill: BTreeMap<Skill, Vec<&MixtureExample>> = BTreeMap::new();
+    for ex in data
+        .examples
+        .iter()
+        .filter(|e| referent(e, &vlm.cfg).is_some() && e.named().is_some())
+    {
+        by_skill.entry(ex.skill).or_default().push(ex);
+    }
+    by_skill
+        .into_values()
+        .flat_map(|all| {
+            let n = per_skill.min(all.len());
+            (0..n).map(move |k| all[k * all.len() / n])
+        })
+        .collect()
+}
+
+/// The grounding picks with each question's prompt rephrased by `template`, whose `{object}`
+/// becomes the object's name and `{camera}` the camera's word (`pick up the {object}`, π0's
+/// command): whether the binding a VLM learned on its own questions carries to the words π0
+/// is given. Returns the picks on the object's centre patch and the questions asked.
+pub fn grounding_with_prompt(
+    vlm: &super::Vlm,
+    tok: &PlannerTokenizer,
+    data: &MixtureData,
+    per_skill: usize,
+    template: &str,
+) -> Result<(usize, usize)> {
+    if !template.contains("{object}") {
+        return Err(VlmError::Input(format!(
+            "the prompt {template:?} names no {{object}}"
+        )));
+    }
+    let asked = naming_questions(vlm, data, per_skill);
+    let mut hits = 0;
+    for ex in &asked {
+        let mut ex = (*ex).clone();
+        let object = ex.named().unwrap_or_default().to_string();
+        let camera = camera_word(ex.camera.as_deref().unwrap_or_default());
+        ex.prompt = template
+            .replace("{object}", &object)
+            .replace("{camera}", &camera);
+        let inputs = data.batch(&[&ex], &vlm.cfg, tok)?.to_device(vlm.device())?;
+        hits += (vlm.grounded(&inputs)?[0] == referent(&ex, &vlm.cfg)) as usize;
+    }
+    Ok((hits, asked.len()))
 }
 
 #[cfg(test)]
