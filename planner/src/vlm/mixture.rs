@@ -492,7 +492,9 @@ pub struct MixtureScores {
     /// pick the object's centre patch / such questions.
     pub grounding: BTreeMap<String, (usize, usize)>,
     /// Per camera, what the grounding scores' picks land on (the picked patch's centre as the
-    /// point), as [`point_targets`](Self::point_targets) for the answers.
+    /// point), as [`point_targets`](Self::point_targets) for the answers. Read
+    /// `nearest_is_named` against `chance`: a patch's centre is rarely within `on_an_object`'s
+    /// 2 bins of an object's.
     pub grounding_targets: BTreeMap<String, PointTargets>,
     /// Where asked ([`grounding_by_depth`]): for the decoder's first k layers, k = 1.., the
     /// questions whose picks land on the centre's patch / questions.
