@@ -11,6 +11,12 @@ fn pi0(args: &[&str]) -> std::process::Output {
 }
 
 /// A 32 px bussing dataset of `episodes` scripted demonstrations (seed 1) in `out`.
+/// The command failed, saying `what`.
+fn refused(o: std::process::Output, what: &str) {
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains(what), "{err}");
+}
+
 fn collect_bussing(episodes: usize, out: &std::path::Path) {
     let n = episodes.to_string();
     let o = pi0(&[
@@ -146,8 +152,7 @@ fn bad_input_exits_nonzero_with_a_clear_message() {
         "--out",
         "/tmp/never",
     ]);
-    assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("larger than the offscreen buffer"));
+    refused(o, "larger than the offscreen buffer");
     for args in [
         &["run", "--execute", "0"][..],
         &["eval", "--execute", "51", "--episodes", "1"],
@@ -233,11 +238,9 @@ fn collect_writes_a_dataset_that_dataset_info_reads() {
         "--out",
         out.to_str().unwrap(),
     ]);
-    assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("already holds a dataset"));
+    refused(o, "already holds a dataset");
     let o = pi0(&["dataset", "info", dir.path().to_str().unwrap()]);
-    assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("info.json"));
+    refused(o, "info.json");
 }
 
 #[test]
@@ -662,8 +665,7 @@ fn dagger_rolls_out_relabels_writes_and_fine_tunes() {
     );
     // Other settings on the same folder are refused, naming what differs.
     let o = dagger(&["--beta-decay", "0.9"]);
-    assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("beta_decay"));
+    refused(o, "beta_decay");
 }
 
 /// The looking planner's whole pipeline on a tiny scale: a mixture, a VLM pre-trained on it, the
@@ -766,8 +768,7 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
         "--grounding-prompt",
         "pick up the cup",
     ]);
-    assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("names no {object}"));
+    refused(o, "names no {object}");
     let o = pi0(&[
         "eval-vlm",
         "--checkpoint",
@@ -777,7 +778,7 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
         "--grounding-by-depth",
         "--mask-cameras",
     ]);
-    assert!(!o.status.success());
+    refused(o, "drop --mask-cameras");
     let blind = eval_vlm("holding", &["--mask-cameras"]);
     assert!(blind.contains("every camera blank"), "{blind}");
     // The tower probed, from random weights and frozen from the VLM.
@@ -837,8 +838,7 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
         pi0(&args)
     };
     let o = from_tower(&["--data", &mix, "--grounding-weight=-1"]);
-    assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--grounding-weight -1"));
+    refused(o, "--grounding-weight -1");
     let o = from_tower(&[
         "--data",
         &mix,
@@ -847,16 +847,14 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
         "--skills",
         "holding",
     ]);
-    assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--skills asks none"));
+    refused(o, "--skills asks none");
     ok(from_tower(&["--data", &mix, "--grounding-weight", "0.5"]));
     let state =
         std::fs::read_to_string(dir.path().join("vlm-tower/latest/train_state.json")).unwrap();
     assert!(state.contains("init_tower"), "{state}");
     assert!(state.contains("\"grounding_weight\": 0.5"), "{state}");
     let o = from_tower(&["--resume"]);
-    assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--init-tower"));
+    refused(o, "--init-tower");
     ok(pi0(&[
         "train-planner",
         "--mixture",

@@ -386,6 +386,20 @@ fn mixture_fixture(dir: &Path, name: &str) -> PathBuf {
     root
 }
 
+/// A mixture run's data at the fixtures' 16 location bins.
+fn mixture_spec(
+    train: PathBuf,
+    val: Option<PathBuf>,
+    skills: Vec<planner::vlm::mixture::Skill>,
+) -> planner::vlm::train::DataSpec {
+    planner::vlm::train::DataSpec::Mixture {
+        train,
+        val,
+        bins: 16,
+        skills,
+    }
+}
+
 fn pretrain_config() -> PlannerTrainConfig {
     PlannerTrainConfig {
         steps: 120,
@@ -411,12 +425,11 @@ fn pi0_shaped() -> (low_level::Pi0Config, VlmConfig) {
 #[test]
 fn a_tiny_pretraining_run_lowers_its_loss_and_resumes_exactly() {
     let dir = tempfile::tempdir().unwrap();
-    let spec = planner::vlm::train::DataSpec::Mixture {
-        train: mixture_fixture(dir.path(), "train"),
-        val: Some(mixture_fixture(dir.path(), "val")),
-        bins: 16,
-        skills: Vec::new(),
-    };
+    let spec = mixture_spec(
+        mixture_fixture(dir.path(), "train"),
+        Some(mixture_fixture(dir.path(), "val")),
+        Vec::new(),
+    );
     let out = dir.path().join("run");
     let (_, shape) = pi0_shaped();
     let mut run = PlannerRun::new(pretrain_config(), shape, spec, &out, None).unwrap();
@@ -476,12 +489,7 @@ fn a_probed_tower_starts_a_pretraining_run_and_nothing_else_changes() {
     std::fs::create_dir_all(&tower_dir).unwrap();
     candle_core::safetensors::save(&tower, tower_dir.join("model.safetensors")).unwrap();
 
-    let spec = planner::vlm::train::DataSpec::Mixture {
-        train,
-        val: None,
-        bins: 16,
-        skills: Vec::new(),
-    };
+    let spec = mixture_spec(train, None, Vec::new());
     let (_, shape) = pi0_shaped();
     let scratch = PlannerRun::new(
         pretrain_config(),
@@ -530,12 +538,7 @@ fn a_probed_tower_starts_a_pretraining_run_and_nothing_else_changes() {
 fn a_frozen_tower_keeps_its_weights_while_the_rest_trains_and_resumes_exactly() {
     use planner::vlm::model::VISION;
     let dir = tempfile::tempdir().unwrap();
-    let spec = planner::vlm::train::DataSpec::Mixture {
-        train: mixture_fixture(dir.path(), "train"),
-        val: None,
-        bins: 16,
-        skills: Vec::new(),
-    };
+    let spec = mixture_spec(mixture_fixture(dir.path(), "train"), None, Vec::new());
     let cfg = PlannerTrainConfig {
         freeze_tower: true,
         steps: 6,
@@ -674,12 +677,11 @@ fn a_fine_tune_adds_the_words_its_data_needs_and_keeps_the_pretrained_weights() 
     let base = saved_vlm(dir.path());
     let base_dir = dir.path().join("vlm");
     let base_tok = PlannerTokenizer::from_file(&base_dir.join("tokenizer.json")).unwrap();
-    let spec = planner::vlm::train::DataSpec::Mixture {
-        train: mixture_fixture(dir.path(), "train"),
-        val: None,
-        bins: 16,
-        skills: vec![Skill::Next, Skill::Holding, Skill::Where],
-    };
+    let spec = mixture_spec(
+        mixture_fixture(dir.path(), "train"),
+        None,
+        vec![Skill::Next, Skill::Holding, Skill::Where],
+    );
     let (_, shape) = pi0_shaped();
     let out = dir.path().join("planner");
     let mut run = PlannerRun::new(pretrain_config(), shape, spec, &out, Some(&base_dir)).unwrap();
@@ -821,15 +823,14 @@ fn the_grounding_loss_scores_the_referent_among_its_cameras_tokens() {
 #[test]
 fn a_pretraining_run_with_the_grounding_loss_learns_it_and_resumes_exactly() {
     let dir = tempfile::tempdir().unwrap();
-    let spec = planner::vlm::train::DataSpec::Mixture {
-        train: mixture_fixture(dir.path(), "train"),
-        val: None,
-        bins: 16,
-        skills: vec![
+    let spec = mixture_spec(
+        mixture_fixture(dir.path(), "train"),
+        None,
+        vec![
             planner::vlm::mixture::Skill::Detect,
             planner::vlm::mixture::Skill::Point,
         ],
-    };
+    );
     let cfg = PlannerTrainConfig {
         grounding_weight: 1.0,
         steps: 80,

@@ -48,13 +48,6 @@ pub fn run(a: EvalVlmArgs) -> anyhow::Result<ExitCode> {
             "--grounding-by-depth and --grounding-prompt read the cameras: drop --mask-cameras"
         );
     }
-    if let Some(t) = a
-        .grounding_prompt
-        .as_ref()
-        .filter(|t| !t.contains("{object}"))
-    {
-        anyhow::bail!("--grounding-prompt {t:?} names no {{object}}");
-    }
     let (vlm, _) = planner::vlm::checkpoint::load(&a.checkpoint, &low_level::device::default())?;
     let tok = planner::vlm::PlannerTokenizer::from_file(&a.checkpoint.join("tokenizer.json"))?;
     let skills = a
@@ -64,13 +57,18 @@ pub fn run(a: EvalVlmArgs) -> anyhow::Result<ExitCode> {
         .collect::<Result<Vec<_>, _>>()?;
     let data = MixtureData::open(&a.data, a.bins, &skills, 0)?;
     let t0 = std::time::Instant::now();
+    // The rephrased picks first: a template that names no object is refused before the rest.
+    let rephrased = match &a.grounding_prompt {
+        Some(t) => {
+            let (hits, n) = mixture::grounding_with_prompt(&vlm, &tok, &data, a.per_skill, t)?;
+            Some((t.clone(), hits, n))
+        }
+        None => None,
+    };
     let mut scores = mixture::score(&vlm, &tok, &data, a.per_skill, a.mask_cameras)?;
+    scores.grounding_with_prompt = rephrased;
     if a.grounding_by_depth {
         scores.grounding_by_depth = mixture::grounding_by_depth(&vlm, &tok, &data, a.per_skill)?;
-    }
-    if let Some(template) = &a.grounding_prompt {
-        let (hits, n) = mixture::grounding_with_prompt(&vlm, &tok, &data, a.per_skill, template)?;
-        scores.grounding_with_prompt = Some((template.clone(), hits, n));
     }
     println!(
         "{} on {}{} ({:.0} s): {}",

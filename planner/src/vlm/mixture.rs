@@ -759,14 +759,20 @@ pub fn grounding_by_depth(
     data: &MixtureData,
     per_skill: usize,
 ) -> Result<Vec<(usize, usize)>> {
-    let asked = naming_questions(vlm, data, per_skill);
+    // Each question's inputs once, read at every depth.
+    let asked = naming_questions(vlm, data, per_skill)
+        .into_iter()
+        .map(|ex| {
+            let inputs = data.batch(&[ex], &vlm.cfg, tok)?.to_device(vlm.device())?;
+            Ok((inputs, referent(ex, &vlm.cfg)))
+        })
+        .collect::<Result<Vec<_>>>()?;
     let mut out = Vec::new();
     for layers in 1..=vlm.decoder.layers.len() {
         let v = vlm.first_layers(layers)?;
         let mut hits = 0;
-        for ex in &asked {
-            let inputs = data.batch(&[ex], &v.cfg, tok)?.to_device(v.device())?;
-            hits += (v.grounded(&inputs)?[0] == referent(ex, &v.cfg)) as usize;
+        for (inputs, want) in &asked {
+            hits += (v.grounded(inputs)?[0] == *want) as usize;
         }
         out.push((hits, asked.len()));
     }

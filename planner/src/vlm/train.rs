@@ -408,13 +408,17 @@ impl PlannerRun {
             )?
             .to_device(self.model.device())?;
         self.rng = rng;
-        let losses = self.model.losses(&inputs, Mode::Train)?;
-        let loss = losses.answer;
-        let grads = match &losses.grounding {
-            Some(g) if self.cfg.grounding_weight > 0.0 => {
-                (&loss + (g * self.cfg.grounding_weight)?)?.backward()?
-            }
-            _ => loss.backward()?,
+        // The grounding scores only where they are trained: a run without them logs what it
+        // did before.
+        let (loss, grounding) = if self.cfg.grounding_weight > 0.0 {
+            let l = self.model.losses(&inputs, Mode::Train)?;
+            (l.answer, l.grounding)
+        } else {
+            (self.model.loss(&inputs, Mode::Train)?, None)
+        };
+        let grads = match &grounding {
+            Some(g) => (&loss + (g * self.cfg.grounding_weight)?)?.backward()?,
+            None => loss.backward()?,
         };
         let (norm, scale) = optim::clip_scale(&self.vars, &grads, self.cfg.clip_norm)?;
         let lr = optim::learning_rate(
@@ -434,8 +438,7 @@ impl PlannerRun {
             grad_norm: norm,
             samples_per_s: self.cfg.batch as f64 / t0.elapsed().as_secs_f64(),
             val_loss: None,
-            aux_loss: losses
-                .grounding
+            aux_loss: grounding
                 .map(|g| g.to_scalar::<f32>().map(f64::from))
                 .transpose()?,
         })
