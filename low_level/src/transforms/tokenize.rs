@@ -21,12 +21,68 @@ pub struct Tokens {
     pub mask: Vec<bool>,
 }
 
+/// Reads a `tokenizer.json`, every added token at the id the file gives it.
+///
+/// `tokenizers` re-numbers, on reading, the added tokens its model's vocabulary lacks, from the
+/// vocabulary's size on. A word-level vocabulary extended after its `<locNNNN>` were added (the
+/// planner's fine-tuning words) then has its new words and its last locations on the same ids,
+/// and decoding writes the locations. The added tokens are put into a word-level vocabulary at
+/// their written ids first, so the file reads as it was trained.
+pub fn read_tokenizer(path: &Path) -> Result<tokenizers::Tokenizer> {
+    let fail = |message: String| Error::Tokenizer {
+        path: path.to_path_buf(),
+        message,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| fail(e.to_string()))?;
+    let mut json: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| fail(e.to_string()))?;
+    let added: Vec<(String, u64)> = json["added_tokens"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|t| Some((t["content"].as_str()?.to_string(), t["id"].as_u64()?)))
+                .collect()
+        })
+        .unwrap_or_default();
+    let word_level = json["model"]["type"] == "WordLevel";
+    if word_level {
+        if let Some(vocab) = json["model"]["vocab"].as_object_mut() {
+            let taken: std::collections::HashMap<u64, String> = vocab
+                .iter()
+                .filter_map(|(w, id)| Some((id.as_u64()?, w.clone())))
+                .collect();
+            for (content, id) in &added {
+                if vocab.contains_key(content) {
+                    continue;
+                }
+                if let Some(word) = taken.get(id) {
+                    return Err(fail(format!(
+                        "the added token {content:?} and the word {word:?} have the same id {id}"
+                    )));
+                }
+                vocab.insert(content.clone(), (*id).into());
+            }
+        }
+    }
+    let bytes = serde_json::to_vec(&json).map_err(|e| fail(e.to_string()))?;
+    let tok = tokenizers::Tokenizer::from_bytes(bytes).map_err(|e| fail(e.to_string()))?;
+    if word_level {
+        if let Some((content, id)) = added
+            .iter()
+            .find(|(c, id)| tok.token_to_id(c) != Some(*id as u32))
+        {
+            return Err(fail(format!(
+                "the added token {content:?} reads as id {:?}, not its {id}",
+                tok.token_to_id(content)
+            )));
+        }
+    }
+    Ok(tok)
+}
+
 impl PromptTokenizer {
     pub fn from_file(path: &Path, max_len: usize) -> Result<Self> {
-        let mut inner = tokenizers::Tokenizer::from_file(path).map_err(|e| Error::Tokenizer {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
+        let mut inner = read_tokenizer(path)?;
         // Gemma's <pad> is id 0; use the tokenizer's own pad token when it names one.
         let pad_id = inner
             .get_padding()

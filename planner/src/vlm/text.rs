@@ -68,8 +68,8 @@ pub struct TextRow {
 
 impl PlannerTokenizer {
     pub fn from_file(path: &Path) -> Result<PlannerTokenizer> {
-        let inner = tokenizers::Tokenizer::from_file(path)
-            .map_err(|e| VlmError::Tokenizer(format!("{}: {e}", path.display())))?;
+        let inner = low_level::transforms::tokenize::read_tokenizer(path)
+            .map_err(|e| VlmError::Tokenizer(e.to_string()))?;
         let id = |names: &[&str]| names.iter().find_map(|n| inner.token_to_id(n));
         let eos = id(&["<eos>", "</s>"]).ok_or_else(|| {
             VlmError::Tokenizer(format!("{}: no <eos> token to stop on", path.display()))
@@ -328,5 +328,27 @@ mod tests {
             crate::vlm::locations::decode_boxes(answer, 64),
             "{text}"
         );
+    }
+
+    /// The fine-tune's words come after the locations and keep ids of their own: read back,
+    /// every word and every location decodes to itself (`tokenizers` alone would give the
+    /// last locations the new words' ids).
+    #[test]
+    fn an_extended_tokenizer_keeps_its_locations_apart_from_its_new_words() {
+        let dir = tempfile::tempdir().unwrap();
+        let corpus = vec!["base : detect red cup".to_string()];
+        let added = crate::vlm::locations::tokens(64);
+        let base = dir.path().join("base.json");
+        let before = PlannerTokenizer::train_with_added(&corpus, &added, &base).unwrap();
+        let out = dir.path().join("tokenizer.json");
+        let words = ["pick up the red cup".to_string(), "put it in".to_string()];
+        let tok = PlannerTokenizer::extended(&base, &words, &out).unwrap();
+        assert_eq!(tok.vocab_size(), before.vocab_size() + 6, "pick up the put it in");
+        for text in added.iter().chain(words.iter()) {
+            let ids = tok.encode(text, false).unwrap();
+            assert_eq!(tok.decode(&ids).unwrap(), *text, "{ids:?}");
+        }
+        let loc = |t: &PlannerTokenizer| t.encode("<loc0063>", false).unwrap();
+        assert_eq!(loc(&tok), loc(&before), "the locations keep their ids");
     }
 }
