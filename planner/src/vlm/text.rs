@@ -343,7 +343,11 @@ mod tests {
         let out = dir.path().join("tokenizer.json");
         let words = ["pick up the red cup".to_string(), "put it in".to_string()];
         let tok = PlannerTokenizer::extended(&base, &words, &out).unwrap();
-        assert_eq!(tok.vocab_size(), before.vocab_size() + 6, "pick up the put it in");
+        assert_eq!(
+            tok.vocab_size(),
+            before.vocab_size() + 6,
+            "pick up the put it in"
+        );
         for text in added.iter().chain(words.iter()) {
             let ids = tok.encode(text, false).unwrap();
             assert_eq!(tok.decode(&ids).unwrap(), *text, "{ids:?}");
