@@ -855,25 +855,37 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
     assert!(state.contains("\"grounding_weight\": 0.5"), "{state}");
     let o = from_tower(&["--resume"]);
     refused(o, "--init-tower");
-    ok(pi0(&[
-        "train-planner",
-        "--mixture",
-        &p("mix"),
-        "--val",
-        &p("mix"),
-        "--init",
-        &p("vlm/latest/ema"),
-        "--steps",
-        "2",
-        "--batch",
-        "2",
-        "--save-every",
-        "2",
-        "--val-every",
-        "2",
-        "--out",
-        &p("planner"),
-    ]));
+    let planner_dir = p("planner");
+    let planner = |more: &[&str]| {
+        let mut args = vec![
+            "train-planner",
+            "--mixture",
+            &mix,
+            "--val",
+            &mix,
+            "--init",
+            &vlm,
+            "--steps",
+            "2",
+            "--batch",
+            "2",
+            "--save-every",
+            "2",
+            "--val-every",
+            "2",
+            "--out",
+            &planner_dir,
+        ];
+        args.extend_from_slice(more);
+        pi0(&args)
+    };
+    let o = planner(&["--grounding-weight", "1", "--skills", "holding,where"]);
+    refused(o, "--skills asks none");
+    // The planner's next questions ground the object they pick.
+    ok(planner(&["--grounding-weight", "1"]));
+    let state =
+        std::fs::read_to_string(dir.path().join("planner/latest/train_state.json")).unwrap();
+    assert!(state.contains("\"grounding_weight\": 1.0"), "{state}");
     let out = ok(pi0(&[
         "eval-planner",
         "--checkpoint",

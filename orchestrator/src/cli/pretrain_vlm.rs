@@ -46,8 +46,9 @@ pub struct PretrainVlmArgs {
     #[arg(long)]
     freeze_tower: bool,
     /// Weight of the grounding loss beside the answers': on every detect, point and name
-    /// question, the prompt's last token picks the named object's image token among its
-    /// camera's (no weights added; the logged losses stay the answers').
+    /// question, and every next question that picks an object in view, the prompt's last token
+    /// picks the named object's image token among its camera's (no weights added; the logged
+    /// losses stay the answers').
     #[arg(long, default_value_t = 0.0)]
     grounding_weight: f64,
     /// Held-out questions scored per skill at the end (0: none).
@@ -69,12 +70,6 @@ pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
                  continues one as it began"
             );
         }
-    }
-    if !(a.grounding_weight.is_finite() && a.grounding_weight >= 0.0) {
-        anyhow::bail!(
-            "--grounding-weight {}: give a weight of 0 or more",
-            a.grounding_weight
-        );
     }
     let mut run = if r.resume {
         let mut run = PlannerRun::resume(&r.out)?;
@@ -106,19 +101,7 @@ pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
             .iter()
             .map(|s| s.parse())
             .collect::<Result<_, _>>()?;
-        let grounded = [
-            mixture::Skill::Detect,
-            mixture::Skill::Point,
-            mixture::Skill::Name,
-        ];
-        if a.grounding_weight > 0.0
-            && !skills.is_empty()
-            && !skills.iter().any(|s| grounded.contains(s))
-        {
-            anyhow::bail!(
-                "--grounding-weight trains on detect, point and name questions: --skills asks none"
-            );
-        }
+        check_grounding(a.grounding_weight, &skills)?;
         let spec = DataSpec::Mixture {
             train: data,
             val: a.val.clone(),
@@ -165,4 +148,25 @@ pub fn run(a: PretrainVlmArgs) -> anyhow::Result<ExitCode> {
         path.display()
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// Refuses a grounding weight that is not one, or that none of `skills` (empty: the default
+/// mixture) would train.
+pub(super) fn check_grounding(weight: f64, skills: &[mixture::Skill]) -> anyhow::Result<()> {
+    if !(weight.is_finite() && weight >= 0.0) {
+        anyhow::bail!("--grounding-weight {weight}: give a weight of 0 or more");
+    }
+    let grounded = [
+        mixture::Skill::Detect,
+        mixture::Skill::Point,
+        mixture::Skill::Name,
+        mixture::Skill::Next,
+    ];
+    if weight > 0.0 && !skills.is_empty() && !skills.iter().any(|s| grounded.contains(s)) {
+        anyhow::bail!(
+            "--grounding-weight trains on detect, point, name and next questions: --skills asks \
+             none"
+        );
+    }
+    Ok(())
 }

@@ -46,10 +46,18 @@ pub struct TrainPlannerArgs {
     /// Share of training examples shown with blank cameras.
     #[arg(long, default_value_t = 0.0)]
     image_dropout: f64,
+    /// With --mixture: weight of the grounding loss beside the answers' (as `pretrain-vlm`'s):
+    /// a next question that picks an object in view also asks the prompt's last token to pick
+    /// that object's image token.
+    #[arg(long, default_value_t = 0.0, requires = "mixture")]
+    grounding_weight: f64,
 }
 
 pub fn run(a: TrainPlannerArgs) -> anyhow::Result<ExitCode> {
     let r = &a.run;
+    if r.resume && a.grounding_weight != 0.0 {
+        anyhow::bail!("--grounding-weight starts a run; --resume continues one as it began");
+    }
     let mut run = if r.resume {
         let mut r = PlannerRun::resume(&r.out)?;
         r.cfg.steps = r.cfg.steps.max(a.steps);
@@ -65,20 +73,25 @@ pub fn run(a: TrainPlannerArgs) -> anyhow::Result<ExitCode> {
             val_every: r.val_every,
             augment: !r.no_augment,
             image_dropout: a.image_dropout,
+            grounding_weight: a.grounding_weight,
             seed: r.seed,
             ..PlannerTrainConfig::default()
         };
         let spec = match &a.mixture {
-            Some(train) => DataSpec::Mixture {
-                train: train.clone(),
-                val: a.val.clone(),
-                bins: planner::vlm::locations::DEFAULT_BINS,
-                skills: a
+            Some(train) => {
+                let skills: Vec<_> = a
                     .skills
                     .iter()
                     .map(|s| s.parse())
-                    .collect::<Result<_, _>>()?,
-            },
+                    .collect::<Result<_, _>>()?;
+                super::pretrain_vlm::check_grounding(a.grounding_weight, &skills)?;
+                DataSpec::Mixture {
+                    train: train.clone(),
+                    val: a.val.clone(),
+                    bins: planner::vlm::locations::DEFAULT_BINS,
+                    skills,
+                }
+            }
             None => {
                 anyhow::ensure!(!a.data.is_empty(), "--data names no dataset");
                 DataSpec::Planner(a.data.clone())

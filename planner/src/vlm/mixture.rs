@@ -151,21 +151,25 @@ impl Skill {
 pub struct MixtureExample {
     pub frame: usize,
     pub skill: Skill,
-    /// The camera a detect, point or list question is about.
+    /// The camera a detect, point or list question is about, or the first that sees the object
+    /// a next question's pick names.
     pub camera: Option<String>,
     pub prompt: String,
     pub answer: String,
-    /// The centre `[y, x]` in `camera` of the object a detect, point or name question is about.
+    /// The centre `[y, x]` in `camera` of the object a detect, point or name question is about,
+    /// or that a next question's pick names.
     pub referent: Option<[f64; 2]>,
 }
 
 impl MixtureExample {
-    /// The object a detect, point or name question is about, if it is in the scene.
+    /// The object a detect, point or name question is about, if it is in the scene, or the one a
+    /// next question's pick names where a camera sees it.
     pub fn named(&self) -> Option<&str> {
         match self.skill {
             Skill::Detect if self.answer != "none" => self.prompt.split(" : detect ").nth(1),
             Skill::Point => self.prompt.split(" : point ").nth(1),
             Skill::Name => Some(self.answer.as_str()),
+            Skill::Next if self.referent.is_some() => self.answer.strip_prefix(PICK),
             _ => None,
         }
         .map(str::trim)
@@ -279,15 +283,28 @@ pub fn examples<R: Rng>(f: &FrameFacts, bins: usize, rng: &mut R) -> Vec<Mixture
             None,
         );
     }
+    // A pick's object, where a camera sees it, is what the decision has to find in the images;
+    // a place's object is already named by the pick before it, and `done` names none.
+    let picked = f
+        .next
+        .strip_prefix(PICK)
+        .and_then(|name| f.objects.iter().find(|o| o.name == name))
+        .and_then(|o| {
+            f.cameras()
+                .find_map(|c| Some((c.as_str(), o.centres.get(c).copied().flatten()?)))
+        });
     push(
         Skill::Next,
-        None,
+        picked.map(|(c, _)| c),
         super::text::prompt(&f.task, &f.issued),
         f.next.clone(),
-        None,
+        picked.map(|(_, centre)| centre),
     );
     out
 }
+
+/// How a pick command begins (`Grammar::commands`).
+const PICK: &str = "pick up the ";
 
 /// Reads a mixture dataset's facts, one frame a line.
 pub fn read_facts(root: &Path) -> Result<Vec<FrameFacts>> {
@@ -609,7 +626,7 @@ impl MixtureScores {
             .or_default();
         t.0 += correct as usize;
         t.1 += 1;
-        if let Some(cam) = &ex.camera {
+        if let (Some(cam), true) = (&ex.camera, ex.skill != Skill::Next) {
             let t = self
                 .by_camera
                 .entry(format!("{} {cam}", ex.skill.name()))
@@ -901,13 +918,28 @@ mod tests {
         // 96 px in patches of 16: six a side, 36 tokens a camera.
         let side = cfg.image_size / cfg.vision.patch_size;
         assert_eq!(side, 6);
-        for ex in examples(&f, 64, &mut rng) {
+        // A next question that picks an object points at it in the first camera that sees
+        // it; one that places the held object does not.
+        let mut picking = f.clone();
+        picking.next = "pick up the red bowl".into();
+        let mut asked = examples(&f, 64, &mut rng);
+        asked.extend(examples(&picking, 64, &mut rng));
+        let next = |e: &&MixtureExample| e.skill == Skill::Next;
+        assert_eq!(asked.iter().filter(next).count(), 2);
+        assert!(asked
+            .iter()
+            .filter(next)
+            .any(|e| e.named() == Some("red bowl") && e.camera.as_deref() == Some("base_0_rgb")));
+        assert!(asked.iter().filter(next).any(|e| e.referent.is_none()));
+        for ex in asked {
             let named = match ex.skill {
                 Skill::Detect if ex.answer != "none" => ex.prompt.split(" : detect ").nth(1),
                 Skill::Point => ex.prompt.split(" : point ").nth(1),
                 Skill::Name => Some(ex.answer.as_str()),
+                Skill::Next => ex.answer.strip_prefix("pick up the "),
                 _ => None,
             };
+            assert_eq!(named, ex.named(), "{ex:?}");
             let Some(named) = named else {
                 assert_eq!((ex.referent, referent(&ex, &cfg)), (None, None), "{ex:?}");
                 continue;
@@ -999,7 +1031,12 @@ mod tests {
             && t.on_an_object == t.answers));
         // The per-camera skills are also counted by camera, and only they.
         let per_camera: usize = s.by_camera.values().map(|(_, n)| n).sum();
-        assert_eq!(per_camera, ex.iter().filter(|e| e.camera.is_some()).count());
+        assert_eq!(
+            per_camera,
+            ex.iter()
+                .filter(|e| e.camera.is_some() && e.skill != Skill::Next)
+                .count()
+        );
         assert!(
             s.by_camera.contains_key("point base_0_rgb"),
             "{:?}",
