@@ -37,8 +37,8 @@ pub struct EvalPlannerArgs {
 
 fn table(results: &[accuracy::TaskAccuracy]) -> String {
     let mut md = String::from(
-        "| task | decision points | accuracy | frames | accuracy | misses by kind |\n\
-         | --- | --- | --- | --- | --- | --- |\n",
+        "| task | decision points | accuracy | pick / place / done | frames | accuracy | misses by kind |\n\
+         | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for r in results {
         let kinds: Vec<String> = r
@@ -46,11 +46,19 @@ fn table(results: &[accuracy::TaskAccuracy]) -> String {
             .iter()
             .map(|(k, n)| format!("{k} {n}"))
             .collect();
+        let by_step: Vec<String> = ["pick", "place", "done"]
+            .iter()
+            .map(|k| match r.decisions_by_step.get(*k) {
+                Some(t) => format!("{}/{}", t.correct, t.n),
+                None => "-".into(),
+            })
+            .collect();
         md += &format!(
-            "| {} | {} | {:.1}% | {} | {:.1}% | {} |\n",
+            "| {} | {} | {:.1}% | {} | {} | {:.1}% | {} |\n",
             r.task,
             r.decisions.n,
             100.0 * r.decisions.rate(),
+            by_step.join(" / "),
             r.frames.n,
             100.0 * r.frames.rate(),
             if kinds.is_empty() {

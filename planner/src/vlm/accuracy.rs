@@ -83,6 +83,10 @@ impl Tally {
 pub struct TaskAccuracy {
     pub task: String,
     pub decisions: Tally,
+    /// The decision points by the step the oracle takes there (`pick`, `place`, `done`): a
+    /// place's object is the one just picked, which the prompt's history names, while a pick's
+    /// must be found in the images.
+    pub decisions_by_step: BTreeMap<String, Tally>,
     pub frames: Tally,
     /// Misses by kind (wrong object, object not in the scene, wrong destination, pick/place
     /// confusion, early done, missed done, not a command).
@@ -131,6 +135,19 @@ pub fn miss_kind(want: &str, got: &str) -> &'static str {
             (Some(_), Some(_)) => "wrong destination",
             (None, Some(_)) => "other",
         },
+    }
+}
+
+/// The step a command takes: `pick`, `place`, `done`, or `other`.
+pub fn step_of(command: &str) -> &'static str {
+    if command == DONE {
+        "done"
+    } else if command.starts_with("pick up the ") {
+        "pick"
+    } else if command.starts_with("put the ") {
+        "place"
+    } else {
+        "other"
     }
 }
 
@@ -183,6 +200,7 @@ pub fn evaluate(
                 TaskAccuracy {
                     task: case.task.clone(),
                     decisions: Tally::default(),
+                    decisions_by_step: BTreeMap::new(),
                     frames: Tally::default(),
                     miss_kinds: BTreeMap::new(),
                     top_misses: Vec::new(),
@@ -190,6 +208,14 @@ pub fn evaluate(
                 BTreeMap::new(),
             )
         });
+        if case.decision {
+            let t = acc
+                .decisions_by_step
+                .entry(step_of(&case.target).to_string())
+                .or_default();
+            t.n += 1;
+            t.correct += ok as usize;
+        }
         for tally in [
             Some(&mut acc.frames),
             case.decision.then_some(&mut acc.decisions),
@@ -260,5 +286,9 @@ mod tests {
             Some("blue chip bag")
         );
         assert_eq!(named_object("done"), None);
+        assert_eq!(step_of("pick up the blue chip bag"), "pick");
+        assert_eq!(step_of("put the red cup to the left of the mat"), "place");
+        assert_eq!(step_of("done"), "done");
+        assert_eq!(step_of("wave"), "other");
     }
 }
