@@ -128,11 +128,12 @@ impl PrivilegedPolicy for ExpertPolicy {
                 }
             }
             // A command this scene cannot carry out (an object it does not hold): the expert
-            // stands in for a low level that does what it is told, so it does nothing, and the
-            // command ends at once for the command source to decide again.
+            // stands in for a low level that does what it is told, so it holds the arm still.
+            // Nothing moves towards the goal, the command stalls out, and the command source
+            // decides again: a wrong command costs the episode's time, as it would a robot's.
             None if !is_task_prompt(command, world) => {
                 self.current = Some(command.to_string());
-                return Ok(Vec::new());
+                return Ok(vec![world.commanded(); executes.min(horizon)]);
             }
             // The whole-task prompt (the flat condition): keep taking the oracle's next command.
             None => {

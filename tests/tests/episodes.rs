@@ -282,10 +282,11 @@ fn segments_say_what_the_arm_did() {
 }
 
 /// The expert stands in for a low level that does what it is told: a command naming an object
-/// the scene does not hold gets no actions (the command ends and the source decides again),
-/// where only the whole-task prompt makes it follow the oracle's plan.
+/// the scene does not hold holds the arm still (the command stalls out and the source decides
+/// again, the episode's time spent), where only the whole-task prompt makes it follow the
+/// oracle's plan.
 #[test]
-fn the_expert_does_nothing_for_an_object_the_scene_does_not_hold() {
+fn the_expert_holds_still_for_an_object_the_scene_does_not_hold() {
     let world = sim::World::new("bussing", 1001).unwrap();
     let held: Vec<String> = world
         .layout()
@@ -299,10 +300,8 @@ fn the_expert_does_nothing_for_an_object_the_scene_does_not_hold() {
         .find(|c| c.starts_with("pick up") && !held.contains(c))
         .expect("a pick the scene cannot carry out");
     let mut expert = ExpertPolicy::new();
-    assert!(
-        expert.chunk(&world, &absent, 50, 16).unwrap().is_empty(),
-        "{absent}"
-    );
+    let still = expert.chunk(&world, &absent, 50, 16).unwrap();
+    assert_eq!(still, vec![world.commanded(); 16], "{absent}");
     let mut expert = ExpertPolicy::new();
     assert!(!expert
         .chunk(&world, "Bus the table.", 50, 16)
