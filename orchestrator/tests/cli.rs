@@ -904,6 +904,24 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
     )
     .unwrap();
     assert_eq!(results["runs"].as_array().unwrap().len(), 3);
+    // The decision points split by the oracle's step; every pick of the oracle's leaves
+    // something to put away, which the planner's picks are also scored against.
+    let tasks = results["runs"][0]["results"].as_array().unwrap();
+    assert!(
+        tasks
+            .iter()
+            .any(|t| t["decisions_by_step"]["pick"]["n"].as_u64() > Some(0)),
+        "{results}"
+    );
+    for task in tasks {
+        let by_step = task["decisions_by_step"].as_object().unwrap();
+        let n = |t: &serde_json::Value| t["n"].as_u64().unwrap();
+        let total: u64 = by_step.values().map(n).sum();
+        assert_eq!(total, n(&task["decisions"]), "{task}");
+        let left = &task["picks_of_an_object_left"];
+        assert_eq!(by_step.get("pick").map_or(0, n), n(left), "{task}");
+        assert!(left["correct"].as_u64().unwrap() <= n(left), "{task}");
+    }
     ok(pi0(&[
         "run",
         "--task",

@@ -37,8 +37,8 @@ pub struct EvalPlannerArgs {
 
 fn table(results: &[accuracy::TaskAccuracy]) -> String {
     let mut md = String::from(
-        "| task | decision points | accuracy | pick / place / done | frames | accuracy | misses by kind |\n\
-         | --- | --- | --- | --- | --- | --- | --- |\n",
+        "| task | decision points | accuracy | pick / place / done | picks of an object left | frames | accuracy | misses by kind |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for r in results {
         let kinds: Vec<String> = r
@@ -53,12 +53,18 @@ fn table(results: &[accuracy::TaskAccuracy]) -> String {
                 None => "-".into(),
             })
             .collect();
+        let left = &r.picks_of_an_object_left;
         md += &format!(
-            "| {} | {} | {:.1}% | {} | {} | {:.1}% | {} |\n",
+            "| {} | {} | {:.1}% | {} | {} | {} | {:.1}% | {} |\n",
             r.task,
             r.decisions.n,
             100.0 * r.decisions.rate(),
             by_step.join(" / "),
+            if left.n == 0 {
+                "-".to_string()
+            } else {
+                format!("{}/{}", left.correct, left.n)
+            },
             r.frames.n,
             100.0 * r.frames.rate(),
             if kinds.is_empty() {

@@ -28,6 +28,9 @@ pub struct Case {
     /// The scene's objects, where the data knows them (a mixture's facts): an answer naming
     /// another object is counted as such.
     pub scene: Vec<String>,
+    /// The objects still to put away (on the table and not held), where the data knows them:
+    /// any of them is a pick a planner that looks could defend, whatever order the oracle keeps.
+    pub left: Vec<String>,
 }
 
 /// The cases of a mixture: every frame's `next` question.
@@ -42,6 +45,12 @@ pub fn mixture_cases(data: &MixtureData, set: usize) -> Vec<Case> {
             target: f.next.clone(),
             decision: f.decision,
             scene: f.objects.iter().map(|o| o.name.clone()).collect(),
+            left: f
+                .objects
+                .iter()
+                .filter(|o| o.at.is_none() && f.held.as_ref() != Some(&o.name))
+                .map(|o| o.name.clone())
+                .collect(),
         })
         .collect()
 }
@@ -59,6 +68,7 @@ pub fn demonstration_cases(data: &PlannerData, first: usize) -> Vec<Case> {
             target: e.target.clone(),
             decision: e.decision,
             scene: Vec::new(),
+            left: Vec::new(),
         })
         .collect()
 }
@@ -87,6 +97,9 @@ pub struct TaskAccuracy {
     /// place's object is the one just picked, which the prompt's history names, while a pick's
     /// must be found in the images.
     pub decisions_by_step: BTreeMap<String, Tally>,
+    /// At the decision points where the oracle picks and the data knows what is left: the
+    /// planner's picks that name an object still to put away, the oracle's or another.
+    pub picks_of_an_object_left: Tally,
     pub frames: Tally,
     /// Misses by kind (wrong object, object not in the scene, wrong destination, pick/place
     /// confusion, early done, missed done, not a command).
@@ -201,6 +214,7 @@ pub fn evaluate(
                     task: case.task.clone(),
                     decisions: Tally::default(),
                     decisions_by_step: BTreeMap::new(),
+                    picks_of_an_object_left: Tally::default(),
                     frames: Tally::default(),
                     miss_kinds: BTreeMap::new(),
                     top_misses: Vec::new(),
@@ -215,6 +229,14 @@ pub fn evaluate(
                 .or_default();
             t.n += 1;
             t.correct += ok as usize;
+            if step_of(&case.target) == "pick" && !case.left.is_empty() {
+                let t = &mut acc.picks_of_an_object_left;
+                t.n += 1;
+                t.correct += got
+                    .strip_prefix("pick up the ")
+                    .is_some_and(|o| case.left.iter().any(|l| l == o))
+                    as usize;
+            }
         }
         for tally in [
             Some(&mut acc.frames),
