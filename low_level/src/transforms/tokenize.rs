@@ -33,6 +33,11 @@ pub fn read_tokenizer(path: &Path) -> Result<tokenizers::Tokenizer> {
         path: path.to_path_buf(),
         message,
     };
+    let tok = tokenizers::Tokenizer::from_file(path).map_err(|e| fail(e.to_string()))?;
+    // Subword models (PaliGemma's) hold their added tokens in the vocabulary already.
+    if !matches!(tok.get_model(), tokenizers::ModelWrapper::WordLevel(_)) {
+        return Ok(tok);
+    }
     let text = std::fs::read_to_string(path).map_err(|e| fail(e.to_string()))?;
     let mut json: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| fail(e.to_string()))?;
@@ -44,38 +49,33 @@ pub fn read_tokenizer(path: &Path) -> Result<tokenizers::Tokenizer> {
                 .collect()
         })
         .unwrap_or_default();
-    let word_level = json["model"]["type"] == "WordLevel";
-    if word_level {
-        if let Some(vocab) = json["model"]["vocab"].as_object_mut() {
-            let taken: std::collections::HashMap<u64, String> = vocab
-                .iter()
-                .filter_map(|(w, id)| Some((id.as_u64()?, w.clone())))
-                .collect();
-            for (content, id) in &added {
-                if vocab.contains_key(content) {
-                    continue;
-                }
-                if let Some(word) = taken.get(id) {
-                    return Err(fail(format!(
-                        "the added token {content:?} and the word {word:?} have the same id {id}"
-                    )));
-                }
-                vocab.insert(content.clone(), (*id).into());
+    if let Some(vocab) = json["model"]["vocab"].as_object_mut() {
+        let taken: std::collections::HashMap<u64, String> = vocab
+            .iter()
+            .filter_map(|(w, id)| Some((id.as_u64()?, w.clone())))
+            .collect();
+        for (content, id) in &added {
+            if vocab.contains_key(content) {
+                continue;
             }
+            if let Some(word) = taken.get(id) {
+                return Err(fail(format!(
+                    "the added token {content:?} and the word {word:?} have the same id {id}"
+                )));
+            }
+            vocab.insert(content.clone(), (*id).into());
         }
     }
     let bytes = serde_json::to_vec(&json).map_err(|e| fail(e.to_string()))?;
     let tok = tokenizers::Tokenizer::from_bytes(bytes).map_err(|e| fail(e.to_string()))?;
-    if word_level {
-        if let Some((content, id)) = added
-            .iter()
-            .find(|(c, id)| tok.token_to_id(c) != Some(*id as u32))
-        {
-            return Err(fail(format!(
-                "the added token {content:?} reads as id {:?}, not its {id}",
-                tok.token_to_id(content)
-            )));
-        }
+    if let Some((content, id)) = added
+        .iter()
+        .find(|(c, id)| tok.token_to_id(c) != Some(*id as u32))
+    {
+        return Err(fail(format!(
+            "the added token {content:?} reads as id {:?}, not its {id}",
+            tok.token_to_id(content)
+        )));
     }
     Ok(tok)
 }
