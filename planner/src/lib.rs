@@ -81,13 +81,18 @@ pub struct Grammar {
     pub destinations: Vec<String>,
 }
 
+/// How a pick command begins (`pick up the red cup`).
+pub const PICK: &str = "pick up the ";
+/// How a place command begins (`put the red cup in the dish bin`).
+pub const PLACE: &str = "put the ";
+
 impl Grammar {
     /// Every command: a pick of each object and a place of it at each destination.
     pub fn commands(&self) -> Vec<String> {
         let mut v = Vec::with_capacity(self.objects.len() * (1 + self.destinations.len()));
         for o in &self.objects {
-            v.push(format!("pick up the {o}"));
-            v.extend(self.destinations.iter().map(|d| format!("put the {o} {d}")));
+            v.push(format!("{PICK}{o}"));
+            v.extend(self.destinations.iter().map(|d| format!("{PLACE}{o} {d}")));
         }
         v
     }

@@ -13,7 +13,7 @@ use super::data::PlannerData;
 use super::mixture::MixtureData;
 use super::text::DONE;
 use super::{Result, VlmPlanner};
-use crate::Issued;
+use crate::{Issued, PICK, PLACE};
 
 /// One question: a frame, the prompt's parts and the oracle's answer.
 #[derive(Debug, Clone, PartialEq)]
@@ -120,10 +120,10 @@ pub struct Asking {
 /// What kind of miss answering `got` for `want` is.
 pub fn miss_kind(want: &str, got: &str) -> &'static str {
     let split = |s: &str| -> Option<(&'static str, String, String)> {
-        if let Some(o) = s.strip_prefix("pick up the ") {
+        if let Some(o) = s.strip_prefix(PICK) {
             return Some(("pick", o.to_string(), String::new()));
         }
-        let rest = s.strip_prefix("put the ")?;
+        let rest = s.strip_prefix(PLACE)?;
         for sep in [
             " in the ",
             " on the ",
@@ -155,9 +155,9 @@ pub fn miss_kind(want: &str, got: &str) -> &'static str {
 pub fn step_of(command: &str) -> &'static str {
     if command == DONE {
         "done"
-    } else if command.starts_with("pick up the ") {
+    } else if command.starts_with(PICK) {
         "pick"
-    } else if command.starts_with("put the ") {
+    } else if command.starts_with(PLACE) {
         "place"
     } else {
         "other"
@@ -166,10 +166,10 @@ pub fn step_of(command: &str) -> &'static str {
 
 /// The object a command names.
 fn named_object(command: &str) -> Option<&str> {
-    if let Some(o) = command.strip_prefix("pick up the ") {
+    if let Some(o) = command.strip_prefix(PICK) {
         return Some(o);
     }
-    let rest = command.strip_prefix("put the ")?;
+    let rest = command.strip_prefix(PLACE)?;
     [" in the ", " on the ", " to the ", " behind the "]
         .iter()
         .filter_map(|sep| rest.split_once(sep).map(|(o, _)| o))
@@ -233,7 +233,7 @@ pub fn evaluate(
                 let t = &mut acc.picks_of_an_object_left;
                 t.n += 1;
                 t.correct += got
-                    .strip_prefix("pick up the ")
+                    .strip_prefix(PICK)
                     .is_some_and(|o| case.left.iter().any(|l| l == o))
                     as usize;
             }

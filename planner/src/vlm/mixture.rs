@@ -33,6 +33,7 @@ use super::locations::{self, FracBox};
 use super::model::VlmInputs;
 use super::text::PlannerTokenizer;
 use super::{Result, VlmError};
+use crate::PICK;
 
 /// The facts file inside a mixture dataset.
 pub const FACTS: &str = "meta/vlm_facts.jsonl";
@@ -302,9 +303,6 @@ pub fn examples<R: Rng>(f: &FrameFacts, bins: usize, rng: &mut R) -> Vec<Mixture
     );
     out
 }
-
-/// How a pick command begins (`Grammar::commands`).
-const PICK: &str = "pick up the ";
 
 /// Reads a mixture dataset's facts, one frame a line.
 pub fn read_facts(root: &Path) -> Result<Vec<FrameFacts>> {

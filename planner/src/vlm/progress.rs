@@ -101,13 +101,13 @@ impl ProgressJudge {
 /// What finishing `command` looks like, among the world's `objects` and destination phrases;
 /// `None` for text that is not a pick or a place of them (the task prompt under `flat`).
 pub fn check(command: &str, objects: &[String], destinations: &[String]) -> Option<Check> {
-    if let Some(o) = command.strip_prefix("pick up the ") {
+    if let Some(o) = command.strip_prefix(crate::PICK) {
         return objects
             .iter()
             .any(|x| x == o)
             .then(|| Check::Holding(o.to_string()));
     }
-    let rest = command.strip_prefix("put the ")?;
+    let rest = command.strip_prefix(crate::PLACE)?;
     destinations.iter().find_map(|phrase| {
         let object = rest.strip_suffix(phrase.as_str())?.strip_suffix(' ')?;
         objects.iter().any(|x| x == object).then(|| Check::At {
