@@ -12,6 +12,11 @@ fn pi0(args: &[&str]) -> std::process::Output {
 
 /// A 32 px bussing dataset of `episodes` scripted demonstrations (seed 1) in `out`.
 /// The command failed, saying `what`.
+/// `pi0` with a command's fixed arguments and a call's own.
+fn pi0_with(args: &[&str], more: &[&str]) -> std::process::Output {
+    pi0(&[args, more].concat())
+}
+
 fn refused(o: std::process::Output, what: &str) {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains(what), "{err}");
@@ -716,19 +721,20 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
     // Scoring only the skills asked.
     let (vlm, mix) = (p("vlm/latest/ema"), p("mix"));
     let eval_vlm = |skills: &str, more: &[&str]| {
-        let mut args = vec![
-            "eval-vlm",
-            "--checkpoint",
-            &vlm,
-            "--data",
-            &mix,
-            "--skills",
-            skills,
-            "--per-skill",
-            "2",
-        ];
-        args.extend_from_slice(more);
-        ok(pi0(&args))
+        ok(pi0_with(
+            &[
+                "eval-vlm",
+                "--checkpoint",
+                &vlm,
+                "--data",
+                &mix,
+                "--skills",
+                skills,
+                "--per-skill",
+                "2",
+            ],
+            more,
+        ))
     };
     let scores_path = p("scores.json");
     eval_vlm("point,holding", &["--out", &scores_path]);
@@ -784,27 +790,28 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
     // The tower probed, from random weights and frozen from the VLM.
     let probe_path = p("probe.json");
     let probe = |more: &[&str]| {
-        let mut args = vec![
-            "probe-vision",
-            "--data",
-            &mix,
-            "--val",
-            &mix,
-            "--camera",
-            "base_0_rgb",
-            "--steps",
-            "2",
-            "--batch",
-            "2",
-            "--eval-every",
-            "1",
-            "--eval-frames",
-            "3",
-            "--out",
-            &probe_path,
-        ];
-        args.extend_from_slice(more);
-        ok(pi0(&args));
+        ok(pi0_with(
+            &[
+                "probe-vision",
+                "--data",
+                &mix,
+                "--val",
+                &mix,
+                "--camera",
+                "base_0_rgb",
+                "--steps",
+                "2",
+                "--batch",
+                "2",
+                "--eval-every",
+                "1",
+                "--eval-frames",
+                "3",
+                "--out",
+                &probe_path,
+            ],
+            more,
+        ));
         let v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&probe_path).unwrap()).unwrap();
         v
@@ -819,23 +826,24 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
     // The probed tower starts a pre-training run; it cannot restart one that exists.
     let vlm_tower = p("vlm-tower");
     let from_tower = |more: &[&str]| {
-        let mut args = vec![
-            "pretrain-vlm",
-            "--pi0-preset",
-            "tiny",
-            "--init-tower",
-            &tower,
-            "--steps",
-            "1",
-            "--batch",
-            "2",
-            "--score-per-skill",
-            "0",
-            "--out",
-            &vlm_tower,
-        ];
-        args.extend_from_slice(more);
-        pi0(&args)
+        pi0_with(
+            &[
+                "pretrain-vlm",
+                "--pi0-preset",
+                "tiny",
+                "--init-tower",
+                &tower,
+                "--steps",
+                "1",
+                "--batch",
+                "2",
+                "--score-per-skill",
+                "0",
+                "--out",
+                &vlm_tower,
+            ],
+            more,
+        )
     };
     let o = from_tower(&["--data", &mix, "--grounding-weight=-1"]);
     refused(o, "--grounding-weight -1");
@@ -857,27 +865,28 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
     refused(o, "--init-tower");
     let planner_dir = p("planner");
     let planner = |more: &[&str]| {
-        let mut args = vec![
-            "train-planner",
-            "--mixture",
-            &mix,
-            "--val",
-            &mix,
-            "--init",
-            &vlm,
-            "--steps",
-            "2",
-            "--batch",
-            "2",
-            "--save-every",
-            "2",
-            "--val-every",
-            "2",
-            "--out",
-            &planner_dir,
-        ];
-        args.extend_from_slice(more);
-        pi0(&args)
+        pi0_with(
+            &[
+                "train-planner",
+                "--mixture",
+                &mix,
+                "--val",
+                &mix,
+                "--init",
+                &vlm,
+                "--steps",
+                "2",
+                "--batch",
+                "2",
+                "--save-every",
+                "2",
+                "--val-every",
+                "2",
+                "--out",
+                &planner_dir,
+            ],
+            more,
+        )
     };
     let o = planner(&["--grounding-weight", "1", "--skills", "holding,where"]);
     refused(o, "--skills asks none");

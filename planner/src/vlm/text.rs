@@ -304,13 +304,18 @@ mod tests {
             .is_err());
     }
 
+    /// A tokenizer of one detect question with 64 location tokens, written to `path`.
+    fn with_locations(path: &Path) -> (PlannerTokenizer, Vec<String>) {
+        let corpus = vec!["base : detect red cup".to_string()];
+        let added = crate::vlm::locations::tokens(64);
+        let tok = PlannerTokenizer::train_with_added(&corpus, &added, path).unwrap();
+        (tok, added)
+    }
+
     #[test]
     fn location_tokens_are_one_token_each_and_decode_back() {
         let dir = tempfile::tempdir().unwrap();
-        let corpus = vec!["base : detect red cup".to_string()];
-        let added = crate::vlm::locations::tokens(64);
-        let path = dir.path().join("tokenizer.json");
-        let tok = PlannerTokenizer::train_with_added(&corpus, &added, &path).unwrap();
+        let (tok, _) = with_locations(&dir.path().join("tokenizer.json"));
         let answer = "<loc0006><loc0016><loc0026><loc0039> red cup";
         let row = tok.row("base : detect red cup", answer, 12, 8).unwrap();
         // 4 locations, 2 words, <eos>.
@@ -336,10 +341,8 @@ mod tests {
     #[test]
     fn an_extended_tokenizer_keeps_its_locations_apart_from_its_new_words() {
         let dir = tempfile::tempdir().unwrap();
-        let corpus = vec!["base : detect red cup".to_string()];
-        let added = crate::vlm::locations::tokens(64);
         let base = dir.path().join("base.json");
-        let before = PlannerTokenizer::train_with_added(&corpus, &added, &base).unwrap();
+        let (before, added) = with_locations(&base);
         let out = dir.path().join("tokenizer.json");
         let words = ["pick up the red cup".to_string(), "put it in".to_string()];
         let tok = PlannerTokenizer::extended(&base, &words, &out).unwrap();
