@@ -2,8 +2,9 @@
 //! CLI's `--planner`, the API's `planner` field) and parsed once there: `vlm:DIR` (the in-house
 //! VLM checkpoint, the default), `openai:URL[#MODEL[@SIZE]]` (an OpenAI-compatible
 //! chat-completions server, images sent at SIZE px, 224 by default; the key, if it wants one,
-//! from `PI0_PLANNER_API_KEY`; prompt templates from the folder `PI0_PLANNER_PROMPTS` names,
-//! else those compiled in from `prompts/`), or `oracle` (the privileged oracle standing in, for
+//! from `PI0_PLANNER_API_KEY`; the cameras sent from `PI0_PLANNER_CAMERAS`, comma-separated,
+//! else the episode's default ones; prompt templates from the folder `PI0_PLANNER_PROMPTS`
+//! names, else those compiled in from `prompts/`), or `oracle` (the privileged oracle standing in, for
 //! checks of the pipeline; labelled as such in every report).
 //!
 //! Every planner but the oracle is given the world's command grammar ([`grammar`]), never the
@@ -135,6 +136,24 @@ impl PlannerSpec {
                 cfg.api_key = std::env::var("PI0_PLANNER_API_KEY")
                     .ok()
                     .filter(|k| !k.is_empty());
+                if let Ok(cams) = std::env::var("PI0_PLANNER_CAMERAS") {
+                    let cams: Vec<String> = cams
+                        .split(',')
+                        .map(str::trim)
+                        .filter(|c| !c.is_empty())
+                        .map(str::to_string)
+                        .collect();
+                    if let Some(bad) = cams
+                        .iter()
+                        .find(|c| !sim::scene::ALL_CAMERAS.contains(&c.as_str()))
+                    {
+                        anyhow::bail!(
+                            "PI0_PLANNER_CAMERAS names camera {bad:?}; the world's are {}",
+                            sim::scene::ALL_CAMERAS.join(", ")
+                        );
+                    }
+                    cfg.cameras = (!cams.is_empty()).then_some(cams);
+                }
                 let templates = match std::env::var_os("PI0_PLANNER_PROMPTS") {
                     Some(dir) => Templates::from_dir(Path::new(&dir))?,
                     None => Templates::default(),

@@ -88,6 +88,8 @@ pub struct OpenAiConfig {
     pub retries: usize,
     /// Square size the camera images are sent at.
     pub image_size: u32,
+    /// The cameras sent, by name; `None`: the episode's default cameras.
+    pub cameras: Option<Vec<String>>,
 }
 
 impl OpenAiConfig {
@@ -99,6 +101,7 @@ impl OpenAiConfig {
             timeout: Duration::from_secs(30),
             retries: 2,
             image_size: 224,
+            cameras: None,
         }
     }
 }
@@ -267,6 +270,10 @@ impl CommandSource for OpenAiPlanner {
 
     fn image_size(&self) -> Option<u32> {
         Some(self.cfg.image_size)
+    }
+
+    fn cameras(&self) -> Option<Vec<String>> {
+        self.cfg.cameras.clone()
     }
 
     fn propose(&mut self, ctx: &PlanContext) -> Result<Proposal> {

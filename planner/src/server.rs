@@ -233,7 +233,7 @@ async fn completions(
     let planner = app.planner.clone();
     let t0 = std::time::Instant::now();
     let answer = tokio::task::spawn_blocking(move || -> Result<(String, Vec<String>), String> {
-        let (images, missing) = camera_images(&planner.config().cameras, &query.images)?;
+        let (images, missing) = camera_images(&planner.cameras_read(), &query.images)?;
         planner
             .next_command(&query.task, &query.issued, &images)
             .map(|text| (text, missing))

@@ -474,8 +474,9 @@ fn a_probed_tower_starts_a_pretraining_run_and_nothing_else_changes() {
         eval_every: 0,
         eval_frames: 0,
         seed: 0,
+        to_put_away: false,
     };
-    let probed = probe(&vlm, &data, &data, &cfg, |_| {}).unwrap();
+    let probed = probe(&vlm, std::slice::from_ref(&data), &data, &cfg, |_| {}).unwrap();
     assert_eq!(probed.scores.len(), 1);
     // The fixture's one object is the red cup, its centre in one patch of every frame.
     assert_eq!(probed.scores[0].named_patches, 12);
@@ -530,6 +531,93 @@ fn a_probed_tower_starts_a_pretraining_run_and_nothing_else_changes() {
         Err(e) => e.to_string(),
     };
     assert!(err.contains("vision_tower"), "{err}");
+}
+
+/// A probe trained on what is still to put away, over two mixtures, writes a scene reader:
+/// loaded back, it holds the probe's tower and head, and reads a frame's names with them.
+#[test]
+fn a_to_put_away_probe_over_two_mixtures_writes_a_scene_reader_that_reads_as_it_trained() {
+    use planner::vlm::mixture::MixtureData;
+    use planner::vlm::patch_names::{probe, ProbeConfig};
+    use planner::vlm::SceneReader;
+    let dir = tempfile::tempdir().unwrap();
+    let (train_root, val_root) = (
+        mixture_fixture(dir.path(), "train"),
+        mixture_fixture(dir.path(), "val"),
+    );
+    let open = |root: &Path| MixtureData::open(root, 16, &[], 0).unwrap();
+    let (_, mut shape) = pi0_shaped();
+    shape.vocab_size = 2;
+    let vlm = Vlm::new(
+        &shape,
+        &mut RandomSource::new(5, low_level::WeightDtype::F32, &Device::Cpu),
+        LM,
+    )
+    .unwrap();
+    let cfg = ProbeConfig {
+        camera: "base_0_rgb".into(),
+        steps: 3,
+        batch: 4,
+        peak_lr: 1e-2,
+        warmup: 0,
+        freeze: false,
+        eval_every: 0,
+        eval_frames: 0,
+        seed: 0,
+        to_put_away: true,
+    };
+    let val = open(&val_root);
+    let probed = probe(
+        &vlm,
+        &[open(&train_root), open(&val_root)],
+        &val,
+        &cfg,
+        |_| {},
+    )
+    .unwrap();
+    assert!(probed.names.to_put_away);
+    assert_eq!(probed.names.names, ["red cup"]);
+    let s = &probed.scores[0];
+    assert_eq!(s.frames_named + s.frames_clear, val.facts.len());
+    let out = dir.path().join("reader");
+    SceneReader::save(
+        &out,
+        &shape,
+        &probed.tower,
+        &probed.head,
+        &probed.names,
+        "base_0_rgb",
+    )
+    .unwrap();
+    let reader = SceneReader::load(&out, &Device::Cpu).unwrap();
+    assert_eq!(reader.camera(), "base_0_rgb");
+    // What it reads is the probe's head on the probe's tower.
+    let img = val.image("base_0_rgb", 0).unwrap().unwrap();
+    let images = [("base_0_rgb".to_string(), img.clone())].into();
+    let read = reader.presence(&images).unwrap();
+    let trained = Vlm::new(
+        &shape,
+        &mut planner::vlm::checkpoint::WithTower::open(
+            &out,
+            RandomSource::new(0, low_level::WeightDtype::F32, &Device::Cpu),
+            &Device::Cpu,
+        )
+        .unwrap(),
+        LM,
+    )
+    .unwrap();
+    let s = shape.image_size;
+    let x = Tensor::from_vec(
+        low_level::transforms::preprocess::image_to_model(&img, "base_0_rgb", s).unwrap(),
+        (1, 3, s, s),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let tokens = trained.vision.encode(&x, Mode::Infer).unwrap();
+    let want = probed.head.presence(&tokens).unwrap()[0][0];
+    assert_eq!(read.len(), 1);
+    assert_eq!(read[0].0, "red cup");
+    assert!((read[0].1 - want).abs() < 1e-6, "{read:?} vs {want}");
 }
 
 /// With the tower frozen, its weights leave a run as they came, in the weights and in the EMA,

@@ -28,6 +28,13 @@ pub struct EvalPlannerArgs {
     /// carry.
     #[arg(long)]
     mask_cameras: bool,
+    /// A scene reader to hold the picks to (`probe-vision --to-put-away --save`), in place of
+    /// the one in the checkpoint's `scene_reader` folder.
+    #[arg(long)]
+    reader: Option<PathBuf>,
+    /// The scene reader's presence threshold, in place of its own.
+    #[arg(long)]
+    seen: Option<f32>,
     /// Also score every k-th frame between decision points.
     #[arg(long, default_value_t = 10)]
     every: usize,
@@ -37,8 +44,8 @@ pub struct EvalPlannerArgs {
 
 fn table(results: &[accuracy::TaskAccuracy]) -> String {
     let mut md = String::from(
-        "| task | decision points | accuracy | pick / place / done | picks of an object left | frames | accuracy | misses by kind |\n\
-         | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+        "| task | decision points | accuracy | pick / place / done | picks of an object left | carries the task on | frames | accuracy | misses by kind |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for r in results {
         let kinds: Vec<String> = r
@@ -55,7 +62,7 @@ fn table(results: &[accuracy::TaskAccuracy]) -> String {
             .collect();
         let left = &r.picks_of_an_object_left;
         md += &format!(
-            "| {} | {} | {:.1}% | {} | {} | {} | {:.1}% | {} |\n",
+            "| {} | {} | {:.1}% | {} | {} | {:.1}% | {} | {:.1}% | {} |\n",
             r.task,
             r.decisions.n,
             100.0 * r.decisions.rate(),
@@ -65,6 +72,7 @@ fn table(results: &[accuracy::TaskAccuracy]) -> String {
             } else {
                 format!("{}/{}", left.correct, left.n)
             },
+            100.0 * r.decisions_valid.rate(),
             r.frames.n,
             100.0 * r.frames.rate(),
             if kinds.is_empty() {
@@ -90,9 +98,17 @@ enum Frames {
 }
 
 pub fn run(a: EvalPlannerArgs) -> anyhow::Result<ExitCode> {
-    let planner = VlmPlanner::load(&a.checkpoint)
+    let mut planner = VlmPlanner::load(&a.checkpoint)
         .and_then(|p| p.with_grammar(&orchestrator::planners::grammar()))
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
+    if let Some(dir) = &a.reader {
+        let reader = planner::vlm::SceneReader::load(dir, &low_level::device::default())
+            .with_context(|| format!("loading the scene reader {}", dir.display()))?;
+        planner = planner.with_reader(reader);
+    }
+    if let Some(t) = a.seen {
+        planner = planner.with_reader_threshold(t).context("--seen")?;
+    }
     let mut sets = Vec::new();
     let mut cases: Vec<Case> = Vec::new();
     for root in &a.data {
@@ -111,7 +127,8 @@ pub fn run(a: EvalPlannerArgs) -> anyhow::Result<ExitCode> {
             sets.push(Frames::Demonstrations(d));
         }
     }
-    let cfg = planner.config().clone();
+    let mut cfg = planner.config().clone();
+    cfg.cameras = planner.cameras_read();
     let images =
         |c: &Case| -> planner::vlm::Result<std::collections::BTreeMap<String, low_level::Image>> {
             let mut out = std::collections::BTreeMap::new();
@@ -172,6 +189,8 @@ pub fn run(a: EvalPlannerArgs) -> anyhow::Result<ExitCode> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let json = serde_json::json!({
         "checkpoint": a.checkpoint,
+        "scene_reader": a.reader.clone().or_else(|| planner.reader().map(|_| a.checkpoint.join(planner::vlm::SCENE_READER))),
+        "scene_reader_threshold": planner.reader().map(|r| r.threshold()),
         "data": a.data,
         "every": a.every,
         "wall_s": t0.elapsed().as_secs_f64(),

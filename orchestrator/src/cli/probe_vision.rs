@@ -2,7 +2,9 @@
 //! tokens learns to name the object whose centre is in each patch of one camera
 //! (`planner::vlm::patch_names`), on a mixture's frames, scored on a held-out mixture's. From
 //! random weights at a preset and image/patch size it measures what the tower can learn to
-//! resolve; with `--checkpoint` and `--freeze`, what a pre-trained tower already holds.
+//! resolve; with `--checkpoint` and `--freeze`, what a pre-trained tower already holds. With
+//! `--to-put-away` it names only what is still to put away, and `--save` writes a scene reader
+//! for the planner (`planner::vlm::scene_reader`).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -17,9 +19,9 @@ use planner::vlm::{Vlm, VlmConfig};
 
 #[derive(Debug, Args)]
 pub struct ProbeVisionArgs {
-    /// The training mixture (`pi0 mixture`).
-    #[arg(long)]
-    data: PathBuf,
+    /// The training mixtures (`pi0 mixture`), comma-separated; their frames are drawn alike.
+    #[arg(long, value_delimiter = ',', required = true)]
+    data: Vec<PathBuf>,
     /// A held-out mixture (other layout seeds), scored.
     #[arg(long)]
     val: PathBuf,
@@ -37,6 +39,10 @@ pub struct ProbeVisionArgs {
     /// Train only the head, on the tower's tokens as they are.
     #[arg(long)]
     freeze: bool,
+    /// Name only the objects still to put away (not at their destination, not held), and
+    /// score how the head reads each frame's scene.
+    #[arg(long)]
+    to_put_away: bool,
     #[arg(long, default_value_t = 600)]
     steps: u64,
     #[arg(long, default_value_t = 32)]
@@ -57,7 +63,9 @@ pub struct ProbeVisionArgs {
     #[arg(long)]
     out: Option<PathBuf>,
     /// Write the trained tower here (`model.safetensors` under PaliGemma's keys, with the
-    /// scores in `probe.json`): a start for `pi0 pretrain-vlm --init-tower`.
+    /// scores in `probe.json`): a start for `pi0 pretrain-vlm --init-tower`. The head is
+    /// written beside it; one trained `--to-put-away` is a scene reader, which a planner
+    /// checkpoint takes in its `scene_reader` folder.
     #[arg(long)]
     save: Option<PathBuf>,
 }
@@ -85,7 +93,7 @@ pub fn run(a: ProbeVisionArgs) -> anyhow::Result<ExitCode> {
     // Only the frames and their facts are read. Asking for one skill keeps the questions drawn
     // at open few, and lets mixtures from before the planner's history be probed.
     let open = |root: &PathBuf| MixtureData::open(root, 1024, &[Skill::Detect], 0);
-    let train = open(&a.data)?;
+    let train = a.data.iter().map(open).collect::<Result<Vec<_>, _>>()?;
     let val = open(&a.val)?;
     let cfg = ProbeConfig {
         camera: a.camera.clone(),
@@ -97,6 +105,7 @@ pub fn run(a: ProbeVisionArgs) -> anyhow::Result<ExitCode> {
         eval_every: a.eval_every,
         eval_frames: a.eval_frames,
         seed: a.seed,
+        to_put_away: a.to_put_away,
     };
     let side = vlm.cfg.image_size / vlm.cfg.vision.patch_size;
     println!(
@@ -109,12 +118,13 @@ pub fn run(a: ProbeVisionArgs) -> anyhow::Result<ExitCode> {
                 .to_string()),
         vlm.cfg.image_size,
         if a.freeze { ", frozen" } else { "" },
-        train.facts.len(),
+        train.iter().map(|d| d.facts.len()).sum::<usize>(),
         a.steps,
         a.batch
     );
     let probed = patch_names::probe(&vlm, &train, &val, &cfg, |s| {
-        println!("{} ({:.0} s)", s.summary(), s.seconds)
+        println!("{} ({:.0} s)", s.summary(), s.seconds);
+        println!("  {}", s.scene_summary());
     })?;
     let json = serde_json::json!({
         "config": cfg,
@@ -127,11 +137,15 @@ pub fn run(a: ProbeVisionArgs) -> anyhow::Result<ExitCode> {
         std::fs::write(out, &json).with_context(|| format!("writing {}", out.display()))?;
     }
     if let Some(dir) = &a.save {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let tensors: std::collections::HashMap<String, candle_core::Tensor> =
-            probed.tower.into_iter().collect();
-        candle_core::safetensors::save(&tensors, dir.join("model.safetensors"))
-            .with_context(|| format!("writing the tower into {}", dir.display()))?;
+        planner::vlm::SceneReader::save(
+            dir,
+            &vlm.cfg,
+            &probed.tower,
+            &probed.head,
+            &probed.names,
+            &a.camera,
+        )
+        .with_context(|| format!("writing the tower and head into {}", dir.display()))?;
         std::fs::write(dir.join("probe.json"), &json)
             .with_context(|| format!("writing {}", dir.display()))?;
         println!("the tower written to {}", dir.display());

@@ -25,6 +25,10 @@ pub struct RenderArgs {
     /// Image width and height in pixels (at most 224).
     #[arg(long, default_value_t = 224)]
     size: u32,
+    /// The cameras to render, by name (`base_0_rgb`, `wrist_0_rgb`, `base_1_rgb`); by default
+    /// those an observation carries.
+    #[arg(long, value_delimiter = ',')]
+    cameras: Vec<String>,
     #[arg(long)]
     out: PathBuf,
 }
@@ -50,7 +54,11 @@ pub fn run(cmd: SimCommand) -> anyhow::Result<ExitCode> {
 fn render(a: RenderArgs) -> anyhow::Result<ExitCode> {
     let mut world = World::new(&a.task, a.seed)?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let obs = world.observe(a.size, a.size)?;
+    let obs = if a.cameras.is_empty() {
+        world.observe(a.size, a.size)?
+    } else {
+        world.observe_cameras(&a.cameras, a.size, a.size)?
+    };
     for (camera, image) in &obs.images {
         let path = a.out.join(format!("{camera}.png"));
         image.save_png(&path)?;

@@ -48,7 +48,7 @@ pub fn mixture_cases(data: &MixtureData, set: usize) -> Vec<Case> {
             left: f
                 .objects
                 .iter()
-                .filter(|o| o.at.is_none() && f.held.as_ref() != Some(&o.name))
+                .filter(|o| f.is_to_put_away(o))
                 .map(|o| o.name.clone())
                 .collect(),
         })
@@ -100,6 +100,10 @@ pub struct TaskAccuracy {
     /// At the decision points where the oracle picks and the data knows what is left: the
     /// planner's picks that name an object still to put away, the oracle's or another.
     pub picks_of_an_object_left: Tally,
+    /// The decision points where the planner's command carries the task on: the oracle's, or
+    /// where the oracle picks, a pick of any object still to put away (which the oracle keeps
+    /// in its own order, the house's or a random one).
+    pub decisions_valid: Tally,
     pub frames: Tally,
     /// Misses by kind (wrong object, object not in the scene, wrong destination, pick/place
     /// confusion, early done, missed done, not a command).
@@ -215,6 +219,7 @@ pub fn evaluate(
                     decisions: Tally::default(),
                     decisions_by_step: BTreeMap::new(),
                     picks_of_an_object_left: Tally::default(),
+                    decisions_valid: Tally::default(),
                     frames: Tally::default(),
                     miss_kinds: BTreeMap::new(),
                     top_misses: Vec::new(),
@@ -229,14 +234,17 @@ pub fn evaluate(
                 .or_default();
             t.n += 1;
             t.correct += ok as usize;
-            if step_of(&case.target) == "pick" && !case.left.is_empty() {
+            let of_an_object_left = got
+                .strip_prefix(PICK)
+                .is_some_and(|o| case.left.iter().any(|l| l == o));
+            let picks = step_of(&case.target) == "pick";
+            if picks && !case.left.is_empty() {
                 let t = &mut acc.picks_of_an_object_left;
                 t.n += 1;
-                t.correct += got
-                    .strip_prefix(PICK)
-                    .is_some_and(|o| case.left.iter().any(|l| l == o))
-                    as usize;
+                t.correct += of_an_object_left as usize;
             }
+            acc.decisions_valid.n += 1;
+            acc.decisions_valid.correct += (ok || (picks && of_an_object_left)) as usize;
         }
         for tally in [
             Some(&mut acc.frames),

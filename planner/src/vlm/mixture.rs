@@ -76,6 +76,11 @@ impl FrameFacts {
     pub fn cameras(&self) -> impl Iterator<Item = &String> {
         self.gripper.keys()
     }
+
+    /// Whether `o` is still to put away here: on the table, not at a destination, not held.
+    pub fn is_to_put_away(&self, o: &ObjectFacts) -> bool {
+        o.at.is_none() && self.held.as_ref() != Some(&o.name)
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -10,6 +10,8 @@
 //! - [`text`]: the prompt and the token layout;
 //! - [`patch_names`]: each patch named by the object in it, a probe of what the tower resolves;
 //! - [`progress`]: a command judged finished from the cameras, by the mixture's questions;
+//! - [`scene_reader`]: what a camera shows still to put away, patch by patch, which the
+//!   planner's picks are held to when its checkpoint has one;
 //! - [`data`]: examples from the demonstration datasets (targets are segment annotations);
 //! - [`train`]: the training run, on π0's optimizer machinery;
 //! - [`checkpoint`]: the project's checkpoints and Hugging Face PaliGemma folders;
@@ -25,6 +27,7 @@ pub mod mixture;
 pub mod model;
 pub mod patch_names;
 pub mod progress;
+pub mod scene_reader;
 pub mod text;
 pub mod train;
 
@@ -36,9 +39,19 @@ use low_level::transforms::preprocess::{image_to_model, missing_image, Image};
 
 pub use config::VlmConfig;
 pub use model::Vlm;
+pub use scene_reader::SceneReader;
 pub use text::PlannerTokenizer;
 
-use crate::{CommandSource, PlanContext, Proposal};
+use crate::{CommandSource, PlanContext, Proposal, PICK};
+
+/// The folder in a planner checkpoint that holds its scene reader, when it has one.
+pub const SCENE_READER: &str = "scene_reader";
+
+/// A pick in force this long has failed: every pick of the training mixtures took 2.35 to 9.75
+/// s (median 2.7 s), and an episode asks again once a command has stalled for 10 s. A
+/// planner that decides the same from the same frames would otherwise name the object it
+/// cannot find for the rest of the episode; it names another, or none.
+pub const PICK_GIVEN_UP_S: f64 = 10.0;
 
 #[derive(Debug, thiserror::Error)]
 pub enum VlmError {
@@ -63,13 +76,17 @@ pub struct VlmPlanner {
     model: Vlm,
     tok: PlannerTokenizer,
     label: String,
-    /// What answers may be, as tokens: the world's command grammar and `done`.
-    grammar: Option<Vec<Vec<u32>>>,
+    /// What answers may be, as text and tokens: the world's command grammar and `done`.
+    grammar: Option<Vec<(String, Vec<u32>)>>,
+    /// When set, a pick may name only what it reads in the scene.
+    reader: Option<SceneReader>,
 }
 
 impl VlmPlanner {
+    /// Loads a checkpoint, with the scene reader in its [`SCENE_READER`] folder if it has one.
     pub fn load(dir: &Path) -> Result<VlmPlanner> {
-        let (model, tok) = checkpoint::load(dir, &low_level::device::default())?;
+        let dev = low_level::device::default();
+        let (model, tok) = checkpoint::load(dir, &dev)?;
         let tok = PlannerTokenizer::from_file(&tok)?;
         if tok.vocab_size() > model.cfg.vocab_size {
             return Err(VlmError::Config(format!(
@@ -79,12 +96,52 @@ impl VlmPlanner {
                 model.cfg.vocab_size
             )));
         }
+        let reader = dir.join(SCENE_READER);
+        let reader = if reader.join(scene_reader::READER).exists() {
+            Some(SceneReader::load(&reader, &dev)?)
+        } else {
+            None
+        };
         Ok(VlmPlanner {
             label: format!("vlm ({})", dir.display()),
             model,
             tok,
             grammar: None,
+            reader,
         })
+    }
+
+    /// Holds the planner's picks to what `reader` reads in the scene.
+    pub fn with_reader(mut self, reader: SceneReader) -> VlmPlanner {
+        self.reader = Some(reader);
+        self
+    }
+
+    /// Sets the scene reader's presence threshold; an error without a reader.
+    pub fn with_reader_threshold(mut self, seen: f32) -> Result<VlmPlanner> {
+        let reader = self.reader.take().ok_or_else(|| {
+            VlmError::Config(format!(
+                "{} has no scene reader to set a threshold for",
+                self.label
+            ))
+        })?;
+        self.reader = Some(reader.with_threshold(seen)?);
+        Ok(self)
+    }
+
+    pub fn reader(&self) -> Option<&SceneReader> {
+        self.reader.as_ref()
+    }
+
+    /// The cameras it looks through: the model's, and the scene reader's.
+    pub fn cameras_read(&self) -> Vec<String> {
+        let mut cams = self.model.cfg.cameras.clone();
+        if let Some(r) = &self.reader {
+            if !cams.iter().any(|c| c == r.camera()) {
+                cams.push(r.camera().to_string());
+            }
+        }
+        cams
     }
 
     /// Holds the planner's answers to the world's whole command grammar and `done`: the
@@ -93,7 +150,8 @@ impl VlmPlanner {
     pub fn with_grammar(mut self, grammar: &crate::Grammar) -> Result<VlmPlanner> {
         let mut answers = grammar.commands();
         answers.push(text::DONE.to_string());
-        self.grammar = Some(self.tok.answers(&answers)?);
+        let ids = self.tok.answers(&answers)?;
+        self.grammar = Some(answers.into_iter().zip(ids).collect());
         Ok(self)
     }
 
@@ -144,14 +202,37 @@ impl VlmPlanner {
     }
 
     /// The next command (or [`text::DONE`]) for a task, the commands issued so far and the
-    /// camera images by name, held to the grammar when one is set (else free).
+    /// camera images by name, held to the grammar when one is set (else free), and its picks to
+    /// the objects the scene reader reads, when there is one, that the history does not show
+    /// given up ([`PICK_GIVEN_UP_S`]).
     pub fn next_command(
         &self,
         task: &str,
         issued: &[crate::Issued],
         images: &BTreeMap<String, Image>,
     ) -> Result<String> {
-        self.ask(&text::prompt(task, issued), images, self.grammar.as_deref())
+        let Some(grammar) = &self.grammar else {
+            return self.ask(&text::prompt(task, issued), images, None);
+        };
+        let seen = match &self.reader {
+            Some(r) => Some(r.seen(images)?),
+            None => None,
+        };
+        let given_up: Vec<&str> = issued
+            .iter()
+            .filter(|c| c.seconds >= PICK_GIVEN_UP_S)
+            .filter_map(|c| c.text.strip_prefix(PICK))
+            .collect();
+        let answers: Vec<Vec<u32>> = grammar
+            .iter()
+            .filter(|(cmd, _)| match (cmd.strip_prefix(PICK), &seen) {
+                (Some(object), _) if given_up.contains(&object) => false,
+                (Some(object), Some(seen)) => seen.iter().any(|s| s == object),
+                _ => true,
+            })
+            .map(|(_, ids)| ids.clone())
+            .collect();
+        self.ask(&text::prompt(task, issued), images, Some(&answers))
     }
 
     /// [`next_command`](Self::next_command) by free greedy decoding.
@@ -181,7 +262,7 @@ impl CommandSource for std::sync::Arc<VlmPlanner> {
     }
 
     fn cameras(&self) -> Option<Vec<String>> {
-        Some(self.model.cfg.cameras.clone())
+        Some(self.cameras_read())
     }
 
     fn propose(&mut self, ctx: &PlanContext) -> crate::Result<Proposal> {

@@ -7,6 +7,10 @@
 //! fraction of a VLM step, and every patch of a frame is an answer where a question is one
 //! token. Trained from random weights it measures what the tower can learn to resolve; frozen
 //! (`freeze`), what a pre-trained tower already holds, linearly.
+//!
+//! Named for what is still to put away (`PatchNames::to_put_away`), the labels leave out what
+//! the bin, the bag or the gripper already holds, and the trained tower and head read a scene
+//! for the planner ([`super::scene_reader`]).
 
 use candle_core::{DType, Device, Tensor, Var, D};
 use low_level::model::nn::Mode;
@@ -41,18 +45,40 @@ pub fn patch_index([y, x]: [f64; 2], side: usize) -> Option<usize> {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PatchNames {
     pub names: Vec<String>,
+    /// Name only the objects still to put away, on every patch they cover: a scene reader
+    /// takes an object's presence from whichever of its patches is surest, so each of them is
+    /// trained. One at its destination or in the gripper is `no object` there.
+    #[serde(default)]
+    pub to_put_away: bool,
 }
 
 impl PatchNames {
     /// Every object name in `facts`, sorted.
-    pub fn of(facts: &[FrameFacts]) -> PatchNames {
+    pub fn of<'a>(facts: impl IntoIterator<Item = &'a FrameFacts>) -> PatchNames {
         let mut names: Vec<String> = facts
-            .iter()
+            .into_iter()
             .flat_map(|f| f.objects.iter().map(|o| o.name.clone()))
             .collect();
         names.sort();
         names.dedup();
-        PatchNames { names }
+        PatchNames {
+            names,
+            to_put_away: false,
+        }
+    }
+
+    /// The same names, labelled only where their object is still to put away.
+    pub fn to_put_away(self) -> PatchNames {
+        PatchNames {
+            to_put_away: true,
+            ..self
+        }
+    }
+
+    /// The name of class `c`, `None` for `no object` and out-of-range classes.
+    pub fn name(&self, c: u32) -> Option<&str> {
+        let k = (c as usize).checked_sub(1)?;
+        self.names.get(k).map(String::as_str)
     }
 
     /// Classes including `no object`.
@@ -62,6 +88,9 @@ impl PatchNames {
 
     /// Row-major labels of the `side` x `side` patches of `camera` in frame `f`.
     pub fn labels(&self, f: &FrameFacts, camera: &str, side: usize) -> Vec<u32> {
+        if self.to_put_away {
+            return self.cover_labels(f, camera, side);
+        }
         let mut out = vec![NO_OBJECT; side * side];
         let n = side as f64;
         // Boxes first: every patch a box overlaps is unsure ...
@@ -94,6 +123,63 @@ impl PatchNames {
             };
         }
         out
+    }
+}
+
+impl PatchNames {
+    /// [`labels`](Self::labels) for what is still to put away: a patch is an object's where
+    /// its box holds the patch's centre or its centre falls in the patch, and no other object
+    /// claims the patch so; it is the object's name if the object is still to put away, and
+    /// `no object` if not. A patch two objects claim, or that boxes only graze, is left out.
+    fn cover_labels(&self, f: &FrameFacts, camera: &str, side: usize) -> Vec<u32> {
+        let n = side as f64;
+        let mut reach = vec![0u32; side * side];
+        let mut claims = vec![0u32; side * side];
+        let mut claim: Vec<Option<usize>> = vec![None; side * side];
+        for (j, o) in f.objects.iter().enumerate() {
+            let Some(Some([y0, x0, y1, x1])) = o.boxes.get(camera) else {
+                continue;
+            };
+            let centre = o
+                .centres
+                .get(camera)
+                .copied()
+                .flatten()
+                .and_then(|c| patch_index(c, side));
+            for r in 0..side {
+                for c in 0..side {
+                    let (py, px) = (r as f64 / n, c as f64 / n);
+                    if !(*y0 < py + 1.0 / n && *y1 > py && *x0 < px + 1.0 / n && *x1 > px) {
+                        continue;
+                    }
+                    let i = r * side + c;
+                    reach[i] += 1;
+                    let (cy, cx) = (py + 0.5 / n, px + 0.5 / n);
+                    let holds = *y0 <= cy && cy < *y1 && *x0 <= cx && cx < *x1;
+                    if holds || centre == Some(i) {
+                        claims[i] += 1;
+                        claim[i] = Some(j);
+                    }
+                }
+            }
+        }
+        (0..side * side)
+            .map(|i| match (reach[i], claims[i], claim[i]) {
+                (0, _, _) => NO_OBJECT,
+                (_, 1, Some(j)) => {
+                    let o = &f.objects[j];
+                    if !f.is_to_put_away(o) {
+                        NO_OBJECT
+                    } else {
+                        match self.names.binary_search(&o.name) {
+                            Ok(k) => k as u32 + 1,
+                            Err(_) => IGNORED,
+                        }
+                    }
+                }
+                _ => IGNORED,
+            })
+            .collect()
     }
 }
 
@@ -164,7 +250,23 @@ impl PatchHead {
     pub fn predict(&self, tokens: &Tensor) -> Result<Vec<u32>> {
         Ok(self.logits(tokens)?.argmax(D::Minus1)?.to_vec1::<u32>()?)
     }
+
+    /// Per image of (B, N, width) tokens, each name's presence: the most probability any of
+    /// its N patches gives it. Row `b` holds `classes - 1` values, class 1 first.
+    pub fn presence(&self, tokens: &Tensor) -> Result<Vec<Vec<f32>>> {
+        let (b, n, _) = tokens.dims3()?;
+        let p = candle_nn::ops::softmax(&self.logits(tokens)?, D::Minus1)?;
+        let classes = p.dim(1)?;
+        let best = p
+            .reshape((b, n, classes))?
+            .max(1)?
+            .narrow(1, 1, classes - 1)?;
+        Ok(best.to_vec2::<f32>()?)
+    }
 }
+
+/// The presence a name needs to be read as in the scene.
+pub const SEEN: f32 = 0.5;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ProbeConfig {
@@ -181,6 +283,9 @@ pub struct ProbeConfig {
     /// Held-out frames scored, spread evenly over the mixture (all when 0).
     pub eval_frames: usize,
     pub seed: u64,
+    /// Name only what is still to put away ([`PatchNames::to_put_away`]).
+    #[serde(default)]
+    pub to_put_away: bool,
 }
 
 /// Held-out figures at one step, over the patches the labels settle.
@@ -205,6 +310,19 @@ pub struct ProbeScores {
     pub empty_right: usize,
     /// The share of named patches the commonest name has: what one answer everywhere scores.
     pub commonest: f64,
+    /// Frame by frame, what the head reads the scene to hold (a name is read where its
+    /// presence reaches [`SEEN`]), against the objects the labels name (in view of the camera):
+    /// frames with one or more, and of them those whose most present name is one of them;
+    pub frames_named: usize,
+    pub top_named: usize,
+    /// ... the named objects, and of them those read;
+    pub objects_named: usize,
+    pub objects_read: usize,
+    /// ... names read that the frame does not name;
+    pub read_wrongly: usize,
+    /// ... frames naming none, and of them those where no name is read.
+    pub frames_clear: usize,
+    pub clear_read: usize,
 }
 
 impl ProbeScores {
@@ -228,16 +346,31 @@ impl ProbeScores {
             self.train_loss,
         )
     }
+
+    /// The frame-level reading, as a scene reader's user meets it.
+    pub fn scene_summary(&self) -> String {
+        format!(
+            "scenes: most present name right {:.1}% of {} frames; {:.1}% of {} objects read, \
+             {} wrong names read; nothing read on {:.1}% of {} frames with nothing",
+            Self::pct(self.top_named, self.frames_named),
+            self.frames_named,
+            Self::pct(self.objects_read, self.objects_named),
+            self.objects_named,
+            self.read_wrongly,
+            Self::pct(self.clear_read, self.frames_clear),
+            self.frames_clear,
+        )
+    }
 }
 
 fn colour_and_kind(name: &str) -> (&str, &str) {
     name.split_once(' ').unwrap_or(("", name))
 }
 
-/// The camera's images of `frames` as one (B, 3, S, S) batch.
-fn images(data: &MixtureData, camera: &str, frames: &[usize], size: usize) -> Result<Tensor> {
+/// The camera's images of `frames` (each a mixture's frame) as one (B, 3, S, S) batch.
+fn images(frames: &[(&MixtureData, usize)], camera: &str, size: usize) -> Result<Tensor> {
     let mut v = Vec::with_capacity(frames.len() * 3 * size * size);
-    for &frame in frames {
+    for &(data, frame) in frames {
         let img = data.image(camera, frame)?.ok_or_else(|| {
             VlmError::Input(format!(
                 "{}: no camera {camera} (it has {})",
@@ -260,14 +393,17 @@ pub struct Probed {
     /// The vision tower under PaliGemma's keys (`vision_tower.vision_model.…`), the weights a
     /// VLM can start from (`pi0 pretrain-vlm --init-tower`).
     pub tower: Vec<(String, Tensor)>,
+    /// The head and the names of its classes.
+    pub head: PatchHead,
+    pub names: PatchNames,
 }
 
 /// Trains a head (and, unless frozen, the tower of `vlm`) to name each patch of
-/// `cfg.camera` in `train`'s frames, scoring `val`'s every `eval_every` steps; `on_scores`
-/// sees each scoring as it is made. The decoder of `vlm` is not used.
+/// `cfg.camera` in the frames of the `train` mixtures, scoring `val`'s every `eval_every`
+/// steps; `on_scores` sees each scoring as it is made. The decoder of `vlm` is not used.
 pub fn probe(
     vlm: &Vlm,
-    train: &MixtureData,
+    train: &[MixtureData],
     val: &MixtureData,
     cfg: &ProbeConfig,
     mut on_scores: impl FnMut(&ProbeScores),
@@ -277,11 +413,17 @@ pub fn probe(
             "a probe needs a batch of at least 1 frame".into(),
         ));
     }
-    let names = PatchNames::of(&train.facts);
+    let names = PatchNames::of(train.iter().flat_map(|d| &d.facts));
+    let names = if cfg.to_put_away {
+        names.to_put_away()
+    } else {
+        names
+    };
     if names.names.is_empty() {
+        let roots: Vec<String> = train.iter().map(|d| d.root.display().to_string()).collect();
         return Err(VlmError::Input(format!(
-            "{}: its frames name no objects",
-            train.root.display()
+            "{}: their frames name no objects",
+            roots.join(", ")
         )));
     }
     let size = vlm.cfg.image_size;
@@ -322,12 +464,39 @@ pub fn probe(
         let mut counts = vec![0usize; names.classes()];
         for chunk in held_out.chunks(cfg.batch) {
             let facts: Vec<&FrameFacts> = chunk.iter().map(|&i| &val.facts[i]).collect();
-            let frames: Vec<usize> = facts.iter().map(|f| f.frame).collect();
-            let tokens = encode(&images(val, &cfg.camera, &frames, size)?, Mode::Infer)?;
+            let frames: Vec<(&MixtureData, usize)> = facts.iter().map(|f| (val, f.frame)).collect();
+            let tokens = encode(&images(&frames, &cfg.camera, size)?, Mode::Infer)?;
             let said = head.predict(&tokens)?;
-            let truth = facts
+            let labels: Vec<Vec<u32>> = facts
                 .iter()
-                .flat_map(|f| names.labels(f, &cfg.camera, side));
+                .map(|f| names.labels(f, &cfg.camera, side))
+                .collect();
+            for (presence, labels) in head.presence(&tokens)?.iter().zip(&labels) {
+                let mut named: Vec<u32> = labels
+                    .iter()
+                    .copied()
+                    .filter(|&l| l != NO_OBJECT && l != IGNORED)
+                    .collect();
+                named.sort_unstable();
+                named.dedup();
+                let read: Vec<u32> = (1..names.classes() as u32)
+                    .filter(|&c| presence[c as usize - 1] >= SEEN)
+                    .collect();
+                if named.is_empty() {
+                    s.frames_clear += 1;
+                    s.clear_read += usize::from(read.is_empty());
+                } else {
+                    s.frames_named += 1;
+                    let top = (0..presence.len())
+                        .max_by(|&a, &b| presence[a].total_cmp(&presence[b]))
+                        .map(|k| k as u32 + 1);
+                    s.top_named += usize::from(top.is_some_and(|t| named.contains(&t)));
+                }
+                s.objects_named += named.len();
+                s.objects_read += named.iter().filter(|c| read.contains(c)).count();
+                s.read_wrongly += read.iter().filter(|c| !named.contains(c)).count();
+            }
+            let truth = labels.into_iter().flatten();
             for (t, p) in truth.zip(said) {
                 match t {
                     IGNORED => {}
@@ -359,16 +528,21 @@ pub fn probe(
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let t0 = std::time::Instant::now();
     let (mut out, mut loss_sum, mut losses) = (Vec::new(), 0.0, 0usize);
+    // Every training frame of every mixture, drawn alike.
+    let pool: Vec<(&MixtureData, &FrameFacts)> = train
+        .iter()
+        .flat_map(|d| d.facts.iter().map(move |f| (d, f)))
+        .collect();
     for step in 0..cfg.steps {
-        let facts: Vec<&FrameFacts> = (0..cfg.batch)
-            .map(|_| &train.facts[rng.gen_range(0..train.facts.len())])
+        let drawn: Vec<(&MixtureData, &FrameFacts)> = (0..cfg.batch)
+            .map(|_| pool[rng.gen_range(0..pool.len())])
             .collect();
-        let frames: Vec<usize> = facts.iter().map(|f| f.frame).collect();
-        let labels: Vec<u32> = facts
+        let frames: Vec<(&MixtureData, usize)> = drawn.iter().map(|(d, f)| (*d, f.frame)).collect();
+        let labels: Vec<u32> = drawn
             .iter()
-            .flat_map(|f| names.labels(f, &cfg.camera, side))
+            .flat_map(|(_, f)| names.labels(f, &cfg.camera, side))
             .collect();
-        let tokens = encode(&images(train, &cfg.camera, &frames, size)?, Mode::Train)?;
+        let tokens = encode(&images(&frames, &cfg.camera, size)?, Mode::Train)?;
         let loss = head.loss(&tokens, &labels)?;
         let grads = loss.backward()?;
         let (_, scale) = optim::clip_scale(&trained, &grads, 1.0)?;
@@ -389,7 +563,12 @@ pub fn probe(
         .into_iter()
         .filter(|(k, _)| k.starts_with(VISION))
         .collect();
-    Ok(Probed { scores: out, tower })
+    Ok(Probed {
+        scores: out,
+        tower,
+        head,
+        names,
+    })
 }
 
 #[cfg(test)]
@@ -468,6 +647,69 @@ mod tests {
         ]);
         let l = names.labels(&g, "base_1_rgb", 4);
         assert_eq!((l[5], l[15]), (IGNORED, IGNORED));
+    }
+
+    #[test]
+    fn named_for_what_is_left_an_object_names_the_patches_it_covers_unless_put_away_or_held() {
+        let mut f = frame(vec![
+            object("blue cup", [0.1, 0.1, 0.4, 0.4]),
+            object("red bowl", [0.8, 0.55, 0.9, 0.7]),
+            object("green can", [0.55, 0.8, 0.7, 0.95]),
+        ]);
+        f.objects[1].at = Some("dish bin".into());
+        f.held = Some("green can".into());
+        let all = PatchNames::of(std::slice::from_ref(&f));
+        let left = all.clone().to_put_away();
+        let (every, only) = (
+            all.labels(&f, "base_1_rgb", 4),
+            left.labels(&f, "base_1_rgb", 4),
+        );
+        let (i, cup, bowl, can) = (IGNORED, 1, 3, 2);
+        assert_eq!((every[5], every[14], every[11]), (cup, bowl, can));
+        // The cup's box holds the centres of the top-left two by two patches and grazes
+        // none; the bowl is in the bin and the can in the gripper.
+        #[rustfmt::skip]
+        let want = vec![
+            cup, cup, 0, 0,
+            cup, cup, 0, 0,
+            0,   0,   0, 0,
+            0,   0,   0, 0,
+        ];
+        assert_eq!(only, want);
+        // A patch two objects claim, or that a box only grazes, is left out; one that another
+        // box grazes stays its claimant's.
+        let g = frame(vec![
+            object("blue cup", [0.3, 0.3, 0.45, 0.45]),
+            object("red bowl", [0.3, 0.3, 0.46, 0.46]),
+            object("green can", [0.55, 0.55, 0.8, 0.7]),
+            object("pink cup", [0.45, 0.45, 0.52, 0.52]),
+        ]);
+        let l = left.labels(&g, "base_1_rgb", 4);
+        assert_eq!((l[5], l[10], l[14], l[11]), (i, can, i, 0));
+        assert_eq!(left.name(cup), Some("blue cup"));
+        assert_eq!((left.name(NO_OBJECT), left.name(9)), (None, None));
+    }
+
+    #[test]
+    fn a_name_is_as_present_as_its_most_confident_patch() {
+        let dev = Device::Cpu;
+        // Classes: no object, then two names; logits are the tokens themselves.
+        let head = PatchHead {
+            weight: Var::from_tensor(&Tensor::eye(3, DType::F32, &dev).unwrap()).unwrap(),
+            bias: Var::zeros(3, DType::F32, &dev).unwrap(),
+        };
+        let tokens = Tensor::new(
+            &[
+                [[9f32, 0.0, 0.0], [0.0, 9.0, 0.0]],
+                [[9.0, 0.0, 0.0], [9.0, 0.0, 0.0]],
+            ],
+            &dev,
+        )
+        .unwrap();
+        let p = head.presence(&tokens).unwrap();
+        assert_eq!(p.len(), 2);
+        assert!(p[0][0] > 0.99 && p[0][1] < 0.01, "{p:?}");
+        assert!(p[1].iter().all(|&v| v < SEEN), "{p:?}");
     }
 
     #[test]
