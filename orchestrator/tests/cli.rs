@@ -98,6 +98,38 @@ fn sim_render_writes_one_png_per_camera() {
         let bytes = std::fs::read(out.join(format!("{cam}.png"))).unwrap();
         assert_eq!(&bytes[1..4], b"PNG");
     }
+    // --cameras renders exactly those named, and names an unknown one.
+    let table = dir.path().join("table");
+    let o = pi0(&[
+        "sim",
+        "render",
+        "--task",
+        "bussing",
+        "--size",
+        "96",
+        "--cameras",
+        "base_1_rgb",
+        "--out",
+        table.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let files: Vec<_> = std::fs::read_dir(&table)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(files, ["base_1_rgb.png"]);
+    let o = pi0(&[
+        "sim",
+        "render",
+        "--task",
+        "bussing",
+        "--cameras",
+        "top_cam",
+        "--out",
+        table.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("top_cam"));
 }
 
 #[test]

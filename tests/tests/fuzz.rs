@@ -461,7 +461,7 @@ fn chat_seeds() -> Vec<Vec<u8>> {
         ]}),
         json!({"model": "pi0-planner", "messages": [{"role": "user", "content": [
             {"type": "text", "text": text},
-            {"type": "text", "text": "camera: base_0_rgb"},
+            {"type": "text", "text": "camera: base_1_rgb"},
             {"type": "image_url", "image_url": {"url": url}},
         ]}]}),
     ]

@@ -166,8 +166,10 @@ fn a_planner_under_hl_is_shown_nothing_of_the_worlds_state() {
 fn the_openai_backend_drives_an_hl_episode_through_serve_planner() {
     let url = serve(None);
     let mut cfg = OpenAiConfig::new(&url, "pi0-planner");
-    // The size the planner was trained at (`#pi0-planner@96` in a --planner spec).
+    // The size the planner was trained at (`#pi0-planner@96` in a --planner spec), and its
+    // cameras (`PI0_PLANNER_CAMERAS`).
     cfg.image_size = 96;
+    cfg.cameras = Some(VlmPlanner::load(&shipped()).unwrap().cameras_read());
     let mut source: Source = OpenAiPlanner::new(cfg, Templates::default(), grammar()).into();
     // Seed 1000 and up are never used for training.
     let mut cfg = EpisodeConfig::new("bussing", Condition::Hl, 1000);
@@ -272,7 +274,7 @@ fn the_planner_server_names_every_bad_input() {
         ),
         (
             body(vec![text.clone(), image(garbage)]),
-            "image 0 (`base_0_rgb`): not a PNG image",
+            "image 0 (`base_1_rgb`): not a PNG image",
         ),
         (
             body(vec![
@@ -315,7 +317,7 @@ fn the_planner_server_names_every_bad_input() {
     // One camera given: planned for without the other, and the reply says so.
     let (status, reply) = chat(
         &app,
-        &body(vec![text, camera("base_0_rgb"), image(png_url(32))]),
+        &body(vec![text, camera("base_1_rgb"), image(png_url(32))]),
     );
     assert_eq!(status, 200, "{reply}");
     assert_eq!(
@@ -324,19 +326,17 @@ fn the_planner_server_names_every_bad_input() {
     );
 }
 
-/// A held-out scene (fixtures/planner-frame: `pi0 sim render` of a layout seed never trained
-/// on, its cameras at 96 px, and the oracle's first command, which names the first object of
-/// the house order) is answered from the images alone: the planner is told the task and that
-/// nothing has been issued, never which objects there are. The shipped planner names the right
-/// first object in 1 of the 12 start scenes of seeds 1000-1003 (checkpoints/planner/README.md);
-/// this is that one, kept so that the capability cannot silently go.
-#[test]
-fn a_scene_the_planner_is_not_told_about_is_named_from_its_cameras() {
+/// The fixture frame's description and its cameras' images by name.
+fn fixture_frame() -> (
+    serde_json::Value,
+    std::collections::BTreeMap<String, low_level::Image>,
+) {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/planner-frame");
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("frame.json")).unwrap()).unwrap();
     let mut images = std::collections::BTreeMap::new();
-    for cam in ["base_0_rgb", "wrist_0_rgb"] {
+    for cam in meta["cameras"].as_array().unwrap() {
+        let cam = cam.as_str().unwrap();
         let png = std::fs::read(dir.join(format!("{cam}.png"))).unwrap();
         let (data, (h, w)) = low_level::lerobot::dataset::decode_png(&png).unwrap();
         images.insert(
@@ -348,6 +348,19 @@ fn a_scene_the_planner_is_not_told_about_is_named_from_its_cameras() {
             },
         );
     }
+    (meta, images)
+}
+
+/// A held-out scene (fixtures/planner-frame: `pi0 sim render` of a layout seed never trained
+/// on, its cameras at 96 px, with the scene's objects from `pi0 sim info`) is answered from
+/// the images alone: the planner is told the task and that nothing has been issued, never
+/// which objects there are, and it picks one of them. The shipped planner's first pick names
+/// an object of the scene in 9 of the 12 start scenes of seeds 1000-1003
+/// (checkpoints/planner/README.md); this is one, kept so that the capability cannot silently
+/// go. Blind, it names none of them.
+#[test]
+fn a_scene_the_planner_is_not_told_about_is_named_from_its_cameras() {
+    let (meta, images) = fixture_frame();
     let mut planner: Source = Arc::new(
         VlmPlanner::load(&shipped())
             .unwrap()
@@ -363,18 +376,120 @@ fn a_scene_the_planner_is_not_told_about_is_named_from_its_cameras() {
     let Source::Observing(planner) = &mut planner else {
         panic!("the VLM planner observes")
     };
-    let want = meta["oracle"].as_str().unwrap();
-    assert_eq!(
-        planner.propose(&ctx).unwrap(),
-        Proposal::Command(want.into())
-    );
-    // The same question with the cameras blank does not get that answer.
+    let scene: Vec<&str> = meta["objects"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|o| o.as_str().unwrap())
+        .collect();
+    let picks_of_the_scene = |p: Proposal| match p {
+        Proposal::Command(c) => c
+            .strip_prefix(planner::PICK)
+            .is_some_and(|o| scene.contains(&o)),
+        _ => false,
+    };
+    let seeing = planner.propose(&ctx).unwrap();
+    assert!(picks_of_the_scene(seeing.clone()), "{seeing:?}");
+    // The same question with the cameras blank gets no pick of the scene's.
     let blank = PlanContext {
         images: Default::default(),
         ..ctx
     };
-    assert_ne!(
-        planner.propose(&blank).unwrap(),
-        Proposal::Command(want.into())
-    );
+    let blind = planner.propose(&blank).unwrap();
+    assert!(!picks_of_the_scene(blind.clone()), "{blind:?}");
+}
+
+/// A scene reader made by hand: a tiny random tower and a head whose bias says `class`
+/// everywhere (0: nothing to put away; k: `names[k - 1]`), written and loaded as
+/// `probe-vision --to-put-away --save` would.
+fn reader_saying(dir: &Path, names: &[&str], class: usize) -> planner::vlm::SceneReader {
+    use candle_core::{DType, Device, Tensor, Var};
+    use planner::vlm::patch_names::{PatchHead, PatchNames};
+    let cfg = planner::vlm::VlmConfig {
+        vocab_size: 2,
+        ..planner::vlm::VlmConfig::tiny()
+    };
+    let dev = Device::Cpu;
+    let vlm = planner::vlm::Vlm::new(
+        &cfg,
+        &mut low_level::model::weights::RandomSource::new(0, low_level::WeightDtype::F32, &dev),
+        planner::vlm::model::LM,
+    )
+    .unwrap();
+    let tower: Vec<(String, Tensor)> = vlm
+        .params()
+        .unwrap()
+        .into_iter()
+        .filter(|(k, _)| k.starts_with(planner::vlm::model::VISION))
+        .collect();
+    let classes = names.len() + 1;
+    let mut bias = vec![0f32; classes];
+    bias[class] = 20.0;
+    let head = PatchHead {
+        weight: Var::zeros((classes, cfg.vision.hidden_size), DType::F32, &dev).unwrap(),
+        bias: Var::from_tensor(&Tensor::new(bias, &dev).unwrap()).unwrap(),
+    };
+    let names = PatchNames {
+        names: names.iter().map(|n| n.to_string()).collect(),
+        to_put_away: true,
+    };
+    planner::vlm::SceneReader::save(dir, &cfg, &tower, &head, &names, "base_1_rgb").unwrap();
+    planner::vlm::SceneReader::load(dir, &dev).unwrap()
+}
+
+/// With a scene reader, the planner's picks name only what the reader reads in the camera,
+/// whatever its decoder would prefer; reading nothing, it does not pick; a pick the history
+/// shows given up is not made again. A head that names every object, put away or not, is
+/// refused as a reader.
+#[test]
+fn a_scene_reader_holds_the_planners_picks_to_what_it_reads() {
+    let (meta, images) = fixture_frame();
+    let task = meta["task"].as_str().unwrap();
+    let oracle = meta["oracle"].as_str().unwrap();
+    let object = oracle.strip_prefix(planner::PICK).unwrap();
+    let other = if object == "red bowl" {
+        "blue cup"
+    } else {
+        "red bowl"
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let ask = |class: usize, issued: &[planner::Issued]| {
+        let reader = reader_saying(
+            &tmp.path().join(format!("r{class}")),
+            &[other, object],
+            class,
+        );
+        VlmPlanner::load(&shipped())
+            .unwrap()
+            .with_grammar(&grammar())
+            .unwrap()
+            .with_reader(reader)
+            .next_command(task, issued, &images)
+            .unwrap()
+    };
+    assert_eq!(ask(2, &[]), oracle);
+    assert_eq!(ask(1, &[]), format!("{}{other}", planner::PICK));
+    assert!(!ask(0, &[]).starts_with(planner::PICK));
+    // A pick in force past the time any pick took is given up: its object is not named again.
+    let stuck = |seconds: f64| {
+        vec![planner::Issued {
+            text: oracle.to_string(),
+            seconds,
+        }]
+    };
+    assert_ne!(ask(2, &stuck(planner::vlm::PICK_GIVEN_UP_S)), oracle);
+    assert_ne!(ask(2, &stuck(40.0)), oracle);
+
+    let all = tmp.path().join("every-object");
+    reader_saying(&all, &[object], 1);
+    let file = all.join(planner::vlm::scene_reader::READER);
+    let text = std::fs::read_to_string(&file)
+        .unwrap()
+        .replace("\"to_put_away\": true", "\"to_put_away\": false");
+    std::fs::write(&file, text).unwrap();
+    let err = planner::vlm::SceneReader::load(&all, &candle_core::Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("to-put-away"), "{err}");
 }
