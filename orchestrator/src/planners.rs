@@ -4,8 +4,8 @@
 //! chat-completions server, images sent at SIZE px, 224 by default; the key, if it wants one,
 //! from `PI0_PLANNER_API_KEY`; the cameras sent from `PI0_PLANNER_CAMERAS`, comma-separated,
 //! else the episode's default ones; prompt templates from the folder `PI0_PLANNER_PROMPTS`
-//! names, else those compiled in from `prompts/`), or `oracle` (the privileged oracle standing in, for
-//! checks of the pipeline; labelled as such in every report).
+//! names, else those compiled in from `prompts/`), or `oracle` (the privileged oracle standing
+//! in, for checks of the pipeline; labelled as such in every report).
 //!
 //! Every planner but the oracle is given the world's command grammar ([`grammar`]), never the
 //! scene's commands, and [`ProgressSpec`] names what judges a command finished: the task's

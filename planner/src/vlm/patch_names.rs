@@ -124,9 +124,7 @@ impl PatchNames {
         }
         out
     }
-}
 
-impl PatchNames {
     /// [`labels`](Self::labels) for what is still to put away: a patch is an object's where
     /// its box holds the patch's centre or its centre falls in the patch, and no other object
     /// claims the patch so; it is the object's name if the object is still to put away, and
@@ -507,11 +505,11 @@ pub fn probe(
                     t => {
                         s.named_patches += 1;
                         counts[t as usize] += 1;
-                        let truth = colour_and_kind(&names.names[t as usize - 1]);
+                        let truth = colour_and_kind(names.name(t).unwrap_or_default());
                         match p {
                             NO_OBJECT => s.said_none += 1,
                             p => {
-                                let said = colour_and_kind(&names.names[p as usize - 1]);
+                                let said = colour_and_kind(names.name(p).unwrap_or_default());
                                 s.named_right += usize::from(p == t);
                                 s.colour_right += usize::from(said.0 == truth.0);
                                 s.kind_right += usize::from(said.1 == truth.1);
