@@ -77,22 +77,19 @@ fn train_tiny(data: &std::path::Path, out: &std::path::Path, steps: &str) -> std
     out.join("latest/ema")
 }
 
+/// `pi0 sim render` of bussing into `out`, with `flags` added.
+fn sim_render(flags: &[&str], out: &std::path::Path) -> std::process::Output {
+    let mut args = vec!["sim", "render", "--task", "bussing", "--size", "96"];
+    args.extend_from_slice(flags);
+    args.extend(["--out", out.to_str().unwrap()]);
+    pi0(&args)
+}
+
 #[test]
 fn sim_render_writes_one_png_per_camera() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("frames");
-    let o = pi0(&[
-        "sim",
-        "render",
-        "--task",
-        "bussing",
-        "--seed",
-        "3",
-        "--size",
-        "96",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = sim_render(&["--seed", "3"], &out);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     for cam in ["base_0_rgb", "wrist_0_rgb"] {
         let bytes = std::fs::read(out.join(format!("{cam}.png"))).unwrap();
@@ -100,34 +97,14 @@ fn sim_render_writes_one_png_per_camera() {
     }
     // --cameras renders exactly those named, and names an unknown one.
     let table = dir.path().join("table");
-    let o = pi0(&[
-        "sim",
-        "render",
-        "--task",
-        "bussing",
-        "--size",
-        "96",
-        "--cameras",
-        "base_1_rgb",
-        "--out",
-        table.to_str().unwrap(),
-    ]);
+    let o = sim_render(&["--cameras", "base_1_rgb"], &table);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let files: Vec<_> = std::fs::read_dir(&table)
         .unwrap()
         .map(|e| e.unwrap().file_name().into_string().unwrap())
         .collect();
     assert_eq!(files, ["base_1_rgb.png"]);
-    let o = pi0(&[
-        "sim",
-        "render",
-        "--task",
-        "bussing",
-        "--cameras",
-        "top_cam",
-        "--out",
-        table.to_str().unwrap(),
-    ]);
+    let o = sim_render(&["--cameras", "top_cam"], &table);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("top_cam"));
 }

@@ -449,22 +449,9 @@ fn a_tiny_pretraining_run_lowers_its_loss_and_resumes_exactly() {
     assert!(run.validate().unwrap().is_some());
 }
 
-/// A probe trains the tower alone and hands it on: a run from random weights that starts its
-/// tower from the probe's has exactly the probe's tower and, everywhere else, exactly the
-/// weights the same run from scratch has; another preset's tower is refused by name.
-#[test]
-fn a_probed_tower_starts_a_pretraining_run_and_nothing_else_changes() {
-    use planner::vlm::mixture::MixtureData;
-    use planner::vlm::model::VISION;
-    use planner::vlm::patch_names::{probe, ProbeConfig};
-    let dir = tempfile::tempdir().unwrap();
-    let train = mixture_fixture(dir.path(), "train");
-    let data = MixtureData::open(&train, 16, &[], 0).unwrap();
-    let (_, mut shape) = pi0_shaped();
-    shape.vocab_size = 2;
-    let random = || RandomSource::new(5, low_level::WeightDtype::F32, &Device::Cpu);
-    let vlm = Vlm::new(&shape, &mut random(), LM).unwrap();
-    let cfg = ProbeConfig {
+/// Three steps of batch 4 naming the fixture's `base_0_rgb` patches, scored once at the end.
+fn tiny_probe(to_put_away: bool) -> planner::vlm::patch_names::ProbeConfig {
+    planner::vlm::patch_names::ProbeConfig {
         camera: "base_0_rgb".into(),
         steps: 3,
         batch: 4,
@@ -474,8 +461,36 @@ fn a_probed_tower_starts_a_pretraining_run_and_nothing_else_changes() {
         eval_every: 0,
         eval_frames: 0,
         seed: 0,
-        to_put_away: false,
-    };
+        to_put_away,
+    }
+}
+
+/// A random VLM at the tiny π0's shapes, its decoder as small as it goes (a probe never runs it).
+fn probe_vlm() -> (VlmConfig, Vlm) {
+    let (_, mut shape) = pi0_shaped();
+    shape.vocab_size = 2;
+    let vlm = Vlm::new(
+        &shape,
+        &mut RandomSource::new(5, low_level::WeightDtype::F32, &Device::Cpu),
+        LM,
+    )
+    .unwrap();
+    (shape, vlm)
+}
+
+/// A probe trains the tower alone and hands it on: a run from random weights that starts its
+/// tower from the probe's has exactly the probe's tower and, everywhere else, exactly the
+/// weights the same run from scratch has; another preset's tower is refused by name.
+#[test]
+fn a_probed_tower_starts_a_pretraining_run_and_nothing_else_changes() {
+    use planner::vlm::mixture::MixtureData;
+    use planner::vlm::model::VISION;
+    use planner::vlm::patch_names::probe;
+    let dir = tempfile::tempdir().unwrap();
+    let train = mixture_fixture(dir.path(), "train");
+    let data = MixtureData::open(&train, 16, &[], 0).unwrap();
+    let (_, vlm) = probe_vlm();
+    let cfg = tiny_probe(false);
     let probed = probe(&vlm, std::slice::from_ref(&data), &data, &cfg, |_| {}).unwrap();
     assert_eq!(probed.scores.len(), 1);
     // The fixture's one object is the red cup, its centre in one patch of every frame.
@@ -538,7 +553,7 @@ fn a_probed_tower_starts_a_pretraining_run_and_nothing_else_changes() {
 #[test]
 fn a_to_put_away_probe_over_two_mixtures_writes_a_scene_reader_that_reads_as_it_trained() {
     use planner::vlm::mixture::MixtureData;
-    use planner::vlm::patch_names::{probe, ProbeConfig};
+    use planner::vlm::patch_names::probe;
     use planner::vlm::SceneReader;
     let dir = tempfile::tempdir().unwrap();
     let (train_root, val_root) = (
@@ -546,26 +561,8 @@ fn a_to_put_away_probe_over_two_mixtures_writes_a_scene_reader_that_reads_as_it_
         mixture_fixture(dir.path(), "val"),
     );
     let open = |root: &Path| MixtureData::open(root, 16, &[], 0).unwrap();
-    let (_, mut shape) = pi0_shaped();
-    shape.vocab_size = 2;
-    let vlm = Vlm::new(
-        &shape,
-        &mut RandomSource::new(5, low_level::WeightDtype::F32, &Device::Cpu),
-        LM,
-    )
-    .unwrap();
-    let cfg = ProbeConfig {
-        camera: "base_0_rgb".into(),
-        steps: 3,
-        batch: 4,
-        peak_lr: 1e-2,
-        warmup: 0,
-        freeze: false,
-        eval_every: 0,
-        eval_frames: 0,
-        seed: 0,
-        to_put_away: true,
-    };
+    let (shape, vlm) = probe_vlm();
+    let cfg = tiny_probe(true);
     let val = open(&val_root);
     let probed = probe(
         &vlm,
