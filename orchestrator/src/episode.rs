@@ -870,18 +870,19 @@ fn plan_context(
         .map(|c| Issued {
             text: c.text.clone(),
             seconds: seconds(c.start_tick, c.end_tick),
+            finished: c.ended_by == EndedBy::Done,
         })
         .collect();
     if let Some(a) = active {
         issued.push(Issued {
             text: a.text.clone(),
             seconds: seconds(a.start_tick, world.tick()),
+            finished: current_finished,
         });
     }
     PlanContext {
         task_prompt: prompt.to_string(),
         issued,
-        current_finished,
         images,
     }
 }

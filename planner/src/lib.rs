@@ -37,6 +37,10 @@ pub type Result<T> = std::result::Result<T, Error>;
 pub struct Issued {
     pub text: String,
     pub seconds: f64,
+    /// The episode's progress judge called it finished (from the cameras under `--progress
+    /// vlm`); `false` for one that stalled, was replaced, or is still in force unjudged.
+    #[serde(default)]
+    pub finished: bool,
 }
 
 /// What a command source is shown at a decision point: what a robot observes, and nothing of
@@ -48,10 +52,9 @@ pub struct PlanContext {
     /// The whole-task prompt ("bus the table").
     pub task_prompt: String,
     /// The commands issued so far, oldest first; the last is the one in force, if any.
+    /// Sources are asked when the episode's progress judge calls it finished, when it stalls,
+    /// and on a period.
     pub issued: Vec<Issued>,
-    /// The episode's progress judge says the command in force is finished (from the cameras
-    /// under `--progress vlm`). Sources are asked then, when it stalls, and on a period.
-    pub current_finished: bool,
     /// Camera images by name, for sources that look (the policy's image type).
     pub images: BTreeMap<String, Image>,
 }
@@ -60,6 +63,11 @@ impl PlanContext {
     /// The command in force.
     pub fn current(&self) -> Option<&str> {
         self.issued.last().map(|c| c.text.as_str())
+    }
+
+    /// The progress judge calls the command in force finished.
+    pub fn current_finished(&self) -> bool {
+        self.issued.last().is_some_and(|c| c.finished)
     }
 }
 
@@ -96,6 +104,32 @@ impl Grammar {
         }
         v
     }
+
+    /// What `command` does, by the object it names; `None` for text outside the grammar.
+    pub fn step<'c>(&self, command: &'c str) -> Option<Step<'c>> {
+        if command == vlm::text::DONE {
+            return Some(Step::Done);
+        }
+        if let Some(o) = command.strip_prefix(PICK) {
+            return self.objects.iter().any(|x| x == o).then_some(Step::Pick(o));
+        }
+        let rest = command.strip_prefix(PLACE)?;
+        self.objects.iter().find_map(|o| {
+            let d = rest.strip_prefix(o.as_str())?.strip_prefix(' ')?;
+            self.destinations
+                .iter()
+                .any(|x| x == d)
+                .then(|| Step::Place(&rest[..o.len()]))
+        })
+    }
+}
+
+/// A command of the [`Grammar`], by what it does and to which object.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Step<'a> {
+    Pick(&'a str),
+    Place(&'a str),
+    Done,
 }
 
 /// What a source answers.

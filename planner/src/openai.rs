@@ -60,11 +60,14 @@ impl Templates {
         } else {
             ctx.issued
                 .iter()
-                .map(|c| format!("{} ({:.0} s)", c.text, c.seconds))
+                .map(|c| {
+                    let finished = if c.finished { ", finished" } else { "" };
+                    format!("{} ({:.0} s{finished})", c.text, c.seconds)
+                })
                 .collect::<Vec<_>>()
                 .join("; ")
         };
-        let current = match (ctx.current(), ctx.current_finished) {
+        let current = match (ctx.current(), ctx.current_finished()) {
             (Some(c), false) => c.to_string(),
             _ => "none".into(),
         };
@@ -347,13 +350,14 @@ mod tests {
                 crate::Issued {
                     text: "pick up the red cup".into(),
                     seconds: 4.2,
+                    finished: true,
                 },
                 crate::Issued {
                     text: "put the red cup in the dish bin".into(),
                     seconds: 6.0,
+                    finished: true,
                 },
             ],
-            current_finished: true,
             images: [(
                 "base_0_rgb".to_string(),
                 low_level::Image::U8 {
@@ -367,7 +371,8 @@ mod tests {
         let m = Templates::default().user_message(&ctx);
         assert!(m.contains("Task: bus the table"));
         assert!(m.contains(
-            "Issued so far: pick up the red cup (4 s); put the red cup in the dish bin (6 s)"
+            "Issued so far: pick up the red cup (4 s, finished); put the red cup in the dish bin \
+             (6 s, finished)"
         ));
         assert!(m.contains("Current command: none"));
         assert!(m.contains("(base_0_rgb)"));

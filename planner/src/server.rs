@@ -42,32 +42,42 @@ fn bad(message: impl Into<String>) -> Response {
 #[derive(Debug, PartialEq)]
 pub struct PlannerQuery {
     pub task: String,
-    /// From the `Issued so far:` line (`COMMAND (N s); ...`; a command without a duration
-    /// ran 0 s).
+    /// From the `Issued so far:` line (`COMMAND (N s); ...`, `(N s, finished)` for one the
+    /// progress judge called finished; a command without a duration ran 0 s).
     pub issued: Vec<crate::Issued>,
     /// (camera or "" when unnamed, PNG bytes)
     pub images: Vec<(String, Vec<u8>)>,
 }
 
-/// `pick up the red cup (4 s)` as a command and its duration.
+/// `pick up the red cup (4 s)` or `(4 s, finished)` as a command, its duration and whether it
+/// was judged finished.
 fn issued_item(item: &str) -> Result<crate::Issued, String> {
     let Some((text, rest)) = item.rsplit_once(" (") else {
         return Ok(crate::Issued {
             text: item.to_string(),
             seconds: 0.0,
+            finished: false,
         });
     };
-    let seconds = rest
+    let (seconds, finished) = rest
         .strip_suffix(')')
-        .and_then(|r| r.trim().strip_suffix('s'))
-        .and_then(|n| n.trim().parse::<f64>().ok())
-        .filter(|s| s.is_finite() && *s >= 0.0)
+        .map(|r| match r.rsplit_once(',') {
+            Some((r, f)) if f.trim() == "finished" => (r, true),
+            _ => (r, false),
+        })
+        .and_then(|(r, f)| Some((r.trim().strip_suffix('s')?, f)))
+        .and_then(|(n, f)| Some((n.trim().parse::<f64>().ok()?, f)))
+        .filter(|(s, _)| s.is_finite() && *s >= 0.0)
         .ok_or_else(|| {
-            format!("`Issued so far:` item {item:?}: write a duration as `(N s)`, N seconds")
+            format!(
+                "`Issued so far:` item {item:?}: write a duration as `(N s)` or `(N s, finished)`, \
+                 N seconds"
+            )
         })?;
     Ok(crate::Issued {
         text: text.trim().to_string(),
         seconds,
+        finished,
     })
 }
 
@@ -331,7 +341,7 @@ mod tests {
         let body = json!({"model": "m", "messages": [
             {"role": "system", "content": "rules"},
             {"role": "user", "content": [
-                {"type": "text", "text": "Task: bus the table\nIssued so far: pick up the red cup (4 s); put the red cup in the dish bin (6.5 s)\nCurrent command: none\n"},
+                {"type": "text", "text": "Task: bus the table\nIssued so far: pick up the red cup (4 s, finished); put the red cup in the dish bin (6.5 s)\nCurrent command: none\n"},
                 {"type": "text", "text": "camera: base_0_rgb"},
                 {"type": "image_url", "image_url": {"url": "data:image/png;base64,AAAA"}},
             ]},
@@ -343,11 +353,13 @@ mod tests {
             vec![
                 crate::Issued {
                     text: "pick up the red cup".into(),
-                    seconds: 4.0
+                    seconds: 4.0,
+                    finished: true,
                 },
                 crate::Issued {
                     text: "put the red cup in the dish bin".into(),
-                    seconds: 6.5
+                    seconds: 6.5,
+                    finished: false,
                 }
             ]
         );
@@ -359,6 +371,7 @@ mod tests {
             json!({"messages": [{"role": "system", "content": "x"}]}),
             json!({"messages": [{"role": "user", "content": "no task here"}]}),
             json!({"messages": [{"role": "user", "content": "Task: x\nIssued so far: pick up the red cup (soon)"}]}),
+            json!({"messages": [{"role": "user", "content": "Task: x\nIssued so far: pick up the red cup (4 s, maybe)"}]}),
             json!({"messages": [{"role": "user", "content": [{"type": "image_url", "image_url": {"url": "http://x/y.png"}}]}]}),
             json!({"messages": [{"role": "user", "content": [{"type": "audio"}]}]}),
         ] {

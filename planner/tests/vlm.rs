@@ -177,7 +177,8 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
         ex.issued,
         vec![planner::Issued {
             text: "pick up the red cup".into(),
-            seconds: 0.2
+            seconds: 0.2,
+            finished: true,
         }]
     );
     assert_eq!(data.train[5].issued.len(), 2, "the one in force, so far");
@@ -237,6 +238,7 @@ fn training_lowers_the_loss_resumes_exactly_and_plans() {
         issued.push(planner::Issued {
             text: text.to_string(),
             seconds: 0.2,
+            finished: true,
         });
     }
     let images = camera(SEGMENTS[2].1);
@@ -369,6 +371,7 @@ fn mixture_fixture(dir: &Path, name: &str) -> PathBuf {
             issued: vec![planner::Issued {
                 text: SEGMENTS[(i + 2) % 3].0.into(),
                 seconds: 1.0,
+                finished: i % 2 == 0,
             }],
             decision: i % 2 == 0,
             last: None,

@@ -49,6 +49,17 @@ fn the_grammar_is_the_worlds_every_command_and_the_decoder_answers_nothing_else(
         .map(|c| c.to_string())
         .collect();
     assert_eq!(grammar_commands(), world);
+    // The planner reads each of the world's commands as the step the world means by it.
+    let g = grammar();
+    for c in sim::Command::grammar() {
+        let text = c.to_string();
+        let step = g.step(&text);
+        let want = match &c {
+            sim::Command::Pick { object } => planner::Step::Pick(object),
+            sim::Command::Place { object, .. } => planner::Step::Place(object),
+        };
+        assert_eq!(step, Some(want), "{c}");
+    }
     // Every command (and done) is spelled by the shipped planner's tokenizer, no word unknown,
     // and reads back as itself: the constrained decoder can produce each one.
     let planner = VlmPlanner::load(&shipped()).unwrap();
@@ -85,6 +96,7 @@ fn the_grammar_is_the_worlds_every_command_and_the_decoder_answers_nothing_else(
         let issued = vec![planner::Issued {
             text: "pick up the cyan apple".into(),
             seconds: seed as f64 * 7.0,
+            finished: seed % 3 == 0,
         }];
         let got = planner
             .next_command(world.prompt(), &issued, &images)
@@ -439,8 +451,8 @@ fn reader_saying(dir: &Path, names: &[&str], class: usize) -> planner::vlm::Scen
 
 /// With a scene reader, the planner's picks name only what the reader reads in the camera,
 /// whatever its decoder would prefer; reading nothing, it does not pick; a pick the history
-/// shows given up is not made again. A head that names every object, put away or not, is
-/// refused as a reader.
+/// shows given up is not made again, and one it shows finished is followed by a place of its
+/// object. A head that names every object, put away or not, is refused as a reader.
 #[test]
 fn a_scene_reader_holds_the_planners_picks_to_what_it_reads() {
     let (meta, images) = fixture_frame();
@@ -471,14 +483,23 @@ fn a_scene_reader_holds_the_planners_picks_to_what_it_reads() {
     assert_eq!(ask(1, &[]), format!("{}{other}", planner::PICK));
     assert!(!ask(0, &[]).starts_with(planner::PICK));
     // A pick in force past the time any pick took is given up: its object is not named again.
-    let stuck = |seconds: f64| {
+    let issued = |seconds: f64, finished: bool| {
         vec![planner::Issued {
             text: oracle.to_string(),
             seconds,
+            finished,
         }]
     };
-    assert_ne!(ask(2, &stuck(planner::vlm::PICK_GIVEN_UP_S)), oracle);
-    assert_ne!(ask(2, &stuck(40.0)), oracle);
+    assert_ne!(ask(2, &issued(planner::vlm::GIVEN_UP_S, false)), oracle);
+    assert_ne!(ask(2, &issued(40.0, false)), oracle);
+    // Finished, it is held: the object is put somewhere, whatever the reader reads.
+    for class in [0, 1, 2] {
+        let next = ask(class, &issued(3.0, true));
+        assert!(
+            next.starts_with(&format!("{}{object} ", planner::PLACE)),
+            "{next:?} after a finished {oracle:?}"
+        );
+    }
 
     let all = tmp.path().join("every-object");
     reader_saying(&all, &[object], 1);

@@ -93,7 +93,7 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
         run_episode(&mut world, &order, |w, cmd, action| -> anyhow::Result<()> {
             let cmd = cmd.to_string();
             if issued.last().map(|c| c.0.as_str()) != Some(cmd.as_str()) {
-                let before = issued_at(&issued, w.tick());
+                let before = issued_at(&issued, w.tick(), true);
                 record(
                     &mut writer,
                     &mut facts,
@@ -107,7 +107,7 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
                 issued.push((cmd.clone(), w.tick()));
             }
             if w.tick() == due {
-                let now = issued_at(&issued, w.tick());
+                let now = issued_at(&issued, w.tick(), false);
                 record(&mut writer, &mut facts, w, &view, &now, false, cmd, action)?;
                 due += rng.gen_range(1..=2 * a.every - 1);
             }
@@ -115,7 +115,7 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
         })?;
         // The end of the episode: everything put away (or not), and the last command done.
         let hold = world.commanded();
-        let all = issued_at(&issued, world.tick());
+        let all = issued_at(&issued, world.tick(), true);
         let cmd = issued.last().map(|c| c.0.clone()).unwrap_or_default();
         record(
             &mut writer,
@@ -146,8 +146,9 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// The issued commands with how long each ran up to `tick`.
-fn issued_at(issued: &[(String, u64)], tick: u64) -> Vec<planner::Issued> {
+/// The issued commands with how long each ran up to `tick`: the expert finishes each before the
+/// next, and the last one as well when `last_finished`.
+fn issued_at(issued: &[(String, u64)], tick: u64, last_finished: bool) -> Vec<planner::Issued> {
     issued
         .iter()
         .enumerate()
@@ -156,6 +157,7 @@ fn issued_at(issued: &[(String, u64)], tick: u64) -> Vec<planner::Issued> {
             planner::Issued {
                 text: text.clone(),
                 seconds: end.saturating_sub(*start) as f64 / sim::CONTROL_HZ,
+                finished: k + 1 < issued.len() || last_finished,
             }
         })
         .collect()

@@ -45,7 +45,8 @@ fn episode_examples(ds: &LeRobotDataset, d: usize, from: usize, to: usize) -> Ve
     let mut out = Vec::with_capacity(to - from + 1);
     // (command, its first frame)
     let mut segments: Vec<(String, usize)> = Vec::new();
-    let issued_until = |segments: &[(String, usize)], i: usize| -> Vec<Issued> {
+    // Every segment of a demonstration finished; the last one only at a decision frame.
+    let issued_until = |segments: &[(String, usize)], i: usize, decision: bool| -> Vec<Issued> {
         segments
             .iter()
             .enumerate()
@@ -54,6 +55,7 @@ fn episode_examples(ds: &LeRobotDataset, d: usize, from: usize, to: usize) -> Ve
                 Issued {
                     text: text.clone(),
                     seconds: (end - start) as f64 / fps,
+                    finished: k + 1 < segments.len() || decision,
                 }
             })
             .collect()
@@ -66,7 +68,7 @@ fn episode_examples(ds: &LeRobotDataset, d: usize, from: usize, to: usize) -> Ve
                 dataset: d,
                 frame: i,
                 task: ds.task(i).to_string(),
-                issued: issued_until(&segments, i),
+                issued: issued_until(&segments, i, true),
                 target: a.clone(),
                 decision: true,
             });
@@ -76,7 +78,7 @@ fn episode_examples(ds: &LeRobotDataset, d: usize, from: usize, to: usize) -> Ve
                 dataset: d,
                 frame: i,
                 task: ds.task(i).to_string(),
-                issued: issued_until(&segments, i),
+                issued: issued_until(&segments, i, false),
                 target: a,
                 decision: false,
             });
@@ -87,7 +89,7 @@ fn episode_examples(ds: &LeRobotDataset, d: usize, from: usize, to: usize) -> Ve
             dataset: d,
             frame: to - 1,
             task: ds.task(to - 1).to_string(),
-            issued: issued_until(&segments, to),
+            issued: issued_until(&segments, to, true),
             target: DONE.to_string(),
             decision: true,
         });

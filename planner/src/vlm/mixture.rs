@@ -902,6 +902,7 @@ mod tests {
             issued: vec![crate::Issued {
                 text: "pick up the blue cup".into(),
                 seconds: 3.2,
+                finished: true,
             }],
             decision: true,
             last: None,

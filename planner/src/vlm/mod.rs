@@ -9,6 +9,7 @@
 //! - [`model`]: the network, its loss and greedy decoding with a KV cache;
 //! - [`text`]: the prompt and the token layout;
 //! - [`patch_names`]: each patch named by the object in it, a probe of what the tower resolves;
+//! - [`history`]: what the commands it issued say is held, put away or given up;
 //! - [`progress`]: a command judged finished from the cameras, by the mixture's questions;
 //! - [`scene_reader`]: what a camera shows still to put away, patch by patch, which the
 //!   planner's picks are held to when its checkpoint has one;
@@ -22,6 +23,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod data;
 pub mod grounding;
+pub mod history;
 pub mod locations;
 pub mod mixture;
 pub mod model;
@@ -38,20 +40,15 @@ use candle_core::Tensor;
 use low_level::transforms::preprocess::{image_to_model, missing_image, Image};
 
 pub use config::VlmConfig;
+pub use history::{History, GIVEN_UP_S};
 pub use model::Vlm;
-pub use scene_reader::SceneReader;
+pub use scene_reader::{SceneReader, SceneReading};
 pub use text::PlannerTokenizer;
 
-use crate::{CommandSource, PlanContext, Proposal, PICK};
+use crate::{CommandSource, Grammar, PlanContext, Proposal};
 
 /// The folder in a planner checkpoint that holds its scene reader, when it has one.
 pub const SCENE_READER: &str = "scene_reader";
-
-/// A pick in force this long has failed: every pick of the training mixtures took 2.35 to 9.75
-/// s (median 2.7 s), and an episode asks again once a command has stalled for 10 s. A
-/// planner that decides the same from the same frames would otherwise name the object it
-/// cannot find for the rest of the episode; it names another, or none.
-pub const PICK_GIVEN_UP_S: f64 = 10.0;
 
 #[derive(Debug, thiserror::Error)]
 pub enum VlmError {
@@ -71,13 +68,17 @@ pub enum VlmError {
 
 pub type Result<T> = std::result::Result<T, VlmError>;
 
+/// An answer the planner may give, as text and as tokens ending in `<eos>`: a command of the
+/// grammar, or `done`.
+type Answer = (String, Vec<u32>);
+
 /// The trained VLM as a command source.
 pub struct VlmPlanner {
     model: Vlm,
     tok: PlannerTokenizer,
     label: String,
-    /// What answers may be, as text and tokens: the world's command grammar and `done`.
-    grammar: Option<Vec<(String, Vec<u32>)>>,
+    /// The world's command grammar, and what answers may be in it.
+    grammar: Option<(Grammar, Vec<Answer>)>,
     /// When set, a pick may name only what it reads in the scene.
     reader: Option<SceneReader>,
 }
@@ -147,11 +148,11 @@ impl VlmPlanner {
     /// Holds the planner's answers to the world's whole command grammar and `done`: the
     /// world's commands, never a scene's; which of them a scene can carry out is for the
     /// planner to see.
-    pub fn with_grammar(mut self, grammar: &crate::Grammar) -> Result<VlmPlanner> {
+    pub fn with_grammar(mut self, grammar: &Grammar) -> Result<VlmPlanner> {
         let mut answers = grammar.commands();
         answers.push(text::DONE.to_string());
         let ids = self.tok.answers(&answers)?;
-        self.grammar = Some(answers.into_iter().zip(ids).collect());
+        self.grammar = Some((grammar.clone(), answers.into_iter().zip(ids).collect()));
         Ok(self)
     }
 
@@ -202,37 +203,33 @@ impl VlmPlanner {
     }
 
     /// The next command (or [`text::DONE`]) for a task, the commands issued so far and the
-    /// camera images by name, held to the grammar when one is set (else free), and its picks to
-    /// the objects the scene reader reads, when there is one, that the history does not show
-    /// given up ([`PICK_GIVEN_UP_S`]).
+    /// camera images by name, held to the grammar when one is set (else free), and within it
+    /// to what the planner's own [`History`] and its scene reader's reading, when it has one,
+    /// leave open ([`History::allows`]).
     pub fn next_command(
         &self,
         task: &str,
         issued: &[crate::Issued],
         images: &BTreeMap<String, Image>,
     ) -> Result<String> {
-        let Some(grammar) = &self.grammar else {
+        let Some((grammar, answers)) = &self.grammar else {
             return self.ask(&text::prompt(task, issued), images, None);
         };
-        let seen = match &self.reader {
-            Some(r) => Some(r.seen(images)?),
+        let reading = match &self.reader {
+            Some(r) => Some(r.read(images)?),
             None => None,
         };
-        let given_up: Vec<&str> = issued
+        let history = History::read(issued, grammar);
+        let open: Vec<Vec<u32>> = answers
             .iter()
-            .filter(|c| c.seconds >= PICK_GIVEN_UP_S)
-            .filter_map(|c| c.text.strip_prefix(PICK))
-            .collect();
-        let answers: Vec<Vec<u32>> = grammar
-            .iter()
-            .filter(|(cmd, _)| match (cmd.strip_prefix(PICK), &seen) {
-                (Some(object), _) if given_up.contains(&object) => false,
-                (Some(object), Some(seen)) => seen.iter().any(|s| s == object),
-                _ => true,
+            .filter(|(cmd, _)| {
+                grammar
+                    .step(cmd)
+                    .is_some_and(|step| history.allows(step, reading.as_ref()))
             })
             .map(|(_, ids)| ids.clone())
             .collect();
-        self.ask(&text::prompt(task, issued), images, Some(&answers))
+        self.ask(&text::prompt(task, issued), images, Some(&open))
     }
 
     /// [`next_command`](Self::next_command) by free greedy decoding.

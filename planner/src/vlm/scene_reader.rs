@@ -184,11 +184,32 @@ impl SceneReader {
 
     /// The names read as still to put away, most present first.
     pub fn seen(&self, images: &BTreeMap<String, Image>) -> Result<Vec<String>> {
-        Ok(self
-            .presence(images)?
-            .into_iter()
-            .take_while(|(_, p)| *p >= self.seen)
-            .map(|(n, _)| n)
-            .collect())
+        Ok(self.read(images)?.seen)
     }
+
+    /// What it reads in the images, at its threshold and at [`SEEN`].
+    pub fn read(&self, images: &BTreeMap<String, Image>) -> Result<SceneReading> {
+        let presence = self.presence(images)?;
+        let names = |t: f32| -> Vec<String> {
+            presence
+                .iter()
+                .take_while(|(_, p)| *p >= t)
+                .map(|(n, _)| n.clone())
+                .collect()
+        };
+        Ok(SceneReading {
+            seen: names(self.seen),
+            sure: names(self.seen.max(SEEN)),
+        })
+    }
+}
+
+/// What a scene reader reads still to put away in one frame, most present first.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct SceneReading {
+    /// Read at the reader's threshold.
+    pub seen: Vec<String>,
+    /// Read at [`SEEN`] or more (or the reader's threshold, when higher): enough to overturn
+    /// what the planner's history says of an object.
+    pub sure: Vec<String>,
 }

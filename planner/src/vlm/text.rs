@@ -248,6 +248,7 @@ mod tests {
                 .map(|i| Issued {
                     text: format!("pick up the red cup{i}"),
                     seconds: 2.4 + i as f64 * 20.0,
+                    finished: true,
                 })
                 .collect()
         };
@@ -268,6 +269,7 @@ mod tests {
             Issued {
                 text: "put the yellow cereal box to the right of the mat".into(),
                 seconds: 99.0,
+                finished: false,
             };
             6
         ];

@@ -1,0 +1,68 @@
+//! What the planner's own history says, and which answers it leaves open. The planner is shown
+//! the commands it issued, how long each ran and whether the episode's progress judge called it
+//! finished (from the cameras under `--progress vlm`).
+
+use super::scene_reader::SceneReading;
+use crate::{Grammar, Issued, Step};
+
+/// A command in force this long has failed: every pick of the training mixtures took 2.35 to
+/// 9.75 s (median 2.7 s), and an episode asks again once a command has stalled for 10 s. A
+/// planner that decides the same from the same frames would otherwise name the object it
+/// cannot find for the rest of the episode; it names another, or none.
+pub const GIVEN_UP_S: f64 = 10.0;
+
+/// The objects the planner's commands picked, gave up and put away.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct History<'a> {
+    /// Picks that ran [`GIVEN_UP_S`] or longer unfinished.
+    pub given_up: Vec<&'a str>,
+    /// Objects a place command finished with: they are where they go, so picking one again
+    /// would take it back out (a reader still sees an object in a bin or beside a mat).
+    pub put_away: Vec<&'a str>,
+    /// The object of the last command when it is a pick judged finished: the next command
+    /// places it.
+    pub holding: Option<&'a str>,
+}
+
+impl<'a> History<'a> {
+    pub fn read(issued: &'a [Issued], grammar: &Grammar) -> History<'a> {
+        let mut h = History::default();
+        for c in issued {
+            match grammar.step(&c.text) {
+                Some(Step::Pick(o)) if !c.finished && c.seconds >= GIVEN_UP_S => h.given_up.push(o),
+                Some(Step::Place(o)) if c.finished => h.put_away.push(o),
+                _ => {}
+            }
+        }
+        h.holding = issued.last().and_then(|c| match grammar.step(&c.text) {
+            Some(Step::Pick(o)) if c.finished => Some(o),
+            _ => None,
+        });
+        h
+    }
+
+    /// Whether `step` may come next: after a finished pick, a place of that object; else a pick
+    /// of an object neither given up nor put away, or `done`, or a place (a place judged
+    /// finished too early is given again, and the expert picks an object it does not hold
+    /// first). With a scene `reading`, picks name what it reads (an object put away only when
+    /// read [`sure`](SceneReading::sure): a reader still half-sees one in a bin), and the task is
+    /// not done while a pick is open.
+    pub fn allows(&self, step: Step, reading: Option<&SceneReading>) -> bool {
+        let open = |o: &str| {
+            let read = |names: &[String]| names.iter().any(|x| x == o);
+            !self.given_up.contains(&o)
+                && match reading {
+                    None => !self.put_away.contains(&o),
+                    Some(r) if self.put_away.contains(&o) => read(&r.sure),
+                    Some(r) => read(&r.seen),
+                }
+        };
+        match (step, self.holding) {
+            (Step::Place(o), Some(held)) => o == held,
+            (_, Some(_)) => false,
+            (Step::Place(_), None) => true,
+            (Step::Pick(o), None) => open(o),
+            (Step::Done, None) => reading.is_none_or(|r| !r.seen.iter().any(|o| open(o))),
+        }
+    }
+}
