@@ -34,6 +34,6 @@ pub mod video;
 pub use error::{Error, Result};
 pub use model::config::{GemmaConfig, Pi0Config, VisionConfig, WeightDtype};
 pub use model::{ModelInputs, Pi0Model};
-pub use policy::{ActionChunk, ChunkPolicy, Observation, Policy};
+pub use policy::{ActionChunk, ChunkPolicy, Observation, Policy, SeededPolicy};
 pub use transforms::normalize::{NormMode, NormStats};
 pub use transforms::preprocess::Image;

@@ -14,7 +14,7 @@ fn main() -> anyhow::Result<()> {
         anyhow::bail!("usage: trace_pick POLICY TASK SEED CHUNKS");
     }
     let spec: PolicySpec = a[0].parse().map_err(anyhow::Error::msg)?;
-    let mut policy = spec.low_level(&Models::new())?;
+    let mut policy = spec.low_level(&Models::new(), 0)?;
     let mut world = sim::World::new(&a[1], a[2].parse()?)?;
     let chunks: usize = a[3].parse()?;
     let cmd = world

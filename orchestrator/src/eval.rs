@@ -201,7 +201,7 @@ pub fn run(spec: &EvalSpec, tick: impl Fn(usize, usize) + Sync) -> anyhow::Resul
     // policy or planner that cannot load fails the command up front rather than after hours of
     // episodes whose results would then be lost.
     let models = Models::new();
-    drop(policy.low_level(&models)?);
+    drop(policy.low_level(&models, 0)?);
     let sources = spec
         .conditions
         .iter()
@@ -494,7 +494,7 @@ fn one(
     let stop = episode::stop_flag();
     let mut keep = KeepLast::default();
     let report: anyhow::Result<EpisodeReport> = (|| {
-        let mut policy = policy.low_level(models)?;
+        let mut policy = policy.low_level(models, seed)?;
         let mut source = condition.source(None, planner, models)?;
         episode::run_observed(&cfg, &mut policy, &mut source, &stop, Keeping(&mut keep))
     })();

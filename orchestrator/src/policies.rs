@@ -348,12 +348,17 @@ impl std::fmt::Display for PolicySpec {
 
 impl PolicySpec {
     /// A fresh low level for one episode: checkpoints come from `models`, loaded once and
-    /// shared; a server gets a connection of its own.
-    pub fn low_level(&self, models: &crate::models::Models) -> anyhow::Result<LowLevel> {
+    /// shared, and draw their flow noise from `noise_seed` (the episode's layout seed, so that
+    /// an evaluation repeats); a server gets a connection of its own, and draws its own.
+    pub fn low_level(
+        &self,
+        models: &crate::models::Models,
+        noise_seed: u64,
+    ) -> anyhow::Result<LowLevel> {
         Ok(match self {
             PolicySpec::Expert => LowLevel::expert(),
             PolicySpec::Checkpoint(dir) => {
-                let policy = models.policy(dir)?;
+                let policy = low_level::SeededPolicy::new(models.policy(dir)?, noise_seed);
                 LowLevel::Learned(Pi0Policy::new(Box::new(policy), self.to_string()))
             }
             PolicySpec::Server(url) => LowLevel::Learned(Pi0Policy::connect(url)?),

@@ -164,7 +164,7 @@ fn episodes_of_one_checkpoint_share_one_load() {
         .unwrap();
     let models = Models::new();
     for seed in 0..3 {
-        let mut policy = spec.low_level(&models).unwrap();
+        let mut policy = spec.low_level(&models, seed).unwrap();
         let mut cfg = EpisodeConfig::new("bussing", Condition::Human, seed);
         cfg.max_steps = 16;
         let r = episode::run(
@@ -179,6 +179,30 @@ fn episodes_of_one_checkpoint_share_one_load() {
         assert_eq!(r.policy, spec.to_string());
     }
     assert_eq!(models.loads(), 1);
+}
+
+/// A checkpoint's flow noise comes from the episode's seed: the same seed gives the same chunks
+/// call after call, another seed others, so a closed-loop evaluation repeats.
+#[test]
+fn a_seeded_policy_repeats_its_chunks() {
+    let dir = tempfile::tempdir().unwrap();
+    tiny_checkpoint(dir.path());
+    let policy = std::sync::Arc::new(Policy::load(&dir.path().join("ckpt"), &Device::Cpu).unwrap());
+    let obs = low_level::Observation {
+        images: Default::default(),
+        state: vec![0.1; policy.model.cfg.state_dim],
+        prompt: "pick up the red cup".into(),
+    };
+    let chunks = |seed: u64| -> Vec<low_level::ActionChunk> {
+        let mut p = low_level::SeededPolicy::new(policy.clone(), seed);
+        (0..3)
+            .map(|_| low_level::ChunkPolicy::infer_chunk(&mut p, &obs).unwrap())
+            .collect()
+    };
+    let a = chunks(7);
+    assert_eq!(a, chunks(7));
+    assert_ne!(a[0], a[1], "each chunk draws fresh noise");
+    assert_ne!(a, chunks(8));
 }
 
 #[test]
@@ -201,7 +225,7 @@ fn an_episode_runs_on_a_policy_server_by_configuration() {
 
     // The same spec string a run, the API or an eval takes.
     let spec: PolicySpec = format!("ws://{addr}").parse().unwrap();
-    let mut policy = spec.low_level(&Models::new()).unwrap();
+    let mut policy = spec.low_level(&Models::new(), 0).unwrap();
     assert_eq!(
         policy.image_size(),
         32,
@@ -222,7 +246,7 @@ fn an_episode_runs_on_a_policy_server_by_configuration() {
     assert_eq!(chunks, 3);
     assert!(report.policy.starts_with("ws://"));
     let spec: PolicySpec = "ws://127.0.0.1:1".parse().unwrap();
-    let err = spec.low_level(&Models::new()).err().unwrap();
+    let err = spec.low_level(&Models::new(), 0).err().unwrap();
     assert!(
         err.to_string().contains("connecting to ws://127.0.0.1:1"),
         "{err}"

@@ -237,13 +237,17 @@ pub fn sample_noise(
     rng: &mut impl Rng,
     dev: &candle_core::Device,
 ) -> Result<Tensor> {
-    let n = b * cfg.chunk_size * cfg.max_action_dim;
-    let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(rng)).collect();
     Ok(Tensor::from_vec(
-        v,
+        noise_values(cfg, b, rng),
         (b, cfg.chunk_size, cfg.max_action_dim),
         dev,
     )?)
+}
+
+/// [`sample_noise`]'s values, row-major.
+pub fn noise_values(cfg: &Pi0Config, b: usize, rng: &mut impl Rng) -> Vec<f32> {
+    let n = b * cfg.chunk_size * cfg.max_action_dim;
+    (0..n).map(|_| StandardNormal.sample(rng)).collect()
 }
 
 #[cfg(test)]

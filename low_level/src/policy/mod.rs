@@ -145,6 +145,37 @@ impl ChunkPolicy for std::sync::Arc<Policy> {
     }
 }
 
+/// A shared policy that draws each chunk's flow noise from a generator of its own, seeded: an
+/// episode run again with the same seed gets the same chunks, so closed-loop evaluations
+/// repeat.
+pub struct SeededPolicy {
+    policy: std::sync::Arc<Policy>,
+    rng: rand_chacha::ChaCha8Rng,
+}
+
+impl SeededPolicy {
+    pub fn new(policy: std::sync::Arc<Policy>, seed: u64) -> SeededPolicy {
+        use rand::SeedableRng;
+        SeededPolicy {
+            policy,
+            rng: rand_chacha::ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+}
+
+impl ChunkPolicy for SeededPolicy {
+    fn infer_chunk(&mut self, obs: &Observation) -> Result<ActionChunk> {
+        let noise = flow::noise_values(&self.policy.model.cfg, 1, &mut self.rng);
+        self.policy.infer(obs, Some(&noise))
+    }
+    fn image_size(&self) -> Option<usize> {
+        Some(self.policy.model.cfg.image_size)
+    }
+    fn cameras(&self) -> Option<Vec<String>> {
+        Some(self.policy.model.cfg.cameras.clone())
+    }
+}
+
 pub struct Policy {
     pub model: Pi0Model,
     pub norm_stats: Option<NormStats>,

@@ -180,7 +180,7 @@ fn episode_start(a: EpisodeStartBenchArgs) -> anyhow::Result<ExitCode> {
     let mut starts = Vec::new();
     for seed in 0..a.episodes {
         let t0 = std::time::Instant::now();
-        let policy = spec.low_level(&models)?;
+        let policy = spec.low_level(&models, seed)?;
         let mut world = sim::World::new(&a.task, seed)?;
         let s = policy.image_size();
         world.observe(s, s)?;

@@ -355,7 +355,7 @@ fn roll_out(
             s.spawn(|| loop {
                 let i = next.fetch_add(1, Ordering::Relaxed);
                 let Some(w) = work.get(i) else { break };
-                let r = match spec.low_level(&models) {
+                let r = match spec.low_level(&models, w.seed) {
                     Ok(LowLevel::Learned(mut p)) => dagger::rollout(&mut p, w),
                     Ok(LowLevel::Privileged(_)) => Err(anyhow::anyhow!("not a π0 policy")),
                     Err(e) => Err(e),

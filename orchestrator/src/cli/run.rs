@@ -103,7 +103,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
     let mut cfg = EpisodeConfig::new(task.name(), a.condition, a.seed);
     a.low_level.configure(&mut cfg)?;
     let models = Models::new();
-    let mut policy = a.low_level.policy()?.low_level(&models)?;
+    let mut policy = a.low_level.policy()?.low_level(&models, a.seed)?;
     // Automated runs: the oracle plays the expert human.
     let planner = a.low_level.planner_for(a.condition)?;
     let mut source = a.condition.source(None, &planner, &models)?;

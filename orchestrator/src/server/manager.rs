@@ -529,7 +529,7 @@ impl Manager {
         let sim_live = live.clone();
         let models = self.models.clone();
         let report = tokio::task::spawn_blocking(move || {
-            let mut policy = sub.policy.low_level(&models)?;
+            let mut policy = sub.policy.low_level(&models, sub.config.seed)?;
             let planner = sub.planner.unwrap_or(PlannerSpec::Oracle);
             let mut source =
                 sub.config
