@@ -143,6 +143,18 @@ fn with_a_reader_picks_name_what_it_reads_and_the_task_is_not_done_while_one_is_
     let gave_up = [issued("pick up the blue cup", 16.0, false)];
     assert!(open(&gave_up, Some(&r)).contains(&"done".to_string()));
     assert!(open(&[], Some(&reading(&[], &[]))).contains(&"done".to_string()));
+    // While the reader is sure of an open object, picks name what it is sure of.
+    let picks = |issued: &[Issued], r: &SceneReading| -> Vec<String> {
+        open(issued, Some(r))
+            .into_iter()
+            .filter(|c| c.starts_with(planner::PICK))
+            .collect()
+    };
+    let both = reading(&["blue cup", "red cup"], &["blue cup"]);
+    assert_eq!(picks(&[], &both), ["pick up the blue cup"]);
+    assert!(!open(&[], Some(&both)).contains(&"done".to_string()));
+    // Once that one is given up, what is merely seen is open.
+    assert_eq!(picks(&gave_up, &both), ["pick up the red cup"]);
     // Without a reader every pick is open, and done.
     let o = open(&[], None);
     assert!(o.contains(&"pick up the red cereal box".to_string()));

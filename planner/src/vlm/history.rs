@@ -44,25 +44,32 @@ impl<'a> History<'a> {
     /// Whether `step` may come next: after a finished pick, a place of that object; else a pick
     /// of an object neither given up nor put away, or `done`, or a place (a place judged
     /// finished too early is given again, and the expert picks an object it does not hold
-    /// first). With a scene `reading`, picks name what it reads (an object put away only when
-    /// read [`sure`](SceneReading::sure): a reader still half-sees one in a bin), and the task is
-    /// not done while a pick is open.
+    /// first). With a scene `reading`, picks name what it reads, and what it is
+    /// [`sure`](SceneReading::sure) of while it is sure of one; an object put away only when sure
+    /// (a reader still half-sees one in a bin); and the task is not done while a pick is open.
     pub fn allows(&self, step: Step, reading: Option<&SceneReading>) -> bool {
-        let open = |o: &str| {
-            let read = |names: &[String]| names.iter().any(|x| x == o);
-            !self.given_up.contains(&o)
-                && match reading {
-                    None => !self.put_away.contains(&o),
-                    Some(r) if self.put_away.contains(&o) => read(&r.sure),
-                    Some(r) => read(&r.seen),
-                }
+        let Some(r) = reading else {
+            let open = |o: &str| !self.given_up.contains(&o) && !self.put_away.contains(&o);
+            return match (step, self.holding) {
+                (Step::Place(o), Some(held)) => o == held,
+                (_, Some(_)) => false,
+                (Step::Pick(o), None) => open(o),
+                (Step::Place(_) | Step::Done, None) => true,
+            };
         };
+        let has = |names: &[String], o: &str| names.iter().any(|x| x == o);
+        let open = |o: &str| {
+            !self.given_up.contains(&o)
+                && has(&r.seen, o)
+                && (!self.put_away.contains(&o) || has(&r.sure, o))
+        };
+        let sure_open = r.sure.iter().any(|o| open(o));
         match (step, self.holding) {
             (Step::Place(o), Some(held)) => o == held,
             (_, Some(_)) => false,
             (Step::Place(_), None) => true,
-            (Step::Pick(o), None) => open(o),
-            (Step::Done, None) => reading.is_none_or(|r| !r.seen.iter().any(|o| open(o))),
+            (Step::Pick(o), None) => open(o) && (!sure_open || has(&r.sure, o)),
+            (Step::Done, None) => !r.seen.iter().any(|o| open(o)),
         }
     }
 }
