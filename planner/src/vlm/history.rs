@@ -5,9 +5,9 @@
 use super::scene_reader::SceneReading;
 use crate::{Grammar, Issued, Step};
 
-/// A command in force this long has failed: every pick of the training mixtures took 2.35 to
-/// 9.75 s (median 2.7 s), and an episode asks again once a command has stalled for 10 s. A
-/// planner that decides the same from the same frames would otherwise name the object it
+/// A pick in force this long, unfinished, has failed: every pick of the training mixtures took
+/// 2.35 to 9.75 s (median 2.7 s), and an episode asks again once a command has stalled for 10
+/// s. A planner that decides the same from the same frames would otherwise name the object it
 /// cannot find for the rest of the episode; it names another, or none.
 pub const GIVEN_UP_S: f64 = 10.0;
 

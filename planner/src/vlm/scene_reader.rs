@@ -3,7 +3,7 @@
 //! (`pi0 probe-vision --to-put-away --save DIR` trains and writes one). A name is read as in
 //! the scene where one of its patches gives it the reader's threshold or more ([`SEEN`]
 //! unless its `reader.json` says otherwise: a higher one reads fewer objects that are not
-//! there, and misses more that are).
+//! there, and misses more that are), and read surely at [`SEEN`] or more.
 //!
 //! The planner's decoder, trained on one answer token per question, learns to read object
 //! names from image tokens far more slowly than a head trained on every patch of every frame
@@ -180,11 +180,6 @@ impl SceneReader {
         let mut out: Vec<(String, f32)> = self.names.names.iter().cloned().zip(row).collect();
         out.sort_by(|a, b| b.1.total_cmp(&a.1));
         Ok(out)
-    }
-
-    /// The names read as still to put away, most present first.
-    pub fn seen(&self, images: &BTreeMap<String, Image>) -> Result<Vec<String>> {
-        Ok(self.read(images)?.seen)
     }
 
     /// What it reads in the images, at its threshold and at [`SEEN`].
