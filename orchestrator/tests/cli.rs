@@ -710,6 +710,27 @@ fn the_planner_goes_from_the_mixture_to_an_hl_run_judged_from_the_cameras() {
         .filter(|l| l.contains("\"decision\":true"))
         .count();
     assert!(decisions >= 3 * 4, "{decisions} decision frames");
+    // Each frame's commands say whether they ended done: the one in force between decisions is
+    // not yet; by a decision, the expert has finished what it was given (all but rare misses).
+    let (mut ended, mut done) = (0, 0);
+    for line in facts.lines() {
+        let f: serde_json::Value = serde_json::from_str(line).unwrap();
+        let issued = f["issued"].as_array().unwrap();
+        let decision = f["decision"].as_bool().unwrap();
+        for (k, c) in issued.iter().enumerate() {
+            let finished = c["finished"].as_bool().unwrap();
+            if !decision && k + 1 == issued.len() {
+                assert!(!finished, "{line}");
+            } else {
+                ended += 1;
+                done += finished as usize;
+            }
+        }
+    }
+    assert!(
+        ended > 0 && done * 10 >= ended * 9,
+        "{done} of {ended} ended done"
+    );
     ok(pi0(&[
         "pretrain-vlm",
         "--data",

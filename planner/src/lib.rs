@@ -37,8 +37,9 @@ pub type Result<T> = std::result::Result<T, Error>;
 pub struct Issued {
     pub text: String,
     pub seconds: f64,
-    /// The episode's progress judge called it finished (from the cameras under `--progress
-    /// vlm`); `false` for one that stalled, was replaced, or is still in force unjudged.
+    /// The episode called it finished: its progress judge (from the cameras under `--progress
+    /// vlm`), or the low level reporting it done; `false` for one that stalled, was replaced,
+    /// or is still in force unjudged.
     #[serde(default)]
     pub finished: bool,
 }
@@ -52,8 +53,8 @@ pub struct PlanContext {
     /// The whole-task prompt ("bus the table").
     pub task_prompt: String,
     /// The commands issued so far, oldest first; the last is the one in force, if any.
-    /// Sources are asked when the episode's progress judge calls it finished, when it stalls,
-    /// and on a period.
+    /// Sources are asked when the command in force is called finished, when it stalls, and on
+    /// a period.
     pub issued: Vec<Issued>,
     /// Camera images by name, for sources that look (the policy's image type).
     pub images: BTreeMap<String, Image>,

@@ -62,7 +62,7 @@ impl Templates {
                 .iter()
                 .map(|c| {
                     let finished = if c.finished { ", finished" } else { "" };
-                    format!("{} ({:.0} s{finished})", c.text, c.seconds)
+                    format!("{} ({:.1} s{finished})", c.text, c.seconds)
                 })
                 .collect::<Vec<_>>()
                 .join("; ")
@@ -371,8 +371,8 @@ mod tests {
         let m = Templates::default().user_message(&ctx);
         assert!(m.contains("Task: bus the table"));
         assert!(m.contains(
-            "Issued so far: pick up the red cup (4 s, finished); put the red cup in the dish bin \
-             (6 s, finished)"
+            "Issued so far: pick up the red cup (4.2 s, finished); put the red cup in the dish \
+             bin (6.0 s, finished)"
         ));
         assert!(m.contains("Current command: none"));
         assert!(m.contains("(base_0_rgb)"));

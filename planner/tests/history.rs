@@ -79,6 +79,29 @@ fn after_a_finished_pick_only_a_place_of_its_object_is_open() {
         open(&after, Some(&reading(&["blue cup"], &["blue cup"]))),
         open(&after, None)
     );
+    // Still held while a place of it is going when the re-plan period asks; not once that
+    // place has run past the time any command took, nor after a place of another object.
+    let g = grammar();
+    let holding = |place: Issued| {
+        let h = [issued("pick up the red cup", 3.0, true), place];
+        History::read(&h, &g).holding.map(str::to_string)
+    };
+    assert_eq!(
+        holding(issued("put the red cup in the dish bin", 8.0, false)),
+        Some("red cup".to_string())
+    );
+    assert_eq!(
+        holding(issued("put the red cup in the dish bin", 12.0, false)),
+        None
+    );
+    assert_eq!(
+        holding(issued("put the blue cup in the dish bin", 3.0, false)),
+        None
+    );
+    assert_eq!(
+        holding(issued("put the red cup in the dish bin", 3.0, true)),
+        None
+    );
 }
 
 #[test]

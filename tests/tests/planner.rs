@@ -105,12 +105,17 @@ fn the_grammar_is_the_worlds_every_command_and_the_decoder_answers_nothing_else(
             allowed.contains(&got),
             "{got:?} is not a command of the world"
         );
+        // A finished pick is followed by a place of its object.
+        if issued[0].finished {
+            assert!(got.starts_with("put the cyan apple "), "{got:?}");
+        }
     }
 }
 
 /// A source that records what it is shown and cycles through fixed commands.
 struct Spy {
     seen: Arc<Mutex<Vec<PlanContext>>>,
+    commands: [String; 2],
     k: usize,
 }
 
@@ -122,29 +127,34 @@ impl CommandSource for Spy {
         Some(32)
     }
     fn replan_chunks(&self) -> usize {
-        3
+        6
     }
     fn propose(&mut self, ctx: &PlanContext) -> planner::Result<Proposal> {
         self.seen.lock().unwrap().push(ctx.clone());
         self.k += 1;
-        Ok(Proposal::Command(
-            ["pick up the cyan apple", "put the cyan apple in the bag"][self.k % 2].into(),
-        ))
+        Ok(Proposal::Command(self.commands[self.k % 2].clone()))
     }
 }
 
 #[test]
 fn a_planner_under_hl_is_shown_nothing_of_the_worlds_state() {
     let seen = Arc::new(Mutex::new(Vec::new()));
+    // A pick the expert finishes (the scene's first), and a place it cannot carry out.
+    let first = sim::World::new("bussing", 1000)
+        .unwrap()
+        .oracle_next()
+        .unwrap()
+        .to_string();
     let mut source: Source = Spy {
         seen: seen.clone(),
+        commands: ["put the cyan apple in the bag".into(), first.clone()],
         k: 0,
     }
     .into();
     assert!(!source.is_privileged());
     let mut cfg = EpisodeConfig::new("bussing", Condition::Hl, 1000);
     cfg.max_steps = 300;
-    episode::run(
+    let report = episode::run(
         &cfg,
         &mut LowLevel::expert(),
         &mut source,
@@ -160,18 +170,35 @@ fn a_planner_under_hl_is_shown_nothing_of_the_worlds_state() {
         assert_eq!(ctx.task_prompt, "bus the table");
         assert_eq!(ctx.issued.len(), k);
         assert!(ctx.images.contains_key("base_0_rgb"));
-        // Nothing names the scene's objects, in the context or in the planner's prompt.
+        // Nothing names the scene's objects, in the context or in the planner's prompt, but
+        // the commands it gave itself.
         let text = format!(
             "{} {:?} {}",
             ctx.task_prompt,
             ctx.issued,
             planner::vlm::text::prompt(&ctx.task_prompt, &ctx.issued)
-        );
+        )
+        .replace(&first, "");
         for o in &layout.objects {
             assert!(!text.contains(&o.name), "{} leaked into {text}", o.name);
         }
     }
     assert!(seen[2].issued[0].seconds > 0.0);
+    // Each command it is shown says whether the episode called it finished, as the report
+    // closed it: the one in force when it was asked included.
+    let mut finished = 0;
+    for ctx in seen.iter() {
+        for (c, log) in ctx.issued.iter().zip(&report.commands) {
+            assert_eq!(c.text, log.text);
+            assert_eq!(c.finished, log.ended_by == episode::EndedBy::Done, "{c:?}");
+            finished += c.finished as usize;
+        }
+    }
+    assert!(
+        finished > 0,
+        "no command was finished in {} asks",
+        seen.len()
+    );
 }
 
 #[test]

@@ -86,37 +86,53 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
             idx.shuffle(&mut rng);
             Order::Objects(idx)
         };
-        // The commands issued so far with their first tick; each switch is a decision point,
-        // recorded as the planner meets it: the command just ended last, the next not issued.
-        let mut issued: Vec<(String, u64)> = Vec::new();
+        // The commands issued so far; each switch is a decision point, recorded as the planner
+        // meets it: the command just ended last, the next not issued.
+        let mut issued: Vec<Given> = Vec::new();
         let mut due = rng.gen_range(0..a.every);
-        run_episode(&mut world, &order, |w, cmd, action| -> anyhow::Result<()> {
-            let cmd = cmd.to_string();
-            if issued.last().map(|c| c.0.as_str()) != Some(cmd.as_str()) {
-                let before = issued_at(&issued, w.tick(), true);
-                record(
-                    &mut writer,
-                    &mut facts,
-                    w,
-                    &view,
-                    &before,
-                    true,
-                    cmd.clone(),
-                    action,
-                )?;
-                issued.push((cmd.clone(), w.tick()));
-            }
-            if w.tick() == due {
-                let now = issued_at(&issued, w.tick(), false);
-                record(&mut writer, &mut facts, w, &view, &now, false, cmd, action)?;
-                due += rng.gen_range(1..=2 * a.every - 1);
-            }
-            Ok(())
-        })?;
+        run_episode(
+            &mut world,
+            &order,
+            |w, command, action| -> anyhow::Result<()> {
+                let cmd = command.to_string();
+                if issued.last().map(|c| c.text.as_str()) != Some(cmd.as_str()) {
+                    if let Some(last) = issued.last_mut() {
+                        last.end(w);
+                    }
+                    let before = issued_at(&issued, w.tick());
+                    record(
+                        &mut writer,
+                        &mut facts,
+                        w,
+                        &view,
+                        &before,
+                        true,
+                        cmd.clone(),
+                        action,
+                    )?;
+                    issued.push(Given {
+                        text: cmd.clone(),
+                        command: command.clone(),
+                        tick: w.tick(),
+                        state: w.task_state(),
+                        finished: false,
+                    });
+                }
+                if w.tick() == due {
+                    let now = issued_at(&issued, w.tick());
+                    record(&mut writer, &mut facts, w, &view, &now, false, cmd, action)?;
+                    due += rng.gen_range(1..=2 * a.every - 1);
+                }
+                Ok(())
+            },
+        )?;
         // The end of the episode: everything put away (or not), and the last command done.
         let hold = world.commanded();
-        let all = issued_at(&issued, world.tick(), true);
-        let cmd = issued.last().map(|c| c.0.clone()).unwrap_or_default();
+        if let Some(last) = issued.last_mut() {
+            last.end(&world);
+        }
+        let all = issued_at(&issued, world.tick());
+        let cmd = issued.last().map(|c| c.text.clone()).unwrap_or_default();
         record(
             &mut writer,
             &mut facts,
@@ -146,18 +162,35 @@ pub fn run(a: MixtureArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// The issued commands with how long each ran up to `tick`: the expert finishes each before the
-/// next, and the last one as well when `last_finished`.
-fn issued_at(issued: &[(String, u64)], tick: u64, last_finished: bool) -> Vec<planner::Issued> {
+/// A command the expert was given, from its first tick.
+struct Given {
+    text: String,
+    command: sim::Command,
+    tick: u64,
+    /// The task's state when it was given, which its outcome is judged against.
+    state: sim::TaskState,
+    /// It ended with its predicate done (the expert gives up on some, and times out on others).
+    finished: bool,
+}
+
+impl Given {
+    fn end(&mut self, w: &World) {
+        self.finished = w.outcome(&self.command, &self.state) == sim::Outcome::Done;
+    }
+}
+
+/// The issued commands with how long each ran up to `tick`, and whether each ended done (the
+/// one in force: not yet).
+fn issued_at(issued: &[Given], tick: u64) -> Vec<planner::Issued> {
     issued
         .iter()
         .enumerate()
-        .map(|(k, (text, start))| {
-            let end = issued.get(k + 1).map_or(tick, |c| c.1);
+        .map(|(k, c)| {
+            let end = issued.get(k + 1).map_or(tick, |n| n.tick);
             planner::Issued {
-                text: text.clone(),
-                seconds: end.saturating_sub(*start) as f64 / sim::CONTROL_HZ,
-                finished: k + 1 < issued.len() || last_finished,
+                text: c.text.clone(),
+                seconds: end.saturating_sub(c.tick) as f64 / sim::CONTROL_HZ,
+                finished: c.finished,
             }
         })
         .collect()

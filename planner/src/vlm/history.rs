@@ -1,6 +1,6 @@
-//! What the planner's own history says, and which answers it leaves open. The planner is shown
-//! the commands it issued, how long each ran and whether the episode's progress judge called it
-//! finished (from the cameras under `--progress vlm`).
+//! What the planner's own history says, and which answers it leaves open. The planner's prompt
+//! holds the commands it issued and how long each ran; its decoding is held, besides, by
+//! whether the episode called each finished ([`Issued::finished`]).
 
 use super::scene_reader::SceneReading;
 use crate::{Grammar, Issued, Step};
@@ -19,7 +19,8 @@ pub struct History<'a> {
     /// Objects a place command finished with: they are where they go, so picking one again
     /// would take it back out (a reader still sees an object in a bin or beside a mat).
     pub put_away: Vec<&'a str>,
-    /// The object of the last command when it is a pick judged finished: the next command
+    /// The object of a pick judged finished, while the commands since are places of it not yet
+    /// finished nor given up (one in force when the re-plan period asks): the next command
     /// places it.
     pub holding: Option<&'a str>,
 }
@@ -34,10 +35,18 @@ impl<'a> History<'a> {
                 _ => {}
             }
         }
-        h.holding = issued.last().and_then(|c| match grammar.step(&c.text) {
-            Some(Step::Pick(o)) if c.finished => Some(o),
-            _ => None,
-        });
+        // Back from the command in force, over places of the object that are still going.
+        let mut placing = Vec::new();
+        for c in issued.iter().rev() {
+            match grammar.step(&c.text) {
+                Some(Step::Place(o)) if !c.finished && c.seconds < GIVEN_UP_S => placing.push(o),
+                Some(Step::Pick(o)) if c.finished && placing.iter().all(|p| *p == o) => {
+                    h.holding = Some(o);
+                    break;
+                }
+                _ => break,
+            }
+        }
         h
     }
 

@@ -229,6 +229,12 @@ impl VlmPlanner {
             })
             .map(|(_, ids)| ids.clone())
             .collect();
+        if open.is_empty() {
+            return Err(VlmError::Input(format!(
+                "no command of the grammar is open after {issued:?}: the grammar has no place for \
+                 the object held, or the scene reader's names are not the grammar's objects"
+            )));
+        }
         self.ask(&text::prompt(task, issued), images, Some(&open))
     }
 

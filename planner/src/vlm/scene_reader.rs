@@ -3,7 +3,8 @@
 //! (`pi0 probe-vision --to-put-away --save DIR` trains and writes one). A name is read as in
 //! the scene where one of its patches gives it the reader's threshold or more ([`SEEN`]
 //! unless its `reader.json` says otherwise: a higher one reads fewer objects that are not
-//! there, and misses more that are), and read surely at [`SEEN`] or more.
+//! there, and misses more that are), and read surely at [`SEEN`] or more (or its threshold,
+//! when higher).
 //!
 //! The planner's decoder, trained on one answer token per question, learns to read object
 //! names from image tokens far more slowly than a head trained on every patch of every frame
