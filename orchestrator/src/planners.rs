@@ -13,6 +13,7 @@
 
 use std::path::{Path, PathBuf};
 
+use anyhow::Context;
 use planner::openai::{OpenAiConfig, OpenAiPlanner, Templates};
 use planner::{Grammar, Oracle, Source};
 
@@ -143,16 +144,11 @@ impl PlannerSpec {
                         .filter(|c| !c.is_empty())
                         .map(str::to_string)
                         .collect();
-                    if let Some(bad) = cams
-                        .iter()
-                        .find(|c| !sim::scene::ALL_CAMERAS.contains(&c.as_str()))
-                    {
-                        anyhow::bail!(
-                            "PI0_PLANNER_CAMERAS names camera {bad:?}; the world's are {}",
-                            sim::scene::ALL_CAMERAS.join(", ")
-                        );
+                    if !cams.is_empty() {
+                        let cams =
+                            crate::recording::cameras(&cams).context("PI0_PLANNER_CAMERAS")?;
+                        cfg.cameras = Some(cams);
                     }
-                    cfg.cameras = (!cams.is_empty()).then_some(cams);
                 }
                 let templates = match std::env::var_os("PI0_PLANNER_PROMPTS") {
                     Some(dir) => Templates::from_dir(Path::new(&dir))?,

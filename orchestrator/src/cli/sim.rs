@@ -57,7 +57,11 @@ fn render(a: RenderArgs) -> anyhow::Result<ExitCode> {
     let obs = if a.cameras.is_empty() {
         world.observe(a.size, a.size)?
     } else {
-        world.observe_cameras(&a.cameras, a.size, a.size)?
+        world.observe_cameras(
+            &orchestrator::recording::cameras(&a.cameras)?,
+            a.size,
+            a.size,
+        )?
     };
     for (camera, image) in &obs.images {
         let path = a.out.join(format!("{camera}.png"));

@@ -128,20 +128,15 @@ impl SceneReader {
                 file.vlm.vision.hidden_size
             )));
         }
-        if !(0.0..=1.0).contains(&file.seen) {
-            return Err(VlmError::Config(format!(
-                "{}: `seen` is {}, and a presence threshold is a probability",
-                path.display(),
-                file.seen
-            )));
-        }
-        Ok(SceneReader {
+        SceneReader {
             vlm,
             head,
             names: file.names,
             camera: file.camera,
-            seen: file.seen,
-        })
+            seen: SEEN,
+        }
+        .with_threshold(file.seen)
+        .map_err(|e| VlmError::Config(format!("{}: `seen`: {e}", path.display())))
     }
 
     /// The same reader with another presence threshold.
